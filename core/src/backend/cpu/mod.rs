@@ -1,0 +1,318 @@
+//! The CPU backend: ndarray-free dense kernels on rayon and the `gemm` crate.
+
+mod attention;
+mod convex;
+pub(crate) mod gemm;
+mod matching;
+mod ops;
+
+use rayon::prelude::*;
+
+use super::{Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult};
+use crate::tensor::HostTensor;
+
+/// An NCHW activation in host memory.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CpuTensor {
+    pub shape: [usize; 4],
+    pub data: Vec<f32>,
+}
+
+impl CpuTensor {
+    pub fn zeros(shape: [usize; 4]) -> Self {
+        Self { shape, data: vec![0.0; shape.iter().product()] }
+    }
+}
+
+/// The CPU backend; uses the current rayon thread pool.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CpuBackend;
+
+fn same_shape(a: &CpuTensor, b: &CpuTensor, what: &str) -> Result<(), BackendError> {
+    if a.shape == b.shape {
+        Ok(())
+    } else {
+        Err(BackendError::Shape(format!("{what}: {:?} vs {:?}", a.shape, b.shape)))
+    }
+}
+
+fn single_channel(t: &CpuTensor, what: &str) -> Result<[usize; 2], BackendError> {
+    match t.shape {
+        [1, 1, h, w] => Ok([h, w]),
+        s => Err(BackendError::Shape(format!("{what}: expected a [1, 1, h, w] map, got {s:?}"))),
+    }
+}
+
+/// `logit(x, e)` with x clamped to [e, 1−e].
+#[inline]
+fn logit(x: f32, eps: f32) -> f32 {
+    let x = x.clamp(eps, 1.0 - eps);
+    (x / (1.0 - x)).ln()
+}
+
+impl Backend for CpuBackend {
+    type Tensor = CpuTensor;
+    type Weight = HostTensor;
+
+    fn describe(&self) -> String {
+        format!("cpu ({} threads)", rayon::current_num_threads())
+    }
+
+    fn weight(&self, t: HostTensor) -> Result<HostTensor, BackendError> {
+        Ok(t)
+    }
+
+    fn weight_shape<'a>(&self, w: &'a HostTensor) -> &'a [usize] {
+        &w.shape
+    }
+
+    fn upload(&self, shape: [usize; 4], data: Vec<f32>) -> Result<CpuTensor, BackendError> {
+        if shape.iter().product::<usize>() != data.len() {
+            return Err(BackendError::Shape(format!("upload of {} values as {shape:?}", data.len())));
+        }
+        Ok(CpuTensor { shape, data })
+    }
+
+    fn download(&self, t: &CpuTensor) -> Result<HostTensor, BackendError> {
+        Ok(HostTensor { shape: t.shape.to_vec(), data: t.data.clone() })
+    }
+
+    fn shape(&self, t: &CpuTensor) -> [usize; 4] {
+        t.shape
+    }
+
+    fn conv2d(
+        &self,
+        x: &CpuTensor,
+        w: &HostTensor,
+        b: Option<&HostTensor>,
+        stride: usize,
+        pad: (usize, usize),
+        act: Activation,
+    ) -> Result<CpuTensor, BackendError> {
+        ops::conv2d(x, w, b, stride, pad, act)
+    }
+
+    fn conv_transpose2d(
+        &self,
+        x: &CpuTensor,
+        w: &HostTensor,
+        b: Option<&HostTensor>,
+        stride: usize,
+        pad: usize,
+        act: Activation,
+    ) -> Result<CpuTensor, BackendError> {
+        ops::conv_transpose2d(x, w, b, stride, pad, act)
+    }
+
+    fn linear(
+        &self,
+        x: &CpuTensor,
+        w: &HostTensor,
+        b: Option<&HostTensor>,
+        act: Activation,
+    ) -> Result<CpuTensor, BackendError> {
+        let mut y = attention::linear(x, w, b)?;
+        ops::apply_activation(&mut y.data, act);
+        Ok(y)
+    }
+
+    fn activation(&self, mut x: CpuTensor, act: Activation) -> Result<CpuTensor, BackendError> {
+        ops::apply_activation(&mut x.data, act);
+        Ok(x)
+    }
+
+    fn add(&self, mut a: CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        same_shape(&a, b, "add")?;
+        a.data.par_iter_mut().zip(&b.data).for_each(|(x, y)| *x += y);
+        Ok(a)
+    }
+
+    fn mul(&self, mut a: CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        same_shape(&a, b, "mul")?;
+        a.data.par_iter_mut().zip(&b.data).for_each(|(x, y)| *x *= y);
+        Ok(a)
+    }
+
+    fn scale(&self, x: &CpuTensor, s: f32) -> Result<CpuTensor, BackendError> {
+        Ok(CpuTensor { shape: x.shape, data: x.data.iter().map(|v| v * s).collect() })
+    }
+
+    fn concat(&self, parts: &[&CpuTensor]) -> Result<CpuTensor, BackendError> {
+        ops::concat_channels(parts)
+    }
+
+    fn slice_channels(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if start + len > c {
+            return Err(BackendError::Shape(format!("channels {start}..{} of {c}", start + len)));
+        }
+        let plane = h * w;
+        let mut data = Vec::with_capacity(n * len * plane);
+        for img in 0..n {
+            data.extend_from_slice(&x.data[(img * c + start) * plane..(img * c + start + len) * plane]);
+        }
+        Ok(CpuTensor { shape: [n, len, h, w], data })
+    }
+
+    fn batch_item(&self, x: &CpuTensor, index: usize) -> Result<CpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if index >= n {
+            return Err(BackendError::Shape(format!("batch item {index} of {n}")));
+        }
+        let per = c * h * w;
+        Ok(CpuTensor { shape: [1, c, h, w], data: x.data[index * per..(index + 1) * per].to_vec() })
+    }
+
+    fn group_norm(&self, x: CpuTensor, groups: usize, w: &HostTensor, b: &HostTensor) -> Result<CpuTensor, BackendError> {
+        ops::group_norm(x, groups, w, b, 1e-5)
+    }
+
+    fn layer_norm(&self, x: &CpuTensor, affine: Option<(&HostTensor, &HostTensor)>) -> Result<CpuTensor, BackendError> {
+        ops::layer_norm(x, affine, 1e-5)
+    }
+
+    fn avg_pool2(&self, x: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        if x.shape[2] % 2 != 0 || x.shape[3] % 2 != 0 {
+            return Err(BackendError::Shape(format!("2x2 pooling of odd size {:?}", x.shape)));
+        }
+        Ok(ops::avg_pool2(x))
+    }
+
+    fn upsample2(&self, x: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        Ok(ops::upsample_bilinear2(x))
+    }
+
+    fn gate_mix(&self, mut out: CpuTensor, gate: &CpuTensor, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        same_shape(&out, gate, "gate_mix")?;
+        same_shape(&out, a, "gate_mix")?;
+        same_shape(&out, b, "gate_mix")?;
+        out.data.par_iter_mut().zip(&gate.data).zip(&a.data).zip(&b.data).for_each(|(((o, &g), &x), &y)| {
+            let g = g.clamp(0.01, 0.99);
+            *o += g * x + (1.0 - g) * y;
+        });
+        Ok(out)
+    }
+
+    fn gru_mix(&self, mut h: CpuTensor, z: &CpuTensor, q: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        same_shape(&h, z, "gru_mix")?;
+        same_shape(&h, q, "gru_mix")?;
+        h.data.par_iter_mut().zip(&z.data).zip(&q.data).for_each(|((hv, &zv), &qv)| {
+            *hv = (1.0 - zv) * *hv + zv * qv;
+        });
+        Ok(h)
+    }
+
+    fn attention(
+        &self,
+        x: &CpuTensor,
+        w: &AttentionWeights<HostTensor>,
+        layout: AttentionLayout,
+        cross: bool,
+    ) -> Result<CpuTensor, BackendError> {
+        attention::attention(x, w, layout, cross)
+    }
+
+    fn global_matching(
+        &self,
+        left: &CpuTensor,
+        right: &CpuTensor,
+        allow_negative: bool,
+        keep_probability: bool,
+    ) -> Result<(MatchResult<CpuTensor>, Option<CpuTensor>), BackendError> {
+        matching::global_matching(left, right, allow_negative, keep_probability)
+    }
+
+    fn correlation(&self, left: &CpuTensor, right: &CpuTensor, disparity: &CpuTensor) -> Result<(CpuTensor, CpuTensor), BackendError> {
+        matching::correlation(left, right, disparity)
+    }
+
+    fn global_refine_input(&self, disparity: &CpuTensor, confidence: &CpuTensor) -> Result<(CpuTensor, CpuTensor), BackendError> {
+        let [h, w] = single_channel(disparity, "global refine")?;
+        same_shape(disparity, confidence, "global refine")?;
+        let plane = h * w;
+        let mut input = CpuTensor::zeros([1, 2, h, w]);
+        let mut mask = CpuTensor::zeros([1, 1, h, w]);
+        for i in 0..plane {
+            let m = if confidence.data[i] > 0.2 { 1.0 } else { 0.0 };
+            mask.data[i] = m;
+            input.data[i] = disparity.data[i] / 100.0 * m;
+            input.data[plane + i] = logit(m * confidence.data[i], 0.1);
+        }
+        Ok((input, mask))
+    }
+
+    fn global_refine_merge(
+        &self,
+        disparity: &CpuTensor,
+        confidence: &CpuTensor,
+        update: &CpuTensor,
+        clamp: bool,
+    ) -> Result<(CpuTensor, CpuTensor), BackendError> {
+        single_channel(disparity, "global merge")?;
+        same_shape(disparity, confidence, "global merge")?;
+        same_shape(disparity, update, "global merge")?;
+        let raw: Vec<f32> = (0..disparity.data.len())
+            .map(|i| {
+                let m = if confidence.data[i] > 0.2 { 1.0 } else { 0.0 };
+                m * disparity.data[i] + (1.0 - m) * update.data[i]
+            })
+            .collect();
+        let out = raw.iter().map(|&d| if clamp { d.max(0.0) } else { d }).collect();
+        Ok((CpuTensor { shape: disparity.shape, data: raw }, CpuTensor { shape: disparity.shape, data: out }))
+    }
+
+    fn confidence_logits(&self, confidence: &CpuTensor, occlusion: &CpuTensor) -> Result<CpuTensor, BackendError> {
+        let [h, w] = single_channel(confidence, "confidence logits")?;
+        same_shape(confidence, occlusion, "confidence logits")?;
+        let mut data: Vec<f32> = confidence.data.iter().map(|&c| logit(c, 0.01)).collect();
+        data.extend(occlusion.data.iter().map(|&o| logit(o, 0.01)));
+        Ok(CpuTensor { shape: [1, 2, h, w], data })
+    }
+
+    fn local_update(
+        &self,
+        disparity: &CpuTensor,
+        delta: &CpuTensor,
+        conf_occ_update: &CpuTensor,
+        logits: &CpuTensor,
+        clamp: bool,
+    ) -> Result<LocalStep<CpuTensor>, BackendError> {
+        let [h, w] = single_channel(disparity, "local update")?;
+        same_shape(disparity, delta, "local update")?;
+        if conf_occ_update.shape != [1, 2, h, w] || logits.shape != [1, 2, h, w] {
+            return Err(BackendError::Shape("local update: confidence/occlusion maps".into()));
+        }
+        let plane = h * w;
+        let mut step = LocalStep {
+            disparity_raw: CpuTensor::zeros([1, 1, h, w]),
+            disparity: CpuTensor::zeros([1, 1, h, w]),
+            confidence: CpuTensor::zeros([1, 1, h, w]),
+            occlusion_raw: CpuTensor::zeros([1, 1, h, w]),
+            occlusion: CpuTensor::zeros([1, 1, h, w]),
+        };
+        for i in 0..plane {
+            let raw = disparity.data[i] + delta.data[i];
+            let d = if clamp { raw.max(0.0) } else { raw };
+            let conf = ops::sigmoid(conf_occ_update.data[i] + logits.data[i]);
+            let occ = ops::sigmoid(conf_occ_update.data[plane + i] + logits.data[plane + i]);
+            let column = (i % w) as f32;
+            step.disparity_raw.data[i] = raw;
+            step.disparity.data[i] = d;
+            step.confidence.data[i] = conf;
+            step.occlusion_raw.data[i] = occ;
+            step.occlusion.data[i] = if column - d >= 0.0 { occ } else { 0.0 };
+        }
+        Ok(step)
+    }
+
+    fn convex_combine(
+        &self,
+        values: &[&CpuTensor],
+        scales: &[f32],
+        mask: &CpuTensor,
+        factor: usize,
+    ) -> Result<Vec<CpuTensor>, BackendError> {
+        convex::convex_combine(values, scales, mask, factor)
+    }
+}

@@ -1,0 +1,213 @@
+//! The operations the network graph is written against, and their backends.
+//!
+//! The graph (`crate::network`) is plain code over [`Backend`]; each backend
+//! implements every operation. Shapes are `[batch, channels, height, width]`.
+
+pub mod cpu;
+
+use crate::tensor::HostTensor;
+
+/// Activation fused into the epilogue of a convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    None,
+    /// Exact (erf) GELU.
+    Gelu,
+    Relu,
+    Sigmoid,
+    Tanh,
+}
+
+/// Which tokens attend to each other.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionLayout {
+    /// 1-D: the pixels of one image row.
+    Row,
+    /// 2-D: all pixels of the image, row-major.
+    Grid,
+}
+
+/// Parameters of one attention layer (`attn.{q,k,v,proj}` and optionally `pe_proj`).
+#[derive(Debug)]
+pub struct AttentionWeights<W> {
+    pub heads: usize,
+    pub q: W,
+    pub k: W,
+    pub v: W,
+    pub v_bias: W,
+    pub proj: W,
+    /// `pe_proj` weight `[head_dim, 32]` and bias: the relative-position term.
+    pub position: Option<(W, W)>,
+}
+
+/// Output of the global matching at 1/4 resolution, `[1, 1, h, w]` each.
+#[derive(Debug)]
+pub struct MatchResult<T> {
+    pub disparity: T,
+    pub confidence: T,
+    pub occlusion: T,
+}
+
+/// State after one local refinement step (NETWORK.md §6).
+#[derive(Debug)]
+pub struct LocalStep<T> {
+    /// Disparity before the `max(·, 0)` clamp.
+    pub disparity_raw: T,
+    pub disparity: T,
+    pub confidence: T,
+    /// Occlusion before the in-image test.
+    pub occlusion_raw: T,
+    pub occlusion: T,
+}
+
+/// Errors of backend operations.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BackendError {
+    #[error("shape mismatch: {0}")]
+    Shape(String),
+    #[error("unsupported operation: {0}")]
+    Unsupported(String),
+    #[error("device error: {0}")]
+    Device(String),
+}
+
+/// Every operation the S²M² graph needs. Methods that take a tensor by value
+/// may reuse its storage for the result.
+pub trait Backend: Send + Sync {
+    type Tensor: Send + Sync;
+    type Weight: Send + Sync;
+
+    /// Human-readable backend and device, e.g. `cpu (2 threads)`.
+    fn describe(&self) -> String;
+    /// Takes ownership of a parameter tensor (no copy on the CPU).
+    fn weight(&self, t: HostTensor) -> Result<Self::Weight, BackendError>;
+    fn weight_shape<'a>(&self, w: &'a Self::Weight) -> &'a [usize];
+    /// A 4-D activation from host data.
+    fn upload(&self, shape: [usize; 4], data: Vec<f32>) -> Result<Self::Tensor, BackendError>;
+    fn download(&self, t: &Self::Tensor) -> Result<HostTensor, BackendError>;
+    fn shape(&self, t: &Self::Tensor) -> [usize; 4];
+
+    /// Convolution, weight `[co, ci, kh, kw]`, zero padding `(ph, pw)`.
+    fn conv2d(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Weight,
+        b: Option<&Self::Weight>,
+        stride: usize,
+        pad: (usize, usize),
+        act: Activation,
+    ) -> Result<Self::Tensor, BackendError>;
+    /// Transposed convolution, weight `[ci, co, kh, kw]`.
+    fn conv_transpose2d(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Weight,
+        b: Option<&Self::Weight>,
+        stride: usize,
+        pad: usize,
+        act: Activation,
+    ) -> Result<Self::Tensor, BackendError>;
+    /// `W·x + b` over channels, weight `[out, in]` (a token-wise Linear).
+    fn linear(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Weight,
+        b: Option<&Self::Weight>,
+        act: Activation,
+    ) -> Result<Self::Tensor, BackendError>;
+    fn activation(&self, x: Self::Tensor, act: Activation) -> Result<Self::Tensor, BackendError>;
+    fn add(&self, a: Self::Tensor, b: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    fn mul(&self, a: Self::Tensor, b: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    fn scale(&self, x: &Self::Tensor, s: f32) -> Result<Self::Tensor, BackendError>;
+    fn concat(&self, parts: &[&Self::Tensor]) -> Result<Self::Tensor, BackendError>;
+    fn slice_channels(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor, BackendError>;
+    /// One image of a batch, as a batch of 1.
+    fn batch_item(&self, x: &Self::Tensor, index: usize) -> Result<Self::Tensor, BackendError>;
+    fn group_norm(
+        &self,
+        x: Self::Tensor,
+        groups: usize,
+        w: &Self::Weight,
+        b: &Self::Weight,
+    ) -> Result<Self::Tensor, BackendError>;
+    /// LayerNorm over channels (eps 1e-5), optionally affine.
+    fn layer_norm(
+        &self,
+        x: &Self::Tensor,
+        affine: Option<(&Self::Weight, &Self::Weight)>,
+    ) -> Result<Self::Tensor, BackendError>;
+    fn avg_pool2(&self, x: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    /// Bilinear ×2, align_corners = false.
+    fn upsample2(&self, x: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    /// `out + g·a + (1−g)·b` with `g` clamped to [0.01, 0.99] (FeatureFusion).
+    fn gate_mix(
+        &self,
+        out: Self::Tensor,
+        gate: &Self::Tensor,
+        a: &Self::Tensor,
+        b: &Self::Tensor,
+    ) -> Result<Self::Tensor, BackendError>;
+    /// `(1−z)·h + z·q` (the GRU update).
+    fn gru_mix(&self, h: Self::Tensor, z: &Self::Tensor, q: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    /// `proj(attention(x))` for an already normalised `x`.
+    fn attention(
+        &self,
+        x: &Self::Tensor,
+        w: &AttentionWeights<Self::Weight>,
+        layout: AttentionLayout,
+        cross: bool,
+    ) -> Result<Self::Tensor, BackendError>;
+    /// Global matching; also returns the probability volume `[1, h, w, w]`
+    /// when `keep_probability` (the golden check only).
+    #[allow(clippy::type_complexity)]
+    fn global_matching(
+        &self,
+        left: &Self::Tensor,
+        right: &Self::Tensor,
+        allow_negative: bool,
+        keep_probability: bool,
+    ) -> Result<(MatchResult<Self::Tensor>, Option<Self::Tensor>), BackendError>;
+    /// Correlation lookups of radius 4 at full and half width (two `[1, 9, h, w]`).
+    fn correlation(
+        &self,
+        left: &Self::Tensor,
+        right: &Self::Tensor,
+        disparity: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor), BackendError>;
+    /// `([disp/100·mask, logit(mask·conf, 0.1)], mask)` with `mask = conf > 0.2`.
+    fn global_refine_input(
+        &self,
+        disparity: &Self::Tensor,
+        confidence: &Self::Tensor,
+    ) -> Result<(Self::Tensor, Self::Tensor), BackendError>;
+    /// `(raw, clamped)` of `mask·disp + (1−mask)·update`.
+    fn global_refine_merge(
+        &self,
+        disparity: &Self::Tensor,
+        confidence: &Self::Tensor,
+        update: &Self::Tensor,
+        clamp: bool,
+    ) -> Result<(Self::Tensor, Self::Tensor), BackendError>;
+    /// `[logit(conf, 0.01), logit(occ, 0.01)]`.
+    fn confidence_logits(&self, confidence: &Self::Tensor, occlusion: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    /// Applies one refinement update: `disp + delta`, `σ(dc + cl)`, `σ(do + ol)`,
+    /// then the clamp (if `clamp`) and the in-image occlusion test.
+    fn local_update(
+        &self,
+        disparity: &Self::Tensor,
+        delta: &Self::Tensor,
+        conf_occ_update: &Self::Tensor,
+        logits: &Self::Tensor,
+        clamp: bool,
+    ) -> Result<LocalStep<Self::Tensor>, BackendError>;
+    /// Convex 3×3 combination of single-channel maps at the mask's resolution
+    /// (`factor` = mask size / map size), each map scaled by `scales[i]` first.
+    fn convex_combine(
+        &self,
+        values: &[&Self::Tensor],
+        scales: &[f32],
+        mask: &Self::Tensor,
+        factor: usize,
+    ) -> Result<Vec<Self::Tensor>, BackendError>;
+}

@@ -1,0 +1,323 @@
+//! Checks the network against a golden case of the authors' implementation
+//! (`weights.pth` + `golden.safetensors`, see the golden README).
+//!
+//! Every recorded stage is compared with the float64 reference (`f64.*`).
+//! Allowed error: max(10 × the official float32 run's error at that stage
+//! (`f32.*`), 1e-6 · max|ref|); cases without `f32.*` copies use 1e-4 · max|ref|.
+//!
+//! The two discontinuities of the network — the argmax of the global
+//! matching and the `conf > 0.2` test of the global refiner — may flip in a
+//! correct float32 run where the reference sits within 1e-4 of them. Such
+//! pixels are excluded from the argmax and mask comparisons and from the
+//! 1/4-scale outputs of the global matching (where a flip changes the value
+//! by the window's width). Later stages are compared in full: there a flip
+//! is bounded by the float32 tolerance, which includes the official float32
+//! run's own flips, and by the final check that `out.disp` is within 1e-3 px
+//! on at least 97 % of the pixels.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use safetensors::{Dtype, SafeTensors};
+
+use crate::backend::cpu::{CpuBackend, CpuTensor};
+use crate::model::{InferError, InferOptions, LoadError, Model, RgbView};
+use crate::network::position::PositionTables;
+
+/// Distance to a discontinuity below which a flip is legitimate.
+pub const FLIP_MARGIN: f64 = 1e-4;
+/// Required share of output pixels within [`OUTPUT_PX_TOLERANCE`].
+pub const OUTPUT_PX_SHARE: f64 = 0.97;
+pub const OUTPUT_PX_TOLERANCE: f64 = 1e-3;
+
+/// Errors of [`check_case`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GoldenError {
+    #[error("cannot read {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("golden file {path}: {reason}")]
+    Format { path: PathBuf, reason: String },
+    #[error("golden tensor {name} is missing")]
+    Missing { name: String },
+    #[error("loading the case's weights: {0}")]
+    Load(#[from] LoadError),
+    #[error("running the network: {0}")]
+    Infer(#[from] InferError),
+}
+
+/// One compared stage.
+#[derive(Clone, Debug)]
+pub struct StageRow {
+    pub stage: String,
+    pub max_abs_error: f64,
+    pub max_abs_reference: f64,
+    pub allowed: f64,
+    /// Elements left out near a discontinuity.
+    pub excluded: usize,
+    pub passed: bool,
+    pub note: String,
+}
+
+/// The outcome of one golden case.
+#[derive(Clone, Debug)]
+pub struct GoldenReport {
+    pub name: String,
+    pub rows: Vec<StageRow>,
+    /// Share of output pixels within 1e-3 px of the reference disparity.
+    pub output_share: f64,
+}
+
+impl GoldenReport {
+    pub fn passed(&self) -> bool {
+        self.rows.iter().all(|r| r.passed) && self.output_share >= OUTPUT_PX_SHARE
+    }
+}
+
+impl fmt::Display for GoldenReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "{:<28} {:>11} {:>11} {:>11} {:>8}  result", "stage", "max |err|", "max |ref|", "allowed", "excluded")?;
+        for r in &self.rows {
+            writeln!(
+                f,
+                "{:<28} {:>11.3e} {:>11.3e} {:>11.3e} {:>8}  {}{}",
+                r.stage,
+                r.max_abs_error,
+                r.max_abs_reference,
+                r.allowed,
+                r.excluded,
+                if r.passed { "ok" } else { "FAIL" },
+                if r.note.is_empty() { String::new() } else { format!(" ({})", r.note) }
+            )?;
+        }
+        writeln!(
+            f,
+            "out.disp within {OUTPUT_PX_TOLERANCE} px: {:.2} % of pixels (need {:.0} %)",
+            100.0 * self.output_share,
+            100.0 * OUTPUT_PX_SHARE
+        )?;
+        write!(f, "golden {}: {}", self.name, if self.passed() { "PASS" } else { "FAIL" })
+    }
+}
+
+/// A golden tensor as f64 values with its shape.
+#[derive(Clone, Debug)]
+struct Golden {
+    shape: Vec<usize>,
+    data: Vec<f64>,
+}
+
+fn read_golden(path: &Path) -> Result<BTreeMap<String, Golden>, GoldenError> {
+    let bytes = std::fs::read(path).map_err(|source| GoldenError::Io { path: path.to_path_buf(), source })?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| GoldenError::Format { path: path.to_path_buf(), reason: e.to_string() })?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let raw = view.data();
+        let data: Vec<f64> = match view.dtype() {
+            Dtype::F32 => raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64).collect(),
+            Dtype::F64 => raw.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))).collect(),
+            Dtype::I32 => raw.chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64).collect(),
+            Dtype::U8 => raw.iter().map(|&b| b as f64).collect(),
+            other => {
+                return Err(GoldenError::Format { path: path.to_path_buf(), reason: format!("{name}: dtype {other:?}") });
+            }
+        };
+        out.insert(name, Golden { shape: view.shape().to_vec(), data });
+    }
+    Ok(out)
+}
+
+fn input_image(g: &BTreeMap<String, Golden>, name: &str) -> Result<(usize, usize, Vec<u8>), GoldenError> {
+    let t = g.get(name).ok_or_else(|| GoldenError::Missing { name: name.into() })?;
+    match t.shape[..] {
+        [h, w, 3] => Ok((w, h, t.data.iter().map(|&v| v as u8).collect())),
+        _ => Err(GoldenError::Missing { name: format!("{name} as [H, W, 3]") }),
+    }
+}
+
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+fn max_diff(a: &[f64], b: &[f64], keep: impl Fn(usize) -> bool) -> (f64, usize) {
+    let mut excluded = 0;
+    let mut worst = 0.0f64;
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        if !keep(i) {
+            excluded += 1;
+            continue;
+        }
+        let d = (x - y).abs();
+        worst = if d.is_nan() { f64::INFINITY } else { worst.max(d) };
+    }
+    (worst, excluded)
+}
+
+/// Runs one case directory with its `weights.pth`.
+pub fn check_case(dir: &Path) -> Result<GoldenReport, GoldenError> {
+    check_case_with_weights(dir, &dir.join("weights.pth"))
+}
+
+/// Runs one case directory with the given weights file (`.pth` or `.safetensors`).
+pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenReport, GoldenError> {
+    let name = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let golden = read_golden(&dir.join("golden.safetensors"))?;
+    let model = Model::load_with(CpuBackend, weights, &mut |_| {})?;
+    let (w, h, left) = input_image(&golden, "input.left")?;
+    let (wr, hr, right) = input_image(&golden, "input.right")?;
+    let mut taps: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut record = |stage: &str, t: &CpuTensor| {
+        taps.insert(stage.to_string(), t.data.iter().map(|&v| v as f64).collect());
+    };
+    let maps = model.infer_recorded(
+        RgbView { width: w, height: h, row_stride: 3 * w, data: &left },
+        RgbView { width: wr, height: hr, row_stride: 3 * wr, data: &right },
+        &InferOptions::default(),
+        Some(&mut record),
+    )?;
+    // The cropped outputs are what the padded case records.
+    for (stage, plane) in [("out.disp", &maps.disparity), ("out.conf", &maps.confidence), ("out.occ", &maps.occlusion)] {
+        taps.insert(stage.into(), plane.iter().map(|&v| v as f64).collect());
+    }
+    derive_matching_stages(&mut taps, &golden);
+    if let Some(pe) = golden.get("f64.pyramid.pe") {
+        let hw = pe.shape[0];
+        let (h32, w32) = (h.div_ceil(32), w.div_ceil(32));
+        if h32 * w32 == hw {
+            let t = PositionTables::new(h32, w32);
+            let mut v = Vec::with_capacity(hw * hw * 32);
+            for i in 0..hw {
+                for j in 0..hw {
+                    v.extend(t.pair(i, j).iter().map(|&x| x as f64));
+                }
+            }
+            taps.insert("pyramid.pe".into(), v);
+        }
+    }
+    let rows = compare(&golden, &taps);
+    let output_share = match (golden.get("f64.out.disp"), taps.get("out.disp")) {
+        (Some(r), Some(o)) if r.data.len() == o.len() => {
+            let close = r.data.iter().zip(o).filter(|(a, b)| (*a - *b).abs() <= OUTPUT_PX_TOLERANCE).count();
+            close as f64 / o.len().max(1) as f64
+        }
+        _ => 0.0,
+    };
+    Ok(GoldenReport { name, rows, output_share })
+}
+
+/// Stages the network does not keep, computed from what it taps: the raw
+/// volume from the matching features, and argmax / top-2 gap from the
+/// probabilities.
+fn derive_matching_stages(taps: &mut BTreeMap<String, Vec<f64>>, golden: &BTreeMap<String, Golden>) {
+    let Some(shape) = golden.get("f64.disp_init.prob").map(|g| g.shape.clone()) else { return };
+    let [_, h, w, _] = shape[..] else { return };
+    if let (Some(l), Some(r)) = (taps.get("disp_init.left_features"), taps.get("disp_init.right_features")) {
+        let c = l.len() / (h * w).max(1);
+        let mut cv = vec![0.0; h * w * w];
+        for row in 0..h {
+            for i in 0..w {
+                for j in 0..w {
+                    cv[(row * w + i) * w + j] =
+                        (0..c).map(|ch| l[(ch * h + row) * w + i] * r[(ch * h + row) * w + j]).sum();
+                }
+            }
+        }
+        taps.insert("disp_init.cv".into(), cv);
+    }
+    if let Some(p) = taps.get("disp_init.prob") {
+        let mut argmax = Vec::with_capacity(h * w);
+        let mut gap = Vec::with_capacity(h * w);
+        for row in p.chunks(w) {
+            let mut best = 0;
+            for (j, &v) in row.iter().enumerate() {
+                if v > row[best] {
+                    best = j;
+                }
+            }
+            let second = row.iter().enumerate().filter(|&(j, _)| j != best).fold(f64::MIN, |m, (_, &v)| m.max(v));
+            argmax.push(best as f64);
+            gap.push(row[best] - second);
+        }
+        taps.insert("disp_init.argmax".into(), argmax);
+        taps.insert("disp_init.argmax_gap".into(), gap);
+    }
+}
+
+fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>) -> Vec<StageRow> {
+    let has_f32 = golden.keys().any(|k| k.starts_with("f32."));
+    let near_argmax: Option<Vec<bool>> =
+        golden.get("f64.disp_init.argmax_gap").map(|g| g.data.iter().map(|&v| v < FLIP_MARGIN).collect());
+    let near_mask: Option<Vec<bool>> = golden
+        .get("f64.disp_init.conf")
+        .map(|g| g.data.iter().map(|&v| (v - 0.2).abs() < FLIP_MARGIN).collect());
+    let mut rows = Vec::new();
+    for (key, reference) in golden {
+        let Some(stage) = key.strip_prefix("f64.") else { continue };
+        if stage.ends_with(".float64") {
+            continue;
+        }
+        let max_ref = max_abs(&reference.data);
+        let Some(ours) = taps.get(stage) else {
+            rows.push(StageRow {
+                stage: stage.into(),
+                max_abs_error: f64::INFINITY,
+                max_abs_reference: max_ref,
+                allowed: 0.0,
+                excluded: 0,
+                passed: false,
+                note: "not produced".into(),
+            });
+            continue;
+        };
+        if ours.len() != reference.data.len() {
+            rows.push(StageRow {
+                stage: stage.into(),
+                max_abs_error: f64::INFINITY,
+                max_abs_reference: max_ref,
+                allowed: 0.0,
+                excluded: 0,
+                passed: false,
+                note: format!("{} values, reference has {}", ours.len(), reference.data.len()),
+            });
+            continue;
+        }
+        let official = golden.get(&format!("f32.{stage}")).map(|f| max_diff(&f.data, &reference.data, |_| true).0);
+        let mut allowed = match (has_f32, official) {
+            (true, Some(e)) => (10.0 * e).max(1e-6 * max_ref),
+            (true, None) => 1e-6 * max_ref,
+            (false, _) => 1e-4 * max_ref,
+        };
+        if stage == "pyramid.pe" {
+            // The reference rounds its linspaces to float32 (NETWORK.md §2).
+            allowed = allowed.max(1e-6);
+        }
+        // Per-pixel exclusions near the discontinuities (1/4-scale pixel index).
+        let flagged: Option<&Vec<bool>> = match stage {
+            "disp_init.argmax" | "disp_init.disp" | "disp_init.conf" | "disp_init.occ" | "disp_init.argmax_gap" => {
+                near_argmax.as_ref()
+            }
+            "global.mask" => near_mask.as_ref(),
+            _ => None,
+        };
+        let (err, excluded) = match flagged {
+            Some(f) => max_diff(ours, &reference.data, |i| !f.get(i).copied().unwrap_or(false)),
+            None => max_diff(ours, &reference.data, |_| true),
+        };
+        let exact = matches!(stage, "disp_init.argmax" | "global.mask");
+        if exact {
+            allowed = 0.0;
+        }
+        rows.push(StageRow {
+            stage: stage.into(),
+            max_abs_error: err,
+            max_abs_reference: max_ref,
+            allowed,
+            excluded,
+            passed: err <= allowed,
+            note: String::new(),
+        });
+    }
+    rows
+}

@@ -1,0 +1,17 @@
+//! s2m2-core: the S²M² stereo network (NETWORK.md), its backends, checkpoint
+//! loading and image I/O. Knows nothing of IPC.
+
+pub mod backend;
+pub mod checkpoint;
+pub mod eval;
+pub mod golden;
+pub mod image_io;
+pub mod model;
+pub mod network;
+pub mod padding;
+pub mod tensor;
+
+pub use backend::cpu::CpuBackend;
+pub use model::{DepthMaps, InferError, InferOptions, LoadError, Model, RgbView};
+pub use network::NetworkConfig;
+pub use tensor::HostTensor;

@@ -1,0 +1,233 @@
+//! The public entry point: load a checkpoint, run stereo pairs of any size.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use crate::backend::cpu::CpuBackend;
+use crate::backend::{Backend, BackendError};
+use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
+use crate::image_io::RgbImage;
+use crate::network::params::{MissingParam, ParamSource};
+use crate::network::{ForwardOptions, Network, NetworkConfig, Tap};
+use crate::padding::{PaddedLayout, pad_image};
+
+/// Refinement iterations the released models are trained with.
+pub const MAX_ITERATIONS: usize = 3;
+
+/// Errors of [`Model::load`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LoadError {
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("moving weights to the backend: {0}")]
+    Backend(#[from] BackendError),
+    #[error(transparent)]
+    Param(#[from] MissingParam),
+}
+
+/// Errors of [`Model::infer`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum InferError {
+    #[error("left image is {left_w}x{left_h} but right image is {right_w}x{right_h}")]
+    SizeMismatch { left_w: usize, left_h: usize, right_w: usize, right_h: usize },
+    #[error("image of {width}x{height} pixels: both sides must be at least 1")]
+    Empty { width: usize, height: usize },
+    #[error("image buffer of {len} bytes is too short for {width}x{height} RGB with row stride {stride}")]
+    ShortBuffer { len: usize, width: usize, height: usize, stride: usize },
+    #[error("{iterations} refinement iterations requested; 0 to {MAX_ITERATIONS} are supported")]
+    Iterations { iterations: usize },
+    #[error("network: {0}")]
+    Backend(#[from] BackendError),
+}
+
+/// Options of one inference.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct InferOptions {
+    /// Local refinement iterations, 0 to 3.
+    pub iterations: usize,
+    /// Allow negative disparities: no `j > i` mask, no `max(·, 0)` clamps.
+    pub allow_negative: bool,
+}
+
+impl Default for InferOptions {
+    fn default() -> Self {
+        Self { iterations: MAX_ITERATIONS, allow_negative: false }
+    }
+}
+
+/// An interleaved RGB8 image borrowed from elsewhere (a decoded file, shared memory).
+#[derive(Clone, Copy, Debug)]
+pub struct RgbView<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// Bytes from one row to the next (≥ 3·width).
+    pub row_stride: usize,
+    pub data: &'a [u8],
+}
+
+impl<'a> From<&'a RgbImage> for RgbView<'a> {
+    fn from(img: &'a RgbImage) -> Self {
+        Self { width: img.width, height: img.height, row_stride: img.width * 3, data: &img.data }
+    }
+}
+
+impl RgbView<'_> {
+    fn check(&self) -> Result<(), InferError> {
+        if self.width == 0 || self.height == 0 {
+            return Err(InferError::Empty { width: self.width, height: self.height });
+        }
+        let needed = self
+            .row_stride
+            .checked_mul(self.height - 1)
+            .and_then(|v| v.checked_add(self.width * 3))
+            .filter(|_| self.row_stride >= self.width * 3);
+        match needed {
+            Some(n) if n <= self.data.len() => Ok(()),
+            _ => Err(InferError::ShortBuffer {
+                len: self.data.len(),
+                width: self.width,
+                height: self.height,
+                stride: self.row_stride,
+            }),
+        }
+    }
+
+    #[inline]
+    fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
+        let i = y * self.row_stride + 3 * x;
+        [self.data[i], self.data[i + 1], self.data[i + 2]]
+    }
+}
+
+/// Full-resolution results, row-major, `width × height` each.
+#[derive(Clone, Debug)]
+pub struct DepthMaps {
+    pub width: usize,
+    pub height: usize,
+    /// Disparity in pixels of the left image.
+    pub disparity: Vec<f32>,
+    /// Probability that the disparity error is below 4 px.
+    pub confidence: Vec<f32>,
+    /// ≈ 1 where the pixel is visible in the right image, ≈ 0 where occluded.
+    pub occlusion: Vec<f32>,
+    /// Wall time per stage, in order (`padding`, the network stages, `output`).
+    pub stage_times: Vec<(&'static str, Duration)>,
+}
+
+/// A loaded S²M² network on a backend.
+#[derive(Debug)]
+pub struct Model<B: Backend = CpuBackend> {
+    backend: B,
+    network: Network<B::Weight>,
+}
+
+/// Moves checkpoint tensors onto the backend as the network asks for them.
+struct CheckpointSource<'a, B: Backend> {
+    backend: &'a B,
+    tensors: TensorMap,
+}
+
+impl<B: Backend> ParamSource for CheckpointSource<'_, B> {
+    type Param = B::Weight;
+    fn param(&mut self, name: &str, shape: &[usize]) -> Result<B::Weight, MissingParam> {
+        let missing = |reason: String| MissingParam { name: name.to_string(), shape: shape.to_vec(), reason };
+        let t = self.tensors.remove(name).ok_or_else(|| missing("not in the checkpoint".into()))?;
+        self.backend.weight(t).map_err(|e| missing(e.to_string()))
+    }
+}
+
+impl Model<CpuBackend> {
+    /// Loads a `.pth` or `.safetensors` checkpoint onto the CPU backend.
+    pub fn load(path: &Path) -> Result<Self, LoadError> {
+        Self::load_with(CpuBackend, path, &mut |_| {})
+    }
+}
+
+impl<B: Backend> Model<B> {
+    /// Loads a checkpoint onto `backend`, reporting progress.
+    pub fn load_with(backend: B, path: &Path, progress: &mut dyn FnMut(LoadProgress)) -> Result<Self, LoadError> {
+        let tensors = checkpoint::load_tensors(path, progress)?;
+        Self::from_tensors(backend, tensors)
+    }
+
+    /// Builds the model from named tensors, checking names and shapes first.
+    pub fn from_tensors(backend: B, tensors: TensorMap) -> Result<Self, LoadError> {
+        let (channels, blocks) = checkpoint::detect_config(&tensors)?;
+        let config = NetworkConfig { channels, blocks };
+        checkpoint::validate(&tensors, &config.expected_parameters())?;
+        let mut source = CheckpointSource { backend: &backend, tensors };
+        let network = Network::load(&mut source, config)?;
+        Ok(Self { backend, network })
+    }
+
+    pub fn config(&self) -> NetworkConfig {
+        self.network.config
+    }
+
+    pub fn backend(&self) -> &B {
+        &self.backend
+    }
+
+    /// Disparity, confidence and occlusion for a rectified pair of any size.
+    pub fn infer<'a>(
+        &self,
+        left: impl Into<RgbView<'a>>,
+        right: impl Into<RgbView<'a>>,
+        opts: &InferOptions,
+    ) -> Result<DepthMaps, InferError> {
+        self.infer_recorded(left.into(), right.into(), opts, None)
+    }
+
+    /// As [`Model::infer`], handing every named intermediate to `tap`
+    /// (the golden check).
+    pub fn infer_recorded(
+        &self,
+        left: RgbView<'_>,
+        right: RgbView<'_>,
+        opts: &InferOptions,
+        tap: Tap<'_, B::Tensor>,
+    ) -> Result<DepthMaps, InferError> {
+        left.check()?;
+        right.check()?;
+        if (left.width, left.height) != (right.width, right.height) {
+            return Err(InferError::SizeMismatch {
+                left_w: left.width,
+                left_h: left.height,
+                right_w: right.width,
+                right_h: right.height,
+            });
+        }
+        if opts.iterations > MAX_ITERATIONS {
+            return Err(InferError::Iterations { iterations: opts.iterations });
+        }
+        let started = Instant::now();
+        let layout = PaddedLayout::new(left.width, left.height);
+        let (hp, wp) = (layout.padded_height, layout.padded_width);
+        let mut input = Vec::with_capacity(2 * 3 * hp * wp);
+        for view in [left, right] {
+            let padded = pad_image(&layout, |x, y| view.pixel(x, y));
+            input.extend(padded.into_iter().map(|v| (v / 255.0 - 0.5) * 2.0));
+        }
+        let images = self.backend.upload([2, 3, hp, wp], input)?;
+        let mut stage_times = vec![("padding", started.elapsed())];
+        let out = self.network.forward(
+            &self.backend,
+            &images,
+            ForwardOptions { iterations: opts.iterations, allow_negative: opts.allow_negative },
+            tap,
+        )?;
+        drop(images);
+        stage_times.extend(out.stage_times);
+        let started = Instant::now();
+        let mut planes = [&out.disparity, &out.confidence, &out.occlusion].map(|t| self.backend.download(t));
+        let mut take = |i: usize| -> Result<Vec<f32>, InferError> {
+            let t = std::mem::replace(&mut planes[i], Err(BackendError::Shape("taken".into())))?;
+            Ok(if layout.is_identity() { t.data } else { layout.crop(&t.data) })
+        };
+        let (disparity, confidence, occlusion) = (take(0)?, take(1)?, take(2)?);
+        stage_times.push(("output", started.elapsed()));
+        Ok(DepthMaps { width: layout.width, height: layout.height, disparity, confidence, occlusion, stage_times })
+    }
+}

@@ -1,0 +1,434 @@
+//! The S²M² graph (NETWORK.md §1–§7), written once against [`Backend`].
+
+pub mod layers;
+pub mod params;
+pub mod position;
+pub mod unet;
+
+use std::time::{Duration, Instant};
+
+use layers::{Conv, FeatureFusion};
+use params::{LoadResult, ParamSource, Prefix, ShapeRecorder};
+use unet::{Levels, Mrt, UNet};
+
+use crate::backend::{Activation, Backend, BackendError};
+
+type Result<T> = std::result::Result<T, BackendError>;
+
+/// The network's size: feature channels `C` and transformer blocks `N`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct NetworkConfig {
+    pub channels: usize,
+    pub blocks: usize,
+}
+
+impl NetworkConfig {
+    /// The released configurations.
+    pub const RELEASED: [(&'static str, NetworkConfig); 4] = [
+        ("S", NetworkConfig { channels: 128, blocks: 1 }),
+        ("M", NetworkConfig { channels: 192, blocks: 2 }),
+        ("L", NetworkConfig { channels: 256, blocks: 3 }),
+        ("XL", NetworkConfig { channels: 384, blocks: 3 }),
+    ];
+
+    /// `S`, `M`, `L` or `XL` for a released configuration.
+    pub fn size_name(&self) -> Option<&'static str> {
+        Self::RELEASED.iter().find(|(_, c)| c == self).map(|(n, _)| *n)
+    }
+
+    /// Every parameter name and shape this configuration expects.
+    pub fn expected_parameters(&self) -> Vec<(String, Vec<usize>)> {
+        let mut rec = ShapeRecorder::default();
+        // The recorder never fails: every request succeeds.
+        let _ = Network::load(&mut rec, *self);
+        rec.requested
+    }
+
+    pub fn parameter_count(&self) -> usize {
+        self.expected_parameters().iter().map(|(_, s)| s.iter().product::<usize>()).sum()
+    }
+}
+
+/// Names of the timed stages, in order.
+pub const STAGES: [&str; 7] =
+    ["features", "pyramid", "transformer", "global_matching", "global_refinement", "local_refinement", "upsampling"];
+
+/// What one forward pass is asked to do.
+#[derive(Clone, Copy, Debug)]
+pub struct ForwardOptions {
+    pub iterations: usize,
+    pub allow_negative: bool,
+}
+
+/// Full-resolution outputs, `[1, 1, H, W]` each.
+#[derive(Debug)]
+pub struct ForwardOutput<T> {
+    pub disparity: T,
+    pub confidence: T,
+    pub occlusion: T,
+    pub stage_times: Vec<(&'static str, Duration)>,
+}
+
+/// Receives named intermediate tensors (golden names) when recording.
+pub type Tap<'a, T> = Option<&'a mut dyn FnMut(&str, &T)>;
+
+#[derive(Debug)]
+struct Stem<W> {
+    conv0_0: Conv<W>,
+    conv0_2: Conv<W>,
+    down0: Conv<W>,
+    down2: Conv<W>,
+    norm_w: W,
+    norm_b: W,
+    conv2_0: Conv<W>,
+    conv2_2: Conv<W>,
+    down2x: Conv<W>,
+}
+
+#[derive(Debug)]
+struct GlobalRefiner<W> {
+    init0: Conv<W>,
+    init2: Conv<W>,
+    unet: UNet<W>,
+    out: Conv<W>,
+}
+
+#[derive(Debug)]
+struct Gru<W> {
+    z: [Conv<W>; 2],
+    r: [Conv<W>; 2],
+    q: [Conv<W>; 2],
+}
+
+#[derive(Debug)]
+struct LocalRefiner<W> {
+    corr1: [Conv<W>; 2],
+    corr2: [Conv<W>; 2],
+    disp: [Conv<W>; 2],
+    conf_occ: [Conv<W>; 2],
+    cat: [Conv<W>; 2],
+    unet: UNet<W>,
+    gru: Gru<W>,
+    disp_update: [Conv<W>; 2],
+    conf_occ_update: [Conv<W>; 2],
+}
+
+#[derive(Debug)]
+struct Upsampler<W> {
+    x4: Conv<W>,
+    y4: Conv<W>,
+    cat4_0: Conv<W>,
+    cat4_2: Conv<W>,
+    disp1: Conv<W>,
+    rgb1: Conv<W>,
+    ctx1: Conv<W>,
+    cat1_0: Conv<W>,
+    cat1_2: Conv<W>,
+}
+
+/// The whole network with its parameters of type `W`.
+#[derive(Debug)]
+pub struct Network<W> {
+    pub config: NetworkConfig,
+    stem: Stem<W>,
+    pyramid: UNet<W>,
+    transformer: Vec<Mrt<W>>,
+    match_norm: (W, W),
+    global: GlobalRefiner<W>,
+    fusion: FeatureFusion<W>,
+    ctx: [Conv<W>; 2],
+    local: LocalRefiner<W>,
+    upsample: Upsampler<W>,
+}
+
+fn pair<W, S: ParamSource<Param = W>>(
+    p: &mut S,
+    at: &Prefix,
+    first: (usize, usize, (usize, usize)),
+    second: (usize, usize, (usize, usize)),
+    second_bias: bool,
+) -> LoadResult<[Conv<W>; 2]> {
+    let a = Conv::load(p, &at.at(0), first.0, first.1, first.2)?;
+    let b = if second_bias {
+        Conv::load(p, &at.at(2), second.0, second.1, second.2)?
+    } else {
+        Conv::load_no_bias(p, &at.at(2), second.0, second.1, second.2)?
+    };
+    Ok([a, b])
+}
+
+impl<W> Network<W> {
+    /// Assembles the network, asking `p` for every parameter.
+    pub fn load<S: ParamSource<Param = W>>(p: &mut S, config: NetworkConfig) -> LoadResult<Self> {
+        let c = config.channels;
+        let cnn = Prefix::root("cnn_backbone");
+        let stem = Stem {
+            conv0_0: Conv::load(p, &cnn.at("conv0.0"), 16, 3, (1, 1))?,
+            conv0_2: Conv::load(p, &cnn.at("conv0.2"), 16, 16, (1, 1))?,
+            down0: Conv::load(p, &cnn.at("conv1_down.0"), 64, 16, (5, 5))?,
+            down2: Conv::load(p, &cnn.at("conv1_down.2"), c, 64, (3, 3))?,
+            norm_w: p.param("cnn_backbone.norm1.weight", &[c])?,
+            norm_b: p.param("cnn_backbone.norm1.bias", &[c])?,
+            conv2_0: Conv::load(p, &cnn.at("conv2.0"), c, c, (3, 3))?,
+            conv2_2: Conv::load(p, &cnn.at("conv2.2"), c, c, (3, 3))?,
+            down2x: Conv::load(p, &cnn.at("conv2_down.0"), c, c, (3, 3))?,
+        };
+        let pyramid = UNet::load(p, &Prefix::root("feat_pyramid"), [c, c, 2 * c], 2 * config.blocks, true)?;
+        let tr = Prefix::root("transformer.uformer_list");
+        let transformer = (0..config.blocks).map(|n| Mrt::load(p, &tr.at(n), c)).collect::<LoadResult<Vec<_>>>()?;
+        let match_norm = (p.param("disp_init.layer_norm.weight", &[c])?, p.param("disp_init.layer_norm.bias", &[c])?);
+        let g = Prefix::root("global_refiner");
+        let global = GlobalRefiner {
+            init0: Conv::load(p, &g.at("init_feat.0"), c, c + 2, (3, 3))?,
+            init2: Conv::load(p, &g.at("init_feat.2"), c, c, (1, 1))?,
+            unet: UNet::load(p, &g.at("refine_unet"), [c, c, c], 1, false)?,
+            out: Conv::load(p, &g.at("out_feat.0"), 1, c, (3, 3))?,
+        };
+        let fusion = FeatureFusion::load(p, &Prefix::root("feat_fusion_layer"), c, 3)?;
+        let ctx = pair(p, &Prefix::root("ctx_feat"), (c, c, (1, 1)), (c, c, (1, 1)), true)?;
+        let r = Prefix::root("refiner");
+        let gru = r.at("gru");
+        let gconv = |p: &mut S, name: &str, k| Conv::load(p, &gru.at(name), c, 2 * c, k);
+        let local = LocalRefiner {
+            disp: pair(p, &r.at("disp_feat"), (96, 1, (3, 3)), (96, 96, (3, 3)), true)?,
+            corr1: pair(p, &r.at("corr_feat1"), (96, 9, (1, 1)), (64, 96, (1, 1)), true)?,
+            corr2: pair(p, &r.at("corr_feat2"), (96, 9, (1, 1)), (64, 96, (1, 1)), true)?,
+            conf_occ: pair(p, &r.at("conf_occ_feat"), (64, 2, (3, 3)), (32, 64, (1, 1)), true)?,
+            cat: pair(p, &r.at("disp_corr_ctx_cat"), (2 * c, 256 + c, (1, 1)), (c, 2 * c, (3, 3)), true)?,
+            disp_update: pair(p, &r.at("disp_update"), (c, c, (3, 3)), (1, c, (3, 3)), false)?,
+            conf_occ_update: pair(p, &r.at("conf_occ_update"), (c, c, (3, 3)), (2, c, (3, 3)), false)?,
+            gru: Gru {
+                z: [gconv(p, "convz1", (3, 1))?, gconv(p, "convz2", (1, 3))?],
+                r: [gconv(p, "convr1", (3, 1))?, gconv(p, "convr2", (1, 3))?],
+                q: [gconv(p, "convq1", (3, 1))?, gconv(p, "convq2", (1, 3))?],
+            },
+            unet: UNet::load(p, &r.at("refine_unet"), [c, c, 2 * c], 1, false)?,
+        };
+        let u1 = Prefix::root("upsample_mask_1x");
+        let u4 = Prefix::root("upsample_mask_4x_refine");
+        let upsample = Upsampler {
+            disp1: Conv::load_transposed(p, &u1.at("conv_disp.0"), 1, 16, 3)?,
+            rgb1: Conv::load_transposed(p, &u1.at("conv_rgb.0"), 3, 16, 3)?,
+            ctx1: Conv::load_transposed(p, &u1.at("conv_ctx"), c, 16, 2)?,
+            cat1_0: Conv::load(p, &u1.at("conv_concat.0"), 48, 48, (3, 3))?,
+            cat1_2: Conv::load_transposed(p, &u1.at("conv_concat.2"), 48, 9, 1)?,
+            x4: Conv::load_transposed(p, &u4.at("conv_x"), c, 64, 2)?,
+            y4: Conv::load(p, &u4.at("conv_y"), 64, c, (3, 3))?,
+            cat4_0: Conv::load(p, &u4.at("conv_concat.0"), 128, 128, (3, 3))?,
+            cat4_2: Conv::load_transposed(p, &u4.at("conv_concat.2"), 128, 9, 2)?,
+        };
+        Ok(Self { config, stem, pyramid, transformer, match_norm, global, fusion, ctx, local, upsample })
+    }
+}
+
+/// Times stages and forwards taps.
+struct Recorder<'a, T> {
+    tap: Tap<'a, T>,
+    times: Vec<(&'static str, Duration)>,
+    started: Instant,
+}
+
+impl<T> Recorder<'_, T> {
+    fn tap(&mut self, name: &str, t: &T) {
+        if let Some(f) = self.tap.as_mut() {
+            f(name, t);
+        }
+    }
+    fn recording(&self) -> bool {
+        self.tap.is_some()
+    }
+    fn stage_done(&mut self, name: &'static str) {
+        let now = Instant::now();
+        self.times.push((name, now - self.started));
+        self.started = now;
+    }
+}
+
+impl<W: Send + Sync> Network<W> {
+    /// Runs the network on normalised images `[2, 3, H, W]` (left, right),
+    /// H and W multiples of 32.
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        images: &B::Tensor,
+        opts: ForwardOptions,
+        tap: Tap<'_, B::Tensor>,
+    ) -> Result<ForwardOutput<B::Tensor>> {
+        let [n, ch, h, w] = be.shape(images);
+        if n != 2 || ch != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
+            return Err(BackendError::Shape(format!("network input {:?}: want [2, 3, 32k, 32m]", [n, ch, h, w])));
+        }
+        let mut rec = Recorder { tap, times: Vec::new(), started: Instant::now() };
+        let clamp = !opts.allow_negative;
+
+        // §1 CNN stem (both images).
+        let s = &self.stem;
+        let x = s.conv0_0.same(be, images, Activation::Gelu)?;
+        let x = s.conv0_2.same(be, &x, Activation::None)?;
+        let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
+        let x = s.down2.same(be, &x, Activation::None)?;
+        let x2 = be.group_norm(x, 8, &s.norm_w, &s.norm_b)?;
+        let y = s.conv2_0.same(be, &x2, Activation::Gelu)?;
+        let y = s.conv2_2.same(be, &y, Activation::None)?;
+        let x2 = be.add(y, &x2)?;
+        let x4 = s.down2x.forward(be, &x2, 2, (1, 1), Activation::None)?;
+        rec.tap("cnn.feature_4x", &x4);
+        rec.tap("cnn.feature_2x", &x2);
+        let left_2x = be.batch_item(&x2, 0)?;
+        drop(x2);
+        rec.stage_done("features");
+
+        // §3 pyramid and transformer.
+        let levels = self.pyramid.forward(be, &x4)?;
+        drop(x4);
+        rec.tap("pyramid.4x", &levels.z0);
+        rec.tap("pyramid.8x", &levels.z1);
+        rec.tap("pyramid.16x", &levels.z2);
+        rec.tap("pyramid.32x", &levels.z3);
+        let f4_left = be.batch_item(&levels.z0, 0)?;
+        rec.stage_done("pyramid");
+        let mut levels: Levels<B::Tensor> = levels;
+        for mrt in &self.transformer {
+            levels = mrt.forward(be, levels)?;
+        }
+        let t4 = levels.z0;
+        drop((levels.z1, levels.z2, levels.z3));
+        rec.tap("transformer.feature_tr_4x", &t4);
+        rec.stage_done("transformer");
+
+        // §4 global matching on layer-normed features.
+        let normed = be.layer_norm(&t4, Some((&self.match_norm.0, &self.match_norm.1)))?;
+        let t4_left = be.batch_item(&t4, 0)?;
+        drop(t4);
+        let feat_l = be.batch_item(&normed, 0)?;
+        let feat_r = be.batch_item(&normed, 1)?;
+        drop(normed);
+        rec.tap("disp_init.left_features", &feat_l);
+        rec.tap("disp_init.right_features", &feat_r);
+        let (m, prob) = be.global_matching(&feat_l, &feat_r, opts.allow_negative, rec.recording())?;
+        if let Some(prob) = &prob {
+            rec.tap("disp_init.prob", prob);
+        }
+        rec.tap("disp_init.disp", &m.disparity);
+        rec.tap("disp_init.conf", &m.confidence);
+        rec.tap("disp_init.occ", &m.occlusion);
+        rec.stage_done("global_matching");
+
+        // §5 global refinement.
+        let g = &self.global;
+        let (prefix, mask) = be.global_refine_input(&m.disparity, &m.confidence)?;
+        rec.tap("global.mask", &mask);
+        let feat = be.concat(&[&prefix, &t4_left])?;
+        let feat = g.init0.same(be, &feat, Activation::Gelu)?;
+        let feat = g.init2.same(be, &feat, Activation::None)?;
+        let r = g.unet.forward(be, &feat)?.z0;
+        let update = g.out.same(be, &r, Activation::None)?;
+        let update = be.scale(&update, 100.0)?;
+        let (raw, mut disp) = be.global_refine_merge(&m.disparity, &m.confidence, &update, clamp)?;
+        rec.tap("global.disp_raw", &raw);
+        rec.tap("global.disp", &disp);
+        let (mut conf, mut occ) = (m.confidence, m.occlusion);
+        rec.stage_done("global_refinement");
+
+        // §6 local iterative refinement.
+        let fu = self.fusion.forward(be, &t4_left, &f4_left)?;
+        drop((t4_left, f4_left));
+        rec.tap("fusion.feature0_fusion_4x", &fu);
+        let ctx = self.ctx[0].same(be, &fu, Activation::Gelu)?;
+        drop(fu);
+        let ctx = self.ctx[1].same(be, &ctx, Activation::None)?;
+        rec.tap("ctx.ctx0", &ctx);
+        let mut hidden = be.scale(&ctx, 1.0)?;
+        hidden = self.tanh(be, hidden)?;
+        rec.tap("ctx.hidden0", &hidden);
+        let l = &self.local;
+        for iter in 0..opts.iterations {
+            let name = |s: &str| format!("local.iter{iter}.{s}");
+            let (corr1, corr2) = be.correlation(&feat_l, &feat_r, &disp)?;
+            rec.tap(&name("corr1"), &corr1);
+            rec.tap(&name("corr2"), &corr2);
+            let logits = be.confidence_logits(&conf, &occ)?;
+            let a = l.corr1[0].same(be, &be.scale(&corr1, 1.0 / 16.0)?, Activation::Gelu)?;
+            let a = l.corr1[1].same(be, &a, Activation::None)?;
+            let b = l.corr2[0].same(be, &be.scale(&corr2, 1.0 / 16.0)?, Activation::Gelu)?;
+            let b = l.corr2[1].same(be, &b, Activation::None)?;
+            let e = l.disp[0].same(be, &be.scale(&disp, 0.01)?, Activation::Gelu)?;
+            let e = l.disp[1].same(be, &e, Activation::None)?;
+            let q = l.conf_occ[0].same(be, &logits, Activation::Gelu)?;
+            let q = l.conf_occ[1].same(be, &q, Activation::None)?;
+            let x = be.concat(&[&e, &a, &b, &ctx, &q])?;
+            drop((a, b, e, q));
+            let x = l.cat[0].same(be, &x, Activation::Gelu)?;
+            let x = l.cat[1].same(be, &x, Activation::None)?;
+            let x = l.unet.forward(be, &x)?.z0;
+            for k in 0..2 {
+                let hx = be.concat(&[&hidden, &x])?;
+                let z = l.gru.z[k].same(be, &hx, Activation::Sigmoid)?;
+                let r = l.gru.r[k].same(be, &hx, Activation::Sigmoid)?;
+                drop(hx);
+                let rh = be.mul(r, &hidden)?;
+                let rhx = be.concat(&[&rh, &x])?;
+                drop(rh);
+                let q = l.gru.q[k].same(be, &rhx, Activation::Tanh)?;
+                hidden = be.gru_mix(hidden, &z, &q)?;
+            }
+            rec.tap(&name("hidden"), &hidden);
+            let delta = l.disp_update[0].same(be, &hidden, Activation::Gelu)?;
+            let delta = l.disp_update[1].same(be, &delta, Activation::None)?;
+            let dcdo = l.conf_occ_update[0].same(be, &hidden, Activation::Gelu)?;
+            let dcdo = l.conf_occ_update[1].same(be, &dcdo, Activation::None)?;
+            let step = be.local_update(&disp, &delta, &dcdo, &logits, clamp)?;
+            rec.tap(&name("disp_raw"), &step.disparity_raw);
+            rec.tap(&name("conf"), &step.confidence);
+            rec.tap(&name("occ_raw"), &step.occlusion_raw);
+            rec.tap(&name("disp"), &step.disparity);
+            rec.tap(&name("occ"), &step.occlusion);
+            (disp, conf, occ) = (step.disparity, step.confidence, step.occlusion);
+        }
+        drop((feat_l, feat_r, ctx));
+        rec.stage_done("local_refinement");
+
+        // §7 upsampling to full resolution.
+        let u = &self.upsample;
+        let a = u.x4.transposed(be, &hidden, 2, 0, Activation::None)?;
+        drop(hidden);
+        let b = u.y4.same(be, &left_2x, Activation::None)?;
+        let ab = be.concat(&[&a, &b])?;
+        drop((a, b));
+        let m4 = u.cat4_0.same(be, &ab, Activation::Relu)?;
+        drop(ab);
+        let m4 = u.cat4_2.transposed(be, &m4, 2, 0, Activation::None)?;
+        rec.tap("up4x.mask", &m4);
+        let up = be.convex_combine(&[&disp, &occ, &conf], &[4.0, 1.0, 1.0], &m4, 4)?;
+        drop(m4);
+        let [disp_up, occ_up, conf_up]: [B::Tensor; 3] =
+            up.try_into().map_err(|_| BackendError::Shape("convex combine result count".into()))?;
+        rec.tap("up4x.disp", &disp_up);
+        rec.tap("up4x.occ", &occ_up);
+        rec.tap("up4x.conf", &conf_up);
+        let a = u.disp1.transposed(be, &disp_up, 1, 1, Activation::Relu)?;
+        let left_image = be.batch_item(images, 0)?;
+        let b = u.rgb1.transposed(be, &left_image, 1, 1, Activation::Relu)?;
+        drop(left_image);
+        let c = u.ctx1.transposed(be, &left_2x, 2, 0, Activation::None)?;
+        drop(left_2x);
+        let abc = be.concat(&[&a, &b, &c])?;
+        drop((a, b, c));
+        let m1 = u.cat1_0.same(be, &abc, Activation::Relu)?;
+        drop(abc);
+        let m1 = u.cat1_2.transposed(be, &m1, 1, 0, Activation::None)?;
+        rec.tap("up1x.filter_weights", &m1);
+        let out = be.convex_combine(&[&disp_up, &occ_up, &conf_up], &[1.0, 1.0, 1.0], &m1, 1)?;
+        let [disparity, occlusion, confidence]: [B::Tensor; 3] =
+            out.try_into().map_err(|_| BackendError::Shape("convex combine result count".into()))?;
+        rec.tap("out.disp", &disparity);
+        rec.tap("out.occ", &occlusion);
+        rec.tap("out.conf", &confidence);
+        rec.stage_done("upsampling");
+        Ok(ForwardOutput { disparity, confidence, occlusion, stage_times: rec.times })
+    }
+
+    fn tanh<B: Backend<Weight = W>>(&self, be: &B, x: B::Tensor) -> Result<B::Tensor> {
+        be.activation(x, Activation::Tanh)
+    }
+}

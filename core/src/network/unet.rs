@@ -1,0 +1,126 @@
+//! The U-Net of NETWORK.md §2 and the multi-resolution transformer of §3.
+
+use super::layers::{Conv, ConvBlock, FeatureFusion, GridBlock, RowBlock};
+use super::params::{LoadResult, ParamSource, Prefix, try_array};
+use crate::backend::{Activation, Backend, BackendError};
+
+type Result<T> = std::result::Result<T, BackendError>;
+
+/// Four feature levels, finest first (1/4, 1/8, 1/16, 1/32 of the input).
+#[derive(Debug)]
+pub struct Levels<T> {
+    pub z0: T,
+    pub z1: T,
+    pub z2: T,
+    pub z3: T,
+}
+
+/// `down_conv{i}.1` (AvgPool 2x2, conv 1x1) and `up_conv{i}.1` (bilinear ×2, conv 1x1).
+#[derive(Debug)]
+struct Resamplers<W> {
+    down: [Conv<W>; 3],
+    up: [Conv<W>; 3],
+}
+
+impl<W> Resamplers<W> {
+    fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: [usize; 3]) -> LoadResult<Self> {
+        // (input, output) channels of down_conv{i} and up_conv{i}.
+        let down = [(d[0], d[1]), (d[1], d[2]), (d[2], d[2])];
+        let up = [(d[1], d[0]), (d[2], d[1]), (d[2], d[2])];
+        Ok(Self {
+            down: try_array(|i| Conv::load(p, &at.at(format!("down_conv{i}")).at(1), down[i].1, down[i].0, (1, 1)))?,
+            up: try_array(|i| Conv::load(p, &at.at(format!("up_conv{i}")).at(1), up[i].1, up[i].0, (1, 1)))?,
+        })
+    }
+    fn down<B: Backend<Weight = W>>(&self, be: &B, i: usize, x: &B::Tensor) -> Result<B::Tensor> {
+        let pooled = be.avg_pool2(x)?;
+        self.down[i].same(be, &pooled, Activation::None)
+    }
+    fn up<B: Backend<Weight = W>>(&self, be: &B, i: usize, x: &B::Tensor) -> Result<B::Tensor> {
+        let up = be.upsample2(x)?;
+        self.up[i].same(be, &up, Activation::None)
+    }
+}
+
+/// UNet(d0, d1, d2, n_attn, pe).
+#[derive(Debug)]
+pub struct UNet<W> {
+    resample: Resamplers<W>,
+    concat: [FeatureFusion<W>; 3],
+    enc: [ConvBlock<W>; 3],
+    dec: [ConvBlock<W>; 3],
+    enc3s: Vec<GridBlock<W>>,
+    dec3s: Vec<GridBlock<W>>,
+}
+
+impl<W> UNet<W> {
+    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: [usize; 3], n_attn: usize, pe: bool) -> LoadResult<Self> {
+        let resample = Resamplers::load(p, at, d)?;
+        let concat = try_array(|i| FeatureFusion::load(p, &at.at(format!("concat_conv{i}")), d[i], 1))?;
+        let enc = try_array(|i| ConvBlock::load(p, &at.at(format!("enc{i}")), d[i]))?;
+        let enc3s = (0..n_attn).map(|i| GridBlock::load(p, &at.at("enc3s").at(i), d[2], false, pe)).collect::<LoadResult<Vec<_>>>()?;
+        let dec = try_array(|i| ConvBlock::load(p, &at.at(format!("dec{i}")), d[i]))?;
+        let dec3s = (0..n_attn).map(|i| GridBlock::load(p, &at.at("dec3s").at(i), d[2], false, false)).collect::<LoadResult<Vec<_>>>()?;
+        Ok(Self { resample, concat, enc, dec, enc3s, dec3s })
+    }
+
+    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor) -> Result<Levels<B::Tensor>> {
+        let z0 = self.enc[0].forward(be, z)?;
+        let z1 = self.enc[1].forward(be, &self.resample.down(be, 0, &z0)?)?;
+        let z2 = self.enc[2].forward(be, &self.resample.down(be, 1, &z1)?)?;
+        let mut z3 = self.resample.down(be, 2, &z2)?;
+        for block in self.enc3s.iter().chain(&self.dec3s) {
+            z3 = block.forward(be, z3)?;
+        }
+        let y2 = self.dec[2].forward(be, &self.concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?)?)?;
+        drop(z2);
+        let y1 = self.dec[1].forward(be, &self.concat[1].forward(be, &z1, &self.resample.up(be, 1, &y2)?)?)?;
+        drop(z1);
+        let y0 = self.dec[0].forward(be, &self.concat[0].forward(be, &z0, &self.resample.up(be, 0, &y1)?)?)?;
+        Ok(Levels { z0: y0, z1: y1, z2: y2, z3 })
+    }
+}
+
+/// One multi-resolution transformer block (`transformer.uformer_list.{n}`).
+#[derive(Debug)]
+pub struct Mrt<W> {
+    resample: Resamplers<W>,
+    down_concat: [FeatureFusion<W>; 3],
+    up_concat: [FeatureFusion<W>; 3],
+    enc: [RowBlock<W>; 3],
+    dec: [RowBlock<W>; 3],
+    enc3s: Vec<GridBlock<W>>,
+    dec3s: Vec<GridBlock<W>>,
+}
+
+impl<W> Mrt<W> {
+    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, c: usize) -> LoadResult<Self> {
+        let d = [c, c, 2 * c];
+        let heads = [1, 2, 4];
+        let resample = Resamplers::load(p, at, d)?;
+        let down_concat = try_array(|j| { let i = j + 1; FeatureFusion::load(p, &at.at(format!("down_concat{i}")), d[(i).min(2)], 1) })?;
+        let up_concat = try_array(|i| FeatureFusion::load(p, &at.at(format!("up_concat{i}")), d[i], 1))?;
+        let enc = try_array(|i| RowBlock::load(p, &at.at(format!("enc_attn{i}")), d[i], heads[i]))?;
+        let dec = try_array(|i| RowBlock::load(p, &at.at(format!("dec_attn{i}")), d[i], heads[i]))?;
+        let enc3s = (0..2).map(|i| GridBlock::load(p, &at.at("enc_attn3s").at(i), d[2], true, false)).collect::<LoadResult<Vec<_>>>()?;
+        let dec3s = (0..2).map(|i| GridBlock::load(p, &at.at("dec_attn3s").at(i), d[2], true, false)).collect::<LoadResult<Vec<_>>>()?;
+        Ok(Self { resample, down_concat, up_concat, enc, dec, enc3s, dec3s })
+    }
+
+    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: Levels<B::Tensor>) -> Result<Levels<B::Tensor>> {
+        let Levels { z0, z1, z2, z3 } = z;
+        let z0 = self.enc[0].forward(be, z0)?;
+        let z1 = self.down_concat[0].forward(be, &z1, &self.resample.down(be, 0, &z0)?)?;
+        let z1 = self.enc[1].forward(be, z1)?;
+        let z2 = self.down_concat[1].forward(be, &z2, &self.resample.down(be, 1, &z1)?)?;
+        let z2 = self.enc[2].forward(be, z2)?;
+        let mut z3 = self.down_concat[2].forward(be, &z3, &self.resample.down(be, 2, &z2)?)?;
+        for block in self.enc3s.iter().chain(&self.dec3s) {
+            z3 = block.forward(be, z3)?;
+        }
+        let z2 = self.dec[2].forward(be, self.up_concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?)?)?;
+        let z1 = self.dec[1].forward(be, self.up_concat[1].forward(be, &z1, &self.resample.up(be, 1, &z2)?)?)?;
+        let z0 = self.dec[0].forward(be, self.up_concat[0].forward(be, &z0, &self.resample.up(be, 0, &z1)?)?)?;
+        Ok(Levels { z0, z1, z2, z3 })
+    }
+}
