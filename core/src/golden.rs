@@ -7,12 +7,18 @@
 //!
 //! The two discontinuities of the network — the argmax of the global
 //! matching and the `conf > 0.2` test of the global refiner — may flip in a
-//! correct float32 run where the reference sits within 1e-4 of them. Such
-//! pixels are excluded from the argmax and mask comparisons and from the
-//! 1/4-scale outputs of the global matching (where a flip changes the value
-//! by the window's width). Later stages are compared in full: there a flip
-//! is bounded by the float32 tolerance, which includes the official float32
-//! run's own flips, and by the final check that `out.disp` is within 1e-3 px
+//! correct float32 run where the reference sits within 1e-4 of them, and a
+//! flip spreads through every later stage (in `tiny_sharp` one flipped pixel
+//! moves 3 % of the output by more than 0.1 px). So the check removes what a
+//! flip influences at its source: at pixels whose reference top-1/top-2 gap
+//! is below the flip margin the argmax is pinned to the reference's choice,
+//! and those pixels are left out of the `disp_init.argmax` comparison. The
+//! margin is 1e-4, or twice the official float32 run's error on the
+//! probabilities where that is larger: in `tiny_sharp` (volume values near
+//! 8192) float32 rounding alone moves probabilities by 3.5e-4, so gaps below
+//! that are ties at float32 precision. Pixels whose
+//! reference confidence is within 1e-4 of 0.2 are left out of `global.mask`.
+//! Everything else is compared in full, and `out.disp` must be within 1e-3 px
 //! on at least 97 % of the pixels.
 
 use std::collections::BTreeMap;
@@ -25,7 +31,7 @@ use crate::backend::cpu::{CpuBackend, CpuTensor};
 use crate::model::{InferError, InferOptions, LoadError, Model, RgbView};
 use crate::network::position::PositionTables;
 
-/// Distance to a discontinuity below which a flip is legitimate.
+/// Distance to a discontinuity below which a flip is legitimate (at least).
 pub const FLIP_MARGIN: f64 = 1e-4;
 /// Required share of output pixels within [`OUTPUT_PX_TOLERANCE`].
 pub const OUTPUT_PX_SHARE: f64 = 0.97;
@@ -171,11 +177,13 @@ pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenRepor
     let mut record = |stage: &str, t: &CpuTensor| {
         taps.insert(stage.to_string(), t.data.iter().map(|&v| v as f64).collect());
     };
+    let pinned = near_ties(&golden);
     let maps = model.infer_recorded(
         RgbView { width: w, height: h, row_stride: 3 * w, data: &left },
         RgbView { width: wr, height: hr, row_stride: 3 * wr, data: &right },
         &InferOptions::default(),
         Some(&mut record),
+        &pinned,
     )?;
     // The cropped outputs are what the padded case records.
     for (stage, plane) in [("out.disp", &maps.disparity), ("out.conf", &maps.confidence), ("out.occ", &maps.occlusion)] {
@@ -205,6 +213,30 @@ pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenRepor
         _ => 0.0,
     };
     Ok(GoldenReport { name, rows, output_share })
+}
+
+/// Top-2 gap below which an argmax may flip in a correct float32 run.
+fn argmax_margin(golden: &BTreeMap<String, Golden>) -> f64 {
+    match (golden.get("f32.disp_init.prob"), golden.get("f64.disp_init.prob")) {
+        (Some(a), Some(b)) => FLIP_MARGIN.max(2.0 * max_diff(&a.data, &b.data, |_| true).0),
+        _ => FLIP_MARGIN,
+    }
+}
+
+/// `(pixel, reference argmax)` where the reference's top-2 gap is below the margin.
+fn near_ties(golden: &BTreeMap<String, Golden>) -> Vec<(usize, usize)> {
+    let margin = argmax_margin(golden);
+    match (golden.get("f64.disp_init.argmax_gap"), golden.get("f64.disp_init.argmax")) {
+        (Some(gap), Some(arg)) => gap
+            .data
+            .iter()
+            .zip(&arg.data)
+            .enumerate()
+            .filter(|(_, (g, _))| **g < margin)
+            .map(|(i, (_, &a))| (i, a as usize))
+            .collect(),
+        _ => Vec::new(),
+    }
 }
 
 /// Stages the network does not keep, computed from what it taps: the raw
@@ -247,8 +279,9 @@ fn derive_matching_stages(taps: &mut BTreeMap<String, Vec<f64>>, golden: &BTreeM
 
 fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>) -> Vec<StageRow> {
     let has_f32 = golden.keys().any(|k| k.starts_with("f32."));
+    let margin = argmax_margin(golden);
     let near_argmax: Option<Vec<bool>> =
-        golden.get("f64.disp_init.argmax_gap").map(|g| g.data.iter().map(|&v| v < FLIP_MARGIN).collect());
+        golden.get("f64.disp_init.argmax_gap").map(|g| g.data.iter().map(|&v| v < margin).collect());
     let near_mask: Option<Vec<bool>> = golden
         .get("f64.disp_init.conf")
         .map(|g| g.data.iter().map(|&v| (v - 0.2).abs() < FLIP_MARGIN).collect());
@@ -295,9 +328,7 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
         }
         // Per-pixel exclusions near the discontinuities (1/4-scale pixel index).
         let flagged: Option<&Vec<bool>> = match stage {
-            "disp_init.argmax" | "disp_init.disp" | "disp_init.conf" | "disp_init.occ" | "disp_init.argmax_gap" => {
-                near_argmax.as_ref()
-            }
+            "disp_init.argmax" => near_argmax.as_ref(),
             "global.mask" => near_mask.as_ref(),
             _ => None,
         };

@@ -177,17 +177,19 @@ impl<B: Backend> Model<B> {
         right: impl Into<RgbView<'a>>,
         opts: &InferOptions,
     ) -> Result<DepthMaps, InferError> {
-        self.infer_recorded(left.into(), right.into(), opts, None)
+        self.infer_recorded(left.into(), right.into(), opts, None, &[])
     }
 
-    /// As [`Model::infer`], handing every named intermediate to `tap`
-    /// (the golden check).
+    /// As [`Model::infer`], handing every named intermediate to `tap` and
+    /// taking the listed `(pixel, column)` matches of the global matching as
+    /// given (the golden check).
     pub fn infer_recorded(
         &self,
         left: RgbView<'_>,
         right: RgbView<'_>,
         opts: &InferOptions,
         tap: Tap<'_, B::Tensor>,
+        pinned_matches: &[(usize, usize)],
     ) -> Result<DepthMaps, InferError> {
         left.check()?;
         right.check()?;
@@ -206,8 +208,12 @@ impl<B: Backend> Model<B> {
         let layout = PaddedLayout::new(left.width, left.height);
         let (hp, wp) = (layout.padded_height, layout.padded_width);
         let mut input = Vec::with_capacity(2 * 3 * hp * wp);
-        for view in [left, right] {
+        let mut tap = tap;
+        for (view, name) in [(left, "pad.left"), (right, "pad.right")] {
             let padded = pad_image(&layout, |x, y| view.pixel(x, y));
+            if let Some(f) = tap.as_mut() {
+                f(name, &self.backend.upload([1, 3, hp, wp], padded.clone())?);
+            }
             input.extend(padded.into_iter().map(|v| (v / 255.0 - 0.5) * 2.0));
         }
         let images = self.backend.upload([2, 3, hp, wp], input)?;
@@ -215,7 +221,7 @@ impl<B: Backend> Model<B> {
         let out = self.network.forward(
             &self.backend,
             &images,
-            ForwardOptions { iterations: opts.iterations, allow_negative: opts.allow_negative },
+            ForwardOptions { iterations: opts.iterations, allow_negative: opts.allow_negative, pinned_matches },
             tap,
         )?;
         drop(images);

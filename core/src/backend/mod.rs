@@ -159,7 +159,9 @@ pub trait Backend: Send + Sync {
         cross: bool,
     ) -> Result<Self::Tensor, BackendError>;
     /// Global matching; also returns the probability volume `[1, h, w, w]`
-    /// when `keep_probability` (the golden check only).
+    /// when `keep_probability` (the golden check only). `pinned` lists
+    /// `(pixel, column)` pairs whose argmax is taken as given: the golden
+    /// check pins near-ties to the reference's choice.
     #[allow(clippy::type_complexity)]
     fn global_matching(
         &self,
@@ -167,6 +169,7 @@ pub trait Backend: Send + Sync {
         right: &Self::Tensor,
         allow_negative: bool,
         keep_probability: bool,
+        pinned: &[(usize, usize)],
     ) -> Result<(MatchResult<Self::Tensor>, Option<Self::Tensor>), BackendError>;
     /// Correlation lookups of radius 4 at full and half width (two `[1, 9, h, w]`).
     fn correlation(

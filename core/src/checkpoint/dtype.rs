@@ -176,9 +176,15 @@ mod tests {
     fn gather_transposed_and_broadcast_views() {
         let storage: Vec<u8> = (0..6).flat_map(|v| (v as f32).to_le_bytes()).collect();
         // The transpose of a 2×3 matrix.
-        assert_eq!(gather(Elem::F32, &storage, 0, &[3, 2], &[1, 3], 6), [0., 3., 1., 4., 2., 5.]);
+        assert_eq!(
+            gather(Elem::F32, &storage, 0, &[3, 2], &[1, 3], 6),
+            [0., 3., 1., 4., 2., 5.]
+        );
         // Stride 0 repeats an element; an offset skips the start.
-        assert_eq!(gather(Elem::F32, &storage, 4, &[2, 2], &[0, 1], 4), [4., 5., 4., 5.]);
+        assert_eq!(
+            gather(Elem::F32, &storage, 4, &[2, 2], &[0, 1], 4),
+            [4., 5., 4., 5.]
+        );
         // A 0-d tensor is one element.
         assert_eq!(gather(Elem::F32, &storage, 2, &[], &[], 1), [2.]);
         assert!(is_row_major(&[2, 1, 3], &[3, 99, 1]));

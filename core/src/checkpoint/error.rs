@@ -7,7 +7,10 @@ use std::path::PathBuf;
 #[non_exhaustive]
 pub enum CheckpointError {
     #[error("cannot read checkpoint {}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 
     #[error("not a checkpoint: {reason}")]
     NotACheckpoint { reason: String },
@@ -37,7 +40,11 @@ pub enum CheckpointError {
     UnexpectedKeys { keys: Vec<String> },
 
     #[error("tensor {key} has shape {found:?}, the network expects {expected:?}")]
-    WrongShape { key: String, expected: Vec<usize>, found: Vec<usize> },
+    WrongShape {
+        key: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
 
     #[error("cannot detect the network configuration: {reason}")]
     BadConfig { reason: String },
@@ -50,7 +57,12 @@ pub enum CheckpointError {
 const KEYS_SHOWN: usize = 20;
 
 fn key_list(keys: &[String]) -> String {
-    let shown = keys.iter().take(KEYS_SHOWN).map(String::as_str).collect::<Vec<_>>().join(", ");
+    let shown = keys
+        .iter()
+        .take(KEYS_SHOWN)
+        .map(String::as_str)
+        .collect::<Vec<_>>()
+        .join(", ");
     match keys.len().checked_sub(KEYS_SHOWN) {
         Some(more) if more > 0 => format!("{shown} and {more} more"),
         _ => shown,

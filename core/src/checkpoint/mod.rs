@@ -9,12 +9,13 @@
 //! state dict needs are recognised, and any other import is an error.
 //!
 //! Memory: the file is memory-mapped and each tensor is decoded from the map
-//! directly into its own `Vec<f32>`, so the only heap allocation of note is the
-//! result itself.
+//! directly into its own `Vec<f32>`, after which its pages are given back, so
+//! the peak is the result itself plus about one tensor.
 
 mod dtype;
 mod error;
 mod pickle;
+mod progress;
 mod pth;
 mod safetensors;
 mod validate;
@@ -31,6 +32,7 @@ pub use error::CheckpointError;
 pub use validate::{detect_config, validate};
 
 use crate::tensor::HostTensor;
+use progress::Progress;
 
 /// Tensors by their `state_dict` name, in name order.
 pub type TensorMap = BTreeMap<String, HostTensor>;
@@ -51,31 +53,38 @@ pub fn load_tensors(
     path: &Path,
     progress: &mut dyn FnMut(LoadProgress),
 ) -> Result<TensorMap, CheckpointError> {
-    let io = |source| CheckpointError::Io { path: path.to_owned(), source };
+    let io = |source| CheckpointError::Io {
+        path: path.to_owned(),
+        source,
+    };
     let file = File::open(path).map_err(io)?;
     if file.metadata().map_err(io)?.len() == 0 {
-        return Err(CheckpointError::NotACheckpoint { reason: format!("{} is empty", path.display()) });
+        return Err(CheckpointError::NotACheckpoint {
+            reason: format!("{} is empty", path.display()),
+        });
     }
     // SAFETY: the map is read-only and dropped before returning. Another process
     // truncating or rewriting the file meanwhile could fault or change what we
     // read, as with any memory-mapped file; checkpoints are not written while
     // they are loaded.
     let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
-    load(&map, progress)
+    load(&map, &mut Progress::new(progress, Some(&map)))
 }
 
 /// [`load_tensors`] on bytes already in memory.
 pub fn load_tensors_from_bytes(bytes: &[u8]) -> Result<TensorMap, CheckpointError> {
-    load(bytes, &mut |_| {})
+    load(bytes, &mut Progress::new(&mut |_| {}, None))
 }
 
-fn load(bytes: &[u8], progress: &mut dyn FnMut(LoadProgress)) -> Result<TensorMap, CheckpointError> {
+fn load(bytes: &[u8], progress: &mut Progress<'_>) -> Result<TensorMap, CheckpointError> {
     if bytes.starts_with(b"PK\x03\x04") {
         pth::load(bytes, progress)
     } else if looks_like_safetensors(bytes) {
         safetensors::load(bytes, progress)
     } else {
-        Err(CheckpointError::NotACheckpoint { reason: unrecognised(bytes) })
+        Err(CheckpointError::NotACheckpoint {
+            reason: unrecognised(bytes),
+        })
     }
 }
 

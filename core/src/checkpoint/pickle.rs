@@ -40,7 +40,9 @@ pub(super) struct TensorSpec {
 }
 
 /// Runs the pickle and returns the `state_dict` entries, in pickle order.
-pub(super) fn read_state_dict(pkl: &[u8]) -> Result<Vec<(String, Rc<TensorSpec>)>, CheckpointError> {
+pub(super) fn read_state_dict(
+    pkl: &[u8],
+) -> Result<Vec<(String, Rc<TensorSpec>)>, CheckpointError> {
     let mut vm = Vm::new(pkl);
     let top = vm.run()?;
     vm.state_dict(&top)
@@ -166,7 +168,10 @@ impl<'a> Vm<'a> {
     }
 
     fn err(&self, reason: impl Into<String>) -> CheckpointError {
-        CheckpointError::Pickle { offset: self.op_at, reason: reason.into() }
+        CheckpointError::Pickle {
+            offset: self.op_at,
+            reason: reason.into(),
+        }
     }
 
     fn run(&mut self) -> Res<Value> {
@@ -387,7 +392,8 @@ impl<'a> Vm<'a> {
         let Some(n) = rest.iter().position(|&b| b == b'\n') else {
             return Err(self.err("GLOBAL argument is not newline-terminated"));
         };
-        let line = std::str::from_utf8(&rest[..n]).map_err(|_| self.err("GLOBAL name is not UTF-8"))?;
+        let line =
+            std::str::from_utf8(&rest[..n]).map_err(|_| self.err("GLOBAL name is not UTF-8"))?;
         self.pos += n + 1;
         Ok(line)
     }
@@ -431,18 +437,27 @@ impl<'a> Vm<'a> {
     }
 
     fn pop_mark(&mut self) -> Res<Vec<Value>> {
-        let below = self.marks.pop().ok_or_else(|| self.err("no MARK on the stack"))?;
+        let below = self
+            .marks
+            .pop()
+            .ok_or_else(|| self.err("no MARK on the stack"))?;
         Ok(std::mem::replace(&mut self.stack, below))
     }
 
     fn memoize(&mut self, i: u32) -> Res<()> {
-        let top = self.stack.last().ok_or_else(|| self.err("memoizing an empty stack"))?;
+        let top = self
+            .stack
+            .last()
+            .ok_or_else(|| self.err("memoizing an empty stack"))?;
         self.memo.insert(i, top.clone());
         Ok(())
     }
 
     fn memo_get(&mut self, i: u32) -> Res<()> {
-        let v = self.memo.get(&i).ok_or_else(|| self.err(format!("memo entry {i} is unset")))?;
+        let v = self
+            .memo
+            .get(&i)
+            .ok_or_else(|| self.err(format!("memo entry {i} is unset")))?;
         self.stack.push(v.clone());
         Ok(())
     }
@@ -484,7 +499,10 @@ impl<'a> Vm<'a> {
 
     fn reduce(&mut self, callable: Value, args: Value) -> Res<Value> {
         let Value::Tuple(args) = args else {
-            return Err(self.err(format!("REDUCE arguments are a {}, not a tuple", args.kind())));
+            return Err(self.err(format!(
+                "REDUCE arguments are a {}, not a tuple",
+                args.kind()
+            )));
         };
         match callable {
             Value::Global(Global::OrderedDict) if args.is_empty() => {
@@ -502,7 +520,10 @@ impl<'a> Vm<'a> {
             Value::Global(Global::Storage(_)) => {
                 Err(self.err("a storage class is called; storages come only from BINPERSID"))
             }
-            other => Err(self.err(format!("REDUCE on a {}, which is not callable", other.kind()))),
+            other => Err(self.err(format!(
+                "REDUCE on a {}, which is not callable",
+                other.kind()
+            ))),
         }
     }
 
@@ -510,13 +531,22 @@ impl<'a> Vm<'a> {
     /// backward_hooks[, metadata])`.
     fn rebuild_tensor(&self, args: &[Value]) -> Res<Value> {
         let [storage, offset, size, stride, _requires_grad, _hooks, ..] = args else {
-            return Err(self.err(format!("_rebuild_tensor_v2 needs 6 arguments, got {}", args.len())));
+            return Err(self.err(format!(
+                "_rebuild_tensor_v2 needs 6 arguments, got {}",
+                args.len()
+            )));
         };
         let Value::Storage(storage) = storage else {
-            return Err(self.err(format!("_rebuild_tensor_v2 storage is a {}", storage.kind())));
+            return Err(self.err(format!(
+                "_rebuild_tensor_v2 storage is a {}",
+                storage.kind()
+            )));
         };
         if args.len() > 7 {
-            return Err(self.err(format!("_rebuild_tensor_v2 takes at most 7 arguments, got {}", args.len())));
+            return Err(self.err(format!(
+                "_rebuild_tensor_v2 takes at most 7 arguments, got {}",
+                args.len()
+            )));
         }
         let offset = self.index(offset, "storage offset")?;
         let size = self.indices(size, "size")?;
@@ -526,7 +556,12 @@ impl<'a> Vm<'a> {
                 "tensor size {size:?} and stride {stride:?} have different lengths"
             )));
         }
-        Ok(Value::Tensor(Rc::new(TensorSpec { storage: Rc::clone(storage), offset, size, stride })))
+        Ok(Value::Tensor(Rc::new(TensorSpec {
+            storage: Rc::clone(storage),
+            offset,
+            size,
+            stride,
+        })))
     }
 
     /// `persistent_load(("storage", StorageClass, key, location, numel))`.
@@ -549,7 +584,11 @@ impl<'a> Vm<'a> {
             other => return Err(self.err(format!("storage key is a {}", other.kind()))),
         };
         let numel = self.index(numel, "storage numel")?;
-        Ok(StorageRef { ty: *ty, key, numel })
+        Ok(StorageRef {
+            ty: *ty,
+            key,
+            numel,
+        })
     }
 
     fn index(&self, v: &Value, what: &str) -> Res<usize> {
@@ -587,15 +626,24 @@ impl<'a> Vm<'a> {
             return Err(not("the pickled dict has no \"state_dict\" key".into()));
         };
         let Value::Dict(sd) = sd else {
-            return Err(not(format!("\"state_dict\" is a {}, not a dict", sd.kind())));
+            return Err(not(format!(
+                "\"state_dict\" is a {}, not a dict",
+                sd.kind()
+            )));
         };
         let mut out = Vec::with_capacity(self.dicts[*sd].len());
         for (k, v) in &self.dicts[*sd] {
             let Value::Str(name) = k else {
-                return Err(not(format!("a state_dict key is a {}, not a string", k.kind())));
+                return Err(not(format!(
+                    "a state_dict key is a {}, not a string",
+                    k.kind()
+                )));
             };
             let Value::Tensor(t) = v else {
-                return Err(not(format!("state_dict entry {name} is a {}, not a tensor", v.kind())));
+                return Err(not(format!(
+                    "state_dict entry {name} is a {}, not a tensor",
+                    v.kind()
+                )));
             };
             out.push((name.to_string(), Rc::clone(t)));
         }
@@ -644,7 +692,10 @@ fn unsupported_storage(name: &str) -> Option<&'static str> {
 }
 
 fn forbidden(module: &str, name: &str) -> CheckpointError {
-    CheckpointError::ForbiddenGlobal { module: module.to_owned(), name: name.to_owned() }
+    CheckpointError::ForbiddenGlobal {
+        module: module.to_owned(),
+        name: name.to_owned(),
+    }
 }
 
 #[cfg(test)]
@@ -678,7 +729,9 @@ mod tests {
     fn protocol4_opcodes_frame_memoize_short_unicode() {
         // FRAME, SHORT_BINUNICODE, MEMOIZE, BINGET 0, TUPLE2, STOP.
         let pkl = b"\x80\x04\x95\x08\x00\x00\x00\x00\x00\x00\x00\x8c\x02ab\x94h\x00\x86.";
-        let Ok(Value::Tuple(t)) = run(pkl) else { panic!("not a tuple") };
+        let Ok(Value::Tuple(t)) = run(pkl) else {
+            panic!("not a tuple")
+        };
         assert!(matches!(&t[..], [Value::Str(a), Value::Str(b)] if &**a == "ab" && &**b == "ab"));
     }
 
@@ -686,13 +739,19 @@ mod tests {
     fn mark_isolates_the_stack_below() {
         // K 1, MARK, SETITEM: the item below the MARK is out of reach.
         let err = run(b"K\x01(s.").unwrap_err();
-        assert!(matches!(err, CheckpointError::Pickle { offset: 3, .. }), "{err}");
+        assert!(
+            matches!(err, CheckpointError::Pickle { offset: 3, .. }),
+            "{err}"
+        );
     }
 
     #[test]
     fn lengths_are_checked_before_allocating() {
         let err = run(b"\x8d\xff\xff\xff\xff\xff\xff\xff\x7f").unwrap_err();
-        assert!(matches!(err, CheckpointError::Pickle { offset: 0, .. }), "{err}");
+        assert!(
+            matches!(err, CheckpointError::Pickle { offset: 0, .. }),
+            "{err}"
+        );
         let err = run(b"X\xff\xff\xff\xffabc").unwrap_err();
         assert!(err.to_string().contains("exceeds"), "{err}");
     }

@@ -13,14 +13,15 @@ use zip::{CompressionMethod, ZipArchive};
 
 use super::dtype::{self, Elem};
 use super::pickle::{self, StorageType, TensorSpec};
-use super::{CheckpointError, LoadProgress, TensorMap};
+use super::progress::Progress;
+use super::{CheckpointError, TensorMap};
 use crate::tensor::HostTensor;
 
 type Zip<'a> = ZipArchive<Cursor<&'a [u8]>>;
 
 pub(super) fn load(
     bytes: &[u8],
-    progress: &mut dyn FnMut(LoadProgress),
+    progress: &mut Progress<'_>,
 ) -> Result<TensorMap, CheckpointError> {
     let mut zip = open(bytes)?;
     let folder = pickle_folder(&zip)?;
@@ -29,15 +30,25 @@ pub(super) fn load(
     let specs = pickle::read_state_dict(pkl)?;
     let plan = plan(&mut zip, bytes, &folder, &specs)?;
 
-    let bytes_total = plan.iter().map(|p| p.source_bytes).sum();
-    let mut bytes_done = 0;
-    progress(LoadProgress { bytes_done, bytes_total });
+    progress.start(plan.iter().map(|p| p.source_bytes).sum());
     let mut out = TensorMap::new();
     for p in plan {
-        let data = dtype::gather(p.elem, p.storage, p.spec.offset, &p.spec.size, &p.spec.stride, p.numel);
-        bytes_done += p.source_bytes;
-        out.insert(p.name.to_owned(), HostTensor { shape: p.spec.size.clone(), data });
-        progress(LoadProgress { bytes_done, bytes_total });
+        let data = dtype::gather(
+            p.elem,
+            p.storage,
+            p.spec.offset,
+            &p.spec.size,
+            &p.spec.stride,
+            p.numel,
+        );
+        out.insert(
+            p.name.to_owned(),
+            HostTensor {
+                shape: p.spec.size.clone(),
+                data,
+            },
+        );
+        progress.tensor_done(p.source_bytes, p.storage);
     }
     Ok(out)
 }
@@ -69,7 +80,10 @@ fn plan<'a>(
         let elem = match storage.ty {
             StorageType::Float(elem) => elem,
             StorageType::Unsupported(dtype) => {
-                return Err(CheckpointError::UnsupportedDtype { key: name.clone(), dtype: dtype.into() });
+                return Err(CheckpointError::UnsupportedDtype {
+                    key: name.clone(),
+                    dtype: dtype.into(),
+                });
             }
         };
         let entry_name = format!("{folder}/data/{}", storage.key);
@@ -81,7 +95,10 @@ fn plan<'a>(
                 data
             }
         };
-        let need = storage.numel.checked_mul(elem.size()).filter(|&n| n <= data.len());
+        let need = storage
+            .numel
+            .checked_mul(elem.size())
+            .filter(|&n| n <= data.len());
         let Some(need) = need else {
             return Err(truncated(format!(
                 "storage {entry_name} holds {} bytes, fewer than its {} {} elements need",
@@ -90,10 +107,8 @@ fn plan<'a>(
                 elem.name()
             )));
         };
-        let view = view_extent(spec).ok_or_else(|| {
-            CheckpointError::NotACheckpoint {
-                reason: format!("tensor {name}: size {:?} overflows", spec.size),
-            }
+        let view = view_extent(spec).ok_or_else(|| CheckpointError::NotACheckpoint {
+            reason: format!("tensor {name}: size {:?} overflows", spec.size),
         })?;
         if let Some((numel, last)) = view {
             if last >= storage.numel {
@@ -148,10 +163,15 @@ fn open(bytes: &[u8]) -> Result<Zip<'_>, CheckpointError> {
     ZipArchive::new(Cursor::new(bytes)).map_err(|e| {
         if !has_end_record(bytes) || is_eof(&e) {
             CheckpointError::Truncated {
-                what: format!("zip archive of {} bytes has no readable central directory ({e})", bytes.len()),
+                what: format!(
+                    "zip archive of {} bytes has no readable central directory ({e})",
+                    bytes.len()
+                ),
             }
         } else {
-            CheckpointError::NotACheckpoint { reason: format!("invalid zip archive: {e}") }
+            CheckpointError::NotACheckpoint {
+                reason: format!("invalid zip archive: {e}"),
+            }
         }
     })
 }
@@ -181,7 +201,10 @@ fn pickle_folder(zip: &Zip<'_>) -> Result<String, CheckpointError> {
             reason: "the zip archive has no <folder>/data.pkl entry (not a torch.save file)".into(),
         }),
         _ => Err(CheckpointError::NotACheckpoint {
-            reason: format!("the zip archive has several data.pkl entries, in {}", found.join(", ")),
+            reason: format!(
+                "the zip archive has several data.pkl entries, in {}",
+                found.join(", ")
+            ),
         }),
     }
 }
@@ -211,7 +234,9 @@ fn entry<'a>(zip: &mut Zip<'_>, bytes: &'a [u8], name: &str) -> Result<&'a [u8],
         .ok_or_else(|| not(format!("the archive has no entry {name}")))?;
     let file = zip.by_index_raw(index).map_err(|e| {
         if is_eof(&e) {
-            CheckpointError::Truncated { what: format!("zip entry {name}: {e}") }
+            CheckpointError::Truncated {
+                what: format!("zip entry {name}: {e}"),
+            }
         } else {
             not(format!("invalid zip entry {name}: {e}"))
         }

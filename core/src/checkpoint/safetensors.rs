@@ -4,19 +4,25 @@
 use ::safetensors::{Dtype, SafeTensorError, SafeTensors};
 
 use super::dtype::{self, Elem};
-use super::{CheckpointError, LoadProgress, TensorMap};
+use super::progress::Progress;
+use super::{CheckpointError, TensorMap};
 use crate::tensor::HostTensor;
 
 pub(super) fn load(
     bytes: &[u8],
-    progress: &mut dyn FnMut(LoadProgress),
+    progress: &mut Progress<'_>,
 ) -> Result<TensorMap, CheckpointError> {
     check_offsets(bytes)?;
     let file = SafeTensors::deserialize(bytes).map_err(|e| match e {
         SafeTensorError::InvalidHeaderLength => CheckpointError::Truncated {
-            what: format!("safetensors header is longer than the {}-byte file", bytes.len()),
+            what: format!(
+                "safetensors header is longer than the {}-byte file",
+                bytes.len()
+            ),
         },
-        e => CheckpointError::SafeTensors { reason: e.to_string() },
+        e => CheckpointError::SafeTensors {
+            reason: e.to_string(),
+        },
     })?;
 
     // Sorted, so that which bad tensor gets reported does not depend on hashing.
@@ -30,24 +36,24 @@ pub(super) fn load(
             Dtype::BF16 => Elem::BF16,
             Dtype::F64 => Elem::F64,
             other => {
-                return Err(CheckpointError::UnsupportedDtype { key: name.clone(), dtype: other.to_string() });
+                return Err(CheckpointError::UnsupportedDtype {
+                    key: name.clone(),
+                    dtype: other.to_string(),
+                });
             }
         };
         elems.push(elem);
     }
 
     // The crate has checked that each data slice is exactly numel × dtype size.
-    let bytes_total = tensors.iter().map(|(_, v)| v.data().len() as u64).sum();
-    let mut bytes_done = 0;
-    progress(LoadProgress { bytes_done, bytes_total });
+    progress.start(tensors.iter().map(|(_, v)| v.data().len() as u64).sum());
     let mut out = TensorMap::new();
     for ((name, view), elem) in tensors.into_iter().zip(elems) {
         let numel = view.data().len() / elem.size();
         let shape = view.shape().to_vec();
         let data = dtype::gather(elem, view.data(), 0, &[numel], &[1], numel);
-        bytes_done += view.data().len() as u64;
         out.insert(name, HostTensor { shape, data });
-        progress(LoadProgress { bytes_done, bytes_total });
+        progress.tensor_done(view.data().len() as u64, view.data());
     }
     Ok(out)
 }
@@ -67,15 +73,23 @@ fn check_offsets(bytes: &[u8]) -> Result<(), CheckpointError> {
     };
     let len = u64::from_le_bytes(*len);
     if len > MAX_HEADER {
-        return Err(bad(format!("header length {len} is over the {MAX_HEADER}-byte limit")));
+        return Err(bad(format!(
+            "header length {len} is over the {MAX_HEADER}-byte limit"
+        )));
     }
-    let Some((header, data)) = usize::try_from(len).ok().and_then(|n| rest.split_at_checked(n)) else {
+    let Some((header, data)) = usize::try_from(len)
+        .ok()
+        .and_then(|n| rest.split_at_checked(n))
+    else {
         return Err(CheckpointError::Truncated {
-            what: format!("safetensors header of {len} bytes is longer than the {}-byte file", bytes.len()),
+            what: format!(
+                "safetensors header of {len} bytes is longer than the {}-byte file",
+                bytes.len()
+            ),
         });
     };
-    let header: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_slice(header).map_err(|e| bad(format!("header is not a JSON object: {e}")))?;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(header)
+        .map_err(|e| bad(format!("header is not a JSON object: {e}")))?;
     for (name, info) in &header {
         let offsets = info.get("data_offsets").and_then(|v| v.as_array());
         for end in offsets.into_iter().flatten().filter_map(|v| v.as_u64()) {

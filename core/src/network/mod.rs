@@ -54,10 +54,13 @@ pub const STAGES: [&str; 7] =
     ["features", "pyramid", "transformer", "global_matching", "global_refinement", "local_refinement", "upsampling"];
 
 /// What one forward pass is asked to do.
-#[derive(Clone, Copy, Debug)]
-pub struct ForwardOptions {
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ForwardOptions<'a> {
     pub iterations: usize,
     pub allow_negative: bool,
+    /// `(pixel, column)` argmax decisions of the global matching taken as
+    /// given (the golden check pins near-ties to the reference); empty normally.
+    pub pinned_matches: &'a [(usize, usize)],
 }
 
 /// Full-resolution outputs, `[1, 1, H, W]` each.
@@ -251,7 +254,7 @@ impl<W: Send + Sync> Network<W> {
         &self,
         be: &B,
         images: &B::Tensor,
-        opts: ForwardOptions,
+        opts: ForwardOptions<'_>,
         tap: Tap<'_, B::Tensor>,
     ) -> Result<ForwardOutput<B::Tensor>> {
         let [n, ch, h, w] = be.shape(images);
@@ -305,7 +308,7 @@ impl<W: Send + Sync> Network<W> {
         drop(normed);
         rec.tap("disp_init.left_features", &feat_l);
         rec.tap("disp_init.right_features", &feat_r);
-        let (m, prob) = be.global_matching(&feat_l, &feat_r, opts.allow_negative, rec.recording())?;
+        let (m, prob) = be.global_matching(&feat_l, &feat_r, opts.allow_negative, rec.recording(), opts.pinned_matches)?;
         if let Some(prob) = &prob {
             rec.tap("disp_init.prob", prob);
         }

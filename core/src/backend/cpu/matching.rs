@@ -19,13 +19,15 @@ fn lse(values: impl Iterator<Item = f32> + Clone) -> f32 {
 
 /// Optimal-transport matching of the layer-normed left and right features
 /// (`[1, C, h, w]` each): disparity, confidence and occlusion at 1/4 scale.
-/// `tap` receives the probability rows `[h, w, w]` when the caller records
-/// them (the golden check), which is the only time the volume is kept.
+/// With `keep_probability` the probability rows `[h, w, w]` are returned
+/// (the golden check); otherwise no volume outlives its row. `pinned` fixes
+/// the argmax of listed pixels.
 pub(crate) fn global_matching(
     left: &CpuTensor,
     right: &CpuTensor,
     allow_negative: bool,
     keep_probability: bool,
+    pinned: &[(usize, usize)],
 ) -> Result<(MatchResult<CpuTensor>, Option<CpuTensor>), BackendError> {
     let [n, c, h, w] = left.shape;
     if n != 1 || right.shape != left.shape {
@@ -80,6 +82,9 @@ pub(crate) fn global_matching(
                 if p[j] > p[best] {
                     best = j;
                 }
+            }
+            if let Some(&(_, col)) = pinned.iter().find(|&&(px, col)| px == row * w + i && col < w) {
+                best = col;
             }
             let lo = best.saturating_sub(2);
             let hi = (best + 2).min(w - 1);

@@ -219,8 +219,9 @@ impl Backend for CpuBackend {
         right: &CpuTensor,
         allow_negative: bool,
         keep_probability: bool,
+        pinned: &[(usize, usize)],
     ) -> Result<(MatchResult<CpuTensor>, Option<CpuTensor>), BackendError> {
-        matching::global_matching(left, right, allow_negative, keep_probability)
+        matching::global_matching(left, right, allow_negative, keep_probability, pinned)
     }
 
     fn correlation(&self, left: &CpuTensor, right: &CpuTensor, disparity: &CpuTensor) -> Result<(CpuTensor, CpuTensor), BackendError> {

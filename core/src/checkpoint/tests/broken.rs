@@ -5,7 +5,9 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::support::{Pkl, T, f32_bytes, golden, pth, safetensors, zip};
-use crate::checkpoint::{CheckpointError, TensorMap, detect_config, load_tensors, load_tensors_from_bytes, validate};
+use crate::checkpoint::{
+    CheckpointError, TensorMap, detect_config, load_tensors, load_tensors_from_bytes, validate,
+};
 use crate::tensor::HostTensor;
 
 fn load(bytes: &[u8]) -> Result<TensorMap, CheckpointError> {
@@ -22,33 +24,58 @@ fn err(bytes: &[u8]) -> CheckpointError {
 /// A valid little archive: one 2×3 float32 tensor holding 0..6.
 fn one_tensor() -> Vec<u8> {
     let pkl = Pkl::state_dict(&[T::f32("w", "0", &[2, 3])]);
-    pth("archive", &pkl, &[("0", f32_bytes(&[0., 1., 2., 3., 4., 5.]))])
+    pth(
+        "archive",
+        &pkl,
+        &[("0", f32_bytes(&[0., 1., 2., 3., 4., 5.]))],
+    )
 }
 
 #[test]
 fn a_hand_made_archive_loads() {
     let t = load(&one_tensor()).unwrap();
     assert_eq!(t.len(), 1);
-    assert_eq!(t["w"], HostTensor { shape: vec![2, 3], data: vec![0., 1., 2., 3., 4., 5.] });
+    assert_eq!(
+        t["w"],
+        HostTensor {
+            shape: vec![2, 3],
+            data: vec![0., 1., 2., 3., 4., 5.]
+        }
+    );
 }
 
 #[test]
 fn missing_file_is_io_error_naming_the_path() {
     let path = Path::new("/nonexistent/dir/CH128NTR1.pth");
     let e = load_tensors(path, &mut |_| {}).unwrap_err();
-    assert!(matches!(&e, CheckpointError::Io { path: p, .. } if p == path), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::Io { path: p, .. } if p == path),
+        "{e}"
+    );
     let msg = e.to_string();
-    assert!(msg.starts_with("cannot read checkpoint /nonexistent/dir/CH128NTR1.pth: "), "{msg}");
+    assert!(
+        msg.starts_with("cannot read checkpoint /nonexistent/dir/CH128NTR1.pth: "),
+        "{msg}"
+    );
 }
 
 #[test]
 fn random_bytes_are_not_a_checkpoint() {
-    for bytes in [&b""[..], b"hello world, this is text", &[0x80, 0x02, b'}', b'.'], &[0xde, 0xad, 0xbe, 0xef, 0, 0, 0, 0]] {
+    for bytes in [
+        &b""[..],
+        b"hello world, this is text",
+        &[0x80, 0x02, b'}', b'.'],
+        &[0xde, 0xad, 0xbe, 0xef, 0, 0, 0, 0],
+    ] {
         let e = err(bytes);
         assert!(matches!(e, CheckpointError::NotACheckpoint { .. }), "{e}");
     }
     // A bare pickle gets a hint about the legacy format.
-    assert!(err(&[0x80, 0x02, b'}', b'.']).to_string().contains("legacy"));
+    assert!(
+        err(&[0x80, 0x02, b'}', b'.'])
+            .to_string()
+            .contains("legacy")
+    );
 }
 
 #[test]
@@ -57,33 +84,67 @@ fn empty_file_is_not_a_checkpoint() {
     std::fs::write(&path, b"").unwrap();
     let e = load_tensors(&path, &mut |_| {}).unwrap_err();
     std::fs::remove_file(&path).unwrap();
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("empty")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("empty")),
+        "{e}"
+    );
 }
 
 #[test]
 fn zip_without_data_pkl_is_not_a_checkpoint() {
-    let e = err(&zip(&[("archive/readme.txt", b"hi"), ("data.pkl", b"not in a folder")]));
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("data.pkl")), "{e}");
+    let e = err(&zip(&[
+        ("archive/readme.txt", b"hi"),
+        ("data.pkl", b"not in a folder"),
+    ]));
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("data.pkl")),
+        "{e}"
+    );
 }
 
 #[test]
 fn two_data_pkl_folders_are_ambiguous() {
     let pkl = Pkl::state_dict(&[]);
     let e = err(&zip(&[("a/data.pkl", &pkl), ("b/data.pkl", &pkl)]));
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("a, b")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("a, b")),
+        "{e}"
+    );
 }
 
 #[test]
 fn pickle_without_a_state_dict_is_not_a_checkpoint() {
     let cases = [
         // A bare OrderedDict of tensors (model.state_dict() saved directly).
-        Pkl::new().empty_ordered_dict().op(b'(').str("w").tensor(&T::f32("w", "0", &[2, 3])).op(b'u').stop(),
+        Pkl::new()
+            .empty_ordered_dict()
+            .op(b'(')
+            .str("w")
+            .tensor(&T::f32("w", "0", &[2, 3]))
+            .op(b'u')
+            .stop(),
         // {"model": {}}.
         Pkl::new().op(b'}').str("model").op(b'}').op(b's').stop(),
         // {"state_dict": [1]}.
-        Pkl::new().op(b'}').str("state_dict").op(b']').int(1).op(b'a').op(b's').stop(),
+        Pkl::new()
+            .op(b'}')
+            .str("state_dict")
+            .op(b']')
+            .int(1)
+            .op(b'a')
+            .op(b's')
+            .stop(),
         // {"state_dict": {"w": 1.5}}.
-        Pkl::new().op(b'}').str("state_dict").op(b'}').str("w").op(b'G').raw(&1.5f64.to_be_bytes()).op(b's').op(b's').stop(),
+        Pkl::new()
+            .op(b'}')
+            .str("state_dict")
+            .op(b'}')
+            .str("w")
+            .op(b'G')
+            .raw(&1.5f64.to_be_bytes())
+            .op(b's')
+            .op(b's')
+            .stop(),
     ];
     for pkl in cases {
         let e = err(&pth("archive", &pkl, &[("0", f32_bytes(&[0.; 6]))]));
@@ -99,11 +160,16 @@ fn empty_state_dict_loads_empty() {
 
 #[test]
 fn real_archive_cut_in_half_is_truncated() {
-    let Some(path) = golden("tiny/weights.pth") else { return };
+    let Some(path) = golden("tiny/weights.pth") else {
+        return;
+    };
     let bytes = std::fs::read(path).unwrap();
     for cut in [bytes.len() / 2, bytes.len() - 30, 100] {
         let e = err(&bytes[..cut]);
-        assert!(matches!(e, CheckpointError::Truncated { .. }), "cut at {cut}: {e}");
+        assert!(
+            matches!(e, CheckpointError::Truncated { .. }),
+            "cut at {cut}: {e}"
+        );
     }
 }
 
@@ -120,16 +186,29 @@ fn storage_shorter_than_numel_is_truncated() {
 #[test]
 fn view_past_its_storage_is_truncated() {
     // 6 elements declared and present, but the view reaches element 6.
-    let t = T { offset: 1, ..T::f32("w", "0", &[2, 3]) };
-    let e = err(&pth("archive", &Pkl::state_dict(&[t]), &[("0", f32_bytes(&[0.; 6]))]));
-    assert!(matches!(&e, CheckpointError::Truncated { what } if what.contains("tensor w")), "{e}");
+    let t = T {
+        offset: 1,
+        ..T::f32("w", "0", &[2, 3])
+    };
+    let e = err(&pth(
+        "archive",
+        &Pkl::state_dict(&[t]),
+        &[("0", f32_bytes(&[0.; 6]))],
+    ));
+    assert!(
+        matches!(&e, CheckpointError::Truncated { what } if what.contains("tensor w")),
+        "{e}"
+    );
 }
 
 #[test]
 fn missing_storage_entry_is_reported() {
     let pkl = Pkl::state_dict(&[T::f32("w", "7", &[2])]);
     let e = err(&pth("archive", &pkl, &[("0", f32_bytes(&[0.; 2]))]));
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("archive/data/7")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("archive/data/7")),
+        "{e}"
+    );
 }
 
 #[test]
@@ -158,8 +237,18 @@ fn malformed_pickles_report_the_offset() {
 
 #[test]
 fn forbidden_globals_are_refused_before_anything_else() {
-    for (module, name) in [("os", "system"), ("builtins", "eval"), ("torch", "load"), ("torch._utils", "_rebuild_qtensor")] {
-        let pkl = Pkl::new().global(module, name).str("touch /tmp/pwned").op(0x85).op(b'R').stop();
+    for (module, name) in [
+        ("os", "system"),
+        ("builtins", "eval"),
+        ("torch", "load"),
+        ("torch._utils", "_rebuild_qtensor"),
+    ] {
+        let pkl = Pkl::new()
+            .global(module, name)
+            .str("touch /tmp/pwned")
+            .op(0x85)
+            .op(b'R')
+            .stop();
         let e = err(&pth("archive", &pkl, &[]));
         assert!(
             matches!(&e, CheckpointError::ForbiddenGlobal { module: m, name: n } if m == module && n == name),
@@ -171,8 +260,15 @@ fn forbidden_globals_are_refused_before_anything_else() {
 
 #[test]
 fn long_storage_is_an_unsupported_dtype() {
-    let t = T { class: "LongStorage", ..T::f32("num_batches_tracked", "0", &[]) };
-    let e = err(&pth("archive", &Pkl::state_dict(&[t]), &[("0", 7i64.to_le_bytes().to_vec())]));
+    let t = T {
+        class: "LongStorage",
+        ..T::f32("num_batches_tracked", "0", &[])
+    };
+    let e = err(&pth(
+        "archive",
+        &Pkl::state_dict(&[t]),
+        &[("0", 7i64.to_le_bytes().to_vec())],
+    ));
     assert!(
         matches!(&e, CheckpointError::UnsupportedDtype { key, dtype } if key == "num_batches_tracked" && dtype.contains("int64")),
         "{e}"
@@ -181,9 +277,15 @@ fn long_storage_is_an_unsupported_dtype() {
 
 #[test]
 fn safetensors_int32_is_an_unsupported_dtype() {
-    let bytes = safetensors(&[("a", "F32", &[1], &f32_bytes(&[1.])), ("idx", "I32", &[2], &[1, 0, 0, 0, 2, 0, 0, 0])]);
+    let bytes = safetensors(&[
+        ("a", "F32", &[1], &f32_bytes(&[1.])),
+        ("idx", "I32", &[2], &[1, 0, 0, 0, 2, 0, 0, 0]),
+    ]);
     let e = err(&bytes);
-    assert!(matches!(&e, CheckpointError::UnsupportedDtype { key, dtype } if key == "idx" && dtype == "I32"), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::UnsupportedDtype { key, dtype } if key == "idx" && dtype == "I32"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -192,9 +294,18 @@ fn half_bfloat16_and_double_storages_convert_to_f32() {
     let bf16 = [0x3f80u16, 0xc040, 0x4049, 0x0000];
     let double = [0.1f64, -1e-300, 3.0, 1e300];
     let ts = [
-        T { class: "HalfStorage", ..T::f32("h", "0", &[6]) },
-        T { class: "BFloat16Storage", ..T::f32("b", "1", &[2, 2]) },
-        T { class: "DoubleStorage", ..T::f32("d", "2", &[4]) },
+        T {
+            class: "HalfStorage",
+            ..T::f32("h", "0", &[6])
+        },
+        T {
+            class: "BFloat16Storage",
+            ..T::f32("b", "1", &[2, 2])
+        },
+        T {
+            class: "DoubleStorage",
+            ..T::f32("d", "2", &[4])
+        },
     ];
     let storages = [
         ("0", half.iter().flat_map(|v| v.to_le_bytes()).collect()),
@@ -202,7 +313,17 @@ fn half_bfloat16_and_double_storages_convert_to_f32() {
         ("2", double.iter().flat_map(|v| v.to_le_bytes()).collect()),
     ];
     let t = load(&pth("archive", &Pkl::state_dict(&ts), &storages)).unwrap();
-    assert_eq!(t["h"].data, [1.0, -2.0, 65504.0, 2f32.powi(-24), 0.333_251_95, f32::NEG_INFINITY]);
+    assert_eq!(
+        t["h"].data,
+        [
+            1.0,
+            -2.0,
+            65504.0,
+            2f32.powi(-24),
+            0.333_251_95,
+            f32::NEG_INFINITY
+        ]
+    );
     assert_eq!(t["b"].data, [1.0, -3.0, 3.140625, 0.0]);
     assert_eq!(t["b"].shape, [2, 2]);
     assert_eq!(t["d"].data, [0.1f32, -0.0, 3.0, f32::INFINITY]);
@@ -221,20 +342,71 @@ fn strided_views_and_shared_storages() {
     // One 12-element storage "s" behind three tensors, plus a separate one.
     let ts = [
         // The transpose of the 3×4 matrix at the start.
-        T { name: "t", key: "s", numel: 12, offset: 0, size: vec![4, 3], stride: vec![1, 4], ..T::f32("", "", &[]) },
+        T {
+            name: "t",
+            key: "s",
+            numel: 12,
+            offset: 0,
+            size: vec![4, 3],
+            stride: vec![1, 4],
+            ..T::f32("", "", &[])
+        },
         // Elements 6..10 as a 2×2 block, contiguous from offset 6.
-        T { name: "o", key: "s", numel: 12, offset: 6, size: vec![2, 2], stride: vec![2, 1], ..T::f32("", "", &[]) },
+        T {
+            name: "o",
+            key: "s",
+            numel: 12,
+            offset: 6,
+            size: vec![2, 2],
+            stride: vec![2, 1],
+            ..T::f32("", "", &[])
+        },
         // Every third element from offset 2, with a size-1 axis carrying a junk stride.
-        T { name: "e", key: "s", numel: 12, offset: 2, size: vec![1, 4], stride: vec![99, 3], ..T::f32("", "", &[]) },
+        T {
+            name: "e",
+            key: "s",
+            numel: 12,
+            offset: 2,
+            size: vec![1, 4],
+            stride: vec![99, 3],
+            ..T::f32("", "", &[])
+        },
         // A 0-d tensor and an empty one.
-        T { name: "scalar", key: "s", numel: 12, offset: 11, size: vec![], stride: vec![], ..T::f32("", "", &[]) },
-        T { name: "empty", key: "s", numel: 12, offset: 0, size: vec![0, 5], stride: vec![5, 1], ..T::f32("", "", &[]) },
+        T {
+            name: "scalar",
+            key: "s",
+            numel: 12,
+            offset: 11,
+            size: vec![],
+            stride: vec![],
+            ..T::f32("", "", &[])
+        },
+        T {
+            name: "empty",
+            key: "s",
+            numel: 12,
+            offset: 0,
+            size: vec![0, 5],
+            stride: vec![5, 1],
+            ..T::f32("", "", &[])
+        },
         T::f32("own", "x", &[2]),
     ];
     let s: Vec<f32> = (0..12).map(|v| v as f32).collect();
-    let t = load(&pth("archive", &Pkl::state_dict(&ts), &[("s", f32_bytes(&s)), ("x", f32_bytes(&[7., 8.]))])).unwrap();
+    let t = load(&pth(
+        "archive",
+        &Pkl::state_dict(&ts),
+        &[("s", f32_bytes(&s)), ("x", f32_bytes(&[7., 8.]))],
+    ))
+    .unwrap();
     let want = BTreeMap::from([
-        ("t", (vec![4, 3], vec![0., 4., 8., 1., 5., 9., 2., 6., 10., 3., 7., 11.])),
+        (
+            "t",
+            (
+                vec![4, 3],
+                vec![0., 4., 8., 1., 5., 9., 2., 6., 10., 3., 7., 11.],
+            ),
+        ),
         ("o", (vec![2, 2], vec![6., 7., 8., 9.])),
         ("e", (vec![1, 4], vec![2., 5., 8., 11.])),
         ("scalar", (vec![], vec![11.])),
@@ -250,9 +422,21 @@ fn strided_views_and_shared_storages() {
 #[test]
 fn overlapping_views_cannot_blow_up_memory() {
     // A 1-element storage broadcast to 2^30 elements by stride 0.
-    let t = T { numel: 1, size: vec![1 << 15, 1 << 15], stride: vec![0, 0], ..T::f32("w", "0", &[]) };
-    let e = err(&pth("archive", &Pkl::state_dict(&[t]), &[("0", f32_bytes(&[1.]))]));
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("overlapping")), "{e}");
+    let t = T {
+        numel: 1,
+        size: vec![1 << 15, 1 << 15],
+        stride: vec![0, 0],
+        ..T::f32("w", "0", &[])
+    };
+    let e = err(&pth(
+        "archive",
+        &Pkl::state_dict(&[t]),
+        &[("0", f32_bytes(&[1.]))],
+    ));
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("overlapping")),
+        "{e}"
+    );
 }
 
 #[test]
@@ -278,7 +462,13 @@ fn rebuild_parameter_and_protocol4_opcodes_are_understood() {
         .op(b's')
         .stop();
     let t = load(&pth("archive", &pkl, &[("0", f32_bytes(&[1., 2., 3.]))])).unwrap();
-    assert_eq!(t["p"], HostTensor { shape: vec![3], data: vec![1., 2., 3.] });
+    assert_eq!(
+        t["p"],
+        HostTensor {
+            shape: vec![3],
+            data: vec![1., 2., 3.]
+        }
+    );
 }
 
 #[test]
@@ -297,15 +487,25 @@ fn compressed_entries_are_refused_clearly() {
     }
     assert!(patched >= 6);
     let e = err(&bytes);
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("compressed")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("compressed")),
+        "{e}"
+    );
 }
 
 #[test]
 fn big_endian_archives_are_refused() {
     let pkl = Pkl::state_dict(&[T::f32("w", "0", &[1])]);
-    let bytes = zip(&[("a/data.pkl", &pkl), ("a/byteorder", b"big"), ("a/data/0", &f32_bytes(&[1.]))]);
+    let bytes = zip(&[
+        ("a/data.pkl", &pkl),
+        ("a/byteorder", b"big"),
+        ("a/data/0", &f32_bytes(&[1.])),
+    ]);
     let e = err(&bytes);
-    assert!(matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("\"big\"")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::NotACheckpoint { reason } if reason.contains("\"big\"")),
+        "{e}"
+    );
     // Without a byteorder entry the archive is taken as little-endian.
     let bytes = zip(&[("a/data.pkl", &pkl), ("a/data/0", &f32_bytes(&[1.]))]);
     assert_eq!(load(&bytes).unwrap()["w"].data, [1.]);
@@ -328,7 +528,10 @@ fn bad_safetensors_headers() {
 fn truncated_safetensors() {
     let bytes = safetensors(&[("a", "F32", &[4], &f32_bytes(&[1., 2., 3., 4.]))]);
     let e = err(&bytes[..bytes.len() - 3]);
-    assert!(matches!(&e, CheckpointError::Truncated { what } if what.contains("tensor a")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::Truncated { what } if what.contains("tensor a")),
+        "{e}"
+    );
     // Header length larger than the file.
     let e = err(&bytes[..20]);
     assert!(matches!(e, CheckpointError::Truncated { .. }), "{e}");
@@ -343,42 +546,70 @@ fn offsets_summing_past_usize_are_caught_before_the_crate_adds_them() {
     let fields: Vec<String> = (0..8u64)
         .map(|i| {
             let (a, b) = (i * size, (i + 1) * size);
-            format!(r#""t{i}":{{"dtype":"F32","shape":[{}],"data_offsets":[{a},{b}]}}"#, size / 4)
+            format!(
+                r#""t{i}":{{"dtype":"F32","shape":[{}],"data_offsets":[{a},{b}]}}"#,
+                size / 4
+            )
         })
         .collect();
     let header = format!("{{{}}}", fields.join(","));
     let mut bytes = (header.len() as u64).to_le_bytes().to_vec();
     bytes.extend(header.as_bytes());
     let e = err(&bytes);
-    assert!(matches!(&e, CheckpointError::Truncated { what } if what.contains("past the 0-byte data section")), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::Truncated { what } if what.contains("past the 0-byte data section")),
+        "{e}"
+    );
 }
 
 fn map(entries: &[(&str, &[usize])]) -> TensorMap {
-    entries.iter().map(|(k, s)| (k.to_string(), HostTensor::zeros(s.to_vec()))).collect()
+    entries
+        .iter()
+        .map(|(k, s)| (k.to_string(), HostTensor::zeros(s.to_vec())))
+        .collect()
 }
 
 fn expected(entries: &[(&str, &[usize])]) -> Vec<(String, Vec<usize>)> {
-    entries.iter().map(|(k, s)| (k.to_string(), s.to_vec())).collect()
+    entries
+        .iter()
+        .map(|(k, s)| (k.to_string(), s.to_vec()))
+        .collect()
 }
 
 #[test]
 fn validate_reports_all_missing_keys_sorted() {
     let t = map(&[("b", &[1])]);
-    let e = validate(&t, &expected(&[("z", &[1]), ("b", &[1]), ("a", &[2]), ("m", &[3])])).unwrap_err();
-    assert!(matches!(&e, CheckpointError::MissingKeys { keys } if keys == &["a", "m", "z"]), "{e}");
-    assert_eq!(e.to_string(), "checkpoint lacks 3 expected tensor(s): a, m, z");
+    let e = validate(
+        &t,
+        &expected(&[("z", &[1]), ("b", &[1]), ("a", &[2]), ("m", &[3])]),
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&e, CheckpointError::MissingKeys { keys } if keys == &["a", "m", "z"]),
+        "{e}"
+    );
+    assert_eq!(
+        e.to_string(),
+        "checkpoint lacks 3 expected tensor(s): a, m, z"
+    );
 
     let many: Vec<(String, Vec<usize>)> = (0..25).map(|i| (format!("k{i:02}"), vec![1])).collect();
     let e = validate(&TensorMap::new(), &many).unwrap_err();
     let msg = e.to_string();
-    assert!(msg.contains("k19 and 5 more") && !msg.contains("k20"), "{msg}");
+    assert!(
+        msg.contains("k19 and 5 more") && !msg.contains("k20"),
+        "{msg}"
+    );
 }
 
 #[test]
 fn validate_reports_all_unexpected_keys() {
     let t = map(&[("a", &[1]), ("x.extra", &[2]), ("b.extra", &[3])]);
     let e = validate(&t, &expected(&[("a", &[1])])).unwrap_err();
-    assert!(matches!(&e, CheckpointError::UnexpectedKeys { keys } if keys == &["b.extra", "x.extra"]), "{e}");
+    assert!(
+        matches!(&e, CheckpointError::UnexpectedKeys { keys } if keys == &["b.extra", "x.extra"]),
+        "{e}"
+    );
     assert!(e.to_string().contains("b.extra, x.extra"));
 }
 
@@ -390,23 +621,59 @@ fn validate_reports_the_first_wrong_shape() {
         matches!(&e, CheckpointError::WrongShape { key, expected, found } if key == "b" && expected == &[3, 2] && found == &[2, 3]),
         "{e}"
     );
-    assert_eq!(e.to_string(), "tensor b has shape [2, 3], the network expects [3, 2]");
+    assert_eq!(
+        e.to_string(),
+        "tensor b has shape [2, 3], the network expects [3, 2]"
+    );
     validate(&t, &expected(&[("c", &[4]), ("b", &[2, 3]), ("a", &[1])])).unwrap();
 }
 
 #[test]
 fn detect_config_reads_channels_and_blocks() {
     let conv = "cnn_backbone.conv1_down.2.weight";
-    let ok = map(&[(conv, &[48, 64, 3, 3]), ("transformer.uformer_list.0.a", &[1]), ("transformer.uformer_list.1.b", &[1]), ("transformer.uformer_list.1.c", &[1])]);
+    let ok = map(&[
+        (conv, &[48, 64, 3, 3]),
+        ("transformer.uformer_list.0.a", &[1]),
+        ("transformer.uformer_list.1.b", &[1]),
+        ("transformer.uformer_list.1.c", &[1]),
+    ]);
     assert_eq!(detect_config(&ok).unwrap(), (48, 2));
 
     let bad_cases: [(TensorMap, &str); 6] = [
-        (map(&[("transformer.uformer_list.0.a", &[1])]), "no tensor cnn_backbone.conv1_down.2.weight"),
-        (map(&[(conv, &[48, 64, 3]), ("transformer.uformer_list.0.a", &[1])]), "[48, 64, 3]"),
-        (map(&[(conv, &[48, 64, 3, 3])]), "no transformer.uformer_list"),
-        (map(&[(conv, &[48, 64, 3, 3]), ("transformer.uformer_list.0.a", &[1]), ("transformer.uformer_list.2.a", &[1])]), "[0, 2]"),
-        (map(&[(conv, &[48, 64, 3, 3]), ("transformer.uformer_list.1.a", &[1])]), "[1]"),
-        (map(&[(conv, &[48, 64, 3, 3]), ("transformer.uformer_list.00.a", &[1])]), "uformer_list.00.a"),
+        (
+            map(&[("transformer.uformer_list.0.a", &[1])]),
+            "no tensor cnn_backbone.conv1_down.2.weight",
+        ),
+        (
+            map(&[(conv, &[48, 64, 3]), ("transformer.uformer_list.0.a", &[1])]),
+            "[48, 64, 3]",
+        ),
+        (
+            map(&[(conv, &[48, 64, 3, 3])]),
+            "no transformer.uformer_list",
+        ),
+        (
+            map(&[
+                (conv, &[48, 64, 3, 3]),
+                ("transformer.uformer_list.0.a", &[1]),
+                ("transformer.uformer_list.2.a", &[1]),
+            ]),
+            "[0, 2]",
+        ),
+        (
+            map(&[
+                (conv, &[48, 64, 3, 3]),
+                ("transformer.uformer_list.1.a", &[1]),
+            ]),
+            "[1]",
+        ),
+        (
+            map(&[
+                (conv, &[48, 64, 3, 3]),
+                ("transformer.uformer_list.00.a", &[1]),
+            ]),
+            "uformer_list.00.a",
+        ),
     ];
     for (t, needle) in bad_cases {
         let e = detect_config(&t).unwrap_err();
@@ -418,12 +685,38 @@ fn detect_config_reads_channels_and_blocks() {
 #[test]
 fn every_message_names_the_problem() {
     let cases = [
-        (CheckpointError::Truncated { what: "storage a/data/3".into() }, "truncated: storage a/data/3"),
-        (CheckpointError::Pickle { offset: 17, reason: "bad".into() }, "at byte 17: bad"),
-        (CheckpointError::UnsupportedDtype { key: "k".into(), dtype: "I32".into() }, "tensor k has unsupported dtype I32"),
-        (CheckpointError::BadConfig { reason: "r".into() }, "configuration: r"),
-        (CheckpointError::SafeTensors { reason: "r".into() }, "invalid safetensors file: r"),
-        (CheckpointError::NotACheckpoint { reason: "r".into() }, "not a checkpoint: r"),
+        (
+            CheckpointError::Truncated {
+                what: "storage a/data/3".into(),
+            },
+            "truncated: storage a/data/3",
+        ),
+        (
+            CheckpointError::Pickle {
+                offset: 17,
+                reason: "bad".into(),
+            },
+            "at byte 17: bad",
+        ),
+        (
+            CheckpointError::UnsupportedDtype {
+                key: "k".into(),
+                dtype: "I32".into(),
+            },
+            "tensor k has unsupported dtype I32",
+        ),
+        (
+            CheckpointError::BadConfig { reason: "r".into() },
+            "configuration: r",
+        ),
+        (
+            CheckpointError::SafeTensors { reason: "r".into() },
+            "invalid safetensors file: r",
+        ),
+        (
+            CheckpointError::NotACheckpoint { reason: "r".into() },
+            "not a checkpoint: r",
+        ),
     ];
     for (e, needle) in cases {
         assert!(e.to_string().contains(needle), "{e}");

@@ -12,34 +12,62 @@ use crate::checkpoint::load_tensors_from_bytes;
 fn small_archive() -> Vec<u8> {
     let ts = [
         T::f32("a", "0", &[2, 3]),
-        T { name: "b", key: "0", numel: 6, offset: 1, size: vec![2, 2], stride: vec![1, 2], ..T::f32("", "", &[]) },
-        T { class: "HalfStorage", ..T::f32("h", "1", &[4]) },
-        T { class: "DoubleStorage", ..T::f32("d", "2", &[1]) },
+        T {
+            name: "b",
+            key: "0",
+            numel: 6,
+            offset: 1,
+            size: vec![2, 2],
+            stride: vec![1, 2],
+            ..T::f32("", "", &[])
+        },
+        T {
+            class: "HalfStorage",
+            ..T::f32("h", "1", &[4])
+        },
+        T {
+            class: "DoubleStorage",
+            ..T::f32("d", "2", &[1])
+        },
     ];
-    let storages = [("0", f32_bytes(&[0., 1., 2., 3., 4., 5.])), ("1", vec![0, 0x3c, 0, 0xc0, 0xff, 0x7b, 1, 0]), ("2", 0.5f64.to_le_bytes().to_vec())];
+    let storages = [
+        ("0", f32_bytes(&[0., 1., 2., 3., 4., 5.])),
+        ("1", vec![0, 0x3c, 0, 0xc0, 0xff, 0x7b, 1, 0]),
+        ("2", 0.5f64.to_le_bytes().to_vec()),
+    ];
     pth("archive", &Pkl::state_dict(&ts), &storages)
 }
 
 fn tiny() -> Option<&'static [u8]> {
     static TINY: OnceLock<Option<Vec<u8>>> = OnceLock::new();
-    TINY.get_or_init(|| golden("tiny/weights.pth").map(|p| std::fs::read(p).unwrap())).as_deref()
+    TINY.get_or_init(|| golden("tiny/weights.pth").map(|p| std::fs::read(p).unwrap()))
+        .as_deref()
 }
 
 fn small_safetensors() -> Vec<u8> {
-    safetensors(&[("a", "F32", &[2], &f32_bytes(&[1., 2.])), ("b", "F16", &[1], &[0, 0x3c])])
+    safetensors(&[
+        ("a", "F32", &[2], &f32_bytes(&[1., 2.])),
+        ("b", "F16", &[1], &[0, 0x3c]),
+    ])
 }
 
 #[test]
 fn the_fuzz_seeds_are_valid() {
     assert_eq!(load_tensors_from_bytes(&small_archive()).unwrap().len(), 4);
-    assert_eq!(load_tensors_from_bytes(&small_safetensors()).unwrap().len(), 2);
+    assert_eq!(
+        load_tensors_from_bytes(&small_safetensors()).unwrap().len(),
+        2
+    );
 }
 
 #[test]
 fn every_prefix_of_a_small_archive_fails_cleanly() {
     let bytes = small_archive();
     for n in 0..bytes.len() {
-        assert!(load_tensors_from_bytes(&bytes[..n]).is_err(), "prefix {n} loaded");
+        assert!(
+            load_tensors_from_bytes(&bytes[..n]).is_err(),
+            "prefix {n} loaded"
+        );
     }
 }
 
@@ -48,7 +76,10 @@ fn every_prefix_of_a_pickle_fails_cleanly() {
     let pkl = Pkl::state_dict(&[T::f32("a", "0", &[2, 3])]);
     for n in 0..pkl.len() {
         let archive = pth("archive", &pkl[..n], &[("0", f32_bytes(&[0.; 6]))]);
-        assert!(load_tensors_from_bytes(&archive).is_err(), "pickle prefix {n} loaded");
+        assert!(
+            load_tensors_from_bytes(&archive).is_err(),
+            "pickle prefix {n} loaded"
+        );
     }
 }
 

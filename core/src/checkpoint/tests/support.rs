@@ -18,15 +18,24 @@ pub fn golden_dir() -> PathBuf {
 /// A golden file, or `None` after printing "skipped" (a hard failure under CI).
 pub fn golden(rel: &str) -> Option<PathBuf> {
     // The tiny case is also checked in as a fixture; prefer it.
-    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel);
-    let path = if fixture.is_file() { fixture } else { golden_dir().join(rel) };
+    let fixture = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel);
+    let path = if fixture.is_file() {
+        fixture
+    } else {
+        golden_dir().join(rel)
+    };
     if path.is_file() {
         return Some(path);
     }
     if std::env::var_os("CI").is_some() {
         panic!("golden file {} is missing (CI is set)", path.display());
     }
-    eprintln!("skipped: golden file {} not found (set S2M2_GOLDEN_DIR)", path.display());
+    eprintln!(
+        "skipped: golden file {} not found (set S2M2_GOLDEN_DIR)",
+        path.display()
+    );
     None
 }
 
@@ -38,7 +47,10 @@ pub fn manifest(text: &str) -> Vec<(String, Vec<usize>)> {
             let mut cols = l.split('\t');
             let key = cols.next().unwrap().to_owned();
             let shape = cols.next().unwrap().trim_matches(['[', ']']);
-            let shape = shape.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap());
+            let shape = shape
+                .split(',')
+                .filter(|s| !s.trim().is_empty())
+                .map(|s| s.trim().parse().unwrap());
             (key, shape.collect())
         })
         .collect()
@@ -80,7 +92,9 @@ impl Pkl {
         self
     }
     pub fn ints(self, v: &[usize]) -> Self {
-        v.iter().fold(self.op(b'('), |p, &i| p.int(i as i32)).op(b't')
+        v.iter()
+            .fold(self.op(b'('), |p, &i| p.int(i as i32))
+            .op(b't')
     }
     pub fn empty_ordered_dict(self) -> Self {
         self.global("collections", "OrderedDict").op(b')').op(b'R')
@@ -107,8 +121,16 @@ impl Pkl {
     }
     /// `{"state_dict": OrderedDict(name → tensor, …)}`.
     pub fn state_dict(ts: &[T]) -> Vec<u8> {
-        let p = Pkl::new().op(b'}').str("state_dict").empty_ordered_dict().op(b'(');
-        ts.iter().fold(p, |p, t| p.str(t.name).tensor(t)).op(b'u').op(b's').stop()
+        let p = Pkl::new()
+            .op(b'}')
+            .str("state_dict")
+            .empty_ordered_dict()
+            .op(b'(');
+        ts.iter()
+            .fold(p, |p, t| p.str(t.name).tensor(t))
+            .op(b'u')
+            .op(b's')
+            .stop()
     }
     pub fn stop(self) -> Vec<u8> {
         self.op(b'.').0
@@ -134,7 +156,15 @@ impl T {
         for d in (0..size.len().saturating_sub(1)).rev() {
             stride[d] = stride[d + 1] * size[d + 1];
         }
-        T { name, class: "FloatStorage", key, numel: size.iter().product(), offset: 0, size: size.to_vec(), stride }
+        T {
+            name,
+            class: "FloatStorage",
+            key,
+            numel: size.iter().product(),
+            offset: 0,
+            size: size.to_vec(),
+            stride,
+        }
     }
 }
 
@@ -152,9 +182,19 @@ pub fn zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
 /// A torch.save-like archive: `folder/data.pkl`, `folder/byteorder` and the
 /// storages as `folder/data/<key>`.
 pub fn pth(folder: &str, pkl: &[u8], storages: &[(&str, Vec<u8>)]) -> Vec<u8> {
-    let mut entries = vec![(format!("{folder}/data.pkl"), pkl.to_vec()), (format!("{folder}/byteorder"), b"little".to_vec())];
-    entries.extend(storages.iter().map(|(k, d)| (format!("{folder}/data/{k}"), d.clone())));
-    let refs: Vec<(&str, &[u8])> = entries.iter().map(|(n, d)| (n.as_str(), d.as_slice())).collect();
+    let mut entries = vec![
+        (format!("{folder}/data.pkl"), pkl.to_vec()),
+        (format!("{folder}/byteorder"), b"little".to_vec()),
+    ];
+    entries.extend(
+        storages
+            .iter()
+            .map(|(k, d)| (format!("{folder}/data/{k}"), d.clone())),
+    );
+    let refs: Vec<(&str, &[u8])> = entries
+        .iter()
+        .map(|(n, d)| (n.as_str(), d.as_slice()))
+        .collect();
     zip(&refs)
 }
 
@@ -165,7 +205,10 @@ pub fn safetensors(tensors: &[(&str, &str, &[usize], &[u8])]) -> Vec<u8> {
     for (name, dtype, shape, data) in tensors {
         let shape: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
         let end = at + data.len();
-        fields.push(format!(r#""{name}":{{"dtype":"{dtype}","shape":[{}],"data_offsets":[{at},{end}]}}"#, shape.join(",")));
+        fields.push(format!(
+            r#""{name}":{{"dtype":"{dtype}","shape":[{}],"data_offsets":[{at},{end}]}}"#,
+            shape.join(",")
+        ));
         at = end;
     }
     let header = format!("{{{}}}", fields.join(","));
@@ -188,9 +231,15 @@ pub fn safetensors_raw<'a>(file: &'a [u8], name: &str) -> (&'a [u8], String) {
         let i = entry.find(key).unwrap() + key.len();
         entry[i..].trim_start_matches([':', '"', ' ']).to_owned()
     };
-    let dtype: String = field("\"dtype\"").chars().take_while(|c| c.is_ascii_alphanumeric()).collect();
+    let dtype: String = field("\"dtype\"")
+        .chars()
+        .take_while(|c| c.is_ascii_alphanumeric())
+        .collect();
     let offsets = field("\"data_offsets\"");
     let offsets = offsets.trim_start_matches('[');
-    let nums: Vec<usize> = offsets[..offsets.find(']').unwrap()].split(',').map(|s| s.trim().parse().unwrap()).collect();
+    let nums: Vec<usize> = offsets[..offsets.find(']').unwrap()]
+        .split(',')
+        .map(|s| s.trim().parse().unwrap())
+        .collect();
     (&file[8 + n + nums[0]..8 + n + nums[1]], dtype)
 }

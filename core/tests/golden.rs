@@ -1,0 +1,91 @@
+//! Golden parity: the CPU backend against the authors' float64 reference for
+//! every case of the golden set (tolerances and the handling of the two
+//! discontinuities are described in `s2m2_core::golden`).
+//!
+//! `tiny` ships with the repository; the other cases are read from
+//! `S2M2_GOLDEN_DIR` (default: `../shared/golden` beside the checkout). When
+//! `CI` is set a missing case fails; elsewhere it is reported as skipped.
+
+use std::path::{Path, PathBuf};
+
+use s2m2_core::golden::{GoldenReport, check_case, check_case_with_weights};
+
+fn golden_dir() -> PathBuf {
+    std::env::var_os("S2M2_GOLDEN_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden"))
+}
+
+/// The case directory, or `None` (skip) when it is absent outside CI.
+fn case(name: &str) -> Option<PathBuf> {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
+    if fixture.join("golden.safetensors").exists() {
+        return Some(fixture);
+    }
+    let dir = golden_dir().join(name);
+    if dir.join("golden.safetensors").exists() {
+        return Some(dir);
+    }
+    assert!(std::env::var_os("CI").is_none(), "golden case {name} not found at {}", dir.display());
+    eprintln!("skipped: golden case {name} not found at {}", dir.display());
+    None
+}
+
+fn assert_passes(report: &GoldenReport) {
+    println!("{report}");
+    let failed: Vec<_> = report.rows.iter().filter(|r| !r.passed).map(|r| r.stage.as_str()).collect();
+    assert!(report.passed(), "golden {} failed at {failed:?} (output share {:.4})", report.name, report.output_share);
+    // Every stage the README lists is compared, not just a few.
+    assert!(report.rows.len() >= 5, "only {} stages compared", report.rows.len());
+}
+
+#[test]
+fn tiny_from_pth() {
+    let Some(dir) = case("tiny") else { return };
+    let report = check_case(&dir).expect("tiny runs");
+    assert_passes(&report);
+    assert!(report.rows.len() > 50, "tiny records every stage");
+}
+
+#[test]
+fn tiny_from_safetensors() {
+    let Some(dir) = case("tiny") else { return };
+    let weights = golden_dir().join("tiny/weights.safetensors");
+    if !weights.exists() {
+        assert!(std::env::var_os("CI").is_none(), "{} not found", weights.display());
+        eprintln!("skipped: {} not found", weights.display());
+        return;
+    }
+    assert_passes(&check_case_with_weights(&dir, &weights).expect("tiny runs from safetensors"));
+}
+
+#[test]
+fn tiny_ntr2_two_transformer_blocks() {
+    let Some(dir) = case("tiny_ntr2") else { return };
+    assert_passes(&check_case(&dir).expect("tiny_ntr2 runs"));
+}
+
+#[test]
+fn tiny_sharp_with_an_argmax_near_tie() {
+    let Some(dir) = case("tiny_sharp") else { return };
+    let report = check_case(&dir).expect("tiny_sharp runs");
+    assert_passes(&report);
+    let argmax = report.rows.iter().find(|r| r.stage == "disp_init.argmax").expect("argmax compared");
+    assert!(argmax.excluded >= 1, "the near-tie pixels are pinned and excluded");
+}
+
+#[test]
+fn small_s_real_configuration() {
+    let Some(dir) = case("small_S") else { return };
+    assert_passes(&check_case(&dir).expect("small_S runs"));
+}
+
+#[test]
+fn tiny_pad_size_not_a_multiple_of_32() {
+    let Some(dir) = case("tiny_pad") else { return };
+    let report = check_case(&dir).expect("tiny_pad runs");
+    assert_passes(&report);
+    for stage in ["pad.left", "pad.right", "out.disp", "out.conf", "out.occ"] {
+        assert!(report.rows.iter().any(|r| r.stage == stage), "{stage} compared");
+    }
+}
