@@ -8,6 +8,7 @@ use crate::backend::{Backend, BackendError};
 use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
 use crate::image_io::RgbImage;
 use crate::network::params::{MissingParam, ParamSource};
+use crate::network::band::BAND_FLOATS;
 use crate::network::{ForwardOptions, Network, NetworkConfig, Tap};
 use crate::padding::{PaddedLayout, pad_image};
 
@@ -49,11 +50,14 @@ pub struct InferOptions {
     pub iterations: usize,
     /// Allow negative disparities: no `j > i` mask, no `max(·, 0)` clamps.
     pub allow_negative: bool,
+    /// Floats per intermediate of the row-banded stages (stem, upsampling):
+    /// smaller saves memory on large frames at the cost of recomputed halos.
+    pub band_floats: usize,
 }
 
 impl Default for InferOptions {
     fn default() -> Self {
-        Self { iterations: MAX_ITERATIONS, allow_negative: false }
+        Self { iterations: MAX_ITERATIONS, allow_negative: false, band_floats: BAND_FLOATS }
     }
 }
 
@@ -221,7 +225,12 @@ impl<B: Backend> Model<B> {
         let out = self.network.forward(
             &self.backend,
             &images,
-            ForwardOptions { iterations: opts.iterations, allow_negative: opts.allow_negative, pinned_matches },
+            ForwardOptions {
+                iterations: opts.iterations,
+                allow_negative: opts.allow_negative,
+                pinned_matches,
+                band_floats: opts.band_floats,
+            },
             tap,
         )?;
         drop(images);

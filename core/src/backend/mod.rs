@@ -121,6 +121,19 @@ pub trait Backend: Send + Sync {
     fn mul(&self, a: Self::Tensor, b: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
     fn scale(&self, x: &Self::Tensor, s: f32) -> Result<Self::Tensor, BackendError>;
     fn concat(&self, parts: &[&Self::Tensor]) -> Result<Self::Tensor, BackendError>;
+    /// A zero tensor.
+    fn zeros(&self, shape: [usize; 4]) -> Result<Self::Tensor, BackendError>;
+    /// Rows `start..end` of every image and channel.
+    fn slice_rows(&self, x: &Self::Tensor, start: usize, end: usize) -> Result<Self::Tensor, BackendError>;
+    /// Writes the rows of the batch-1 tensor `src` into image `batch` of
+    /// `dst` from row `row0` on (banded computation assembles results so).
+    fn write_rows(
+        &self,
+        dst: &mut Self::Tensor,
+        src: &Self::Tensor,
+        batch: usize,
+        row0: usize,
+    ) -> Result<(), BackendError>;
     fn slice_channels(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor, BackendError>;
     /// One image of a batch, as a batch of 1.
     fn batch_item(&self, x: &Self::Tensor, index: usize) -> Result<Self::Tensor, BackendError>;

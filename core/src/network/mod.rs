@@ -1,5 +1,6 @@
 //! The S²M² graph (NETWORK.md §1–§7), written once against [`Backend`].
 
+pub mod band;
 pub mod layers;
 pub mod params;
 pub mod position;
@@ -61,6 +62,8 @@ pub struct ForwardOptions<'a> {
     /// `(pixel, column)` argmax decisions of the global matching taken as
     /// given (the golden check pins near-ties to the reference); empty normally.
     pub pinned_matches: &'a [(usize, usize)],
+    /// Floats per band intermediate of the banded stages (memory vs. halo work).
+    pub band_floats: usize,
 }
 
 /// Full-resolution outputs, `[1, 1, H, W]` each.
@@ -227,6 +230,7 @@ impl<W> Network<W> {
 /// Times stages and forwards taps.
 struct Recorder<'a, T> {
     tap: Tap<'a, T>,
+    band_floats: usize,
     times: Vec<(&'static str, Duration)>,
     started: Instant,
 }
@@ -261,24 +265,11 @@ impl<W: Send + Sync> Network<W> {
         if n != 2 || ch != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
             return Err(BackendError::Shape(format!("network input {:?}: want [2, 3, 32k, 32m]", [n, ch, h, w])));
         }
-        let mut rec = Recorder { tap, times: Vec::new(), started: Instant::now() };
+        let mut rec = Recorder { tap, band_floats: opts.band_floats.max(1), times: Vec::new(), started: Instant::now() };
         let clamp = !opts.allow_negative;
 
-        // §1 CNN stem (both images).
-        let s = &self.stem;
-        let x = s.conv0_0.same(be, images, Activation::Gelu)?;
-        let x = s.conv0_2.same(be, &x, Activation::None)?;
-        let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
-        let x = s.down2.same(be, &x, Activation::None)?;
-        let x2 = be.group_norm(x, 8, &s.norm_w, &s.norm_b)?;
-        let y = s.conv2_0.same(be, &x2, Activation::Gelu)?;
-        let y = s.conv2_2.same(be, &y, Activation::None)?;
-        let x2 = be.add(y, &x2)?;
-        let x4 = s.down2x.forward(be, &x2, 2, (1, 1), Activation::None)?;
-        rec.tap("cnn.feature_4x", &x4);
-        rec.tap("cnn.feature_2x", &x2);
-        let left_2x = be.batch_item(&x2, 0)?;
-        drop(x2);
+        // §1 CNN stem.
+        let (x4, left_2x) = self.stem(be, images, &mut rec)?;
         rec.stage_done("features");
 
         // §3 pyramid and transformer.
@@ -392,43 +383,144 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done("local_refinement");
 
         // §7 upsampling to full resolution.
-        let u = &self.upsample;
-        let a = u.x4.transposed(be, &hidden, 2, 0, Activation::None)?;
+        let (disparity, confidence, occlusion) =
+            self.upsample(be, images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
         drop(hidden);
-        let b = u.y4.same(be, &left_2x, Activation::None)?;
-        let ab = be.concat(&[&a, &b])?;
-        drop((a, b));
-        let m4 = u.cat4_0.same(be, &ab, Activation::Relu)?;
-        drop(ab);
-        let m4 = u.cat4_2.transposed(be, &m4, 2, 0, Activation::None)?;
+        rec.stage_done("upsampling");
+        Ok(ForwardOutput { disparity, confidence, occlusion, stage_times: rec.times })
+    }
+
+    /// §1 for both images, in row bands: returns `x4` `[2, C, H/4, W/4]` and
+    /// the left image's `x2` `[1, C, H/2, W/2]` (kept for the upsamplers).
+    fn stem<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        images: &B::Tensor,
+        rec: &mut Recorder<'_, B::Tensor>,
+    ) -> Result<(B::Tensor, B::Tensor)> {
+        let s = &self.stem;
+        let [_, _, h, w] = be.shape(images);
+        let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
+        let c = self.config.channels;
+        let single = rec.recording();
+        let budget = rec.band_floats;
+        let mut x4 = be.zeros([2, c, h4, w4])?;
+        let mut left_2x = be.zeros([1, c, h2, w2])?;
+        let mut both_2x = if single { Some(be.zeros([2, c, h2, w2])?) } else { None };
+        for image in 0..2 {
+            let img = be.batch_item(images, image)?;
+            // Pre-norm x2 in bands of 1/2-scale rows; the 5x5/2 and 3x3 convs reach 2 rows.
+            let band = band::band_rows(64.max(c).max(32), w2, 1, h2, budget, single);
+            let pre = band::banded(be, [1, c, h2, w2], h2, band, 2, 1, 1, |lo, hi| {
+                let rows = be.slice_rows(&img, 2 * lo, 2 * hi)?;
+                let x = s.conv0_0.same(be, &rows, Activation::Gelu)?;
+                let x = s.conv0_2.same(be, &x, Activation::None)?;
+                let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
+                s.down2.same(be, &x, Activation::None)
+            })?;
+            drop(img);
+            // GroupNorm needs whole-image statistics.
+            let x2 = be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?;
+            // conv2 (residual) and conv2_down in bands of 1/4-scale rows (halo 2).
+            let band = band::band_rows(2 * c, 2 * w2, 1, h4, budget, single);
+            let mut a = 0;
+            while a < h4 {
+                let b = (a + band).min(h4);
+                let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h4));
+                let xs = be.slice_rows(&x2, 2 * lo, 2 * hi)?;
+                let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
+                let y = s.conv2_2.same(be, &y, Activation::None)?;
+                let y = be.add(y, &xs)?;
+                drop(xs);
+                let kept = be.slice_rows(&y, 2 * (a - lo), 2 * (b - lo))?;
+                if image == 0 {
+                    be.write_rows(&mut left_2x, &kept, 0, 2 * a)?;
+                }
+                if let Some(both) = both_2x.as_mut() {
+                    be.write_rows(both, &kept, image, 2 * a)?;
+                }
+                drop(kept);
+                let q = s.down2x.forward(be, &y, 2, (1, 1), Activation::None)?;
+                be.write_rows(&mut x4, &be.slice_rows(&q, a - lo, b - lo)?, image, a)?;
+                a = b;
+            }
+        }
+        rec.tap("cnn.feature_4x", &x4);
+        if let Some(both) = &both_2x {
+            rec.tap("cnn.feature_2x", both);
+        }
+        Ok((x4, left_2x))
+    }
+
+    /// §7: convex ×4 upsampling, then the edge-guided full-resolution filter,
+    /// both in row bands. `maps` are disparity, occlusion and confidence at 1/4.
+    fn upsample<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        images: &B::Tensor,
+        hidden: &B::Tensor,
+        left_2x: B::Tensor,
+        maps: [&B::Tensor; 3],
+        rec: &mut Recorder<'_, B::Tensor>,
+    ) -> Result<(B::Tensor, B::Tensor, B::Tensor)> {
+        let u = &self.upsample;
+        let [_, _, h, w] = be.shape(images);
+        let (h2, w2) = (h / 2, w / 2);
+        let single = rec.recording();
+        let budget = rec.band_floats;
+        // m4 from 1/2-scale bands (conv_y and conv_concat.0 reach 2 rows).
+        let band = band::band_rows(2 * 128, w2, 2, h2, budget, single);
+        let m4 = band::banded(be, [1, 9, h, w], h2, band, 2, 2, 2, |lo, hi| {
+            let hs = be.slice_rows(hidden, lo / 2, hi / 2)?;
+            let a = u.x4.transposed(be, &hs, 2, 0, Activation::None)?;
+            let ls = be.slice_rows(&left_2x, lo, hi)?;
+            let b = u.y4.same(be, &ls, Activation::None)?;
+            let ab = be.concat(&[&a, &b])?;
+            drop((a, b));
+            let m = u.cat4_0.same(be, &ab, Activation::Relu)?;
+            u.cat4_2.transposed(be, &m, 2, 0, Activation::None)
+        })?;
         rec.tap("up4x.mask", &m4);
-        let up = be.convex_combine(&[&disp, &occ, &conf], &[4.0, 1.0, 1.0], &m4, 4)?;
+        let up = be.convex_combine(&maps, &[4.0, 1.0, 1.0], &m4, 4)?;
         drop(m4);
         let [disp_up, occ_up, conf_up]: [B::Tensor; 3] =
             up.try_into().map_err(|_| BackendError::Shape("convex combine result count".into()))?;
         rec.tap("up4x.disp", &disp_up);
         rec.tap("up4x.occ", &occ_up);
         rec.tap("up4x.conf", &conf_up);
-        let a = u.disp1.transposed(be, &disp_up, 1, 1, Activation::Relu)?;
+        // The full-resolution filter in bands (ConvT 3x3, conv 3x3, combine: 3 rows, aligned to 2).
         let left_image = be.batch_item(images, 0)?;
-        let b = u.rgb1.transposed(be, &left_image, 1, 1, Activation::Relu)?;
-        drop(left_image);
-        let c = u.ctx1.transposed(be, &left_2x, 2, 0, Activation::None)?;
-        drop(left_2x);
-        let abc = be.concat(&[&a, &b, &c])?;
-        drop((a, b, c));
-        let m1 = u.cat1_0.same(be, &abc, Activation::Relu)?;
-        drop(abc);
-        let m1 = u.cat1_2.transposed(be, &m1, 1, 0, Activation::None)?;
-        rec.tap("up1x.filter_weights", &m1);
-        let out = be.convex_combine(&[&disp_up, &occ_up, &conf_up], &[1.0, 1.0, 1.0], &m1, 1)?;
-        let [disparity, occlusion, confidence]: [B::Tensor; 3] =
-            out.try_into().map_err(|_| BackendError::Shape("convex combine result count".into()))?;
+        let band = band::band_rows(2 * 48, w, 2, h, budget, single);
+        let mut filter_tap: Option<B::Tensor> = None;
+        let out = band::banded(be, [1, 3, h, w], h, band, 4, 2, 1, |lo, hi| {
+            let d = be.slice_rows(&disp_up, lo, hi)?;
+            let o = be.slice_rows(&occ_up, lo, hi)?;
+            let c = be.slice_rows(&conf_up, lo, hi)?;
+            let a = u.disp1.transposed(be, &d, 1, 1, Activation::Relu)?;
+            let b = u.rgb1.transposed(be, &be.slice_rows(&left_image, lo, hi)?, 1, 1, Activation::Relu)?;
+            let cx = u.ctx1.transposed(be, &be.slice_rows(&left_2x, lo / 2, hi / 2)?, 2, 0, Activation::None)?;
+            let abc = be.concat(&[&a, &b, &cx])?;
+            drop((a, b, cx));
+            let m = u.cat1_0.same(be, &abc, Activation::Relu)?;
+            drop(abc);
+            let m1 = u.cat1_2.transposed(be, &m, 1, 0, Activation::None)?;
+            let out = be.convex_combine(&[&d, &o, &c], &[1.0; 3], &m1, 1)?;
+            if single {
+                filter_tap = Some(m1);
+            }
+            let refs: Vec<&B::Tensor> = out.iter().collect();
+            be.concat(&refs)
+        })?;
+        if let Some(m1) = &filter_tap {
+            rec.tap("up1x.filter_weights", m1);
+        }
+        let disparity = be.slice_channels(&out, 0, 1)?;
+        let occlusion = be.slice_channels(&out, 1, 1)?;
+        let confidence = be.slice_channels(&out, 2, 1)?;
         rec.tap("out.disp", &disparity);
         rec.tap("out.occ", &occlusion);
         rec.tap("out.conf", &confidence);
-        rec.stage_done("upsampling");
-        Ok(ForwardOutput { disparity, confidence, occlusion, stage_times: rec.times })
+        Ok((disparity, confidence, occlusion))
     }
 
     fn tanh<B: Backend<Weight = W>>(&self, be: &B, x: B::Tensor) -> Result<B::Tensor> {

@@ -142,6 +142,39 @@ impl Backend for CpuBackend {
         ops::concat_channels(parts)
     }
 
+    fn zeros(&self, shape: [usize; 4]) -> Result<CpuTensor, BackendError> {
+        Ok(CpuTensor::zeros(shape))
+    }
+
+    fn slice_rows(&self, x: &CpuTensor, start: usize, end: usize) -> Result<CpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if start > end || end > h {
+            return Err(BackendError::Shape(format!("rows {start}..{end} of {h}")));
+        }
+        let rows = end - start;
+        let mut data = Vec::with_capacity(n * c * rows * w);
+        for plane in x.data.chunks(h * w) {
+            data.extend_from_slice(&plane[start * w..end * w]);
+        }
+        Ok(CpuTensor { shape: [n, c, rows, w], data })
+    }
+
+    fn write_rows(&self, dst: &mut CpuTensor, src: &CpuTensor, batch: usize, row0: usize) -> Result<(), BackendError> {
+        let [n, c, h, w] = dst.shape;
+        let [sn, sc, sh, sw] = src.shape;
+        if sn != 1 || sc != c || sw != w || batch >= n || row0 + sh > h {
+            return Err(BackendError::Shape(format!(
+                "write rows {row0}.. of {:?} into image {batch} of {:?}",
+                src.shape, dst.shape
+            )));
+        }
+        for ch in 0..c {
+            let d = &mut dst.data[((batch * c + ch) * h + row0) * w..][..sh * w];
+            d.copy_from_slice(&src.data[ch * sh * w..(ch + 1) * sh * w]);
+        }
+        Ok(())
+    }
+
     fn slice_channels(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
         if start + len > c {
