@@ -1,0 +1,219 @@
+//! Argument parsing and the pieces the subcommands share.
+
+/// Appends a formatted line to a `String` (which cannot fail).
+macro_rules! outln {
+    ($buf:expr) => {
+        $buf.push('\n')
+    };
+    ($buf:expr, $($arg:tt)*) => {{
+        use std::fmt::Write as _;
+        let _ = writeln!($buf, $($arg)*);
+    }};
+}
+
+mod bench;
+mod eval;
+mod golden;
+mod infer;
+mod inspect;
+
+use std::io::{IsTerminal, Write};
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use s2m2_core::checkpoint::{self, LoadProgress, TensorMap};
+use s2m2_core::{CpuBackend, Model};
+use tracing_subscriber::EnvFilter;
+
+/// Exit status of a check that ran and failed.
+pub const EXIT_FAIL: u8 = 1;
+/// Exit status of an error.
+pub const EXIT_ERROR: u8 = 2;
+
+/// S²M² stereo matching: disparity, confidence and occlusion from a rectified pair.
+#[derive(Debug, Parser)]
+#[command(
+    name = "s2m2",
+    version,
+    after_help = "Exit status: 0 success, 1 a check failed (check-golden FAIL, inspect \
+                  on an invalid checkpoint), 2 error."
+)]
+pub struct Cli {
+    /// More log output on stderr (-v info, -vv debug, -vvv trace); without it
+    /// RUST_LOG is honoured (default: warnings only).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Runs the network on a stereo pair and writes the maps.
+    Infer(infer::InferArgs),
+    /// Checks the network against a golden case (weights.pth + golden.safetensors).
+    CheckGolden(golden::GoldenArgs),
+    /// Compares a disparity map with the ground truth.
+    Eval(eval::EvalArgs),
+    /// Describes a checkpoint: configuration, parameter count, validity.
+    Inspect(inspect::InspectArgs),
+    /// Times inference on a synthetic stereo pair.
+    BenchModel(bench::BenchArgs),
+}
+
+/// How a subcommand that did not error ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Outcome {
+    Success,
+    /// The command ran, and what it checked is wrong.
+    Failed,
+}
+
+impl From<Outcome> for ExitCode {
+    fn from(o: Outcome) -> Self {
+        match o {
+            Outcome::Success => ExitCode::SUCCESS,
+            Outcome::Failed => ExitCode::from(EXIT_FAIL),
+        }
+    }
+}
+
+pub fn run(command: Command) -> anyhow::Result<Outcome> {
+    match command {
+        Command::Infer(args) => infer::run(args),
+        Command::CheckGolden(args) => golden::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Inspect(args) => inspect::run(args),
+        Command::BenchModel(args) => bench::run(args),
+    }
+}
+
+/// Logging to stderr: `-v` levels win over `RUST_LOG`.
+pub fn init_logging(verbose: u8) {
+    let filter = match verbose {
+        0 => EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")),
+        1 => EnvFilter::new("info"),
+        2 => EnvFilter::new("debug"),
+        _ => EnvFilter::new("trace"),
+    };
+    // Fails only when a subscriber is already installed, which main never does.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Sizes the global rayon pool; `None` keeps rayon's default.
+pub fn configure_threads(threads: Option<usize>) -> anyhow::Result<()> {
+    if let Some(n) = threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .context("cannot start the thread pool")?;
+    }
+    tracing::info!(threads = rayon::current_num_threads(), "thread pool");
+    Ok(())
+}
+
+/// Parses `--threads`: a positive count.
+pub fn parse_threads(s: &str) -> Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("{s:?} is not a thread count")),
+    }
+}
+
+/// A progress callback drawing a byte bar on stderr, only when stderr is a terminal.
+struct LoadBar {
+    bar: Option<ProgressBar>,
+    enabled: bool,
+    label: &'static str,
+}
+
+impl LoadBar {
+    fn new(label: &'static str) -> Self {
+        Self {
+            bar: None,
+            enabled: std::io::stderr().is_terminal(),
+            label,
+        }
+    }
+
+    fn update(&mut self, p: LoadProgress) {
+        if !self.enabled {
+            return;
+        }
+        let bar = self.bar.get_or_insert_with(|| {
+            let bar = ProgressBar::new(p.bytes_total);
+            if let Ok(style) = ProgressStyle::with_template(
+                "{msg} [{bar:40}] {bytes}/{total_bytes} ({binary_bytes_per_sec}, {eta})",
+            ) {
+                bar.set_style(style.progress_chars("=> "));
+            }
+            bar.set_message(self.label);
+            bar
+        });
+        bar.set_length(p.bytes_total);
+        bar.set_position(p.bytes_done);
+    }
+
+    fn finish(self) {
+        if let Some(bar) = self.bar {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+/// Loads a model onto the CPU, with a progress bar; returns the load time.
+pub fn load_model(path: &Path) -> anyhow::Result<(Model<CpuBackend>, Duration)> {
+    let started = Instant::now();
+    let mut bar = LoadBar::new("loading");
+    let model = Model::load_with(CpuBackend, path, &mut |p| bar.update(p));
+    bar.finish();
+    let model = model.with_context(|| format!("cannot load model {}", path.display()))?;
+    let elapsed = started.elapsed();
+    let config = model.config();
+    tracing::info!(
+        channels = config.channels,
+        blocks = config.blocks,
+        secs = elapsed.as_secs_f64(),
+        "model loaded"
+    );
+    Ok((model, elapsed))
+}
+
+/// Loads the raw tensors of a checkpoint, with a progress bar.
+pub fn load_tensors(path: &Path) -> anyhow::Result<TensorMap> {
+    let mut bar = LoadBar::new("reading");
+    let tensors = checkpoint::load_tensors(path, &mut |p| bar.update(p));
+    bar.finish();
+    tensors.with_context(|| format!("cannot load checkpoint {}", path.display()))
+}
+
+/// Milliseconds, for display.
+pub fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// `size_name()` or "custom".
+pub fn size_name(config: s2m2_core::NetworkConfig) -> &'static str {
+    config.size_name().unwrap_or("custom")
+}
+
+/// Writes a command's output to stdout. A reader that went away (`| head`)
+/// is not an error: the output is simply cut short.
+pub fn emit(text: &str) -> anyhow::Result<()> {
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(anyhow::Error::new(e).context("cannot write to stdout"))
+        }
+        _ => Ok(()),
+    }
+}

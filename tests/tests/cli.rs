@@ -1,0 +1,489 @@
+//! The `s2m2` command-line tool, run as a real process.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
+use s2m2_tests::{data_file, s2m2_bin, workspace_root};
+
+fn tiny_weights() -> PathBuf {
+    workspace_root().join("core/tests/fixtures/tiny/weights.pth")
+}
+
+/// A fresh, empty scratch folder for one test.
+fn scratch(name: &str) -> PathBuf {
+    let dir =
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("create scratch folder");
+    dir
+}
+
+/// Runs `s2m2 ARGS` to completion.
+fn s2m2<I, S>(args: I) -> Output
+where
+    I: IntoIterator<Item = S>,
+    S: AsRef<std::ffi::OsStr>,
+{
+    Command::new(s2m2_bin())
+        .args(args)
+        .output()
+        .expect("run s2m2")
+}
+
+fn stdout(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Asserts success, showing stderr otherwise.
+#[track_caller]
+fn assert_ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}\nstdout:\n{}\nstderr:\n{}",
+        out.status,
+        stdout(out),
+        stderr(out)
+    );
+}
+
+/// Asserts a non-zero exit whose stderr holds every one of `needles`.
+#[track_caller]
+fn assert_fails_with(out: &Output, needles: &[&str]) {
+    assert!(
+        !out.status.success(),
+        "unexpected success\nstderr:\n{}",
+        stderr(out)
+    );
+    let err = stderr(out);
+    for needle in needles {
+        assert!(err.contains(needle), "{needle:?} not in stderr:\n{err}");
+    }
+    assert!(!err.contains("panicked"), "panic:\n{err}");
+}
+
+/// A deterministic textured RGB image written as PNG.
+fn write_test_png(path: &Path, width: usize, height: usize, shift: usize) {
+    let data = (0..height)
+        .flat_map(|y| (0..width).map(move |x| (x + shift, y)))
+        .flat_map(|(x, y)| {
+            let v = (x * 37 + y * 91) ^ (x * y);
+            [(v % 251) as u8, (v / 3 % 241) as u8, (x * 11 % 256) as u8]
+        })
+        .collect();
+    let img = RgbImage::new(width, height, data).expect("image size");
+    image_io::write_rgb_png(path, &img).expect("write test png");
+}
+
+fn path_str(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+#[test]
+fn infer_motorcycle_writes_every_format() {
+    let (Some(left), Some(right)) = (
+        data_file("motorcycle_left.png"),
+        data_file("motorcycle_right.png"),
+    ) else {
+        return;
+    };
+    let dir = scratch("infer-motorcycle");
+    let (disp_pfm, disp_png) = (dir.join("disp.pfm"), dir.join("disp.png"));
+    let (conf_png, occ_pfm, color) = (
+        dir.join("conf.png"),
+        dir.join("occ.pfm"),
+        dir.join("color.png"),
+    );
+    let (conf_pfm, occ_png) = (dir.join("conf.pfm"), dir.join("occ.png"));
+    let weights = tiny_weights();
+    let common = [
+        "infer",
+        "--model",
+        path_str(&weights),
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+    ];
+
+    let out = s2m2(common.iter().copied().chain([
+        "--iters",
+        "1",
+        "--out-disparity",
+        path_str(&disp_pfm),
+        "--out-confidence",
+        path_str(&conf_png),
+        "--out-occlusion",
+        path_str(&occ_pfm),
+        "--color",
+        path_str(&color),
+    ]));
+    assert_ok(&out);
+    // The summary goes to stderr, stdout stays clean.
+    let summary = stderr(&out);
+    for needle in ["741x500", "features", "upsampling", "total"] {
+        assert!(
+            summary.contains(needle),
+            "{needle:?} not in summary:\n{summary}"
+        );
+    }
+    assert!(stdout(&out).is_empty(), "stdout: {}", stdout(&out));
+
+    let out = s2m2(common.iter().copied().chain([
+        "--local",
+        "--iters",
+        "1",
+        "--out-disparity",
+        path_str(&disp_png),
+        "--out-confidence",
+        path_str(&conf_pfm),
+        "--out-occlusion",
+        path_str(&occ_png),
+    ]));
+    assert_ok(&out);
+
+    let sized = |map: &FloatMap, what: &str| {
+        assert_eq!(
+            (map.width, map.height, map.data.len()),
+            (741, 500, 741 * 500),
+            "{what}"
+        );
+    };
+    let disp = image_io::read_pfm(&disp_pfm).expect("read disparity pfm");
+    sized(&disp, "disparity pfm");
+    assert!(
+        disp.data.iter().all(|v| v.is_finite()),
+        "non-finite disparity"
+    );
+
+    let disp16 = image_io::read_png16(&disp_png, Png16Kind::Disparity).expect("read disparity png");
+    sized(&disp16, "disparity png");
+    let mut compared = 0;
+    for (&d, &q) in disp.data.iter().zip(&disp16.data) {
+        // PNG16 holds round(d·256) for 0 < d < 256; anything else is 0 (= inf) or clamped.
+        if d > 1.0 / 256.0 && d < 255.0 {
+            assert!((d - q).abs() <= 1.0 / 256.0, "pfm {d} vs png {q}");
+            compared += 1;
+        } else if d <= 0.0 {
+            assert!(q.is_infinite(), "pfm {d} vs png {q}");
+        }
+    }
+    println!("{compared} of {} disparities compared", disp.data.len());
+
+    for (path, kind) in [(&conf_png, "confidence png"), (&occ_png, "occlusion png")] {
+        let map = image_io::read_png16(path, Png16Kind::Probability).expect("read probability png");
+        sized(&map, kind);
+        assert!(
+            map.data.iter().all(|v| (0.0..=1.0).contains(v)),
+            "{kind} outside [0, 1]"
+        );
+    }
+    for (path, kind) in [(&occ_pfm, "occlusion pfm"), (&conf_pfm, "confidence pfm")] {
+        let map = image_io::read_pfm(path).expect("read probability pfm");
+        sized(&map, kind);
+        assert!(map.data.iter().all(|v| v.is_finite()), "non-finite {kind}");
+    }
+    let conf = image_io::read_pfm(&conf_pfm).expect("read confidence pfm");
+    assert!(
+        conf.data.iter().all(|v| (0.0..=1.0).contains(v)),
+        "confidence outside [0, 1]"
+    );
+
+    let rgb = image_io::read_rgb(&color).expect("read colour preview");
+    assert_eq!(
+        (rgb.width, rgb.height, rgb.data.len()),
+        (741, 500, 741 * 500 * 3)
+    );
+    let raw = std::fs::read(&color).expect("read colour png bytes");
+    // PNG IHDR: colour type 2 (truecolour RGB), bit depth 8.
+    assert_eq!(&raw[1..4], b"PNG");
+    assert_eq!((raw[24], raw[25]), (8, 2), "not an 8-bit RGB PNG");
+}
+
+#[test]
+fn infer_small_synthetic_pair() {
+    let dir = scratch("infer-small");
+    let (left, right, disp) = (dir.join("l.png"), dir.join("r.png"), dir.join("d.pfm"));
+    write_test_png(&left, 70, 45, 0);
+    write_test_png(&right, 70, 45, 4);
+    let out = s2m2([
+        "infer",
+        "--model",
+        path_str(&tiny_weights()),
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--out-disparity",
+        path_str(&disp),
+        "--iters",
+        "0",
+        "--threads",
+        "1",
+        "--allow-negative",
+    ]);
+    assert_ok(&out);
+    let map = image_io::read_pfm(&disp).expect("read disparity");
+    assert_eq!((map.width, map.height), (70, 45));
+    assert!(map.data.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn infer_errors() {
+    let dir = scratch("infer-errors");
+    let (left, right, small) = (dir.join("l.png"), dir.join("r.png"), dir.join("small.png"));
+    write_test_png(&left, 40, 30, 0);
+    write_test_png(&right, 40, 30, 2);
+    write_test_png(&small, 39, 30, 0);
+    let disp = dir.join("d.pfm");
+    let weights = tiny_weights();
+    let run = |model: &Path, right: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "infer",
+            "--model",
+            path_str(model),
+            "--left",
+            path_str(&left),
+            "--right",
+            path_str(right),
+            "--out-disparity",
+            path_str(&disp),
+        ];
+        args.extend_from_slice(extra);
+        s2m2(args)
+    };
+
+    let missing = dir.join("no-such-weights.pth");
+    let out = run(&missing, &right, &[]);
+    assert_fails_with(&out, &["error:", "no-such-weights.pth"]);
+
+    let out = run(&weights, &small, &[]);
+    assert_fails_with(&out, &["size", "40x30", "39x30"]);
+
+    let out = run(&weights, &right, &["--iters", "7"]);
+    assert_fails_with(&out, &["--iters", "7"]);
+
+    let out = run(&weights, &right, &["--threads", "0"]);
+    assert_fails_with(&out, &["--threads"]);
+
+    let out = run(
+        &weights,
+        &right,
+        &["--out-confidence", path_str(&dir.join("c.tiff"))],
+    );
+    assert_fails_with(&out, &["c.tiff", ".pfm or .png"]);
+
+    let out = run(&weights, &dir.join("absent.png"), &[]);
+    assert_fails_with(&out, &["absent.png"]);
+
+    let not_a_model = dir.join("not-a-model.pth");
+    std::fs::write(&not_a_model, b"hello").expect("write junk");
+    let out = run(&not_a_model, &right, &[]);
+    assert_fails_with(&out, &["not-a-model.pth", "not a checkpoint"]);
+
+    assert!(!disp.exists(), "no output on failure");
+}
+
+fn eval_json(disp: &Path, gt: &Path) -> serde_json::Value {
+    let out = s2m2([
+        "eval",
+        "--disparity",
+        path_str(disp),
+        "--gt",
+        path_str(gt),
+        "--json",
+    ]);
+    assert_ok(&out);
+    serde_json::from_str(stdout(&out).trim()).expect("eval --json prints JSON")
+}
+
+#[test]
+fn eval_against_ground_truth() {
+    let Some(gt) = data_file("motorcycle_disp0GT.pfm") else {
+        return;
+    };
+    let report = eval_json(&gt, &gt);
+    assert_eq!(report["epe"].as_f64(), Some(0.0), "{report}");
+    assert_eq!(report["bad_1"].as_f64(), Some(0.0), "{report}");
+    assert!(
+        report["valid_pixels"].as_u64().is_some_and(|n| n > 0),
+        "{report}"
+    );
+
+    let dir = scratch("eval");
+    let mut shifted = image_io::read_pfm(&gt).expect("read gt");
+    shifted.data.iter_mut().for_each(|v| *v += 1.5);
+    let shifted_path = dir.join("shifted.pfm");
+    image_io::write_pfm(&shifted_path, &shifted).expect("write shifted");
+    let report = eval_json(&shifted_path, &gt);
+    let epe = report["epe"].as_f64().expect("epe is a number");
+    assert!((epe - 1.5).abs() < 1e-3, "{report}");
+    assert_eq!(report["bad_1"].as_f64(), Some(100.0), "{report}");
+
+    // The table names every metric.
+    let out = s2m2([
+        "eval",
+        "--disparity",
+        path_str(&shifted_path),
+        "--gt",
+        path_str(&gt),
+        "--max-disp",
+        "100",
+    ]);
+    assert_ok(&out);
+    let table = stdout(&out);
+    for name in ["valid", "EPE", "RMS", "bad-0.5", "bad-4"] {
+        assert!(
+            table.lines().any(|l| l.starts_with(name)),
+            "{name} not in\n{table}"
+        );
+    }
+
+    // Different sizes, bad --max-disp, unreadable files.
+    let small = FloatMap::new(2, 2, vec![1.0; 4]).expect("map");
+    let small_path = dir.join("small.pfm");
+    image_io::write_pfm(&small_path, &small).expect("write small");
+    let out = s2m2([
+        "eval",
+        "--disparity",
+        path_str(&small_path),
+        "--gt",
+        path_str(&gt),
+    ]);
+    assert_fails_with(&out, &["2x2", "741x500"]);
+    let out = s2m2([
+        "eval",
+        "--disparity",
+        path_str(&gt),
+        "--gt",
+        path_str(&gt),
+        "--max-disp",
+        "-3",
+    ]);
+    assert_fails_with(&out, &["--max-disp"]);
+    let out = s2m2([
+        "eval",
+        "--disparity",
+        path_str(&dir.join("gone.pfm")),
+        "--gt",
+        path_str(&gt),
+    ]);
+    assert_fails_with(&out, &["gone.pfm"]);
+}
+
+#[test]
+fn inspect_tiny_fixture() {
+    let out = s2m2(["inspect", path_str(&tiny_weights())]);
+    assert_ok(&out);
+    let text = stdout(&out);
+    let field = |key: &str| {
+        text.lines()
+            .find_map(|l| {
+                l.strip_prefix(key)
+                    .filter(|rest| rest.starts_with(' '))
+                    .map(str::trim)
+            })
+            .unwrap_or_else(|| panic!("no {key} line in\n{text}"))
+    };
+    assert_eq!(field("C"), "32");
+    assert_eq!(field("N"), "1");
+    assert_eq!(field("tensors"), "660");
+    assert_eq!(field("size"), "custom");
+    assert_eq!(field("valid"), "yes");
+    let params: usize = field("parameters")
+        .split_whitespace()
+        .next()
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("parameter count in\n{text}"));
+    assert!(params > 1_000_000, "{params}");
+
+    let dir = scratch("inspect");
+    let junk = dir.join("junk.safetensors");
+    std::fs::write(&junk, b"not a checkpoint at all").expect("write junk");
+    let out = s2m2(["inspect", path_str(&junk)]);
+    assert_fails_with(&out, &["junk.safetensors"]);
+}
+
+#[test]
+fn check_golden_tiny_passes() {
+    let dir = workspace_root().join("core/tests/fixtures/tiny");
+    let out = s2m2(["check-golden", path_str(&dir)]);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "stdout:\n{}\nstderr:\n{}",
+        stdout(&out),
+        stderr(&out)
+    );
+    let text = stdout(&out);
+    assert_eq!(text.lines().last(), Some("golden tiny: PASS"), "{text}");
+
+    let missing = scratch("golden-missing");
+    let out = s2m2(["check-golden", path_str(&missing)]);
+    assert_eq!(out.status.code(), Some(2), "stderr:\n{}", stderr(&out));
+    assert!(stderr(&out).contains("error:"), "{}", stderr(&out));
+}
+
+#[test]
+fn bench_model_json() {
+    let out = s2m2([
+        "bench-model",
+        "--model",
+        path_str(&tiny_weights()),
+        "--size",
+        "64x40",
+        "--runs",
+        "2",
+        "--warmup",
+        "0",
+        "--iters",
+        "1",
+        "--threads",
+        "2",
+        "--json",
+    ]);
+    assert_ok(&out);
+    let report: serde_json::Value =
+        serde_json::from_str(stdout(&out).trim()).expect("bench --json prints JSON");
+    assert_eq!(report["width"].as_u64(), Some(64), "{report}");
+    assert_eq!(report["height"].as_u64(), Some(40), "{report}");
+    assert_eq!(report["threads"].as_u64(), Some(2), "{report}");
+    assert_eq!(
+        report["runs_ms"].as_array().map(Vec::len),
+        Some(2),
+        "{report}"
+    );
+    let median = report["median_ms"].as_f64().expect("median");
+    let min = report["min_ms"].as_f64().expect("min");
+    assert!(min > 0.0 && min <= median, "{report}");
+    let stages: Vec<&str> = report["stages_median_ms"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .filter_map(|s| s["stage"].as_str())
+        .collect();
+    for stage in s2m2_core::network::STAGES {
+        assert!(stages.contains(&stage), "{stage} missing from {report}");
+    }
+    if cfg!(target_os = "linux") {
+        assert!(
+            report["peak_rss_mib"].as_f64().is_some_and(|m| m > 1.0),
+            "{report}"
+        );
+    }
+
+    for bad in ["0x40", "64x0", "64", "ax b", "64x40x3", ""] {
+        let out = s2m2([
+            "bench-model",
+            "--model",
+            path_str(&tiny_weights()),
+            "--size",
+            bad,
+        ]);
+        assert_fails_with(&out, &["--size"]);
+    }
+}
