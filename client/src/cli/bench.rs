@@ -76,6 +76,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     let opts = InferOptions {
         iterations: usize::from(args.iters),
         allow_negative: false,
+        ..InferOptions::default()
     };
 
     for i in 0..args.warmup {

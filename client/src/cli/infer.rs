@@ -97,6 +97,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     let opts = InferOptions {
         iterations: usize::from(args.iters),
         allow_negative: args.allow_negative,
+        ..InferOptions::default()
     };
 
     let maps = match Mode::select(args.local) {

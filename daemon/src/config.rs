@@ -1,0 +1,432 @@
+//! The daemon's configuration: a TOML file, optionally overridden from the
+//! command line.
+//!
+//! Every key except `checkpoint` has a default; unknown keys are errors. A
+//! [`DaemonConfig`] obtained from [`DaemonConfig::from_toml_str`],
+//! [`DaemonConfig::from_file`] or [`DaemonConfig::apply_overrides`] has passed
+//! [`DaemonConfig::validate`]. `daemon/s2m2d.example.toml` lists every key.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use iceoryx2::prelude::ServiceName;
+use serde::Deserialize;
+
+use s2m2_schemas::{
+    DEFAULT_SERVICE_BASE, Limits, MAX_REFINEMENT_ITERATIONS, request_event_service_name,
+    request_service_name, response_event_service_name, status_service_name,
+};
+
+/// Every key of the configuration file, in the order of the example file.
+pub const KEYS: &[&str] = &[
+    "service_name",
+    "checkpoint",
+    "backend",
+    "max_clients",
+    "in_flight_per_client",
+    "max_frame_width",
+    "max_frame_height",
+    "queue_policy",
+    "refinement_iterations",
+    "log_filter",
+    "housekeeping_interval_ms",
+];
+
+/// Accepted range of `max_clients`.
+pub const MAX_CLIENTS_RANGE: (u32, u32) = (1, 64);
+/// Accepted range of `in_flight_per_client`.
+pub const IN_FLIGHT_RANGE: (u32, u32) = (1, 8);
+/// Accepted range of `max_frame_width` and `max_frame_height`.
+pub const FRAME_SIDE_RANGE: (u32, u32) = (1, 16384);
+/// Accepted range of `housekeeping_interval_ms`.
+pub const HOUSEKEEPING_MS_RANGE: (u64, u64) = (10, 60_000);
+
+/// Which compute backend the engine uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The CPU backend.
+    Cpu,
+    /// The wgpu (GPU) backend.
+    Wgpu,
+    /// wgpu when an adapter is found, else the CPU.
+    Auto,
+}
+
+impl Backend {
+    /// The name used in the configuration file.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Backend::Cpu => "cpu",
+            Backend::Wgpu => "wgpu",
+            Backend::Auto => "auto",
+        }
+    }
+}
+
+impl fmt::Display for Backend {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What happens to a request that arrives while its client's lane is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum QueuePolicy {
+    /// The oldest queued request of that client is answered `Dropped` and the
+    /// new one takes its place (a camera wants the newest frame).
+    Latest,
+    /// The new request is answered `Overloaded`.
+    Reject,
+}
+
+impl QueuePolicy {
+    /// The name used in the configuration file.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            QueuePolicy::Latest => "latest",
+            QueuePolicy::Reject => "reject",
+        }
+    }
+}
+
+impl fmt::Display for QueuePolicy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Why a configuration could not be loaded or is not valid.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config file {}: {source}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// Not valid TOML, a key of the wrong type, a missing `checkpoint`, or an
+    /// unknown key (the message names the key and its line).
+    #[error("invalid config {origin}: {source}")]
+    Parse {
+        /// The file name, or `<string>`.
+        origin: String,
+        /// The parser's message.
+        source: Box<toml::de::Error>,
+    },
+    /// A key has a value outside its range.
+    #[error("invalid value {value} for `{key}`: expected {expected}")]
+    Invalid {
+        /// The key.
+        key: &'static str,
+        /// The offending value, as written in TOML.
+        value: String,
+        /// What would have been accepted.
+        expected: String,
+    },
+}
+
+fn default_service_name() -> String {
+    DEFAULT_SERVICE_BASE.to_owned()
+}
+fn default_backend() -> Backend {
+    Backend::Auto
+}
+fn default_max_clients() -> u32 {
+    8
+}
+fn default_in_flight_per_client() -> u32 {
+    2
+}
+fn default_max_frame_width() -> u32 {
+    2448
+}
+fn default_max_frame_height() -> u32 {
+    2048
+}
+fn default_queue_policy() -> QueuePolicy {
+    QueuePolicy::Latest
+}
+fn default_refinement_iterations() -> u8 {
+    3
+}
+fn default_log_filter() -> String {
+    "info".to_owned()
+}
+fn default_housekeeping_interval_ms() -> u64 {
+    500
+}
+
+/// The daemon's configuration. See `daemon/README.md` for every key.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// Base of all service names (`"{service_name}/depth"`, ...).
+    #[serde(default = "default_service_name")]
+    pub service_name: String,
+    /// The model checkpoint (`.pth` or `.safetensors`). Required.
+    pub checkpoint: PathBuf,
+    /// Compute backend.
+    #[serde(default = "default_backend")]
+    pub backend: Backend,
+    /// Clients that may connect at once.
+    #[serde(default = "default_max_clients")]
+    pub max_clients: u32,
+    /// Requests one client may have outstanding at once.
+    #[serde(default = "default_in_flight_per_client")]
+    pub in_flight_per_client: u32,
+    /// Widest accepted frame, in pixels.
+    #[serde(default = "default_max_frame_width")]
+    pub max_frame_width: u32,
+    /// Tallest accepted frame, in pixels.
+    #[serde(default = "default_max_frame_height")]
+    pub max_frame_height: u32,
+    /// What happens when a client's lane is full.
+    #[serde(default = "default_queue_policy")]
+    pub queue_policy: QueuePolicy,
+    /// Local refinement iterations when a request asks for the server default.
+    #[serde(default = "default_refinement_iterations")]
+    pub refinement_iterations: u8,
+    /// `RUST_LOG`-style filter for the daemon's log.
+    #[serde(default = "default_log_filter")]
+    pub log_filter: String,
+    /// Period of the housekeeping tick (dead-client cleanup, statistics).
+    #[serde(default = "default_housekeeping_interval_ms")]
+    pub housekeeping_interval_ms: u64,
+}
+
+/// Values given on the command line; each `Some` replaces the file's value.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Overrides {
+    /// Replaces `service_name`.
+    pub service_name: Option<String>,
+    /// Replaces `checkpoint` (taken as given, relative to the working directory).
+    pub checkpoint: Option<PathBuf>,
+    /// Replaces `backend`.
+    pub backend: Option<Backend>,
+    /// Replaces `max_clients`.
+    pub max_clients: Option<u32>,
+    /// Replaces `in_flight_per_client`.
+    pub in_flight_per_client: Option<u32>,
+    /// Replaces `max_frame_width`.
+    pub max_frame_width: Option<u32>,
+    /// Replaces `max_frame_height`.
+    pub max_frame_height: Option<u32>,
+    /// Replaces `queue_policy`.
+    pub queue_policy: Option<QueuePolicy>,
+    /// Replaces `refinement_iterations`.
+    pub refinement_iterations: Option<u8>,
+    /// Replaces `log_filter`.
+    pub log_filter: Option<String>,
+    /// Replaces `housekeeping_interval_ms`.
+    pub housekeeping_interval_ms: Option<u64>,
+}
+
+impl DaemonConfig {
+    /// The defaults, with the one required value. Not validated (the
+    /// checkpoint might be empty); see [`DaemonConfig::validate`].
+    pub fn new(checkpoint: impl Into<PathBuf>) -> Self {
+        DaemonConfig {
+            service_name: default_service_name(),
+            checkpoint: checkpoint.into(),
+            backend: default_backend(),
+            max_clients: default_max_clients(),
+            in_flight_per_client: default_in_flight_per_client(),
+            max_frame_width: default_max_frame_width(),
+            max_frame_height: default_max_frame_height(),
+            queue_policy: default_queue_policy(),
+            refinement_iterations: default_refinement_iterations(),
+            log_filter: default_log_filter(),
+            housekeeping_interval_ms: default_housekeeping_interval_ms(),
+        }
+    }
+
+    /// Parses and validates a TOML document. A relative `checkpoint` stays
+    /// relative (to the working directory).
+    pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
+        Self::parse(text, "<string>")
+    }
+
+    /// Reads, parses and validates a TOML file. A relative `checkpoint` is taken
+    /// relative to the directory of the file.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut config = Self::parse(&text, &path.display().to_string())?;
+        if config.checkpoint.is_relative()
+            && let Some(dir) = path.parent()
+        {
+            config.checkpoint = dir.join(&config.checkpoint);
+        }
+        Ok(config)
+    }
+
+    fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let config: DaemonConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_owned(),
+            source: Box::new(e),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Applies command-line values, then validates the result. On error `self`
+    /// is left unchanged.
+    pub fn apply_overrides(&mut self, o: &Overrides) -> Result<(), ConfigError> {
+        let mut c = self.clone();
+        if let Some(v) = &o.service_name {
+            c.service_name.clone_from(v);
+        }
+        if let Some(v) = &o.checkpoint {
+            c.checkpoint.clone_from(v);
+        }
+        if let Some(v) = o.backend {
+            c.backend = v;
+        }
+        if let Some(v) = o.max_clients {
+            c.max_clients = v;
+        }
+        if let Some(v) = o.in_flight_per_client {
+            c.in_flight_per_client = v;
+        }
+        if let Some(v) = o.max_frame_width {
+            c.max_frame_width = v;
+        }
+        if let Some(v) = o.max_frame_height {
+            c.max_frame_height = v;
+        }
+        if let Some(v) = o.queue_policy {
+            c.queue_policy = v;
+        }
+        if let Some(v) = o.refinement_iterations {
+            c.refinement_iterations = v;
+        }
+        if let Some(v) = &o.log_filter {
+            c.log_filter.clone_from(v);
+        }
+        if let Some(v) = o.housekeeping_interval_ms {
+            c.housekeeping_interval_ms = v;
+        }
+        c.validate()?;
+        *self = c;
+        Ok(())
+    }
+
+    /// Checks every value against its range; the first bad key is reported.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        check_service_name(&self.service_name)?;
+        if self.checkpoint.as_os_str().is_empty() {
+            return Err(invalid(
+                "checkpoint",
+                "\"\"",
+                "a path to a .pth or .safetensors file",
+            ));
+        }
+        check_range("max_clients", self.max_clients, MAX_CLIENTS_RANGE)?;
+        check_range(
+            "in_flight_per_client",
+            self.in_flight_per_client,
+            IN_FLIGHT_RANGE,
+        )?;
+        check_range("max_frame_width", self.max_frame_width, FRAME_SIDE_RANGE)?;
+        check_range("max_frame_height", self.max_frame_height, FRAME_SIDE_RANGE)?;
+        check_range(
+            "refinement_iterations",
+            self.refinement_iterations,
+            (0, MAX_REFINEMENT_ITERATIONS),
+        )?;
+        check_log_filter(&self.log_filter)?;
+        check_range(
+            "housekeeping_interval_ms",
+            self.housekeeping_interval_ms,
+            HOUSEKEEPING_MS_RANGE,
+        )?;
+        Ok(())
+    }
+
+    /// The request limits the server checks frames against.
+    pub fn limits(&self) -> Limits {
+        Limits::for_max_frame(self.max_frame_width, self.max_frame_height)
+    }
+
+    /// The housekeeping period.
+    pub fn housekeeping_interval(&self) -> Duration {
+        Duration::from_millis(self.housekeeping_interval_ms)
+    }
+}
+
+fn invalid(
+    key: &'static str,
+    value: impl fmt::Display,
+    expected: impl Into<String>,
+) -> ConfigError {
+    ConfigError::Invalid {
+        key,
+        value: value.to_string(),
+        expected: expected.into(),
+    }
+}
+
+fn check_range<T: PartialOrd + fmt::Display + Copy>(
+    key: &'static str,
+    value: T,
+    (lo, hi): (T, T),
+) -> Result<(), ConfigError> {
+    if value < lo || value > hi {
+        return Err(invalid(key, value, format!("{lo}..={hi}")));
+    }
+    Ok(())
+}
+
+/// The base must make every derived name a valid iceoryx2 service name, and be
+/// printable ASCII without spaces, not starting or ending with `/`.
+fn check_service_name(base: &str) -> Result<(), ConfigError> {
+    let bad = |why: &str| invalid("service_name", format!("{base:?}"), why);
+    if base.is_empty() {
+        return Err(bad("a non-empty name"));
+    }
+    if !base.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(bad("printable ASCII characters without spaces"));
+    }
+    if base.starts_with('/') || base.ends_with('/') {
+        return Err(bad("a name that does not start or end with '/'"));
+    }
+    for name in [
+        request_service_name(base),
+        request_event_service_name(base),
+        response_event_service_name(base),
+        status_service_name(base),
+    ] {
+        if let Err(e) = ServiceName::new(&name) {
+            return Err(bad(&format!(
+                "a base that makes {name:?} a valid iceoryx2 service name \
+                 (at most {} bytes; {e})",
+                ServiceName::max_len()
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn check_log_filter(filter: &str) -> Result<(), ConfigError> {
+    let bad = |why: String| invalid("log_filter", format!("{filter:?}"), why);
+    if filter.trim().is_empty() {
+        return Err(bad(
+            "a non-empty filter such as \"info\" or \"warn,s2m2=debug\"".to_owned(),
+        ));
+    }
+    tracing_subscriber::EnvFilter::try_new(filter)
+        .map_err(|e| bad(format!("a RUST_LOG-style filter ({e})")))?;
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests;

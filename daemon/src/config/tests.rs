@@ -1,0 +1,238 @@
+use super::*;
+
+const EXAMPLE: &str = include_str!("../../s2m2d.example.toml");
+
+fn with(extra: &str) -> Result<DaemonConfig, ConfigError> {
+    DaemonConfig::from_toml_str(&format!("checkpoint = \"model.pth\"\n{extra}"))
+}
+
+fn invalid_key(e: &ConfigError) -> Option<&'static str> {
+    match e {
+        ConfigError::Invalid { key, .. } => Some(key),
+        _ => None,
+    }
+}
+
+#[test]
+fn defaults() {
+    let c = with("").unwrap();
+    assert_eq!(c, DaemonConfig::new("model.pth"));
+    assert_eq!(c.service_name, "s2m2");
+    assert_eq!(c.checkpoint, PathBuf::from("model.pth"));
+    assert_eq!(c.backend, Backend::Auto);
+    assert_eq!(c.max_clients, 8);
+    assert_eq!(c.in_flight_per_client, 2);
+    assert_eq!((c.max_frame_width, c.max_frame_height), (2448, 2048));
+    assert_eq!(c.queue_policy, QueuePolicy::Latest);
+    assert_eq!(c.refinement_iterations, 3);
+    assert_eq!(c.log_filter, "info");
+    assert_eq!(c.housekeeping_interval_ms, 500);
+    assert_eq!(c.housekeeping_interval(), Duration::from_millis(500));
+    let l = c.limits();
+    assert_eq!((l.max_width, l.max_height), (2448, 2048));
+    assert_eq!(l.max_payload_bytes, 2 * 2448 * 2048 * 4);
+}
+
+#[test]
+fn example_parses_validates_and_shows_the_defaults() {
+    let c = DaemonConfig::from_toml_str(EXAMPLE).unwrap();
+    assert_eq!(c, DaemonConfig::new("checkpoints/CH256NTR3.pth"));
+    let table: toml::Table = toml::from_str(EXAMPLE).unwrap();
+    let keys: Vec<&str> = table.keys().map(String::as_str).collect();
+    let mut expected = KEYS.to_vec();
+    expected.sort_unstable();
+    assert_eq!(
+        keys, expected,
+        "the example must set every key exactly once"
+    );
+}
+
+#[test]
+fn from_file_resolves_a_relative_checkpoint_next_to_the_file() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let c = DaemonConfig::from_file(dir.join("s2m2d.example.toml")).unwrap();
+    assert_eq!(c.checkpoint, dir.join("checkpoints/CH256NTR3.pth"));
+
+    let tmp = std::env::temp_dir().join(format!("s2m2d-config-test-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let file = tmp.join("abs.toml");
+    std::fs::write(&file, "checkpoint = \"/models/m.safetensors\"\n").unwrap();
+    let c = DaemonConfig::from_file(&file).unwrap();
+    assert_eq!(c.checkpoint, PathBuf::from("/models/m.safetensors"));
+    std::fs::remove_dir_all(&tmp).unwrap();
+}
+
+#[test]
+fn missing_file_names_the_path() {
+    let e = DaemonConfig::from_file("/nonexistent/s2m2d.toml").unwrap_err();
+    assert!(matches!(e, ConfigError::Read { .. }), "{e:?}");
+    assert!(e.to_string().contains("/nonexistent/s2m2d.toml"), "{e}");
+}
+
+#[test]
+fn checkpoint_is_required() {
+    let e = DaemonConfig::from_toml_str("backend = \"cpu\"\n").unwrap_err();
+    assert!(matches!(e, ConfigError::Parse { .. }), "{e:?}");
+    assert!(e.to_string().contains("checkpoint"), "{e}");
+    let e = DaemonConfig::from_toml_str("checkpoint = \"\"\n").unwrap_err();
+    assert_eq!(invalid_key(&e), Some("checkpoint"));
+}
+
+#[test]
+fn unknown_key_is_rejected_by_name() {
+    let e = with("max_clientz = 3\n").unwrap_err();
+    assert!(matches!(e, ConfigError::Parse { .. }), "{e:?}");
+    let msg = e.to_string();
+    assert!(msg.contains("max_clientz"), "{msg}");
+    assert!(msg.contains("<string>"), "{msg}");
+    // Tables are unknown keys too.
+    let e = with("[server]\nport = 1\n").unwrap_err();
+    assert!(e.to_string().contains("server"), "{e}");
+}
+
+#[test]
+fn out_of_range_values_are_rejected_with_key_and_value() {
+    let cases: &[(&str, &str, &str)] = &[
+        ("service_name = \"\"", "service_name", "\"\""),
+        ("service_name = \"has space\"", "service_name", "has space"),
+        ("service_name = \"/lead\"", "service_name", "/lead"),
+        ("service_name = \"trail/\"", "service_name", "trail/"),
+        ("service_name = \"caf\u{e9}\"", "service_name", "caf"),
+        ("max_clients = 0", "max_clients", "0"),
+        ("max_clients = 65", "max_clients", "65"),
+        ("in_flight_per_client = 0", "in_flight_per_client", "0"),
+        ("in_flight_per_client = 9", "in_flight_per_client", "9"),
+        ("max_frame_width = 0", "max_frame_width", "0"),
+        ("max_frame_width = 16385", "max_frame_width", "16385"),
+        ("max_frame_height = 0", "max_frame_height", "0"),
+        ("max_frame_height = 20000", "max_frame_height", "20000"),
+        ("refinement_iterations = 4", "refinement_iterations", "4"),
+        ("log_filter = \"\"", "log_filter", "\"\""),
+        ("log_filter = \"info,s2m2=loud\"", "log_filter", "loud"),
+        (
+            "housekeeping_interval_ms = 9",
+            "housekeeping_interval_ms",
+            "9",
+        ),
+        (
+            "housekeeping_interval_ms = 60001",
+            "housekeeping_interval_ms",
+            "60001",
+        ),
+    ];
+    for &(line, key, value) in cases {
+        let e = with(line).unwrap_err();
+        assert_eq!(invalid_key(&e), Some(key), "{line}: {e:?}");
+        let msg = e.to_string();
+        assert!(msg.contains(key) && msg.contains(value), "{line}: {msg}");
+    }
+}
+
+#[test]
+fn service_name_too_long_for_iceoryx2() {
+    let base = "a".repeat(250);
+    let e = with(&format!("service_name = \"{base}\"")).unwrap_err();
+    assert_eq!(invalid_key(&e), Some("service_name"));
+    assert!(e.to_string().contains("255"), "{e}");
+    // The longest derived name is "<base>/depth/response-event" (+21 bytes).
+    let fits = "a".repeat(255 - "/depth/response-event".len());
+    assert!(with(&format!("service_name = \"{fits}\"")).is_ok());
+}
+
+#[test]
+fn wrongly_typed_values_are_rejected_with_the_key() {
+    let cases: &[(&str, &str)] = &[
+        ("backend = \"gpu\"", "gpu"),
+        ("queue_policy = \"fifo\"", "fifo"),
+        ("refinement_iterations = 300", "refinement_iterations"),
+        ("max_clients = -1", "max_clients"),
+        ("max_frame_width = \"wide\"", "max_frame_width"),
+        ("housekeeping_interval_ms = 1.5", "housekeeping_interval_ms"),
+    ];
+    for &(line, needle) in cases {
+        let e = with(line).unwrap_err();
+        assert!(matches!(e, ConfigError::Parse { .. }), "{line}: {e:?}");
+        assert!(e.to_string().contains(needle), "{line}: {e}");
+    }
+}
+
+#[test]
+fn accepted_edge_values() {
+    let c = with(
+        "backend = \"wgpu\"\nqueue_policy = \"reject\"\nmax_clients = 64\n\
+         in_flight_per_client = 8\nrefinement_iterations = 0\n\
+         housekeeping_interval_ms = 10\nmax_frame_width = 16384\nmax_frame_height = 1\n\
+         service_name = \"lab/cam-0_a\"\nlog_filter = \"warn,s2m2_daemon=debug\"",
+    )
+    .unwrap();
+    assert_eq!(c.backend, Backend::Wgpu);
+    assert_eq!(c.queue_policy, QueuePolicy::Reject);
+    assert_eq!(with("backend = \"cpu\"").unwrap().backend, Backend::Cpu);
+}
+
+#[test]
+fn overrides_win() {
+    let mut c = DaemonConfig::from_toml_str(EXAMPLE).unwrap();
+    let o = Overrides {
+        service_name: Some("test/x".into()),
+        checkpoint: Some("other.safetensors".into()),
+        backend: Some(Backend::Cpu),
+        max_clients: Some(2),
+        in_flight_per_client: Some(1),
+        max_frame_width: Some(640),
+        max_frame_height: Some(480),
+        queue_policy: Some(QueuePolicy::Reject),
+        refinement_iterations: Some(1),
+        log_filter: Some("debug".into()),
+        housekeeping_interval_ms: Some(250),
+    };
+    c.apply_overrides(&o).unwrap();
+    assert_eq!(
+        c,
+        DaemonConfig {
+            service_name: "test/x".into(),
+            checkpoint: "other.safetensors".into(),
+            backend: Backend::Cpu,
+            max_clients: 2,
+            in_flight_per_client: 1,
+            max_frame_width: 640,
+            max_frame_height: 480,
+            queue_policy: QueuePolicy::Reject,
+            refinement_iterations: 1,
+            log_filter: "debug".into(),
+            housekeeping_interval_ms: 250,
+        }
+    );
+}
+
+#[test]
+fn empty_overrides_change_nothing_and_bad_ones_are_rejected() {
+    let original = with("max_clients = 3").unwrap();
+    let mut c = original.clone();
+    c.apply_overrides(&Overrides::default()).unwrap();
+    assert_eq!(c, original);
+    let partial = Overrides {
+        backend: Some(Backend::Wgpu),
+        ..Overrides::default()
+    };
+    c.apply_overrides(&partial).unwrap();
+    assert_eq!((c.backend, c.max_clients), (Backend::Wgpu, 3));
+
+    let before = c.clone();
+    let bad = Overrides {
+        max_clients: Some(1),
+        refinement_iterations: Some(7),
+        ..Overrides::default()
+    };
+    let e = c.apply_overrides(&bad).unwrap_err();
+    assert_eq!(invalid_key(&e), Some("refinement_iterations"));
+    assert!(e.to_string().contains('7'), "{e}");
+    assert_eq!(c, before, "a rejected override leaves the config unchanged");
+}
+
+#[test]
+fn new_is_not_valid_without_a_checkpoint() {
+    let e = DaemonConfig::new("").validate().unwrap_err();
+    assert_eq!(invalid_key(&e), Some("checkpoint"));
+    assert!(DaemonConfig::new("m.pth").validate().is_ok());
+}

@@ -1,0 +1,394 @@
+//! The two user headers of the request-response service.
+//!
+//! Both are `#[repr(C)]`, 8-byte aligned, have no implicit padding (the
+//! `bytemuck::Pod` derive refuses to compile otherwise) and store every enum as a
+//! plain integer, so any bit pattern is a valid header: decoding and validation
+//! happen in [`validate_request`](crate::validate_request) and the accessors.
+//! The size and offset assertions below are the byte tables of `README.md`.
+
+use core::mem::{align_of, offset_of, size_of};
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::codes::{
+    BackendKind, Outputs, PixelFormat, Reason, STAGE_COUNT, Stage, Status, UnknownCode,
+};
+use crate::{PROTOCOL_MAGIC, PROTOCOL_VERSION};
+
+/// `refinement_iterations` value meaning "use the daemon's configured default".
+pub const ITERATIONS_SERVER_DEFAULT: u8 = 255;
+/// Largest explicit `refinement_iterations` value.
+pub const MAX_REFINEMENT_ITERATIONS: u8 = 3;
+/// `tiling` value meaning "let the daemon's planner decide".
+pub const TILING_AUTO: u32 = 0;
+/// Largest `tiling` value (number of horizontal strips) accepted.
+pub const MAX_TILING_STRIPS: u32 = 64;
+
+/// Header of every request: the frame's geometry, where the two images lie in
+/// the payload, and the options. Filled by the client in the loaned request.
+///
+/// Time stamps are nanoseconds of `CLOCK_MONOTONIC` (system-wide on Linux, so
+/// comparable between the client and the daemon).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("S2m2RequestHeader")]
+#[repr(C)]
+pub struct RequestHeader {
+    /// [`PROTOCOL_MAGIC`].
+    pub magic: u32,
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// Chosen by the client, echoed in every response to this request.
+    pub request_id: u64,
+    /// When the frame was captured (`CLOCK_MONOTONIC` ns); informational, for
+    /// end-to-end latency. 0 if unknown.
+    pub capture_timestamp_ns: u64,
+    /// Absolute `CLOCK_MONOTONIC` time in ns after which the result is useless:
+    /// a request not started by then is answered [`Status::Expired`]. 0 = none.
+    pub deadline_ns: u64,
+    /// Image width in pixels (both images).
+    pub width: u32,
+    /// Image height in pixels (both images).
+    pub height: u32,
+    /// Bytes from the start of one row to the start of the next (both images).
+    pub row_stride: u32,
+    /// A [`PixelFormat`] value.
+    pub pixel_format: u32,
+    /// Byte offset of the left image's first row in the payload.
+    pub left_offset: u64,
+    /// Byte offset of the right image's first row in the payload.
+    pub right_offset: u64,
+    /// [`TILING_AUTO`] (0), or force that many full-width horizontal strips
+    /// (1 = the whole frame in one pass), at most [`MAX_TILING_STRIPS`].
+    pub tiling: u32,
+    /// [`Outputs`] bits: 1 disparity, 2 confidence, 4 occlusion; non-zero.
+    pub outputs: u8,
+    /// 1 = also send an early coarse [`Status::Preview`] response, 0 = don't.
+    pub preview: u8,
+    /// 1 = allow negative disparities, 0 = don't (the authors' default).
+    pub allow_negative_disparity: u8,
+    /// 0..=3 local refinement iterations, or [`ITERATIONS_SERVER_DEFAULT`] (255).
+    pub refinement_iterations: u8,
+}
+
+/// Size of [`RequestHeader`] in bytes.
+pub const REQUEST_HEADER_SIZE: usize = 72;
+/// Alignment of both headers in bytes.
+pub const HEADER_ALIGN: usize = 8;
+
+const _: () = assert!(size_of::<RequestHeader>() == REQUEST_HEADER_SIZE);
+const _: () = assert!(align_of::<RequestHeader>() == HEADER_ALIGN);
+const _: () = {
+    assert!(offset_of!(RequestHeader, magic) == 0);
+    assert!(offset_of!(RequestHeader, version) == 4);
+    assert!(offset_of!(RequestHeader, request_id) == 8);
+    assert!(offset_of!(RequestHeader, capture_timestamp_ns) == 16);
+    assert!(offset_of!(RequestHeader, deadline_ns) == 24);
+    assert!(offset_of!(RequestHeader, width) == 32);
+    assert!(offset_of!(RequestHeader, height) == 36);
+    assert!(offset_of!(RequestHeader, row_stride) == 40);
+    assert!(offset_of!(RequestHeader, pixel_format) == 44);
+    assert!(offset_of!(RequestHeader, left_offset) == 48);
+    assert!(offset_of!(RequestHeader, right_offset) == 56);
+    assert!(offset_of!(RequestHeader, tiling) == 64);
+    assert!(offset_of!(RequestHeader, outputs) == 68);
+    assert!(offset_of!(RequestHeader, preview) == 69);
+    assert!(offset_of!(RequestHeader, allow_negative_disparity) == 70);
+    assert!(offset_of!(RequestHeader, refinement_iterations) == 71);
+};
+
+impl Default for RequestHeader {
+    /// Magic and version set, all three outputs, the server's default
+    /// iterations, automatic tiling; everything else 0 (so still invalid until
+    /// the geometry is filled in).
+    fn default() -> Self {
+        RequestHeader {
+            magic: PROTOCOL_MAGIC,
+            version: PROTOCOL_VERSION,
+            outputs: Outputs::ALL.bits(),
+            refinement_iterations: ITERATIONS_SERVER_DEFAULT,
+            tiling: TILING_AUTO,
+            ..bytemuck::Zeroable::zeroed()
+        }
+    }
+}
+
+impl RequestHeader {
+    /// The pixel format field, decoded.
+    pub fn pixel_format(&self) -> Result<PixelFormat, UnknownCode> {
+        PixelFormat::try_from(self.pixel_format)
+    }
+}
+
+/// Nanosecond timings of one response. A slot the daemon did not measure (or a
+/// stage that did not run) is 0.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable,
+)]
+#[type_name("S2m2Timings")]
+#[repr(C)]
+pub struct Timings {
+    /// From receipt by the daemon to the start of work.
+    pub queue_wait_ns: u64,
+    /// Copying the images to the device (0 on the CPU backend).
+    pub upload_ns: u64,
+    /// One slot per network stage, indexed by [`Stage`], summed over tiles.
+    pub stages_ns: [u64; STAGE_COUNT],
+    /// Planning tiles and merging their results.
+    pub tiling_merge_ns: u64,
+    /// Copying the results from the device into the response.
+    pub download_ns: u64,
+    /// From receipt by the daemon to sending the response.
+    pub total_ns: u64,
+}
+
+/// Size of [`Timings`] in bytes.
+pub const TIMINGS_SIZE: usize = 104;
+const _: () = assert!(size_of::<Timings>() == TIMINGS_SIZE);
+const _: () = {
+    assert!(offset_of!(Timings, queue_wait_ns) == 0);
+    assert!(offset_of!(Timings, upload_ns) == 8);
+    assert!(offset_of!(Timings, stages_ns) == 16);
+    assert!(offset_of!(Timings, tiling_merge_ns) == 80);
+    assert!(offset_of!(Timings, download_ns) == 88);
+    assert!(offset_of!(Timings, total_ns) == 96);
+};
+
+impl Timings {
+    /// The time of one stage.
+    pub fn stage(&self, stage: Stage) -> u64 {
+        self.stages_ns[stage.index()]
+    }
+
+    /// Mutable access to one stage's slot.
+    pub fn stage_mut(&mut self, stage: Stage) -> &mut u64 {
+        &mut self.stages_ns[stage.index()]
+    }
+}
+
+/// Header of every response, written by the daemon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, bytemuck::Pod, bytemuck::Zeroable)]
+#[type_name("S2m2ResponseHeader")]
+#[repr(C)]
+pub struct ResponseHeader {
+    /// [`PROTOCOL_MAGIC`].
+    pub magic: u32,
+    /// [`PROTOCOL_VERSION`].
+    pub version: u32,
+    /// The request's `request_id`.
+    pub request_id: u64,
+    /// A [`Status`] value.
+    pub status: u32,
+    /// A [`Reason`] value when `status` is [`Status::InvalidRequest`], else 0.
+    pub reason: u32,
+    /// Width of every plane in this response, in pixels (0 when there are none).
+    pub width: u32,
+    /// Height of every plane in this response, in pixels (0 when there are none).
+    pub height: u32,
+    /// Byte offset of the disparity plane in the payload; 0 = absent.
+    pub disparity_offset: u64,
+    /// Byte offset of the confidence plane in the payload; 0 = absent.
+    pub confidence_offset: u64,
+    /// Byte offset of the occlusion plane in the payload; 0 = absent.
+    pub occlusion_offset: u64,
+    /// Feature channels `C` of the model that answered (0 if none ran).
+    pub model_channels: u32,
+    /// Transformer blocks `N` of the model that answered (0 if none ran).
+    pub model_blocks: u32,
+    /// A [`BackendKind`] value, 0 if no engine ran.
+    pub backend: u32,
+    /// Reserved, 0.
+    pub reserved0: u32,
+    /// Where the time went.
+    pub timings: Timings,
+}
+
+/// Size of [`ResponseHeader`] in bytes.
+pub const RESPONSE_HEADER_SIZE: usize = 176;
+
+const _: () = assert!(size_of::<ResponseHeader>() == RESPONSE_HEADER_SIZE);
+const _: () = assert!(align_of::<ResponseHeader>() == HEADER_ALIGN);
+const _: () = {
+    assert!(offset_of!(ResponseHeader, magic) == 0);
+    assert!(offset_of!(ResponseHeader, version) == 4);
+    assert!(offset_of!(ResponseHeader, request_id) == 8);
+    assert!(offset_of!(ResponseHeader, status) == 16);
+    assert!(offset_of!(ResponseHeader, reason) == 20);
+    assert!(offset_of!(ResponseHeader, width) == 24);
+    assert!(offset_of!(ResponseHeader, height) == 28);
+    assert!(offset_of!(ResponseHeader, disparity_offset) == 32);
+    assert!(offset_of!(ResponseHeader, confidence_offset) == 40);
+    assert!(offset_of!(ResponseHeader, occlusion_offset) == 48);
+    assert!(offset_of!(ResponseHeader, model_channels) == 56);
+    assert!(offset_of!(ResponseHeader, model_blocks) == 60);
+    assert!(offset_of!(ResponseHeader, backend) == 64);
+    assert!(offset_of!(ResponseHeader, reserved0) == 68);
+    assert!(offset_of!(ResponseHeader, timings) == 72);
+};
+
+impl Default for ResponseHeader {
+    /// Magic and version set, everything else 0 (status 0 is not a valid status).
+    fn default() -> Self {
+        ResponseHeader {
+            magic: PROTOCOL_MAGIC,
+            version: PROTOCOL_VERSION,
+            ..bytemuck::Zeroable::zeroed()
+        }
+    }
+}
+
+impl ResponseHeader {
+    /// A header answering `request_id` with `status`; no planes, no timings.
+    pub fn new(request_id: u64, status: Status) -> Self {
+        ResponseHeader {
+            request_id,
+            status: status as u32,
+            ..Self::default()
+        }
+    }
+
+    /// A [`Status::InvalidRequest`] answer with its reason.
+    pub fn rejected(request_id: u64, reason: Reason) -> Self {
+        ResponseHeader {
+            reason: reason as u32,
+            ..Self::new(request_id, Status::InvalidRequest)
+        }
+    }
+
+    /// The status field, decoded.
+    pub fn status(&self) -> Result<Status, UnknownCode> {
+        Status::try_from(self.status)
+    }
+
+    /// The reason field, decoded; `None` for 0.
+    pub fn reason(&self) -> Result<Option<Reason>, UnknownCode> {
+        match self.reason {
+            0 => Ok(None),
+            v => Reason::try_from(v).map(Some),
+        }
+    }
+
+    /// The backend field, decoded; `None` for 0.
+    pub fn backend(&self) -> Result<Option<BackendKind>, UnknownCode> {
+        match self.backend {
+            0 => Ok(None),
+            v => BackendKind::try_from(v).map(Some),
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn sample_request() -> RequestHeader {
+        RequestHeader {
+            request_id: 0x0102_0304_0506_0708,
+            capture_timestamp_ns: 11,
+            deadline_ns: 22,
+            width: 640,
+            height: 480,
+            row_stride: 1920,
+            pixel_format: PixelFormat::Rgb8 as u32,
+            left_offset: 0,
+            right_offset: 1920 * 480,
+            tiling: 2,
+            outputs: 5,
+            preview: 1,
+            allow_negative_disparity: 1,
+            refinement_iterations: 2,
+            ..RequestHeader::default()
+        }
+    }
+
+    #[test]
+    fn request_round_trips_through_bytes() {
+        let h = sample_request();
+        let bytes = bytemuck::bytes_of(&h);
+        assert_eq!(bytes.len(), REQUEST_HEADER_SIZE);
+        let back: RequestHeader = *bytemuck::from_bytes(bytes);
+        assert_eq!(back, h);
+        // Little-endian hosts: the magic reads "S2M2" in memory.
+        #[cfg(target_endian = "little")]
+        {
+            assert_eq!(&bytes[0..4], b"S2M2");
+            assert_eq!(&bytes[8..16], &0x0102_0304_0506_0708u64.to_le_bytes());
+            assert_eq!(bytes[68..72], [5, 1, 1, 2]);
+        }
+    }
+
+    #[test]
+    fn response_round_trips_through_bytes() {
+        let mut h = ResponseHeader::new(42, Status::Ok);
+        h.width = 640;
+        h.height = 480;
+        h.disparity_offset = 64;
+        h.backend = BackendKind::Wgpu as u32;
+        h.model_channels = 128;
+        h.model_blocks = 1;
+        for (i, s) in Stage::ALL.into_iter().enumerate() {
+            *h.timings.stage_mut(s) = 1000 + i as u64;
+        }
+        h.timings.total_ns = 99;
+        let bytes = bytemuck::bytes_of(&h);
+        assert_eq!(bytes.len(), RESPONSE_HEADER_SIZE);
+        let back: ResponseHeader = bytemuck::pod_read_unaligned(bytes);
+        assert_eq!(back, h);
+        assert_eq!(back.timings.stage(Stage::LocalRefinement), 1005);
+        #[cfg(target_endian = "little")]
+        {
+            // status at 16, backend at 64, stage slot k at 88 + 8k, total at 168.
+            assert_eq!(&bytes[16..20], &1u32.to_le_bytes());
+            assert_eq!(&bytes[64..68], &2u32.to_le_bytes());
+            assert_eq!(&bytes[88 + 5 * 8..96 + 5 * 8], &1005u64.to_le_bytes());
+            assert_eq!(&bytes[168..176], &99u64.to_le_bytes());
+        }
+    }
+
+    #[test]
+    fn defaults_and_accessors() {
+        let r = RequestHeader::default();
+        assert_eq!(r.magic, PROTOCOL_MAGIC);
+        assert_eq!(r.version, PROTOCOL_VERSION);
+        assert_eq!(r.outputs, 7);
+        assert_eq!(r.refinement_iterations, ITERATIONS_SERVER_DEFAULT);
+        assert!(r.pixel_format().is_err());
+        assert_eq!(sample_request().pixel_format(), Ok(PixelFormat::Rgb8));
+
+        let ok = ResponseHeader::new(7, Status::Ok);
+        assert_eq!(ok.status(), Ok(Status::Ok));
+        assert_eq!(ok.reason(), Ok(None));
+        assert_eq!(ok.backend(), Ok(None));
+        let bad = ResponseHeader::rejected(7, Reason::ImagesOverlap);
+        assert_eq!(bad.request_id, 7);
+        assert_eq!(bad.status(), Ok(Status::InvalidRequest));
+        assert_eq!(bad.reason(), Ok(Some(Reason::ImagesOverlap)));
+        let garbage = ResponseHeader {
+            status: 77,
+            reason: 99,
+            backend: 9,
+            ..ok
+        };
+        assert!(garbage.status().is_err());
+        assert!(garbage.reason().is_err());
+        assert!(garbage.backend().is_err());
+        assert!(ResponseHeader::default().status().is_err());
+    }
+
+    #[test]
+    fn pinned_type_names() {
+        // SAFETY (of the call, not of memory): `type_name` is an unsafe trait fn
+        // only because implementors must keep layouts in sync across languages.
+        unsafe {
+            assert_eq!(
+                <RequestHeader as ZeroCopySend>::type_name(),
+                "S2m2RequestHeader"
+            );
+            assert_eq!(
+                <ResponseHeader as ZeroCopySend>::type_name(),
+                "S2m2ResponseHeader"
+            );
+            assert_eq!(<Timings as ZeroCopySend>::type_name(), "S2m2Timings");
+        }
+    }
+}

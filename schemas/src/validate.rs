@@ -1,0 +1,499 @@
+//! The one check of an untrusted request header against its payload.
+//!
+//! Everything in a [`RequestHeader`] comes from another process. Before the
+//! daemon reads a single pixel it calls [`validate_request`], which uses checked
+//! arithmetic only and answers either a [`FrameLayout`] — whose every row lies
+//! inside the payload — or a [`RequestError`] whose [`reason`](RequestError::reason)
+//! goes back to the client in the response header.
+
+use core::fmt;
+
+use crate::codes::{Outputs, PixelFormat, Reason};
+use crate::header::{
+    ITERATIONS_SERVER_DEFAULT, MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, RequestHeader,
+    TILING_AUTO,
+};
+use crate::{PROTOCOL_MAGIC, PROTOCOL_VERSION};
+
+const _: () = assert!(usize::BITS >= 32);
+
+/// What the daemon accepts at most.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Largest accepted image width in pixels.
+    pub max_width: u32,
+    /// Largest accepted image height in pixels.
+    pub max_height: u32,
+    /// Largest accepted request payload in bytes.
+    pub max_payload_bytes: usize,
+}
+
+impl Limits {
+    /// Limits for frames up to `max_width` × `max_height`, allowing a payload of
+    /// two images of up to 4 bytes per pixel (3-byte pixels plus room for
+    /// padded row strides): `2 · max_width · max_height · 4`, saturating.
+    pub fn for_max_frame(max_width: u32, max_height: u32) -> Limits {
+        let per_image = u64::from(max_width)
+            .saturating_mul(u64::from(max_height))
+            .saturating_mul(4);
+        let bytes = per_image.saturating_mul(2);
+        Limits {
+            max_width,
+            max_height,
+            max_payload_bytes: usize::try_from(bytes).unwrap_or(usize::MAX),
+        }
+    }
+}
+
+/// Which of the two images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Eye {
+    /// The left (reference) image.
+    Left,
+    /// The right image.
+    Right,
+}
+
+impl fmt::Display for Eye {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Eye::Left => "left",
+            Eye::Right => "right",
+        })
+    }
+}
+
+/// The request's options, decoded and range-checked.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RequestOptions {
+    /// Which planes to return.
+    pub outputs: Outputs,
+    /// Send an early coarse preview response too.
+    pub preview: bool,
+    /// Allow negative disparities.
+    pub allow_negative_disparity: bool,
+    /// Local refinement iterations, `None` = the daemon's default.
+    pub refinement_iterations: Option<u8>,
+    /// Forced number of horizontal strips, `None` = the planner decides.
+    pub tiling_strips: Option<u32>,
+}
+
+/// Where the two images of a validated request lie in its payload.
+///
+/// Invariant (established by [`validate_request`] for the payload length it was
+/// given): for both images, every row `y < height` occupies
+/// `offset + y·stride .. offset + y·stride + width·bytes_per_pixel`, inside the
+/// payload, and no byte belongs to a row of both images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameLayout {
+    /// Width in pixels (≥ 1).
+    pub width: u32,
+    /// Height in pixels (≥ 1).
+    pub height: u32,
+    /// Row stride in bytes (≥ width · bytes per pixel).
+    pub stride: usize,
+    /// Pixel format of both images.
+    pub format: PixelFormat,
+    /// Byte offset of the left image.
+    pub left_offset: usize,
+    /// Byte offset of the right image.
+    pub right_offset: usize,
+    /// The decoded options.
+    pub options: RequestOptions,
+}
+
+impl FrameLayout {
+    /// Bytes of pixel data in one row: width · bytes per pixel.
+    pub fn row_bytes(&self) -> usize {
+        // Cannot overflow: validation computed it with checked arithmetic and
+        // it is at most the stride.
+        self.width as usize * self.format.bytes_per_pixel() as usize
+    }
+
+    /// Byte offset of one image.
+    pub fn offset(&self, eye: Eye) -> usize {
+        match eye {
+            Eye::Left => self.left_offset,
+            Eye::Right => self.right_offset,
+        }
+    }
+
+    /// The pixel bytes of row `y` of one image, `None` when `y` is out of range
+    /// or the row is not inside `payload` (a payload other than the validated one).
+    pub fn row<'a>(&self, payload: &'a [u8], eye: Eye, y: u32) -> Option<&'a [u8]> {
+        if y >= self.height {
+            return None;
+        }
+        let start = (y as usize)
+            .checked_mul(self.stride)?
+            .checked_add(self.offset(eye))?;
+        payload.get(start..start.checked_add(self.row_bytes())?)
+    }
+}
+
+/// Why a request was rejected. [`RequestError::reason`] gives the wire code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum RequestError {
+    /// Wrong `magic`.
+    #[error("bad magic {found:#010x}, expected {expected:#010x}")]
+    BadMagic {
+        /// The value found.
+        found: u32,
+        /// [`PROTOCOL_MAGIC`].
+        expected: u32,
+    },
+    /// Wrong `version`.
+    #[error("protocol version {found} is not supported, expected {expected}")]
+    BadVersion {
+        /// The value found.
+        found: u32,
+        /// [`PROTOCOL_VERSION`].
+        expected: u32,
+    },
+    /// Width or height is zero.
+    #[error("frame size {width}x{height} is empty")]
+    ZeroSize {
+        /// Width found.
+        width: u32,
+        /// Height found.
+        height: u32,
+    },
+    /// `pixel_format` is not known.
+    #[error("unknown pixel format {value}")]
+    UnknownPixelFormat {
+        /// The value found.
+        value: u32,
+    },
+    /// Width or height exceed the limits.
+    #[error("frame size {width}x{height} exceeds the limit {max_width}x{max_height}")]
+    FrameTooLarge {
+        /// Width found.
+        width: u32,
+        /// Height found.
+        height: u32,
+        /// [`Limits::max_width`].
+        max_width: u32,
+        /// [`Limits::max_height`].
+        max_height: u32,
+    },
+    /// The payload is larger than the limits allow.
+    #[error("payload of {len} bytes exceeds the limit of {max} bytes")]
+    PayloadTooLarge {
+        /// Payload length.
+        len: usize,
+        /// [`Limits::max_payload_bytes`].
+        max: usize,
+    },
+    /// The row stride is smaller than one row of pixels.
+    #[error("row stride {stride} is smaller than width x bytes per pixel = {min}")]
+    StrideTooSmall {
+        /// Stride found.
+        stride: u32,
+        /// width · bytes per pixel.
+        min: u64,
+    },
+    /// An image offset is at or past the end of the payload.
+    #[error("{eye} image offset {offset} is outside the payload of {payload_len} bytes")]
+    OffsetOutOfRange {
+        /// Which image.
+        eye: Eye,
+        /// Offset found.
+        offset: u64,
+        /// Payload length.
+        payload_len: usize,
+    },
+    /// An image's last row ends past the payload.
+    #[error(
+        "{eye} image at offset {offset} spans {extent} bytes, past the payload of {payload_len} bytes"
+    )]
+    PayloadTooShort {
+        /// Which image.
+        eye: Eye,
+        /// Offset found.
+        offset: u64,
+        /// stride · (height − 1) + width · bytes per pixel.
+        extent: u64,
+        /// Payload length.
+        payload_len: usize,
+    },
+    /// An image's extent does not even fit in 64 bits.
+    #[error("{eye} image at offset {offset} with stride {stride} and height {height} overflows")]
+    ExtentOverflow {
+        /// Which image.
+        eye: Eye,
+        /// Offset found.
+        offset: u64,
+        /// Stride found.
+        stride: u32,
+        /// Height found.
+        height: u32,
+    },
+    /// A row of the left image shares bytes with a row of the right image.
+    #[error(
+        "left image at {left_offset} and right image at {right_offset} overlap \
+         (stride {stride}, {row_bytes} pixel bytes per row)"
+    )]
+    ImagesOverlap {
+        /// Left offset found.
+        left_offset: u64,
+        /// Right offset found.
+        right_offset: u64,
+        /// Stride found.
+        stride: u32,
+        /// width · bytes per pixel.
+        row_bytes: u64,
+    },
+    /// `outputs` is 0.
+    #[error("no outputs requested (outputs = 0)")]
+    NoOutputs,
+    /// `outputs` has bits this version does not know.
+    #[error("outputs {bits:#04x} has unknown bits (known: {known:#04x})")]
+    UnknownOutputBits {
+        /// The byte found.
+        bits: u8,
+        /// [`Outputs::KNOWN_BITS`].
+        known: u8,
+    },
+    /// A 0/1 flag holds something else.
+    #[error("option {field} = {value}, expected 0 or 1")]
+    BadFlag {
+        /// Field name.
+        field: &'static str,
+        /// The byte found.
+        value: u8,
+    },
+    /// `refinement_iterations` out of range.
+    #[error("refinement_iterations = {value}, expected 0..=3 or 255 (server default)")]
+    BadIterations {
+        /// The byte found.
+        value: u8,
+    },
+    /// `tiling` out of range.
+    #[error("tiling = {value}, expected 0 (auto) or 1..={max} strips")]
+    BadTiling {
+        /// The value found.
+        value: u32,
+        /// [`MAX_TILING_STRIPS`].
+        max: u32,
+    },
+}
+
+impl RequestError {
+    /// The reason code sent back in [`ResponseHeader::reason`](crate::ResponseHeader::reason).
+    pub fn reason(&self) -> Reason {
+        match self {
+            RequestError::BadMagic { .. } => Reason::BadMagic,
+            RequestError::BadVersion { .. } => Reason::BadVersion,
+            RequestError::ZeroSize { .. } => Reason::ZeroSize,
+            RequestError::UnknownPixelFormat { .. } => Reason::UnknownPixelFormat,
+            RequestError::FrameTooLarge { .. } | RequestError::PayloadTooLarge { .. } => {
+                Reason::FrameTooLarge
+            }
+            RequestError::StrideTooSmall { .. } => Reason::StrideTooSmall,
+            RequestError::OffsetOutOfRange { .. } => Reason::OffsetOutOfRange,
+            RequestError::PayloadTooShort { .. } | RequestError::ExtentOverflow { .. } => {
+                Reason::PayloadTooShort
+            }
+            RequestError::ImagesOverlap { .. } => Reason::ImagesOverlap,
+            RequestError::NoOutputs
+            | RequestError::UnknownOutputBits { .. }
+            | RequestError::BadFlag { .. }
+            | RequestError::BadIterations { .. }
+            | RequestError::BadTiling { .. } => Reason::BadOptions,
+        }
+    }
+}
+
+impl From<RequestError> for Reason {
+    fn from(e: RequestError) -> Reason {
+        e.reason()
+    }
+}
+
+/// Checks a request header against the length of its payload and the daemon's
+/// limits. On success every pixel row of both images is inside the payload and
+/// the two images share no byte; nothing in `h` is trusted before that.
+///
+/// Checks, in this order: magic, version, non-zero size, pixel format, size and
+/// payload limits, stride ≥ width · bytes per pixel, each image inside the
+/// payload (left, then right), no overlap, options.
+pub fn validate_request(
+    h: &RequestHeader,
+    payload_len: usize,
+    limits: &Limits,
+) -> Result<FrameLayout, RequestError> {
+    if h.magic != PROTOCOL_MAGIC {
+        return Err(RequestError::BadMagic {
+            found: h.magic,
+            expected: PROTOCOL_MAGIC,
+        });
+    }
+    if h.version != PROTOCOL_VERSION {
+        return Err(RequestError::BadVersion {
+            found: h.version,
+            expected: PROTOCOL_VERSION,
+        });
+    }
+    let (width, height) = (h.width, h.height);
+    if width == 0 || height == 0 {
+        return Err(RequestError::ZeroSize { width, height });
+    }
+    let format = PixelFormat::try_from(h.pixel_format)
+        .map_err(|e| RequestError::UnknownPixelFormat { value: e.value })?;
+    if width > limits.max_width || height > limits.max_height {
+        return Err(RequestError::FrameTooLarge {
+            width,
+            height,
+            max_width: limits.max_width,
+            max_height: limits.max_height,
+        });
+    }
+    if payload_len > limits.max_payload_bytes {
+        return Err(RequestError::PayloadTooLarge {
+            len: payload_len,
+            max: limits.max_payload_bytes,
+        });
+    }
+
+    // u32 · (1..=3) always fits in u64.
+    let row_bytes = u64::from(width) * u64::from(format.bytes_per_pixel());
+    let stride = u64::from(h.row_stride);
+    if stride < row_bytes {
+        return Err(RequestError::StrideTooSmall {
+            stride: h.row_stride,
+            min: row_bytes,
+        });
+    }
+
+    let left = check_image(h, Eye::Left, h.left_offset, row_bytes, payload_len)?;
+    let right = check_image(h, Eye::Right, h.right_offset, row_bytes, payload_len)?;
+    if rows_overlap(
+        h.left_offset,
+        h.right_offset,
+        stride,
+        row_bytes,
+        u64::from(height),
+    ) {
+        return Err(RequestError::ImagesOverlap {
+            left_offset: h.left_offset,
+            right_offset: h.right_offset,
+            stride: h.row_stride,
+            row_bytes,
+        });
+    }
+    let options = check_options(h)?;
+
+    // u32 → usize is lossless on every target this crate builds for (asserted below).
+    let stride = h.row_stride as usize;
+    Ok(FrameLayout {
+        width,
+        height,
+        stride,
+        format,
+        left_offset: left,
+        right_offset: right,
+        options,
+    })
+}
+
+/// Checks that one image lies inside the payload; returns its offset as `usize`.
+fn check_image(
+    h: &RequestHeader,
+    eye: Eye,
+    offset: u64,
+    row_bytes: u64,
+    payload_len: usize,
+) -> Result<usize, RequestError> {
+    let out_of_range = RequestError::OffsetOutOfRange {
+        eye,
+        offset,
+        payload_len,
+    };
+    let offset_usize = usize::try_from(offset).map_err(|_| out_of_range)?;
+    if offset_usize >= payload_len {
+        return Err(out_of_range);
+    }
+    let overflow = RequestError::ExtentOverflow {
+        eye,
+        offset,
+        stride: h.row_stride,
+        height: h.height,
+    };
+    // extent = stride · (height − 1) + row_bytes; height ≥ 1 was checked.
+    let extent = u64::from(h.row_stride)
+        .checked_mul(u64::from(h.height) - 1)
+        .and_then(|v| v.checked_add(row_bytes))
+        .ok_or(overflow)?;
+    let end = offset.checked_add(extent).ok_or(overflow)?;
+    let fits = usize::try_from(end).is_ok_and(|end| end <= payload_len);
+    if !fits {
+        return Err(RequestError::PayloadTooShort {
+            eye,
+            offset,
+            extent,
+            payload_len,
+        });
+    }
+    Ok(offset_usize)
+}
+
+/// Whether some row of the image at `a` shares a byte with some row of the
+/// image at `b`, both `height` rows of `row_bytes` bytes, `stride` apart
+/// (`1 ≤ row_bytes ≤ stride`, `height ≥ 1`).
+///
+/// With `d = |a − b|`, row `i` of the lower image and row `j` of the upper one
+/// overlap iff `|d − k·stride| < row_bytes` for `k = i − j`, `|k| < height`.
+/// Only `k = ⌊d/stride⌋` and `k + 1` can come that close (and `k ≤ 0` only
+/// matters for `k = 0`, which is the first candidate when `d < stride`).
+/// So images may interleave rows — e.g. the two halves of one side-by-side
+/// frame — as long as no pixel byte is shared.
+fn rows_overlap(a: u64, b: u64, stride: u64, row_bytes: u64, height: u64) -> bool {
+    let d = a.abs_diff(b);
+    let (q, m) = (d / stride, d % stride);
+    let last = height - 1;
+    (q <= last && m < row_bytes) || (q < last && stride - m < row_bytes)
+}
+
+fn check_options(h: &RequestHeader) -> Result<RequestOptions, RequestError> {
+    let outputs = Outputs::from_bits(h.outputs).ok_or(if h.outputs == 0 {
+        RequestError::NoOutputs
+    } else {
+        RequestError::UnknownOutputBits {
+            bits: h.outputs,
+            known: Outputs::KNOWN_BITS,
+        }
+    })?;
+    let flag = |field: &'static str, value: u8| match value {
+        0 => Ok(false),
+        1 => Ok(true),
+        _ => Err(RequestError::BadFlag { field, value }),
+    };
+    let preview = flag("preview", h.preview)?;
+    let allow_negative_disparity = flag("allow_negative_disparity", h.allow_negative_disparity)?;
+    let refinement_iterations = match h.refinement_iterations {
+        ITERATIONS_SERVER_DEFAULT => None,
+        n if n <= MAX_REFINEMENT_ITERATIONS => Some(n),
+        value => return Err(RequestError::BadIterations { value }),
+    };
+    let tiling_strips = match h.tiling {
+        TILING_AUTO => None,
+        n if n <= MAX_TILING_STRIPS => Some(n),
+        value => {
+            return Err(RequestError::BadTiling {
+                value,
+                max: MAX_TILING_STRIPS,
+            });
+        }
+    };
+    Ok(RequestOptions {
+        outputs,
+        preview,
+        allow_negative_disparity,
+        refinement_iterations,
+        tiling_strips,
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests;
