@@ -142,10 +142,6 @@ fn exact(what: &str, got: &[f32], want: &[f32]) {
     }
 }
 
-fn f64s(v: &[f32]) -> Vec<f64> {
-    v.iter().map(|&x| x as f64).collect()
-}
-
 fn expect_err<T>(what: &str, r: Result<T, s2m2_core::backend::BackendError>) {
     assert!(r.is_err(), "{what}: expected an error, got Ok");
 }
@@ -488,16 +484,17 @@ fn conv2d_bands<B: Backend>(be: &B) {
         Activation::None,
     );
     run_conv(be, &mut rng, c, 1.0, RTOL);
-    // 1x1 stride 2 pad 0 through the banded path with 2 images: k = 512.
+    // Two images, each over 3 bands (100 rows of 45 + 45 + 10): the column
+    // buffer is reused across images and bands.
     let c = cc(
         2,
-        512,
+        64,
         2,
-        90,
-        181,
+        100,
+        160,
+        (3, 3),
+        1,
         (1, 1),
-        2,
-        (0, 0),
         true,
         Activation::None,
     );
@@ -723,8 +720,6 @@ fn activation<B: Backend>(be: &B) {
             exact(&what, &got, &want);
         } else {
             let want: Vec<f64> = x.iter().map(|&v| act_ref(v as f64, act)).collect();
-            // Relative per element too: σ(−20) ≈ 2e-9 must not come out as 0 by
-            // more than the absolute floor.
             close(&what, &got, &want, RTOL);
         }
     }
@@ -845,18 +840,21 @@ fn slice_and_batch_item<B: Backend>(be: &B) {
 
 fn group_norm<B: Backend>(be: &B) {
     let mut rng = Rng::new(12);
-    // (n, c, h, w, offset): the offset moves the mean away from 0 (variance
-    // must be computed about the mean, not as E[x²] − E[x]² in f32).
-    for (n, c, h, w, offset) in [
-        (2, 16, 5, 7, 0.0),
-        (1, 8, 1, 9, 0.5),
-        (1, 24, 3, 3, 3.0),
-        (2, 8, 1, 1, 0.0),
-        (1, 64, 6, 5, 10.0),
+    // (n, c, h, w, offset, spread): the offset moves the mean away from 0
+    // (variance must be computed about the mean, not as E[x²] − E[x]² in f32);
+    // a spread of 0.005 gives a variance of ~8e-6, comparable to eps = 1e-5,
+    // so eps must be exactly 1e-5 and inside the square root.
+    for (n, c, h, w, offset, spread) in [
+        (2, 16, 5, 7, 0.0, 1.0),
+        (1, 8, 1, 9, 0.5, 1.0),
+        (1, 24, 3, 3, 3.0, 1.0),
+        (2, 8, 1, 1, 0.0, 1.0),
+        (1, 64, 6, 5, 10.0, 1.0),
+        (1, 16, 3, 4, 0.0, 0.005),
     ] {
         let groups = 8;
-        let what = format!("group_norm n{n} c{c} {h}x{w} offset {offset}");
-        let x = rng.vec(n * c * h * w, offset - 1.0, offset + 1.0);
+        let what = format!("group_norm n{n} c{c} {h}x{w} offset {offset} spread {spread}");
+        let x = rng.vec(n * c * h * w, offset - spread, offset + spread);
         let g = rng.vec(c, 0.5, 1.5);
         let b = rng.vec(c, -0.5, 0.5);
         let y = ok(
@@ -930,15 +928,18 @@ fn layer_norm_ref(
 fn layer_norm<B: Backend>(be: &B) {
     let mut rng = Rng::new(13);
     // 17x31 = 527 pixels: not a multiple of any pixel block (the CPU uses 256).
-    for (n, c, h, w, offset) in [
-        (2, 7, 3, 5, 0.0),
-        (1, 16, 17, 31, 2.0),
-        (1, 1, 2, 3, 0.0),
-        (2, 32, 1, 9, -5.0),
-        (1, 3, 1, 1, 0.0),
+    // (n, c, h, w, offset, spread): spread 0.005 makes eps = 1e-5 matter, as
+    // in `group_norm`.
+    for (n, c, h, w, offset, spread) in [
+        (2, 7, 3, 5, 0.0, 1.0),
+        (1, 16, 17, 31, 2.0, 1.0),
+        (1, 1, 2, 3, 0.0, 1.0),
+        (2, 32, 1, 9, -5.0, 1.0),
+        (1, 3, 1, 1, 0.0, 1.0),
+        (1, 16, 3, 5, 0.0, 0.005),
     ] {
         let shape = [n, c, h, w];
-        let x = rng.vec(n * c * h * w, offset - 1.0, offset + 1.0);
+        let x = rng.vec(n * c * h * w, offset - spread, offset + spread);
         let xt = up(be, shape, &x);
         let what = format!("layer_norm {shape:?} no affine");
         let y = ok(&what, be.layer_norm(&xt, None));
@@ -1292,6 +1293,10 @@ fn attention_row<B: Backend>(be: &B) {
     }
     // a single row, 1 channel per head
     run_attention(be, &mut rng, [2, 8, 1, 13], 8, row, true, false);
+    // rows longer than 512 (a 2448-wide image has 612 at 1/4): the CPU splits
+    // each row's queries into blocks of 2^18 / 700 = 374
+    run_attention(be, &mut rng, [2, 8, 2, 700], 2, row, true, false);
+    run_attention(be, &mut rng, [1, 8, 1, 700], 1, row, false, false);
 }
 
 fn attention_grid<B: Backend>(be: &B) {
@@ -1339,7 +1344,7 @@ struct MatchRef {
     conf: Vec<f64>,
     occ: Vec<f64>,
     prob: Vec<f64>,
-    /// top-1 minus top-2 probability of each pixel (how safe its argmax is)
+    /// (top-1 − top-2)/top-1 probability of each pixel (how safe its argmax is)
     gap: Vec<f64>,
 }
 
@@ -1413,7 +1418,7 @@ fn matching_ref(
                 .filter(|&j| j != best)
                 .map(|j| p[j])
                 .fold(0.0f64, f64::max);
-            out.gap[px] = p[best] - second;
+            out.gap[px] = (p[best] - second) / p[best];
             if let Some(&(_, col)) = pinned.iter().find(|&&(q, _)| q == px) {
                 best = col;
                 out.gap[px] = f64::INFINITY;
@@ -1466,12 +1471,11 @@ fn matching_features(
     (l, r)
 }
 
-/// Tolerances of the matching: scores reach |S| ≈ 30 here and the f32 dot
-/// products, LSEs and `exp` carry an absolute score error of a few 1e-6·|S|,
-/// which `exp` turns into a *relative* probability error of ~1e-5; hence 1e-4
-/// for prob/conf/occ. disp = i − m is a ratio of window sums over column
-/// indices up to w: 1e-4·(1 + max|disp|) as well.
-const MATCH_RTOL: f64 = 1e-4;
+/// Tolerance of the matching: scores reach |S| ≈ 30 here, and an absolute f32
+/// error of the scores, LSEs and `exp` arguments becomes a *relative* error
+/// of the probabilities; the CPU backend stays below 1.1e-6 (printed by each
+/// case), so the default 1e-5 holds with a margin of about 10.
+const MATCH_RTOL: f64 = RTOL;
 
 #[allow(clippy::too_many_arguments)]
 fn run_matching<B: Backend>(
@@ -1496,7 +1500,8 @@ fn run_matching<B: Backend>(
         ),
     );
     let want = matching_ref(l, r, shape, allow_negative, pinned);
-    // Pixels whose top two probabilities are within 1e-3 may flip their
+    // Pixels whose top two probabilities are within 1e-3 (relative; f32
+    // computes p to ~1e-5 relative) may flip their
     // argmax in f32 (NETWORK.md §8): their disparity and confidence are not
     // compared. There must be few of them or the data is useless.
     let keep: Vec<bool> = want.gap.iter().map(|&g| g > 1e-3).collect();
@@ -1644,15 +1649,18 @@ fn global_matching_pinned<B: Backend>(be: &B) {
     let w = 13;
     let (l, r) = matching_features(&mut rng, shape, true, 1.5);
     let free = matching_ref(&l, &r, shape, false, &[]);
-    // Pin pixels to columns that are not their argmax: a mid column, column 0
+    // Pin pixels to columns away from their argmax: a mid column, column 0
     // (window clipped at the left edge) and the last column (clipped right).
     let argmax = |px: usize| {
         let p = &free.prob[px * w..(px + 1) * w];
         (0..w).fold(0, |b, j| if p[j] > p[b] { j } else { b })
     };
     let mut pinned = Vec::new();
-    for (px, col) in [(w + 9, 3), (2 * w + 7, 0), (12, 12), (2 * w + 12, 10)] {
-        assert_ne!(argmax(px), col, "pin must move the argmax");
+    for (px, col) in [(w + 9, 3), (2 * w + 7, 0), (2 * w + 12, 12), (12, 8)] {
+        assert!(
+            argmax(px).abs_diff(col) >= 3,
+            "pin must move the window off the argmax"
+        );
         pinned.push((px, col));
     }
     let want = run_matching(be, shape, &l, &r, false, true, &pinned, "matching pinned");
@@ -1662,7 +1670,60 @@ fn global_matching_pinned<B: Backend>(be: &B) {
             "pin at {px} has no effect on the reference"
         );
     }
-    let _ = rng.below(2);
+}
+
+/// Exact ties take the first index: right columns 3 and 8 are identical and
+/// left pixel 9 equals them, so (without the mask) S, v and p of the two
+/// columns are the same and the argmax must be 3, not 8.
+fn global_matching_ties<B: Backend>(be: &B) {
+    let mut rng = Rng::new(32);
+    let shape = [1, 6, 1, 12];
+    let [_, c, _, w] = shape;
+    let mut l = rng.vec(c * w, -1.7, 1.7);
+    let mut r = rng.vec(c * w, -1.7, 1.7);
+    for ch in 0..c {
+        r[ch * w + 8] = r[ch * w + 3];
+        l[ch * w + 9] = 2.0 * r[ch * w + 3];
+    }
+    let (res, prob) = ok(
+        "matching ties",
+        be.global_matching(&up(be, shape, &l), &up(be, shape, &r), true, true, &[]),
+    );
+    let prob = down(be, &prob.expect("probability volume"), [1, 1, w, w], "ties");
+    let p9 = &prob[9 * w..10 * w];
+    let best = (0..w).fold(0, |b, j| if p9[j] > p9[b] { j } else { b });
+    assert!(
+        best == 3 || best == 8,
+        "the duplicated column must win: {p9:?}"
+    );
+    if p9[3].to_bits() != p9[8].to_bits() {
+        println!(
+            "matching ties: the backend's p differs in the two equal columns ({} vs {}): no exact tie",
+            p9[3], p9[8]
+        );
+        return;
+    }
+    // disp = 9 − m with m the window mean around the chosen column
+    let want = matching_ref(&l, &r, shape, true, &[]);
+    assert!(
+        (want.disp[9] - (9.0 - 3.0)).abs() < 0.5,
+        "reference picks column 3: {}",
+        want.disp[9]
+    );
+    let disp = down(be, &res.disparity, [1, 1, 1, w], "ties");
+    close(
+        "matching ties: disparity",
+        &disp[9..10],
+        &want.disp[9..10],
+        RTOL,
+    );
+    let conf = down(be, &res.confidence, [1, 1, 1, w], "ties");
+    close(
+        "matching ties: confidence",
+        &conf[9..10],
+        &want.conf[9..10],
+        RTOL,
+    );
 }
 
 /// w = 1 and w = 2: a 2×2 / 3×3 transport problem per row.
@@ -2261,6 +2322,7 @@ macro_rules! backend_suite {
             global_matching,
             global_matching_negative,
             global_matching_pinned,
+            global_matching_ties,
             global_matching_narrow,
             correlation,
             global_refine,

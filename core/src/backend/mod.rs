@@ -125,8 +125,9 @@ pub trait Backend: Send + Sync {
     fn zeros(&self, shape: [usize; 4]) -> Result<Self::Tensor, BackendError>;
     /// Rows `start..end` of every image and channel.
     fn slice_rows(&self, x: &Self::Tensor, start: usize, end: usize) -> Result<Self::Tensor, BackendError>;
-    /// Writes the rows of the batch-1 tensor `src` into image `batch` of
-    /// `dst` from row `row0` on (banded computation assembles results so).
+    /// Writes the rows of `src` into `dst` from row `row0` on: a batch-1
+    /// `src` into image `batch`, or (with `batch` 0) a `src` of `dst`'s batch
+    /// into every image. Banded computation assembles its results so.
     fn write_rows(
         &self,
         dst: &mut Self::Tensor,

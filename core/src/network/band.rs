@@ -22,11 +22,42 @@ pub fn band_rows(channels: usize, width: usize, align: usize, total: usize, budg
     (rows / align * align).clamp(align, total.max(align))
 }
 
+/// How a forward pass bands its local chains.
+#[derive(Clone, Copy, Debug)]
+pub struct Bands {
+    /// Floats per band intermediate.
+    pub floats: usize,
+    /// One band for everything (recording wants whole tensors).
+    pub single: bool,
+}
+
+impl Bands {
+    /// Rows per band for a chain with `channels × width` floats per row.
+    pub fn rows(&self, channels: usize, width: usize, align: usize, total: usize) -> usize {
+        band_rows(channels, width, align, total, self.floats, self.single)
+    }
+
+    /// A same-scale chain `f(lo, hi)` over the rows of `out_shape`, with `halo` rows.
+    pub fn run<B: Backend>(
+        &self,
+        be: &B,
+        out_shape: [usize; 4],
+        channels: usize,
+        halo: usize,
+        f: impl FnMut(usize, usize) -> Result<B::Tensor, BackendError>,
+    ) -> Result<B::Tensor, BackendError> {
+        let [n, _, h, w] = out_shape;
+        let band = self.rows(channels * n, w, 1, h);
+        banded(be, out_shape, h, band, halo, 1, 1, f)
+    }
+}
+
 /// Output of `f` over all unit rows `0..total`, assembled band by band.
 ///
-/// `f(lo, hi)` computes the chain for unit rows `lo..hi` and returns a batch-1
-/// tensor of `(hi − lo)·up` rows; `lo` and `hi` are multiples of `align`
+/// `f(lo, hi)` computes the chain for unit rows `lo..hi` and returns a tensor
+/// of `(hi − lo)·up` rows (and the batch of `out_shape`); `lo` and `hi` are multiples of `align`
 /// (or `total`). `out_shape` is the shape of the assembled result.
+#[allow(clippy::too_many_arguments)]
 pub fn banded<B: Backend>(
     be: &B,
     out_shape: [usize; 4],

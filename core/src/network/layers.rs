@@ -1,5 +1,6 @@
 //! The building blocks of NETWORK.md §2, generic over where weights live.
 
+use super::band::Bands;
 use super::params::{LoadResult, ParamSource, Prefix};
 use crate::backend::{Activation, AttentionLayout, AttentionWeights, Backend, BackendError};
 
@@ -92,8 +93,22 @@ impl<W> FeatureFusion<W> {
         })
     }
 
-    /// `a` is the input weighted by the gate.
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, a: &B::Tensor, b: &B::Tensor) -> Result<B::Tensor> {
+    /// `a` is the input weighted by the gate; in row bands.
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        a: &B::Tensor,
+        b: &B::Tensor,
+        bands: Bands,
+    ) -> Result<B::Tensor> {
+        let shape = be.shape(a);
+        let halo = be.weight_shape(&self.gate0.weight)[2] / 2;
+        bands.run(be, shape, 6 * shape[1], halo, |lo, hi| {
+            self.whole(be, &be.slice_rows(a, lo, hi)?, &be.slice_rows(b, lo, hi)?)
+        })
+    }
+
+    fn whole<B: Backend<Weight = W>>(&self, be: &B, a: &B::Tensor, b: &B::Tensor) -> Result<B::Tensor> {
         let cat = be.concat(&[a, b])?;
         let g = self.gate0.same(be, &cat, Activation::Gelu)?;
         let g = self.gate2.same(be, &g, Activation::Sigmoid)?;
@@ -124,7 +139,13 @@ impl<W> ConvBlock<W> {
             p2: Conv::load(p, &x.at(2), d, d, (1, 1))?,
         })
     }
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor) -> Result<B::Tensor> {
+    /// In row bands (two 3x3 convolutions: halo 2).
+    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor, bands: Bands) -> Result<B::Tensor> {
+        let shape = be.shape(z);
+        bands.run(be, shape, 5 * shape[1], 2, |lo, hi| self.whole(be, &be.slice_rows(z, lo, hi)?))
+    }
+
+    fn whole<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor) -> Result<B::Tensor> {
         let a = self.c0.same(be, z, Activation::Gelu)?;
         let a = self.c2.same(be, &a, Activation::None)?;
         let b = self.p0.same(be, z, Activation::Relu)?;
@@ -211,7 +232,14 @@ impl<W> RowBlock<W> {
             ffn: Ffn::load(p, &at.at("ffn"), d)?,
         })
     }
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor) -> Result<B::Tensor> {
+    /// Row attention only mixes pixels of one row (and the other image's same
+    /// row), so bands of rows need no halo.
+    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor, bands: Bands) -> Result<B::Tensor> {
+        let shape = be.shape(&z);
+        bands.run(be, shape, 8 * shape[1], 0, |lo, hi| self.whole(be, be.slice_rows(&z, lo, hi)?))
+    }
+
+    fn whole<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor) -> Result<B::Tensor> {
         let z = attention_block(be, &self.cross, z, AttentionLayout::Row, true)?;
         let z = self.ffn_c.forward(be, z)?;
         let z = attention_block(be, &self.selfa, z, AttentionLayout::Row, false)?;

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use layers::{Conv, FeatureFusion};
 use params::{LoadResult, ParamSource, Prefix, ShapeRecorder};
+use band::Bands;
 use unet::{Levels, Mrt, UNet};
 
 use crate::backend::{Activation, Backend, BackendError};
@@ -273,7 +274,8 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done("features");
 
         // §3 pyramid and transformer.
-        let levels = self.pyramid.forward(be, &x4)?;
+        let bands = Bands { floats: rec.band_floats, single: rec.recording() };
+        let levels = self.pyramid.forward(be, &x4, bands)?;
         drop(x4);
         rec.tap("pyramid.4x", &levels.z0);
         rec.tap("pyramid.8x", &levels.z1);
@@ -283,7 +285,7 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done("pyramid");
         let mut levels: Levels<B::Tensor> = levels;
         for mrt in &self.transformer {
-            levels = mrt.forward(be, levels)?;
+            levels = mrt.forward(be, levels, bands)?;
         }
         let t4 = levels.z0;
         drop((levels.z1, levels.z2, levels.z3));
@@ -312,11 +314,18 @@ impl<W: Send + Sync> Network<W> {
         let g = &self.global;
         let (prefix, mask) = be.global_refine_input(&m.disparity, &m.confidence)?;
         rec.tap("global.mask", &mask);
-        let feat = be.concat(&[&prefix, &t4_left])?;
-        let feat = g.init0.same(be, &feat, Activation::Gelu)?;
-        let feat = g.init2.same(be, &feat, Activation::None)?;
-        let r = g.unet.forward(be, &feat)?.z0;
-        let update = g.out.same(be, &r, Activation::None)?;
+        let [_, c, h4, w4] = be.shape(&t4_left);
+        let feat = bands.run(be, [1, c, h4, w4], 3 * c, 1, |lo, hi| {
+            let feat = be.concat(&[&be.slice_rows(&prefix, lo, hi)?, &be.slice_rows(&t4_left, lo, hi)?])?;
+            let feat = g.init0.same(be, &feat, Activation::Gelu)?;
+            g.init2.same(be, &feat, Activation::None)
+        })?;
+        let r = g.unet.forward(be, &feat, bands)?.z0;
+        drop(feat);
+        let update = bands.run(be, [1, 1, h4, w4], c, 1, |lo, hi| {
+            g.out.same(be, &be.slice_rows(&r, lo, hi)?, Activation::None)
+        })?;
+        drop(r);
         let update = be.scale(&update, 100.0)?;
         let (raw, mut disp) = be.global_refine_merge(&m.disparity, &m.confidence, &update, clamp)?;
         rec.tap("global.disp_raw", &raw);
@@ -325,7 +334,7 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done("global_refinement");
 
         // §6 local iterative refinement.
-        let fu = self.fusion.forward(be, &t4_left, &f4_left)?;
+        let fu = self.fusion.forward(be, &t4_left, &f4_left, bands)?;
         drop((t4_left, f4_left));
         rec.tap("fusion.feature0_fusion_4x", &fu);
         let ctx = self.ctx[0].same(be, &fu, Activation::Gelu)?;
@@ -342,35 +351,55 @@ impl<W: Send + Sync> Network<W> {
             rec.tap(&name("corr1"), &corr1);
             rec.tap(&name("corr2"), &corr2);
             let logits = be.confidence_logits(&conf, &occ)?;
-            let a = l.corr1[0].same(be, &be.scale(&corr1, 1.0 / 16.0)?, Activation::Gelu)?;
-            let a = l.corr1[1].same(be, &a, Activation::None)?;
-            let b = l.corr2[0].same(be, &be.scale(&corr2, 1.0 / 16.0)?, Activation::Gelu)?;
-            let b = l.corr2[1].same(be, &b, Activation::None)?;
-            let e = l.disp[0].same(be, &be.scale(&disp, 0.01)?, Activation::Gelu)?;
-            let e = l.disp[1].same(be, &e, Activation::None)?;
-            let q = l.conf_occ[0].same(be, &logits, Activation::Gelu)?;
-            let q = l.conf_occ[1].same(be, &q, Activation::None)?;
-            let x = be.concat(&[&e, &a, &b, &ctx, &q])?;
-            drop((a, b, e, q));
-            let x = l.cat[0].same(be, &x, Activation::Gelu)?;
-            let x = l.cat[1].same(be, &x, Activation::None)?;
-            let x = l.unet.forward(be, &x)?.z0;
-            for k in 0..2 {
-                let hx = be.concat(&[&hidden, &x])?;
-                let z = l.gru.z[k].same(be, &hx, Activation::Sigmoid)?;
-                let r = l.gru.r[k].same(be, &hx, Activation::Sigmoid)?;
-                drop(hx);
-                let rh = be.mul(r, &hidden)?;
-                let rhx = be.concat(&[&rh, &x])?;
-                drop(rh);
-                let q = l.gru.q[k].same(be, &rhx, Activation::Tanh)?;
-                hidden = be.gru_mix(hidden, &z, &q)?;
-            }
+            // The refinement head (3x3 reach 3 rows), banded.
+            let x = bands.run(be, [1, c, h4, w4], 256 + 3 * c, 3, |lo, hi| {
+                let sl = |t: &B::Tensor| be.slice_rows(t, lo, hi);
+                let a = l.corr1[0].same(be, &be.scale(&sl(&corr1)?, 1.0 / 16.0)?, Activation::Gelu)?;
+                let a = l.corr1[1].same(be, &a, Activation::None)?;
+                let b = l.corr2[0].same(be, &be.scale(&sl(&corr2)?, 1.0 / 16.0)?, Activation::Gelu)?;
+                let b = l.corr2[1].same(be, &b, Activation::None)?;
+                let e = l.disp[0].same(be, &be.scale(&sl(&disp)?, 0.01)?, Activation::Gelu)?;
+                let e = l.disp[1].same(be, &e, Activation::None)?;
+                let q = l.conf_occ[0].same(be, &sl(&logits)?, Activation::Gelu)?;
+                let q = l.conf_occ[1].same(be, &q, Activation::None)?;
+                let x = be.concat(&[&e, &a, &b, &sl(&ctx)?, &q])?;
+                drop((a, b, e, q));
+                let x = l.cat[0].same(be, &x, Activation::Gelu)?;
+                l.cat[1].same(be, &x, Activation::None)
+            })?;
+            drop((corr1, corr2));
+            let x = l.unet.forward(be, &x, bands)?.z0;
+            // The ConvGRU: 3x1 then 1x3 convolutions, q after r: 2 rows of reach.
+            hidden = bands.run(be, [1, c, h4, w4], 6 * c, 2, |lo, hi| {
+                let mut hidden = be.slice_rows(&hidden, lo, hi)?;
+                let x = be.slice_rows(&x, lo, hi)?;
+                for k in 0..2 {
+                    let hx = be.concat(&[&hidden, &x])?;
+                    let z = l.gru.z[k].same(be, &hx, Activation::Sigmoid)?;
+                    let r = l.gru.r[k].same(be, &hx, Activation::Sigmoid)?;
+                    drop(hx);
+                    let rh = be.mul(r, &hidden)?;
+                    let rhx = be.concat(&[&rh, &x])?;
+                    drop(rh);
+                    let q = l.gru.q[k].same(be, &rhx, Activation::Tanh)?;
+                    hidden = be.gru_mix(hidden, &z, &q)?;
+                }
+                Ok(hidden)
+            })?;
+            drop(x);
             rec.tap(&name("hidden"), &hidden);
-            let delta = l.disp_update[0].same(be, &hidden, Activation::Gelu)?;
-            let delta = l.disp_update[1].same(be, &delta, Activation::None)?;
-            let dcdo = l.conf_occ_update[0].same(be, &hidden, Activation::Gelu)?;
-            let dcdo = l.conf_occ_update[1].same(be, &dcdo, Activation::None)?;
+            // Disparity and confidence/occlusion updates (two 3x3 each), banded.
+            let updates = bands.run(be, [1, 3, h4, w4], 3 * c, 2, |lo, hi| {
+                let hs = be.slice_rows(&hidden, lo, hi)?;
+                let delta = l.disp_update[0].same(be, &hs, Activation::Gelu)?;
+                let delta = l.disp_update[1].same(be, &delta, Activation::None)?;
+                let dcdo = l.conf_occ_update[0].same(be, &hs, Activation::Gelu)?;
+                let dcdo = l.conf_occ_update[1].same(be, &dcdo, Activation::None)?;
+                be.concat(&[&delta, &dcdo])
+            })?;
+            let delta = be.slice_channels(&updates, 0, 1)?;
+            let dcdo = be.slice_channels(&updates, 1, 2)?;
+            drop(updates);
             let step = be.local_update(&disp, &delta, &dcdo, &logits, clamp)?;
             rec.tap(&name("disp_raw"), &step.disparity_raw);
             rec.tap(&name("conf"), &step.confidence);

@@ -1,5 +1,6 @@
 //! The U-Net of NETWORK.md §2 and the multi-resolution transformer of §3.
 
+use super::band::Bands;
 use super::layers::{Conv, ConvBlock, FeatureFusion, GridBlock, RowBlock};
 use super::params::{LoadResult, ParamSource, Prefix, try_array};
 use crate::backend::{Activation, Backend, BackendError};
@@ -64,19 +65,19 @@ impl<W> UNet<W> {
         Ok(Self { resample, concat, enc, dec, enc3s, dec3s })
     }
 
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor) -> Result<Levels<B::Tensor>> {
-        let z0 = self.enc[0].forward(be, z)?;
-        let z1 = self.enc[1].forward(be, &self.resample.down(be, 0, &z0)?)?;
-        let z2 = self.enc[2].forward(be, &self.resample.down(be, 1, &z1)?)?;
+    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor, bands: Bands) -> Result<Levels<B::Tensor>> {
+        let z0 = self.enc[0].forward(be, z, bands)?;
+        let z1 = self.enc[1].forward(be, &self.resample.down(be, 0, &z0)?, bands)?;
+        let z2 = self.enc[2].forward(be, &self.resample.down(be, 1, &z1)?, bands)?;
         let mut z3 = self.resample.down(be, 2, &z2)?;
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
         }
-        let y2 = self.dec[2].forward(be, &self.concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?)?)?;
+        let y2 = self.dec[2].forward(be, &self.concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?, bands)?, bands)?;
         drop(z2);
-        let y1 = self.dec[1].forward(be, &self.concat[1].forward(be, &z1, &self.resample.up(be, 1, &y2)?)?)?;
+        let y1 = self.dec[1].forward(be, &self.concat[1].forward(be, &z1, &self.resample.up(be, 1, &y2)?, bands)?, bands)?;
         drop(z1);
-        let y0 = self.dec[0].forward(be, &self.concat[0].forward(be, &z0, &self.resample.up(be, 0, &y1)?)?)?;
+        let y0 = self.dec[0].forward(be, &self.concat[0].forward(be, &z0, &self.resample.up(be, 0, &y1)?, bands)?, bands)?;
         Ok(Levels { z0: y0, z1: y1, z2: y2, z3 })
     }
 }
@@ -107,20 +108,25 @@ impl<W> Mrt<W> {
         Ok(Self { resample, down_concat, up_concat, enc, dec, enc3s, dec3s })
     }
 
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: Levels<B::Tensor>) -> Result<Levels<B::Tensor>> {
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        z: Levels<B::Tensor>,
+        bands: Bands,
+    ) -> Result<Levels<B::Tensor>> {
         let Levels { z0, z1, z2, z3 } = z;
-        let z0 = self.enc[0].forward(be, z0)?;
-        let z1 = self.down_concat[0].forward(be, &z1, &self.resample.down(be, 0, &z0)?)?;
-        let z1 = self.enc[1].forward(be, z1)?;
-        let z2 = self.down_concat[1].forward(be, &z2, &self.resample.down(be, 1, &z1)?)?;
-        let z2 = self.enc[2].forward(be, z2)?;
-        let mut z3 = self.down_concat[2].forward(be, &z3, &self.resample.down(be, 2, &z2)?)?;
+        let z0 = self.enc[0].forward(be, z0, bands)?;
+        let z1 = self.down_concat[0].forward(be, &z1, &self.resample.down(be, 0, &z0)?, bands)?;
+        let z1 = self.enc[1].forward(be, z1, bands)?;
+        let z2 = self.down_concat[1].forward(be, &z2, &self.resample.down(be, 1, &z1)?, bands)?;
+        let z2 = self.enc[2].forward(be, z2, bands)?;
+        let mut z3 = self.down_concat[2].forward(be, &z3, &self.resample.down(be, 2, &z2)?, bands)?;
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
         }
-        let z2 = self.dec[2].forward(be, self.up_concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?)?)?;
-        let z1 = self.dec[1].forward(be, self.up_concat[1].forward(be, &z1, &self.resample.up(be, 1, &z2)?)?)?;
-        let z0 = self.dec[0].forward(be, self.up_concat[0].forward(be, &z0, &self.resample.up(be, 0, &z1)?)?)?;
+        let z2 = self.dec[2].forward(be, self.up_concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?, bands)?, bands)?;
+        let z1 = self.dec[1].forward(be, self.up_concat[1].forward(be, &z1, &self.resample.up(be, 1, &z2)?, bands)?, bands)?;
+        let z0 = self.dec[0].forward(be, self.up_concat[0].forward(be, &z0, &self.resample.up(be, 0, &z1)?, bands)?, bands)?;
         Ok(Levels { z0, z1, z2, z3 })
     }
 }

@@ -162,6 +162,14 @@ impl Backend for CpuBackend {
     fn write_rows(&self, dst: &mut CpuTensor, src: &CpuTensor, batch: usize, row0: usize) -> Result<(), BackendError> {
         let [n, c, h, w] = dst.shape;
         let [sn, sc, sh, sw] = src.shape;
+        if sn == n && n > 1 && batch == 0 {
+            // Same batch: every image's rows.
+            for img in 0..n {
+                let one = self.batch_item(src, img)?;
+                self.write_rows(dst, &one, img, row0)?;
+            }
+            return Ok(());
+        }
         if sn != 1 || sc != c || sw != w || batch >= n || row0 + sh > h {
             return Err(BackendError::Shape(format!(
                 "write rows {row0}.. of {:?} into image {batch} of {:?}",

@@ -130,9 +130,22 @@ pub(crate) fn conv2d(
                         continue;
                     }
                     let src = &plane[iy as usize * wd..(iy as usize + 1) * wd];
-                    for (ox, v) in out_row.iter_mut().enumerate() {
-                        let ix = (ox * stride + kx) as isize - pad.1 as isize;
-                        *v = if ix < 0 || ix >= wd as isize { 0.0 } else { src[ix as usize] };
+                    // Output columns whose input column ox·s + kx − pw lies inside the row.
+                    let first = pad.1.saturating_sub(kx).div_ceil(stride).min(wo);
+                    let last = if wd + pad.1 > kx { ((wd - 1 + pad.1 - kx) / stride + 1).min(wo) } else { 0 };
+                    let last = last.max(first);
+                    out_row[..first].fill(0.0);
+                    out_row[last..].fill(0.0);
+                    if last == first {
+                        continue;
+                    }
+                    let ix0 = first * stride + kx - pad.1;
+                    if stride == 1 {
+                        out_row[first..last].copy_from_slice(&src[ix0..ix0 + (last - first)]);
+                    } else {
+                        for (v, ix) in out_row[first..last].iter_mut().zip((ix0..).step_by(stride)) {
+                            *v = src[ix];
+                        }
                     }
                 }
             });
