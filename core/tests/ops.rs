@@ -12,10 +12,15 @@
 //! `backend_suite!` at the bottom instantiates the whole suite for one backend;
 //! another backend adds one line.
 //!
-//! Tolerances: unless a test says otherwise an f32 result `a` must satisfy
-//! `|a − ref| ≤ rtol·(1 + max|ref|)` over the whole tensor with `rtol = 1e-5`
-//! (a few ulps of f32 accumulated over sums of up to a few hundred terms);
-//! pure data movement (concat, slices, batch items, a ReLU) must be exact.
+//! Tolerances: an f32 result `a` must satisfy `|a − ref| ≤ rtol·(1 + max|ref|)`
+//! over the whole tensor with `rtol = 1e-5` (a few ulps of f32 accumulated over
+//! sums of up to a few hundred terms; the CPU backend stays near 1e-6) unless
+//! a test says otherwise: single roundings (add, mul, scale, the merges) use
+//! 1e-7, pooling and upsampling 1e-6, attention with scores beyond exp's f32
+//! range 1e-4 (justified there); pure data movement (concat, slices, batch
+//! items, ReLU, the mask) must be exact. The global matching leaves out the
+//! disparity/confidence of pixels whose top-2 probabilities are within 1e-3
+//! relative (a legitimate argmax flip, NETWORK.md §8), at most 5% of them.
 
 use s2m2_core::HostTensor;
 use s2m2_core::backend::{Activation, AttentionLayout, AttentionWeights, Backend};
@@ -116,7 +121,10 @@ fn close_where(what: &str, got: &[f32], want: &[f64], rtol: f64, keep: Option<&[
         let bad = got
             .iter()
             .zip(want)
-            .filter(|&(&g, &w)| !((g as f64 - w).abs() <= tol))
+            .filter(|&(&g, &w)| {
+                let e = (g as f64 - w).abs();
+                e.is_nan() || e > tol
+            })
             .count();
         panic!(
             "{what}: {bad} of {} values off; worst at flat index {i}: got {}, want {}, error {e:.3e} > tolerance {tol:.3e}",
@@ -142,8 +150,40 @@ fn exact(what: &str, got: &[f32], want: &[f32]) {
     }
 }
 
-fn expect_err<T>(what: &str, r: Result<T, s2m2_core::backend::BackendError>) {
-    assert!(r.is_err(), "{what}: expected an error, got Ok");
+/// Operations expected to fail with an `Err`: a wrong `Ok` or a panic is
+/// recorded (panics are caught so that one report lists every failure).
+#[derive(Default)]
+struct ErrChecks(Vec<String>);
+
+impl ErrChecks {
+    fn expect_err<T>(
+        &mut self,
+        what: &str,
+        f: impl FnOnce() -> Result<T, s2m2_core::backend::BackendError>,
+    ) {
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+            Ok(Err(_)) => {}
+            Ok(Ok(_)) => self.0.push(format!("{what}: returned Ok")),
+            Err(payload) => {
+                let msg = payload
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| payload.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_default();
+                self.0
+                    .push(format!("{what}: panicked instead of returning Err ({msg})"));
+            }
+        }
+    }
+
+    fn finish(self, test: &str) {
+        assert!(
+            self.0.is_empty(),
+            "{test}: {} checks failed:\n  {}",
+            self.0.len(),
+            self.0.join("\n  ")
+        );
+    }
 }
 
 const RTOL: f64 = 1e-5;
@@ -469,8 +509,8 @@ fn conv2d_bands<B: Backend>(be: &B) {
         Activation::Gelu,
     );
     run_conv(be, &mut rng, c, 1.0, RTOL);
-    // Stride 2 over several bands too: k = 576, 81 output columns, 89 rows per band, 100 rows.
-    // (Output 100x81 from 200x161.)
+    // Stride 2 over several bands too: 200x161 → 100x81 output, k·81 = 46 656
+    // floats per row, 89 rows per band, so 2 bands (89 + 11).
     let c = cc(
         1,
         64,
@@ -567,7 +607,6 @@ fn conv_t_inputs(
     let ws = (3.0 / (ci * k * k) as f64).sqrt();
     let wv = rng.vec(ci * co * k * k, -ws, ws);
     let bv = rng.vec(co, -0.5, 0.5);
-    let _ = (n, h, w);
     (x, wv, bv)
 }
 
@@ -1117,14 +1156,16 @@ struct AttnParams {
     pe: Option<(Vec<f32>, Vec<f32>)>,
 }
 
-fn attn_params(rng: &mut Rng, d: usize, heads: usize, pe: bool) -> AttnParams {
+/// `qk_gain` scales the q and k weights: 1 gives scores of std ≈ 6 (a
+/// softmax far from uniform but not one-hot).
+fn attn_params(rng: &mut Rng, d: usize, heads: usize, pe: bool, qk_gain: f64) -> AttnParams {
     let hd = d / heads;
-    // q and k a little larger than 1/√d so that the softmax is far from uniform.
     let s = (3.0 / d as f64).sqrt();
+    let sq = 2.5 * s * qk_gain;
     AttnParams {
         heads,
-        q: rng.vec(d * d, -2.5 * s, 2.5 * s),
-        k: rng.vec(d * d, -2.5 * s, 2.5 * s),
+        q: rng.vec(d * d, -sq, sq),
+        k: rng.vec(d * d, -sq, sq),
         v: rng.vec(d * d, -s, s),
         vb: rng.vec(d, -0.5, 0.5),
         proj: rng.vec(d * d, -s, s),
@@ -1253,15 +1294,65 @@ fn run_attention<B: Backend>(
     cross: bool,
     pe: bool,
 ) {
-    let what = format!("attention {shape:?} heads {heads} {layout:?} cross {cross} pe {pe}");
+    run_attention_with(be, rng, shape, heads, layout, cross, pe, 1.0, RTOL);
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_attention_with<B: Backend>(
+    be: &B,
+    rng: &mut Rng,
+    shape: [usize; 4],
+    heads: usize,
+    layout: AttentionLayout,
+    cross: bool,
+    pe: bool,
+    qk_gain: f64,
+    rtol: f64,
+) {
+    let what = format!(
+        "attention {shape:?} heads {heads} {layout:?} cross {cross} pe {pe} qk gain {qk_gain}"
+    );
     let d = shape[1];
     // x is already layer-normed in the network: O(1) values
     let x = rng.vec(shape.iter().product(), -1.7, 1.7);
-    let p = attn_params(rng, d, heads, pe);
+    let p = attn_params(rng, d, heads, pe, qk_gain);
     let w = attn_weights(be, &p, d);
     let y = ok(&what, be.attention(&up(be, shape, &x), &w, layout, cross));
     let want = attention_ref(&x, shape, &p, layout, cross);
-    close(&what, &down(be, &y, shape, &what), &want, RTOL);
+    let err = close(&what, &down(be, &y, shape, &what), &want, rtol);
+    println!("{what}: rel error {err:.1e}");
+}
+
+/// Scores beyond exp's f32 range (qk gain 3: score std ≈ 56, so maxima pass
+/// 88.7 where e^x overflows f32): the softmax must subtract the maximum.
+/// Tolerance 1e-4, looser than the default: a score of ~150 is known in f32
+/// only to ~1e-5 absolute, which exp turns into that relative error of the
+/// weights (the CPU backend reaches 1.1e-6; a backend that reassociates the
+/// dot products may reach more).
+fn attention_large_scores<B: Backend>(be: &B) {
+    let mut rng = Rng::new(33);
+    run_attention_with(
+        be,
+        &mut rng,
+        [2, 8, 3, 9],
+        1,
+        AttentionLayout::Row,
+        true,
+        false,
+        3.0,
+        1e-4,
+    );
+    run_attention_with(
+        be,
+        &mut rng,
+        [1, 16, 4, 5],
+        2,
+        AttentionLayout::Grid,
+        false,
+        true,
+        3.0,
+        1e-4,
+    );
 }
 
 fn attention_row<B: Backend>(be: &B) {
@@ -2145,6 +2236,34 @@ fn convex_combine<B: Backend>(be: &B) {
             RTOL,
         );
     }
+    // Large logits (±300 around each pixel's own level) overflow or underflow
+    // `exp` in f32 unless the softmax subtracts the maximum.
+    let (h, w, factor) = (3, 4, 4);
+    let (mh, mw) = (h * factor, w * factor);
+    let map = rng.vec(h * w, -2.0, 10.0);
+    let mut mask = rng.vec(9 * mh * mw, -5.0, 5.0);
+    for px in 0..mh * mw {
+        let level = if px % 2 == 0 { 300.0 } else { -300.0 };
+        for k in 0..9 {
+            mask[k * mh * mw + px] += level;
+        }
+    }
+    let outs = ok(
+        "convex_combine large logits",
+        be.convex_combine(
+            &[&up(be, [1, 1, h, w], &map)],
+            &[4.0],
+            &up(be, [1, 9, mh, mw], &mask),
+            factor,
+        ),
+    );
+    let want = convex_ref(&map, 4.0, [h, w], &mask, factor);
+    close(
+        "convex_combine large logits",
+        &down(be, &outs[0], [1, 1, mh, mw], "convex large"),
+        &want,
+        RTOL,
+    );
 }
 
 // ---------------------------------------------------------------------------
@@ -2152,144 +2271,172 @@ fn convex_combine<B: Backend>(be: &B) {
 
 fn shape_errors<B: Backend>(be: &B) {
     let mut rng = Rng::new(31);
+    let mut chk = ErrChecks::default();
     let mut t = |shape: [usize; 4]| up(be, shape, &rng.vec(shape.iter().product(), -1.0, 1.0));
     let a = t([1, 2, 3, 4]);
     let b = t([1, 2, 4, 3]);
     let c = t([1, 3, 3, 4]);
     let d = t([2, 2, 3, 4]);
     let e = t([1, 2, 5, 4]);
-    expect_err(
-        "upload of the wrong length",
-        be.upload([1, 2, 3, 4], vec![0.0; 23]),
-    );
-    expect_err("add of different shapes", be.add(t([1, 2, 3, 4]), &b));
-    expect_err("add of different batches", be.add(t([1, 2, 3, 4]), &d));
-    expect_err("mul of different shapes", be.mul(t([1, 2, 3, 4]), &c));
+    chk.expect_err("upload of the wrong length", || {
+        be.upload([1, 2, 3, 4], vec![0.0; 23])
+    });
+    chk.expect_err("add of different shapes", || be.add(t([1, 2, 3, 4]), &b));
+    chk.expect_err("add of different batches", || be.add(t([1, 2, 3, 4]), &d));
+    chk.expect_err("mul of different shapes", || be.mul(t([1, 2, 3, 4]), &c));
     let w334 = wt(be, &[4, 5, 3, 3], &[0.1; 4 * 5 * 9]);
-    expect_err(
-        "conv2d with wrong input channels",
-        be.conv2d(&a, &w334, None, 1, (1, 1), Activation::None),
-    );
+    chk.expect_err("conv2d with wrong input channels", || {
+        be.conv2d(&a, &w334, None, 1, (1, 1), Activation::None)
+    });
     let w234 = wt(be, &[4, 2, 3, 3], &[0.1; 4 * 2 * 9]);
     let bad_bias = wt(be, &[3], &[0.0; 3]);
-    expect_err(
-        "conv2d with a bias of the wrong length",
-        be.conv2d(&a, &w234, Some(&bad_bias), 1, (1, 1), Activation::None),
-    );
+    chk.expect_err("conv2d with a bias of the wrong length", || {
+        be.conv2d(&a, &w234, Some(&bad_bias), 1, (1, 1), Activation::None)
+    });
     let wt_bad = wt(be, &[3, 4, 3, 3], &[0.1; 3 * 4 * 9]);
-    expect_err(
-        "conv_transpose2d with wrong input channels",
-        be.conv_transpose2d(&a, &wt_bad, None, 1, 1, Activation::None),
-    );
+    chk.expect_err("conv_transpose2d with wrong input channels", || {
+        be.conv_transpose2d(&a, &wt_bad, None, 1, 1, Activation::None)
+    });
     let lin = wt(be, &[4, 3], &[0.1; 12]);
-    expect_err(
-        "linear with wrong input channels",
-        be.linear(&a, &lin, None, Activation::None),
-    );
-    expect_err("concat of different heights", be.concat(&[&a, &e]));
-    expect_err("concat of different widths", be.concat(&[&a, &b]));
-    expect_err("concat of different batches", be.concat(&[&a, &d]));
-    expect_err("concat of nothing", be.concat(&[]));
-    expect_err("slice_channels past the end", be.slice_channels(&a, 1, 2));
-    expect_err("batch_item past the end", be.batch_item(&d, 2));
+    chk.expect_err("linear with wrong input channels", || {
+        be.linear(&a, &lin, None, Activation::None)
+    });
+    chk.expect_err("concat of different heights", || be.concat(&[&a, &e]));
+    chk.expect_err("concat of different widths", || be.concat(&[&a, &b]));
+    chk.expect_err("concat of different batches", || be.concat(&[&a, &d]));
+    chk.expect_err("concat of nothing", || be.concat(&[]));
+    chk.expect_err("slice_channels past the end", || {
+        be.slice_channels(&a, 1, 2)
+    });
+    chk.expect_err("batch_item past the end", || be.batch_item(&d, 2));
     let g12 = wt(be, &[12], &[1.0; 12]);
     let gn = t([1, 12, 2, 2]);
-    expect_err(
-        "group_norm with channels not divisible by groups",
-        be.group_norm(gn, 8, &g12, &g12),
-    );
+    chk.expect_err("group_norm with channels not divisible by groups", || {
+        be.group_norm(gn, 8, &g12, &g12)
+    });
     let g3 = wt(be, &[3], &[1.0; 3]);
-    expect_err(
-        "layer_norm with affine of the wrong length",
-        be.layer_norm(&a, Some((&g3, &g3))),
-    );
-    expect_err(
-        "gate_mix of different shapes",
-        be.gate_mix(t([1, 2, 3, 4]), &a, &b, &a),
-    );
-    expect_err(
-        "gru_mix of different shapes",
-        be.gru_mix(t([1, 2, 3, 4]), &a, &c),
-    );
-    let p = attn_params(&mut Rng::new(1), 8, 2, false);
+    chk.expect_err("layer_norm with affine of the wrong length", || {
+        be.layer_norm(&a, Some((&g3, &g3)))
+    });
+    chk.expect_err("gate_mix of different shapes", || {
+        be.gate_mix(t([1, 2, 3, 4]), &a, &b, &a)
+    });
+    chk.expect_err("gru_mix of different shapes", || {
+        be.gru_mix(t([1, 2, 3, 4]), &a, &c)
+    });
+    let p = attn_params(&mut Rng::new(1), 8, 2, false, 1.0);
     let aw = attn_weights(be, &p, 8);
     let x8 = t([1, 8, 2, 3]);
-    expect_err(
-        "cross attention of one image",
-        be.attention(&x8, &aw, AttentionLayout::Grid, true),
-    );
-    let p3 = attn_params(&mut Rng::new(1), 8, 3, false);
+    chk.expect_err("cross attention of one image", || {
+        be.attention(&x8, &aw, AttentionLayout::Grid, true)
+    });
+    let p3 = attn_params(&mut Rng::new(1), 8, 3, false, 1.0);
     let aw3 = attn_weights(be, &p3, 8);
-    expect_err(
-        "attention with heads not dividing channels",
-        be.attention(&x8, &aw3, AttentionLayout::Row, false),
-    );
-    expect_err(
-        "global_matching of different shapes",
-        be.global_matching(&a, &b, false, false, &[]),
-    );
-    expect_err(
-        "global_matching of different channels",
-        be.global_matching(&a, &c, false, false, &[]),
-    );
-    expect_err(
-        "global_matching of a batch of 2",
-        be.global_matching(&d, &d, false, false, &[]),
-    );
+    chk.expect_err("attention with heads not dividing channels", || {
+        be.attention(&x8, &aw3, AttentionLayout::Row, false)
+    });
+    chk.expect_err("global_matching of different shapes", || {
+        be.global_matching(&a, &b, false, false, &[])
+    });
+    chk.expect_err("global_matching of different channels", || {
+        be.global_matching(&a, &c, false, false, &[])
+    });
+    chk.expect_err("global_matching of a batch of 2", || {
+        be.global_matching(&d, &d, false, false, &[])
+    });
     let disp_bad = t([1, 1, 3, 3]);
-    expect_err(
-        "correlation with a disparity of the wrong size",
-        be.correlation(&a, &a, &disp_bad),
-    );
-    expect_err(
-        "correlation of different shapes",
-        be.correlation(&a, &b, &t([1, 1, 3, 4])),
-    );
+    chk.expect_err("correlation with a disparity of the wrong size", || {
+        be.correlation(&a, &a, &disp_bad)
+    });
+    chk.expect_err("correlation of different shapes", || {
+        be.correlation(&a, &b, &t([1, 1, 3, 4]))
+    });
     let m34 = t([1, 1, 3, 4]);
     let m43 = t([1, 1, 4, 3]);
-    expect_err(
-        "global_refine_input of different sizes",
-        be.global_refine_input(&m34, &m43),
-    );
-    expect_err(
-        "global_refine_input of a 2-channel map",
-        be.global_refine_input(&a, &a),
-    );
-    expect_err(
-        "global_refine_merge of different sizes",
-        be.global_refine_merge(&m34, &m34, &m43, true),
-    );
-    expect_err(
-        "confidence_logits of different sizes",
-        be.confidence_logits(&m34, &m43),
-    );
+    chk.expect_err("global_refine_input of different sizes", || {
+        be.global_refine_input(&m34, &m43)
+    });
+    chk.expect_err("global_refine_input of a 2-channel map", || {
+        be.global_refine_input(&a, &a)
+    });
+    chk.expect_err("global_refine_merge of different sizes", || {
+        be.global_refine_merge(&m34, &m34, &m43, true)
+    });
+    chk.expect_err("confidence_logits of different sizes", || {
+        be.confidence_logits(&m34, &m43)
+    });
     let two34 = t([1, 2, 3, 4]);
     let two43 = t([1, 2, 4, 3]);
-    expect_err(
-        "local_update with wrong update maps",
-        be.local_update(&m34, &m34, &two43, &two34, true),
-    );
-    expect_err(
-        "local_update with wrong delta",
-        be.local_update(&m34, &m43, &two34, &two34, true),
-    );
+    chk.expect_err("local_update with wrong update maps", || {
+        be.local_update(&m34, &m34, &two43, &two34, true)
+    });
+    chk.expect_err("local_update with wrong delta", || {
+        be.local_update(&m34, &m43, &two34, &two34, true)
+    });
     let mask = t([1, 9, 12, 16]);
-    expect_err(
-        "convex_combine with a mask of the wrong size",
-        be.convex_combine(&[&m34], &[1.0], &mask, 2),
-    );
-    expect_err(
-        "convex_combine with a mask of 8 channels",
-        be.convex_combine(&[&m34], &[1.0], &t([1, 8, 12, 16]), 4),
-    );
-    expect_err(
-        "convex_combine with scales missing",
-        be.convex_combine(&[&m34, &m34], &[1.0], &mask, 4),
-    );
-    expect_err(
-        "convex_combine of maps of different sizes",
-        be.convex_combine(&[&m34, &m43], &[1.0, 1.0], &mask, 4),
-    );
+    chk.expect_err("convex_combine with a mask of the wrong size", || {
+        be.convex_combine(&[&m34], &[1.0], &mask, 2)
+    });
+    chk.expect_err("convex_combine with a mask of 8 channels", || {
+        be.convex_combine(&[&m34], &[1.0], &t([1, 8, 12, 16]), 4)
+    });
+    chk.expect_err("convex_combine with scales missing", || {
+        be.convex_combine(&[&m34, &m34], &[1.0], &mask, 4)
+    });
+    chk.expect_err("convex_combine of maps of different sizes", || {
+        be.convex_combine(&[&m34, &m43], &[1.0, 1.0], &mask, 4)
+    });
+    chk.finish("shape_errors");
+}
+
+/// Attention weights whose shapes do not fit the input must give an `Err`:
+/// `q`, `k`, `v` are `[d, d]`, `v_bias` `[d]`, `proj` `[d, d]`, `pe_proj`
+/// `[d/heads, 32]` with a bias of `d/heads`.
+fn attention_weight_shapes<B: Backend>(be: &B) {
+    let mut chk = ErrChecks::default();
+    let (d, heads) = (8, 2);
+    let x = up(be, [2, d, 2, 3], &Rng::new(34).vec(2 * d * 6, -1.0, 1.0));
+    let mut rng = Rng::new(36);
+    // (what, slot: 0 q, 1 k, 2 v (with a bias that fits it), 3 proj, 4 pe_proj; rows, cols)
+    let cases = [
+        ("q of [4, 8]", 0, 4, 8),
+        ("q of [16, 8]", 0, 16, 8),
+        ("k of [4, 8]", 1, 4, 8),
+        ("k of [16, 8]", 1, 16, 8),
+        ("v of [4, 8]", 2, 4, 8),
+        ("v of [16, 8]", 2, 16, 8),
+        ("proj of [8, 4]", 3, 8, 4),
+        ("pe_proj of [8, 32]", 4, 8, 32),
+    ];
+    for (what, slot, rows, cols) in cases {
+        for (layout, cross) in [
+            (AttentionLayout::Row, false),
+            (AttentionLayout::Grid, true),
+            (AttentionLayout::Grid, false),
+        ] {
+            if slot == 4 && layout == AttentionLayout::Row {
+                continue; // no position term on rows
+            }
+            let p = attn_params(&mut Rng::new(35), d, heads, slot == 4, 1.0);
+            let mut w = attn_weights(be, &p, d);
+            let bad = wt(be, &[rows, cols], &rng.vec(rows * cols, -0.3, 0.3));
+            match slot {
+                0 => w.q = bad,
+                1 => w.k = bad,
+                2 => {
+                    w.v = bad;
+                    w.v_bias = wt(be, &[rows], &vec![0.1; rows]);
+                }
+                3 => w.proj = bad,
+                _ => w.position = Some((bad, wt(be, &[rows], &vec![0.1; rows]))),
+            }
+            chk.expect_err(
+                &format!("attention {layout:?} cross {cross} with {what}"),
+                || be.attention(&x, &w, layout, cross),
+            );
+        }
+    }
+    chk.finish("attention_weight_shapes");
 }
 
 // ---------------------------------------------------------------------------
@@ -2319,6 +2466,7 @@ macro_rules! backend_suite {
             attention_grid,
             attention_grid_position,
             attention_grid_blocks,
+            attention_large_scores,
             global_matching,
             global_matching_negative,
             global_matching_pinned,
@@ -2330,6 +2478,7 @@ macro_rules! backend_suite {
             local_update,
             convex_combine,
             shape_errors,
+            attention_weight_shapes,
         ]);
     };
     (@tests $name:ident, $backend:expr, [$($test:ident),* $(,)?]) => {

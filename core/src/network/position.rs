@@ -20,6 +20,7 @@ pub fn linspace_f32(start: f32, end: f32, steps: usize) -> Vec<f32> {
 }
 
 /// `sin(3.1415u)/(3.1415u)`, 1 near 0 (the reference's constant, not π).
+#[allow(clippy::approx_constant)]
 fn sinc(u: f32) -> f32 {
     if u.abs() < 1e-6 {
         1.0

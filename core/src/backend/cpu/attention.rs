@@ -17,8 +17,8 @@ const SCORE_BUDGET: usize = 1 << 18;
 /// `y = W·x (+ b)` over the channels of every pixel; `W` is `[out, in]` or `[out, in, 1, 1]`.
 pub(crate) fn linear(x: &CpuTensor, w: &HostTensor, b: Option<&HostTensor>) -> Result<CpuTensor, BackendError> {
     let [n, ci, h, wd] = x.shape;
-    let co = w.shape[0];
-    if w.data.len() != co * ci {
+    let co = w.shape.first().copied().unwrap_or(0);
+    if co == 0 || w.data.len() != co * ci {
         return Err(BackendError::Shape(format!("linear: weight {:?} for {ci} input channels", w.shape)));
     }
     let hw = h * wd;
@@ -59,6 +59,14 @@ pub(crate) fn attention(
     }
     if w.heads == 0 || d % w.heads != 0 {
         return Err(BackendError::Shape(format!("attention: {d} channels in {} heads", w.heads)));
+    }
+    for (name, t) in [("q", &w.q), ("k", &w.k), ("v", &w.v), ("proj", &w.proj)] {
+        if t.shape.first() != Some(&d) || t.data.len() != d * d {
+            return Err(BackendError::Shape(format!("attention {name} weight {:?} for {d} channels", t.shape)));
+        }
+    }
+    if w.v_bias.data.len() != d {
+        return Err(BackendError::Shape(format!("attention v bias of {} for {d} channels", w.v_bias.data.len())));
     }
     let q = linear(x, &w.q, None)?;
     let k = linear(x, &w.k, None)?;
