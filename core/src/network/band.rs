@@ -52,6 +52,33 @@ impl Bands {
     }
 }
 
+impl Bands {
+    /// Replaces `z` band by band with `f(lo, hi, rows)`, for chains that only mix
+    /// pixels within a row (no halo): each band's input is read before its
+    /// rows are overwritten, so no second full-size tensor exists.
+    pub fn map_rows_in_place<B: Backend>(
+        &self,
+        be: &B,
+        mut z: B::Tensor,
+        channels: usize,
+        mut f: impl FnMut(usize, usize, B::Tensor) -> Result<B::Tensor, BackendError>,
+    ) -> Result<B::Tensor, BackendError> {
+        let [n, _, h, w] = be.shape(&z);
+        let band = self.rows(channels * n, w, 1, h);
+        if band >= h {
+            return f(0, h, z);
+        }
+        let mut a = 0;
+        while a < h {
+            let b = (a + band).min(h);
+            let out = f(a, b, be.slice_rows(&z, a, b)?)?;
+            be.write_rows(&mut z, &out, 0, a)?;
+            a = b;
+        }
+        Ok(z)
+    }
+}
+
 /// Output of `f` over all unit rows `0..total`, assembled band by band.
 ///
 /// `f(lo, hi)` computes the chain for unit rows `lo..hi` and returns a tensor

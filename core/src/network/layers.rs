@@ -108,6 +108,22 @@ impl<W> FeatureFusion<W> {
         })
     }
 
+    /// As [`FeatureFusion::forward`], consuming `a`: with 1x1 kernels each
+    /// band's result replaces the same rows of `a` in place.
+    pub fn forward_into<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        a: B::Tensor,
+        b: &B::Tensor,
+        bands: Bands,
+    ) -> Result<B::Tensor> {
+        if be.weight_shape(&self.gate0.weight)[2] != 1 {
+            return self.forward(be, &a, b, bands);
+        }
+        let channels = be.shape(&a)[1];
+        bands.map_rows_in_place(be, a, 6 * channels, |lo, hi, rows| self.whole(be, &rows, &be.slice_rows(b, lo, hi)?))
+    }
+
     fn whole<B: Backend<Weight = W>>(&self, be: &B, a: &B::Tensor, b: &B::Tensor) -> Result<B::Tensor> {
         let cat = be.concat(&[a, b])?;
         let g = self.gate0.same(be, &cat, Activation::Gelu)?;
@@ -235,8 +251,8 @@ impl<W> RowBlock<W> {
     /// Row attention only mixes pixels of one row (and the other image's same
     /// row), so bands of rows need no halo.
     pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor, bands: Bands) -> Result<B::Tensor> {
-        let shape = be.shape(&z);
-        bands.run(be, shape, 8 * shape[1], 0, |lo, hi| self.whole(be, be.slice_rows(&z, lo, hi)?))
+        let channels = be.shape(&z)[1];
+        bands.map_rows_in_place(be, z, 8 * channels, |_, _, rows| self.whole(be, rows))
     }
 
     fn whole<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor) -> Result<B::Tensor> {

@@ -275,8 +275,7 @@ impl<W: Send + Sync> Network<W> {
 
         // §3 pyramid and transformer.
         let bands = Bands { floats: rec.band_floats, single: rec.recording() };
-        let levels = self.pyramid.forward(be, &x4, bands)?;
-        drop(x4);
+        let levels = self.pyramid.forward(be, x4, bands)?;
         rec.tap("pyramid.4x", &levels.z0);
         rec.tap("pyramid.8x", &levels.z1);
         rec.tap("pyramid.16x", &levels.z2);
@@ -320,8 +319,7 @@ impl<W: Send + Sync> Network<W> {
             let feat = g.init0.same(be, &feat, Activation::Gelu)?;
             g.init2.same(be, &feat, Activation::None)
         })?;
-        let r = g.unet.forward(be, &feat, bands)?.z0;
-        drop(feat);
+        let r = g.unet.forward(be, feat, bands)?.z0;
         let update = bands.run(be, [1, 1, h4, w4], c, 1, |lo, hi| {
             g.out.same(be, &be.slice_rows(&r, lo, hi)?, Activation::None)
         })?;
@@ -368,7 +366,7 @@ impl<W: Send + Sync> Network<W> {
                 l.cat[1].same(be, &x, Activation::None)
             })?;
             drop((corr1, corr2));
-            let x = l.unet.forward(be, &x, bands)?.z0;
+            let x = l.unet.forward(be, x, bands)?.z0;
             // The ConvGRU: 3x1 then 1x3 convolutions, q after r: 2 rows of reach.
             hidden = bands.run(be, [1, c, h4, w4], 6 * c, 2, |lo, hi| {
                 let mut hidden = be.slice_rows(&hidden, lo, hi)?;

@@ -65,19 +65,25 @@ impl<W> UNet<W> {
         Ok(Self { resample, concat, enc, dec, enc3s, dec3s })
     }
 
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor, bands: Bands) -> Result<Levels<B::Tensor>> {
-        let z0 = self.enc[0].forward(be, z, bands)?;
+    /// Consumes its input and every skip tensor as soon as it is merged.
+    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor, bands: Bands) -> Result<Levels<B::Tensor>> {
+        let z0 = self.enc[0].forward(be, &z, bands)?;
+        drop(z);
         let z1 = self.enc[1].forward(be, &self.resample.down(be, 0, &z0)?, bands)?;
         let z2 = self.enc[2].forward(be, &self.resample.down(be, 1, &z1)?, bands)?;
         let mut z3 = self.resample.down(be, 2, &z2)?;
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
         }
-        let y2 = self.dec[2].forward(be, &self.concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?, bands)?, bands)?;
-        drop(z2);
-        let y1 = self.dec[1].forward(be, &self.concat[1].forward(be, &z1, &self.resample.up(be, 1, &y2)?, bands)?, bands)?;
-        drop(z1);
-        let y0 = self.dec[0].forward(be, &self.concat[0].forward(be, &z0, &self.resample.up(be, 0, &y1)?, bands)?, bands)?;
+        let merge = |level: usize, skip: B::Tensor, coarse: &B::Tensor| -> Result<B::Tensor> {
+            let up = self.resample.up(be, level, coarse)?;
+            let fused = self.concat[level].forward_into(be, skip, &up, bands)?;
+            drop(up);
+            self.dec[level].forward(be, &fused, bands)
+        };
+        let y2 = merge(2, z2, &z3)?;
+        let y1 = merge(1, z1, &y2)?;
+        let y0 = merge(0, z0, &y1)?;
         Ok(Levels { z0: y0, z1: y1, z2: y2, z3 })
     }
 }
@@ -115,18 +121,27 @@ impl<W> Mrt<W> {
         bands: Bands,
     ) -> Result<Levels<B::Tensor>> {
         let Levels { z0, z1, z2, z3 } = z;
+        // Each level is consumed when merged, so no stale copy outlives its use.
+        let down = |level: usize, skip: B::Tensor, fine: &B::Tensor| -> Result<B::Tensor> {
+            let down = self.resample.down(be, level, fine)?;
+            self.down_concat[level].forward_into(be, skip, &down, bands)
+        };
+        let up = |level: usize, skip: B::Tensor, coarse: &B::Tensor| -> Result<B::Tensor> {
+            let up = self.resample.up(be, level, coarse)?;
+            let fused = self.up_concat[level].forward_into(be, skip, &up, bands)?;
+            drop(up);
+            self.dec[level].forward(be, fused, bands)
+        };
         let z0 = self.enc[0].forward(be, z0, bands)?;
-        let z1 = self.down_concat[0].forward(be, &z1, &self.resample.down(be, 0, &z0)?, bands)?;
-        let z1 = self.enc[1].forward(be, z1, bands)?;
-        let z2 = self.down_concat[1].forward(be, &z2, &self.resample.down(be, 1, &z1)?, bands)?;
-        let z2 = self.enc[2].forward(be, z2, bands)?;
-        let mut z3 = self.down_concat[2].forward(be, &z3, &self.resample.down(be, 2, &z2)?, bands)?;
+        let z1 = self.enc[1].forward(be, down(0, z1, &z0)?, bands)?;
+        let z2 = self.enc[2].forward(be, down(1, z2, &z1)?, bands)?;
+        let mut z3 = down(2, z3, &z2)?;
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
         }
-        let z2 = self.dec[2].forward(be, self.up_concat[2].forward(be, &z2, &self.resample.up(be, 2, &z3)?, bands)?, bands)?;
-        let z1 = self.dec[1].forward(be, self.up_concat[1].forward(be, &z1, &self.resample.up(be, 1, &z2)?, bands)?, bands)?;
-        let z0 = self.dec[0].forward(be, self.up_concat[0].forward(be, &z0, &self.resample.up(be, 0, &z1)?, bands)?, bands)?;
+        let z2 = up(2, z2, &z3)?;
+        let z1 = up(1, z1, &z2)?;
+        let z0 = up(0, z0, &z1)?;
         Ok(Levels { z0, z1, z2, z3 })
     }
 }
