@@ -9,7 +9,7 @@ fn main() {
     let model = s2m2_core::Model::load(std::path::Path::new(&path)).expect("load");
     eprintln!("load {:?}", t.elapsed());
     let img: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8).collect();
-    let view = s2m2_core::RgbView { width: w, height: h, row_stride: w * 3, data: &img };
+    let view = s2m2_core::ImageView::rgb(w, h, &img);
     let t = Instant::now();
     let out = model.infer(view, view, &Default::default()).expect("infer");
     eprintln!("infer {:?}", t.elapsed());

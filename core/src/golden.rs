@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use safetensors::{Dtype, SafeTensors};
 
 use crate::backend::cpu::{CpuBackend, CpuTensor};
-use crate::model::{InferError, InferOptions, LoadError, Model, RgbView};
+use crate::model::{InferError, InferOptions, LoadError, Model, ImageView};
 use crate::network::position::PositionTables;
 
 /// Distance to a discontinuity below which a flip is legitimate (at least).
@@ -179,8 +179,8 @@ pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenRepor
     };
     let pinned = near_ties(&golden);
     let maps = model.infer_recorded(
-        RgbView { width: w, height: h, row_stride: 3 * w, data: &left },
-        RgbView { width: wr, height: hr, row_stride: 3 * wr, data: &right },
+        ImageView::rgb(w, h, &left),
+        ImageView::rgb(wr, hr, &right),
         &InferOptions::default(),
         Some(&mut record),
         &pinned,

@@ -12,6 +12,6 @@ pub mod padding;
 pub mod tensor;
 
 pub use backend::cpu::CpuBackend;
-pub use model::{DepthMaps, InferError, InferOptions, LoadError, Model, RgbView};
+pub use model::{DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes, PixelOrder};
 pub use network::NetworkConfig;
 pub use tensor::HostTensor;

@@ -35,8 +35,10 @@ pub enum InferError {
     SizeMismatch { left_w: usize, left_h: usize, right_w: usize, right_h: usize },
     #[error("image of {width}x{height} pixels: both sides must be at least 1")]
     Empty { width: usize, height: usize },
-    #[error("image buffer of {len} bytes is too short for {width}x{height} RGB with row stride {stride}")]
+    #[error("image buffer of {len} bytes is too short for {width}x{height} pixels with row stride {stride}")]
     ShortBuffer { len: usize, width: usize, height: usize, stride: usize },
+    #[error("output plane of {len} values does not hold {width}x{height}")]
+    OutputSize { len: usize, width: usize, height: usize },
     #[error("{iterations} refinement iterations requested; 0 to {MAX_ITERATIONS} are supported")]
     Iterations { iterations: usize },
     #[error("network: {0}")]
@@ -61,32 +63,58 @@ impl Default for InferOptions {
     }
 }
 
-/// An interleaved RGB8 image borrowed from elsewhere (a decoded file, shared memory).
-#[derive(Clone, Copy, Debug)]
-pub struct RgbView<'a> {
-    pub width: usize,
-    pub height: usize,
-    /// Bytes from one row to the next (≥ 3·width).
-    pub row_stride: usize,
-    pub data: &'a [u8],
+/// Byte order of one pixel of an [`ImageView`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PixelOrder {
+    /// 3 bytes: R, G, B.
+    Rgb,
+    /// 3 bytes: B, G, R (OpenCV's default).
+    Bgr,
+    /// 1 byte of luminance, used for all three channels.
+    Gray,
 }
 
-impl<'a> From<&'a RgbImage> for RgbView<'a> {
-    fn from(img: &'a RgbImage) -> Self {
-        Self { width: img.width, height: img.height, row_stride: img.width * 3, data: &img.data }
+impl PixelOrder {
+    pub const fn bytes_per_pixel(self) -> usize {
+        match self {
+            PixelOrder::Rgb | PixelOrder::Bgr => 3,
+            PixelOrder::Gray => 1,
+        }
     }
 }
 
-impl RgbView<'_> {
+/// An 8-bit image borrowed from elsewhere (a decoded file, shared memory),
+/// read in place: rows `row_stride` bytes apart, pixels in `format` order.
+#[derive(Clone, Copy, Debug)]
+pub struct ImageView<'a> {
+    pub width: usize,
+    pub height: usize,
+    /// Bytes from one row to the next (≥ width · bytes per pixel).
+    pub row_stride: usize,
+    pub format: PixelOrder,
+    pub data: &'a [u8],
+}
+
+impl<'a> From<&'a RgbImage> for ImageView<'a> {
+    fn from(img: &'a RgbImage) -> Self {
+        Self::rgb(img.width, img.height, &img.data)
+    }
+}
+
+impl<'a> ImageView<'a> {
+    /// Packed RGB rows (`row_stride = 3 · width`).
+    pub fn rgb(width: usize, height: usize, data: &'a [u8]) -> Self {
+        Self { width, height, row_stride: 3 * width, format: PixelOrder::Rgb, data }
+    }
+
     fn check(&self) -> Result<(), InferError> {
         if self.width == 0 || self.height == 0 {
             return Err(InferError::Empty { width: self.width, height: self.height });
         }
-        let needed = self
-            .row_stride
-            .checked_mul(self.height - 1)
-            .and_then(|v| v.checked_add(self.width * 3))
-            .filter(|_| self.row_stride >= self.width * 3);
+        let row = self.width.checked_mul(self.format.bytes_per_pixel());
+        let needed = row.filter(|&r| self.row_stride >= r).and_then(|r| {
+            self.row_stride.checked_mul(self.height - 1).and_then(|v| v.checked_add(r))
+        });
         match needed {
             Some(n) if n <= self.data.len() => Ok(()),
             _ => Err(InferError::ShortBuffer {
@@ -98,11 +126,34 @@ impl RgbView<'_> {
         }
     }
 
+    /// RGB of pixel (x, y); in bounds after [`ImageView::check`].
     #[inline]
     fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
-        let i = y * self.row_stride + 3 * x;
-        [self.data[i], self.data[i + 1], self.data[i + 2]]
+        let row = y * self.row_stride;
+        match self.format {
+            PixelOrder::Rgb => {
+                let i = row + 3 * x;
+                [self.data[i], self.data[i + 1], self.data[i + 2]]
+            }
+            PixelOrder::Bgr => {
+                let i = row + 3 * x;
+                [self.data[i + 2], self.data[i + 1], self.data[i]]
+            }
+            PixelOrder::Gray => {
+                let v = self.data[row + x];
+                [v, v, v]
+            }
+        }
     }
+}
+
+/// Caller-owned destinations of [`Model::infer_into`]: each present slice
+/// receives one full-resolution plane (`width · height` values, row-major).
+#[derive(Debug, Default)]
+pub struct OutputPlanes<'a> {
+    pub disparity: Option<&'a mut [f32]>,
+    pub confidence: Option<&'a mut [f32]>,
+    pub occlusion: Option<&'a mut [f32]>,
 }
 
 /// Full-resolution results, row-major, `width × height` each.
@@ -177,11 +228,24 @@ impl<B: Backend> Model<B> {
     /// Disparity, confidence and occlusion for a rectified pair of any size.
     pub fn infer<'a>(
         &self,
-        left: impl Into<RgbView<'a>>,
-        right: impl Into<RgbView<'a>>,
+        left: impl Into<ImageView<'a>>,
+        right: impl Into<ImageView<'a>>,
         opts: &InferOptions,
     ) -> Result<DepthMaps, InferError> {
         self.infer_recorded(left.into(), right.into(), opts, None, &[])
+    }
+
+    /// As [`Model::infer`], writing the planes into the caller's slices (for
+    /// instance a shared-memory response) instead of allocating them; planes
+    /// left `None` are not written. Returns the per-stage wall times.
+    pub fn infer_into(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        planes: OutputPlanes<'_>,
+    ) -> Result<Vec<(&'static str, Duration)>, InferError> {
+        self.run(left, right, opts, None, &[], planes)
     }
 
     /// As [`Model::infer`], handing every named intermediate to `tap` and
@@ -189,12 +253,32 @@ impl<B: Backend> Model<B> {
     /// given (the golden check).
     pub fn infer_recorded(
         &self,
-        left: RgbView<'_>,
-        right: RgbView<'_>,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
         opts: &InferOptions,
         tap: Tap<'_, B::Tensor>,
         pinned_matches: &[(usize, usize)],
     ) -> Result<DepthMaps, InferError> {
+        let n = left.width * left.height;
+        let (mut disparity, mut confidence, mut occlusion) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let planes = OutputPlanes {
+            disparity: Some(&mut disparity),
+            confidence: Some(&mut confidence),
+            occlusion: Some(&mut occlusion),
+        };
+        let stage_times = self.run(left, right, opts, tap, pinned_matches, planes)?;
+        Ok(DepthMaps { width: left.width, height: left.height, disparity, confidence, occlusion, stage_times })
+    }
+
+    fn run(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        tap: Tap<'_, B::Tensor>,
+        pinned_matches: &[(usize, usize)],
+        planes: OutputPlanes<'_>,
+    ) -> Result<Vec<(&'static str, Duration)>, InferError> {
         left.check()?;
         right.check()?;
         if (left.width, left.height) != (right.width, right.height) {
@@ -208,8 +292,14 @@ impl<B: Backend> Model<B> {
         if opts.iterations > MAX_ITERATIONS {
             return Err(InferError::Iterations { iterations: opts.iterations });
         }
+        let (width, height) = (left.width, left.height);
+        for plane in [&planes.disparity, &planes.confidence, &planes.occlusion].into_iter().flatten() {
+            if plane.len() != width * height {
+                return Err(InferError::OutputSize { len: plane.len(), width, height });
+            }
+        }
         let started = Instant::now();
-        let layout = PaddedLayout::new(left.width, left.height);
+        let layout = PaddedLayout::new(width, height);
         let (hp, wp) = (layout.padded_height, layout.padded_width);
         let mut input = Vec::with_capacity(2 * 3 * hp * wp);
         let mut tap = tap;
@@ -236,13 +326,14 @@ impl<B: Backend> Model<B> {
         drop(images);
         stage_times.extend(out.stage_times);
         let started = Instant::now();
-        let mut planes = [&out.disparity, &out.confidence, &out.occlusion].map(|t| self.backend.download(t));
-        let mut take = |i: usize| -> Result<Vec<f32>, InferError> {
-            let t = std::mem::replace(&mut planes[i], Err(BackendError::Shape("taken".into())))?;
-            Ok(if layout.is_identity() { t.data } else { layout.crop(&t.data) })
-        };
-        let (disparity, confidence, occlusion) = (take(0)?, take(1)?, take(2)?);
+        for (tensor, dst) in
+            [(&out.disparity, planes.disparity), (&out.confidence, planes.confidence), (&out.occlusion, planes.occlusion)]
+        {
+            if let Some(dst) = dst {
+                self.backend.read_plane(tensor, &mut |padded| layout.crop_into(padded, dst))?;
+            }
+        }
         stage_times.push(("output", started.elapsed()));
-        Ok(DepthMaps { width: layout.width, height: layout.height, disparity, confidence, occlusion, stage_times })
+        Ok(stage_times)
     }
 }

@@ -31,6 +31,15 @@ impl PaddedLayout {
         self.width == self.padded_width && self.height == self.padded_height
     }
 
+    /// Crops a padded row-major plane back to the frame, into `out`
+    /// (`width · height` values).
+    pub fn crop_into(&self, plane: &[f32], out: &mut [f32]) {
+        for (y, dst) in out.chunks_exact_mut(self.width).take(self.height).enumerate() {
+            let row = (y + self.top) * self.padded_width + self.left;
+            dst.copy_from_slice(&plane[row..row + self.width]);
+        }
+    }
+
     /// Crops a padded row-major plane back to the frame.
     pub fn crop(&self, plane: &[f32]) -> Vec<f32> {
         let mut out = Vec::with_capacity(self.width * self.height);

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use s2m2_core::{InferOptions, Model, RgbView};
+use s2m2_core::{InferOptions, Model, ImageView};
 
 fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
     let mut v = Vec::with_capacity(w * h * 3);
@@ -28,8 +28,8 @@ fn small_bands_match_one_band() {
     let (w, h) = (150, 90);
     let left = textured(w, h, 6);
     let right = textured(w, h, 0);
-    let lv = RgbView { width: w, height: h, row_stride: 3 * w, data: &left };
-    let rv = RgbView { width: w, height: h, row_stride: 3 * w, data: &right };
+    let lv = ImageView::rgb(w, h, &left);
+    let rv = ImageView::rgb(w, h, &right);
     let run = |band_floats| {
         let opts = InferOptions { iterations: 1, band_floats, ..InferOptions::default() };
         model.infer(lv, rv, &opts).expect("inference runs")

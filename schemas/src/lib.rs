@@ -10,6 +10,7 @@
 //!   payload, giving a [`FrameLayout`] that is safe to read pixels with.
 //! * [`response_layout`]: where the float32 planes go in a response payload.
 //! * [`request_service_name`] and friends: the service names.
+//! * [`StatusReport`]: the JSON document of the status service.
 //!
 //! This crate knows nothing of the network or of `s2m2-core`; `README.md` has
 //! the byte layout for producers in other languages.
@@ -18,6 +19,7 @@ mod codes;
 mod header;
 mod response;
 mod service;
+mod status;
 mod validate;
 
 pub use codes::{
@@ -35,6 +37,7 @@ pub use service::{
     DEFAULT_SERVICE_BASE, PAYLOAD_ALIGNMENT, request_event_service_name, request_service_name,
     response_event_service_name, status_service_name,
 };
+pub use status::{ClientStatus, Counters, LimitsStatus, ModelStatus, StatusReport};
 pub use validate::{Eye, FrameLayout, Limits, RequestError, RequestOptions, validate_request};
 
 /// First field of both headers: the bytes `"S2M2"` read as a little-endian `u32`

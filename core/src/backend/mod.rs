@@ -86,6 +86,12 @@ pub trait Backend: Send + Sync {
     /// A 4-D activation from host data.
     fn upload(&self, shape: [usize; 4], data: Vec<f32>) -> Result<Self::Tensor, BackendError>;
     fn download(&self, t: &Self::Tensor) -> Result<HostTensor, BackendError>;
+    /// Hands the tensor's values (row-major) to `f`: in place where the data
+    /// already lives on the host, through one download otherwise.
+    fn read_plane(&self, t: &Self::Tensor, f: &mut dyn FnMut(&[f32])) -> Result<(), BackendError> {
+        f(&self.download(t)?.data);
+        Ok(())
+    }
     fn shape(&self, t: &Self::Tensor) -> [usize; 4];
 
     /// Convolution, weight `[co, ci, kh, kw]`, zero padding `(ph, pw)`.

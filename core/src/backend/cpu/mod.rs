@@ -77,6 +77,11 @@ impl Backend for CpuBackend {
         Ok(HostTensor { shape: t.shape.to_vec(), data: t.data.clone() })
     }
 
+    fn read_plane(&self, t: &CpuTensor, f: &mut dyn FnMut(&[f32])) -> Result<(), BackendError> {
+        f(&t.data);
+        Ok(())
+    }
+
     fn shape(&self, t: &CpuTensor) -> [usize; 4] {
         t.shape
     }

@@ -1,0 +1,212 @@
+//! The status report the daemon publishes on `"{base}/status"`.
+//!
+//! The service is publish-subscribe with a `[u8]` payload holding one UTF-8
+//! JSON object (this struct, serialised with `serde_json`) and history 1, so
+//! a subscriber that connects late still gets the latest report. JSON keeps the
+//! report readable from any language and lets fields be added without a
+//! protocol bump; readers must ignore fields they do not know.
+
+use serde::{Deserialize, Serialize};
+
+/// One status snapshot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StatusReport {
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION) of the daemon.
+    pub protocol_version: u32,
+    /// Process id of the daemon.
+    pub daemon_pid: u32,
+    /// Wall-clock start of the daemon, ms since the Unix epoch (uptime = now − this).
+    pub started_unix_ms: u64,
+    /// When this report was published, ms since the Unix epoch.
+    pub published_unix_ms: u64,
+    /// The loaded network.
+    pub model: ModelStatus,
+    /// Compute backend (`"cpu"`, `"wgpu"`).
+    pub backend: String,
+    /// The device the backend runs on, in words.
+    pub device: String,
+    /// The limits requests are held to.
+    pub limits: LimitsStatus,
+    /// Whether the engine is computing a request right now.
+    pub engine_busy: bool,
+    /// Counters summed over every client seen since start.
+    pub totals: Counters,
+    /// One entry per client currently connected or with requests queued.
+    pub clients: Vec<ClientStatus>,
+}
+
+/// The network the daemon serves.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelStatus {
+    /// Feature channels C.
+    pub channels: u32,
+    /// Transformer blocks N.
+    pub blocks: u32,
+    /// Number of parameters.
+    pub parameters: u64,
+    /// `"S"`, `"M"`, `"L"`, `"XL"` for the released sizes, else `null`.
+    pub size_name: Option<String>,
+    /// The checkpoint file as the daemon was given it.
+    pub checkpoint: String,
+}
+
+/// The daemon's limits.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LimitsStatus {
+    /// Clients that may connect at once.
+    pub max_clients: u32,
+    /// Requests one client may have outstanding.
+    pub in_flight_per_client: u32,
+    /// Requests of one client that may wait for the engine.
+    pub lane_depth: u32,
+    /// Largest accepted frame width.
+    pub max_frame_width: u32,
+    /// Largest accepted frame height.
+    pub max_frame_height: u32,
+    /// Largest accepted request payload, bytes.
+    pub max_request_bytes: u64,
+    /// Largest response payload, bytes.
+    pub max_response_bytes: u64,
+    /// `"latest"` or `"reject"`.
+    pub queue_policy: String,
+    /// Refinement iterations used for requests that ask for the default.
+    pub default_refinement_iterations: u8,
+}
+
+/// What happened to the requests of one client (or of all).
+///
+/// Every received request ends in exactly one of the other counters, or is
+/// still `pending` (queued or computing):
+/// `received = answered + dropped + rejected + invalid + expired + errors +
+/// abandoned + shutting_down + pending`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Requests received.
+    pub received: u64,
+    /// Answered with status `ok`.
+    pub answered: u64,
+    /// Superseded by a newer request (policy `latest`), answered `dropped`.
+    pub dropped: u64,
+    /// Refused because the lane was full (policy `reject`), answered `overloaded`.
+    pub rejected: u64,
+    /// Failed validation, answered `invalid-request`.
+    pub invalid: u64,
+    /// Deadline passed before the engine started, answered `expired`.
+    pub expired: u64,
+    /// The engine failed, answered `engine-error`.
+    pub errors: u64,
+    /// The client was gone before its request was computed; not answered.
+    pub abandoned: u64,
+    /// Answered `shutting-down` while the daemon stopped.
+    pub shutting_down: u64,
+    /// Queued or computing now.
+    pub pending: u64,
+}
+
+impl Counters {
+    /// Sum of every final outcome plus `pending`; equals `received` in a
+    /// consistent report.
+    pub fn accounted(&self) -> u64 {
+        self.answered
+            + self.dropped
+            + self.rejected
+            + self.invalid
+            + self.expired
+            + self.errors
+            + self.abandoned
+            + self.shutting_down
+            + self.pending
+    }
+
+    /// Adds `other` field by field.
+    pub fn add(&mut self, other: &Counters) {
+        self.received += other.received;
+        self.answered += other.answered;
+        self.dropped += other.dropped;
+        self.rejected += other.rejected;
+        self.invalid += other.invalid;
+        self.expired += other.expired;
+        self.errors += other.errors;
+        self.abandoned += other.abandoned;
+        self.shutting_down += other.shutting_down;
+        self.pending += other.pending;
+    }
+}
+
+/// One client's entry.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ClientStatus {
+    /// The client port's name (`s2m2-client` uses `"c<pid>-<n>"`).
+    pub name: String,
+    /// Process id of the client, when known.
+    pub pid: Option<u32>,
+    /// Whether the client is still connected.
+    pub connected: bool,
+    /// Requests waiting in this client's lane.
+    pub queued: u32,
+    /// This client's counters.
+    pub counters: Counters,
+}
+
+impl StatusReport {
+    /// The JSON bytes published on the service.
+    pub fn to_json(&self) -> Vec<u8> {
+        // Serialising plain structs of numbers and strings cannot fail.
+        serde_json::to_vec(self).unwrap_or_default()
+    }
+
+    /// Parses a published payload.
+    pub fn from_json(bytes: &[u8]) -> Result<StatusReport, serde_json::Error> {
+        serde_json::from_slice(bytes)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counters_account_and_add() {
+        let a = Counters { received: 9, answered: 2, dropped: 1, rejected: 1, invalid: 1, expired: 1, errors: 1, abandoned: 1, shutting_down: 0, pending: 1 };
+        assert_eq!(a.accounted(), 9);
+        let mut t = Counters::default();
+        t.add(&a);
+        t.add(&a);
+        assert_eq!(t.received, 18);
+        assert_eq!(t.accounted(), 18);
+    }
+
+    #[test]
+    fn json_round_trip_ignores_unknown_fields() {
+        let r = StatusReport {
+            protocol_version: 1,
+            daemon_pid: 42,
+            started_unix_ms: 1,
+            published_unix_ms: 2,
+            model: ModelStatus { channels: 128, blocks: 1, parameters: 10, size_name: Some("S".into()), checkpoint: "w.pth".into() },
+            backend: "cpu".into(),
+            device: "cpu (2 threads)".into(),
+            limits: LimitsStatus {
+                max_clients: 8,
+                in_flight_per_client: 2,
+                lane_depth: 1,
+                max_frame_width: 2448,
+                max_frame_height: 2048,
+                max_request_bytes: 1,
+                max_response_bytes: 2,
+                queue_policy: "latest".into(),
+                default_refinement_iterations: 3,
+            },
+            engine_busy: false,
+            totals: Counters::default(),
+            clients: vec![ClientStatus { name: "c1-0".into(), pid: Some(1), connected: true, queued: 0, counters: Counters::default() }],
+        };
+        let bytes = r.to_json();
+        assert_eq!(StatusReport::from_json(&bytes).unwrap(), r);
+        let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+        v["future_field"] = serde_json::json!(7);
+        assert_eq!(StatusReport::from_json(v.to_string().as_bytes()).unwrap(), r);
+        assert!(StatusReport::from_json(b"{").is_err());
+    }
+}
