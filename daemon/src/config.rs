@@ -25,18 +25,22 @@ pub const KEYS: &[&str] = &[
     "backend",
     "max_clients",
     "in_flight_per_client",
+    "lane_depth",
     "max_frame_width",
     "max_frame_height",
     "queue_policy",
     "refinement_iterations",
     "log_filter",
     "housekeeping_interval_ms",
+    "ipc_prefix",
 ];
 
 /// Accepted range of `max_clients`.
 pub const MAX_CLIENTS_RANGE: (u32, u32) = (1, 64);
 /// Accepted range of `in_flight_per_client`.
 pub const IN_FLIGHT_RANGE: (u32, u32) = (1, 8);
+/// Accepted range of `lane_depth` (also at most `in_flight_per_client`).
+pub const LANE_DEPTH_RANGE: (u32, u32) = (1, 8);
 /// Accepted range of `max_frame_width` and `max_frame_height`.
 pub const FRAME_SIDE_RANGE: (u32, u32) = (1, 16384);
 /// Accepted range of `housekeeping_interval_ms`.
@@ -161,6 +165,15 @@ fn default_housekeeping_interval_ms() -> u64 {
     500
 }
 
+fn default_lane_depth() -> u32 {
+    1
+}
+
+/// iceoryx2's own default prefix.
+fn default_ipc_prefix() -> String {
+    "iox2_".to_owned()
+}
+
 /// The daemon's configuration. See `daemon/README.md` for every key.
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -179,6 +192,9 @@ pub struct DaemonConfig {
     /// Requests one client may have outstanding at once.
     #[serde(default = "default_in_flight_per_client")]
     pub in_flight_per_client: u32,
+    /// Requests of one client that may wait for the engine (its lane).
+    #[serde(default = "default_lane_depth")]
+    pub lane_depth: u32,
     /// Widest accepted frame, in pixels.
     #[serde(default = "default_max_frame_width")]
     pub max_frame_width: u32,
@@ -197,6 +213,10 @@ pub struct DaemonConfig {
     /// Period of the housekeeping tick (dead-client cleanup, statistics).
     #[serde(default = "default_housekeeping_interval_ms")]
     pub housekeeping_interval_ms: u64,
+    /// Prefix of every iceoryx2 file (shared memory, sockets): daemons and
+    /// clients only see each other under the same prefix.
+    #[serde(default = "default_ipc_prefix")]
+    pub ipc_prefix: String,
 }
 
 /// Values given on the command line; each `Some` replaces the file's value.
@@ -212,6 +232,8 @@ pub struct Overrides {
     pub max_clients: Option<u32>,
     /// Replaces `in_flight_per_client`.
     pub in_flight_per_client: Option<u32>,
+    /// Replaces `lane_depth`.
+    pub lane_depth: Option<u32>,
     /// Replaces `max_frame_width`.
     pub max_frame_width: Option<u32>,
     /// Replaces `max_frame_height`.
@@ -224,6 +246,8 @@ pub struct Overrides {
     pub log_filter: Option<String>,
     /// Replaces `housekeeping_interval_ms`.
     pub housekeeping_interval_ms: Option<u64>,
+    /// Replaces `ipc_prefix`.
+    pub ipc_prefix: Option<String>,
 }
 
 impl DaemonConfig {
@@ -236,12 +260,14 @@ impl DaemonConfig {
             backend: default_backend(),
             max_clients: default_max_clients(),
             in_flight_per_client: default_in_flight_per_client(),
+            lane_depth: default_lane_depth(),
             max_frame_width: default_max_frame_width(),
             max_frame_height: default_max_frame_height(),
             queue_policy: default_queue_policy(),
             refinement_iterations: default_refinement_iterations(),
             log_filter: default_log_filter(),
             housekeeping_interval_ms: default_housekeeping_interval_ms(),
+            ipc_prefix: default_ipc_prefix(),
         }
     }
 
@@ -296,6 +322,9 @@ impl DaemonConfig {
         if let Some(v) = o.in_flight_per_client {
             c.in_flight_per_client = v;
         }
+        if let Some(v) = o.lane_depth {
+            c.lane_depth = v;
+        }
         if let Some(v) = o.max_frame_width {
             c.max_frame_width = v;
         }
@@ -313,6 +342,9 @@ impl DaemonConfig {
         }
         if let Some(v) = o.housekeeping_interval_ms {
             c.housekeeping_interval_ms = v;
+        }
+        if let Some(v) = &o.ipc_prefix {
+            c.ipc_prefix.clone_from(v);
         }
         c.validate()?;
         *self = c;
@@ -335,6 +367,14 @@ impl DaemonConfig {
             self.in_flight_per_client,
             IN_FLIGHT_RANGE,
         )?;
+        check_range("lane_depth", self.lane_depth, LANE_DEPTH_RANGE)?;
+        if self.lane_depth > self.in_flight_per_client {
+            return Err(invalid(
+                "lane_depth",
+                self.lane_depth,
+                format!("at most in_flight_per_client ({})", self.in_flight_per_client),
+            ));
+        }
         check_range("max_frame_width", self.max_frame_width, FRAME_SIDE_RANGE)?;
         check_range("max_frame_height", self.max_frame_height, FRAME_SIDE_RANGE)?;
         check_range(
@@ -348,6 +388,7 @@ impl DaemonConfig {
             self.housekeeping_interval_ms,
             HOUSEKEEPING_MS_RANGE,
         )?;
+        check_ipc_prefix(&self.ipc_prefix)?;
         Ok(())
     }
 
@@ -413,6 +454,22 @@ fn check_service_name(base: &str) -> Result<(), ConfigError> {
         }
     }
     Ok(())
+}
+
+/// The prefix starts every iceoryx2 file name: letters, digits, `.`, `_`, `-`.
+fn check_ipc_prefix(prefix: &str) -> Result<(), ConfigError> {
+    let ok = !prefix.is_empty()
+        && prefix.len() <= 64
+        && prefix.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            "ipc_prefix",
+            format!("{prefix:?}"),
+            "1 to 64 of the characters A-Z a-z 0-9 . _ -",
+        ))
+    }
 }
 
 fn check_log_filter(filter: &str) -> Result<(), ConfigError> {

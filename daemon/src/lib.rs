@@ -1,8 +1,16 @@
 //! `s2m2-daemon`: the depth-service daemon `s2m2d`.
 //!
-//! For now this crate holds the daemon's configuration ([`config`]); the
-//! iceoryx2 server, scheduler and engine worker are being built.
+//! * [`config`]: the TOML configuration and command-line overrides.
+//! * [`server`]: the IPC thread — iceoryx2 services, WaitSet loop,
+//!   validation, answering, status.
+//! * [`scheduler`]: per-client lanes, round-robin, the queue policies.
+//! * [`engine`]: the worker thread that runs the model in place on shared memory.
+//! * [`shm`]: service names and the shared-memory budget.
 
 pub mod config;
+pub mod engine;
+pub mod scheduler;
+pub mod server;
+pub mod shm;
 
 pub use config::{Backend, ConfigError, DaemonConfig, Overrides, QueuePolicy};

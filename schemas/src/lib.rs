@@ -34,7 +34,8 @@ pub use response::{
     PLANE_ALIGN, PLANES_START, Plane, ResponseLayout, ResponseLayoutError, response_layout,
 };
 pub use service::{
-    DEFAULT_SERVICE_BASE, PAYLOAD_ALIGNMENT, request_event_service_name, request_service_name,
+    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, InvalidPrefix, PAYLOAD_ALIGNMENT, iceoryx2_config,
+    monotonic_now_ns, request_event_service_name, request_service_name,
     response_event_service_name, status_service_name,
 };
 pub use status::{ClientStatus, Counters, LimitsStatus, ModelStatus, StatusReport};

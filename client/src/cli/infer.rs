@@ -9,13 +9,16 @@ use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::model::MAX_ITERATIONS;
 use s2m2_core::{DepthMaps, InferOptions};
 
-use super::{Outcome, configure_threads, load_model, ms, parse_threads, size_name};
+use s2m2_client::SubmitOptions;
+use s2m2_schemas::{PixelFormat, Stage};
+
+use super::{DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads, parse_timeout, size_name};
 
 #[derive(Debug, Args)]
 pub struct InferArgs {
-    /// Checkpoint (.pth or .safetensors).
+    /// Checkpoint (.pth or .safetensors); needed with --local.
     #[arg(long, value_name = "CKPT")]
-    model: PathBuf,
+    model: Option<PathBuf>,
     /// Left image (PNG, JPEG or PNM).
     #[arg(long, value_name = "L")]
     left: PathBuf,
@@ -41,31 +44,17 @@ pub struct InferArgs {
     /// Allow negative disparities.
     #[arg(long)]
     allow_negative: bool,
-    /// Worker threads (default: one per core).
+    /// Worker threads with --local (default: one per core).
     #[arg(long, value_name = "N", value_parser = parse_threads)]
     threads: Option<usize>,
-    /// Run in this process.
+    /// Run in this process instead of asking the daemon.
     #[arg(long)]
     local: bool,
-}
-
-/// Where the network runs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-enum Mode {
-    /// Load the checkpoint and run it in this process.
-    Local,
-}
-
-impl Mode {
-    /// `--local` forces in-process inference. Without it a daemon, once there
-    /// is one, is the place to try first (falling back to in-process); for now
-    /// in-process is the only mode.
-    fn select(local: bool) -> Self {
-        match local {
-            true => Self::Local,
-            false => Self::Local,
-        }
-    }
+    #[command(flatten)]
+    daemon: DaemonArgs,
+    /// Seconds to wait for the daemon's answer.
+    #[arg(long, value_name = "S", default_value_t = 600.0)]
+    timeout: f64,
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
@@ -79,7 +68,11 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             check_map_extension(path, flag)?;
         }
     }
-    configure_threads(args.threads)?;
+    if args.local {
+        configure_threads(args.threads)?;
+    } else if args.threads.is_some() {
+        bail!("--threads applies to --local runs; the daemon sizes its own thread pool");
+    }
 
     let left = image_io::read_rgb(&args.left).context("cannot read the left image")?;
     let right = image_io::read_rgb(&args.right).context("cannot read the right image")?;
@@ -100,8 +93,11 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         ..InferOptions::default()
     };
 
-    let maps = match Mode::select(args.local) {
-        Mode::Local => infer_local(&args.model, &left, &right, &opts)?,
+    let maps = if args.local {
+        let Some(model) = &args.model else { bail!("--local needs --model CKPT") };
+        infer_local(model, &left, &right, &opts)?
+    } else {
+        infer_daemon(&args, &left, &right, &opts)?
     };
     write_outputs(&args, maps)?;
     Ok(Outcome::Success)
@@ -142,6 +138,65 @@ fn infer_local(
     }
     eprintln!("  {:<18} {:>9.1} ms", "total", ms(total));
     Ok(maps)
+}
+
+/// Sends the pair to the daemon and copies the planes out of shared memory
+/// (they are written to files next, so they must outlive the response).
+fn infer_daemon(
+    args: &InferArgs,
+    left: &RgbImage,
+    right: &RgbImage,
+    opts: &InferOptions,
+) -> anyhow::Result<DepthMaps> {
+    if args.model.is_some() {
+        tracing::info!("--model is ignored without --local: the daemon serves its own model");
+    }
+    let timeout = parse_timeout(args.timeout)?;
+    let client = args.daemon.connect()?;
+    let (w, h) = (dimension(left.width)?, dimension(left.height)?);
+    let submit = SubmitOptions {
+        iterations: Some(opts.iterations as u8),
+        allow_negative: opts.allow_negative,
+        ..SubmitOptions::default()
+    };
+    let pending = client
+        .submit_copy(&left.data, &right.data, w, h, PixelFormat::Rgb8, &submit)
+        .context("cannot submit the pair")?;
+    let result = pending.wait(timeout).context("the daemon did not deliver a result")?;
+    let t = result.timings();
+    eprintln!(
+        "{}x{}, {} iteration(s), model C {} N {} on {}",
+        result.width(),
+        result.height(),
+        opts.iterations,
+        result.header().model_channels,
+        result.header().model_blocks,
+        result.header().backend().ok().flatten().map_or("?", |b| b.name()),
+    );
+    let line = |name: &str, ns: u64| eprintln!("  {name:<18} {:>9.1} ms", ns as f64 / 1e6);
+    line("queue", t.queue_wait_ns);
+    line("padding", t.upload_ns);
+    for stage in Stage::ALL {
+        if stage != Stage::Spare {
+            line(stage.name(), t.stage(stage));
+        }
+    }
+    line("output", t.download_ns);
+    line("daemon total", t.total_ns);
+    eprintln!("  {:<18} {:>9.1} ms", "round trip", ms(result.round_trip()));
+    let plane = |p: Option<&[f32]>| p.map(<[f32]>::to_vec).context("the daemon's response lacks a plane");
+    Ok(DepthMaps {
+        width: result.width(),
+        height: result.height(),
+        disparity: plane(result.disparity())?,
+        confidence: plane(result.confidence())?,
+        occlusion: plane(result.occlusion())?,
+        stage_times: Vec::new(),
+    })
+}
+
+fn dimension(v: usize) -> anyhow::Result<u32> {
+    u32::try_from(v).with_context(|| format!("image dimension {v} is too large"))
 }
 
 fn write_outputs(args: &InferArgs, maps: DepthMaps) -> anyhow::Result<()> {

@@ -120,6 +120,47 @@ pub fn configure_threads(threads: Option<usize>) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Where the daemon is: `--service` and `--ipc-prefix`, defaulting to
+/// `S2M2_SERVICE` / `S2M2_IPC_PREFIX` and then to the daemon's defaults.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DaemonArgs {
+    /// Base of the daemon's service names (its `service_name`).
+    #[arg(long, value_name = "NAME", env = "S2M2_SERVICE", default_value = s2m2_schemas::DEFAULT_SERVICE_BASE)]
+    pub service: String,
+    /// The daemon's iceoryx2 prefix (its `ipc_prefix`).
+    #[arg(long, value_name = "PREFIX", env = "S2M2_IPC_PREFIX", default_value = s2m2_schemas::DEFAULT_IPC_PREFIX)]
+    pub ipc_prefix: String,
+}
+
+impl DaemonArgs {
+    pub fn options(&self) -> s2m2_client::ClientOptions {
+        s2m2_client::ClientOptions {
+            service: self.service.clone(),
+            ipc_prefix: self.ipc_prefix.clone(),
+            ..s2m2_client::ClientOptions::default()
+        }
+    }
+
+    /// Connects, with a hint when no daemon runs.
+    pub fn connect(&self) -> anyhow::Result<s2m2_client::Client> {
+        iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+        s2m2_client::Client::connect(&self.options()).map_err(|e| match e {
+            s2m2_client::ConnectError::NoDaemon { .. } => {
+                anyhow::Error::new(e).context("cannot reach the daemon (start s2m2d, or run with --local)")
+            }
+            other => anyhow::Error::new(other).context("cannot connect to the daemon"),
+        })
+    }
+}
+
+/// Parses a timeout in seconds.
+pub fn parse_timeout(secs: f64) -> anyhow::Result<Duration> {
+    if !(secs.is_finite() && secs > 0.0 && secs < 1e9) {
+        anyhow::bail!("the timeout must be a positive number of seconds, not {secs}");
+    }
+    Ok(Duration::from_secs_f64(secs))
+}
+
 /// Parses `--threads`: a positive count.
 pub fn parse_threads(s: &str) -> Result<usize, String> {
     match s.trim().parse::<usize>() {

@@ -27,6 +27,8 @@ fn defaults() {
     assert_eq!(c.refinement_iterations, 3);
     assert_eq!(c.log_filter, "info");
     assert_eq!(c.housekeeping_interval_ms, 500);
+    assert_eq!(c.lane_depth, 1);
+    assert_eq!(c.ipc_prefix, "iox2_");
     assert_eq!(c.housekeeping_interval(), Duration::from_millis(500));
     let l = c.limits();
     assert_eq!((l.max_width, l.max_height), (2448, 2048));
@@ -102,6 +104,11 @@ fn out_of_range_values_are_rejected_with_key_and_value() {
         ("max_clients = 65", "max_clients", "65"),
         ("in_flight_per_client = 0", "in_flight_per_client", "0"),
         ("in_flight_per_client = 9", "in_flight_per_client", "9"),
+        ("lane_depth = 0", "lane_depth", "0"),
+        ("lane_depth = 9", "lane_depth", "9"),
+        ("lane_depth = 3", "lane_depth", "in_flight_per_client (2)"),
+        ("ipc_prefix = \"\"", "ipc_prefix", "\"\""),
+        ("ipc_prefix = \"a/b\"", "ipc_prefix", "a/b"),
         ("max_frame_width = 0", "max_frame_width", "0"),
         ("max_frame_width = 16385", "max_frame_width", "16385"),
         ("max_frame_height = 0", "max_frame_height", "0"),
@@ -179,12 +186,14 @@ fn overrides_win() {
         backend: Some(Backend::Cpu),
         max_clients: Some(2),
         in_flight_per_client: Some(1),
+        lane_depth: Some(1),
         max_frame_width: Some(640),
         max_frame_height: Some(480),
         queue_policy: Some(QueuePolicy::Reject),
         refinement_iterations: Some(1),
         log_filter: Some("debug".into()),
         housekeeping_interval_ms: Some(250),
+        ipc_prefix: Some("t_1_".into()),
     };
     c.apply_overrides(&o).unwrap();
     assert_eq!(
@@ -195,12 +204,14 @@ fn overrides_win() {
             backend: Backend::Cpu,
             max_clients: 2,
             in_flight_per_client: 1,
+            lane_depth: 1,
             max_frame_width: 640,
             max_frame_height: 480,
             queue_policy: QueuePolicy::Reject,
             refinement_iterations: 1,
             log_filter: "debug".into(),
             housekeeping_interval_ms: 250,
+            ipc_prefix: "t_1_".into(),
         }
     );
 }

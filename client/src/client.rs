@@ -1,0 +1,393 @@
+//! Connecting, loaning frames, submitting and waiting.
+
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::client::Client as ClientPort;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::request_mut::RequestMut;
+use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
+use s2m2_schemas::{
+    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, Outputs, PAYLOAD_ALIGNMENT,
+    PixelFormat, RequestHeader, ResponseHeader, TILING_AUTO, iceoryx2_config, monotonic_now_ns,
+    request_event_service_name, request_service_name, response_event_service_name,
+};
+
+use crate::error::{ConnectError, SubmitError, WaitError};
+use crate::result::DepthResult;
+
+type Svc = ipc::Service;
+type RawPending = PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
+type RawRequest = RequestMut<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
+
+/// Longest single sleep while waiting: a response is found even if its
+/// wake-up was lost (for instance when the daemon died between the two).
+const MAX_SLEEP: Duration = Duration::from_millis(100);
+
+/// Where the daemon is.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ClientOptions {
+    /// Base of the service names (the daemon's `service_name`).
+    pub service: String,
+    /// iceoryx2 prefix (the daemon's `ipc_prefix`).
+    pub ipc_prefix: String,
+    /// Size of the first request segment; it grows (by powers of two) for
+    /// larger frames.
+    pub initial_request_bytes: usize,
+}
+
+impl Default for ClientOptions {
+    /// `S2M2_SERVICE` and `S2M2_IPC_PREFIX` from the environment, else the defaults.
+    fn default() -> Self {
+        ClientOptions {
+            service: std::env::var("S2M2_SERVICE").unwrap_or_else(|_| DEFAULT_SERVICE_BASE.to_owned()),
+            ipc_prefix: std::env::var("S2M2_IPC_PREFIX").unwrap_or_else(|_| DEFAULT_IPC_PREFIX.to_owned()),
+            initial_request_bytes: 4 << 20,
+        }
+    }
+}
+
+/// Per-request options.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SubmitOptions {
+    /// Which planes to compute.
+    pub outputs: Outputs,
+    /// Refinement iterations 0..=3; `None` = the daemon's default.
+    pub iterations: Option<u8>,
+    /// Allow negative disparities.
+    pub allow_negative: bool,
+    /// Give up on the request if it has not started within this time.
+    pub deadline: Option<Duration>,
+    /// Capture time of the frame (`CLOCK_MONOTONIC` ns), 0 if unknown.
+    pub capture_timestamp_ns: u64,
+}
+
+impl Default for SubmitOptions {
+    fn default() -> Self {
+        SubmitOptions { outputs: Outputs::ALL, iterations: None, allow_negative: false, deadline: None, capture_timestamp_ns: 0 }
+    }
+}
+
+/// Numbers the client ports of this process.
+static PORT_COUNTER: AtomicU32 = AtomicU32::new(0);
+
+/// A connection to the depth service. Not `Send` (iceoryx2 ports are bound
+/// to their thread); open one per thread.
+pub struct Client {
+    node: Node<Svc>,
+    service: RequestResponseFactory<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
+    port: ClientPort<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
+    notifier: Notifier<Svc>,
+    listener: Listener<Svc>,
+    name: String,
+    service_name: String,
+    next_request_id: Cell<u64>,
+}
+
+impl std::fmt::Debug for Client {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Client").field("name", &self.name).field("service", &self.service_name).finish_non_exhaustive()
+    }
+}
+
+fn dbg(e: impl std::fmt::Debug) -> String {
+    format!("{e:?}")
+}
+
+impl Client {
+    /// Opens the daemon's services. Fails with [`ConnectError::NoDaemon`]
+    /// when no daemon serves them.
+    pub fn connect(options: &ClientOptions) -> Result<Client, ConnectError> {
+        let service_name = request_service_name(&options.service);
+        let ipc = |what| move |detail| ConnectError::Ipc { what, detail };
+        let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| ConnectError::Ipc { what: "configuration", detail: e.to_string() })?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            // Leave SIGINT/SIGTERM to the application.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(dbg)
+            .map_err(ipc("creating the node"))?;
+        let no_daemon = || ConnectError::NoDaemon { service: service_name.clone(), prefix: options.ipc_prefix.clone() };
+        let name_of = |s: &str| ServiceName::new(s).map_err(dbg).map_err(ipc("service name"));
+        let alignment = Alignment::new(PAYLOAD_ALIGNMENT).ok_or(ConnectError::Ipc { what: "alignment", detail: "not a power of two".into() })?;
+        let service = node
+            .service_builder(&name_of(&service_name)?)
+            .request_response::<[u8], [u8]>()
+            .request_user_header::<RequestHeader>()
+            .response_user_header::<ResponseHeader>()
+            .request_payload_alignment(alignment)
+            .response_payload_alignment(alignment)
+            .open()
+            .map_err(|e| {
+                let detail = dbg(&e);
+                if detail.contains("DoesNotExist") {
+                    no_daemon()
+                } else if detail.contains("Incompatible") {
+                    ConnectError::ProtocolMismatch { service: service_name.clone(), detail }
+                } else {
+                    ConnectError::Ipc { what: "opening the service", detail }
+                }
+            })?;
+        if service.dynamic_config().number_of_servers() == 0 {
+            return Err(no_daemon());
+        }
+        let name = format!("c{}-{}", std::process::id(), PORT_COUNTER.fetch_add(1, Ordering::Relaxed));
+        let port_name = PortName::new(&name).map_err(dbg).map_err(ipc("port name"))?;
+        let port = service
+            .client_builder()
+            .name(&port_name)
+            .initial_max_slice_len(options.initial_request_bytes.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(|e| {
+                let detail = dbg(&e);
+                if detail.contains("ExceedsMaxSupportedClients") {
+                    ConnectError::TooManyClients { service: service_name.clone() }
+                } else {
+                    ConnectError::Ipc { what: "creating the client port", detail }
+                }
+            })?;
+        let open_event = |name: String| {
+            node.service_builder(&name_of(&name)?).event().open().map_err(|e| {
+                if dbg(&e).contains("DoesNotExist") { no_daemon() } else { ConnectError::Ipc { what: "opening an event service", detail: dbg(e) } }
+            })
+        };
+        let notifier = open_event(request_event_service_name(&options.service))?
+            .notifier_builder()
+            .create()
+            .map_err(dbg)
+            .map_err(ipc("creating the notifier"))?;
+        let listener = open_event(response_event_service_name(&options.service))?
+            .listener_builder()
+            .name(&port_name)
+            .create()
+            .map_err(dbg)
+            .map_err(ipc("creating the listener"))?;
+        Ok(Client { node, service, port, notifier, listener, name, service_name, next_request_id: Cell::new(1) })
+    }
+
+    /// The client port's name (`c<pid>-<n>`), as the daemon's status shows it.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Whether a daemon serves the service right now (as far as iceoryx2
+    /// knows; a crashed daemon counts until its resources are cleaned up).
+    pub fn daemon_present(&self) -> bool {
+        self.service.dynamic_config().number_of_servers() > 0
+    }
+
+    fn next_id(&self) -> u64 {
+        let id = self.next_request_id.get();
+        self.next_request_id.set(id.wrapping_add(1));
+        id
+    }
+
+    /// Loans a request of `payload_len` bytes (zeroed) with a default header
+    /// and no geometry: the caller fills [`Frame::header_mut`] itself. For
+    /// producers with their own layout (padded strides, images elsewhere).
+    pub fn loan_custom(&self, payload_len: usize) -> Result<Frame<'_>, SubmitError> {
+        if !self.daemon_present() {
+            return Err(SubmitError::NoDaemon { service: self.service_name.clone() });
+        }
+        let mut request = self.port.loan_slice(payload_len).map_err(|e| {
+            let detail = dbg(&e);
+            if detail.contains("ExceedsMaxLoans") || detail.contains("ExceedsMaxActive") {
+                SubmitError::TooManyInFlight
+            } else {
+                SubmitError::Ipc { what: "loaning a request", detail }
+            }
+        })?;
+        *request.user_header_mut() = RequestHeader { request_id: self.next_id(), ..RequestHeader::default() };
+        Ok(Frame { client: self, request, left: 0..0, right: 0..0 })
+    }
+
+    /// Loans a frame for two `width` × `height` images in `format`, rows
+    /// packed, the right image starting at the next 64-byte boundary.
+    pub fn loan_frame(&self, width: u32, height: u32, format: PixelFormat) -> Result<Frame<'_>, SubmitError> {
+        let invalid = || SubmitError::InvalidFrame(format!("{width}x{height} {format}"));
+        if width == 0 || height == 0 {
+            return Err(invalid());
+        }
+        let stride = (width as usize).checked_mul(format.bytes_per_pixel() as usize).ok_or_else(invalid)?;
+        let image = stride.checked_mul(height as usize).ok_or_else(invalid)?;
+        let right = image.checked_next_multiple_of(PAYLOAD_ALIGNMENT).ok_or_else(invalid)?;
+        let total = right.checked_add(image).ok_or_else(invalid)?;
+        let mut frame = self.loan_custom(total)?;
+        let h = frame.header_mut();
+        h.width = width;
+        h.height = height;
+        h.row_stride = u32::try_from(stride).map_err(|_| invalid())?;
+        h.pixel_format = format as u32;
+        h.left_offset = 0;
+        h.right_offset = right as u64;
+        frame.left = 0..image;
+        frame.right = right..total;
+        Ok(frame)
+    }
+
+    /// Copies two packed images into a new frame and submits it.
+    pub fn submit_copy(
+        &self,
+        left: &[u8],
+        right: &[u8],
+        width: u32,
+        height: u32,
+        format: PixelFormat,
+        options: &SubmitOptions,
+    ) -> Result<Pending<'_>, SubmitError> {
+        let expected = width as usize * height as usize * format.bytes_per_pixel() as usize;
+        for (which, img) in [("left", left), ("right", right)] {
+            if img.len() != expected {
+                return Err(SubmitError::ImageSize { which, len: img.len(), width, height, format: format.name(), expected });
+            }
+        }
+        let mut frame = self.loan_frame(width, height, format)?;
+        let (l, r) = frame.images_mut();
+        l.copy_from_slice(left);
+        r.copy_from_slice(right);
+        frame.submit(options)
+    }
+}
+
+/// A loaned request in shared memory: write the pixels, then [`Frame::submit`].
+#[derive(Debug)]
+pub struct Frame<'c> {
+    client: &'c Client,
+    request: RawRequest,
+    left: std::ops::Range<usize>,
+    right: std::ops::Range<usize>,
+}
+
+impl<'c> Frame<'c> {
+    /// Both images' bytes, in place in shared memory (empty for a
+    /// [`Client::loan_custom`] frame: use [`Frame::payload_mut`]).
+    pub fn images_mut(&mut self) -> (&mut [u8], &mut [u8]) {
+        let (left, right) = (self.left.clone(), self.right.clone());
+        let payload = self.request.payload_mut();
+        let (head, tail) = payload.split_at_mut(right.start);
+        (&mut head[left], &mut tail[..right.len()])
+    }
+
+    /// The whole request payload.
+    pub fn payload_mut(&mut self) -> &mut [u8] {
+        self.request.payload_mut()
+    }
+
+    /// The request header (geometry, options), for callers that lay out the
+    /// payload themselves. Everything in it is checked by the daemon.
+    pub fn header_mut(&mut self) -> &mut RequestHeader {
+        self.request.user_header_mut()
+    }
+
+    /// The request id this frame will carry.
+    pub fn request_id(&self) -> u64 {
+        self.request.user_header().request_id
+    }
+
+    /// Start address and length of the payload (for checks that it lies in
+    /// shared memory).
+    pub fn payload_span(&self) -> (usize, usize) {
+        let p = self.request.payload();
+        (p.as_ptr() as usize, p.len())
+    }
+
+    /// Applies `options` and sends the frame, then wakes the daemon.
+    pub fn submit(mut self, options: &SubmitOptions) -> Result<Pending<'c>, SubmitError> {
+        {
+            let h = self.request.user_header_mut();
+            h.outputs = options.outputs.bits();
+            h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
+            h.allow_negative_disparity = u8::from(options.allow_negative);
+            h.capture_timestamp_ns = options.capture_timestamp_ns;
+            h.deadline_ns = options
+                .deadline
+                .map_or(0, |d| monotonic_now_ns().saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)));
+            if h.tiling == 0 {
+                h.tiling = TILING_AUTO;
+            }
+        }
+        self.send()
+    }
+
+    /// Sends the frame with its header exactly as it is.
+    pub fn send(self) -> Result<Pending<'c>, SubmitError> {
+        let client = self.client;
+        let request_id = self.request_id();
+        let sent_at = Instant::now();
+        let inner = self.request.send().map_err(|e| {
+            let detail = dbg(&e);
+            if detail.contains("ExceedsMaxActiveRequests") {
+                SubmitError::TooManyInFlight
+            } else {
+                SubmitError::Ipc { what: "sending the request", detail }
+            }
+        })?;
+        if let Err(e) = client.notifier.notify() {
+            tracing::debug!("waking the daemon failed: {e:?}");
+        }
+        Ok(Pending { client, inner, request_id, sent_at })
+    }
+}
+
+/// A submitted request. Dropping it abandons the request (the daemon skips
+/// it if it has not started).
+#[derive(Debug)]
+pub struct Pending<'c> {
+    client: &'c Client,
+    inner: RawPending,
+    request_id: u64,
+    sent_at: Instant,
+}
+
+impl Pending<'_> {
+    /// The request id.
+    pub fn request_id(&self) -> u64 {
+        self.request_id
+    }
+
+    /// The response if it is there, without waiting.
+    pub fn try_receive(&self) -> Result<Option<DepthResult>, WaitError> {
+        match self.inner.receive() {
+            Ok(Some(r)) => DepthResult::new(r, self.sent_at.elapsed()).map(Some),
+            Ok(None) => Ok(None),
+            Err(e) => Err(WaitError::Ipc { what: "receiving the response", detail: dbg(e) }),
+        }
+    }
+
+    /// Waits up to `timeout` for the response. Answers other than `ok` are
+    /// [`WaitError::Rejected`] with the status and reason. After a timeout the
+    /// client removes what a crashed daemon left, so that the next request
+    /// reaches a restarted one.
+    pub fn wait(&self, timeout: Duration) -> Result<DepthResult, WaitError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(r) = self.try_receive()? {
+                return Ok(r);
+            }
+            if !self.inner.is_connected() {
+                // The daemon let go of the request: a response sent just before
+                // is still in the buffer; otherwise it is gone for good.
+                if let Some(r) = self.try_receive()? {
+                    return Ok(r);
+                }
+                let _ = self.client.node.try_cleanup_dead_nodes();
+                return Err(WaitError::Disconnected);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                let _ = self.client.node.try_cleanup_dead_nodes();
+                return Err(WaitError::Timeout(timeout));
+            }
+            let sleep = (deadline - now).min(MAX_SLEEP);
+            if let Err(e) = self.client.listener.timed_wait(|_| {}, sleep) {
+                return Err(WaitError::Ipc { what: "waiting for the response", detail: dbg(e) });
+            }
+        }
+    }
+}

@@ -1,0 +1,64 @@
+//! The client's typed errors, one enum per operation.
+
+use s2m2_schemas::{Reason, Status};
+
+/// Why [`Client::connect`](crate::Client::connect) failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConnectError {
+    /// No daemon has created the service (or it is gone and no client keeps it).
+    #[error("no s2m2 daemon serves {service:?} (ipc prefix {prefix:?}); start s2m2d first")]
+    NoDaemon { service: String, prefix: String },
+    /// The service exists with other header types or settings.
+    #[error("the service {service:?} does not speak this client's protocol: {detail}")]
+    ProtocolMismatch { service: String, detail: String },
+    /// The daemon admits no more clients.
+    #[error("the daemon serving {service:?} admits no more clients")]
+    TooManyClients { service: String },
+    /// Any other iceoryx2 failure.
+    #[error("iceoryx2: {what}: {detail}")]
+    Ipc { what: &'static str, detail: String },
+}
+
+/// Why loaning or submitting a frame failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SubmitError {
+    /// No daemon is serving right now (it may be restarting).
+    #[error("no s2m2 daemon is serving {service:?}")]
+    NoDaemon { service: String },
+    /// The frame geometry cannot be expressed (zero or overflowing size).
+    #[error("invalid frame: {0}")]
+    InvalidFrame(String),
+    /// An image slice given to [`Client::submit_copy`](crate::Client::submit_copy)
+    /// has the wrong length.
+    #[error("{which} image has {len} bytes; {width}x{height} {format} needs {expected}")]
+    ImageSize { which: &'static str, len: usize, width: u32, height: u32, format: &'static str, expected: usize },
+    /// The client already has as many requests outstanding as the daemon allows.
+    #[error("too many requests in flight; wait for one first")]
+    TooManyInFlight,
+    /// Any other iceoryx2 failure.
+    #[error("iceoryx2: {what}: {detail}")]
+    Ipc { what: &'static str, detail: String },
+}
+
+/// Why waiting for a result failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum WaitError {
+    /// No response within the timeout (the daemon may be busy, or gone).
+    #[error("no response within {0:?}")]
+    Timeout(std::time::Duration),
+    /// The daemon let go of the request without answering (it stopped or crashed).
+    #[error("the daemon dropped the request without answering (it stopped or crashed)")]
+    Disconnected,
+    /// The daemon answered without a result.
+    #[error("request {request_id} was answered {status}{}", reason.map(|r| format!(" ({r})")).unwrap_or_default())]
+    Rejected { request_id: u64, status: Status, reason: Option<Reason> },
+    /// The response does not follow the protocol (version, status, layout).
+    #[error("malformed response: {0}")]
+    ProtocolMismatch(String),
+    /// Any other iceoryx2 failure.
+    #[error("iceoryx2: {what}: {detail}")]
+    Ipc { what: &'static str, detail: String },
+}

@@ -1,0 +1,196 @@
+//! `s2m2d`: the depth-service daemon.
+//!
+//! Loads the configured checkpoint once, then serves depth requests over
+//! iceoryx2 shared memory until SIGINT or SIGTERM. Exit status: 0 after a
+//! clean shutdown, 2 when it cannot start (bad configuration, unloadable
+//! checkpoint, services that cannot be opened).
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use s2m2_core::{CpuBackend, Model};
+use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
+use s2m2_daemon::engine::EngineWorker;
+use s2m2_daemon::server::{Daemon, ModelInfo};
+use s2m2_schemas::{BackendKind, ModelStatus};
+use tracing_subscriber::EnvFilter;
+
+/// The s2m2 depth-service daemon: serves S²M² stereo depth to local
+/// processes over shared memory.
+#[derive(Debug, Parser)]
+#[command(name = "s2m2d", version)]
+struct Args {
+    /// Configuration file (TOML; see daemon/s2m2d.example.toml). Without it,
+    /// the defaults apply and --checkpoint is required.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Model checkpoint (.pth or .safetensors); overrides `checkpoint`.
+    #[arg(long, value_name = "CKPT")]
+    checkpoint: Option<PathBuf>,
+    /// Base of the service names; overrides `service_name`.
+    #[arg(long, value_name = "NAME")]
+    service_name: Option<String>,
+    /// cpu, wgpu or auto; overrides `backend`.
+    #[arg(long, value_parser = parse_backend)]
+    backend: Option<Backend>,
+    /// Overrides `max_clients`.
+    #[arg(long, value_name = "N")]
+    max_clients: Option<u32>,
+    /// Overrides `in_flight_per_client`.
+    #[arg(long, value_name = "N")]
+    in_flight_per_client: Option<u32>,
+    /// Overrides `lane_depth`.
+    #[arg(long, value_name = "N")]
+    lane_depth: Option<u32>,
+    /// Largest frame, WIDTHxHEIGHT; overrides `max_frame_width` and `max_frame_height`.
+    #[arg(long, value_name = "WxH", value_parser = parse_size)]
+    max_frame: Option<(u32, u32)>,
+    /// latest or reject; overrides `queue_policy`.
+    #[arg(long, value_parser = parse_policy)]
+    queue_policy: Option<QueuePolicy>,
+    /// Overrides `refinement_iterations`.
+    #[arg(long, value_name = "N")]
+    iters: Option<u8>,
+    /// RUST_LOG-style filter; overrides `log_filter`.
+    #[arg(long, value_name = "FILTER")]
+    log: Option<String>,
+    /// Overrides `housekeeping_interval_ms`.
+    #[arg(long, value_name = "MS")]
+    housekeeping_ms: Option<u64>,
+    /// Overrides `ipc_prefix`.
+    #[arg(long, value_name = "PREFIX")]
+    ipc_prefix: Option<String>,
+}
+
+fn parse_backend(s: &str) -> Result<Backend, String> {
+    match s {
+        "cpu" => Ok(Backend::Cpu),
+        "wgpu" => Ok(Backend::Wgpu),
+        "auto" => Ok(Backend::Auto),
+        _ => Err("expected cpu, wgpu or auto".into()),
+    }
+}
+
+fn parse_policy(s: &str) -> Result<QueuePolicy, String> {
+    match s {
+        "latest" => Ok(QueuePolicy::Latest),
+        "reject" => Ok(QueuePolicy::Reject),
+        _ => Err("expected latest or reject".into()),
+    }
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s.split_once(['x', 'X']).ok_or("expected WIDTHxHEIGHT, e.g. 2448x2048")?;
+    let n = |v: &str| v.trim().parse::<u32>().map_err(|e| format!("{v:?}: {e}"));
+    Ok((n(w)?, n(h)?))
+}
+
+fn main() -> ExitCode {
+    match run(Args::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("s2m2d: error: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
+    let mut config = match (&args.config, &args.checkpoint) {
+        (Some(path), _) => DaemonConfig::from_file(path)?,
+        (None, Some(ckpt)) => DaemonConfig::new(ckpt.clone()),
+        (None, None) => bail!("give --config FILE or --checkpoint CKPT"),
+    };
+    let overrides = Overrides {
+        service_name: args.service_name.clone(),
+        checkpoint: args.checkpoint.clone(),
+        backend: args.backend,
+        max_clients: args.max_clients,
+        in_flight_per_client: args.in_flight_per_client,
+        lane_depth: args.lane_depth,
+        max_frame_width: args.max_frame.map(|(w, _)| w),
+        max_frame_height: args.max_frame.map(|(_, h)| h),
+        queue_policy: args.queue_policy,
+        refinement_iterations: args.iters,
+        log_filter: args.log.clone(),
+        housekeeping_interval_ms: args.housekeeping_ms,
+        ipc_prefix: args.ipc_prefix.clone(),
+    };
+    config.apply_overrides(&overrides)?;
+    Ok(config)
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let config = config_from(&args)?;
+    tracing_subscriber::fmt()
+        .with_env_filter(EnvFilter::try_new(&config.log_filter)?)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .init();
+    // iceoryx2's own log: warnings and worse.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
+
+    match config.backend {
+        Backend::Cpu => {}
+        Backend::Auto => tracing::info!("backend auto: this build has no GPU backend; using the CPU"),
+        Backend::Wgpu => bail!("backend \"wgpu\" is not available in this build; use \"cpu\" or \"auto\""),
+    }
+
+    let started = Instant::now();
+    let model = Model::load_with(CpuBackend, &config.checkpoint, &mut |_| {})
+        .with_context(|| format!("cannot load the checkpoint {}", config.checkpoint.display()))?;
+    let net = model.config();
+    let info = ModelInfo {
+        status: ModelStatus {
+            channels: net.channels as u32,
+            blocks: net.blocks as u32,
+            parameters: net.parameter_count() as u64,
+            size_name: net.size_name().map(str::to_owned),
+            checkpoint: config.checkpoint.display().to_string(),
+        },
+        backend: BackendKind::Cpu,
+        device: s2m2_core::backend::Backend::describe(model.backend()),
+    };
+    tracing::info!(
+        channels = net.channels,
+        blocks = net.blocks,
+        parameters = net.parameter_count(),
+        "model loaded in {:.2} s",
+        started.elapsed().as_secs_f64()
+    );
+
+    let ipc_config = s2m2_schemas::iceoryx2_config(&config.ipc_prefix)?;
+    let daemon = Daemon::open(config.clone(), info.clone())?;
+    eprintln!(
+        "s2m2d: model {} (C {}, N {}, {} parameters) on {}; service {:?}, ipc prefix {:?}",
+        info.status.size_name.as_deref().unwrap_or("custom"),
+        info.status.channels,
+        info.status.blocks,
+        info.status.parameters,
+        info.device,
+        s2m2_schemas::request_service_name(&config.service_name),
+        config.ipc_prefix,
+    );
+    eprintln!("s2m2d: shared memory: {}", daemon.budget());
+    let (done_tx, done_rx) = crossbeam::channel::unbounded();
+    let engine = EngineWorker::start(model, ipc_config, daemon.wake_service(), done_tx)?;
+    let totals = daemon.serve(engine, done_rx)?;
+    eprintln!(
+        "s2m2d: stopped after {} requests ({} answered, {} dropped, {} rejected, {} invalid, \
+         {} expired, {} errors, {} abandoned, {} shutting down)",
+        totals.received,
+        totals.answered,
+        totals.dropped,
+        totals.rejected,
+        totals.invalid,
+        totals.expired,
+        totals.errors,
+        totals.abandoned,
+        totals.shutting_down
+    );
+    Ok(())
+}

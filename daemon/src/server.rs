@@ -1,0 +1,753 @@
+//! The IPC thread: the iceoryx2 services, the WaitSet loop, validation,
+//! scheduling and answering.
+//!
+//! Everything iceoryx2 lives on this one thread (its ports are `!Send`); the
+//! engine worker gets raw views of the shared-memory payloads (see
+//! [`crate::engine`]) and reports back over a channel plus a wake-up event.
+
+use std::collections::HashMap;
+use std::mem::MaybeUninit;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use crossbeam::channel::Receiver;
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::identifiers::UniqueClientId;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::prelude::*;
+use iceoryx2::response_mut_uninit::ResponseMutUninit;
+use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
+use iceoryx2::waitset::WaitSetRunResult;
+use s2m2_core::InferOptions;
+use s2m2_schemas::{
+    BackendKind, ClientStatus, Counters, FrameLayout, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT,
+    PROTOCOL_VERSION, RequestHeader, ResponseHeader, Stage, Status, StatusReport, Timings,
+    monotonic_now_ns, response_layout,
+};
+
+use crate::config::DaemonConfig;
+use crate::engine::{Done, EngineWorker, Job, SharedInput, SharedOutput};
+use crate::scheduler::{Admission, Scheduler};
+use crate::shm::{ServiceNames, ShmBudget};
+
+type Svc = ipc::Service;
+type Active = ActiveRequest<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
+type ResponseLoan = ResponseMutUninit<Svc, [MaybeUninit<u8>], ResponseHeader>;
+
+/// Event id of the lifecycle event "a notifier died", on both event services.
+pub const NOTIFIER_DEAD_EVENT_ID: usize = 1003;
+/// Largest event id in use.
+const EVENT_ID_MAX: usize = 1023;
+/// Subscribers the status service admits.
+const MAX_STATUS_SUBSCRIBERS: usize = 16;
+/// Starting size of a status report loan (it grows as needed).
+const STATUS_INITIAL_BYTES: usize = 16 * 1024;
+
+/// What the model is, for headers and the status report.
+#[derive(Debug, Clone)]
+pub struct ModelInfo {
+    pub status: ModelStatus,
+    pub backend: BackendKind,
+    pub device: String,
+}
+
+/// Errors that stop the daemon.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("iceoryx2: {what}: {detail}")]
+    Ipc { what: &'static str, detail: String },
+    #[error(
+        "the service {service:?} exists with settings this daemon cannot open ({detail}); \
+         another s2m2d may be running with a different configuration, or clients of an older \
+         one are still connected"
+    )]
+    Incompatible { service: String, detail: String },
+    #[error("another s2m2d already serves {service:?}")]
+    AlreadyRunning { service: String },
+}
+
+fn ipc_err(what: &'static str) -> impl FnOnce(String) -> ServeError {
+    move |detail| ServeError::Ipc { what, detail }
+}
+
+/// A request waiting in its client's lane.
+#[derive(Debug)]
+struct Queued {
+    active: Active,
+    header: RequestHeader,
+    frame: FrameLayout,
+    received: Instant,
+}
+
+/// The request the engine is computing.
+#[derive(Debug)]
+struct InFlight {
+    token: u64,
+    client: UniqueClientId,
+    active: Active,
+    response: ResponseLoan,
+    header: RequestHeader,
+    layout: s2m2_schemas::ResponseLayout,
+    received: Instant,
+    queue_wait: Duration,
+}
+
+/// What the daemon knows of one client port.
+#[derive(Debug, Clone)]
+struct ClientEntry {
+    name: String,
+    pid: Option<u32>,
+    connected: bool,
+    counters: Counters,
+}
+
+/// The daemon's services and state.
+pub struct Daemon {
+    config: DaemonConfig,
+    model: ModelInfo,
+    node: Node<Svc>,
+    service: RequestResponseFactory<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
+    server: Server<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
+    request_listener: Option<Listener<Svc>>,
+    response_notifier: Notifier<Svc>,
+    status_publisher: Publisher<Svc, [u8], ()>,
+    names: ServiceNames,
+    budget: ShmBudget,
+    scheduler: Scheduler<UniqueClientId, Queued>,
+    clients: HashMap<UniqueClientId, ClientEntry>,
+    /// Counters of clients that left, so the totals stay complete.
+    retired: Counters,
+    in_flight: Option<InFlight>,
+    next_token: u64,
+    started_unix_ms: u64,
+    status_dirty: bool,
+}
+
+impl std::fmt::Debug for Daemon {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Daemon").field("service", &self.names.request).finish_non_exhaustive()
+    }
+}
+
+fn unix_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+fn ns(d: Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+impl Daemon {
+    /// Opens (or creates) every service with the limits of `config`.
+    pub fn open(config: DaemonConfig, model: ModelInfo) -> Result<Daemon, ServeError> {
+        let ipc_config = s2m2_schemas::iceoryx2_config(&config.ipc_prefix)
+            .map_err(|e| ServeError::Ipc { what: "configuration", detail: e.to_string() })?;
+        let names = ServiceNames::new(&config.service_name)
+            .map_err(|e| ServeError::Ipc { what: "service name", detail: e })?;
+        let budget = ShmBudget::for_config(&config);
+        let node = NodeBuilder::new()
+            .name(&"s2m2d".try_into().map_err(|e| format!("{e:?}")).map_err(ipc_err("node name"))?)
+            .config(&ipc_config)
+            .create::<Svc>()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("creating the node"))?;
+
+        let max_clients = config.max_clients as usize;
+        let in_flight = config.in_flight_per_client as usize;
+        let alignment = Alignment::new(PAYLOAD_ALIGNMENT)
+            .ok_or_else(|| ServeError::Ipc { what: "alignment", detail: "not a power of two".into() })?;
+        let incompatible = |service: &ServiceName, detail: String| ServeError::Incompatible {
+            service: service.as_str().to_owned(),
+            detail,
+        };
+        let service = node
+            .service_builder(&names.request)
+            .request_response::<[u8], [u8]>()
+            .request_user_header::<RequestHeader>()
+            .response_user_header::<ResponseHeader>()
+            .request_payload_alignment(alignment)
+            .response_payload_alignment(alignment)
+            .max_clients(max_clients)
+            .max_servers(1)
+            // Clients, the daemon, and one spare for a restarting daemon.
+            .max_nodes(max_clients + 2)
+            .max_active_requests_per_client(in_flight)
+            .max_loaned_requests(1)
+            .max_response_buffer_size(1)
+            .max_borrowed_responses_per_pending_response(1)
+            .enable_fire_and_forget_requests(false)
+            .open_or_create()
+            .map_err(|e| incompatible(&names.request, format!("{e:?}")))?;
+        let server = service
+            .server_builder()
+            .initial_max_slice_len(budget.max_response_bytes)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_responses_per_request(1)
+            .create()
+            .map_err(|e| {
+                if format!("{e:?}").contains("ExceedsMaxSupportedServers") {
+                    ServeError::AlreadyRunning { service: names.request.as_str().to_owned() }
+                } else {
+                    ServeError::Ipc { what: "creating the server port", detail: format!("{e:?}") }
+                }
+            })?;
+
+        let event = |name: &ServiceName, listeners: usize, notifiers: usize| {
+            node.service_builder(name)
+                .event()
+                .max_listeners(listeners)
+                .max_notifiers(notifiers)
+                .max_nodes(max_clients + 3)
+                .event_id_max_value(EVENT_ID_MAX)
+                .notifier_dead_event(EventId::new(NOTIFIER_DEAD_EVENT_ID))
+                .open_or_create()
+                .map_err(|e| incompatible(name, format!("{e:?}")))
+        };
+        // Clients plus the engine worker notify the request event; the daemon listens.
+        let request_event = event(&names.request_event, 2, max_clients + 2)?;
+        // The daemon notifies the response event; one listener per client.
+        let response_event = event(&names.response_event, max_clients + 1, 2)?;
+        let request_listener = request_event
+            .listener_builder()
+            .create()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("creating the request listener"))?;
+        let response_notifier = response_event
+            .notifier_builder()
+            .create()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("creating the response notifier"))?;
+
+        let status_service = node
+            .service_builder(&names.status)
+            .publish_subscribe::<[u8]>()
+            .max_publishers(1)
+            .max_subscribers(MAX_STATUS_SUBSCRIBERS)
+            .max_nodes(MAX_STATUS_SUBSCRIBERS + 2)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .open_or_create()
+            .map_err(|e| incompatible(&names.status, format!("{e:?}")))?;
+        let status_publisher = status_service
+            .publisher_builder()
+            .initial_max_slice_len(STATUS_INITIAL_BYTES)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("creating the status publisher"))?;
+
+        let depth = config.lane_depth as usize;
+        let policy = config.queue_policy;
+        Ok(Daemon {
+            config,
+            model,
+            node,
+            service,
+            server,
+            request_listener: Some(request_listener),
+            response_notifier,
+            status_publisher,
+            names,
+            budget,
+            scheduler: Scheduler::new(depth, policy),
+            clients: HashMap::new(),
+            retired: Counters::default(),
+            in_flight: None,
+            next_token: 1,
+            started_unix_ms: unix_ms(),
+            status_dirty: true,
+        })
+    }
+
+    /// The shared-memory budget the limits imply.
+    pub fn budget(&self) -> &ShmBudget {
+        &self.budget
+    }
+
+    /// The iceoryx2 name of the service the engine wakes this thread through.
+    pub fn wake_service(&self) -> ServiceName {
+        self.names.request_event.clone()
+    }
+
+    /// Serves until SIGINT or SIGTERM, then shuts down cleanly.
+    pub fn serve(
+        mut self,
+        engine: EngineWorker,
+        done: Receiver<Done>,
+    ) -> Result<Counters, ServeError> {
+        let listener = self.request_listener.take().ok_or_else(|| ServeError::Ipc {
+            what: "serving",
+            detail: "the request listener is gone".into(),
+        })?;
+        let waitset = WaitSetBuilder::new()
+            .create::<Svc>()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("creating the WaitSet"))?;
+        let request_guard = waitset
+            .attach_notification(&listener)
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("attaching the request listener"))?;
+        let tick_guard = waitset
+            .attach_interval(self.config.housekeeping_interval())
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc_err("attaching the housekeeping interval"))?;
+        self.publish_status();
+        tracing::info!(service = %self.names.request.as_str(), "serving");
+
+        let mut failure = None;
+        let result = waitset.wait_and_process(|id| {
+            let step = if id.has_event_from(&request_guard) {
+                self.on_request_event(&listener, &engine, &done)
+            } else if id.has_event_from(&tick_guard) {
+                self.housekeeping(&engine)
+            } else {
+                Ok(())
+            };
+            match step {
+                Ok(()) => CallbackProgression::Continue,
+                Err(e) => {
+                    failure = Some(e);
+                    CallbackProgression::Stop
+                }
+            }
+        });
+        drop((request_guard, tick_guard));
+        drop(waitset);
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        match result {
+            Ok(WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest) => {
+                tracing::info!("signal received: stopping");
+            }
+            Ok(other) => tracing::warn!("wait loop ended unexpectedly ({other:?}): stopping"),
+            Err(e) => tracing::error!("wait loop failed ({e:?}): stopping"),
+        }
+        Ok(self.shutdown(engine, &done))
+    }
+
+    fn on_request_event(
+        &mut self,
+        listener: &Listener<Svc>,
+        engine: &EngineWorker,
+        done: &Receiver<Done>,
+    ) -> Result<(), ServeError> {
+        let mut client_died = false;
+        // Drain, or the WaitSet fires again at once.
+        let _ = listener.try_wait(|e| {
+            if e.id.as_value() == NOTIFIER_DEAD_EVENT_ID {
+                client_died = true;
+            }
+        });
+        while let Ok(d) = done.try_recv() {
+            self.finish(d);
+        }
+        self.receive_all()?;
+        if client_died {
+            self.cleanup();
+        }
+        self.start_next(engine);
+        Ok(())
+    }
+
+    fn housekeeping(&mut self, engine: &EngineWorker) -> Result<(), ServeError> {
+        self.cleanup();
+        // A request may have arrived without a wake-up (a client that died
+        // between send and notify).
+        self.receive_all()?;
+        self.start_next(engine);
+        if self.status_dirty {
+            self.publish_status();
+        }
+        Ok(())
+    }
+
+    /// Removes dead nodes and forgets requests whose client has gone.
+    fn cleanup(&mut self) {
+        let state = self.node.try_cleanup_dead_nodes();
+        if state.cleanups > 0 {
+            tracing::info!(cleanups = state.cleanups, "removed dead processes' resources");
+        }
+        let mut connected = Vec::new();
+        self.service.dynamic_config().list_clients(|c| {
+            connected.push(c.client_id);
+            CallbackProgression::Continue
+        });
+        let gone = self
+            .scheduler
+            .take_where(|k, q| !connected.contains(k) || !q.active.is_connected());
+        for (client, _) in gone {
+            self.count(client, |c| c.abandoned += 1);
+        }
+        self.scheduler.prune_lanes(|k| connected.contains(k));
+        let mut changed = false;
+        for (id, entry) in self.clients.iter_mut() {
+            let now = connected.contains(id);
+            changed |= entry.connected != now;
+            entry.connected = now;
+        }
+        let in_flight = self.in_flight.as_ref().map(|f| f.client);
+        let scheduler = &self.scheduler;
+        let retired = &mut self.retired;
+        self.clients.retain(|id, e| {
+            let keep = e.connected || scheduler.queued(id) > 0 || in_flight == Some(*id);
+            if !keep {
+                retired.add(&e.counters);
+            }
+            keep
+        });
+        self.status_dirty |= changed;
+    }
+
+    fn receive_all(&mut self) -> Result<(), ServeError> {
+        loop {
+            match self.server.receive() {
+                Ok(Some(active)) => self.admit(active),
+                Ok(None) => return Ok(()),
+                Err(e) => {
+                    // A receive error concerns one connection (e.g. a corrupt
+                    // segment of a crashed client); keep serving the others.
+                    tracing::warn!("receiving a request failed: {e:?}");
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    fn client_entry(&mut self, id: UniqueClientId) -> &mut ClientEntry {
+        match self.clients.entry(id) {
+            std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
+            std::collections::hash_map::Entry::Vacant(v) => {
+                let entry = lookup_client(&self.service, id);
+                tracing::info!(client = %entry.name, pid = ?entry.pid, "new client");
+                v.insert(entry)
+            }
+        }
+    }
+
+    fn count(&mut self, client: UniqueClientId, f: impl FnOnce(&mut Counters)) {
+        let entry = self.client_entry(client);
+        f(&mut entry.counters);
+        self.status_dirty = true;
+    }
+
+    /// Validates a new request and queues it, or answers it at once.
+    fn admit(&mut self, active: Active) {
+        let received = Instant::now();
+        let client = active.origin();
+        let header = *active.user_header();
+        self.count(client, |c| c.received += 1);
+        let frame = match s2m2_schemas::validate_request(&header, active.payload().len(), &self.config.limits()) {
+            Ok(frame) => frame,
+            Err(e) => {
+                tracing::debug!(client = %self.client_entry(client).name, "invalid request: {e}");
+                self.count(client, |c| c.invalid += 1);
+                self.answer(&active, client, ResponseHeader::rejected(header.request_id, e.reason()));
+                return;
+            }
+        };
+        self.count(client, |c| c.pending += 1);
+        match self.scheduler.push(client, Queued { active, header, frame, received }) {
+            Admission::Queued => {}
+            Admission::Superseded(old) => {
+                self.count(client, |c| {
+                    c.pending -= 1;
+                    c.dropped += 1;
+                });
+                self.answer(&old.active, client, ResponseHeader::new(old.header.request_id, Status::Dropped));
+            }
+            Admission::Rejected(new) => {
+                self.count(client, |c| {
+                    c.pending -= 1;
+                    c.rejected += 1;
+                });
+                self.answer(&new.active, client, ResponseHeader::new(new.header.request_id, Status::Overloaded));
+            }
+        }
+    }
+
+    /// Starts the next waiting request if the engine is idle.
+    fn start_next(&mut self, engine: &EngineWorker) {
+        while self.in_flight.is_none() {
+            let Some((client, q)) = self.scheduler.pop() else { return };
+            if !q.active.is_connected() {
+                self.count(client, |c| {
+                    c.pending -= 1;
+                    c.abandoned += 1;
+                });
+                continue;
+            }
+            if q.header.deadline_ns != 0 && monotonic_now_ns() > q.header.deadline_ns {
+                self.count(client, |c| {
+                    c.pending -= 1;
+                    c.expired += 1;
+                });
+                self.answer(&q.active, client, ResponseHeader::new(q.header.request_id, Status::Expired));
+                continue;
+            }
+            if let Err(reason) = self.launch(engine, client, q) {
+                tracing::error!("cannot start a request: {reason}");
+            }
+        }
+    }
+
+    fn launch(&mut self, engine: &EngineWorker, client: UniqueClientId, q: Queued) -> Result<(), String> {
+        let opts = q.frame.options;
+        let engine_error = |this: &mut Self, q: &Queued| {
+            this.count(client, |c| {
+                c.pending -= 1;
+                c.errors += 1;
+            });
+            this.answer(&q.active, client, ResponseHeader::new(q.header.request_id, Status::EngineError));
+        };
+        let layout = match response_layout(q.frame.width, q.frame.height, opts.outputs) {
+            Ok(l) => l,
+            Err(e) => {
+                engine_error(self, &q);
+                return Err(e.to_string());
+            }
+        };
+        let mut response = match q.active.loan_slice_uninit(layout.total_len) {
+            Ok(r) => r,
+            Err(e) => {
+                engine_error(self, &q);
+                return Err(format!("loaning a response of {} bytes: {e:?}", layout.total_len));
+            }
+        };
+        let token = self.next_token;
+        self.next_token += 1;
+        // SAFETY: `q.active` (the request) and `response` (the loan) move into
+        // `self.in_flight` below and stay there, untouched, until `finish`
+        // receives this token's `Done`; shutdown waits for it too.
+        let (input, output) = unsafe { (SharedInput::new(q.active.payload()), SharedOutput::new(response.payload_mut())) };
+        tracing::debug!(
+            request = q.header.request_id,
+            request_payload = format_args!("{:#x}+{}", input.addr(), q.active.payload().len()),
+            response_payload = format_args!("{:#x}+{}", output.addr(), layout.total_len),
+            "engine start"
+        );
+        let iterations = opts.refinement_iterations.unwrap_or(self.config.refinement_iterations);
+        let job = Job {
+            token,
+            input,
+            output,
+            frame: q.frame,
+            layout,
+            options: InferOptions {
+                iterations: usize::from(iterations),
+                allow_negative: opts.allow_negative_disparity,
+                ..InferOptions::default()
+            },
+        };
+        let queue_wait = q.received.elapsed();
+        if engine.submit(job).is_err() {
+            drop(response);
+            engine_error(self, &q);
+            return Err("the engine worker has stopped".into());
+        }
+        self.in_flight = Some(InFlight {
+            token,
+            client,
+            active: q.active,
+            response,
+            header: q.header,
+            layout,
+            received: q.received,
+            queue_wait,
+        });
+        self.status_dirty = true;
+        Ok(())
+    }
+
+    /// Sends the result of a finished job.
+    fn finish(&mut self, done: Done) {
+        let Some(f) = self.in_flight.take_if(|f| f.token == done.token) else {
+            tracing::error!(token = done.token, "engine finished a job that is not in flight");
+            return;
+        };
+        let InFlight { client, active, mut response, header, layout, received, queue_wait, .. } = f;
+        self.count(client, |c| c.pending -= 1);
+        match done.result {
+            Ok(times) => {
+                let mut h = self.header_for(header.request_id, Status::Ok);
+                layout.write_to(&mut h);
+                h.timings = Timings {
+                    queue_wait_ns: ns(queue_wait),
+                    upload_ns: times.upload_ns,
+                    stages_ns: times.stages_ns,
+                    tiling_merge_ns: 0,
+                    download_ns: times.download_ns,
+                    total_ns: ns(received.elapsed()),
+                };
+                debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
+                *response.user_header_mut() = h;
+                if !active.is_connected() {
+                    self.count(client, |c| c.abandoned += 1);
+                    return;
+                }
+                // SAFETY: the engine initialised every byte of the payload
+                // (it zeroes the whole loan before writing the planes).
+                let response = unsafe { response.assume_init() };
+                match response.send() {
+                    Ok(_) => {
+                        self.count(client, |c| c.answered += 1);
+                        self.notify(client);
+                    }
+                    Err(e) => {
+                        tracing::warn!("sending a response failed: {e:?}");
+                        self.count(client, |c| c.abandoned += 1);
+                    }
+                }
+            }
+            Err(e) => {
+                tracing::error!(request = header.request_id, "engine error: {e}");
+                drop(response);
+                self.count(client, |c| c.errors += 1);
+                self.answer(&active, client, ResponseHeader::new(header.request_id, Status::EngineError));
+            }
+        }
+    }
+
+    fn header_for(&self, request_id: u64, status: Status) -> ResponseHeader {
+        let mut h = ResponseHeader::new(request_id, status);
+        h.model_channels = self.model.status.channels;
+        h.model_blocks = self.model.status.blocks;
+        h.backend = self.model.backend as u32;
+        h
+    }
+
+    /// Sends a response without planes.
+    fn answer(&mut self, active: &Active, client: UniqueClientId, header: ResponseHeader) {
+        let sent = active.loan_slice_uninit(0).map_err(|e| format!("{e:?}")).and_then(|mut r| {
+            *r.user_header_mut() = header;
+            // SAFETY: a zero-length payload has no bytes to initialise.
+            unsafe { r.assume_init() }.send().map_err(|e| format!("{e:?}"))
+        });
+        match sent {
+            Ok(()) => self.notify(client),
+            Err(e) => tracing::warn!(request = header.request_id, "cannot answer: {e}"),
+        }
+    }
+
+    /// Wakes the client's listener (named like its client port).
+    fn notify(&mut self, client: UniqueClientId) {
+        let name = self.client_entry(client).name.clone();
+        self.response_notifier.for_each_listener(|monofier, details| {
+            if details.listener_name.as_str() == name {
+                let _ = monofier.notify();
+                return CallbackProgression::Stop;
+            }
+            CallbackProgression::Continue
+        });
+    }
+
+    fn report(&self) -> StatusReport {
+        let mut totals = self.retired;
+        let mut clients: Vec<ClientStatus> = self
+            .clients
+            .iter()
+            .map(|(id, e)| {
+                totals.add(&e.counters);
+                ClientStatus {
+                    name: e.name.clone(),
+                    pid: e.pid,
+                    connected: e.connected,
+                    queued: self.scheduler.queued(id) as u32,
+                    counters: e.counters,
+                }
+            })
+            .collect();
+        clients.sort_by(|a, b| a.name.cmp(&b.name));
+        StatusReport {
+            protocol_version: PROTOCOL_VERSION,
+            daemon_pid: std::process::id(),
+            started_unix_ms: self.started_unix_ms,
+            published_unix_ms: unix_ms(),
+            model: self.model.status.clone(),
+            backend: self.model.backend.name().to_owned(),
+            device: self.model.device.clone(),
+            limits: LimitsStatus {
+                max_clients: self.config.max_clients,
+                in_flight_per_client: self.config.in_flight_per_client,
+                lane_depth: self.config.lane_depth,
+                max_frame_width: self.config.max_frame_width,
+                max_frame_height: self.config.max_frame_height,
+                max_request_bytes: self.budget.max_request_bytes as u64,
+                max_response_bytes: self.budget.max_response_bytes as u64,
+                queue_policy: self.config.queue_policy.as_str().to_owned(),
+                default_refinement_iterations: self.config.refinement_iterations,
+            },
+            engine_busy: self.in_flight.is_some(),
+            totals,
+            clients,
+        }
+    }
+
+    fn publish_status(&mut self) {
+        let bytes = self.report().to_json();
+        let sent = self
+            .status_publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|s| s.write_from_slice(&bytes).send().map_err(|e| format!("{e:?}")));
+        match sent {
+            Ok(_) => self.status_dirty = false,
+            Err(e) => tracing::warn!("publishing the status failed: {e}"),
+        }
+    }
+
+    /// Stops accepting, answers what waits, finishes the running request.
+    fn shutdown(mut self, engine: EngineWorker, done: &Receiver<Done>) -> Counters {
+        for (client, q) in self.scheduler.drain() {
+            self.count(client, |c| {
+                c.pending -= 1;
+                c.shutting_down += 1;
+            });
+            self.answer(&q.active, client, ResponseHeader::new(q.header.request_id, Status::ShuttingDown));
+        }
+        if self.in_flight.is_some() {
+            tracing::info!("waiting for the running request to finish");
+            match done.recv() {
+                Ok(d) => self.finish(d),
+                Err(_) => tracing::error!("the engine stopped without finishing its request"),
+            }
+        }
+        // Whatever arrived meanwhile is answered, not computed.
+        while let Ok(Some(active)) = self.server.receive() {
+            let client = active.origin();
+            self.count(client, |c| {
+                c.received += 1;
+                c.shutting_down += 1;
+            });
+            let id = active.user_header().request_id;
+            self.answer(&active, client, ResponseHeader::new(id, Status::ShuttingDown));
+        }
+        engine.stop();
+        self.publish_status();
+        let totals = self.report().totals;
+        tracing::info!(?totals, "stopped");
+        totals
+    }
+}
+
+/// Name and process of a client port, from the service's dynamic config.
+fn lookup_client(
+    service: &RequestResponseFactory<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
+    id: UniqueClientId,
+) -> ClientEntry {
+    let mut entry =
+        ClientEntry { name: format!("client-{id}"), pid: None, connected: true, counters: Counters::default() };
+    service.dynamic_config().list_clients(|c| {
+        if c.client_id == id {
+            entry.name = c.client_name.as_str().to_owned();
+            entry.pid = c.node_id.pid::<Svc>().ok().and_then(|p| u32::try_from(p.value()).ok());
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    entry
+}
