@@ -182,6 +182,22 @@ impl Client {
         self.service.dynamic_config().number_of_servers() > 0
     }
 
+    /// Blocks until the daemon signals a response to this client (for any
+    /// request) or `timeout` passes; then poll [`Pending::try_receive`]. For
+    /// callers with several requests in flight.
+    pub fn wait_for_event(&self, timeout: Duration) -> Result<(), WaitError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map(|_| ())
+            .map_err(|e| WaitError::Ipc { what: "waiting for a response", detail: dbg(e) })
+    }
+
+    /// Removes what crashed processes (a daemon, say) left behind, so that a
+    /// restarted daemon is reached. [`Pending::wait`] does this after a timeout.
+    pub fn cleanup_dead(&self) {
+        let _ = self.node.try_cleanup_dead_nodes();
+    }
+
     fn next_id(&self) -> u64 {
         let id = self.next_request_id.get();
         self.next_request_id.set(id.wrapping_add(1));

@@ -30,7 +30,9 @@
 mod client;
 mod error;
 mod result;
+mod status;
 
 pub use client::{Client, ClientOptions, Frame, Pending, SubmitOptions};
 pub use error::{ConnectError, SubmitError, WaitError};
 pub use result::DepthResult;
+pub use status::{StatusError, read_status};

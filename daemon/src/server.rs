@@ -112,7 +112,10 @@ pub struct Daemon {
     server: Server<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
     request_listener: Option<Listener<Svc>>,
     response_notifier: Notifier<Svc>,
+    status_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ()>,
     status_publisher: Publisher<Svc, [u8], ()>,
+    /// Subscribers at the last housekeeping tick.
+    status_subscribers: Vec<iceoryx2::identifiers::UniqueSubscriberId>,
     names: ServiceNames,
     budget: ShmBudget,
     scheduler: Scheduler<UniqueClientId, Queued>,
@@ -250,7 +253,9 @@ impl Daemon {
             server,
             request_listener: Some(request_listener),
             response_notifier,
+            status_service,
             status_publisher,
+            status_subscribers: Vec::new(),
             names,
             budget,
             scheduler: Scheduler::new(depth, policy),
@@ -360,9 +365,18 @@ impl Daemon {
         // between send and notify).
         self.receive_all()?;
         self.start_next(engine);
-        if self.status_dirty {
+        // A new subscriber gets a fresh report (history delivery alone
+        // proved unreliable for subscribers that connect between publishes).
+        let mut subscribers = Vec::new();
+        self.status_service.dynamic_config().list_subscribers(|d| {
+            subscribers.push(d.subscriber_id);
+            CallbackProgression::Continue
+        });
+        let newcomer = subscribers.iter().any(|id| !self.status_subscribers.contains(id));
+        if self.status_dirty || newcomer {
             self.publish_status();
         }
+        self.status_subscribers = subscribers;
         Ok(())
     }
 
@@ -381,7 +395,10 @@ impl Daemon {
             .scheduler
             .take_where(|k, q| !connected.contains(k) || !q.active.is_connected());
         for (client, _) in gone {
-            self.count(client, |c| c.abandoned += 1);
+            self.count(client, |c| {
+                c.pending -= 1;
+                c.abandoned += 1;
+            });
         }
         self.scheduler.prune_lanes(|k| connected.contains(k));
         let mut changed = false;

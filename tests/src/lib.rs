@@ -4,6 +4,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+pub mod daemon;
+
 /// The workspace root (the folder above this crate).
 pub fn workspace_root() -> PathBuf {
     let here = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -21,6 +23,18 @@ pub fn workspace_root() -> PathBuf {
 pub fn s2m2_bin() -> PathBuf {
     static BIN: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     match BIN.get_or_init(|| build_bin("s2m2-client", "s2m2")) {
+        Ok(path) => path.clone(),
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// The `s2m2d` binary of the `s2m2-daemon` package, built like [`s2m2_bin`].
+///
+/// # Panics
+/// When the build fails.
+pub fn s2m2d_bin() -> PathBuf {
+    static BIN: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    match BIN.get_or_init(|| build_bin("s2m2-daemon", "s2m2d")) {
         Ok(path) => path.clone(),
         Err(e) => panic!("{e}"),
     }

@@ -16,6 +16,7 @@ mod eval;
 mod golden;
 mod infer;
 mod inspect;
+mod status;
 
 use std::io::{IsTerminal, Write};
 use std::path::Path;
@@ -64,6 +65,8 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Times inference on a synthetic stereo pair.
     BenchModel(bench::BenchArgs),
+    /// Shows the running daemon's model, limits and per-client counters.
+    Status(status::StatusArgs),
 }
 
 /// How a subcommand that did not error ended.
@@ -90,6 +93,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Eval(args) => eval::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::BenchModel(args) => bench::run(args),
+        Command::Status(args) => status::run(args),
     }
 }
 

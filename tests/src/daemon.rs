@@ -1,0 +1,188 @@
+//! Running `s2m2d` as a real process in a private iceoryx2 prefix, and
+//! cleaning up after it.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::{s2m2d_bin, workspace_root};
+
+/// The tiny checkpoint shipped with the repository.
+pub fn tiny_checkpoint() -> PathBuf {
+    workspace_root().join("core/tests/fixtures/tiny/weights.pth")
+}
+
+/// A prefix no other test (or test run) uses: `t<pid>_<name>_`.
+pub fn unique_prefix(name: &str) -> String {
+    format!("t{}_{name}_", std::process::id())
+}
+
+/// Files in /dev/shm that start with `prefix`.
+pub fn shm_files(prefix: &str) -> Vec<String> {
+    let mut out: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(prefix))
+                .collect()
+        })
+        .unwrap_or_default();
+    out.sort();
+    out
+}
+
+/// Files of `prefix` that matter: everything but iceoryx2's 16-byte node
+/// counter (`*global_mgmt`), which it keeps per prefix on purpose.
+pub fn leftover_shm_files(prefix: &str) -> Vec<String> {
+    shm_files(prefix).into_iter().filter(|f| !f.ends_with("global_mgmt")).collect()
+}
+
+/// Removes every file of `prefix` from /dev/shm and iceoryx2's root folder
+/// (what crashed processes of a test leave behind).
+pub fn remove_prefix_files(prefix: &str) {
+    for f in shm_files(prefix) {
+        let _ = std::fs::remove_file(Path::new("/dev/shm").join(f));
+    }
+    fn walk(dir: &Path, prefix: &str) {
+        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        for e in entries.flatten() {
+            let path = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if path.is_dir() {
+                walk(&path, prefix);
+            } else if name.starts_with(prefix) {
+                let _ = std::fs::remove_file(&path);
+            }
+        }
+    }
+    walk(Path::new("/tmp/iceoryx2"), prefix);
+}
+
+/// A running daemon; killed and cleaned up when dropped.
+#[derive(Debug)]
+pub struct Daemon {
+    child: Option<Child>,
+    pub prefix: String,
+    pub log: PathBuf,
+    args: Vec<String>,
+}
+
+impl Daemon {
+    /// Starts `s2m2d` on the tiny checkpoint in `prefix`, with a 50 ms
+    /// housekeeping tick, debug logging to a file, and `extra` arguments; waits
+    /// until it serves.
+    ///
+    /// # Panics
+    /// When it does not start within 60 s.
+    pub fn start(prefix: &str, extra: &[&str]) -> Daemon {
+        let log = std::env::temp_dir().join(format!("{prefix}daemon.log"));
+        let mut args: Vec<String> = [
+            "--checkpoint",
+            &tiny_checkpoint().to_string_lossy(),
+            "--ipc-prefix",
+            prefix,
+            "--housekeeping-ms",
+            "50",
+            "--log",
+            "debug",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let mut d = Daemon { child: None, prefix: prefix.to_owned(), log, args };
+        d.spawn();
+        d
+    }
+
+    fn spawn(&mut self) {
+        let log = std::fs::File::create(&self.log).expect("daemon log file");
+        let child = Command::new(s2m2d_bin())
+            .args(&self.args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .expect("s2m2d starts");
+        self.child = Some(child);
+        let started = Instant::now();
+        while !self.log_text().contains("serving") {
+            if let Some(status) = self.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                panic!("s2m2d exited with {status} at start:\n{}", self.log_text());
+            }
+            assert!(started.elapsed() < Duration::from_secs(60), "s2m2d did not start:\n{}", self.log_text());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Starts the same daemon again after it ended.
+    pub fn restart(&mut self) {
+        assert!(self.child.is_none(), "restart of a running daemon");
+        self.spawn();
+    }
+
+    /// The daemon's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().map_or(0, Child::id)
+    }
+
+    /// Everything the daemon wrote to stderr so far.
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// `kill -9` and reap.
+    pub fn kill9(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// Sends SIGTERM and waits up to `timeout` for the exit status.
+    ///
+    /// # Panics
+    /// When it does not exit in time.
+    pub fn terminate(&mut self, timeout: Duration) -> ExitStatus {
+        let mut c = self.child.take().expect("daemon running");
+        signal(c.id(), libc::SIGTERM);
+        let started = Instant::now();
+        loop {
+            if let Ok(Some(status)) = c.try_wait() {
+                return status;
+            }
+            if started.elapsed() > timeout {
+                let _ = c.kill();
+                panic!("s2m2d did not exit within {timeout:?} of SIGTERM:\n{}", self.log_text());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        self.kill9();
+        remove_prefix_files(&self.prefix);
+    }
+}
+
+/// Sends `sig` to process `pid`.
+pub fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) with a pid we spawned; no memory is involved.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+/// Waits until `cond` holds, checking every 20 ms, for at most `timeout`.
+pub fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
+    let started = Instant::now();
+    while started.elapsed() < timeout {
+        if cond() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    cond()
+}

@@ -1,0 +1,414 @@
+//! The depth service as real processes: `s2m2d` plus clients (this test
+//! process, `s2m2 infer`, and the `s2m2-test-peer` helper), each test in its
+//! own iceoryx2 prefix, cleaned up afterwards.
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use s2m2_client::{Client, ClientOptions, SubmitOptions, WaitError};
+use s2m2_schemas::{
+    Outputs, PixelFormat, Reason, RequestHeader, Stage, Status, StatusReport, PROTOCOL_MAGIC,
+    PROTOCOL_VERSION,
+};
+use s2m2_tests::daemon::{
+    Daemon, leftover_shm_files, tiny_checkpoint, unique_prefix, wait_until,
+};
+use s2m2_tests::s2m2_bin;
+
+const PEER: &str = env!("CARGO_BIN_EXE_s2m2-test-peer");
+const WAIT: Duration = Duration::from_secs(60);
+
+fn client(prefix: &str) -> Client {
+    Client::connect(&ClientOptions { ipc_prefix: prefix.to_owned(), ..ClientOptions::default() })
+        .expect("client connects")
+}
+
+fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
+    let mut v = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let xs = x + shift;
+                v.push(((xs * 37 + y * 11 + c * 53) % 97 + (xs * xs / 7 + y * 3) % 61 + 40) as u8);
+            }
+        }
+    }
+    v
+}
+
+fn status(prefix: &str) -> StatusReport {
+    s2m2_client::read_status(
+        &ClientOptions { ipc_prefix: prefix.to_owned(), ..ClientOptions::default() },
+        Duration::from_secs(10),
+    )
+    .expect("status report")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("daemon-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+fn write_ppm(path: &Path, w: usize, h: usize, rgb: &[u8]) {
+    let mut bytes = format!("P6\n{w} {h}\n255\n").into_bytes();
+    bytes.extend_from_slice(rgb);
+    std::fs::write(path, bytes).expect("write ppm");
+}
+
+#[test]
+fn three_clients_at_once_match_an_in_process_run_bit_for_bit() {
+    let prefix = unique_prefix("three");
+    let daemon = Daemon::start(&prefix, &[]);
+    let dir = tmp("three");
+    let (w, h) = (150, 90);
+    let (l, r) = (dir.join("l.ppm"), dir.join("r.ppm"));
+    write_ppm(&l, w, h, &textured(w, h, 5));
+    write_ppm(&r, w, h, &textured(w, h, 0));
+    let infer = |out: &Path, extra: &[&str]| {
+        let mut c = Command::new(s2m2_bin());
+        c.args(["infer", "--left"]).arg(&l).arg("--right").arg(&r).arg("--out-disparity").arg(out.join("d.pfm"));
+        c.arg("--out-confidence").arg(out.join("c.pfm")).arg("--out-occlusion").arg(out.join("o.pfm"));
+        c.args(extra).stdout(Stdio::null()).stderr(Stdio::piped());
+        c
+    };
+    let local = dir.join("local");
+    std::fs::create_dir_all(&local).expect("dir");
+    let out = infer(&local, &["--local", "--model", &tiny_checkpoint().to_string_lossy()]).output().expect("local run");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let children: Vec<_> = (0..3)
+        .map(|i| {
+            let d = dir.join(format!("client{i}"));
+            std::fs::create_dir_all(&d).expect("dir");
+            (d.clone(), infer(&d, &["--ipc-prefix", &prefix]).spawn().expect("client starts"))
+        })
+        .collect();
+    for (d, child) in children {
+        let out = child.wait_with_output().expect("client ends");
+        assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stderr), daemon.log_text());
+        for f in ["d.pfm", "c.pfm", "o.pfm"] {
+            let a = std::fs::read(local.join(f)).expect("local map");
+            let b = std::fs::read(d.join(f)).expect("daemon map");
+            assert!(a.len() > w * h * 4, "{f} too short");
+            assert!(a == b, "{f} of {} differs from the in-process run", d.display());
+        }
+    }
+    let s = status(&prefix);
+    assert_eq!(s.totals.answered, 3);
+    assert_eq!(s.totals.received, s.totals.accounted());
+}
+
+/// The mapping of `/proc/<pid>/maps` that contains `addr..addr+len`: its file.
+fn mapping_file(pid: &str, addr: usize, len: usize) -> Option<String> {
+    let maps = std::fs::read_to_string(format!("/proc/{pid}/maps")).ok()?;
+    maps.lines().find_map(|line| {
+        let mut parts = line.split_whitespace();
+        let (lo, hi) = parts.next()?.split_once('-')?;
+        let (lo, hi) = (usize::from_str_radix(lo, 16).ok()?, usize::from_str_radix(hi, 16).ok()?);
+        let path = parts.nth(4)?;
+        (lo <= addr && addr + len <= hi).then(|| path.to_owned())
+    })
+}
+
+/// `0x<hex>+<len>` after `key=` in a log line.
+fn logged_span(line: &str, key: &str) -> Option<(usize, usize)> {
+    let rest = &line[line.find(&format!("{key}="))? + key.len() + 1..];
+    let span = rest.split_whitespace().next()?;
+    let (addr, len) = span.trim_start_matches("0x").split_once('+')?;
+    Some((usize::from_str_radix(addr, 16).ok()?, len.parse().ok()?))
+}
+
+#[test]
+fn pixels_are_read_and_results_written_in_place_in_shared_memory() {
+    let prefix = unique_prefix("zerocopy");
+    let daemon = Daemon::start(&prefix, &[]);
+    let c = client(&prefix);
+    let (w, h) = (128u32, 64u32);
+    let mut frame = c.loan_frame(w, h, PixelFormat::Rgb8).expect("loan");
+    let (l, r) = frame.images_mut();
+    l.copy_from_slice(&textured(w as usize, h as usize, 4));
+    r.copy_from_slice(&textured(w as usize, h as usize, 0));
+    let (req_addr, req_len) = frame.payload_span();
+    let request_id = frame.request_id();
+    let request_file = mapping_file("self", req_addr, req_len).expect("request payload is mapped");
+    assert!(request_file.starts_with(&format!("/dev/shm/{prefix}")), "request lies in {request_file}");
+
+    let result = frame.submit(&SubmitOptions::default()).expect("submit").wait(WAIT).expect("result");
+    let (resp_addr, resp_len) = result.payload_span();
+    let response_file = mapping_file("self", resp_addr, resp_len).expect("response payload is mapped");
+    assert!(response_file.starts_with(&format!("/dev/shm/{prefix}")), "response lies in {response_file}");
+    assert_ne!(request_file, response_file);
+    // The planes are views into that same mapping.
+    let disparity = result.disparity().expect("disparity plane");
+    let d_addr = disparity.as_ptr() as usize;
+    assert!(d_addr >= resp_addr && d_addr + disparity.len() * 4 <= resp_addr + resp_len);
+    assert_eq!(result.view(s2m2_schemas::Plane::Occlusion).expect("view").dim(), (h as usize, w as usize));
+
+    // Daemon side: the engine read the request and wrote the response where
+    // the same two files are mapped in the daemon's address space.
+    let log = daemon.log_text();
+    let line = log
+        .lines()
+        .find(|l| l.contains("engine start") && l.contains(&format!("request={request_id} ")))
+        .unwrap_or_else(|| panic!("no engine start line for request {request_id}:\n{log}"));
+    let (dreq, dreq_len) = logged_span(line, "request_payload").expect("request span logged");
+    let (dresp, dresp_len) = logged_span(line, "response_payload").expect("response span logged");
+    assert_eq!((dreq_len, dresp_len), (req_len, resp_len));
+    let pid = daemon.pid().to_string();
+    assert_eq!(mapping_file(&pid, dreq, dreq_len).as_deref(), Some(request_file.as_str()));
+    assert_eq!(mapping_file(&pid, dresp, dresp_len).as_deref(), Some(response_file.as_str()));
+}
+
+#[test]
+fn malformed_requests_get_their_reason_and_the_daemon_keeps_serving() {
+    let prefix = unique_prefix("malformed");
+    let daemon = Daemon::start(&prefix, &["--max-frame", "128x96"]);
+    let c = client(&prefix);
+    let (w, h) = (64u32, 32u32);
+    let image = (w * h * 3) as usize;
+    let good = RequestHeader {
+        width: w,
+        height: h,
+        row_stride: w * 3,
+        pixel_format: PixelFormat::Rgb8 as u32,
+        left_offset: 0,
+        right_offset: image as u64,
+        ..RequestHeader::default()
+    };
+    let cases: Vec<(&str, usize, RequestHeader, Reason)> = vec![
+        ("wrong magic", 2 * image, RequestHeader { magic: PROTOCOL_MAGIC ^ 1, ..good }, Reason::BadMagic),
+        ("wrong version", 2 * image, RequestHeader { version: PROTOCOL_VERSION + 1, ..good }, Reason::BadVersion),
+        ("zero width", 2 * image, RequestHeader { width: 0, ..good }, Reason::ZeroSize),
+        ("zero height", 2 * image, RequestHeader { height: 0, ..good }, Reason::ZeroSize),
+        ("stride smaller than a row", 2 * image, RequestHeader { row_stride: w * 3 - 1, ..good }, Reason::StrideTooSmall),
+        ("offset past the payload", 2 * image, RequestHeader { right_offset: 2 * image as u64, ..good }, Reason::OffsetOutOfRange),
+        ("overlapping images", 2 * image, RequestHeader { right_offset: 30, ..good }, Reason::ImagesOverlap),
+        ("payload shorter than the header says", 2 * image - 1, good, Reason::PayloadTooShort),
+        ("unknown pixel format", 2 * image, RequestHeader { pixel_format: 99, ..good }, Reason::UnknownPixelFormat),
+        ("frame larger than the maximum", 2 * 200 * 32 * 3, RequestHeader { width: 200, row_stride: 600, right_offset: 200 * 32 * 3, ..good }, Reason::FrameTooLarge),
+        ("bad iterations", 2 * image, RequestHeader { refinement_iterations: 7, ..good }, Reason::BadOptions),
+    ];
+    for (what, len, header, reason) in cases {
+        let mut frame = c.loan_custom(len).expect("loan");
+        let id = frame.request_id();
+        *frame.header_mut() = RequestHeader { request_id: id, ..header };
+        match frame.send().expect("send").wait(WAIT) {
+            Err(WaitError::Rejected { request_id, status, reason: got }) => {
+                assert_eq!(request_id, id, "{what}");
+                assert_eq!(status, Status::InvalidRequest, "{what}");
+                assert_eq!(got, Some(reason), "{what}");
+            }
+            other => panic!("{what}: expected a rejection, got {other:?}"),
+        }
+    }
+    // Still serving, and the valid version of the same request works.
+    let mut frame = c.loan_custom(2 * image).expect("loan");
+    let id = frame.request_id();
+    *frame.header_mut() = RequestHeader { request_id: id, ..good };
+    frame.payload_mut().iter_mut().enumerate().for_each(|(i, b)| *b = (i * 13 % 255) as u8);
+    let result = frame.send().expect("send").wait(WAIT).expect("valid request answered");
+    assert_eq!(result.header().status(), Ok(Status::Ok));
+    assert_eq!((result.width(), result.height()), (w as usize, h as usize));
+    assert!(result.disparity().expect("plane").iter().all(|v| v.is_finite()));
+    let s = status(&prefix);
+    assert_eq!(s.totals.invalid, 11, "{:?}\n{}", s.totals, daemon.log_text());
+    assert_eq!(s.totals.answered, 1);
+}
+
+fn pair(w: u32, h: u32) -> (Vec<u8>, Vec<u8>) {
+    (textured(w as usize, h as usize, 4), textured(w as usize, h as usize, 0))
+}
+
+/// Client `a` occupies the engine with a large frame; client `b` then sends
+/// two small ones into its one-deep lane.
+fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
+    let prefix = unique_prefix(&format!("overload_{policy}"));
+    let _daemon = Daemon::start(&prefix, &["--lane-depth", "1", "--queue-policy", policy]);
+    let (a, b) = (client(&prefix), client(&prefix));
+    let results = overload_with(&prefix, &a, &b);
+    assert!(wait_until(Duration::from_secs(5), || status(&prefix).totals.pending == 0));
+    (results, status(&prefix))
+}
+
+fn overload_with(prefix: &str, a: &Client, b: &Client) -> Vec<Result<Status, WaitError>> {
+    let (bl, br) = pair(448, 320);
+    let busy = a.submit_copy(&bl, &br, 448, 320, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+    assert!(wait_until(Duration::from_secs(10), || status(prefix).engine_busy), "engine never got busy");
+    let (sl, sr) = pair(64, 32);
+    let first = b.submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+    let second = b.submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+    let outcome = |p: s2m2_client::Pending<'_>| match p.wait(WAIT) {
+        Ok(r) => Ok(r.header().status().expect("status")),
+        Err(WaitError::Rejected { status, .. }) => Ok(status),
+        Err(e) => Err(e),
+    };
+    vec![outcome(busy), outcome(first), outcome(second)]
+}
+
+#[test]
+fn overload_latest_drops_the_oldest_waiting_frame() {
+    let (results, s) = overload("latest");
+    let statuses: Vec<_> = results.into_iter().map(|r| r.expect("answered")).collect();
+    assert_eq!(statuses, [Status::Ok, Status::Dropped, Status::Ok]);
+    assert_eq!((s.totals.received, s.totals.answered, s.totals.dropped, s.totals.rejected), (3, 2, 1, 0));
+    assert_eq!(s.totals.received, s.totals.accounted());
+    let per_client: u64 = s.clients.iter().map(|c| c.counters.received).sum();
+    assert_eq!(per_client, 3);
+    assert!(s.clients.iter().any(|c| c.counters.dropped == 1 && c.counters.answered == 1));
+}
+
+#[test]
+fn overload_reject_refuses_the_new_frame() {
+    let (results, s) = overload("reject");
+    let statuses: Vec<_> = results.into_iter().map(|r| r.expect("answered")).collect();
+    assert_eq!(statuses, [Status::Ok, Status::Ok, Status::Overloaded]);
+    assert_eq!((s.totals.received, s.totals.answered, s.totals.dropped, s.totals.rejected), (3, 2, 0, 1));
+    assert_eq!(s.totals.received, s.totals.accounted());
+}
+
+#[test]
+fn sigterm_answers_every_queued_request_and_exits_zero() {
+    let prefix = unique_prefix("sigterm");
+    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2"]);
+    let (a, b) = (client(&prefix), client(&prefix));
+    let (bl, br) = pair(448, 320);
+    let busy = a.submit_copy(&bl, &br, 448, 320, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+    assert!(wait_until(Duration::from_secs(10), || status(&prefix).engine_busy));
+    let (sl, sr) = pair(64, 32);
+    let queued: Vec<_> = (0..2)
+        .map(|_| b.submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit"))
+        .collect();
+    std::thread::sleep(Duration::from_millis(200));
+    let exit = daemon.terminate(Duration::from_secs(60));
+    assert!(exit.success(), "exit {exit}:\n{}", daemon.log_text());
+    // The running request was finished, the queued ones answered.
+    assert_eq!(busy.wait(WAIT).expect("finished").header().status(), Ok(Status::Ok));
+    for p in queued {
+        match p.wait(WAIT) {
+            Err(WaitError::Rejected { status, .. }) => assert_eq!(status, Status::ShuttingDown),
+            other => panic!("expected shutting-down, got {other:?}"),
+        }
+    }
+    assert!(daemon.log_text().contains("2 shutting down"), "{}", daemon.log_text());
+}
+
+/// Lines a child prints, collected by a thread.
+fn collect_lines(child: &mut std::process::Child) -> Arc<Mutex<Vec<String>>> {
+    let lines = Arc::new(Mutex::new(Vec::new()));
+    let stdout = child.stdout.take().expect("piped stdout");
+    let sink = Arc::clone(&lines);
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            sink.lock().expect("lines").push(line);
+        }
+    });
+    lines
+}
+
+#[test]
+fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_files() {
+    let prefix = unique_prefix("killclient");
+    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2"]);
+    let mut peer = Command::new(PEER)
+        .args(["hold", &prefix, "2"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("peer starts");
+    let lines = collect_lines(&mut peer);
+    assert!(wait_until(WAIT, || lines.lock().expect("lines").iter().any(|l| l == "READY")), "{:?}", lines.lock());
+    peer.kill().expect("kill -9");
+    peer.wait().expect("reaped");
+
+    let c = client(&prefix);
+    let (l, r) = pair(64, 32);
+    for _ in 0..3 {
+        let result = c.submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+        assert_eq!(result.wait(WAIT).expect("served").header().status(), Ok(Status::Ok));
+    }
+    assert!(
+        wait_until(Duration::from_secs(10), || status(&prefix).clients.iter().all(|c| c.connected)),
+        "the dead client is still listed: {:?}",
+        status(&prefix).clients
+    );
+    let s = status(&prefix);
+    assert_eq!(s.totals.received, 5);
+    assert_eq!(s.totals.received, s.totals.accounted(), "{:?}", s.totals);
+    drop(c);
+    let exit = daemon.terminate(Duration::from_secs(30));
+    assert!(exit.success());
+    assert_eq!(leftover_shm_files(&prefix), Vec::<String>::new(), "files left in /dev/shm");
+}
+
+#[test]
+fn a_running_client_carries_on_after_the_daemon_is_killed_and_restarted() {
+    let prefix = unique_prefix("restart");
+    let mut daemon = Daemon::start(&prefix, &[]);
+    let mut peer = Command::new(PEER)
+        .args(["loop", &prefix, "1000000", "1500"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("peer starts");
+    let lines = collect_lines(&mut peer);
+    let oks = |lines: &Arc<Mutex<Vec<String>>>| lines.lock().expect("lines").iter().filter(|l| l.starts_with("ok")).count();
+    assert!(wait_until(WAIT, || oks(&lines) >= 2), "{:?}", lines.lock());
+    daemon.kill9();
+    std::thread::sleep(Duration::from_millis(500));
+    let before = oks(&lines);
+    daemon.restart();
+    let recovered = wait_until(WAIT, || oks(&lines) >= before + 3);
+    let still_running = peer.try_wait().expect("peer state").is_none();
+    let _ = peer.kill();
+    let _ = peer.wait();
+    assert!(still_running, "the client exited: {:?}", lines.lock());
+    assert!(recovered, "no results after the restart: {:?}\n{}", lines.lock(), daemon.log_text());
+}
+
+#[test]
+fn the_daemon_refuses_to_start_without_a_loadable_checkpoint() {
+    let dir = tmp("nockpt");
+    let missing = dir.join("missing.pth");
+    let out = Command::new(s2m2_tests::s2m2d_bin())
+        .arg("--checkpoint")
+        .arg(&missing)
+        .args(["--ipc-prefix", &unique_prefix("nockpt")])
+        .output()
+        .expect("s2m2d runs");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("missing.pth"), "{err}");
+    let garbage = dir.join("garbage.pth");
+    std::fs::write(&garbage, b"not a checkpoint").expect("write");
+    let out = Command::new(s2m2_tests::s2m2d_bin())
+        .arg("--checkpoint")
+        .arg(&garbage)
+        .args(["--ipc-prefix", &unique_prefix("nockpt")])
+        .output()
+        .expect("s2m2d runs");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("garbage.pth"));
+}
+
+#[test]
+fn responses_carry_the_per_stage_timings_and_the_requested_planes_only() {
+    let prefix = unique_prefix("timings");
+    let _daemon = Daemon::start(&prefix, &[]);
+    let c = client(&prefix);
+    let (l, r) = pair(64, 32);
+    let opts = SubmitOptions { outputs: Outputs::DISPARITY | Outputs::OCCLUSION, iterations: Some(1), ..SubmitOptions::default() };
+    let result = c.submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &opts).expect("submit").wait(WAIT).expect("result");
+    let h = result.header();
+    assert_eq!((h.model_channels, h.model_blocks), (32, 1));
+    assert!(result.confidence().is_none());
+    assert!(result.disparity().is_some() && result.occlusion().is_some());
+    let t = result.timings();
+    for stage in Stage::ALL.into_iter().filter(|s| *s != Stage::Spare) {
+        assert!(t.stage(stage) > 0, "{stage} not timed");
+    }
+    let stages: u64 = t.stages_ns.iter().sum();
+    assert!(t.total_ns >= stages + t.upload_ns + t.download_ns);
+    assert!(result.round_trip().as_nanos() as u64 >= t.total_ns);
+}
