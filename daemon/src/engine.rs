@@ -134,8 +134,11 @@ pub enum EngineStartError {
 impl EngineWorker {
     /// Starts the worker with `model`. It wakes the IPC thread by notifying
     /// `wake_service` (the request event service) under `ipc_config`.
+    /// With `transport_only`, jobs skip the network and answer zero planes
+    /// (for measuring the shared-memory transport on its own).
     pub fn start<B: Backend + Send + 'static>(
         model: Model<B>,
+        transport_only: bool,
         ipc_config: iceoryx2::config::Config,
         wake_service: ServiceName,
         done: Sender<Done>,
@@ -147,7 +150,7 @@ impl EngineWorker {
         let (ready_tx, ready_rx) = crossbeam::channel::bounded::<Result<(), String>>(1);
         let thread = std::thread::Builder::new()
             .name("s2m2d-engine".into())
-            .spawn(move || worker(model, ipc_config, wake_service, jobs_rx, done, ready_tx))
+            .spawn(move || worker(model, transport_only, ipc_config, wake_service, jobs_rx, done, ready_tx))
             .map_err(EngineStartError::Spawn)?;
         match ready_rx.recv() {
             Ok(Ok(())) => Ok(EngineWorker { jobs: Some(jobs_tx), thread: Some(thread) }),
@@ -186,6 +189,7 @@ impl Drop for EngineWorker {
 
 fn worker<B: Backend>(
     model: Model<B>,
+    transport_only: bool,
     ipc_config: iceoryx2::config::Config,
     wake_service: ServiceName,
     jobs: Receiver<Job>,
@@ -204,7 +208,7 @@ fn worker<B: Backend>(
     for job in jobs.iter() {
         let started = Instant::now();
         let token = job.token;
-        let result = run_job(&model, job);
+        let result = run_job(&model, job, transport_only);
         let finished = Instant::now();
         if done.send(Done { token, started, finished, result }).is_err() {
             return;
@@ -243,7 +247,7 @@ fn pixel_order(format: PixelFormat) -> PixelOrder {
     }
 }
 
-fn run_job<B: Backend>(model: &Model<B>, job: Job) -> Result<EngineTimes, EngineFailure> {
+fn run_job<B: Backend>(model: &Model<B>, job: Job, transport_only: bool) -> Result<EngineTimes, EngineFailure> {
     let fail = |what: &str| EngineFailure(what.to_owned());
     // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
     let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
@@ -270,6 +274,9 @@ fn run_job<B: Backend>(model: &Model<B>, job: Job) -> Result<EngineTimes, Engine
     };
     let (left, right) = (view(f.left_offset)?, view(f.right_offset)?);
     let planes = split_planes(output, &job.layout)?;
+    if transport_only {
+        return Ok(EngineTimes { download_ns: zero_ns, ..EngineTimes::default() });
+    }
     let stage_times = model
         .infer_into(left, right, &job.options, planes)
         .map_err(|e| EngineFailure(e.to_string()))?;

@@ -64,6 +64,10 @@ struct Args {
     /// Overrides `ipc_prefix`.
     #[arg(long, value_name = "PREFIX")]
     ipc_prefix: Option<String>,
+    /// Benchmarking aid: answer every request with zero planes without
+    /// running the network, to measure the transport alone (`s2m2 bench`).
+    #[arg(long)]
+    transport_only: bool,
 }
 
 fn parse_backend(s: &str) -> Result<Backend, String> {
@@ -177,7 +181,10 @@ fn run(args: Args) -> anyhow::Result<()> {
     );
     eprintln!("s2m2d: shared memory: {}", daemon.budget());
     let (done_tx, done_rx) = crossbeam::channel::unbounded();
-    let engine = EngineWorker::start(model, ipc_config, daemon.wake_service(), done_tx)?;
+    if args.transport_only {
+        eprintln!("s2m2d: TRANSPORT-ONLY mode: the network does not run, planes are zero");
+    }
+    let engine = EngineWorker::start(model, args.transport_only, ipc_config, daemon.wake_service(), done_tx)?;
     let totals = daemon.serve(engine, done_rx)?;
     eprintln!(
         "s2m2d: stopped after {} requests ({} answered, {} dropped, {} rejected, {} invalid, \

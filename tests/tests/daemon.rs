@@ -412,3 +412,73 @@ fn responses_carry_the_per_stage_timings_and_the_requested_planes_only() {
     assert!(t.total_ns >= stages + t.upload_ns + t.download_ns);
     assert!(result.round_trip().as_nanos() as u64 >= t.total_ns);
 }
+
+fn s2m2(args: &[&str]) -> std::process::Output {
+    Command::new(s2m2_bin()).args(args).output().expect("s2m2 runs")
+}
+
+fn json_of(out: &std::process::Output) -> serde_json::Value {
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+#[test]
+fn cli_status_bench_and_stream_against_a_daemon() {
+    let prefix = unique_prefix("cli");
+    let _daemon = Daemon::start(&prefix, &[]);
+
+    let out = s2m2(&["bench", "--ipc-prefix", &prefix, "--clients", "2", "--frames", "3", "--warmup", "1", "--size", "64x32", "--iters", "0", "--json"]);
+    let bench = json_of(&out);
+    assert_eq!(bench["answered"], 6);
+    assert_eq!(bench["per_client"].as_array().map(Vec::len), Some(2));
+    let overall = &bench["overall"];
+    for key in ["queue", "features", "local_refinement", "daemon_total", "round_trip", "transport_overhead"] {
+        assert!(overall[key]["p99_ns"].is_u64(), "{key} missing: {overall}");
+    }
+    assert!(overall["round_trip"]["max_ns"].as_u64() >= overall["daemon_total"]["max_ns"].as_u64());
+    assert!(overall["features"]["p50_ns"].as_u64() > Some(0));
+
+    let text = s2m2(&["status", "--ipc-prefix", &prefix]);
+    assert!(text.status.success());
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("C 32, N 1") && text.contains("total"), "{text}");
+    let report = json_of(&s2m2(&["status", "--ipc-prefix", &prefix, "--json"]));
+    // 2 clients x (1 warm-up + 3 frames).
+    assert_eq!(report["totals"]["received"], 8);
+    assert_eq!(report["totals"]["answered"], 8);
+
+    let dir = tmp("stream");
+    let (l, r) = (dir.join("l"), dir.join("r"));
+    for d in [&l, &r] {
+        std::fs::create_dir_all(d).expect("dir");
+    }
+    for i in 0..2 {
+        write_ppm(&l.join(format!("{i}.ppm")), 64, 32, &textured(64, 32, 4 + i));
+        write_ppm(&r.join(format!("{i}.ppm")), 64, 32, &textured(64, 32, i));
+    }
+    let stream = json_of(&s2m2(&[
+        "stream", "--ipc-prefix", &prefix, "--left-dir", &l.to_string_lossy(), "--right-dir", &r.to_string_lossy(),
+        "--fps", "50", "--loop", "--frames", "10", "--json",
+    ]));
+    let n = |k: &str| stream[k].as_u64().unwrap_or(u64::MAX);
+    assert_eq!(n("sent") + n("skipped"), 10, "{stream}");
+    assert_eq!(n("ok") + n("dropped") + n("other"), n("sent"), "{stream}");
+    assert!(n("ok") >= 1);
+}
+
+#[test]
+fn cli_without_a_daemon_says_so() {
+    let prefix = unique_prefix("nodaemon");
+    let dir = tmp("nodaemon");
+    let p = dir.join("x.ppm");
+    write_ppm(&p, 8, 8, &[9; 8 * 8 * 3]);
+    let path = p.to_string_lossy();
+    let out = s2m2(&["infer", "--ipc-prefix", &prefix, "--left", &path, "--right", &path, "--out-disparity", &dir.join("d.pfm").to_string_lossy()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no s2m2 daemon") && err.contains("--local"), "{err}");
+    let out = s2m2(&["status", "--ipc-prefix", &prefix, "--timeout", "0.2"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no s2m2 daemon"));
+    s2m2_tests::daemon::remove_prefix_files(&prefix);
+}

@@ -44,7 +44,7 @@ pub struct BenchArgs {
 }
 
 /// Parses `WxH` (also `W×H`, `WXH`), both sides positive.
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
+pub(crate) fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let bad = || format!("{s:?} is not a size like 1280x720");
     let t = s.trim();
     let (w, h) = t.split_once(['x', 'X', '×']).ok_or_else(bad)?;
@@ -185,7 +185,7 @@ fn median(v: &mut [Duration]) -> Duration {
 
 /// A deterministic textured pair: the right image is the left moved `SHIFT`
 /// pixels to the left, so the true disparity is `SHIFT` away from the border.
-fn synthetic_pair(width: usize, height: usize) -> anyhow::Result<(RgbImage, RgbImage)> {
+pub(crate) fn synthetic_pair(width: usize, height: usize) -> anyhow::Result<(RgbImage, RgbImage)> {
     let Some(bytes) = width.checked_mul(height).and_then(|n| n.checked_mul(3)) else {
         bail!("{width}x{height} is too large");
     };

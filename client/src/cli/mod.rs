@@ -16,7 +16,9 @@ mod eval;
 mod golden;
 mod infer;
 mod inspect;
+mod service_bench;
 mod status;
+mod stream;
 
 use std::io::{IsTerminal, Write};
 use std::path::Path;
@@ -67,6 +69,10 @@ pub enum Command {
     BenchModel(bench::BenchArgs),
     /// Shows the running daemon's model, limits and per-client counters.
     Status(status::StatusArgs),
+    /// Replays image pairs to the daemon at a fixed frame rate, like a camera.
+    Stream(stream::StreamArgs),
+    /// Drives the daemon from K client processes; latency per stage.
+    Bench(service_bench::ServiceBenchArgs),
 }
 
 /// How a subcommand that did not error ended.
@@ -94,6 +100,8 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Inspect(args) => inspect::run(args),
         Command::BenchModel(args) => bench::run(args),
         Command::Status(args) => status::run(args),
+        Command::Stream(args) => stream::run(args),
+        Command::Bench(args) => service_bench::run(args),
     }
 }
 
