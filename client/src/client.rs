@@ -12,9 +12,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::request_mut::RequestMut;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use s2m2_schemas::{
-    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, Outputs, PAYLOAD_ALIGNMENT,
-    PixelFormat, RequestHeader, ResponseHeader, TILING_AUTO, iceoryx2_config, monotonic_now_ns,
-    request_event_service_name, request_service_name, response_event_service_name,
+    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, Outputs,
+    PAYLOAD_ALIGNMENT, PixelFormat, RequestHeader, ResponseHeader, TILING_AUTO, iceoryx2_config,
+    monotonic_now_ns, request_event_service_name, request_service_name,
+    response_event_service_name,
 };
 
 use crate::error::{ConnectError, SubmitError, WaitError};
@@ -44,8 +45,10 @@ impl Default for ClientOptions {
     /// `S2M2_SERVICE` and `S2M2_IPC_PREFIX` from the environment, else the defaults.
     fn default() -> Self {
         ClientOptions {
-            service: std::env::var("S2M2_SERVICE").unwrap_or_else(|_| DEFAULT_SERVICE_BASE.to_owned()),
-            ipc_prefix: std::env::var("S2M2_IPC_PREFIX").unwrap_or_else(|_| DEFAULT_IPC_PREFIX.to_owned()),
+            service: std::env::var("S2M2_SERVICE")
+                .unwrap_or_else(|_| DEFAULT_SERVICE_BASE.to_owned()),
+            ipc_prefix: std::env::var("S2M2_IPC_PREFIX")
+                .unwrap_or_else(|_| DEFAULT_IPC_PREFIX.to_owned()),
             initial_request_bytes: 4 << 20,
         }
     }
@@ -68,7 +71,13 @@ pub struct SubmitOptions {
 
 impl Default for SubmitOptions {
     fn default() -> Self {
-        SubmitOptions { outputs: Outputs::ALL, iterations: None, allow_negative: false, deadline: None, capture_timestamp_ns: 0 }
+        SubmitOptions {
+            outputs: Outputs::ALL,
+            iterations: None,
+            allow_negative: false,
+            deadline: None,
+            capture_timestamp_ns: 0,
+        }
     }
 }
 
@@ -90,7 +99,10 @@ pub struct Client {
 
 impl std::fmt::Debug for Client {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Client").field("name", &self.name).field("service", &self.service_name).finish_non_exhaustive()
+        f.debug_struct("Client")
+            .field("name", &self.name)
+            .field("service", &self.service_name)
+            .finish_non_exhaustive()
     }
 }
 
@@ -104,7 +116,10 @@ impl Client {
     pub fn connect(options: &ClientOptions) -> Result<Client, ConnectError> {
         let service_name = request_service_name(&options.service);
         let ipc = |what| move |detail| ConnectError::Ipc { what, detail };
-        let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| ConnectError::Ipc { what: "configuration", detail: e.to_string() })?;
+        let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| ConnectError::Ipc {
+            what: "configuration",
+            detail: e.to_string(),
+        })?;
         let node = NodeBuilder::new()
             .config(&config)
             // Leave SIGINT/SIGTERM to the application.
@@ -112,9 +127,19 @@ impl Client {
             .create::<Svc>()
             .map_err(dbg)
             .map_err(ipc("creating the node"))?;
-        let no_daemon = || ConnectError::NoDaemon { service: service_name.clone(), prefix: options.ipc_prefix.clone() };
-        let name_of = |s: &str| ServiceName::new(s).map_err(dbg).map_err(ipc("service name"));
-        let alignment = Alignment::new(PAYLOAD_ALIGNMENT).ok_or(ConnectError::Ipc { what: "alignment", detail: "not a power of two".into() })?;
+        let no_daemon = || ConnectError::NoDaemon {
+            service: service_name.clone(),
+            prefix: options.ipc_prefix.clone(),
+        };
+        let name_of = |s: &str| {
+            ServiceName::new(s)
+                .map_err(dbg)
+                .map_err(ipc("service name"))
+        };
+        let alignment = Alignment::new(PAYLOAD_ALIGNMENT).ok_or(ConnectError::Ipc {
+            what: "alignment",
+            detail: "not a power of two".into(),
+        })?;
         let service = node
             .service_builder(&name_of(&service_name)?)
             .request_response::<[u8], [u8]>()
@@ -128,16 +153,28 @@ impl Client {
                 if detail.contains("DoesNotExist") {
                     no_daemon()
                 } else if detail.contains("Incompatible") {
-                    ConnectError::ProtocolMismatch { service: service_name.clone(), detail }
+                    ConnectError::ProtocolMismatch {
+                        service: service_name.clone(),
+                        detail,
+                    }
                 } else {
-                    ConnectError::Ipc { what: "opening the service", detail }
+                    ConnectError::Ipc {
+                        what: "opening the service",
+                        detail,
+                    }
                 }
             })?;
         if service.dynamic_config().number_of_servers() == 0 {
             return Err(no_daemon());
         }
-        let name = format!("c{}-{}", std::process::id(), PORT_COUNTER.fetch_add(1, Ordering::Relaxed));
-        let port_name = PortName::new(&name).map_err(dbg).map_err(ipc("port name"))?;
+        let name = format!(
+            "c{}-{}",
+            std::process::id(),
+            PORT_COUNTER.fetch_add(1, Ordering::Relaxed)
+        );
+        let port_name = PortName::new(&name)
+            .map_err(dbg)
+            .map_err(ipc("port name"))?;
         let port = service
             .client_builder()
             .name(&port_name)
@@ -147,15 +184,30 @@ impl Client {
             .map_err(|e| {
                 let detail = dbg(&e);
                 if detail.contains("ExceedsMaxSupportedClients") {
-                    ConnectError::TooManyClients { service: service_name.clone() }
+                    ConnectError::TooManyClients {
+                        service: service_name.clone(),
+                    }
                 } else {
-                    ConnectError::Ipc { what: "creating the client port", detail }
+                    ConnectError::Ipc {
+                        what: "creating the client port",
+                        detail,
+                    }
                 }
             })?;
         let open_event = |name: String| {
-            node.service_builder(&name_of(&name)?).event().open().map_err(|e| {
-                if dbg(&e).contains("DoesNotExist") { no_daemon() } else { ConnectError::Ipc { what: "opening an event service", detail: dbg(e) } }
-            })
+            node.service_builder(&name_of(&name)?)
+                .event()
+                .open()
+                .map_err(|e| {
+                    if dbg(&e).contains("DoesNotExist") {
+                        no_daemon()
+                    } else {
+                        ConnectError::Ipc {
+                            what: "opening an event service",
+                            detail: dbg(e),
+                        }
+                    }
+                })
         };
         let notifier = open_event(request_event_service_name(&options.service))?
             .notifier_builder()
@@ -168,7 +220,16 @@ impl Client {
             .create()
             .map_err(dbg)
             .map_err(ipc("creating the listener"))?;
-        Ok(Client { node, service, port, notifier, listener, name, service_name, next_request_id: Cell::new(1) })
+        Ok(Client {
+            node,
+            service,
+            port,
+            notifier,
+            listener,
+            name,
+            service_name,
+            next_request_id: Cell::new(1),
+        })
     }
 
     /// The client port's name (`c<pid>-<n>`), as the daemon's status shows it.
@@ -189,7 +250,10 @@ impl Client {
         self.listener
             .timed_wait(|_| {}, timeout)
             .map(|_| ())
-            .map_err(|e| WaitError::Ipc { what: "waiting for a response", detail: dbg(e) })
+            .map_err(|e| WaitError::Ipc {
+                what: "waiting for a response",
+                detail: dbg(e),
+            })
     }
 
     /// Removes what crashed processes (a daemon, say) left behind, so that a
@@ -209,30 +273,52 @@ impl Client {
     /// producers with their own layout (padded strides, images elsewhere).
     pub fn loan_custom(&self, payload_len: usize) -> Result<Frame<'_>, SubmitError> {
         if !self.daemon_present() {
-            return Err(SubmitError::NoDaemon { service: self.service_name.clone() });
+            return Err(SubmitError::NoDaemon {
+                service: self.service_name.clone(),
+            });
         }
         let mut request = self.port.loan_slice(payload_len).map_err(|e| {
             let detail = dbg(&e);
             if detail.contains("ExceedsMaxLoans") || detail.contains("ExceedsMaxActive") {
                 SubmitError::TooManyInFlight
             } else {
-                SubmitError::Ipc { what: "loaning a request", detail }
+                SubmitError::Ipc {
+                    what: "loaning a request",
+                    detail,
+                }
             }
         })?;
-        *request.user_header_mut() = RequestHeader { request_id: self.next_id(), ..RequestHeader::default() };
-        Ok(Frame { client: self, request, left: 0..0, right: 0..0 })
+        *request.user_header_mut() = RequestHeader {
+            request_id: self.next_id(),
+            ..RequestHeader::default()
+        };
+        Ok(Frame {
+            client: self,
+            request,
+            left: 0..0,
+            right: 0..0,
+        })
     }
 
     /// Loans a frame for two `width` × `height` images in `format`, rows
     /// packed, the right image starting at the next 64-byte boundary.
-    pub fn loan_frame(&self, width: u32, height: u32, format: PixelFormat) -> Result<Frame<'_>, SubmitError> {
+    pub fn loan_frame(
+        &self,
+        width: u32,
+        height: u32,
+        format: PixelFormat,
+    ) -> Result<Frame<'_>, SubmitError> {
         let invalid = || SubmitError::InvalidFrame(format!("{width}x{height} {format}"));
         if width == 0 || height == 0 {
             return Err(invalid());
         }
-        let stride = (width as usize).checked_mul(format.bytes_per_pixel() as usize).ok_or_else(invalid)?;
+        let stride = (width as usize)
+            .checked_mul(format.bytes_per_pixel() as usize)
+            .ok_or_else(invalid)?;
         let image = stride.checked_mul(height as usize).ok_or_else(invalid)?;
-        let right = image.checked_next_multiple_of(PAYLOAD_ALIGNMENT).ok_or_else(invalid)?;
+        let right = image
+            .checked_next_multiple_of(PAYLOAD_ALIGNMENT)
+            .ok_or_else(invalid)?;
         let total = right.checked_add(image).ok_or_else(invalid)?;
         let mut frame = self.loan_custom(total)?;
         let h = frame.header_mut();
@@ -260,7 +346,14 @@ impl Client {
         let expected = width as usize * height as usize * format.bytes_per_pixel() as usize;
         for (which, img) in [("left", left), ("right", right)] {
             if img.len() != expected {
-                return Err(SubmitError::ImageSize { which, len: img.len(), width, height, format: format.name(), expected });
+                return Err(SubmitError::ImageSize {
+                    which,
+                    len: img.len(),
+                    width,
+                    height,
+                    format: format.name(),
+                    expected,
+                });
             }
         }
         let mut frame = self.loan_frame(width, height, format)?;
@@ -321,9 +414,9 @@ impl<'c> Frame<'c> {
             h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
             h.allow_negative_disparity = u8::from(options.allow_negative);
             h.capture_timestamp_ns = options.capture_timestamp_ns;
-            h.deadline_ns = options
-                .deadline
-                .map_or(0, |d| monotonic_now_ns().saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)));
+            h.deadline_ns = options.deadline.map_or(0, |d| {
+                monotonic_now_ns().saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+            });
             if h.tiling == 0 {
                 h.tiling = TILING_AUTO;
             }
@@ -341,13 +434,21 @@ impl<'c> Frame<'c> {
             if detail.contains("ExceedsMaxActiveRequests") {
                 SubmitError::TooManyInFlight
             } else {
-                SubmitError::Ipc { what: "sending the request", detail }
+                SubmitError::Ipc {
+                    what: "sending the request",
+                    detail,
+                }
             }
         })?;
         if let Err(e) = client.notifier.notify() {
             tracing::debug!("waking the daemon failed: {e:?}");
         }
-        Ok(Pending { client, inner, request_id, sent_at })
+        Ok(Pending {
+            client,
+            inner,
+            request_id,
+            sent_at,
+        })
     }
 }
 
@@ -372,7 +473,10 @@ impl Pending<'_> {
         match self.inner.receive() {
             Ok(Some(r)) => DepthResult::new(r, self.sent_at.elapsed()).map(Some),
             Ok(None) => Ok(None),
-            Err(e) => Err(WaitError::Ipc { what: "receiving the response", detail: dbg(e) }),
+            Err(e) => Err(WaitError::Ipc {
+                what: "receiving the response",
+                detail: dbg(e),
+            }),
         }
     }
 
@@ -402,7 +506,10 @@ impl Pending<'_> {
             }
             let sleep = (deadline - now).min(MAX_SLEEP);
             if let Err(e) = self.client.listener.timed_wait(|_| {}, sleep) {
-                return Err(WaitError::Ipc { what: "waiting for the response", detail: dbg(e) });
+                return Err(WaitError::Ipc {
+                    what: "waiting for the response",
+                    detail: dbg(e),
+                });
             }
         }
     }

@@ -33,7 +33,14 @@ pub enum SubmitError {
     /// An image slice given to [`Client::submit_copy`](crate::Client::submit_copy)
     /// has the wrong length.
     #[error("{which} image has {len} bytes; {width}x{height} {format} needs {expected}")]
-    ImageSize { which: &'static str, len: usize, width: u32, height: u32, format: &'static str, expected: usize },
+    ImageSize {
+        which: &'static str,
+        len: usize,
+        width: u32,
+        height: u32,
+        format: &'static str,
+        expected: usize,
+    },
     /// The client already has as many requests outstanding as the daemon allows.
     #[error("too many requests in flight; wait for one first")]
     TooManyInFlight,
@@ -54,7 +61,11 @@ pub enum WaitError {
     Disconnected,
     /// The daemon answered without a result.
     #[error("request {request_id} was answered {status}{}", reason.map(|r| format!(" ({r})")).unwrap_or_default())]
-    Rejected { request_id: u64, status: Status, reason: Option<Reason> },
+    Rejected {
+        request_id: u64,
+        status: Status,
+        reason: Option<Reason>,
+    },
     /// The response does not follow the protocol (version, status, layout).
     #[error("malformed response: {0}")]
     ProtocolMismatch(String),

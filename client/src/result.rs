@@ -5,7 +5,10 @@ use std::time::Duration;
 use iceoryx2::prelude::ipc;
 use iceoryx2::response::Response;
 use ndarray::ArrayView2;
-use s2m2_schemas::{PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, ResponseHeader, Status, Timings, response_layout, Outputs};
+use s2m2_schemas::{
+    Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, ResponseHeader, Status, Timings,
+    response_layout,
+};
 
 use crate::error::WaitError;
 
@@ -23,11 +26,17 @@ pub struct DepthResult {
 impl DepthResult {
     /// Checks the response header against its payload: every present plane
     /// must lie inside it, be 4-byte aligned, and hold width·height values.
-    pub(crate) fn new(response: RawResponse, round_trip: Duration) -> Result<DepthResult, WaitError> {
+    pub(crate) fn new(
+        response: RawResponse,
+        round_trip: Duration,
+    ) -> Result<DepthResult, WaitError> {
         let header = *response.user_header();
         let bad = |what: String| Err(WaitError::ProtocolMismatch(what));
         if header.magic != PROTOCOL_MAGIC || header.version != PROTOCOL_VERSION {
-            return bad(format!("magic {:#x} version {}", header.magic, header.version));
+            return bad(format!(
+                "magic {:#x} version {}",
+                header.magic, header.version
+            ));
         }
         let status = header
             .status()
@@ -55,7 +64,11 @@ impl DepthResult {
         };
         let layout = response_layout(header.width, header.height, outputs)
             .map_err(|e| WaitError::ProtocolMismatch(e.to_string()))?;
-        let offsets = [header.disparity_offset, header.confidence_offset, header.occlusion_offset];
+        let offsets = [
+            header.disparity_offset,
+            header.confidence_offset,
+            header.occlusion_offset,
+        ];
         for (offset, expected) in offsets.iter().zip([
             layout.disparity_offset,
             layout.confidence_offset,
@@ -66,9 +79,18 @@ impl DepthResult {
             }
         }
         if payload.len() < layout.total_len || payload.as_ptr() as usize % 4 != 0 {
-            return bad(format!("payload of {} bytes for {}x{}", payload.len(), header.width, header.height));
+            return bad(format!(
+                "payload of {} bytes for {}x{}",
+                payload.len(),
+                header.width,
+                header.height
+            ));
         }
-        Ok(DepthResult { response, header, round_trip })
+        Ok(DepthResult {
+            response,
+            header,
+            round_trip,
+        })
     }
 
     /// The response header (status, size, model, backend, per-stage timings).

@@ -27,25 +27,43 @@ pub enum StatusError {
 
 /// Subscribes to the status service and returns the latest report (the
 /// daemon keeps one in the service's history, refreshed when anything changes).
-pub fn read_status(options: &ClientOptions, timeout: Duration) -> Result<StatusReport, StatusError> {
+pub fn read_status(
+    options: &ClientOptions,
+    timeout: Duration,
+) -> Result<StatusReport, StatusError> {
     let name = status_service_name(&options.service);
     let ipc = |what| move |e: String| StatusError::Ipc { what, detail: e };
-    let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| StatusError::Ipc { what: "configuration", detail: e.to_string() })?;
+    let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| StatusError::Ipc {
+        what: "configuration",
+        detail: e.to_string(),
+    })?;
     let node = NodeBuilder::new()
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .map_err(|e| format!("{e:?}"))
         .map_err(ipc("creating the node"))?;
-    let service_name = ServiceName::new(&name).map_err(|e| format!("{e:?}")).map_err(ipc("service name"))?;
-    let service = node.service_builder(&service_name).publish_subscribe::<[u8]>().open().map_err(|e| {
-        let detail = format!("{e:?}");
-        if detail.contains("DoesNotExist") {
-            StatusError::NoDaemon { service: name.clone(), prefix: options.ipc_prefix.clone() }
-        } else {
-            StatusError::Ipc { what: "opening the status service", detail }
-        }
-    })?;
+    let service_name = ServiceName::new(&name)
+        .map_err(|e| format!("{e:?}"))
+        .map_err(ipc("service name"))?;
+    let service = node
+        .service_builder(&service_name)
+        .publish_subscribe::<[u8]>()
+        .open()
+        .map_err(|e| {
+            let detail = format!("{e:?}");
+            if detail.contains("DoesNotExist") {
+                StatusError::NoDaemon {
+                    service: name.clone(),
+                    prefix: options.ipc_prefix.clone(),
+                }
+            } else {
+                StatusError::Ipc {
+                    what: "opening the status service",
+                    detail,
+                }
+            }
+        })?;
     let subscriber = service
         .subscriber_builder()
         .buffer_size(1)
@@ -56,14 +74,23 @@ pub fn read_status(options: &ClientOptions, timeout: Duration) -> Result<StatusR
     loop {
         match subscriber.receive() {
             Ok(Some(sample)) => {
-                return StatusReport::from_json(sample.payload()).map_err(|e| StatusError::Malformed(e.to_string()));
+                return StatusReport::from_json(sample.payload())
+                    .map_err(|e| StatusError::Malformed(e.to_string()));
             }
             Ok(None) => {}
-            Err(e) => return Err(StatusError::Ipc { what: "receiving the report", detail: format!("{e:?}") }),
+            Err(e) => {
+                return Err(StatusError::Ipc {
+                    what: "receiving the report",
+                    detail: format!("{e:?}"),
+                });
+            }
         }
         if Instant::now() >= deadline {
             if service.dynamic_config().number_of_publishers() == 0 {
-                return Err(StatusError::NoDaemon { service: name, prefix: options.ipc_prefix.clone() });
+                return Err(StatusError::NoDaemon {
+                    service: name,
+                    prefix: options.ipc_prefix.clone(),
+                });
             }
             return Err(StatusError::Timeout(timeout));
         }

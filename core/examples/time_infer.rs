@@ -2,7 +2,9 @@
 use std::time::Instant;
 fn main() {
     let mut args = std::env::args().skip(1);
-    let path = args.next().unwrap_or_else(|| "core/tests/fixtures/tiny/weights.pth".into());
+    let path = args
+        .next()
+        .unwrap_or_else(|| "core/tests/fixtures/tiny/weights.pth".into());
     let w: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(96);
     let h: usize = args.next().and_then(|s| s.parse().ok()).unwrap_or(64);
     let t = Instant::now();

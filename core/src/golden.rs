@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use safetensors::{Dtype, SafeTensors};
 
 use crate::backend::cpu::{CpuBackend, CpuTensor};
-use crate::model::{InferError, InferOptions, LoadError, Model, ImageView};
+use crate::model::{ImageView, InferError, InferOptions, LoadError, Model};
 use crate::network::position::PositionTables;
 
 /// Distance to a discontinuity below which a flip is legitimate (at least).
@@ -42,7 +42,10 @@ pub const OUTPUT_PX_TOLERANCE: f64 = 1e-3;
 #[non_exhaustive]
 pub enum GoldenError {
     #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("golden file {path}: {reason}")]
     Format { path: PathBuf, reason: String },
     #[error("golden tensor {name} is missing")]
@@ -83,7 +86,11 @@ impl GoldenReport {
 
 impl fmt::Display for GoldenReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "{:<28} {:>11} {:>11} {:>11} {:>8}  result", "stage", "max |err|", "max |ref|", "allowed", "excluded")?;
+        writeln!(
+            f,
+            "{:<28} {:>11} {:>11} {:>11} {:>8}  result",
+            "stage", "max |err|", "max |ref|", "allowed", "excluded"
+        )?;
         for r in &self.rows {
             writeln!(
                 f,
@@ -94,7 +101,11 @@ impl fmt::Display for GoldenReport {
                 r.allowed,
                 r.excluded,
                 if r.passed { "ok" } else { "FAIL" },
-                if r.note.is_empty() { String::new() } else { format!(" ({})", r.note) }
+                if r.note.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", r.note)
+                }
             )?;
         }
         writeln!(
@@ -103,7 +114,12 @@ impl fmt::Display for GoldenReport {
             100.0 * self.output_share,
             100.0 * OUTPUT_PX_SHARE
         )?;
-        write!(f, "golden {}: {}", self.name, if self.passed() { "PASS" } else { "FAIL" })
+        write!(
+            f,
+            "golden {}: {}",
+            self.name,
+            if self.passed() { "PASS" } else { "FAIL" }
+        )
     }
 }
 
@@ -115,31 +131,61 @@ struct Golden {
 }
 
 fn read_golden(path: &Path) -> Result<BTreeMap<String, Golden>, GoldenError> {
-    let bytes = std::fs::read(path).map_err(|source| GoldenError::Io { path: path.to_path_buf(), source })?;
-    let st = SafeTensors::deserialize(&bytes)
-        .map_err(|e| GoldenError::Format { path: path.to_path_buf(), reason: e.to_string() })?;
+    let bytes = std::fs::read(path).map_err(|source| GoldenError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| GoldenError::Format {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
         let raw = view.data();
         let data: Vec<f64> = match view.dtype() {
-            Dtype::F32 => raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64).collect(),
-            Dtype::F64 => raw.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8]))).collect(),
-            Dtype::I32 => raw.chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64).collect(),
+            Dtype::F32 => raw
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64)
+                .collect(),
+            Dtype::F64 => raw
+                .chunks_exact(8)
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])))
+                .collect(),
+            Dtype::I32 => raw
+                .chunks_exact(4)
+                .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as f64)
+                .collect(),
             Dtype::U8 => raw.iter().map(|&b| b as f64).collect(),
             other => {
-                return Err(GoldenError::Format { path: path.to_path_buf(), reason: format!("{name}: dtype {other:?}") });
+                return Err(GoldenError::Format {
+                    path: path.to_path_buf(),
+                    reason: format!("{name}: dtype {other:?}"),
+                });
             }
         };
-        out.insert(name, Golden { shape: view.shape().to_vec(), data });
+        out.insert(
+            name,
+            Golden {
+                shape: view.shape().to_vec(),
+                data,
+            },
+        );
     }
     Ok(out)
 }
 
-fn input_image(g: &BTreeMap<String, Golden>, name: &str) -> Result<(usize, usize, Vec<u8>), GoldenError> {
-    let t = g.get(name).ok_or_else(|| GoldenError::Missing { name: name.into() })?;
+fn input_image(
+    g: &BTreeMap<String, Golden>,
+    name: &str,
+) -> Result<(usize, usize, Vec<u8>), GoldenError> {
+    let t = g
+        .get(name)
+        .ok_or_else(|| GoldenError::Missing { name: name.into() })?;
     match t.shape[..] {
         [h, w, 3] => Ok((w, h, t.data.iter().map(|&v| v as u8).collect())),
-        _ => Err(GoldenError::Missing { name: format!("{name} as [H, W, 3]") }),
+        _ => Err(GoldenError::Missing {
+            name: format!("{name} as [H, W, 3]"),
+        }),
     }
 }
 
@@ -156,7 +202,11 @@ fn max_diff(a: &[f64], b: &[f64], keep: impl Fn(usize) -> bool) -> (f64, usize) 
             continue;
         }
         let d = (x - y).abs();
-        worst = if d.is_nan() { f64::INFINITY } else { worst.max(d) };
+        worst = if d.is_nan() {
+            f64::INFINITY
+        } else {
+            worst.max(d)
+        };
     }
     (worst, excluded)
 }
@@ -168,14 +218,20 @@ pub fn check_case(dir: &Path) -> Result<GoldenReport, GoldenError> {
 
 /// Runs one case directory with the given weights file (`.pth` or `.safetensors`).
 pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenReport, GoldenError> {
-    let name = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+    let name = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
     let golden = read_golden(&dir.join("golden.safetensors"))?;
     let model = Model::load_with(CpuBackend, weights, &mut |_| {})?;
     let (w, h, left) = input_image(&golden, "input.left")?;
     let (wr, hr, right) = input_image(&golden, "input.right")?;
     let mut taps: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     let mut record = |stage: &str, t: &CpuTensor| {
-        taps.insert(stage.to_string(), t.data.iter().map(|&v| v as f64).collect());
+        taps.insert(
+            stage.to_string(),
+            t.data.iter().map(|&v| v as f64).collect(),
+        );
     };
     let pinned = near_ties(&golden);
     let maps = model.infer_recorded(
@@ -186,7 +242,11 @@ pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenRepor
         &pinned,
     )?;
     // The cropped outputs are what the padded case records.
-    for (stage, plane) in [("out.disp", &maps.disparity), ("out.conf", &maps.confidence), ("out.occ", &maps.occlusion)] {
+    for (stage, plane) in [
+        ("out.disp", &maps.disparity),
+        ("out.conf", &maps.confidence),
+        ("out.occ", &maps.occlusion),
+    ] {
         taps.insert(stage.into(), plane.iter().map(|&v| v as f64).collect());
     }
     derive_matching_stages(&mut taps, &golden);
@@ -207,17 +267,29 @@ pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenRepor
     let rows = compare(&golden, &taps);
     let output_share = match (golden.get("f64.out.disp"), taps.get("out.disp")) {
         (Some(r), Some(o)) if r.data.len() == o.len() => {
-            let close = r.data.iter().zip(o).filter(|(a, b)| (*a - *b).abs() <= OUTPUT_PX_TOLERANCE).count();
+            let close = r
+                .data
+                .iter()
+                .zip(o)
+                .filter(|(a, b)| (*a - *b).abs() <= OUTPUT_PX_TOLERANCE)
+                .count();
             close as f64 / o.len().max(1) as f64
         }
         _ => 0.0,
     };
-    Ok(GoldenReport { name, rows, output_share })
+    Ok(GoldenReport {
+        name,
+        rows,
+        output_share,
+    })
 }
 
 /// Top-2 gap below which an argmax may flip in a correct float32 run.
 fn argmax_margin(golden: &BTreeMap<String, Golden>) -> f64 {
-    match (golden.get("f32.disp_init.prob"), golden.get("f64.disp_init.prob")) {
+    match (
+        golden.get("f32.disp_init.prob"),
+        golden.get("f64.disp_init.prob"),
+    ) {
         (Some(a), Some(b)) => FLIP_MARGIN.max(2.0 * max_diff(&a.data, &b.data, |_| true).0),
         _ => FLIP_MARGIN,
     }
@@ -226,7 +298,10 @@ fn argmax_margin(golden: &BTreeMap<String, Golden>) -> f64 {
 /// `(pixel, reference argmax)` where the reference's top-2 gap is below the margin.
 fn near_ties(golden: &BTreeMap<String, Golden>) -> Vec<(usize, usize)> {
     let margin = argmax_margin(golden);
-    match (golden.get("f64.disp_init.argmax_gap"), golden.get("f64.disp_init.argmax")) {
+    match (
+        golden.get("f64.disp_init.argmax_gap"),
+        golden.get("f64.disp_init.argmax"),
+    ) {
         (Some(gap), Some(arg)) => gap
             .data
             .iter()
@@ -242,17 +317,26 @@ fn near_ties(golden: &BTreeMap<String, Golden>) -> Vec<(usize, usize)> {
 /// Stages the network does not keep, computed from what it taps: the raw
 /// volume from the matching features, and argmax / top-2 gap from the
 /// probabilities.
-fn derive_matching_stages(taps: &mut BTreeMap<String, Vec<f64>>, golden: &BTreeMap<String, Golden>) {
-    let Some(shape) = golden.get("f64.disp_init.prob").map(|g| g.shape.clone()) else { return };
+fn derive_matching_stages(
+    taps: &mut BTreeMap<String, Vec<f64>>,
+    golden: &BTreeMap<String, Golden>,
+) {
+    let Some(shape) = golden.get("f64.disp_init.prob").map(|g| g.shape.clone()) else {
+        return;
+    };
     let [_, h, w, _] = shape[..] else { return };
-    if let (Some(l), Some(r)) = (taps.get("disp_init.left_features"), taps.get("disp_init.right_features")) {
+    if let (Some(l), Some(r)) = (
+        taps.get("disp_init.left_features"),
+        taps.get("disp_init.right_features"),
+    ) {
         let c = l.len() / (h * w).max(1);
         let mut cv = vec![0.0; h * w * w];
         for row in 0..h {
             for i in 0..w {
                 for j in 0..w {
-                    cv[(row * w + i) * w + j] =
-                        (0..c).map(|ch| l[(ch * h + row) * w + i] * r[(ch * h + row) * w + j]).sum();
+                    cv[(row * w + i) * w + j] = (0..c)
+                        .map(|ch| l[(ch * h + row) * w + i] * r[(ch * h + row) * w + j])
+                        .sum();
                 }
             }
         }
@@ -268,7 +352,11 @@ fn derive_matching_stages(taps: &mut BTreeMap<String, Vec<f64>>, golden: &BTreeM
                     best = j;
                 }
             }
-            let second = row.iter().enumerate().filter(|&(j, _)| j != best).fold(f64::MIN, |m, (_, &v)| m.max(v));
+            let second = row
+                .iter()
+                .enumerate()
+                .filter(|&(j, _)| j != best)
+                .fold(f64::MIN, |m, (_, &v)| m.max(v));
             argmax.push(best as f64);
             gap.push(row[best] - second);
         }
@@ -280,14 +368,20 @@ fn derive_matching_stages(taps: &mut BTreeMap<String, Vec<f64>>, golden: &BTreeM
 fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>) -> Vec<StageRow> {
     let has_f32 = golden.keys().any(|k| k.starts_with("f32."));
     let margin = argmax_margin(golden);
-    let near_argmax: Option<Vec<bool>> =
-        golden.get("f64.disp_init.argmax_gap").map(|g| g.data.iter().map(|&v| v < margin).collect());
-    let near_mask: Option<Vec<bool>> = golden
-        .get("f64.disp_init.conf")
-        .map(|g| g.data.iter().map(|&v| (v - 0.2).abs() < FLIP_MARGIN).collect());
+    let near_argmax: Option<Vec<bool>> = golden
+        .get("f64.disp_init.argmax_gap")
+        .map(|g| g.data.iter().map(|&v| v < margin).collect());
+    let near_mask: Option<Vec<bool>> = golden.get("f64.disp_init.conf").map(|g| {
+        g.data
+            .iter()
+            .map(|&v| (v - 0.2).abs() < FLIP_MARGIN)
+            .collect()
+    });
     let mut rows = Vec::new();
     for (key, reference) in golden {
-        let Some(stage) = key.strip_prefix("f64.") else { continue };
+        let Some(stage) = key.strip_prefix("f64.") else {
+            continue;
+        };
         if stage.ends_with(".float64") {
             continue;
         }
@@ -312,11 +406,17 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
                 allowed: 0.0,
                 excluded: 0,
                 passed: false,
-                note: format!("{} values, reference has {}", ours.len(), reference.data.len()),
+                note: format!(
+                    "{} values, reference has {}",
+                    ours.len(),
+                    reference.data.len()
+                ),
             });
             continue;
         }
-        let official = golden.get(&format!("f32.{stage}")).map(|f| max_diff(&f.data, &reference.data, |_| true).0);
+        let official = golden
+            .get(&format!("f32.{stage}"))
+            .map(|f| max_diff(&f.data, &reference.data, |_| true).0);
         let mut allowed = match (has_f32, official) {
             (true, Some(e)) => (10.0 * e).max(1e-6 * max_ref),
             (true, None) => 1e-6 * max_ref,
@@ -333,7 +433,9 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
             _ => None,
         };
         let (err, excluded) = match flagged {
-            Some(f) => max_diff(ours, &reference.data, |i| !f.get(i).copied().unwrap_or(false)),
+            Some(f) => max_diff(ours, &reference.data, |i| {
+                !f.get(i).copied().unwrap_or(false)
+            }),
             None => max_diff(ours, &reference.data, |_| true),
         };
         let exact = matches!(stage, "disp_init.argmax" | "global.mask");

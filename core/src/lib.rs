@@ -12,6 +12,8 @@ pub mod padding;
 pub mod tensor;
 
 pub use backend::cpu::CpuBackend;
-pub use model::{DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes, PixelOrder};
+pub use model::{
+    DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes, PixelOrder,
+};
 pub use network::NetworkConfig;
 pub use tensor::HostTensor;

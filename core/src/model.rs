@@ -7,8 +7,8 @@ use crate::backend::cpu::CpuBackend;
 use crate::backend::{Backend, BackendError};
 use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
 use crate::image_io::RgbImage;
-use crate::network::params::{MissingParam, ParamSource};
 use crate::network::band::BAND_FLOATS;
+use crate::network::params::{MissingParam, ParamSource};
 use crate::network::{ForwardOptions, Network, NetworkConfig, Tap};
 use crate::padding::{PaddedLayout, pad_image};
 
@@ -32,13 +32,29 @@ pub enum LoadError {
 #[non_exhaustive]
 pub enum InferError {
     #[error("left image is {left_w}x{left_h} but right image is {right_w}x{right_h}")]
-    SizeMismatch { left_w: usize, left_h: usize, right_w: usize, right_h: usize },
+    SizeMismatch {
+        left_w: usize,
+        left_h: usize,
+        right_w: usize,
+        right_h: usize,
+    },
     #[error("image of {width}x{height} pixels: both sides must be at least 1")]
     Empty { width: usize, height: usize },
-    #[error("image buffer of {len} bytes is too short for {width}x{height} pixels with row stride {stride}")]
-    ShortBuffer { len: usize, width: usize, height: usize, stride: usize },
+    #[error(
+        "image buffer of {len} bytes is too short for {width}x{height} pixels with row stride {stride}"
+    )]
+    ShortBuffer {
+        len: usize,
+        width: usize,
+        height: usize,
+        stride: usize,
+    },
     #[error("output plane of {len} values does not hold {width}x{height}")]
-    OutputSize { len: usize, width: usize, height: usize },
+    OutputSize {
+        len: usize,
+        width: usize,
+        height: usize,
+    },
     #[error("{iterations} refinement iterations requested; 0 to {MAX_ITERATIONS} are supported")]
     Iterations { iterations: usize },
     #[error("network: {0}")]
@@ -59,7 +75,11 @@ pub struct InferOptions {
 
 impl Default for InferOptions {
     fn default() -> Self {
-        Self { iterations: MAX_ITERATIONS, allow_negative: false, band_floats: BAND_FLOATS }
+        Self {
+            iterations: MAX_ITERATIONS,
+            allow_negative: false,
+            band_floats: BAND_FLOATS,
+        }
     }
 }
 
@@ -104,16 +124,27 @@ impl<'a> From<&'a RgbImage> for ImageView<'a> {
 impl<'a> ImageView<'a> {
     /// Packed RGB rows (`row_stride = 3 · width`).
     pub fn rgb(width: usize, height: usize, data: &'a [u8]) -> Self {
-        Self { width, height, row_stride: 3 * width, format: PixelOrder::Rgb, data }
+        Self {
+            width,
+            height,
+            row_stride: 3 * width,
+            format: PixelOrder::Rgb,
+            data,
+        }
     }
 
     fn check(&self) -> Result<(), InferError> {
         if self.width == 0 || self.height == 0 {
-            return Err(InferError::Empty { width: self.width, height: self.height });
+            return Err(InferError::Empty {
+                width: self.width,
+                height: self.height,
+            });
         }
         let row = self.width.checked_mul(self.format.bytes_per_pixel());
         let needed = row.filter(|&r| self.row_stride >= r).and_then(|r| {
-            self.row_stride.checked_mul(self.height - 1).and_then(|v| v.checked_add(r))
+            self.row_stride
+                .checked_mul(self.height - 1)
+                .and_then(|v| v.checked_add(r))
         });
         match needed {
             Some(n) if n <= self.data.len() => Ok(()),
@@ -187,8 +218,15 @@ struct CheckpointSource<'a, B: Backend> {
 impl<B: Backend> ParamSource for CheckpointSource<'_, B> {
     type Param = B::Weight;
     fn param(&mut self, name: &str, shape: &[usize]) -> Result<B::Weight, MissingParam> {
-        let missing = |reason: String| MissingParam { name: name.to_string(), shape: shape.to_vec(), reason };
-        let t = self.tensors.remove(name).ok_or_else(|| missing("not in the checkpoint".into()))?;
+        let missing = |reason: String| MissingParam {
+            name: name.to_string(),
+            shape: shape.to_vec(),
+            reason,
+        };
+        let t = self
+            .tensors
+            .remove(name)
+            .ok_or_else(|| missing("not in the checkpoint".into()))?;
         self.backend.weight(t).map_err(|e| missing(e.to_string()))
     }
 }
@@ -202,7 +240,11 @@ impl Model<CpuBackend> {
 
 impl<B: Backend> Model<B> {
     /// Loads a checkpoint onto `backend`, reporting progress.
-    pub fn load_with(backend: B, path: &Path, progress: &mut dyn FnMut(LoadProgress)) -> Result<Self, LoadError> {
+    pub fn load_with(
+        backend: B,
+        path: &Path,
+        progress: &mut dyn FnMut(LoadProgress),
+    ) -> Result<Self, LoadError> {
         let tensors = checkpoint::load_tensors(path, progress)?;
         Self::from_tensors(backend, tensors)
     }
@@ -212,7 +254,10 @@ impl<B: Backend> Model<B> {
         let (channels, blocks) = checkpoint::detect_config(&tensors)?;
         let config = NetworkConfig { channels, blocks };
         checkpoint::validate(&tensors, &config.expected_parameters())?;
-        let mut source = CheckpointSource { backend: &backend, tensors };
+        let mut source = CheckpointSource {
+            backend: &backend,
+            tensors,
+        };
         let network = Network::load(&mut source, config)?;
         Ok(Self { backend, network })
     }
@@ -260,14 +305,22 @@ impl<B: Backend> Model<B> {
         pinned_matches: &[(usize, usize)],
     ) -> Result<DepthMaps, InferError> {
         let n = left.width * left.height;
-        let (mut disparity, mut confidence, mut occlusion) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let (mut disparity, mut confidence, mut occlusion) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         let planes = OutputPlanes {
             disparity: Some(&mut disparity),
             confidence: Some(&mut confidence),
             occlusion: Some(&mut occlusion),
         };
         let stage_times = self.run(left, right, opts, tap, pinned_matches, planes)?;
-        Ok(DepthMaps { width: left.width, height: left.height, disparity, confidence, occlusion, stage_times })
+        Ok(DepthMaps {
+            width: left.width,
+            height: left.height,
+            disparity,
+            confidence,
+            occlusion,
+            stage_times,
+        })
     }
 
     fn run(
@@ -290,12 +343,21 @@ impl<B: Backend> Model<B> {
             });
         }
         if opts.iterations > MAX_ITERATIONS {
-            return Err(InferError::Iterations { iterations: opts.iterations });
+            return Err(InferError::Iterations {
+                iterations: opts.iterations,
+            });
         }
         let (width, height) = (left.width, left.height);
-        for plane in [&planes.disparity, &planes.confidence, &planes.occlusion].into_iter().flatten() {
+        for plane in [&planes.disparity, &planes.confidence, &planes.occlusion]
+            .into_iter()
+            .flatten()
+        {
             if plane.len() != width * height {
-                return Err(InferError::OutputSize { len: plane.len(), width, height });
+                return Err(InferError::OutputSize {
+                    len: plane.len(),
+                    width,
+                    height,
+                });
             }
         }
         let started = Instant::now();
@@ -326,11 +388,14 @@ impl<B: Backend> Model<B> {
         drop(images);
         stage_times.extend(out.stage_times);
         let started = Instant::now();
-        for (tensor, dst) in
-            [(&out.disparity, planes.disparity), (&out.confidence, planes.confidence), (&out.occlusion, planes.occlusion)]
-        {
+        for (tensor, dst) in [
+            (&out.disparity, planes.disparity),
+            (&out.confidence, planes.confidence),
+            (&out.occlusion, planes.occlusion),
+        ] {
             if let Some(dst) = dst {
-                self.backend.read_plane(tensor, &mut |padded| layout.crop_into(padded, dst))?;
+                self.backend
+                    .read_plane(tensor, &mut |padded| layout.crop_into(padded, dst))?;
             }
         }
         stage_times.push(("output", started.elapsed()));

@@ -34,7 +34,11 @@ impl PaddedLayout {
     /// Crops a padded row-major plane back to the frame, into `out`
     /// (`width · height` values).
     pub fn crop_into(&self, plane: &[f32], out: &mut [f32]) {
-        for (y, dst) in out.chunks_exact_mut(self.width).take(self.height).enumerate() {
+        for (y, dst) in out
+            .chunks_exact_mut(self.width)
+            .take(self.height)
+            .enumerate()
+        {
             let row = (y + self.top) * self.padded_width + self.left;
             dst.copy_from_slice(&plane[row..row + self.width]);
         }
@@ -54,7 +58,9 @@ impl PaddedLayout {
 /// Cells of adaptive average pooling of `len` samples into `n` cells:
 /// cell i covers `floor(i·len/n) .. ceil((i+1)·len/n)`.
 fn pool_ranges(len: usize, n: usize) -> Vec<(usize, usize)> {
-    (0..n).map(|i| (i * len / n, ((i + 1) * len).div_ceil(n))).collect()
+    (0..n)
+        .map(|i| (i * len / n, ((i + 1) * len).div_ceil(n)))
+        .collect()
 }
 
 /// Bilinear taps from `n` cells to `out` samples, align_corners = false.
@@ -82,7 +88,10 @@ pub fn pad_image(layout: &PaddedLayout, pixel: impl Fn(usize, usize) -> [u8; 3])
         let rows = pool_ranges(hp, ny);
         let cols = pool_ranges(wp, nx);
         let value = |c: usize, x: usize, y: usize| -> f32 {
-            let (ix, iy) = (x as isize - layout.left as isize, y as isize - layout.top as isize);
+            let (ix, iy) = (
+                x as isize - layout.left as isize,
+                y as isize - layout.top as isize,
+            );
             if ix < 0 || iy < 0 || ix >= layout.width as isize || iy >= layout.height as isize {
                 0.0
             } else {
@@ -137,7 +146,10 @@ mod tests {
         assert_eq!((l.padded_width, l.padded_height), (128, 96));
         assert_eq!((l.left, l.top), (9, 10));
         let l = PaddedLayout::new(2448, 2048);
-        assert_eq!((l.padded_width, l.padded_height, l.left, l.top), (2464, 2048, 8, 0));
+        assert_eq!(
+            (l.padded_width, l.padded_height, l.left, l.top),
+            (2464, 2048, 8, 0)
+        );
     }
 
     #[test]
@@ -148,7 +160,9 @@ mod tests {
         assert_eq!(img[5], 5.0);
         assert_eq!(img[64 * 32 + 64 * 3], 3.0);
         let l = PaddedLayout::new(40, 33);
-        let plane: Vec<f32> = (0..l.padded_width * l.padded_height).map(|i| i as f32).collect();
+        let plane: Vec<f32> = (0..l.padded_width * l.padded_height)
+            .map(|i| i as f32)
+            .collect();
         let c = l.crop(&plane);
         assert_eq!(c.len(), 40 * 33);
         assert_eq!(c[0], (l.top * l.padded_width + l.left) as f32);

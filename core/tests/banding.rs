@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use s2m2_core::{InferOptions, Model, ImageView};
+use s2m2_core::{ImageView, InferOptions, Model};
 
 fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
     let mut v = Vec::with_capacity(w * h * 3);
@@ -22,8 +22,9 @@ fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
 
 #[test]
 fn small_bands_match_one_band() {
-    let model = Model::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny/weights.pth"))
-        .expect("tiny fixture loads");
+    let model =
+        Model::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny/weights.pth"))
+            .expect("tiny fixture loads");
     // 150x90 pads to 160x96: bands also cross the padding.
     let (w, h) = (150, 90);
     let left = textured(w, h, 6);
@@ -31,7 +32,11 @@ fn small_bands_match_one_band() {
     let lv = ImageView::rgb(w, h, &left);
     let rv = ImageView::rgb(w, h, &right);
     let run = |band_floats| {
-        let opts = InferOptions { iterations: 1, band_floats, ..InferOptions::default() };
+        let opts = InferOptions {
+            iterations: 1,
+            band_floats,
+            ..InferOptions::default()
+        };
         model.infer(lv, rv, &opts).expect("inference runs")
     };
     let whole = run(usize::MAX);
@@ -43,7 +48,14 @@ fn small_bands_match_one_band() {
         ("occlusion", &whole.occlusion, &banded.occlusion),
     ] {
         let scale = a.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(worst <= 1e-5 * scale, "{name}: banded differs by {worst} (scale {scale})");
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst <= 1e-5 * scale,
+            "{name}: banded differs by {worst} (scale {scale})"
+        );
     }
 }

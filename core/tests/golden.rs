@@ -18,7 +18,9 @@ fn golden_dir() -> PathBuf {
 
 /// The case directory, or `None` (skip) when it is absent outside CI.
 fn case(name: &str) -> Option<PathBuf> {
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name);
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name);
     if fixture.join("golden.safetensors").exists() {
         return Some(fixture);
     }
@@ -26,17 +28,35 @@ fn case(name: &str) -> Option<PathBuf> {
     if dir.join("golden.safetensors").exists() {
         return Some(dir);
     }
-    assert!(std::env::var_os("CI").is_none(), "golden case {name} not found at {}", dir.display());
+    assert!(
+        std::env::var_os("CI").is_none(),
+        "golden case {name} not found at {}",
+        dir.display()
+    );
     eprintln!("skipped: golden case {name} not found at {}", dir.display());
     None
 }
 
 fn assert_passes(report: &GoldenReport) {
     println!("{report}");
-    let failed: Vec<_> = report.rows.iter().filter(|r| !r.passed).map(|r| r.stage.as_str()).collect();
-    assert!(report.passed(), "golden {} failed at {failed:?} (output share {:.4})", report.name, report.output_share);
+    let failed: Vec<_> = report
+        .rows
+        .iter()
+        .filter(|r| !r.passed)
+        .map(|r| r.stage.as_str())
+        .collect();
+    assert!(
+        report.passed(),
+        "golden {} failed at {failed:?} (output share {:.4})",
+        report.name,
+        report.output_share
+    );
     // Every stage the README lists is compared, not just a few.
-    assert!(report.rows.len() >= 5, "only {} stages compared", report.rows.len());
+    assert!(
+        report.rows.len() >= 5,
+        "only {} stages compared",
+        report.rows.len()
+    );
 }
 
 #[test]
@@ -52,7 +72,11 @@ fn tiny_from_safetensors() {
     let Some(dir) = case("tiny") else { return };
     let weights = golden_dir().join("tiny/weights.safetensors");
     if !weights.exists() {
-        assert!(std::env::var_os("CI").is_none(), "{} not found", weights.display());
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "{} not found",
+            weights.display()
+        );
         eprintln!("skipped: {} not found", weights.display());
         return;
     }
@@ -67,11 +91,20 @@ fn tiny_ntr2_two_transformer_blocks() {
 
 #[test]
 fn tiny_sharp_with_an_argmax_near_tie() {
-    let Some(dir) = case("tiny_sharp") else { return };
+    let Some(dir) = case("tiny_sharp") else {
+        return;
+    };
     let report = check_case(&dir).expect("tiny_sharp runs");
     assert_passes(&report);
-    let argmax = report.rows.iter().find(|r| r.stage == "disp_init.argmax").expect("argmax compared");
-    assert!(argmax.excluded >= 1, "the near-tie pixels are pinned and excluded");
+    let argmax = report
+        .rows
+        .iter()
+        .find(|r| r.stage == "disp_init.argmax")
+        .expect("argmax compared");
+    assert!(
+        argmax.excluded >= 1,
+        "the near-tie pixels are pinned and excluded"
+    );
 }
 
 #[test]
@@ -86,6 +119,9 @@ fn tiny_pad_size_not_a_multiple_of_32() {
     let report = check_case(&dir).expect("tiny_pad runs");
     assert_passes(&report);
     for stage in ["pad.left", "pad.right", "out.disp", "out.conf", "out.occ"] {
-        assert!(report.rows.iter().any(|r| r.stage == stage), "{stage} compared");
+        assert!(
+            report.rows.iter().any(|r| r.stage == stage),
+            "{stage} compared"
+        );
     }
 }

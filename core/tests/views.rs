@@ -45,16 +45,36 @@ fn bgr_and_strided_views_match_packed_rgb_bit_for_bit() {
     let model = model();
     let (w, h) = (70, 40);
     let (l, r) = (textured(w, h, 4), textured(w, h, 0));
-    let opts = InferOptions { iterations: 1, ..InferOptions::default() };
-    let reference = model.infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &opts).expect("rgb runs");
+    let opts = InferOptions {
+        iterations: 1,
+        ..InferOptions::default()
+    };
+    let reference = model
+        .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &opts)
+        .expect("rgb runs");
 
     let stride = 3 * w + 13;
-    let (lb, rb) = (relayout(&l, w, h, PixelOrder::Bgr, stride), relayout(&r, w, h, PixelOrder::Bgr, stride));
-    let view = |data| ImageView { width: w, height: h, row_stride: stride, format: PixelOrder::Bgr, data };
+    let (lb, rb) = (
+        relayout(&l, w, h, PixelOrder::Bgr, stride),
+        relayout(&r, w, h, PixelOrder::Bgr, stride),
+    );
+    let view = |data| ImageView {
+        width: w,
+        height: h,
+        row_stride: stride,
+        format: PixelOrder::Bgr,
+        data,
+    };
     let mut disparity = vec![f32::NAN; w * h];
     let mut occlusion = vec![f32::NAN; w * h];
-    let planes = OutputPlanes { disparity: Some(&mut disparity), confidence: None, occlusion: Some(&mut occlusion) };
-    let times = model.infer_into(view(&lb), view(&rb), &opts, planes).expect("bgr runs");
+    let planes = OutputPlanes {
+        disparity: Some(&mut disparity),
+        confidence: None,
+        occlusion: Some(&mut occlusion),
+    };
+    let times = model
+        .infer_into(view(&lb), view(&rb), &opts, planes)
+        .expect("bgr runs");
     assert!(times.iter().any(|(s, _)| *s == "upsampling"));
     assert_eq!(disparity, reference.disparity);
     assert_eq!(occlusion, reference.occlusion);
@@ -66,11 +86,25 @@ fn gray_view_replicates_luminance() {
     let (w, h) = (64, 33);
     let (l, r) = (textured(w, h, 3), textured(w, h, 0));
     let gray_rgb = |rgb: &[u8]| -> Vec<u8> { rgb.chunks(3).flat_map(|p| [p[1]; 3]).collect() };
-    let opts = InferOptions { iterations: 0, ..InferOptions::default() };
+    let opts = InferOptions {
+        iterations: 0,
+        ..InferOptions::default()
+    };
     let (lg, rg) = (gray_rgb(&l), gray_rgb(&r));
-    let reference = model.infer(ImageView::rgb(w, h, &lg), ImageView::rgb(w, h, &rg), &opts).expect("rgb runs");
-    let (lv, rv) = (relayout(&l, w, h, PixelOrder::Gray, w), relayout(&r, w, h, PixelOrder::Gray, w));
-    let view = |data| ImageView { width: w, height: h, row_stride: w, format: PixelOrder::Gray, data };
+    let reference = model
+        .infer(ImageView::rgb(w, h, &lg), ImageView::rgb(w, h, &rg), &opts)
+        .expect("rgb runs");
+    let (lv, rv) = (
+        relayout(&l, w, h, PixelOrder::Gray, w),
+        relayout(&r, w, h, PixelOrder::Gray, w),
+    );
+    let view = |data| ImageView {
+        width: w,
+        height: h,
+        row_stride: w,
+        format: PixelOrder::Gray,
+        data,
+    };
     let got = model.infer(view(&lv), view(&rv), &opts).expect("gray runs");
     assert_eq!(got.disparity, reference.disparity);
     assert_eq!(got.confidence, reference.confidence);
@@ -83,14 +117,32 @@ fn bad_views_and_planes_are_errors() {
     let img = textured(w, h, 0);
     let opts = InferOptions::default();
     // Stride smaller than a row of RGB.
-    let narrow = ImageView { width: w, height: h, row_stride: 3 * w - 1, format: PixelOrder::Rgb, data: &img };
-    assert!(matches!(model.infer(narrow, narrow, &opts), Err(InferError::ShortBuffer { .. })));
+    let narrow = ImageView {
+        width: w,
+        height: h,
+        row_stride: 3 * w - 1,
+        format: PixelOrder::Rgb,
+        data: &img,
+    };
+    assert!(matches!(
+        model.infer(narrow, narrow, &opts),
+        Err(InferError::ShortBuffer { .. })
+    ));
     // Buffer one byte short.
     let short = ImageView::rgb(w, h, &img[..img.len() - 1]);
-    assert!(matches!(model.infer(short, short, &opts), Err(InferError::ShortBuffer { .. })));
+    assert!(matches!(
+        model.infer(short, short, &opts),
+        Err(InferError::ShortBuffer { .. })
+    ));
     // Output plane of the wrong size.
     let mut small = vec![0.0; w * h - 1];
-    let planes = OutputPlanes { disparity: Some(&mut small), ..OutputPlanes::default() };
+    let planes = OutputPlanes {
+        disparity: Some(&mut small),
+        ..OutputPlanes::default()
+    };
     let v = ImageView::rgb(w, h, &img);
-    assert!(matches!(model.infer_into(v, v, &opts, planes), Err(InferError::OutputSize { .. })));
+    assert!(matches!(
+        model.infer_into(v, v, &opts, planes),
+        Err(InferError::OutputSize { .. })
+    ));
 }

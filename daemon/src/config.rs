@@ -372,7 +372,10 @@ impl DaemonConfig {
             return Err(invalid(
                 "lane_depth",
                 self.lane_depth,
-                format!("at most in_flight_per_client ({})", self.in_flight_per_client),
+                format!(
+                    "at most in_flight_per_client ({})",
+                    self.in_flight_per_client
+                ),
             ));
         }
         check_range("max_frame_width", self.max_frame_width, FRAME_SIDE_RANGE)?;
@@ -460,7 +463,9 @@ fn check_service_name(base: &str) -> Result<(), ConfigError> {
 fn check_ipc_prefix(prefix: &str) -> Result<(), ConfigError> {
     let ok = !prefix.is_empty()
         && prefix.len() <= 64
-        && prefix.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
+        && prefix
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
     if ok {
         Ok(())
     } else {

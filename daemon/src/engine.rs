@@ -41,7 +41,10 @@ impl SharedInput {
     /// The slice must stay valid and unmodified until the job's [`Done`] has
     /// been received.
     pub unsafe fn new(payload: &[u8]) -> Self {
-        SharedInput { ptr: payload.as_ptr(), len: payload.len() }
+        SharedInput {
+            ptr: payload.as_ptr(),
+            len: payload.len(),
+        }
     }
 
     /// Start address (for the zero-copy log line).
@@ -55,7 +58,10 @@ impl SharedOutput {
     /// The memory must stay valid, and must not be touched by anyone else,
     /// until the job's [`Done`] has been received.
     pub unsafe fn new(payload: &mut [core::mem::MaybeUninit<u8>]) -> Self {
-        SharedOutput { ptr: payload.as_mut_ptr().cast(), len: payload.len() }
+        SharedOutput {
+            ptr: payload.as_mut_ptr().cast(),
+            len: payload.len(),
+        }
     }
 
     /// Start address (for the zero-copy log line).
@@ -150,12 +156,27 @@ impl EngineWorker {
         let (ready_tx, ready_rx) = crossbeam::channel::bounded::<Result<(), String>>(1);
         let thread = std::thread::Builder::new()
             .name("s2m2d-engine".into())
-            .spawn(move || worker(model, transport_only, ipc_config, wake_service, jobs_rx, done, ready_tx))
+            .spawn(move || {
+                worker(
+                    model,
+                    transport_only,
+                    ipc_config,
+                    wake_service,
+                    jobs_rx,
+                    done,
+                    ready_tx,
+                )
+            })
             .map_err(EngineStartError::Spawn)?;
         match ready_rx.recv() {
-            Ok(Ok(())) => Ok(EngineWorker { jobs: Some(jobs_tx), thread: Some(thread) }),
+            Ok(Ok(())) => Ok(EngineWorker {
+                jobs: Some(jobs_tx),
+                thread: Some(thread),
+            }),
             Ok(Err(e)) => Err(EngineStartError::Wakeup(e)),
-            Err(_) => Err(EngineStartError::Wakeup("the engine thread ended while starting".into())),
+            Err(_) => Err(EngineStartError::Wakeup(
+                "the engine thread ended while starting".into(),
+            )),
         }
     }
 
@@ -210,7 +231,15 @@ fn worker<B: Backend>(
         let token = job.token;
         let result = run_job(&model, job, transport_only);
         let finished = Instant::now();
-        if done.send(Done { token, started, finished, result }).is_err() {
+        if done
+            .send(Done {
+                token,
+                started,
+                finished,
+                result,
+            })
+            .is_err()
+        {
             return;
         }
         if let Err(e) = notifier.notify_with_custom_event_id(EventId::new(ENGINE_EVENT_ID)) {
@@ -222,7 +251,13 @@ fn worker<B: Backend>(
 fn open_wakeup(
     config: &iceoryx2::config::Config,
     service: &ServiceName,
-) -> Result<(Node<ipc::Service>, iceoryx2::port::notifier::Notifier<ipc::Service>), String> {
+) -> Result<
+    (
+        Node<ipc::Service>,
+        iceoryx2::port::notifier::Notifier<ipc::Service>,
+    ),
+    String,
+> {
     let node = NodeBuilder::new()
         .config(config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -247,7 +282,11 @@ fn pixel_order(format: PixelFormat) -> PixelOrder {
     }
 }
 
-fn run_job<B: Backend>(model: &Model<B>, job: Job, transport_only: bool) -> Result<EngineTimes, EngineFailure> {
+fn run_job<B: Backend>(
+    model: &Model<B>,
+    job: Job,
+    transport_only: bool,
+) -> Result<EngineTimes, EngineFailure> {
     let fail = |what: &str| EngineFailure(what.to_owned());
     // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
     let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
@@ -269,13 +308,18 @@ fn run_job<B: Backend>(model: &Model<B>, job: Job, transport_only: bool) -> Resu
             height: f.height as usize,
             row_stride: f.stride,
             format: pixel_order(f.format),
-            data: input.get(offset..).ok_or_else(|| fail("image offset past the payload"))?,
+            data: input
+                .get(offset..)
+                .ok_or_else(|| fail("image offset past the payload"))?,
         })
     };
     let (left, right) = (view(f.left_offset)?, view(f.right_offset)?);
     let planes = split_planes(output, &job.layout)?;
     if transport_only {
-        return Ok(EngineTimes { download_ns: zero_ns, ..EngineTimes::default() });
+        return Ok(EngineTimes {
+            download_ns: zero_ns,
+            ..EngineTimes::default()
+        });
     }
     let stage_times = model
         .infer_into(left, right, &job.options, planes)
@@ -306,7 +350,9 @@ fn split_planes<'a>(
     let mut planes = OutputPlanes::default();
     let mut consumed = 0usize;
     for plane in Plane::ALL {
-        let Some(range) = layout.range(plane) else { continue };
+        let Some(range) = layout.range(plane) else {
+            continue;
+        };
         let skip = range.start.checked_sub(consumed).ok_or_else(bad)?;
         if bytes.len() < skip + layout.plane_len {
             return Err(bad());

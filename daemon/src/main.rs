@@ -88,7 +88,9 @@ fn parse_policy(s: &str) -> Result<QueuePolicy, String> {
 }
 
 fn parse_size(s: &str) -> Result<(u32, u32), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or("expected WIDTHxHEIGHT, e.g. 2448x2048")?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or("expected WIDTHxHEIGHT, e.g. 2448x2048")?;
     let n = |v: &str| v.trim().parse::<u32>().map_err(|e| format!("{v:?}: {e}"));
     Ok((n(w)?, n(h)?))
 }
@@ -140,8 +142,12 @@ fn run(args: Args) -> anyhow::Result<()> {
 
     match config.backend {
         Backend::Cpu => {}
-        Backend::Auto => tracing::info!("backend auto: this build has no GPU backend; using the CPU"),
-        Backend::Wgpu => bail!("backend \"wgpu\" is not available in this build; use \"cpu\" or \"auto\""),
+        Backend::Auto => {
+            tracing::info!("backend auto: this build has no GPU backend; using the CPU")
+        }
+        Backend::Wgpu => {
+            bail!("backend \"wgpu\" is not available in this build; use \"cpu\" or \"auto\"")
+        }
     }
 
     let started = Instant::now();
@@ -184,7 +190,13 @@ fn run(args: Args) -> anyhow::Result<()> {
     if args.transport_only {
         eprintln!("s2m2d: TRANSPORT-ONLY mode: the network does not run, planes are zero");
     }
-    let engine = EngineWorker::start(model, args.transport_only, ipc_config, daemon.wake_service(), done_tx)?;
+    let engine = EngineWorker::start(
+        model,
+        args.transport_only,
+        ipc_config,
+        daemon.wake_service(),
+        done_tx,
+    )?;
     let totals = daemon.serve(engine, done_rx)?;
     eprintln!(
         "s2m2d: stopped after {} requests ({} answered, {} dropped, {} rejected, {} invalid, \

@@ -40,7 +40,12 @@ pub struct Scheduler<K, T> {
 impl<K: PartialEq + Copy, T> Scheduler<K, T> {
     /// Lanes hold at most `depth` (≥ 1) items.
     pub fn new(depth: usize, policy: QueuePolicy) -> Self {
-        Scheduler { lanes: Vec::new(), depth: depth.max(1), policy, cursor: 0 }
+        Scheduler {
+            lanes: Vec::new(),
+            depth: depth.max(1),
+            policy,
+            cursor: 0,
+        }
     }
 
     /// Queues `item` in `key`'s lane, applying the policy when it is full.
@@ -50,7 +55,10 @@ impl<K: PartialEq + Copy, T> Scheduler<K, T> {
         let lane = match self.lanes.iter_mut().position(|l| l.key == key) {
             Some(i) => &mut self.lanes[i],
             None => {
-                self.lanes.push(Lane { key, items: VecDeque::with_capacity(depth) });
+                self.lanes.push(Lane {
+                    key,
+                    items: VecDeque::with_capacity(depth),
+                });
                 let last = self.lanes.len() - 1;
                 &mut self.lanes[last]
             }
@@ -118,7 +126,10 @@ impl<K: PartialEq + Copy, T> Scheduler<K, T> {
 
     /// Items waiting in `key`'s lane.
     pub fn queued(&self, key: &K) -> usize {
-        self.lanes.iter().find(|l| &l.key == key).map_or(0, |l| l.items.len())
+        self.lanes
+            .iter()
+            .find(|l| &l.key == key)
+            .map_or(0, |l| l.items.len())
     }
 
     /// Items waiting in all lanes.

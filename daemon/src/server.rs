@@ -130,12 +130,16 @@ pub struct Daemon {
 
 impl std::fmt::Debug for Daemon {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Daemon").field("service", &self.names.request).finish_non_exhaustive()
+        f.debug_struct("Daemon")
+            .field("service", &self.names.request)
+            .finish_non_exhaustive()
     }
 }
 
 fn unix_ms() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
 }
 
 fn ns(d: Duration) -> u64 {
@@ -145,13 +149,23 @@ fn ns(d: Duration) -> u64 {
 impl Daemon {
     /// Opens (or creates) every service with the limits of `config`.
     pub fn open(config: DaemonConfig, model: ModelInfo) -> Result<Daemon, ServeError> {
-        let ipc_config = s2m2_schemas::iceoryx2_config(&config.ipc_prefix)
-            .map_err(|e| ServeError::Ipc { what: "configuration", detail: e.to_string() })?;
-        let names = ServiceNames::new(&config.service_name)
-            .map_err(|e| ServeError::Ipc { what: "service name", detail: e })?;
+        let ipc_config =
+            s2m2_schemas::iceoryx2_config(&config.ipc_prefix).map_err(|e| ServeError::Ipc {
+                what: "configuration",
+                detail: e.to_string(),
+            })?;
+        let names = ServiceNames::new(&config.service_name).map_err(|e| ServeError::Ipc {
+            what: "service name",
+            detail: e,
+        })?;
         let budget = ShmBudget::for_config(&config);
         let node = NodeBuilder::new()
-            .name(&"s2m2d".try_into().map_err(|e| format!("{e:?}")).map_err(ipc_err("node name"))?)
+            .name(
+                &"s2m2d"
+                    .try_into()
+                    .map_err(|e| format!("{e:?}"))
+                    .map_err(ipc_err("node name"))?,
+            )
             .config(&ipc_config)
             .create::<Svc>()
             .map_err(|e| format!("{e:?}"))
@@ -159,8 +173,10 @@ impl Daemon {
 
         let max_clients = config.max_clients as usize;
         let in_flight = config.in_flight_per_client as usize;
-        let alignment = Alignment::new(PAYLOAD_ALIGNMENT)
-            .ok_or_else(|| ServeError::Ipc { what: "alignment", detail: "not a power of two".into() })?;
+        let alignment = Alignment::new(PAYLOAD_ALIGNMENT).ok_or_else(|| ServeError::Ipc {
+            what: "alignment",
+            detail: "not a power of two".into(),
+        })?;
         let incompatible = |service: &ServiceName, detail: String| ServeError::Incompatible {
             service: service.as_str().to_owned(),
             detail,
@@ -191,9 +207,14 @@ impl Daemon {
             .create()
             .map_err(|e| {
                 if format!("{e:?}").contains("ExceedsMaxSupportedServers") {
-                    ServeError::AlreadyRunning { service: names.request.as_str().to_owned() }
+                    ServeError::AlreadyRunning {
+                        service: names.request.as_str().to_owned(),
+                    }
                 } else {
-                    ServeError::Ipc { what: "creating the server port", detail: format!("{e:?}") }
+                    ServeError::Ipc {
+                        what: "creating the server port",
+                        detail: format!("{e:?}"),
+                    }
                 }
             })?;
 
@@ -284,10 +305,13 @@ impl Daemon {
         engine: EngineWorker,
         done: Receiver<Done>,
     ) -> Result<Counters, ServeError> {
-        let listener = self.request_listener.take().ok_or_else(|| ServeError::Ipc {
-            what: "serving",
-            detail: "the request listener is gone".into(),
-        })?;
+        let listener = self
+            .request_listener
+            .take()
+            .ok_or_else(|| ServeError::Ipc {
+                what: "serving",
+                detail: "the request listener is gone".into(),
+            })?;
         let waitset = WaitSetBuilder::new()
             .create::<Svc>()
             .map_err(|e| format!("{e:?}"))
@@ -372,7 +396,9 @@ impl Daemon {
             subscribers.push(d.subscriber_id);
             CallbackProgression::Continue
         });
-        let newcomer = subscribers.iter().any(|id| !self.status_subscribers.contains(id));
+        let newcomer = subscribers
+            .iter()
+            .any(|id| !self.status_subscribers.contains(id));
         if self.status_dirty || newcomer {
             self.publish_status();
         }
@@ -384,7 +410,10 @@ impl Daemon {
     fn cleanup(&mut self) {
         let state = self.node.try_cleanup_dead_nodes();
         if state.cleanups > 0 {
-            tracing::info!(cleanups = state.cleanups, "removed dead processes' resources");
+            tracing::info!(
+                cleanups = state.cleanups,
+                "removed dead processes' resources"
+            );
         }
         let mut connected = Vec::new();
         self.service.dynamic_config().list_clients(|c| {
@@ -458,31 +487,55 @@ impl Daemon {
         let client = active.origin();
         let header = *active.user_header();
         self.count(client, |c| c.received += 1);
-        let frame = match s2m2_schemas::validate_request(&header, active.payload().len(), &self.config.limits()) {
+        let frame = match s2m2_schemas::validate_request(
+            &header,
+            active.payload().len(),
+            &self.config.limits(),
+        ) {
             Ok(frame) => frame,
             Err(e) => {
                 tracing::debug!(client = %self.client_entry(client).name, "invalid request: {e}");
                 self.count(client, |c| c.invalid += 1);
-                self.answer(&active, client, ResponseHeader::rejected(header.request_id, e.reason()));
+                self.answer(
+                    &active,
+                    client,
+                    ResponseHeader::rejected(header.request_id, e.reason()),
+                );
                 return;
             }
         };
         self.count(client, |c| c.pending += 1);
-        match self.scheduler.push(client, Queued { active, header, frame, received }) {
+        match self.scheduler.push(
+            client,
+            Queued {
+                active,
+                header,
+                frame,
+                received,
+            },
+        ) {
             Admission::Queued => {}
             Admission::Superseded(old) => {
                 self.count(client, |c| {
                     c.pending -= 1;
                     c.dropped += 1;
                 });
-                self.answer(&old.active, client, ResponseHeader::new(old.header.request_id, Status::Dropped));
+                self.answer(
+                    &old.active,
+                    client,
+                    ResponseHeader::new(old.header.request_id, Status::Dropped),
+                );
             }
             Admission::Rejected(new) => {
                 self.count(client, |c| {
                     c.pending -= 1;
                     c.rejected += 1;
                 });
-                self.answer(&new.active, client, ResponseHeader::new(new.header.request_id, Status::Overloaded));
+                self.answer(
+                    &new.active,
+                    client,
+                    ResponseHeader::new(new.header.request_id, Status::Overloaded),
+                );
             }
         }
     }
@@ -490,7 +543,9 @@ impl Daemon {
     /// Starts the next waiting request if the engine is idle.
     fn start_next(&mut self, engine: &EngineWorker) {
         while self.in_flight.is_none() {
-            let Some((client, q)) = self.scheduler.pop() else { return };
+            let Some((client, q)) = self.scheduler.pop() else {
+                return;
+            };
             if !q.active.is_connected() {
                 self.count(client, |c| {
                     c.pending -= 1;
@@ -503,7 +558,11 @@ impl Daemon {
                     c.pending -= 1;
                     c.expired += 1;
                 });
-                self.answer(&q.active, client, ResponseHeader::new(q.header.request_id, Status::Expired));
+                self.answer(
+                    &q.active,
+                    client,
+                    ResponseHeader::new(q.header.request_id, Status::Expired),
+                );
                 continue;
             }
             if let Err(reason) = self.launch(engine, client, q) {
@@ -512,14 +571,23 @@ impl Daemon {
         }
     }
 
-    fn launch(&mut self, engine: &EngineWorker, client: UniqueClientId, q: Queued) -> Result<(), String> {
+    fn launch(
+        &mut self,
+        engine: &EngineWorker,
+        client: UniqueClientId,
+        q: Queued,
+    ) -> Result<(), String> {
         let opts = q.frame.options;
         let engine_error = |this: &mut Self, q: &Queued| {
             this.count(client, |c| {
                 c.pending -= 1;
                 c.errors += 1;
             });
-            this.answer(&q.active, client, ResponseHeader::new(q.header.request_id, Status::EngineError));
+            this.answer(
+                &q.active,
+                client,
+                ResponseHeader::new(q.header.request_id, Status::EngineError),
+            );
         };
         let layout = match response_layout(q.frame.width, q.frame.height, opts.outputs) {
             Ok(l) => l,
@@ -532,7 +600,10 @@ impl Daemon {
             Ok(r) => r,
             Err(e) => {
                 engine_error(self, &q);
-                return Err(format!("loaning a response of {} bytes: {e:?}", layout.total_len));
+                return Err(format!(
+                    "loaning a response of {} bytes: {e:?}",
+                    layout.total_len
+                ));
             }
         };
         let token = self.next_token;
@@ -540,14 +611,21 @@ impl Daemon {
         // SAFETY: `q.active` (the request) and `response` (the loan) move into
         // `self.in_flight` below and stay there, untouched, until `finish`
         // receives this token's `Done`; shutdown waits for it too.
-        let (input, output) = unsafe { (SharedInput::new(q.active.payload()), SharedOutput::new(response.payload_mut())) };
+        let (input, output) = unsafe {
+            (
+                SharedInput::new(q.active.payload()),
+                SharedOutput::new(response.payload_mut()),
+            )
+        };
         tracing::debug!(
             request = q.header.request_id,
             request_payload = format_args!("{:#x}+{}", input.addr(), q.active.payload().len()),
             response_payload = format_args!("{:#x}+{}", output.addr(), layout.total_len),
             "engine start"
         );
-        let iterations = opts.refinement_iterations.unwrap_or(self.config.refinement_iterations);
+        let iterations = opts
+            .refinement_iterations
+            .unwrap_or(self.config.refinement_iterations);
         let job = Job {
             token,
             input,
@@ -583,10 +661,22 @@ impl Daemon {
     /// Sends the result of a finished job.
     fn finish(&mut self, done: Done) {
         let Some(f) = self.in_flight.take_if(|f| f.token == done.token) else {
-            tracing::error!(token = done.token, "engine finished a job that is not in flight");
+            tracing::error!(
+                token = done.token,
+                "engine finished a job that is not in flight"
+            );
             return;
         };
-        let InFlight { client, active, mut response, header, layout, received, queue_wait, .. } = f;
+        let InFlight {
+            client,
+            active,
+            mut response,
+            header,
+            layout,
+            received,
+            queue_wait,
+            ..
+        } = f;
         self.count(client, |c| c.pending -= 1);
         match done.result {
             Ok(times) => {
@@ -624,7 +714,11 @@ impl Daemon {
                 tracing::error!(request = header.request_id, "engine error: {e}");
                 drop(response);
                 self.count(client, |c| c.errors += 1);
-                self.answer(&active, client, ResponseHeader::new(header.request_id, Status::EngineError));
+                self.answer(
+                    &active,
+                    client,
+                    ResponseHeader::new(header.request_id, Status::EngineError),
+                );
             }
         }
     }
@@ -639,11 +733,16 @@ impl Daemon {
 
     /// Sends a response without planes.
     fn answer(&mut self, active: &Active, client: UniqueClientId, header: ResponseHeader) {
-        let sent = active.loan_slice_uninit(0).map_err(|e| format!("{e:?}")).and_then(|mut r| {
-            *r.user_header_mut() = header;
-            // SAFETY: a zero-length payload has no bytes to initialise.
-            unsafe { r.assume_init() }.send().map_err(|e| format!("{e:?}"))
-        });
+        let sent = active
+            .loan_slice_uninit(0)
+            .map_err(|e| format!("{e:?}"))
+            .and_then(|mut r| {
+                *r.user_header_mut() = header;
+                // SAFETY: a zero-length payload has no bytes to initialise.
+                unsafe { r.assume_init() }
+                    .send()
+                    .map_err(|e| format!("{e:?}"))
+            });
         match sent {
             Ok(()) => self.notify(client),
             Err(e) => tracing::warn!(request = header.request_id, "cannot answer: {e}"),
@@ -653,13 +752,14 @@ impl Daemon {
     /// Wakes the client's listener (named like its client port).
     fn notify(&mut self, client: UniqueClientId) {
         let name = self.client_entry(client).name.clone();
-        self.response_notifier.for_each_listener(|monofier, details| {
-            if details.listener_name.as_str() == name {
-                let _ = monofier.notify();
-                return CallbackProgression::Stop;
-            }
-            CallbackProgression::Continue
-        });
+        self.response_notifier
+            .for_each_listener(|monofier, details| {
+                if details.listener_name.as_str() == name {
+                    let _ = monofier.notify();
+                    return CallbackProgression::Stop;
+                }
+                CallbackProgression::Continue
+            });
     }
 
     fn report(&self) -> StatusReport {
@@ -710,7 +810,11 @@ impl Daemon {
             .status_publisher
             .loan_slice_uninit(bytes.len())
             .map_err(|e| format!("{e:?}"))
-            .and_then(|s| s.write_from_slice(&bytes).send().map_err(|e| format!("{e:?}")));
+            .and_then(|s| {
+                s.write_from_slice(&bytes)
+                    .send()
+                    .map_err(|e| format!("{e:?}"))
+            });
         match sent {
             Ok(_) => self.status_dirty = false,
             Err(e) => tracing::warn!("publishing the status failed: {e}"),
@@ -724,7 +828,11 @@ impl Daemon {
                 c.pending -= 1;
                 c.shutting_down += 1;
             });
-            self.answer(&q.active, client, ResponseHeader::new(q.header.request_id, Status::ShuttingDown));
+            self.answer(
+                &q.active,
+                client,
+                ResponseHeader::new(q.header.request_id, Status::ShuttingDown),
+            );
         }
         if self.in_flight.is_some() {
             tracing::info!("waiting for the running request to finish");
@@ -741,7 +849,11 @@ impl Daemon {
                 c.shutting_down += 1;
             });
             let id = active.user_header().request_id;
-            self.answer(&active, client, ResponseHeader::new(id, Status::ShuttingDown));
+            self.answer(
+                &active,
+                client,
+                ResponseHeader::new(id, Status::ShuttingDown),
+            );
         }
         engine.stop();
         self.publish_status();
@@ -756,12 +868,20 @@ fn lookup_client(
     service: &RequestResponseFactory<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
     id: UniqueClientId,
 ) -> ClientEntry {
-    let mut entry =
-        ClientEntry { name: format!("client-{id}"), pid: None, connected: true, counters: Counters::default() };
+    let mut entry = ClientEntry {
+        name: format!("client-{id}"),
+        pid: None,
+        connected: true,
+        counters: Counters::default(),
+    };
     service.dynamic_config().list_clients(|c| {
         if c.client_id == id {
             entry.name = c.client_name.as_str().to_owned();
-            entry.pid = c.node_id.pid::<Svc>().ok().and_then(|p| u32::try_from(p.value()).ok());
+            entry.pid = c
+                .node_id
+                .pid::<Svc>()
+                .ok()
+                .and_then(|p| u32::try_from(p.value()).ok());
             return CallbackProgression::Stop;
         }
         CallbackProgression::Continue

@@ -55,8 +55,9 @@ impl ShmBudget {
     /// The budget of `config`'s limits.
     pub fn for_config(c: &DaemonConfig) -> ShmBudget {
         let max_request_bytes = c.limits().max_payload_bytes;
-        let max_response_bytes = response_layout(c.max_frame_width, c.max_frame_height, Outputs::ALL)
-            .map_or(usize::MAX, |l| l.total_len);
+        let max_response_bytes =
+            response_layout(c.max_frame_width, c.max_frame_height, Outputs::ALL)
+                .map_or(usize::MAX, |l| l.total_len);
         let clients = c.max_clients as usize;
         let in_flight = c.in_flight_per_client as usize;
         // max_clients × 2 × active requests × (response buffer + borrowed + loaned), all 1.

@@ -52,29 +52,41 @@ pub struct InvalidPrefix {
 /// (no configuration file is read) with `prefix` in front of every file, so
 /// that only processes with the same prefix see each other.
 pub fn iceoryx2_config(prefix: &str) -> Result<iceoryx2::config::Config, InvalidPrefix> {
-    let bad = || InvalidPrefix { prefix: prefix.to_owned() };
+    let bad = || InvalidPrefix {
+        prefix: prefix.to_owned(),
+    };
     let valid = !prefix.is_empty()
         && prefix.len() <= 64
-        && prefix.bytes().all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
+        && prefix
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
     if !valid {
         return Err(bad());
     }
     let mut config = iceoryx2::config::Config::default();
     config.global.prefix =
-        <iceoryx2::prelude::FileName as iceoryx2::prelude::SemanticString<_>>::new(prefix.as_bytes()).map_err(|_| bad())?;
+        <iceoryx2::prelude::FileName as iceoryx2::prelude::SemanticString<_>>::new(
+            prefix.as_bytes(),
+        )
+        .map_err(|_| bad())?;
     Ok(config)
 }
 
 /// Now on `CLOCK_MONOTONIC`, in nanoseconds: the clock of the headers' time
 /// stamps and deadlines (system-wide, so comparable between processes).
 pub fn monotonic_now_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     if rc != 0 {
         return 0;
     }
-    (ts.tv_sec as u64).saturating_mul(1_000_000_000).saturating_add(ts.tv_nsec as u64)
+    (ts.tv_sec as u64)
+        .saturating_mul(1_000_000_000)
+        .saturating_add(ts.tv_nsec as u64)
 }
 
 #[cfg(test)]

@@ -168,7 +168,18 @@ mod tests {
 
     #[test]
     fn counters_account_and_add() {
-        let a = Counters { received: 9, answered: 2, dropped: 1, rejected: 1, invalid: 1, expired: 1, errors: 1, abandoned: 1, shutting_down: 0, pending: 1 };
+        let a = Counters {
+            received: 9,
+            answered: 2,
+            dropped: 1,
+            rejected: 1,
+            invalid: 1,
+            expired: 1,
+            errors: 1,
+            abandoned: 1,
+            shutting_down: 0,
+            pending: 1,
+        };
         assert_eq!(a.accounted(), 9);
         let mut t = Counters::default();
         t.add(&a);
@@ -184,7 +195,13 @@ mod tests {
             daemon_pid: 42,
             started_unix_ms: 1,
             published_unix_ms: 2,
-            model: ModelStatus { channels: 128, blocks: 1, parameters: 10, size_name: Some("S".into()), checkpoint: "w.pth".into() },
+            model: ModelStatus {
+                channels: 128,
+                blocks: 1,
+                parameters: 10,
+                size_name: Some("S".into()),
+                checkpoint: "w.pth".into(),
+            },
             backend: "cpu".into(),
             device: "cpu (2 threads)".into(),
             limits: LimitsStatus {
@@ -200,13 +217,22 @@ mod tests {
             },
             engine_busy: false,
             totals: Counters::default(),
-            clients: vec![ClientStatus { name: "c1-0".into(), pid: Some(1), connected: true, queued: 0, counters: Counters::default() }],
+            clients: vec![ClientStatus {
+                name: "c1-0".into(),
+                pid: Some(1),
+                connected: true,
+                queued: 0,
+                counters: Counters::default(),
+            }],
         };
         let bytes = r.to_json();
         assert_eq!(StatusReport::from_json(&bytes).unwrap(), r);
         let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
         v["future_field"] = serde_json::json!(7);
-        assert_eq!(StatusReport::from_json(v.to_string().as_bytes()).unwrap(), r);
+        assert_eq!(
+            StatusReport::from_json(v.to_string().as_bytes()).unwrap(),
+            r
+        );
         assert!(StatusReport::from_json(b"{").is_err());
     }
 }

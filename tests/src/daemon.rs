@@ -34,7 +34,10 @@ pub fn shm_files(prefix: &str) -> Vec<String> {
 /// Files of `prefix` that matter: everything but iceoryx2's 16-byte node
 /// counter (`*global_mgmt`), which it keeps per prefix on purpose.
 pub fn leftover_shm_files(prefix: &str) -> Vec<String> {
-    shm_files(prefix).into_iter().filter(|f| !f.ends_with("global_mgmt")).collect()
+    shm_files(prefix)
+        .into_iter()
+        .filter(|f| !f.ends_with("global_mgmt"))
+        .collect()
 }
 
 /// Removes every file of `prefix` from /dev/shm and iceoryx2's root folder
@@ -44,7 +47,9 @@ pub fn remove_prefix_files(prefix: &str) {
         let _ = std::fs::remove_file(Path::new("/dev/shm").join(f));
     }
     fn walk(dir: &Path, prefix: &str) {
-        let Ok(entries) = std::fs::read_dir(dir) else { return };
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
         for e in entries.flatten() {
             let path = e.path();
             let name = e.file_name().to_string_lossy().into_owned();
@@ -90,7 +95,12 @@ impl Daemon {
         .map(|s| s.to_string())
         .collect();
         args.extend(extra.iter().map(|s| s.to_string()));
-        let mut d = Daemon { child: None, prefix: prefix.to_owned(), log, args };
+        let mut d = Daemon {
+            child: None,
+            prefix: prefix.to_owned(),
+            log,
+            args,
+        };
         d.spawn();
         d
     }
@@ -107,10 +117,18 @@ impl Daemon {
         self.child = Some(child);
         let started = Instant::now();
         while !self.log_text().contains("serving") {
-            if let Some(status) = self.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+            if let Some(status) = self
+                .child
+                .as_mut()
+                .and_then(|c| c.try_wait().ok().flatten())
+            {
                 panic!("s2m2d exited with {status} at start:\n{}", self.log_text());
             }
-            assert!(started.elapsed() < Duration::from_secs(60), "s2m2d did not start:\n{}", self.log_text());
+            assert!(
+                started.elapsed() < Duration::from_secs(60),
+                "s2m2d did not start:\n{}",
+                self.log_text()
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     }
@@ -153,7 +171,10 @@ impl Daemon {
             }
             if started.elapsed() > timeout {
                 let _ = c.kill();
-                panic!("s2m2d did not exit within {timeout:?} of SIGTERM:\n{}", self.log_text());
+                panic!(
+                    "s2m2d did not exit within {timeout:?} of SIGTERM:\n{}",
+                    self.log_text()
+                );
             }
             std::thread::sleep(Duration::from_millis(20));
         }

@@ -10,20 +10,21 @@ use std::time::Duration;
 
 use s2m2_client::{Client, ClientOptions, SubmitOptions, WaitError};
 use s2m2_schemas::{
-    Outputs, PixelFormat, Reason, RequestHeader, Stage, Status, StatusReport, PROTOCOL_MAGIC,
-    PROTOCOL_VERSION,
+    Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, PixelFormat, Reason, RequestHeader, Stage, Status,
+    StatusReport,
 };
-use s2m2_tests::daemon::{
-    Daemon, leftover_shm_files, tiny_checkpoint, unique_prefix, wait_until,
-};
+use s2m2_tests::daemon::{Daemon, leftover_shm_files, tiny_checkpoint, unique_prefix, wait_until};
 use s2m2_tests::s2m2_bin;
 
 const PEER: &str = env!("CARGO_BIN_EXE_s2m2-test-peer");
 const WAIT: Duration = Duration::from_secs(60);
 
 fn client(prefix: &str) -> Client {
-    Client::connect(&ClientOptions { ipc_prefix: prefix.to_owned(), ..ClientOptions::default() })
-        .expect("client connects")
+    Client::connect(&ClientOptions {
+        ipc_prefix: prefix.to_owned(),
+        ..ClientOptions::default()
+    })
+    .expect("client connects")
 }
 
 fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
@@ -41,14 +42,18 @@ fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
 
 fn status(prefix: &str) -> StatusReport {
     s2m2_client::read_status(
-        &ClientOptions { ipc_prefix: prefix.to_owned(), ..ClientOptions::default() },
+        &ClientOptions {
+            ipc_prefix: prefix.to_owned(),
+            ..ClientOptions::default()
+        },
         Duration::from_secs(10),
     )
     .expect("status report")
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("daemon-{}-{name}", std::process::id()));
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("daemon-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     dir
 }
@@ -70,31 +75,62 @@ fn three_clients_at_once_match_an_in_process_run_bit_for_bit() {
     write_ppm(&r, w, h, &textured(w, h, 0));
     let infer = |out: &Path, extra: &[&str]| {
         let mut c = Command::new(s2m2_bin());
-        c.args(["infer", "--left"]).arg(&l).arg("--right").arg(&r).arg("--out-disparity").arg(out.join("d.pfm"));
-        c.arg("--out-confidence").arg(out.join("c.pfm")).arg("--out-occlusion").arg(out.join("o.pfm"));
+        c.args(["infer", "--left"])
+            .arg(&l)
+            .arg("--right")
+            .arg(&r)
+            .arg("--out-disparity")
+            .arg(out.join("d.pfm"));
+        c.arg("--out-confidence")
+            .arg(out.join("c.pfm"))
+            .arg("--out-occlusion")
+            .arg(out.join("o.pfm"));
         c.args(extra).stdout(Stdio::null()).stderr(Stdio::piped());
         c
     };
     let local = dir.join("local");
     std::fs::create_dir_all(&local).expect("dir");
-    let out = infer(&local, &["--local", "--model", &tiny_checkpoint().to_string_lossy()]).output().expect("local run");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = infer(
+        &local,
+        &["--local", "--model", &tiny_checkpoint().to_string_lossy()],
+    )
+    .output()
+    .expect("local run");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     let children: Vec<_> = (0..3)
         .map(|i| {
             let d = dir.join(format!("client{i}"));
             std::fs::create_dir_all(&d).expect("dir");
-            (d.clone(), infer(&d, &["--ipc-prefix", &prefix]).spawn().expect("client starts"))
+            (
+                d.clone(),
+                infer(&d, &["--ipc-prefix", &prefix])
+                    .spawn()
+                    .expect("client starts"),
+            )
         })
         .collect();
     for (d, child) in children {
         let out = child.wait_with_output().expect("client ends");
-        assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stderr), daemon.log_text());
+        assert!(
+            out.status.success(),
+            "{}\n{}",
+            String::from_utf8_lossy(&out.stderr),
+            daemon.log_text()
+        );
         for f in ["d.pfm", "c.pfm", "o.pfm"] {
             let a = std::fs::read(local.join(f)).expect("local map");
             let b = std::fs::read(d.join(f)).expect("daemon map");
             assert!(a.len() > w * h * 4, "{f} too short");
-            assert!(a == b, "{f} of {} differs from the in-process run", d.display());
+            assert!(
+                a == b,
+                "{f} of {} differs from the in-process run",
+                d.display()
+            );
         }
     }
     let s = status(&prefix);
@@ -108,7 +144,10 @@ fn mapping_file(pid: &str, addr: usize, len: usize) -> Option<String> {
     maps.lines().find_map(|line| {
         let mut parts = line.split_whitespace();
         let (lo, hi) = parts.next()?.split_once('-')?;
-        let (lo, hi) = (usize::from_str_radix(lo, 16).ok()?, usize::from_str_radix(hi, 16).ok()?);
+        let (lo, hi) = (
+            usize::from_str_radix(lo, 16).ok()?,
+            usize::from_str_radix(hi, 16).ok()?,
+        );
         let path = parts.nth(4)?;
         (lo <= addr && addr + len <= hi).then(|| path.to_owned())
     })
@@ -135,18 +174,35 @@ fn pixels_are_read_and_results_written_in_place_in_shared_memory() {
     let (req_addr, req_len) = frame.payload_span();
     let request_id = frame.request_id();
     let request_file = mapping_file("self", req_addr, req_len).expect("request payload is mapped");
-    assert!(request_file.starts_with(&format!("/dev/shm/{prefix}")), "request lies in {request_file}");
+    assert!(
+        request_file.starts_with(&format!("/dev/shm/{prefix}")),
+        "request lies in {request_file}"
+    );
 
-    let result = frame.submit(&SubmitOptions::default()).expect("submit").wait(WAIT).expect("result");
+    let result = frame
+        .submit(&SubmitOptions::default())
+        .expect("submit")
+        .wait(WAIT)
+        .expect("result");
     let (resp_addr, resp_len) = result.payload_span();
-    let response_file = mapping_file("self", resp_addr, resp_len).expect("response payload is mapped");
-    assert!(response_file.starts_with(&format!("/dev/shm/{prefix}")), "response lies in {response_file}");
+    let response_file =
+        mapping_file("self", resp_addr, resp_len).expect("response payload is mapped");
+    assert!(
+        response_file.starts_with(&format!("/dev/shm/{prefix}")),
+        "response lies in {response_file}"
+    );
     assert_ne!(request_file, response_file);
     // The planes are views into that same mapping.
     let disparity = result.disparity().expect("disparity plane");
     let d_addr = disparity.as_ptr() as usize;
     assert!(d_addr >= resp_addr && d_addr + disparity.len() * 4 <= resp_addr + resp_len);
-    assert_eq!(result.view(s2m2_schemas::Plane::Occlusion).expect("view").dim(), (h as usize, w as usize));
+    assert_eq!(
+        result
+            .view(s2m2_schemas::Plane::Occlusion)
+            .expect("view")
+            .dim(),
+        (h as usize, w as usize)
+    );
 
     // Daemon side: the engine read the request and wrote the response where
     // the same two files are mapped in the daemon's address space.
@@ -159,8 +215,14 @@ fn pixels_are_read_and_results_written_in_place_in_shared_memory() {
     let (dresp, dresp_len) = logged_span(line, "response_payload").expect("response span logged");
     assert_eq!((dreq_len, dresp_len), (req_len, resp_len));
     let pid = daemon.pid().to_string();
-    assert_eq!(mapping_file(&pid, dreq, dreq_len).as_deref(), Some(request_file.as_str()));
-    assert_eq!(mapping_file(&pid, dresp, dresp_len).as_deref(), Some(response_file.as_str()));
+    assert_eq!(
+        mapping_file(&pid, dreq, dreq_len).as_deref(),
+        Some(request_file.as_str())
+    );
+    assert_eq!(
+        mapping_file(&pid, dresp, dresp_len).as_deref(),
+        Some(response_file.as_str())
+    );
 }
 
 #[test]
@@ -180,24 +242,112 @@ fn malformed_requests_get_their_reason_and_the_daemon_keeps_serving() {
         ..RequestHeader::default()
     };
     let cases: Vec<(&str, usize, RequestHeader, Reason)> = vec![
-        ("wrong magic", 2 * image, RequestHeader { magic: PROTOCOL_MAGIC ^ 1, ..good }, Reason::BadMagic),
-        ("wrong version", 2 * image, RequestHeader { version: PROTOCOL_VERSION + 1, ..good }, Reason::BadVersion),
-        ("zero width", 2 * image, RequestHeader { width: 0, ..good }, Reason::ZeroSize),
-        ("zero height", 2 * image, RequestHeader { height: 0, ..good }, Reason::ZeroSize),
-        ("stride smaller than a row", 2 * image, RequestHeader { row_stride: w * 3 - 1, ..good }, Reason::StrideTooSmall),
-        ("offset past the payload", 2 * image, RequestHeader { right_offset: 2 * image as u64, ..good }, Reason::OffsetOutOfRange),
-        ("overlapping images", 2 * image, RequestHeader { right_offset: 30, ..good }, Reason::ImagesOverlap),
-        ("payload shorter than the header says", 2 * image - 1, good, Reason::PayloadTooShort),
-        ("unknown pixel format", 2 * image, RequestHeader { pixel_format: 99, ..good }, Reason::UnknownPixelFormat),
-        ("frame larger than the maximum", 2 * 200 * 32 * 3, RequestHeader { width: 200, row_stride: 600, right_offset: 200 * 32 * 3, ..good }, Reason::FrameTooLarge),
-        ("bad iterations", 2 * image, RequestHeader { refinement_iterations: 7, ..good }, Reason::BadOptions),
+        (
+            "wrong magic",
+            2 * image,
+            RequestHeader {
+                magic: PROTOCOL_MAGIC ^ 1,
+                ..good
+            },
+            Reason::BadMagic,
+        ),
+        (
+            "wrong version",
+            2 * image,
+            RequestHeader {
+                version: PROTOCOL_VERSION + 1,
+                ..good
+            },
+            Reason::BadVersion,
+        ),
+        (
+            "zero width",
+            2 * image,
+            RequestHeader { width: 0, ..good },
+            Reason::ZeroSize,
+        ),
+        (
+            "zero height",
+            2 * image,
+            RequestHeader { height: 0, ..good },
+            Reason::ZeroSize,
+        ),
+        (
+            "stride smaller than a row",
+            2 * image,
+            RequestHeader {
+                row_stride: w * 3 - 1,
+                ..good
+            },
+            Reason::StrideTooSmall,
+        ),
+        (
+            "offset past the payload",
+            2 * image,
+            RequestHeader {
+                right_offset: 2 * image as u64,
+                ..good
+            },
+            Reason::OffsetOutOfRange,
+        ),
+        (
+            "overlapping images",
+            2 * image,
+            RequestHeader {
+                right_offset: 30,
+                ..good
+            },
+            Reason::ImagesOverlap,
+        ),
+        (
+            "payload shorter than the header says",
+            2 * image - 1,
+            good,
+            Reason::PayloadTooShort,
+        ),
+        (
+            "unknown pixel format",
+            2 * image,
+            RequestHeader {
+                pixel_format: 99,
+                ..good
+            },
+            Reason::UnknownPixelFormat,
+        ),
+        (
+            "frame larger than the maximum",
+            2 * 200 * 32 * 3,
+            RequestHeader {
+                width: 200,
+                row_stride: 600,
+                right_offset: 200 * 32 * 3,
+                ..good
+            },
+            Reason::FrameTooLarge,
+        ),
+        (
+            "bad iterations",
+            2 * image,
+            RequestHeader {
+                refinement_iterations: 7,
+                ..good
+            },
+            Reason::BadOptions,
+        ),
     ];
     for (what, len, header, reason) in cases {
         let mut frame = c.loan_custom(len).expect("loan");
         let id = frame.request_id();
-        *frame.header_mut() = RequestHeader { request_id: id, ..header };
+        *frame.header_mut() = RequestHeader {
+            request_id: id,
+            ..header
+        };
         match frame.send().expect("send").wait(WAIT) {
-            Err(WaitError::Rejected { request_id, status, reason: got }) => {
+            Err(WaitError::Rejected {
+                request_id,
+                status,
+                reason: got,
+            }) => {
                 assert_eq!(request_id, id, "{what}");
                 assert_eq!(status, Status::InvalidRequest, "{what}");
                 assert_eq!(got, Some(reason), "{what}");
@@ -208,19 +358,45 @@ fn malformed_requests_get_their_reason_and_the_daemon_keeps_serving() {
     // Still serving, and the valid version of the same request works.
     let mut frame = c.loan_custom(2 * image).expect("loan");
     let id = frame.request_id();
-    *frame.header_mut() = RequestHeader { request_id: id, ..good };
-    frame.payload_mut().iter_mut().enumerate().for_each(|(i, b)| *b = (i * 13 % 255) as u8);
-    let result = frame.send().expect("send").wait(WAIT).expect("valid request answered");
+    *frame.header_mut() = RequestHeader {
+        request_id: id,
+        ..good
+    };
+    frame
+        .payload_mut()
+        .iter_mut()
+        .enumerate()
+        .for_each(|(i, b)| *b = (i * 13 % 255) as u8);
+    let result = frame
+        .send()
+        .expect("send")
+        .wait(WAIT)
+        .expect("valid request answered");
     assert_eq!(result.header().status(), Ok(Status::Ok));
     assert_eq!((result.width(), result.height()), (w as usize, h as usize));
-    assert!(result.disparity().expect("plane").iter().all(|v| v.is_finite()));
+    assert!(
+        result
+            .disparity()
+            .expect("plane")
+            .iter()
+            .all(|v| v.is_finite())
+    );
     let s = status(&prefix);
-    assert_eq!(s.totals.invalid, 11, "{:?}\n{}", s.totals, daemon.log_text());
+    assert_eq!(
+        s.totals.invalid,
+        11,
+        "{:?}\n{}",
+        s.totals,
+        daemon.log_text()
+    );
     assert_eq!(s.totals.answered, 1);
 }
 
 fn pair(w: u32, h: u32) -> (Vec<u8>, Vec<u8>) {
-    (textured(w as usize, h as usize, 4), textured(w as usize, h as usize, 0))
+    (
+        textured(w as usize, h as usize, 4),
+        textured(w as usize, h as usize, 0),
+    )
 }
 
 /// Client `a` occupies the engine with a large frame; client `b` then sends
@@ -230,17 +406,50 @@ fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
     let _daemon = Daemon::start(&prefix, &["--lane-depth", "1", "--queue-policy", policy]);
     let (a, b) = (client(&prefix), client(&prefix));
     let results = overload_with(&prefix, &a, &b);
-    assert!(wait_until(Duration::from_secs(5), || status(&prefix).totals.pending == 0));
+    assert!(wait_until(Duration::from_secs(5), || status(&prefix)
+        .totals
+        .pending
+        == 0));
     (results, status(&prefix))
 }
 
 fn overload_with(prefix: &str, a: &Client, b: &Client) -> Vec<Result<Status, WaitError>> {
     let (bl, br) = pair(448, 320);
-    let busy = a.submit_copy(&bl, &br, 448, 320, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
-    assert!(wait_until(Duration::from_secs(10), || status(prefix).engine_busy), "engine never got busy");
+    let busy = a
+        .submit_copy(
+            &bl,
+            &br,
+            448,
+            320,
+            PixelFormat::Rgb8,
+            &SubmitOptions::default(),
+        )
+        .expect("submit");
+    assert!(
+        wait_until(Duration::from_secs(10), || status(prefix).engine_busy),
+        "engine never got busy"
+    );
     let (sl, sr) = pair(64, 32);
-    let first = b.submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
-    let second = b.submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+    let first = b
+        .submit_copy(
+            &sl,
+            &sr,
+            64,
+            32,
+            PixelFormat::Rgb8,
+            &SubmitOptions::default(),
+        )
+        .expect("submit");
+    let second = b
+        .submit_copy(
+            &sl,
+            &sr,
+            64,
+            32,
+            PixelFormat::Rgb8,
+            &SubmitOptions::default(),
+        )
+        .expect("submit");
     let outcome = |p: s2m2_client::Pending<'_>| match p.wait(WAIT) {
         Ok(r) => Ok(r.header().status().expect("status")),
         Err(WaitError::Rejected { status, .. }) => Ok(status),
@@ -254,11 +463,23 @@ fn overload_latest_drops_the_oldest_waiting_frame() {
     let (results, s) = overload("latest");
     let statuses: Vec<_> = results.into_iter().map(|r| r.expect("answered")).collect();
     assert_eq!(statuses, [Status::Ok, Status::Dropped, Status::Ok]);
-    assert_eq!((s.totals.received, s.totals.answered, s.totals.dropped, s.totals.rejected), (3, 2, 1, 0));
+    assert_eq!(
+        (
+            s.totals.received,
+            s.totals.answered,
+            s.totals.dropped,
+            s.totals.rejected
+        ),
+        (3, 2, 1, 0)
+    );
     assert_eq!(s.totals.received, s.totals.accounted());
     let per_client: u64 = s.clients.iter().map(|c| c.counters.received).sum();
     assert_eq!(per_client, 3);
-    assert!(s.clients.iter().any(|c| c.counters.dropped == 1 && c.counters.answered == 1));
+    assert!(
+        s.clients
+            .iter()
+            .any(|c| c.counters.dropped == 1 && c.counters.answered == 1)
+    );
 }
 
 #[test]
@@ -266,7 +487,15 @@ fn overload_reject_refuses_the_new_frame() {
     let (results, s) = overload("reject");
     let statuses: Vec<_> = results.into_iter().map(|r| r.expect("answered")).collect();
     assert_eq!(statuses, [Status::Ok, Status::Ok, Status::Overloaded]);
-    assert_eq!((s.totals.received, s.totals.answered, s.totals.dropped, s.totals.rejected), (3, 2, 0, 1));
+    assert_eq!(
+        (
+            s.totals.received,
+            s.totals.answered,
+            s.totals.dropped,
+            s.totals.rejected
+        ),
+        (3, 2, 0, 1)
+    );
     assert_eq!(s.totals.received, s.totals.accounted());
 }
 
@@ -276,24 +505,50 @@ fn sigterm_answers_every_queued_request_and_exits_zero() {
     let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2"]);
     let (a, b) = (client(&prefix), client(&prefix));
     let (bl, br) = pair(448, 320);
-    let busy = a.submit_copy(&bl, &br, 448, 320, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
+    let busy = a
+        .submit_copy(
+            &bl,
+            &br,
+            448,
+            320,
+            PixelFormat::Rgb8,
+            &SubmitOptions::default(),
+        )
+        .expect("submit");
     assert!(wait_until(Duration::from_secs(10), || status(&prefix).engine_busy));
     let (sl, sr) = pair(64, 32);
     let queued: Vec<_> = (0..2)
-        .map(|_| b.submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit"))
+        .map(|_| {
+            b.submit_copy(
+                &sl,
+                &sr,
+                64,
+                32,
+                PixelFormat::Rgb8,
+                &SubmitOptions::default(),
+            )
+            .expect("submit")
+        })
         .collect();
     std::thread::sleep(Duration::from_millis(200));
     let exit = daemon.terminate(Duration::from_secs(60));
     assert!(exit.success(), "exit {exit}:\n{}", daemon.log_text());
     // The running request was finished, the queued ones answered.
-    assert_eq!(busy.wait(WAIT).expect("finished").header().status(), Ok(Status::Ok));
+    assert_eq!(
+        busy.wait(WAIT).expect("finished").header().status(),
+        Ok(Status::Ok)
+    );
     for p in queued {
         match p.wait(WAIT) {
             Err(WaitError::Rejected { status, .. }) => assert_eq!(status, Status::ShuttingDown),
             other => panic!("expected shutting-down, got {other:?}"),
         }
     }
-    assert!(daemon.log_text().contains("2 shutting down"), "{}", daemon.log_text());
+    assert!(
+        daemon.log_text().contains("2 shutting down"),
+        "{}",
+        daemon.log_text()
+    );
 }
 
 /// Lines a child prints, collected by a thread.
@@ -319,18 +574,34 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
         .spawn()
         .expect("peer starts");
     let lines = collect_lines(&mut peer);
-    assert!(wait_until(WAIT, || lines.lock().expect("lines").iter().any(|l| l == "READY")), "{:?}", lines.lock());
+    assert!(
+        wait_until(WAIT, || lines
+            .lock()
+            .expect("lines")
+            .iter()
+            .any(|l| l == "READY")),
+        "{:?}",
+        lines.lock()
+    );
     peer.kill().expect("kill -9");
     peer.wait().expect("reaped");
 
     let c = client(&prefix);
     let (l, r) = pair(64, 32);
     for _ in 0..3 {
-        let result = c.submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()).expect("submit");
-        assert_eq!(result.wait(WAIT).expect("served").header().status(), Ok(Status::Ok));
+        let result = c
+            .submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default())
+            .expect("submit");
+        assert_eq!(
+            result.wait(WAIT).expect("served").header().status(),
+            Ok(Status::Ok)
+        );
     }
     assert!(
-        wait_until(Duration::from_secs(10), || status(&prefix).clients.iter().all(|c| c.connected)),
+        wait_until(Duration::from_secs(10), || status(&prefix)
+            .clients
+            .iter()
+            .all(|c| c.connected)),
         "the dead client is still listed: {:?}",
         status(&prefix).clients
     );
@@ -340,7 +611,11 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
     drop(c);
     let exit = daemon.terminate(Duration::from_secs(30));
     assert!(exit.success());
-    assert_eq!(leftover_shm_files(&prefix), Vec::<String>::new(), "files left in /dev/shm");
+    assert_eq!(
+        leftover_shm_files(&prefix),
+        Vec::<String>::new(),
+        "files left in /dev/shm"
+    );
 }
 
 #[test]
@@ -353,7 +628,14 @@ fn a_running_client_carries_on_after_the_daemon_is_killed_and_restarted() {
         .spawn()
         .expect("peer starts");
     let lines = collect_lines(&mut peer);
-    let oks = |lines: &Arc<Mutex<Vec<String>>>| lines.lock().expect("lines").iter().filter(|l| l.starts_with("ok")).count();
+    let oks = |lines: &Arc<Mutex<Vec<String>>>| {
+        lines
+            .lock()
+            .expect("lines")
+            .iter()
+            .filter(|l| l.starts_with("ok"))
+            .count()
+    };
     assert!(wait_until(WAIT, || oks(&lines) >= 2), "{:?}", lines.lock());
     daemon.kill9();
     std::thread::sleep(Duration::from_millis(500));
@@ -364,7 +646,12 @@ fn a_running_client_carries_on_after_the_daemon_is_killed_and_restarted() {
     let _ = peer.kill();
     let _ = peer.wait();
     assert!(still_running, "the client exited: {:?}", lines.lock());
-    assert!(recovered, "no results after the restart: {:?}\n{}", lines.lock(), daemon.log_text());
+    assert!(
+        recovered,
+        "no results after the restart: {:?}\n{}",
+        lines.lock(),
+        daemon.log_text()
+    );
 }
 
 #[test]
@@ -398,8 +685,16 @@ fn responses_carry_the_per_stage_timings_and_the_requested_planes_only() {
     let _daemon = Daemon::start(&prefix, &[]);
     let c = client(&prefix);
     let (l, r) = pair(64, 32);
-    let opts = SubmitOptions { outputs: Outputs::DISPARITY | Outputs::OCCLUSION, iterations: Some(1), ..SubmitOptions::default() };
-    let result = c.submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &opts).expect("submit").wait(WAIT).expect("result");
+    let opts = SubmitOptions {
+        outputs: Outputs::DISPARITY | Outputs::OCCLUSION,
+        iterations: Some(1),
+        ..SubmitOptions::default()
+    };
+    let result = c
+        .submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &opts)
+        .expect("submit")
+        .wait(WAIT)
+        .expect("result");
     let h = result.header();
     assert_eq!((h.model_channels, h.model_blocks), (32, 1));
     assert!(result.confidence().is_none());
@@ -414,12 +709,20 @@ fn responses_carry_the_per_stage_timings_and_the_requested_planes_only() {
 }
 
 fn s2m2(args: &[&str]) -> std::process::Output {
-    Command::new(s2m2_bin()).args(args).output().expect("s2m2 runs")
+    Command::new(s2m2_bin())
+        .args(args)
+        .output()
+        .expect("s2m2 runs")
 }
 
 fn json_of(out: &std::process::Output) -> serde_json::Value {
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)))
 }
 
 #[test]
@@ -427,12 +730,34 @@ fn cli_status_bench_and_stream_against_a_daemon() {
     let prefix = unique_prefix("cli");
     let _daemon = Daemon::start(&prefix, &[]);
 
-    let out = s2m2(&["bench", "--ipc-prefix", &prefix, "--clients", "2", "--frames", "3", "--warmup", "1", "--size", "64x32", "--iters", "0", "--json"]);
+    let out = s2m2(&[
+        "bench",
+        "--ipc-prefix",
+        &prefix,
+        "--clients",
+        "2",
+        "--frames",
+        "3",
+        "--warmup",
+        "1",
+        "--size",
+        "64x32",
+        "--iters",
+        "0",
+        "--json",
+    ]);
     let bench = json_of(&out);
     assert_eq!(bench["answered"], 6);
     assert_eq!(bench["per_client"].as_array().map(Vec::len), Some(2));
     let overall = &bench["overall"];
-    for key in ["queue", "features", "local_refinement", "daemon_total", "round_trip", "transport_overhead"] {
+    for key in [
+        "queue",
+        "features",
+        "local_refinement",
+        "daemon_total",
+        "round_trip",
+        "transport_overhead",
+    ] {
         assert!(overall[key]["p99_ns"].is_u64(), "{key} missing: {overall}");
     }
     assert!(overall["round_trip"]["max_ns"].as_u64() >= overall["daemon_total"]["max_ns"].as_u64());
@@ -441,7 +766,10 @@ fn cli_status_bench_and_stream_against_a_daemon() {
     let text = s2m2(&["status", "--ipc-prefix", &prefix]);
     assert!(text.status.success());
     let text = String::from_utf8_lossy(&text.stdout);
-    assert!(text.contains("C 32, N 1") && text.contains("total"), "{text}");
+    assert!(
+        text.contains("C 32, N 1") && text.contains("total"),
+        "{text}"
+    );
     let report = json_of(&s2m2(&["status", "--ipc-prefix", &prefix, "--json"]));
     // 2 clients x (1 warm-up + 3 frames).
     assert_eq!(report["totals"]["received"], 8);
@@ -453,12 +781,28 @@ fn cli_status_bench_and_stream_against_a_daemon() {
         std::fs::create_dir_all(d).expect("dir");
     }
     for i in 0..2 {
-        write_ppm(&l.join(format!("{i}.ppm")), 64, 32, &textured(64, 32, 4 + i));
+        write_ppm(
+            &l.join(format!("{i}.ppm")),
+            64,
+            32,
+            &textured(64, 32, 4 + i),
+        );
         write_ppm(&r.join(format!("{i}.ppm")), 64, 32, &textured(64, 32, i));
     }
     let stream = json_of(&s2m2(&[
-        "stream", "--ipc-prefix", &prefix, "--left-dir", &l.to_string_lossy(), "--right-dir", &r.to_string_lossy(),
-        "--fps", "50", "--loop", "--frames", "10", "--json",
+        "stream",
+        "--ipc-prefix",
+        &prefix,
+        "--left-dir",
+        &l.to_string_lossy(),
+        "--right-dir",
+        &r.to_string_lossy(),
+        "--fps",
+        "50",
+        "--loop",
+        "--frames",
+        "10",
+        "--json",
     ]));
     let n = |k: &str| stream[k].as_u64().unwrap_or(u64::MAX);
     assert_eq!(n("sent") + n("skipped"), 10, "{stream}");
@@ -473,10 +817,23 @@ fn cli_without_a_daemon_says_so() {
     let p = dir.join("x.ppm");
     write_ppm(&p, 8, 8, &[9; 8 * 8 * 3]);
     let path = p.to_string_lossy();
-    let out = s2m2(&["infer", "--ipc-prefix", &prefix, "--left", &path, "--right", &path, "--out-disparity", &dir.join("d.pfm").to_string_lossy()]);
+    let out = s2m2(&[
+        "infer",
+        "--ipc-prefix",
+        &prefix,
+        "--left",
+        &path,
+        "--right",
+        &path,
+        "--out-disparity",
+        &dir.join("d.pfm").to_string_lossy(),
+    ]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no s2m2 daemon") && err.contains("--local"), "{err}");
+    assert!(
+        err.contains("no s2m2 daemon") && err.contains("--local"),
+        "{err}"
+    );
     let out = s2m2(&["status", "--ipc-prefix", &prefix, "--timeout", "0.2"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no s2m2 daemon"));

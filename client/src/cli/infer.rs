@@ -12,7 +12,9 @@ use s2m2_core::{DepthMaps, InferOptions};
 use s2m2_client::SubmitOptions;
 use s2m2_schemas::{PixelFormat, Stage};
 
-use super::{DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads, parse_timeout, size_name};
+use super::{
+    DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads, parse_timeout, size_name,
+};
 
 #[derive(Debug, Args)]
 pub struct InferArgs {
@@ -94,7 +96,9 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     };
 
     let maps = if args.local {
-        let Some(model) = &args.model else { bail!("--local needs --model CKPT") };
+        let Some(model) = &args.model else {
+            bail!("--local needs --model CKPT")
+        };
         infer_local(model, &left, &right, &opts)?
     } else {
         infer_daemon(&args, &left, &right, &opts)?
@@ -162,7 +166,9 @@ fn infer_daemon(
     let pending = client
         .submit_copy(&left.data, &right.data, w, h, PixelFormat::Rgb8, &submit)
         .context("cannot submit the pair")?;
-    let result = pending.wait(timeout).context("the daemon did not deliver a result")?;
+    let result = pending
+        .wait(timeout)
+        .context("the daemon did not deliver a result")?;
     let t = result.timings();
     eprintln!(
         "{}x{}, {} iteration(s), model C {} N {} on {}",
@@ -171,7 +177,12 @@ fn infer_daemon(
         opts.iterations,
         result.header().model_channels,
         result.header().model_blocks,
-        result.header().backend().ok().flatten().map_or("?", |b| b.name()),
+        result
+            .header()
+            .backend()
+            .ok()
+            .flatten()
+            .map_or("?", |b| b.name()),
     );
     let line = |name: &str, ns: u64| eprintln!("  {name:<18} {:>9.1} ms", ns as f64 / 1e6);
     line("queue", t.queue_wait_ns);
@@ -184,7 +195,10 @@ fn infer_daemon(
     line("output", t.download_ns);
     line("daemon total", t.total_ns);
     eprintln!("  {:<18} {:>9.1} ms", "round trip", ms(result.round_trip()));
-    let plane = |p: Option<&[f32]>| p.map(<[f32]>::to_vec).context("the daemon's response lacks a plane");
+    let plane = |p: Option<&[f32]>| {
+        p.map(<[f32]>::to_vec)
+            .context("the daemon's response lacks a plane")
+    };
     Ok(DepthMaps {
         width: result.width(),
         height: result.height(),

@@ -157,9 +157,8 @@ impl DaemonArgs {
     pub fn connect(&self) -> anyhow::Result<s2m2_client::Client> {
         iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
         s2m2_client::Client::connect(&self.options()).map_err(|e| match e {
-            s2m2_client::ConnectError::NoDaemon { .. } => {
-                anyhow::Error::new(e).context("cannot reach the daemon (start s2m2d, or run with --local)")
-            }
+            s2m2_client::ConnectError::NoDaemon { .. } => anyhow::Error::new(e)
+                .context("cannot reach the daemon (start s2m2d, or run with --local)"),
             other => anyhow::Error::new(other).context("cannot connect to the daemon"),
         })
     }

@@ -89,28 +89,51 @@ pub fn run(args: ServiceBenchArgs) -> anyhow::Result<Outcome> {
         .map(|_| {
             let mut c = Command::new(&exe);
             c.args(["bench", "--worker", "--size", &format!("{w}x{h}")])
-                .args(["--frames", &args.frames.to_string(), "--warmup", &args.warmup.to_string()])
+                .args([
+                    "--frames",
+                    &args.frames.to_string(),
+                    "--warmup",
+                    &args.warmup.to_string(),
+                ])
                 .args(["--timeout", &args.timeout.to_string()])
-                .args(["--service", &args.daemon.service, "--ipc-prefix", &args.daemon.ipc_prefix]);
+                .args([
+                    "--service",
+                    &args.daemon.service,
+                    "--ipc-prefix",
+                    &args.daemon.ipc_prefix,
+                ]);
             if let Some(n) = args.iters {
                 c.args(["--iters", &n.to_string()]);
             }
-            c.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().context("cannot start a client process")
+            c.stdout(Stdio::piped())
+                .stderr(Stdio::inherit())
+                .spawn()
+                .context("cannot start a client process")
         })
         .collect::<anyhow::Result<_>>()?;
     let mut reports = Vec::new();
     for child in children {
-        let out = child.wait_with_output().context("a client process failed")?;
+        let out = child
+            .wait_with_output()
+            .context("a client process failed")?;
         if !out.status.success() {
             bail!("a client process failed ({})", out.status);
         }
-        let report: WorkerReport = serde_json::from_slice(&out.stdout).context("unreadable client report")?;
+        let report: WorkerReport =
+            serde_json::from_slice(&out.stdout).context("unreadable client report")?;
         reports.push(report);
     }
     let wall = started.elapsed();
-    let socket = if args.compare_socket { Some(socket_round_trips(w, h, args.frames.max(10))?) } else { None };
+    let socket = if args.compare_socket {
+        Some(socket_round_trips(w, h, args.frames.max(10))?)
+    } else {
+        None
+    };
     if args.json {
-        emit(&format!("{}\n", json_summary(&args, &reports, wall, socket.as_deref())))?;
+        emit(&format!(
+            "{}\n",
+            json_summary(&args, &reports, wall, socket.as_deref())
+        ))?;
     } else {
         emit(&text_summary(&args, &reports, wall, socket.as_deref()))?;
     }
@@ -122,7 +145,10 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
     let (left, right) = synthetic_pair(w, h)?;
     let client = args.daemon.connect()?;
     let timeout = parse_timeout(args.timeout)?;
-    let options = SubmitOptions { iterations: args.iters, ..SubmitOptions::default() };
+    let options = SubmitOptions {
+        iterations: args.iters,
+        ..SubmitOptions::default()
+    };
     let (wu, hu) = (u32::try_from(w)?, u32::try_from(h)?);
     let mut samples = Vec::new();
     let mut failures: Vec<(String, u64)> = Vec::new();
@@ -176,7 +202,8 @@ fn percentiles(values: &mut [u64]) -> [u64; 4] {
         return [0; 4];
     }
     values.sort_unstable();
-    let rank = |p: f64| values[((p * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
+    let rank =
+        |p: f64| values[((p * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
     [rank(0.50), rank(0.90), rank(0.99), values[values.len() - 1]]
 }
 
@@ -188,28 +215,50 @@ fn metrics() -> Vec<(&'static str, Box<dyn Fn(&Sample) -> u64>)> {
         ("padding", Box::new(|s: &Sample| s.upload_ns)),
     ];
     for stage in Stage::ALL.into_iter().filter(|s| *s != Stage::Spare) {
-        rows.push((stage.name(), Box::new(move |s: &Sample| s.stages_ns[stage.index()])));
+        rows.push((
+            stage.name(),
+            Box::new(move |s: &Sample| s.stages_ns[stage.index()]),
+        ));
     }
     rows.push(("output", Box::new(|s: &Sample| s.download_ns)));
     rows.push(("daemon total", Box::new(|s: &Sample| s.daemon_total_ns)));
     rows.push(("round trip", Box::new(|s: &Sample| s.round_trip_ns)));
-    rows.push(("transport overhead", Box::new(|s: &Sample| s.round_trip_ns.saturating_sub(s.daemon_total_ns))));
+    rows.push((
+        "transport overhead",
+        Box::new(|s: &Sample| s.round_trip_ns.saturating_sub(s.daemon_total_ns)),
+    ));
     rows
 }
 
 fn table(out: &mut String, title: &str, samples: &[&Sample]) {
     use std::fmt::Write as _;
     let _ = writeln!(out, "{title} ({} frames)", samples.len());
-    let _ = writeln!(out, "  {:<20} {:>10} {:>10} {:>10} {:>10}", "ms", "p50", "p90", "p99", "max");
+    let _ = writeln!(
+        out,
+        "  {:<20} {:>10} {:>10} {:>10} {:>10}",
+        "ms", "p50", "p90", "p99", "max"
+    );
     for (name, get) in metrics() {
         let mut v: Vec<u64> = samples.iter().map(|s| get(s)).collect();
         let p = percentiles(&mut v);
         let ms = |ns: u64| ns as f64 / 1e6;
-        let _ = writeln!(out, "  {name:<20} {:>10.3} {:>10.3} {:>10.3} {:>10.3}", ms(p[0]), ms(p[1]), ms(p[2]), ms(p[3]));
+        let _ = writeln!(
+            out,
+            "  {name:<20} {:>10.3} {:>10.3} {:>10.3} {:>10.3}",
+            ms(p[0]),
+            ms(p[1]),
+            ms(p[2]),
+            ms(p[3])
+        );
     }
 }
 
-fn text_summary(args: &ServiceBenchArgs, reports: &[WorkerReport], wall: Duration, socket: Option<&[u64]>) -> String {
+fn text_summary(
+    args: &ServiceBenchArgs,
+    reports: &[WorkerReport],
+    wall: Duration,
+    socket: Option<&[u64]>,
+) -> String {
     use std::fmt::Write as _;
     let (w, h) = args.size;
     let mut out = String::new();
@@ -225,19 +274,30 @@ fn text_summary(args: &ServiceBenchArgs, reports: &[WorkerReport], wall: Duratio
     );
     for r in reports {
         if !r.failures.is_empty() {
-            let _ = writeln!(out, "client {}: not answered ok: {:?}", r.client, r.failures);
+            let _ = writeln!(
+                out,
+                "client {}: not answered ok: {:?}",
+                r.client, r.failures
+            );
         }
     }
     if reports.len() > 1 {
         for r in reports {
-            table(&mut out, &format!("client {}", r.client), &r.samples.iter().collect::<Vec<_>>());
+            table(
+                &mut out,
+                &format!("client {}", r.client),
+                &r.samples.iter().collect::<Vec<_>>(),
+            );
         }
     }
     table(&mut out, "overall", &all);
     if let Some(rtt) = socket {
         let mut v = rtt.to_vec();
         let p = percentiles(&mut v);
-        let mut overhead: Vec<u64> = all.iter().map(|s| s.round_trip_ns.saturating_sub(s.daemon_total_ns)).collect();
+        let mut overhead: Vec<u64> = all
+            .iter()
+            .map(|s| s.round_trip_ns.saturating_sub(s.daemon_total_ns))
+            .collect();
         let o = percentiles(&mut overhead);
         let _ = writeln!(
             out,
@@ -253,13 +313,21 @@ fn text_summary(args: &ServiceBenchArgs, reports: &[WorkerReport], wall: Duratio
     out
 }
 
-fn json_summary(args: &ServiceBenchArgs, reports: &[WorkerReport], wall: Duration, socket: Option<&[u64]>) -> serde_json::Value {
+fn json_summary(
+    args: &ServiceBenchArgs,
+    reports: &[WorkerReport],
+    wall: Duration,
+    socket: Option<&[u64]>,
+) -> serde_json::Value {
     let stats = |samples: &[&Sample]| -> serde_json::Value {
         let mut m = serde_json::Map::new();
         for (name, get) in metrics() {
             let mut v: Vec<u64> = samples.iter().map(|s| get(s)).collect();
             let [p50, p90, p99, max] = percentiles(&mut v);
-            m.insert(name.replace(' ', "_").replace(['(', ')'], ""), serde_json::json!({"p50_ns": p50, "p90_ns": p90, "p99_ns": p99, "max_ns": max}));
+            m.insert(
+                name.replace(' ', "_").replace(['(', ')'], ""),
+                serde_json::json!({"p50_ns": p50, "p90_ns": p90, "p99_ns": p99, "max_ns": max}),
+            );
         }
         serde_json::Value::Object(m)
     };
@@ -317,7 +385,8 @@ fn socket_round_trips(w: usize, h: usize, n: u32) -> anyhow::Result<Vec<u64>> {
         client.read_exact(&mut inbuf)?;
         rtt.push(t.elapsed().as_nanos() as u64);
     }
-    echo.join().map_err(|_| anyhow::anyhow!("the socket thread panicked"))??;
+    echo.join()
+        .map_err(|_| anyhow::anyhow!("the socket thread panicked"))??;
     Ok(rtt)
 }
 

@@ -38,16 +38,33 @@ fn counters_row(out: &mut String, name: &str, queued: &str, c: &Counters) {
     let _ = writeln!(
         out,
         "  {name:<16} {queued:>6} {:>9} {:>8} {:>7} {:>8} {:>7} {:>7} {:>6} {:>9} {:>9} {:>7}",
-        c.received, c.answered, c.dropped, c.rejected, c.invalid, c.expired, c.errors, c.abandoned, c.shutting_down, c.pending
+        c.received,
+        c.answered,
+        c.dropped,
+        c.rejected,
+        c.invalid,
+        c.expired,
+        c.errors,
+        c.abandoned,
+        c.shutting_down,
+        c.pending
     );
 }
 
 fn render(r: &StatusReport) -> String {
-    let now_ms = SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+    let now_ms = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     let uptime = Duration::from_millis(now_ms.saturating_sub(r.started_unix_ms));
     let mut out = String::new();
     let m = &r.model;
-    let _ = writeln!(out, "daemon      pid {}, up {:.0} s, protocol {}", r.daemon_pid, uptime.as_secs_f64(), r.protocol_version);
+    let _ = writeln!(
+        out,
+        "daemon      pid {}, up {:.0} s, protocol {}",
+        r.daemon_pid,
+        uptime.as_secs_f64(),
+        r.protocol_version
+    );
     let _ = writeln!(
         out,
         "model       {} (C {}, N {}, {} parameters) from {}",
@@ -57,20 +74,41 @@ fn render(r: &StatusReport) -> String {
         m.parameters,
         m.checkpoint
     );
-    let _ = writeln!(out, "backend     {} on {}{}", r.backend, r.device, if r.engine_busy { ", busy" } else { ", idle" });
+    let _ = writeln!(
+        out,
+        "backend     {} on {}{}",
+        r.backend,
+        r.device,
+        if r.engine_busy { ", busy" } else { ", idle" }
+    );
     let l = &r.limits;
     let _ = writeln!(
         out,
         "limits      {} clients, {} in flight and {} queued per client ({}), frames up to {}x{}, \
          default {} iteration(s)",
-        l.max_clients, l.in_flight_per_client, l.lane_depth, l.queue_policy, l.max_frame_width, l.max_frame_height,
+        l.max_clients,
+        l.in_flight_per_client,
+        l.lane_depth,
+        l.queue_policy,
+        l.max_frame_width,
+        l.max_frame_height,
         l.default_refinement_iterations
     );
     let _ = writeln!(
         out,
         "  {:<16} {:>6} {:>9} {:>8} {:>7} {:>8} {:>7} {:>7} {:>6} {:>9} {:>9} {:>7}",
-        "client", "queued", "received", "answered", "dropped", "rejected", "invalid", "expired", "errors", "abandoned",
-        "shutdown", "pending"
+        "client",
+        "queued",
+        "received",
+        "answered",
+        "dropped",
+        "rejected",
+        "invalid",
+        "expired",
+        "errors",
+        "abandoned",
+        "shutdown",
+        "pending"
     );
     for c in &r.clients {
         let name = match (c.pid, c.connected) {

@@ -52,8 +52,13 @@ fn images_in(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
         .with_context(|| format!("cannot read {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
-            let ext = p.extension().map(|e| e.to_string_lossy().to_ascii_lowercase());
-            matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg" | "ppm" | "pgm" | "pnm"))
+            let ext = p
+                .extension()
+                .map(|e| e.to_string_lossy().to_ascii_lowercase());
+            matches!(
+                ext.as_deref(),
+                Some("png" | "jpg" | "jpeg" | "ppm" | "pgm" | "pnm")
+            )
         })
         .collect();
     files.sort();
@@ -68,26 +73,42 @@ fn summary(latencies: &mut [u64]) -> [f64; 4] {
     latencies.sort_unstable();
     let n = latencies.len();
     let rank = |p: f64| latencies[((p * n as f64).ceil() as usize).clamp(1, n) - 1] as f64 / 1e6;
-    [rank(0.5), rank(0.9), rank(0.99), latencies[n - 1] as f64 / 1e6]
+    [
+        rank(0.5),
+        rank(0.9),
+        rank(0.99),
+        latencies[n - 1] as f64 / 1e6,
+    ]
 }
 
 pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
     if !(args.fps.is_finite() && args.fps > 0.0 && args.fps <= 10_000.0) {
-        bail!("--fps must be a positive rate up to 10000, not {}", args.fps);
+        bail!(
+            "--fps must be a positive rate up to 10000, not {}",
+            args.fps
+        );
     }
     let (lefts, rights) = (images_in(&args.left_dir)?, images_in(&args.right_dir)?);
     if lefts.is_empty() {
         bail!("no images in {}", args.left_dir.display());
     }
     if lefts.len() != rights.len() {
-        bail!("{} has {} images but {} has {}", args.left_dir.display(), lefts.len(), args.right_dir.display(), rights.len());
+        bail!(
+            "{} has {} images but {} has {}",
+            args.left_dir.display(),
+            lefts.len(),
+            args.right_dir.display(),
+            rights.len()
+        );
     }
     let pairs: Vec<(RgbImage, RgbImage)> = lefts
         .iter()
         .zip(&rights)
         .map(|(l, r)| -> anyhow::Result<_> {
-            let li = image_io::read_rgb(l).with_context(|| format!("cannot read {}", l.display()))?;
-            let ri = image_io::read_rgb(r).with_context(|| format!("cannot read {}", r.display()))?;
+            let li =
+                image_io::read_rgb(l).with_context(|| format!("cannot read {}", l.display()))?;
+            let ri =
+                image_io::read_rgb(r).with_context(|| format!("cannot read {}", r.display()))?;
             if (li.width, li.height) != (ri.width, ri.height) {
                 bail!("{} and {} differ in size", l.display(), r.display());
             }
@@ -101,7 +122,10 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
     };
 
     let client = args.daemon.connect()?;
-    let options = SubmitOptions { iterations: args.iters, ..SubmitOptions::default() };
+    let options = SubmitOptions {
+        iterations: args.iters,
+        ..SubmitOptions::default()
+    };
     let period = Duration::from_secs_f64(1.0 / args.fps);
     let mut in_flight: Vec<Pending<'_>> = Vec::new();
     let (mut sent, mut skipped, mut ok, mut dropped, mut other) = (0u64, 0u64, 0u64, 0u64, 0u64);
@@ -115,7 +139,14 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
             if in_flight.len() < args.in_flight as usize {
                 let (l, r) = &pairs[(due % pairs.len() as u64) as usize];
                 let (w, h) = (u32::try_from(l.width)?, u32::try_from(l.height)?);
-                in_flight.push(client.submit_copy(&l.data, &r.data, w, h, PixelFormat::Rgb8, &options)?);
+                in_flight.push(client.submit_copy(
+                    &l.data,
+                    &r.data,
+                    w,
+                    h,
+                    PixelFormat::Rgb8,
+                    &options,
+                )?);
                 sent += 1;
             } else {
                 skipped += 1;
@@ -134,7 +165,10 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
                     in_flight.swap_remove(i);
                 }
                 Ok(None) => i += 1,
-                Err(WaitError::Rejected { status: Status::Dropped, .. }) => {
+                Err(WaitError::Rejected {
+                    status: Status::Dropped,
+                    ..
+                }) => {
                     dropped += 1;
                     in_flight.swap_remove(i);
                 }
@@ -145,7 +179,11 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
                 Err(e) => return Err(e).context("receiving a result"),
             }
         }
-        let until_due = if due < total { next_due.saturating_duration_since(Instant::now()) } else { Duration::from_millis(100) };
+        let until_due = if due < total {
+            next_due.saturating_duration_since(Instant::now())
+        } else {
+            Duration::from_millis(100)
+        };
         if !until_due.is_zero() {
             client.wait_for_event(until_due.min(Duration::from_millis(100)))?;
         }

@@ -130,7 +130,12 @@ pub trait Backend: Send + Sync {
     /// A zero tensor.
     fn zeros(&self, shape: [usize; 4]) -> Result<Self::Tensor, BackendError>;
     /// Rows `start..end` of every image and channel.
-    fn slice_rows(&self, x: &Self::Tensor, start: usize, end: usize) -> Result<Self::Tensor, BackendError>;
+    fn slice_rows(
+        &self,
+        x: &Self::Tensor,
+        start: usize,
+        end: usize,
+    ) -> Result<Self::Tensor, BackendError>;
     /// Writes the rows of `src` into `dst` from row `row0` on: a batch-1
     /// `src` into image `batch`, or (with `batch` 0) a `src` of `dst`'s batch
     /// into every image. Banded computation assembles its results so.
@@ -141,7 +146,12 @@ pub trait Backend: Send + Sync {
         batch: usize,
         row0: usize,
     ) -> Result<(), BackendError>;
-    fn slice_channels(&self, x: &Self::Tensor, start: usize, len: usize) -> Result<Self::Tensor, BackendError>;
+    fn slice_channels(
+        &self,
+        x: &Self::Tensor,
+        start: usize,
+        len: usize,
+    ) -> Result<Self::Tensor, BackendError>;
     /// One image of a batch, as a batch of 1.
     fn batch_item(&self, x: &Self::Tensor, index: usize) -> Result<Self::Tensor, BackendError>;
     fn group_norm(
@@ -169,7 +179,12 @@ pub trait Backend: Send + Sync {
         b: &Self::Tensor,
     ) -> Result<Self::Tensor, BackendError>;
     /// `(1−z)·h + z·q` (the GRU update).
-    fn gru_mix(&self, h: Self::Tensor, z: &Self::Tensor, q: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    fn gru_mix(
+        &self,
+        h: Self::Tensor,
+        z: &Self::Tensor,
+        q: &Self::Tensor,
+    ) -> Result<Self::Tensor, BackendError>;
     /// `proj(attention(x))` for an already normalised `x`.
     fn attention(
         &self,
@@ -213,7 +228,11 @@ pub trait Backend: Send + Sync {
         clamp: bool,
     ) -> Result<(Self::Tensor, Self::Tensor), BackendError>;
     /// `[logit(conf, 0.01), logit(occ, 0.01)]`.
-    fn confidence_logits(&self, confidence: &Self::Tensor, occlusion: &Self::Tensor) -> Result<Self::Tensor, BackendError>;
+    fn confidence_logits(
+        &self,
+        confidence: &Self::Tensor,
+        occlusion: &Self::Tensor,
+    ) -> Result<Self::Tensor, BackendError>;
     /// Applies one refinement update: `disp + delta`, `σ(dc + cl)`, `σ(do + ol)`,
     /// then the clamp (if `clamp`) and the in-image occlusion test.
     fn local_update(

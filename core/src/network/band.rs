@@ -14,7 +14,14 @@ pub const BAND_FLOATS: usize = 8 << 20;
 /// Rows per band for a chain whose widest intermediate has `channels × width`
 /// floats per row, within `budget` floats, rounded to `align`; `single`
 /// means one band (recording wants whole tensors).
-pub fn band_rows(channels: usize, width: usize, align: usize, total: usize, budget: usize, single: bool) -> usize {
+pub fn band_rows(
+    channels: usize,
+    width: usize,
+    align: usize,
+    total: usize,
+    budget: usize,
+    single: bool,
+) -> usize {
     if single {
         return total;
     }

@@ -15,15 +15,42 @@ pub struct Conv<W> {
 
 impl<W> Conv<W> {
     /// Weight `[co, ci, kh, kw]` with bias.
-    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, co: usize, ci: usize, k: (usize, usize)) -> LoadResult<Self> {
-        Ok(Self { weight: p.param(&at.key("weight"), &[co, ci, k.0, k.1])?, bias: Some(p.param(&at.key("bias"), &[co])?) })
+    pub fn load<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        co: usize,
+        ci: usize,
+        k: (usize, usize),
+    ) -> LoadResult<Self> {
+        Ok(Self {
+            weight: p.param(&at.key("weight"), &[co, ci, k.0, k.1])?,
+            bias: Some(p.param(&at.key("bias"), &[co])?),
+        })
     }
-    pub fn load_no_bias<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, co: usize, ci: usize, k: (usize, usize)) -> LoadResult<Self> {
-        Ok(Self { weight: p.param(&at.key("weight"), &[co, ci, k.0, k.1])?, bias: None })
+    pub fn load_no_bias<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        co: usize,
+        ci: usize,
+        k: (usize, usize),
+    ) -> LoadResult<Self> {
+        Ok(Self {
+            weight: p.param(&at.key("weight"), &[co, ci, k.0, k.1])?,
+            bias: None,
+        })
     }
     /// Transposed convolution: weight `[ci, co, kh, kw]`, bias `[co]`.
-    pub fn load_transposed<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, ci: usize, co: usize, k: usize) -> LoadResult<Self> {
-        Ok(Self { weight: p.param(&at.key("weight"), &[ci, co, k, k])?, bias: Some(p.param(&at.key("bias"), &[co])?) })
+    pub fn load_transposed<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        ci: usize,
+        co: usize,
+        k: usize,
+    ) -> LoadResult<Self> {
+        Ok(Self {
+            weight: p.param(&at.key("weight"), &[ci, co, k, k])?,
+            bias: Some(p.param(&at.key("bias"), &[co])?),
+        })
     }
 
     pub fn forward<B: Backend<Weight = W>>(
@@ -38,7 +65,12 @@ impl<W> Conv<W> {
     }
 
     /// Same-size convolution with padding k/2.
-    pub fn same<B: Backend<Weight = W>>(&self, be: &B, x: &B::Tensor, act: Activation) -> Result<B::Tensor> {
+    pub fn same<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        act: Activation,
+    ) -> Result<B::Tensor> {
         let s = be.weight_shape(&self.weight);
         let pad = (s[2] / 2, s[3] / 2);
         be.conv2d(x, &self.weight, self.bias.as_ref(), 1, pad, act)
@@ -64,10 +96,23 @@ pub struct Linear<W> {
 }
 
 impl<W> Linear<W> {
-    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, out: usize, inp: usize) -> LoadResult<Self> {
-        Ok(Self { weight: p.param(&at.key("weight"), &[out, inp])?, bias: Some(p.param(&at.key("bias"), &[out])?) })
+    pub fn load<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        out: usize,
+        inp: usize,
+    ) -> LoadResult<Self> {
+        Ok(Self {
+            weight: p.param(&at.key("weight"), &[out, inp])?,
+            bias: Some(p.param(&at.key("bias"), &[out])?),
+        })
     }
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, x: &B::Tensor, act: Activation) -> Result<B::Tensor> {
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        x: &B::Tensor,
+        act: Activation,
+    ) -> Result<B::Tensor> {
         be.linear(x, &self.weight, self.bias.as_ref(), act)
     }
 }
@@ -82,7 +127,12 @@ pub struct FeatureFusion<W> {
 }
 
 impl<W> FeatureFusion<W> {
-    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: usize, k: usize) -> LoadResult<Self> {
+    pub fn load<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        d: usize,
+        k: usize,
+    ) -> LoadResult<Self> {
         let g = at.at("feature_gate");
         let f = at.at("feature_fusion");
         Ok(Self {
@@ -121,10 +171,17 @@ impl<W> FeatureFusion<W> {
             return self.forward(be, &a, b, bands);
         }
         let channels = be.shape(&a)[1];
-        bands.map_rows_in_place(be, a, 6 * channels, |lo, hi, rows| self.whole(be, &rows, &be.slice_rows(b, lo, hi)?))
+        bands.map_rows_in_place(be, a, 6 * channels, |lo, hi, rows| {
+            self.whole(be, &rows, &be.slice_rows(b, lo, hi)?)
+        })
     }
 
-    fn whole<B: Backend<Weight = W>>(&self, be: &B, a: &B::Tensor, b: &B::Tensor) -> Result<B::Tensor> {
+    fn whole<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        a: &B::Tensor,
+        b: &B::Tensor,
+    ) -> Result<B::Tensor> {
         let cat = be.concat(&[a, b])?;
         let g = self.gate0.same(be, &cat, Activation::Gelu)?;
         let g = self.gate2.same(be, &g, Activation::Sigmoid)?;
@@ -156,9 +213,16 @@ impl<W> ConvBlock<W> {
         })
     }
     /// In row bands (two 3x3 convolutions: halo 2).
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor, bands: Bands) -> Result<B::Tensor> {
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        z: &B::Tensor,
+        bands: Bands,
+    ) -> Result<B::Tensor> {
         let shape = be.shape(z);
-        bands.run(be, shape, 5 * shape[1], 2, |lo, hi| self.whole(be, &be.slice_rows(z, lo, hi)?))
+        bands.run(be, shape, 5 * shape[1], 2, |lo, hi| {
+            self.whole(be, &be.slice_rows(z, lo, hi)?)
+        })
     }
 
     fn whole<B: Backend<Weight = W>>(&self, be: &B, z: &B::Tensor) -> Result<B::Tensor> {
@@ -181,7 +245,10 @@ pub fn load_attention<S: ParamSource>(
     let a = at.at("attn");
     let hd = d / heads;
     let position = if position {
-        Some((p.param(&a.key("pe_proj.weight"), &[hd, 32])?, p.param(&a.key("pe_proj.bias"), &[hd])?))
+        Some((
+            p.param(&a.key("pe_proj.weight"), &[hd, 32])?,
+            p.param(&a.key("pe_proj.bias"), &[hd])?,
+        ))
     } else {
         None
     };
@@ -220,7 +287,10 @@ pub struct Ffn<W> {
 impl<W> Ffn<W> {
     pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: usize) -> LoadResult<Self> {
         let f = at.at("ffn");
-        Ok(Self { l0: Linear::load(p, &f.at(0), d, d)?, l2: Linear::load(p, &f.at(2), d, d)? })
+        Ok(Self {
+            l0: Linear::load(p, &f.at(0), d, d)?,
+            l2: Linear::load(p, &f.at(2), d, d)?,
+        })
     }
     pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor) -> Result<B::Tensor> {
         let x = be.layer_norm(&z, None)?;
@@ -240,7 +310,12 @@ pub struct RowBlock<W> {
 }
 
 impl<W> RowBlock<W> {
-    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: usize, heads: usize) -> LoadResult<Self> {
+    pub fn load<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        d: usize,
+        heads: usize,
+    ) -> LoadResult<Self> {
         Ok(Self {
             cross: load_attention(p, &at.at("cross_attn"), d, heads, false)?,
             ffn_c: Ffn::load(p, &at.at("ffn_c"), d)?,
@@ -250,7 +325,12 @@ impl<W> RowBlock<W> {
     }
     /// Row attention only mixes pixels of one row (and the other image's same
     /// row), so bands of rows need no halo.
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor, bands: Bands) -> Result<B::Tensor> {
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        z: B::Tensor,
+        bands: Bands,
+    ) -> Result<B::Tensor> {
         let channels = be.shape(&z)[1];
         bands.map_rows_in_place(be, z, 8 * channels, |_, _, rows| self.whole(be, rows))
     }
@@ -275,14 +355,27 @@ pub struct GridBlock<W> {
 pub const GRID_HEADS: usize = 8;
 
 impl<W> GridBlock<W> {
-    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: usize, cross: bool, pe: bool) -> LoadResult<Self> {
+    pub fn load<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        d: usize,
+        cross: bool,
+        pe: bool,
+    ) -> LoadResult<Self> {
         let selfa = load_attention(p, &at.at("self_attn"), d, GRID_HEADS, pe)?;
         let cross = if cross {
-            Some((load_attention(p, &at.at("cross_attn"), d, GRID_HEADS, false)?, Ffn::load(p, &at.at("ffn_c"), d)?))
+            Some((
+                load_attention(p, &at.at("cross_attn"), d, GRID_HEADS, false)?,
+                Ffn::load(p, &at.at("ffn_c"), d)?,
+            ))
         } else {
             None
         };
-        Ok(Self { cross, selfa, ffn: Ffn::load(p, &at.at("ffn"), d)? })
+        Ok(Self {
+            cross,
+            selfa,
+            ffn: Ffn::load(p, &at.at("ffn"), d)?,
+        })
     }
     pub fn forward<B: Backend<Weight = W>>(&self, be: &B, mut z: B::Tensor) -> Result<B::Tensor> {
         if let Some((attn, ffn)) = &self.cross {

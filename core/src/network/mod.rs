@@ -8,9 +8,9 @@ pub mod unet;
 
 use std::time::{Duration, Instant};
 
+use band::Bands;
 use layers::{Conv, FeatureFusion};
 use params::{LoadResult, ParamSource, Prefix, ShapeRecorder};
-use band::Bands;
 use unet::{Levels, Mrt, UNet};
 
 use crate::backend::{Activation, Backend, BackendError};
@@ -27,15 +27,42 @@ pub struct NetworkConfig {
 impl NetworkConfig {
     /// The released configurations.
     pub const RELEASED: [(&'static str, NetworkConfig); 4] = [
-        ("S", NetworkConfig { channels: 128, blocks: 1 }),
-        ("M", NetworkConfig { channels: 192, blocks: 2 }),
-        ("L", NetworkConfig { channels: 256, blocks: 3 }),
-        ("XL", NetworkConfig { channels: 384, blocks: 3 }),
+        (
+            "S",
+            NetworkConfig {
+                channels: 128,
+                blocks: 1,
+            },
+        ),
+        (
+            "M",
+            NetworkConfig {
+                channels: 192,
+                blocks: 2,
+            },
+        ),
+        (
+            "L",
+            NetworkConfig {
+                channels: 256,
+                blocks: 3,
+            },
+        ),
+        (
+            "XL",
+            NetworkConfig {
+                channels: 384,
+                blocks: 3,
+            },
+        ),
     ];
 
     /// `S`, `M`, `L` or `XL` for a released configuration.
     pub fn size_name(&self) -> Option<&'static str> {
-        Self::RELEASED.iter().find(|(_, c)| c == self).map(|(n, _)| *n)
+        Self::RELEASED
+            .iter()
+            .find(|(_, c)| c == self)
+            .map(|(n, _)| *n)
     }
 
     /// Every parameter name and shape this configuration expects.
@@ -47,13 +74,23 @@ impl NetworkConfig {
     }
 
     pub fn parameter_count(&self) -> usize {
-        self.expected_parameters().iter().map(|(_, s)| s.iter().product::<usize>()).sum()
+        self.expected_parameters()
+            .iter()
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
     }
 }
 
 /// Names of the timed stages, in order.
-pub const STAGES: [&str; 7] =
-    ["features", "pyramid", "transformer", "global_matching", "global_refinement", "local_refinement", "upsampling"];
+pub const STAGES: [&str; 7] = [
+    "features",
+    "pyramid",
+    "transformer",
+    "global_matching",
+    "global_refinement",
+    "local_refinement",
+    "upsampling",
+];
 
 /// What one forward pass is asked to do.
 #[derive(Clone, Copy, Debug, Default)]
@@ -180,10 +217,21 @@ impl<W> Network<W> {
             conv2_2: Conv::load(p, &cnn.at("conv2.2"), c, c, (3, 3))?,
             down2x: Conv::load(p, &cnn.at("conv2_down.0"), c, c, (3, 3))?,
         };
-        let pyramid = UNet::load(p, &Prefix::root("feat_pyramid"), [c, c, 2 * c], 2 * config.blocks, true)?;
+        let pyramid = UNet::load(
+            p,
+            &Prefix::root("feat_pyramid"),
+            [c, c, 2 * c],
+            2 * config.blocks,
+            true,
+        )?;
         let tr = Prefix::root("transformer.uformer_list");
-        let transformer = (0..config.blocks).map(|n| Mrt::load(p, &tr.at(n), c)).collect::<LoadResult<Vec<_>>>()?;
-        let match_norm = (p.param("disp_init.layer_norm.weight", &[c])?, p.param("disp_init.layer_norm.bias", &[c])?);
+        let transformer = (0..config.blocks)
+            .map(|n| Mrt::load(p, &tr.at(n), c))
+            .collect::<LoadResult<Vec<_>>>()?;
+        let match_norm = (
+            p.param("disp_init.layer_norm.weight", &[c])?,
+            p.param("disp_init.layer_norm.bias", &[c])?,
+        );
         let g = Prefix::root("global_refiner");
         let global = GlobalRefiner {
             init0: Conv::load(p, &g.at("init_feat.0"), c, c + 2, (3, 3))?,
@@ -192,18 +240,66 @@ impl<W> Network<W> {
             out: Conv::load(p, &g.at("out_feat.0"), 1, c, (3, 3))?,
         };
         let fusion = FeatureFusion::load(p, &Prefix::root("feat_fusion_layer"), c, 3)?;
-        let ctx = pair(p, &Prefix::root("ctx_feat"), (c, c, (1, 1)), (c, c, (1, 1)), true)?;
+        let ctx = pair(
+            p,
+            &Prefix::root("ctx_feat"),
+            (c, c, (1, 1)),
+            (c, c, (1, 1)),
+            true,
+        )?;
         let r = Prefix::root("refiner");
         let gru = r.at("gru");
         let gconv = |p: &mut S, name: &str, k| Conv::load(p, &gru.at(name), c, 2 * c, k);
         let local = LocalRefiner {
-            disp: pair(p, &r.at("disp_feat"), (96, 1, (3, 3)), (96, 96, (3, 3)), true)?,
-            corr1: pair(p, &r.at("corr_feat1"), (96, 9, (1, 1)), (64, 96, (1, 1)), true)?,
-            corr2: pair(p, &r.at("corr_feat2"), (96, 9, (1, 1)), (64, 96, (1, 1)), true)?,
-            conf_occ: pair(p, &r.at("conf_occ_feat"), (64, 2, (3, 3)), (32, 64, (1, 1)), true)?,
-            cat: pair(p, &r.at("disp_corr_ctx_cat"), (2 * c, 256 + c, (1, 1)), (c, 2 * c, (3, 3)), true)?,
-            disp_update: pair(p, &r.at("disp_update"), (c, c, (3, 3)), (1, c, (3, 3)), false)?,
-            conf_occ_update: pair(p, &r.at("conf_occ_update"), (c, c, (3, 3)), (2, c, (3, 3)), false)?,
+            disp: pair(
+                p,
+                &r.at("disp_feat"),
+                (96, 1, (3, 3)),
+                (96, 96, (3, 3)),
+                true,
+            )?,
+            corr1: pair(
+                p,
+                &r.at("corr_feat1"),
+                (96, 9, (1, 1)),
+                (64, 96, (1, 1)),
+                true,
+            )?,
+            corr2: pair(
+                p,
+                &r.at("corr_feat2"),
+                (96, 9, (1, 1)),
+                (64, 96, (1, 1)),
+                true,
+            )?,
+            conf_occ: pair(
+                p,
+                &r.at("conf_occ_feat"),
+                (64, 2, (3, 3)),
+                (32, 64, (1, 1)),
+                true,
+            )?,
+            cat: pair(
+                p,
+                &r.at("disp_corr_ctx_cat"),
+                (2 * c, 256 + c, (1, 1)),
+                (c, 2 * c, (3, 3)),
+                true,
+            )?,
+            disp_update: pair(
+                p,
+                &r.at("disp_update"),
+                (c, c, (3, 3)),
+                (1, c, (3, 3)),
+                false,
+            )?,
+            conf_occ_update: pair(
+                p,
+                &r.at("conf_occ_update"),
+                (c, c, (3, 3)),
+                (2, c, (3, 3)),
+                false,
+            )?,
             gru: Gru {
                 z: [gconv(p, "convz1", (3, 1))?, gconv(p, "convz2", (1, 3))?],
                 r: [gconv(p, "convr1", (3, 1))?, gconv(p, "convr2", (1, 3))?],
@@ -224,7 +320,18 @@ impl<W> Network<W> {
             cat4_0: Conv::load(p, &u4.at("conv_concat.0"), 128, 128, (3, 3))?,
             cat4_2: Conv::load_transposed(p, &u4.at("conv_concat.2"), 128, 9, 2)?,
         };
-        Ok(Self { config, stem, pyramid, transformer, match_norm, global, fusion, ctx, local, upsample })
+        Ok(Self {
+            config,
+            stem,
+            pyramid,
+            transformer,
+            match_norm,
+            global,
+            fusion,
+            ctx,
+            local,
+            upsample,
+        })
     }
 }
 
@@ -264,9 +371,17 @@ impl<W: Send + Sync> Network<W> {
     ) -> Result<ForwardOutput<B::Tensor>> {
         let [n, ch, h, w] = be.shape(images);
         if n != 2 || ch != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
-            return Err(BackendError::Shape(format!("network input {:?}: want [2, 3, 32k, 32m]", [n, ch, h, w])));
+            return Err(BackendError::Shape(format!(
+                "network input {:?}: want [2, 3, 32k, 32m]",
+                [n, ch, h, w]
+            )));
         }
-        let mut rec = Recorder { tap, band_floats: opts.band_floats.max(1), times: Vec::new(), started: Instant::now() };
+        let mut rec = Recorder {
+            tap,
+            band_floats: opts.band_floats.max(1),
+            times: Vec::new(),
+            started: Instant::now(),
+        };
         let clamp = !opts.allow_negative;
 
         // §1 CNN stem.
@@ -274,7 +389,10 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done("features");
 
         // §3 pyramid and transformer.
-        let bands = Bands { floats: rec.band_floats, single: rec.recording() };
+        let bands = Bands {
+            floats: rec.band_floats,
+            single: rec.recording(),
+        };
         let levels = self.pyramid.forward(be, x4, bands)?;
         rec.tap("pyramid.4x", &levels.z0);
         rec.tap("pyramid.8x", &levels.z1);
@@ -300,7 +418,13 @@ impl<W: Send + Sync> Network<W> {
         drop(normed);
         rec.tap("disp_init.left_features", &feat_l);
         rec.tap("disp_init.right_features", &feat_r);
-        let (m, prob) = be.global_matching(&feat_l, &feat_r, opts.allow_negative, rec.recording(), opts.pinned_matches)?;
+        let (m, prob) = be.global_matching(
+            &feat_l,
+            &feat_r,
+            opts.allow_negative,
+            rec.recording(),
+            opts.pinned_matches,
+        )?;
         if let Some(prob) = &prob {
             rec.tap("disp_init.prob", prob);
         }
@@ -315,17 +439,22 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("global.mask", &mask);
         let [_, c, h4, w4] = be.shape(&t4_left);
         let feat = bands.run(be, [1, c, h4, w4], 3 * c, 1, |lo, hi| {
-            let feat = be.concat(&[&be.slice_rows(&prefix, lo, hi)?, &be.slice_rows(&t4_left, lo, hi)?])?;
+            let feat = be.concat(&[
+                &be.slice_rows(&prefix, lo, hi)?,
+                &be.slice_rows(&t4_left, lo, hi)?,
+            ])?;
             let feat = g.init0.same(be, &feat, Activation::Gelu)?;
             g.init2.same(be, &feat, Activation::None)
         })?;
         let r = g.unet.forward(be, feat, bands)?.z0;
         let update = bands.run(be, [1, 1, h4, w4], c, 1, |lo, hi| {
-            g.out.same(be, &be.slice_rows(&r, lo, hi)?, Activation::None)
+            g.out
+                .same(be, &be.slice_rows(&r, lo, hi)?, Activation::None)
         })?;
         drop(r);
         let update = be.scale(&update, 100.0)?;
-        let (raw, mut disp) = be.global_refine_merge(&m.disparity, &m.confidence, &update, clamp)?;
+        let (raw, mut disp) =
+            be.global_refine_merge(&m.disparity, &m.confidence, &update, clamp)?;
         rec.tap("global.disp_raw", &raw);
         rec.tap("global.disp", &disp);
         let (mut conf, mut occ) = (m.confidence, m.occlusion);
@@ -352,9 +481,11 @@ impl<W: Send + Sync> Network<W> {
             // The refinement head (3x3 reach 3 rows), banded.
             let x = bands.run(be, [1, c, h4, w4], 256 + 3 * c, 3, |lo, hi| {
                 let sl = |t: &B::Tensor| be.slice_rows(t, lo, hi);
-                let a = l.corr1[0].same(be, &be.scale(&sl(&corr1)?, 1.0 / 16.0)?, Activation::Gelu)?;
+                let a =
+                    l.corr1[0].same(be, &be.scale(&sl(&corr1)?, 1.0 / 16.0)?, Activation::Gelu)?;
                 let a = l.corr1[1].same(be, &a, Activation::None)?;
-                let b = l.corr2[0].same(be, &be.scale(&sl(&corr2)?, 1.0 / 16.0)?, Activation::Gelu)?;
+                let b =
+                    l.corr2[0].same(be, &be.scale(&sl(&corr2)?, 1.0 / 16.0)?, Activation::Gelu)?;
                 let b = l.corr2[1].same(be, &b, Activation::None)?;
                 let e = l.disp[0].same(be, &be.scale(&sl(&disp)?, 0.01)?, Activation::Gelu)?;
                 let e = l.disp[1].same(be, &e, Activation::None)?;
@@ -414,7 +545,12 @@ impl<W: Send + Sync> Network<W> {
             self.upsample(be, images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
         drop(hidden);
         rec.stage_done("upsampling");
-        Ok(ForwardOutput { disparity, confidence, occlusion, stage_times: rec.times })
+        Ok(ForwardOutput {
+            disparity,
+            confidence,
+            occlusion,
+            stage_times: rec.times,
+        })
     }
 
     /// §1 for both images, in row bands: returns `x4` `[2, C, H/4, W/4]` and
@@ -433,7 +569,11 @@ impl<W: Send + Sync> Network<W> {
         let budget = rec.band_floats;
         let mut x4 = be.zeros([2, c, h4, w4])?;
         let mut left_2x = be.zeros([1, c, h2, w2])?;
-        let mut both_2x = if single { Some(be.zeros([2, c, h2, w2])?) } else { None };
+        let mut both_2x = if single {
+            Some(be.zeros([2, c, h2, w2])?)
+        } else {
+            None
+        };
         for image in 0..2 {
             let img = be.batch_item(images, image)?;
             // Pre-norm x2 in bands of 1/2-scale rows; the 5x5/2 and 3x3 convs reach 2 rows.
@@ -510,8 +650,9 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("up4x.mask", &m4);
         let up = be.convex_combine(&maps, &[4.0, 1.0, 1.0], &m4, 4)?;
         drop(m4);
-        let [disp_up, occ_up, conf_up]: [B::Tensor; 3] =
-            up.try_into().map_err(|_| BackendError::Shape("convex combine result count".into()))?;
+        let [disp_up, occ_up, conf_up]: [B::Tensor; 3] = up
+            .try_into()
+            .map_err(|_| BackendError::Shape("convex combine result count".into()))?;
         rec.tap("up4x.disp", &disp_up);
         rec.tap("up4x.occ", &occ_up);
         rec.tap("up4x.conf", &conf_up);
@@ -524,8 +665,20 @@ impl<W: Send + Sync> Network<W> {
             let o = be.slice_rows(&occ_up, lo, hi)?;
             let c = be.slice_rows(&conf_up, lo, hi)?;
             let a = u.disp1.transposed(be, &d, 1, 1, Activation::Relu)?;
-            let b = u.rgb1.transposed(be, &be.slice_rows(&left_image, lo, hi)?, 1, 1, Activation::Relu)?;
-            let cx = u.ctx1.transposed(be, &be.slice_rows(&left_2x, lo / 2, hi / 2)?, 2, 0, Activation::None)?;
+            let b = u.rgb1.transposed(
+                be,
+                &be.slice_rows(&left_image, lo, hi)?,
+                1,
+                1,
+                Activation::Relu,
+            )?;
+            let cx = u.ctx1.transposed(
+                be,
+                &be.slice_rows(&left_2x, lo / 2, hi / 2)?,
+                2,
+                0,
+                Activation::None,
+            )?;
             let abc = be.concat(&[&a, &b, &cx])?;
             drop((a, b, cx));
             let m = u.cat1_0.same(be, &abc, Activation::Relu)?;

@@ -29,7 +29,11 @@ pub fn try_array<T, const N: usize>(
     for i in 0..N {
         items.push(f(i)?);
     }
-    items.try_into().map_err(|_| MissingParam { name: String::new(), shape: vec![], reason: "array length".into() })
+    items.try_into().map_err(|_| MissingParam {
+        name: String::new(),
+        shape: vec![],
+        reason: "array length".into(),
+    })
 }
 
 /// Records every requested name and shape; produces no tensors.
@@ -55,7 +59,11 @@ impl Prefix {
         Self(name.to_string())
     }
     pub fn at(&self, child: impl std::fmt::Display) -> Self {
-        if self.0.is_empty() { Self(child.to_string()) } else { Self(format!("{}.{child}", self.0)) }
+        if self.0.is_empty() {
+            Self(child.to_string())
+        } else {
+            Self(format!("{}.{child}", self.0))
+        }
     }
     pub fn key(&self, leaf: &str) -> String {
         self.at(leaf).0

@@ -15,7 +15,13 @@ pub fn linspace_f32(start: f32, end: f32, steps: usize) -> Vec<f32> {
     let step = (end - start) / (steps - 1) as f32;
     let half = steps / 2;
     (0..steps)
-        .map(|i| if i < half { start + step * i as f32 } else { end - step * (steps - 1 - i) as f32 })
+        .map(|i| {
+            if i < half {
+                start + step * i as f32
+            } else {
+                end - step * (steps - 1 - i) as f32
+            }
+        })
         .collect()
 }
 
@@ -33,7 +39,10 @@ fn sinc(u: f32) -> f32 {
 /// The table of one axis of length `n`: `(2n+1) × 16`, rows L2-normalised.
 pub fn axis_table(n: usize) -> Vec<f32> {
     let len = 2 * n + 1;
-    let t: Vec<f32> = linspace_f32(-3.0, 3.0, len).into_iter().map(f32::tanh).collect();
+    let t: Vec<f32> = linspace_f32(-3.0, 3.0, len)
+        .into_iter()
+        .map(f32::tanh)
+        .collect();
     let c = linspace_f32(-1.0, 1.0, FEATURES_PER_AXIS);
     let s = 5.0f32 / 32.0;
     let mut table = Vec::with_capacity(len * FEATURES_PER_AXIS);
@@ -56,7 +65,12 @@ pub struct PositionTables {
 
 impl PositionTables {
     pub fn new(h: usize, w: usize) -> Self {
-        Self { h, w, x: axis_table(w), y: axis_table(h) }
+        Self {
+            h,
+            w,
+            x: axis_table(w),
+            y: axis_table(h),
+        }
     }
 
     /// `P[i, j]` for query token `i` and key token `j` (row-major tokens):

@@ -29,8 +29,24 @@ impl<W> Resamplers<W> {
         let down = [(d[0], d[1]), (d[1], d[2]), (d[2], d[2])];
         let up = [(d[1], d[0]), (d[2], d[1]), (d[2], d[2])];
         Ok(Self {
-            down: try_array(|i| Conv::load(p, &at.at(format!("down_conv{i}")).at(1), down[i].1, down[i].0, (1, 1)))?,
-            up: try_array(|i| Conv::load(p, &at.at(format!("up_conv{i}")).at(1), up[i].1, up[i].0, (1, 1)))?,
+            down: try_array(|i| {
+                Conv::load(
+                    p,
+                    &at.at(format!("down_conv{i}")).at(1),
+                    down[i].1,
+                    down[i].0,
+                    (1, 1),
+                )
+            })?,
+            up: try_array(|i| {
+                Conv::load(
+                    p,
+                    &at.at(format!("up_conv{i}")).at(1),
+                    up[i].1,
+                    up[i].0,
+                    (1, 1),
+                )
+            })?,
         })
     }
     fn down<B: Backend<Weight = W>>(&self, be: &B, i: usize, x: &B::Tensor) -> Result<B::Tensor> {
@@ -55,18 +71,41 @@ pub struct UNet<W> {
 }
 
 impl<W> UNet<W> {
-    pub fn load<S: ParamSource<Param = W>>(p: &mut S, at: &Prefix, d: [usize; 3], n_attn: usize, pe: bool) -> LoadResult<Self> {
+    pub fn load<S: ParamSource<Param = W>>(
+        p: &mut S,
+        at: &Prefix,
+        d: [usize; 3],
+        n_attn: usize,
+        pe: bool,
+    ) -> LoadResult<Self> {
         let resample = Resamplers::load(p, at, d)?;
-        let concat = try_array(|i| FeatureFusion::load(p, &at.at(format!("concat_conv{i}")), d[i], 1))?;
+        let concat =
+            try_array(|i| FeatureFusion::load(p, &at.at(format!("concat_conv{i}")), d[i], 1))?;
         let enc = try_array(|i| ConvBlock::load(p, &at.at(format!("enc{i}")), d[i]))?;
-        let enc3s = (0..n_attn).map(|i| GridBlock::load(p, &at.at("enc3s").at(i), d[2], false, pe)).collect::<LoadResult<Vec<_>>>()?;
+        let enc3s = (0..n_attn)
+            .map(|i| GridBlock::load(p, &at.at("enc3s").at(i), d[2], false, pe))
+            .collect::<LoadResult<Vec<_>>>()?;
         let dec = try_array(|i| ConvBlock::load(p, &at.at(format!("dec{i}")), d[i]))?;
-        let dec3s = (0..n_attn).map(|i| GridBlock::load(p, &at.at("dec3s").at(i), d[2], false, false)).collect::<LoadResult<Vec<_>>>()?;
-        Ok(Self { resample, concat, enc, dec, enc3s, dec3s })
+        let dec3s = (0..n_attn)
+            .map(|i| GridBlock::load(p, &at.at("dec3s").at(i), d[2], false, false))
+            .collect::<LoadResult<Vec<_>>>()?;
+        Ok(Self {
+            resample,
+            concat,
+            enc,
+            dec,
+            enc3s,
+            dec3s,
+        })
     }
 
     /// Consumes its input and every skip tensor as soon as it is merged.
-    pub fn forward<B: Backend<Weight = W>>(&self, be: &B, z: B::Tensor, bands: Bands) -> Result<Levels<B::Tensor>> {
+    pub fn forward<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        z: B::Tensor,
+        bands: Bands,
+    ) -> Result<Levels<B::Tensor>> {
         let z0 = self.enc[0].forward(be, &z, bands)?;
         drop(z);
         let z1 = self.enc[1].forward(be, &self.resample.down(be, 0, &z0)?, bands)?;
@@ -84,7 +123,12 @@ impl<W> UNet<W> {
         let y2 = merge(2, z2, &z3)?;
         let y1 = merge(1, z1, &y2)?;
         let y0 = merge(0, z0, &y1)?;
-        Ok(Levels { z0: y0, z1: y1, z2: y2, z3 })
+        Ok(Levels {
+            z0: y0,
+            z1: y1,
+            z2: y2,
+            z3,
+        })
     }
 }
 
@@ -105,13 +149,29 @@ impl<W> Mrt<W> {
         let d = [c, c, 2 * c];
         let heads = [1, 2, 4];
         let resample = Resamplers::load(p, at, d)?;
-        let down_concat = try_array(|j| { let i = j + 1; FeatureFusion::load(p, &at.at(format!("down_concat{i}")), d[(i).min(2)], 1) })?;
-        let up_concat = try_array(|i| FeatureFusion::load(p, &at.at(format!("up_concat{i}")), d[i], 1))?;
+        let down_concat = try_array(|j| {
+            let i = j + 1;
+            FeatureFusion::load(p, &at.at(format!("down_concat{i}")), d[(i).min(2)], 1)
+        })?;
+        let up_concat =
+            try_array(|i| FeatureFusion::load(p, &at.at(format!("up_concat{i}")), d[i], 1))?;
         let enc = try_array(|i| RowBlock::load(p, &at.at(format!("enc_attn{i}")), d[i], heads[i]))?;
         let dec = try_array(|i| RowBlock::load(p, &at.at(format!("dec_attn{i}")), d[i], heads[i]))?;
-        let enc3s = (0..2).map(|i| GridBlock::load(p, &at.at("enc_attn3s").at(i), d[2], true, false)).collect::<LoadResult<Vec<_>>>()?;
-        let dec3s = (0..2).map(|i| GridBlock::load(p, &at.at("dec_attn3s").at(i), d[2], true, false)).collect::<LoadResult<Vec<_>>>()?;
-        Ok(Self { resample, down_concat, up_concat, enc, dec, enc3s, dec3s })
+        let enc3s = (0..2)
+            .map(|i| GridBlock::load(p, &at.at("enc_attn3s").at(i), d[2], true, false))
+            .collect::<LoadResult<Vec<_>>>()?;
+        let dec3s = (0..2)
+            .map(|i| GridBlock::load(p, &at.at("dec_attn3s").at(i), d[2], true, false))
+            .collect::<LoadResult<Vec<_>>>()?;
+        Ok(Self {
+            resample,
+            down_concat,
+            up_concat,
+            enc,
+            dec,
+            enc3s,
+            dec3s,
+        })
     }
 
     pub fn forward<B: Backend<Weight = W>>(

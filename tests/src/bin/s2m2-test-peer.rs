@@ -16,7 +16,9 @@ const W: u32 = 96;
 const H: u32 = 64;
 
 fn image(shift: usize) -> Vec<u8> {
-    (0..(W * H) as usize * 3).map(|i| (((i / 3 + shift) * 7 + i % 3 * 50) % 251) as u8).collect()
+    (0..(W * H) as usize * 3)
+        .map(|i| (((i / 3 + shift) * 7 + i % 3 * 50) % 251) as u8)
+        .collect()
 }
 
 fn say(line: &str) {
@@ -35,7 +37,10 @@ fn main() {
         }
     };
     let num = |i: usize| args.get(i).and_then(|s| s.parse::<u64>().ok()).unwrap_or(1);
-    let options = ClientOptions { ipc_prefix: prefix, ..ClientOptions::default() };
+    let options = ClientOptions {
+        ipc_prefix: prefix,
+        ..ClientOptions::default()
+    };
     let client = match Client::connect(&options) {
         Ok(c) => c,
         Err(e) => {
@@ -48,7 +53,14 @@ fn main() {
         "hold" => {
             let mut pending = Vec::new();
             for _ in 0..num(3) {
-                match client.submit_copy(&left, &right, W, H, PixelFormat::Rgb8, &SubmitOptions::default()) {
+                match client.submit_copy(
+                    &left,
+                    &right,
+                    W,
+                    H,
+                    PixelFormat::Rgb8,
+                    &SubmitOptions::default(),
+                ) {
                     Ok(p) => pending.push(p),
                     Err(e) => say(&format!("err submit {e}")),
                 }
@@ -61,7 +73,14 @@ fn main() {
             let (count, timeout) = (num(3), Duration::from_millis(num(4)));
             let mut ok = 0;
             while ok < count {
-                match client.submit_copy(&left, &right, W, H, PixelFormat::Rgb8, &SubmitOptions::default()) {
+                match client.submit_copy(
+                    &left,
+                    &right,
+                    W,
+                    H,
+                    PixelFormat::Rgb8,
+                    &SubmitOptions::default(),
+                ) {
                     Ok(p) => match p.wait(timeout) {
                         Ok(r) => {
                             ok += 1;

@@ -4,9 +4,9 @@
 
 use rayon::prelude::*;
 
+use super::CpuTensor;
 use super::gemm::{MatMut, MatRef, matmul};
 use super::ops::{SyncPtr, threads};
-use super::CpuTensor;
 use crate::backend::{AttentionLayout, AttentionWeights, BackendError};
 use crate::network::position::{FEATURES_PER_AXIS, PositionTables};
 use crate::tensor::HostTensor;
@@ -15,11 +15,18 @@ use crate::tensor::HostTensor;
 const SCORE_BUDGET: usize = 1 << 18;
 
 /// `y = W·x (+ b)` over the channels of every pixel; `W` is `[out, in]` or `[out, in, 1, 1]`.
-pub(crate) fn linear(x: &CpuTensor, w: &HostTensor, b: Option<&HostTensor>) -> Result<CpuTensor, BackendError> {
+pub(crate) fn linear(
+    x: &CpuTensor,
+    w: &HostTensor,
+    b: Option<&HostTensor>,
+) -> Result<CpuTensor, BackendError> {
     let [n, ci, h, wd] = x.shape;
     let co = w.shape.first().copied().unwrap_or(0);
     if co == 0 || w.data.len() != co * ci {
-        return Err(BackendError::Shape(format!("linear: weight {:?} for {ci} input channels", w.shape)));
+        return Err(BackendError::Shape(format!(
+            "linear: weight {:?} for {ci} input channels",
+            w.shape
+        )));
     }
     let hw = h * wd;
     let mut out = CpuTensor::zeros([n, co, h, wd]);
@@ -34,12 +41,18 @@ pub(crate) fn linear(x: &CpuTensor, w: &HostTensor, b: Option<&HostTensor>) -> R
     }
     if let Some(b) = b {
         if b.data.len() != co {
-            return Err(BackendError::Shape(format!("linear: bias of {} for {co} outputs", b.data.len())));
+            return Err(BackendError::Shape(format!(
+                "linear: bias of {} for {co} outputs",
+                b.data.len()
+            )));
         }
-        out.data.par_chunks_mut(hw).enumerate().for_each(|(i, plane)| {
-            let bias = b.data[i % co];
-            plane.iter_mut().for_each(|v| *v += bias);
-        });
+        out.data
+            .par_chunks_mut(hw)
+            .enumerate()
+            .for_each(|(i, plane)| {
+                let bias = b.data[i % co];
+                plane.iter_mut().for_each(|v| *v += bias);
+            });
     }
     Ok(out)
 }
@@ -55,18 +68,29 @@ pub(crate) fn attention(
 ) -> Result<CpuTensor, BackendError> {
     let [n, d, h, wd] = x.shape;
     if cross && n != 2 {
-        return Err(BackendError::Shape(format!("cross attention needs a batch of 2, got {n}")));
+        return Err(BackendError::Shape(format!(
+            "cross attention needs a batch of 2, got {n}"
+        )));
     }
     if w.heads == 0 || d % w.heads != 0 {
-        return Err(BackendError::Shape(format!("attention: {d} channels in {} heads", w.heads)));
+        return Err(BackendError::Shape(format!(
+            "attention: {d} channels in {} heads",
+            w.heads
+        )));
     }
     for (name, t) in [("q", &w.q), ("k", &w.k), ("v", &w.v), ("proj", &w.proj)] {
         if t.shape.first() != Some(&d) || t.data.len() != d * d {
-            return Err(BackendError::Shape(format!("attention {name} weight {:?} for {d} channels", t.shape)));
+            return Err(BackendError::Shape(format!(
+                "attention {name} weight {:?} for {d} channels",
+                t.shape
+            )));
         }
     }
     if w.v_bias.data.len() != d {
-        return Err(BackendError::Shape(format!("attention v bias of {} for {d} channels", w.v_bias.data.len())));
+        return Err(BackendError::Shape(format!(
+            "attention v bias of {} for {d} channels",
+            w.v_bias.data.len()
+        )));
     }
     let q = linear(x, &w.q, None)?;
     let k = linear(x, &w.k, None)?;
@@ -80,14 +104,19 @@ pub(crate) fn attention(
     let tables = match (&w.position, layout) {
         (Some(_), AttentionLayout::Grid) => Some(PositionTables::new(h, wd)),
         (Some(_), AttentionLayout::Row) => {
-            return Err(BackendError::Unsupported("position term on row attention".into()));
+            return Err(BackendError::Unsupported(
+                "position term on row attention".into(),
+            ));
         }
         (None, _) => None,
     };
     if let Some((pw, pb)) = &w.position
         && (pw.data.len() != hd * 2 * FEATURES_PER_AXIS || pb.data.len() != hd)
     {
-        return Err(BackendError::Shape(format!("pe_proj {:?} for head dim {hd}", pw.shape)));
+        return Err(BackendError::Shape(format!(
+            "pe_proj {:?} for head dim {hd}",
+            pw.shape
+        )));
     }
     let qblock = (SCORE_BUDGET / seq_len.max(1)).clamp(1, seq_len.max(1));
     let qblocks = seq_len.div_ceil(qblock);
@@ -110,8 +139,22 @@ pub(crate) fn attention(
         // scores[i, j] = q_i · k_j
         let mut scores = vec![0.0f32; rows * seq_len];
         matmul(
-            MatRef { data: &q.data, offset: q_off, rows, cols: hd, row_stride: 1, col_stride: hw },
-            MatRef { data: &k.data, offset: kv_off, rows: hd, cols: seq_len, row_stride: hw, col_stride: 1 },
+            MatRef {
+                data: &q.data,
+                offset: q_off,
+                rows,
+                cols: hd,
+                row_stride: 1,
+                col_stride: hw,
+            },
+            MatRef {
+                data: &k.data,
+                offset: kv_off,
+                rows: hd,
+                cols: seq_len,
+                row_stride: hw,
+                col_stride: 1,
+            },
             MatMut::row_major(&mut scores, rows, seq_len),
             false,
             1,
@@ -133,7 +176,14 @@ pub(crate) fn attention(
         // o[c, i] = Σ_j v[c, j] a[i, j]
         let mut o = vec![0.0f32; hd * rows];
         matmul(
-            MatRef { data: &v.data, offset: kv_off, rows: hd, cols: seq_len, row_stride: hw, col_stride: 1 },
+            MatRef {
+                data: &v.data,
+                offset: kv_off,
+                rows: hd,
+                cols: seq_len,
+                row_stride: hw,
+                col_stride: 1,
+            },
             MatRef::row_major(&scores, rows, seq_len).transposed(),
             MatMut::row_major(&mut o, hd, rows),
             false,
@@ -145,7 +195,9 @@ pub(crate) fn attention(
         for c in 0..hd {
             for i in 0..rows {
                 // SAFETY: this task alone owns channels ch0..ch0+hd, pixels p0+i0..p0+i0+rows of image img.
-                unsafe { *out_ptr.get().add((img * d + ch0 + c) * hw + p0 + i0 + i) = o[c * rows + i] };
+                unsafe {
+                    *out_ptr.get().add((img * d + ch0 + c) * hw + p0 + i0 + i) = o[c * rows + i]
+                };
             }
         }
     });

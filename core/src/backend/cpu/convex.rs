@@ -26,16 +26,26 @@ pub(crate) fn convex_combine(
     factor: usize,
 ) -> Result<Vec<CpuTensor>, BackendError> {
     let [mn, mc, mh, mw] = mask.shape;
-    let first = values.first().ok_or_else(|| BackendError::Shape("convex combine of nothing".into()))?;
+    let first = values
+        .first()
+        .ok_or_else(|| BackendError::Shape("convex combine of nothing".into()))?;
     let [_, _, h, w] = first.shape;
     if mn != 1 || mc != 9 || mh != h * factor || mw != w * factor || scales.len() != values.len() {
-        return Err(BackendError::Shape(format!("convex combine: mask {:?} for maps {:?}", mask.shape, first.shape)));
+        return Err(BackendError::Shape(format!(
+            "convex combine: mask {:?} for maps {:?}",
+            mask.shape, first.shape
+        )));
     }
     if values.iter().any(|v| v.shape != [1, 1, h, w]) {
-        return Err(BackendError::Shape("convex combine: maps of different sizes".into()));
+        return Err(BackendError::Shape(
+            "convex combine: maps of different sizes".into(),
+        ));
     }
     let plane = mh * mw;
-    let mut outs: Vec<CpuTensor> = values.iter().map(|_| CpuTensor::zeros([1, 1, mh, mw])).collect();
+    let mut outs: Vec<CpuTensor> = values
+        .iter()
+        .map(|_| CpuTensor::zeros([1, 1, mh, mw]))
+        .collect();
     let mut rows: Vec<Vec<&mut [f32]>> = (0..mh).map(|_| Vec::new()).collect();
     for out in outs.iter_mut() {
         for (y, r) in out.data.chunks_mut(mw).enumerate() {

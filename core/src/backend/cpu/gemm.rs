@@ -35,7 +35,14 @@ fn last_index(offset: usize, rows: usize, cols: usize, rs: usize, cs: usize) -> 
 impl<'a> MatRef<'a> {
     /// A contiguous row-major matrix.
     pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        Self { data, offset: 0, rows, cols, row_stride: cols, col_stride: 1 }
+        Self {
+            data,
+            offset: 0,
+            rows,
+            cols,
+            row_stride: cols,
+            col_stride: 1,
+        }
     }
     pub fn transposed(self) -> Self {
         Self {
@@ -49,20 +56,37 @@ impl<'a> MatRef<'a> {
     fn in_bounds(&self) -> bool {
         self.rows == 0
             || self.cols == 0
-            || last_index(self.offset, self.rows, self.cols, self.row_stride, self.col_stride)
-                < self.data.len()
+            || last_index(
+                self.offset,
+                self.rows,
+                self.cols,
+                self.row_stride,
+                self.col_stride,
+            ) < self.data.len()
     }
 }
 
 impl<'a> MatMut<'a> {
     pub fn row_major(data: &'a mut [f32], rows: usize, cols: usize) -> Self {
-        Self { data, offset: 0, rows, cols, row_stride: cols, col_stride: 1 }
+        Self {
+            data,
+            offset: 0,
+            rows,
+            cols,
+            row_stride: cols,
+            col_stride: 1,
+        }
     }
     fn in_bounds(&self) -> bool {
         self.rows == 0
             || self.cols == 0
-            || last_index(self.offset, self.rows, self.cols, self.row_stride, self.col_stride)
-                < self.data.len()
+            || last_index(
+                self.offset,
+                self.rows,
+                self.cols,
+                self.row_stride,
+                self.col_stride,
+            ) < self.data.len()
     }
 }
 
@@ -75,7 +99,10 @@ pub fn matmul(a: MatRef<'_>, b: MatRef<'_>, dst: MatMut<'_>, accumulate: bool, t
     assert_eq!(a.cols, b.rows, "matmul inner dimensions");
     assert_eq!(a.rows, dst.rows, "matmul rows");
     assert_eq!(b.cols, dst.cols, "matmul cols");
-    assert!(a.in_bounds() && b.in_bounds() && dst.in_bounds(), "matmul view out of bounds");
+    assert!(
+        a.in_bounds() && b.in_bounds() && dst.in_bounds(),
+        "matmul view out of bounds"
+    );
     if dst.rows == 0 || dst.cols == 0 {
         return;
     }
@@ -89,7 +116,11 @@ pub fn matmul(a: MatRef<'_>, b: MatRef<'_>, dst: MatMut<'_>, accumulate: bool, t
         }
         return;
     }
-    let parallelism = if threads > 1 { Parallelism::Rayon(threads) } else { Parallelism::None };
+    let parallelism = if threads > 1 {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    };
     // SAFETY: every index the kernel touches is `offset + r*rs + c*cs` with
     // r < rows and c < cols, and the checks above bound the largest one by the
     // slice lengths; `dst` is borrowed mutably, so it cannot alias `a` or `b`.
@@ -141,10 +172,21 @@ mod tests {
     #[test]
     fn strided_and_transposed_views_match_naive_product() {
         let (m, k, n) = (7, 13, 5);
-        let a_data: Vec<f32> = (0..m * k * 2 + 3).map(|i| ((i * 37 % 11) as f32) - 5.0).collect();
-        let b_data: Vec<f32> = (0..k * n).map(|i| ((i * 17 % 7) as f32) * 0.5 - 1.0).collect();
+        let a_data: Vec<f32> = (0..m * k * 2 + 3)
+            .map(|i| ((i * 37 % 11) as f32) - 5.0)
+            .collect();
+        let b_data: Vec<f32> = (0..k * n)
+            .map(|i| ((i * 17 % 7) as f32) * 0.5 - 1.0)
+            .collect();
         // a: every other column of a wider matrix, starting at offset 3.
-        let a = MatRef { data: &a_data, offset: 3, rows: m, cols: k, row_stride: 2 * k, col_stride: 2 };
+        let a = MatRef {
+            data: &a_data,
+            offset: 3,
+            rows: m,
+            cols: k,
+            row_stride: 2 * k,
+            col_stride: 2,
+        };
         // b: stored as its transpose.
         let b = MatRef::row_major(&b_data, n, k).transposed();
         for threads in [1, 2] {

@@ -3,9 +3,9 @@
 
 use rayon::prelude::*;
 
+use super::CpuTensor;
 use super::gemm::{MatMut, MatRef, matmul};
 use super::ops::SyncPtr;
-use super::CpuTensor;
 use crate::backend::{BackendError, MatchResult};
 
 /// Value that masks negative-disparity matches (the reference's −1e4, not −∞).
@@ -31,14 +31,21 @@ pub(crate) fn global_matching(
 ) -> Result<(MatchResult<CpuTensor>, Option<CpuTensor>), BackendError> {
     let [n, c, h, w] = left.shape;
     if n != 1 || right.shape != left.shape {
-        return Err(BackendError::Shape(format!("global matching of {:?} and {:?}", left.shape, right.shape)));
+        return Err(BackendError::Shape(format!(
+            "global matching of {:?} and {:?}",
+            left.shape, right.shape
+        )));
     }
     let hw = h * w;
     let mut disp = CpuTensor::zeros([1, 1, h, w]);
     let mut conf = CpuTensor::zeros([1, 1, h, w]);
     let mut occ = CpuTensor::zeros([1, 1, h, w]);
     let mut prob = keep_probability.then(|| CpuTensor::zeros([1, h, w, w]));
-    let outs = [SyncPtr(disp.data.as_mut_ptr()), SyncPtr(conf.data.as_mut_ptr()), SyncPtr(occ.data.as_mut_ptr())];
+    let outs = [
+        SyncPtr(disp.data.as_mut_ptr()),
+        SyncPtr(conf.data.as_mut_ptr()),
+        SyncPtr(occ.data.as_mut_ptr()),
+    ];
     let prob_ptr = prob.as_mut().map(|p| SyncPtr(p.data.as_mut_ptr()));
     // Marginals in float32, as the reference computes them.
     let log_mu = (1.0f32 / (2 * w) as f32).ln();
@@ -49,9 +56,30 @@ pub(crate) fn global_matching(
         // s: (w+1)×(w+1), the real block then a dustbin row and column of 0.
         let mut s = vec![0.0f32; m * m];
         matmul(
-            MatRef { data: &left.data, offset: row * w, rows: w, cols: c, row_stride: 1, col_stride: hw },
-            MatRef { data: &right.data, offset: row * w, rows: c, cols: w, row_stride: hw, col_stride: 1 },
-            MatMut { data: &mut s, offset: 0, rows: w, cols: w, row_stride: m, col_stride: 1 },
+            MatRef {
+                data: &left.data,
+                offset: row * w,
+                rows: w,
+                cols: c,
+                row_stride: 1,
+                col_stride: hw,
+            },
+            MatRef {
+                data: &right.data,
+                offset: row * w,
+                rows: c,
+                cols: w,
+                row_stride: hw,
+                col_stride: 1,
+            },
+            MatMut {
+                data: &mut s,
+                offset: 0,
+                rows: w,
+                cols: w,
+                row_stride: m,
+                col_stride: 1,
+            },
             false,
             1,
         );
@@ -78,19 +106,30 @@ pub(crate) fn global_matching(
             let mut best = 0;
             for j in 0..w {
                 let masked = !allow_negative && j > i;
-                p[j] = if masked { 0.0 } else { (s[i * m + j] + u[i] + v[j] + log_norm).exp() };
+                p[j] = if masked {
+                    0.0
+                } else {
+                    (s[i * m + j] + u[i] + v[j] + log_norm).exp()
+                };
                 if p[j] > p[best] {
                     best = j;
                 }
             }
-            if let Some(&(_, col)) = pinned.iter().find(|&&(px, col)| px == row * w + i && col < w) {
+            if let Some(&(_, col)) = pinned
+                .iter()
+                .find(|&&(px, col)| px == row * w + i && col < w)
+            {
                 best = col;
             }
             let lo = best.saturating_sub(2);
             let hi = (best + 2).min(w - 1);
             let window = &p[lo..=hi];
             let cf: f32 = window.iter().sum();
-            let weighted: f32 = window.iter().enumerate().map(|(k, &pv)| pv * (lo + k) as f32).sum();
+            let weighted: f32 = window
+                .iter()
+                .enumerate()
+                .map(|(k, &pv)| pv * (lo + k) as f32)
+                .sum();
             let matched = (weighted + 1e-4) / (cf + 1e-4);
             let visible: f32 = p.iter().sum();
             let values = [i as f32 - matched, cf, visible];
@@ -106,7 +145,14 @@ pub(crate) fn global_matching(
             }
         }
     });
-    Ok((MatchResult { disparity: disp, confidence: conf, occlusion: occ }, prob))
+    Ok((
+        MatchResult {
+            disparity: disp,
+            confidence: conf,
+            occlusion: occ,
+        },
+        prob,
+    ))
 }
 
 /// Linear interpolation of `f(col)` at `x`, taps outside `0..len` count 0.
@@ -116,8 +162,16 @@ fn lerp_taps(x: f32, len: usize) -> [(usize, f32); 2] {
     let frac = x - x0;
     let i0 = x0 as isize;
     let valid = |i: isize| i >= 0 && i < len as isize;
-    let a = if valid(i0) { (i0 as usize, 1.0 - frac) } else { (0, 0.0) };
-    let b = if valid(i0 + 1) { ((i0 + 1) as usize, frac) } else { (0, 0.0) };
+    let a = if valid(i0) {
+        (i0 as usize, 1.0 - frac)
+    } else {
+        (0, 0.0)
+    };
+    let b = if valid(i0 + 1) {
+        ((i0 + 1) as usize, frac)
+    } else {
+        (0, 0.0)
+    };
     [a, b]
 }
 

@@ -8,7 +8,9 @@ mod ops;
 
 use rayon::prelude::*;
 
-use super::{Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult};
+use super::{
+    Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
+};
 use crate::tensor::HostTensor;
 
 /// An NCHW activation in host memory.
@@ -20,7 +22,10 @@ pub struct CpuTensor {
 
 impl CpuTensor {
     pub fn zeros(shape: [usize; 4]) -> Self {
-        Self { shape, data: vec![0.0; shape.iter().product()] }
+        Self {
+            shape,
+            data: vec![0.0; shape.iter().product()],
+        }
     }
 }
 
@@ -32,14 +37,19 @@ fn same_shape(a: &CpuTensor, b: &CpuTensor, what: &str) -> Result<(), BackendErr
     if a.shape == b.shape {
         Ok(())
     } else {
-        Err(BackendError::Shape(format!("{what}: {:?} vs {:?}", a.shape, b.shape)))
+        Err(BackendError::Shape(format!(
+            "{what}: {:?} vs {:?}",
+            a.shape, b.shape
+        )))
     }
 }
 
 fn single_channel(t: &CpuTensor, what: &str) -> Result<[usize; 2], BackendError> {
     match t.shape {
         [1, 1, h, w] => Ok([h, w]),
-        s => Err(BackendError::Shape(format!("{what}: expected a [1, 1, h, w] map, got {s:?}"))),
+        s => Err(BackendError::Shape(format!(
+            "{what}: expected a [1, 1, h, w] map, got {s:?}"
+        ))),
     }
 }
 
@@ -68,13 +78,19 @@ impl Backend for CpuBackend {
 
     fn upload(&self, shape: [usize; 4], data: Vec<f32>) -> Result<CpuTensor, BackendError> {
         if shape.iter().product::<usize>() != data.len() {
-            return Err(BackendError::Shape(format!("upload of {} values as {shape:?}", data.len())));
+            return Err(BackendError::Shape(format!(
+                "upload of {} values as {shape:?}",
+                data.len()
+            )));
         }
         Ok(CpuTensor { shape, data })
     }
 
     fn download(&self, t: &CpuTensor) -> Result<HostTensor, BackendError> {
-        Ok(HostTensor { shape: t.shape.to_vec(), data: t.data.clone() })
+        Ok(HostTensor {
+            shape: t.shape.to_vec(),
+            data: t.data.clone(),
+        })
     }
 
     fn read_plane(&self, t: &CpuTensor, f: &mut dyn FnMut(&[f32])) -> Result<(), BackendError> {
@@ -129,18 +145,27 @@ impl Backend for CpuBackend {
 
     fn add(&self, mut a: CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
         same_shape(&a, b, "add")?;
-        a.data.par_iter_mut().zip(&b.data).for_each(|(x, y)| *x += y);
+        a.data
+            .par_iter_mut()
+            .zip(&b.data)
+            .for_each(|(x, y)| *x += y);
         Ok(a)
     }
 
     fn mul(&self, mut a: CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
         same_shape(&a, b, "mul")?;
-        a.data.par_iter_mut().zip(&b.data).for_each(|(x, y)| *x *= y);
+        a.data
+            .par_iter_mut()
+            .zip(&b.data)
+            .for_each(|(x, y)| *x *= y);
         Ok(a)
     }
 
     fn scale(&self, x: &CpuTensor, s: f32) -> Result<CpuTensor, BackendError> {
-        Ok(CpuTensor { shape: x.shape, data: x.data.iter().map(|v| v * s).collect() })
+        Ok(CpuTensor {
+            shape: x.shape,
+            data: x.data.iter().map(|v| v * s).collect(),
+        })
     }
 
     fn concat(&self, parts: &[&CpuTensor]) -> Result<CpuTensor, BackendError> {
@@ -151,7 +176,12 @@ impl Backend for CpuBackend {
         Ok(CpuTensor::zeros(shape))
     }
 
-    fn slice_rows(&self, x: &CpuTensor, start: usize, end: usize) -> Result<CpuTensor, BackendError> {
+    fn slice_rows(
+        &self,
+        x: &CpuTensor,
+        start: usize,
+        end: usize,
+    ) -> Result<CpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
         if start > end || end > h {
             return Err(BackendError::Shape(format!("rows {start}..{end} of {h}")));
@@ -161,10 +191,19 @@ impl Backend for CpuBackend {
         for plane in x.data.chunks(h * w) {
             data.extend_from_slice(&plane[start * w..end * w]);
         }
-        Ok(CpuTensor { shape: [n, c, rows, w], data })
+        Ok(CpuTensor {
+            shape: [n, c, rows, w],
+            data,
+        })
     }
 
-    fn write_rows(&self, dst: &mut CpuTensor, src: &CpuTensor, batch: usize, row0: usize) -> Result<(), BackendError> {
+    fn write_rows(
+        &self,
+        dst: &mut CpuTensor,
+        src: &CpuTensor,
+        batch: usize,
+        row0: usize,
+    ) -> Result<(), BackendError> {
         let [n, c, h, w] = dst.shape;
         let [sn, sc, sh, sw] = src.shape;
         if sn == n && n > 1 && batch == 0 {
@@ -188,17 +227,30 @@ impl Backend for CpuBackend {
         Ok(())
     }
 
-    fn slice_channels(&self, x: &CpuTensor, start: usize, len: usize) -> Result<CpuTensor, BackendError> {
+    fn slice_channels(
+        &self,
+        x: &CpuTensor,
+        start: usize,
+        len: usize,
+    ) -> Result<CpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
         if start + len > c {
-            return Err(BackendError::Shape(format!("channels {start}..{} of {c}", start + len)));
+            return Err(BackendError::Shape(format!(
+                "channels {start}..{} of {c}",
+                start + len
+            )));
         }
         let plane = h * w;
         let mut data = Vec::with_capacity(n * len * plane);
         for img in 0..n {
-            data.extend_from_slice(&x.data[(img * c + start) * plane..(img * c + start + len) * plane]);
+            data.extend_from_slice(
+                &x.data[(img * c + start) * plane..(img * c + start + len) * plane],
+            );
         }
-        Ok(CpuTensor { shape: [n, len, h, w], data })
+        Ok(CpuTensor {
+            shape: [n, len, h, w],
+            data,
+        })
     }
 
     fn batch_item(&self, x: &CpuTensor, index: usize) -> Result<CpuTensor, BackendError> {
@@ -207,20 +259,36 @@ impl Backend for CpuBackend {
             return Err(BackendError::Shape(format!("batch item {index} of {n}")));
         }
         let per = c * h * w;
-        Ok(CpuTensor { shape: [1, c, h, w], data: x.data[index * per..(index + 1) * per].to_vec() })
+        Ok(CpuTensor {
+            shape: [1, c, h, w],
+            data: x.data[index * per..(index + 1) * per].to_vec(),
+        })
     }
 
-    fn group_norm(&self, x: CpuTensor, groups: usize, w: &HostTensor, b: &HostTensor) -> Result<CpuTensor, BackendError> {
+    fn group_norm(
+        &self,
+        x: CpuTensor,
+        groups: usize,
+        w: &HostTensor,
+        b: &HostTensor,
+    ) -> Result<CpuTensor, BackendError> {
         ops::group_norm(x, groups, w, b, 1e-5)
     }
 
-    fn layer_norm(&self, x: &CpuTensor, affine: Option<(&HostTensor, &HostTensor)>) -> Result<CpuTensor, BackendError> {
+    fn layer_norm(
+        &self,
+        x: &CpuTensor,
+        affine: Option<(&HostTensor, &HostTensor)>,
+    ) -> Result<CpuTensor, BackendError> {
         ops::layer_norm(x, affine, 1e-5)
     }
 
     fn avg_pool2(&self, x: &CpuTensor) -> Result<CpuTensor, BackendError> {
         if x.shape[2] % 2 != 0 || x.shape[3] % 2 != 0 {
-            return Err(BackendError::Shape(format!("2x2 pooling of odd size {:?}", x.shape)));
+            return Err(BackendError::Shape(format!(
+                "2x2 pooling of odd size {:?}",
+                x.shape
+            )));
         }
         Ok(ops::avg_pool2(x))
     }
@@ -229,23 +297,43 @@ impl Backend for CpuBackend {
         Ok(ops::upsample_bilinear2(x))
     }
 
-    fn gate_mix(&self, mut out: CpuTensor, gate: &CpuTensor, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
+    fn gate_mix(
+        &self,
+        mut out: CpuTensor,
+        gate: &CpuTensor,
+        a: &CpuTensor,
+        b: &CpuTensor,
+    ) -> Result<CpuTensor, BackendError> {
         same_shape(&out, gate, "gate_mix")?;
         same_shape(&out, a, "gate_mix")?;
         same_shape(&out, b, "gate_mix")?;
-        out.data.par_iter_mut().zip(&gate.data).zip(&a.data).zip(&b.data).for_each(|(((o, &g), &x), &y)| {
-            let g = g.clamp(0.01, 0.99);
-            *o += g * x + (1.0 - g) * y;
-        });
+        out.data
+            .par_iter_mut()
+            .zip(&gate.data)
+            .zip(&a.data)
+            .zip(&b.data)
+            .for_each(|(((o, &g), &x), &y)| {
+                let g = g.clamp(0.01, 0.99);
+                *o += g * x + (1.0 - g) * y;
+            });
         Ok(out)
     }
 
-    fn gru_mix(&self, mut h: CpuTensor, z: &CpuTensor, q: &CpuTensor) -> Result<CpuTensor, BackendError> {
+    fn gru_mix(
+        &self,
+        mut h: CpuTensor,
+        z: &CpuTensor,
+        q: &CpuTensor,
+    ) -> Result<CpuTensor, BackendError> {
         same_shape(&h, z, "gru_mix")?;
         same_shape(&h, q, "gru_mix")?;
-        h.data.par_iter_mut().zip(&z.data).zip(&q.data).for_each(|((hv, &zv), &qv)| {
-            *hv = (1.0 - zv) * *hv + zv * qv;
-        });
+        h.data
+            .par_iter_mut()
+            .zip(&z.data)
+            .zip(&q.data)
+            .for_each(|((hv, &zv), &qv)| {
+                *hv = (1.0 - zv) * *hv + zv * qv;
+            });
         Ok(h)
     }
 
@@ -270,11 +358,20 @@ impl Backend for CpuBackend {
         matching::global_matching(left, right, allow_negative, keep_probability, pinned)
     }
 
-    fn correlation(&self, left: &CpuTensor, right: &CpuTensor, disparity: &CpuTensor) -> Result<(CpuTensor, CpuTensor), BackendError> {
+    fn correlation(
+        &self,
+        left: &CpuTensor,
+        right: &CpuTensor,
+        disparity: &CpuTensor,
+    ) -> Result<(CpuTensor, CpuTensor), BackendError> {
         matching::correlation(left, right, disparity)
     }
 
-    fn global_refine_input(&self, disparity: &CpuTensor, confidence: &CpuTensor) -> Result<(CpuTensor, CpuTensor), BackendError> {
+    fn global_refine_input(
+        &self,
+        disparity: &CpuTensor,
+        confidence: &CpuTensor,
+    ) -> Result<(CpuTensor, CpuTensor), BackendError> {
         let [h, w] = single_channel(disparity, "global refine")?;
         same_shape(disparity, confidence, "global refine")?;
         let plane = h * w;
@@ -305,16 +402,35 @@ impl Backend for CpuBackend {
                 m * disparity.data[i] + (1.0 - m) * update.data[i]
             })
             .collect();
-        let out = raw.iter().map(|&d| if clamp { d.max(0.0) } else { d }).collect();
-        Ok((CpuTensor { shape: disparity.shape, data: raw }, CpuTensor { shape: disparity.shape, data: out }))
+        let out = raw
+            .iter()
+            .map(|&d| if clamp { d.max(0.0) } else { d })
+            .collect();
+        Ok((
+            CpuTensor {
+                shape: disparity.shape,
+                data: raw,
+            },
+            CpuTensor {
+                shape: disparity.shape,
+                data: out,
+            },
+        ))
     }
 
-    fn confidence_logits(&self, confidence: &CpuTensor, occlusion: &CpuTensor) -> Result<CpuTensor, BackendError> {
+    fn confidence_logits(
+        &self,
+        confidence: &CpuTensor,
+        occlusion: &CpuTensor,
+    ) -> Result<CpuTensor, BackendError> {
         let [h, w] = single_channel(confidence, "confidence logits")?;
         same_shape(confidence, occlusion, "confidence logits")?;
         let mut data: Vec<f32> = confidence.data.iter().map(|&c| logit(c, 0.01)).collect();
         data.extend(occlusion.data.iter().map(|&o| logit(o, 0.01)));
-        Ok(CpuTensor { shape: [1, 2, h, w], data })
+        Ok(CpuTensor {
+            shape: [1, 2, h, w],
+            data,
+        })
     }
 
     fn local_update(
@@ -328,7 +444,9 @@ impl Backend for CpuBackend {
         let [h, w] = single_channel(disparity, "local update")?;
         same_shape(disparity, delta, "local update")?;
         if conf_occ_update.shape != [1, 2, h, w] || logits.shape != [1, 2, h, w] {
-            return Err(BackendError::Shape("local update: confidence/occlusion maps".into()));
+            return Err(BackendError::Shape(
+                "local update: confidence/occlusion maps".into(),
+            ));
         }
         let plane = h * w;
         let mut step = LocalStep {

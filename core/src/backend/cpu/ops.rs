@@ -3,8 +3,8 @@
 
 use rayon::prelude::*;
 
-use super::gemm::{MatMut, MatRef, matmul};
 use super::CpuTensor;
+use super::gemm::{MatMut, MatRef, matmul};
 use crate::backend::{Activation, BackendError};
 use crate::tensor::HostTensor;
 
@@ -53,26 +53,36 @@ fn bias_and_activation(data: &mut [f32], plane: usize, bias: Option<&[f32]>, act
     if plane == 0 {
         return;
     }
-    data.par_chunks_mut(plane).enumerate().for_each(|(ch, row)| {
-        let b = bias.map_or(0.0, |b| b[ch % b.len()]);
-        for v in row.iter_mut() {
-            *v = activate(*v + b, act);
-        }
-    });
+    data.par_chunks_mut(plane)
+        .enumerate()
+        .for_each(|(ch, row)| {
+            let b = bias.map_or(0.0, |b| b[ch % b.len()]);
+            for v in row.iter_mut() {
+                *v = activate(*v + b, act);
+            }
+        });
 }
 
 fn check_weight(w: &HostTensor, dims: usize, what: &str) -> Result<(), BackendError> {
     if w.shape.len() != dims {
-        return Err(BackendError::Shape(format!("{what}: weight of rank {} (want {dims})", w.shape.len())));
+        return Err(BackendError::Shape(format!(
+            "{what}: weight of rank {} (want {dims})",
+            w.shape.len()
+        )));
     }
     Ok(())
 }
 
-fn bias_slice<'a>(b: Option<&'a HostTensor>, n: usize, what: &str) -> Result<Option<&'a [f32]>, BackendError> {
+fn bias_slice<'a>(
+    b: Option<&'a HostTensor>,
+    n: usize,
+    what: &str,
+) -> Result<Option<&'a [f32]>, BackendError> {
     match b {
-        Some(b) if b.data.len() != n => {
-            Err(BackendError::Shape(format!("{what}: bias of {} values for {n} channels", b.data.len())))
-        }
+        Some(b) if b.data.len() != n => Err(BackendError::Shape(format!(
+            "{what}: bias of {} values for {n} channels",
+            b.data.len()
+        ))),
         Some(b) => Ok(Some(&b.data)),
         None => Ok(None),
     }
@@ -91,11 +101,16 @@ pub(crate) fn conv2d(
     let [n, ci, h, wd] = x.shape;
     let (co, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
     if w.shape[1] != ci {
-        return Err(BackendError::Shape(format!("conv2d: input has {ci} channels, weight {:?}", w.shape)));
+        return Err(BackendError::Shape(format!(
+            "conv2d: input has {ci} channels, weight {:?}",
+            w.shape
+        )));
     }
     let bias = bias_slice(b, co, "conv2d")?;
     if h + 2 * pad.0 < kh || wd + 2 * pad.1 < kw || stride == 0 {
-        return Err(BackendError::Shape(format!("conv2d: input {h}x{wd} too small for kernel {kh}x{kw}")));
+        return Err(BackendError::Shape(format!(
+            "conv2d: input {h}x{wd} too small for kernel {kh}x{kw}"
+        )));
     }
     let ho = (h + 2 * pad.0 - kh) / stride + 1;
     let wo = (wd + 2 * pad.1 - kw) / stride + 1;
@@ -104,12 +119,22 @@ pub(crate) fn conv2d(
     let wmat = MatRef::row_major(&w.data, co, k);
     let pointwise = kh == 1 && kw == 1 && stride == 1 && pad == (0, 0);
     let band_rows = (IM2COL_BUDGET / (k * wo).max(1)).clamp(1, ho.max(1));
-    let mut cols = if pointwise { Vec::new() } else { vec![0.0f32; k * band_rows * wo] };
+    let mut cols = if pointwise {
+        Vec::new()
+    } else {
+        vec![0.0f32; k * band_rows * wo]
+    };
     for img in 0..n {
         let xin = &x.data[img * ci * h * wd..(img + 1) * ci * h * wd];
         let dst = &mut out.data[img * co * ho * wo..(img + 1) * co * ho * wo];
         if pointwise {
-            matmul(wmat, MatRef::row_major(xin, ci, h * wd), MatMut::row_major(dst, co, ho * wo), false, threads());
+            matmul(
+                wmat,
+                MatRef::row_major(xin, ci, h * wd),
+                MatMut::row_major(dst, co, ho * wo),
+                false,
+                threads(),
+            );
             continue;
         }
         let mut y0 = 0;
@@ -132,7 +157,11 @@ pub(crate) fn conv2d(
                     let src = &plane[iy as usize * wd..(iy as usize + 1) * wd];
                     // Output columns whose input column ox·s + kx − pw lies inside the row.
                     let first = pad.1.saturating_sub(kx).div_ceil(stride).min(wo);
-                    let last = if wd + pad.1 > kx { ((wd - 1 + pad.1 - kx) / stride + 1).min(wo) } else { 0 };
+                    let last = if wd + pad.1 > kx {
+                        ((wd - 1 + pad.1 - kx) / stride + 1).min(wo)
+                    } else {
+                        0
+                    };
                     let last = last.max(first);
                     out_row[..first].fill(0.0);
                     out_row[last..].fill(0.0);
@@ -143,7 +172,8 @@ pub(crate) fn conv2d(
                     if stride == 1 {
                         out_row[first..last].copy_from_slice(&src[ix0..ix0 + (last - first)]);
                     } else {
-                        for (v, ix) in out_row[first..last].iter_mut().zip((ix0..).step_by(stride)) {
+                        for (v, ix) in out_row[first..last].iter_mut().zip((ix0..).step_by(stride))
+                        {
                             *v = src[ix];
                         }
                     }
@@ -157,7 +187,13 @@ pub(crate) fn conv2d(
                 row_stride: ho * wo,
                 col_stride: 1,
             };
-            matmul(wmat, MatRef::row_major(cols, k, npix), band, false, threads());
+            matmul(
+                wmat,
+                MatRef::row_major(cols, k, npix),
+                band,
+                false,
+                threads(),
+            );
             y0 += rows;
         }
     }
@@ -180,11 +216,16 @@ pub(crate) fn conv_transpose2d(
     let [n, ci, h, wd] = x.shape;
     let (co, kh, kw) = (w.shape[1], w.shape[2], w.shape[3]);
     if w.shape[0] != ci {
-        return Err(BackendError::Shape(format!("conv_transpose2d: input has {ci} channels, weight {:?}", w.shape)));
+        return Err(BackendError::Shape(format!(
+            "conv_transpose2d: input has {ci} channels, weight {:?}",
+            w.shape
+        )));
     }
     if stride == 1 {
         if pad >= kh || pad >= kw {
-            return Err(BackendError::Unsupported(format!("conv_transpose2d: padding {pad} for kernel {kh}x{kw}")));
+            return Err(BackendError::Unsupported(format!(
+                "conv_transpose2d: padding {pad} for kernel {kh}x{kw}"
+            )));
         }
         // y[o] = Σ x[i] w[i,o,k] at o = i + k - pad: a convolution with the
         // kernel flipped, channels swapped and padding k-1-pad.
@@ -214,21 +255,29 @@ pub(crate) fn conv_transpose2d(
     let mut tmp = vec![0.0f32; taps * h * wd];
     for img in 0..n {
         let xin = &x.data[img * ci * h * wd..(img + 1) * ci * h * wd];
-        matmul(wt, MatRef::row_major(xin, ci, h * wd), MatMut::row_major(&mut tmp, taps, h * wd), false, threads());
+        matmul(
+            wt,
+            MatRef::row_major(xin, ci, h * wd),
+            MatMut::row_major(&mut tmp, taps, h * wd),
+            false,
+            threads(),
+        );
         let dst = &mut out.data[img * co * ho * wo..(img + 1) * co * ho * wo];
-        dst.par_chunks_mut(ho * wo).enumerate().for_each(|(o, plane)| {
-            for dy in 0..kh {
-                for dx in 0..kw {
-                    let src = &tmp[((o * kh + dy) * kw + dx) * h * wd..][..h * wd];
-                    for y in 0..h {
-                        let row = &mut plane[(y * stride + dy) * wo..][..wo];
-                        for xx in 0..wd {
-                            row[xx * stride + dx] = src[y * wd + xx];
+        dst.par_chunks_mut(ho * wo)
+            .enumerate()
+            .for_each(|(o, plane)| {
+                for dy in 0..kh {
+                    for dx in 0..kw {
+                        let src = &tmp[((o * kh + dy) * kw + dx) * h * wd..][..h * wd];
+                        for y in 0..h {
+                            let row = &mut plane[(y * stride + dy) * wo..][..wo];
+                            for xx in 0..wd {
+                                row[xx * stride + dx] = src[y * wd + xx];
+                            }
                         }
                     }
                 }
-            }
-        });
+            });
     }
     bias_and_activation(&mut out.data, ho * wo, bias, act);
     Ok(out)
@@ -244,23 +293,32 @@ pub(crate) fn group_norm(
 ) -> Result<CpuTensor, BackendError> {
     let [n, c, h, w] = x.shape;
     if groups == 0 || c % groups != 0 || weight.data.len() != c || bias.data.len() != c {
-        return Err(BackendError::Shape(format!("group_norm: {c} channels, {groups} groups")));
+        return Err(BackendError::Shape(format!(
+            "group_norm: {c} channels, {groups} groups"
+        )));
     }
     let per = c / groups * h * w;
     let cg = c / groups;
-    x.data.par_chunks_mut(per).enumerate().for_each(|(idx, chunk)| {
-        let g = idx % groups;
-        let mean = chunk.iter().map(|&v| v as f64).sum::<f64>() / per as f64;
-        let var = chunk.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / per as f64;
-        let inv = 1.0 / (var + eps).sqrt();
-        for (ci, plane) in chunk.chunks_mut(h * w).enumerate() {
-            let ch = g * cg + ci;
-            let (gw, gb) = (weight.data[ch] as f64, bias.data[ch] as f64);
-            for v in plane {
-                *v = ((*v as f64 - mean) * inv * gw + gb) as f32;
+    x.data
+        .par_chunks_mut(per)
+        .enumerate()
+        .for_each(|(idx, chunk)| {
+            let g = idx % groups;
+            let mean = chunk.iter().map(|&v| v as f64).sum::<f64>() / per as f64;
+            let var = chunk
+                .iter()
+                .map(|&v| (v as f64 - mean).powi(2))
+                .sum::<f64>()
+                / per as f64;
+            let inv = 1.0 / (var + eps).sqrt();
+            for (ci, plane) in chunk.chunks_mut(h * w).enumerate() {
+                let ch = g * cg + ci;
+                let (gw, gb) = (weight.data[ch] as f64, bias.data[ch] as f64);
+                for v in plane {
+                    *v = ((*v as f64 - mean) * inv * gw + gb) as f32;
+                }
             }
-        }
-    });
+        });
     let _ = n;
     Ok(x)
 }
@@ -275,7 +333,10 @@ pub(crate) fn layer_norm(
     if let Some((g, b)) = affine
         && (g.data.len() != c || b.data.len() != c)
     {
-        return Err(BackendError::Shape(format!("layer_norm: affine of {} for {c} channels", g.data.len())));
+        return Err(BackendError::Shape(format!(
+            "layer_norm: affine of {} for {c} channels",
+            g.data.len()
+        )));
     }
     let mut out = CpuTensor::zeros(x.shape);
     let hw = h * w;
@@ -308,7 +369,8 @@ pub(crate) fn layer_norm(
                 *s = 1.0 / (*s / c as f64 + eps).sqrt();
             }
             for ch in 0..c {
-                let (g, b) = affine.map_or((1.0, 0.0), |(g, b)| (g.data[ch] as f64, b.data[ch] as f64));
+                let (g, b) =
+                    affine.map_or((1.0, 0.0), |(g, b)| (g.data[ch] as f64, b.data[ch] as f64));
                 let row = &src[ch * hw + p0..ch * hw + p0 + len];
                 for (i, &v) in row.iter().enumerate() {
                     let y = ((v as f64 - mean[i]) * var[i] * g + b) as f32;
@@ -339,18 +401,21 @@ pub(crate) fn avg_pool2(x: &CpuTensor) -> CpuTensor {
     let [n, c, h, w] = x.shape;
     let (ho, wo) = (h / 2, w / 2);
     let mut out = CpuTensor::zeros([n, c, ho, wo]);
-    out.data.par_chunks_mut((ho * wo).max(1)).enumerate().for_each(|(plane, dst)| {
-        let src = &x.data[plane * h * w..(plane + 1) * h * w];
-        for y in 0..ho {
-            for xx in 0..wo {
-                let s = src[2 * y * w + 2 * xx]
-                    + src[2 * y * w + 2 * xx + 1]
-                    + src[(2 * y + 1) * w + 2 * xx]
-                    + src[(2 * y + 1) * w + 2 * xx + 1];
-                dst[y * wo + xx] = s * 0.25;
+    out.data
+        .par_chunks_mut((ho * wo).max(1))
+        .enumerate()
+        .for_each(|(plane, dst)| {
+            let src = &x.data[plane * h * w..(plane + 1) * h * w];
+            for y in 0..ho {
+                for xx in 0..wo {
+                    let s = src[2 * y * w + 2 * xx]
+                        + src[2 * y * w + 2 * xx + 1]
+                        + src[(2 * y + 1) * w + 2 * xx]
+                        + src[(2 * y + 1) * w + 2 * xx + 1];
+                    dst[y * wo + xx] = s * 0.25;
+                }
             }
-        }
-    });
+        });
     out
 }
 
@@ -369,25 +434,33 @@ pub(crate) fn upsample_bilinear2(x: &CpuTensor) -> CpuTensor {
     let (ho, wo) = (h * 2, w * 2);
     let mut out = CpuTensor::zeros([n, c, ho, wo]);
     let xt: Vec<_> = (0..wo).map(|o| upsample_taps(o, w)).collect();
-    out.data.par_chunks_mut(ho * wo).enumerate().for_each(|(plane, dst)| {
-        let src = &x.data[plane * h * w..(plane + 1) * h * w];
-        for oy in 0..ho {
-            let (y0, y1, fy) = upsample_taps(oy, h);
-            for (ox, &(x0, x1, fx)) in xt.iter().enumerate() {
-                let top = src[y0 * w + x0] * (1.0 - fx) + src[y0 * w + x1] * fx;
-                let bot = src[y1 * w + x0] * (1.0 - fx) + src[y1 * w + x1] * fx;
-                dst[oy * wo + ox] = top * (1.0 - fy) + bot * fy;
+    out.data
+        .par_chunks_mut(ho * wo)
+        .enumerate()
+        .for_each(|(plane, dst)| {
+            let src = &x.data[plane * h * w..(plane + 1) * h * w];
+            for oy in 0..ho {
+                let (y0, y1, fy) = upsample_taps(oy, h);
+                for (ox, &(x0, x1, fx)) in xt.iter().enumerate() {
+                    let top = src[y0 * w + x0] * (1.0 - fx) + src[y0 * w + x1] * fx;
+                    let bot = src[y1 * w + x0] * (1.0 - fx) + src[y1 * w + x1] * fx;
+                    dst[oy * wo + ox] = top * (1.0 - fy) + bot * fy;
+                }
             }
-        }
-    });
+        });
     out
 }
 
 /// Channel concatenation of tensors with equal batch and spatial size.
 pub(crate) fn concat_channels(parts: &[&CpuTensor]) -> Result<CpuTensor, BackendError> {
-    let first = parts.first().ok_or_else(|| BackendError::Shape("concat of nothing".into()))?;
+    let first = parts
+        .first()
+        .ok_or_else(|| BackendError::Shape("concat of nothing".into()))?;
     let [n, _, h, w] = first.shape;
-    if parts.iter().any(|p| p.shape[0] != n || p.shape[2] != h || p.shape[3] != w) {
+    if parts
+        .iter()
+        .any(|p| p.shape[0] != n || p.shape[2] != h || p.shape[3] != w)
+    {
         let shapes: Vec<_> = parts.iter().map(|p| p.shape).collect();
         return Err(BackendError::Shape(format!("concat of {shapes:?}")));
     }
@@ -399,5 +472,8 @@ pub(crate) fn concat_channels(parts: &[&CpuTensor]) -> Result<CpuTensor, Backend
             data.extend_from_slice(&p.data[img * per..(img + 1) * per]);
         }
     }
-    Ok(CpuTensor { shape: [n, c, h, w], data })
+    Ok(CpuTensor {
+        shape: [n, c, h, w],
+        data,
+    })
 }
