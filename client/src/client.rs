@@ -149,7 +149,7 @@ impl Client {
             .response_payload_alignment(alignment)
             .open()
             .map_err(|e| {
-                let detail = dbg(&e);
+                let detail = dbg(e);
                 if detail.contains("DoesNotExist") {
                     no_daemon()
                 } else if detail.contains("Incompatible") {
@@ -182,7 +182,7 @@ impl Client {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .create()
             .map_err(|e| {
-                let detail = dbg(&e);
+                let detail = dbg(e);
                 if detail.contains("ExceedsMaxSupportedClients") {
                     ConnectError::TooManyClients {
                         service: service_name.clone(),
@@ -199,7 +199,7 @@ impl Client {
                 .event()
                 .open()
                 .map_err(|e| {
-                    if dbg(&e).contains("DoesNotExist") {
+                    if dbg(e).contains("DoesNotExist") {
                         no_daemon()
                     } else {
                         ConnectError::Ipc {
@@ -278,7 +278,7 @@ impl Client {
             });
         }
         let mut request = self.port.loan_slice(payload_len).map_err(|e| {
-            let detail = dbg(&e);
+            let detail = dbg(e);
             if detail.contains("ExceedsMaxLoans") || detail.contains("ExceedsMaxActive") {
                 SubmitError::TooManyInFlight
             } else {
@@ -430,7 +430,7 @@ impl<'c> Frame<'c> {
         let request_id = self.request_id();
         let sent_at = Instant::now();
         let inner = self.request.send().map_err(|e| {
-            let detail = dbg(&e);
+            let detail = dbg(e);
             if detail.contains("ExceedsMaxActiveRequests") {
                 SubmitError::TooManyInFlight
             } else {

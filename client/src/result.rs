@@ -78,7 +78,7 @@ impl DepthResult {
                 return bad(format!("plane offset {offset}, expected {expected}"));
             }
         }
-        if payload.len() < layout.total_len || payload.as_ptr() as usize % 4 != 0 {
+        if payload.len() < layout.total_len || !(payload.as_ptr() as usize).is_multiple_of(4) {
             return bad(format!(
                 "payload of {} bytes for {}x{}",
                 payload.len(),

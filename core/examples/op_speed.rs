@@ -1,3 +1,4 @@
+#![allow(clippy::unwrap_used)]
 //! Throughput of the CPU backend's convolution shapes that dominate the network.
 use s2m2_core::backend::{Activation, Backend};
 use s2m2_core::{CpuBackend, HostTensor};

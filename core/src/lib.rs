@@ -1,3 +1,4 @@
+#![cfg_attr(test, allow(clippy::unwrap_used))]
 //! s2m2-core: the S²M² stereo network (NETWORK.md), its backends, checkpoint
 //! loading and image I/O. Knows nothing of IPC.
 

@@ -121,6 +121,11 @@ pub struct Done {
     pub result: Result<EngineTimes, EngineFailure>,
 }
 
+/// The engine worker has stopped and takes no more jobs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the engine worker has stopped")]
+pub struct EngineStopped;
+
 /// The worker thread's handle.
 #[derive(Debug)]
 pub struct EngineWorker {
@@ -180,12 +185,12 @@ impl EngineWorker {
         }
     }
 
-    /// Hands a job to the worker (which takes one at a time). Gives the job
-    /// back if the worker has stopped.
-    pub fn submit(&self, job: Job) -> Result<(), Job> {
+    /// Hands a job to the worker (which takes one at a time). Fails, dropping
+    /// the job, if the worker has stopped.
+    pub fn submit(&self, job: Job) -> Result<(), EngineStopped> {
         match &self.jobs {
-            Some(tx) => tx.send(job).map_err(|e| e.into_inner()),
-            None => Err(job),
+            Some(tx) => tx.send(job).map_err(|_| EngineStopped),
+            None => Err(EngineStopped),
         }
     }
 

@@ -84,10 +84,15 @@ impl<K: PartialEq + Copy, T> Scheduler<K, T> {
     /// work gets one item before any gets a second.
     pub fn pop(&mut self) -> Option<(K, T)> {
         let n = self.lanes.len();
+        if n == 0 {
+            return None;
+        }
         for step in 0..n {
             let i = (self.cursor + step) % n;
             if let Some(item) = self.lanes[i].items.pop_front() {
-                self.cursor = (i + 1) % n;
+                // Not wrapped: a lane added before the next pop (at index n)
+                // then comes next, before lane 0 gets a second turn.
+                self.cursor = i + 1;
                 return Some((self.lanes[i].key, item));
             }
         }
@@ -114,9 +119,7 @@ impl<K: PartialEq + Copy, T> Scheduler<K, T> {
     /// Forgets lanes that are empty and whose key `keep` refuses (clients gone).
     pub fn prune_lanes(&mut self, mut keep: impl FnMut(&K) -> bool) {
         self.lanes.retain(|l| !l.items.is_empty() || keep(&l.key));
-        if self.cursor >= self.lanes.len() {
-            self.cursor = 0;
-        }
+        self.cursor = self.cursor.min(self.lanes.len());
     }
 
     /// Everything still waiting, lane by lane (shutdown).

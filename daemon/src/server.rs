@@ -197,6 +197,10 @@ impl Daemon {
             .max_response_buffer_size(1)
             .max_borrowed_responses_per_pending_response(1)
             .enable_fire_and_forget_requests(false)
+            // Outstanding requests are already bounded per client; a full
+            // response buffer cannot happen with one response per request.
+            .enable_safe_overflow_for_requests(true)
+            .enable_safe_overflow_for_responses(true)
             .open_or_create()
             .map_err(|e| incompatible(&names.request, format!("{e:?}")))?;
         let server = service
@@ -253,6 +257,8 @@ impl Daemon {
             .history_size(1)
             .subscriber_max_buffer_size(1)
             .subscriber_max_borrowed_samples(1)
+            // A slow reader gets the newest report, never blocks the daemon.
+            .enable_safe_overflow(true)
             .open_or_create()
             .map_err(|e| incompatible(&names.status, format!("{e:?}")))?;
         let status_publisher = status_service
@@ -296,7 +302,7 @@ impl Daemon {
 
     /// The iceoryx2 name of the service the engine wakes this thread through.
     pub fn wake_service(&self) -> ServiceName {
-        self.names.request_event.clone()
+        self.names.request_event
     }
 
     /// Serves until SIGINT or SIGTERM, then shuts down cleanly.

@@ -90,6 +90,7 @@ pub fn monotonic_now_ns() -> u64 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use iceoryx2::prelude::SemanticString;

@@ -755,6 +755,7 @@ fn cli_status_bench_and_stream_against_a_daemon() {
         "features",
         "local_refinement",
         "daemon_total",
+        "daemon_handoff",
         "round_trip",
         "transport_overhead",
     ] {

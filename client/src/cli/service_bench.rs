@@ -207,9 +207,12 @@ fn percentiles(values: &mut [u64]) -> [u64; 4] {
     [rank(0.50), rank(0.90), rank(0.99), values[values.len() - 1]]
 }
 
-/// The rows of the table: name and the value of one sample.
-fn metrics() -> Vec<(&'static str, Box<dyn Fn(&Sample) -> u64>)> {
-    let mut rows: Vec<(&'static str, Box<dyn Fn(&Sample) -> u64>)> = vec![
+/// One row of the table: its name and how to read it off a sample.
+type Metric = (&'static str, Box<dyn Fn(&Sample) -> u64>);
+
+/// The rows of the table.
+fn metrics() -> Vec<Metric> {
+    let mut rows: Vec<Metric> = vec![
         ("fill (client)", Box::new(|s: &Sample| s.fill_ns)),
         ("queue", Box::new(|s: &Sample| s.queue_ns)),
         ("padding", Box::new(|s: &Sample| s.upload_ns)),
@@ -222,6 +225,15 @@ fn metrics() -> Vec<(&'static str, Box<dyn Fn(&Sample) -> u64>)> {
     }
     rows.push(("output", Box::new(|s: &Sample| s.download_ns)));
     rows.push(("daemon total", Box::new(|s: &Sample| s.daemon_total_ns)));
+    // Daemon-side time that is neither queueing nor engine work: receive,
+    // validate, loan, hand-off to the worker and back, send.
+    rows.push((
+        "daemon handoff",
+        Box::new(|s: &Sample| {
+            let engine: u64 = s.upload_ns + s.stages_ns.iter().sum::<u64>() + s.download_ns;
+            s.daemon_total_ns.saturating_sub(s.queue_ns + engine)
+        }),
+    ));
     rows.push(("round trip", Box::new(|s: &Sample| s.round_trip_ns)));
     rows.push((
         "transport overhead",

@@ -38,7 +38,10 @@ fn defaults() {
 #[test]
 fn example_parses_validates_and_shows_the_defaults() {
     let c = DaemonConfig::from_toml_str(EXAMPLE).unwrap();
-    assert_eq!(c, DaemonConfig::new("checkpoints/CH256NTR3.pth"));
+    assert_eq!(
+        c,
+        DaemonConfig::new("../core/tests/fixtures/tiny/weights.pth")
+    );
     let table: toml::Table = toml::from_str(EXAMPLE).unwrap();
     let keys: Vec<&str> = table.keys().map(String::as_str).collect();
     let mut expected = KEYS.to_vec();
@@ -53,7 +56,14 @@ fn example_parses_validates_and_shows_the_defaults() {
 fn from_file_resolves_a_relative_checkpoint_next_to_the_file() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
     let c = DaemonConfig::from_file(dir.join("s2m2d.example.toml")).unwrap();
-    assert_eq!(c.checkpoint, dir.join("checkpoints/CH256NTR3.pth"));
+    assert_eq!(
+        c.checkpoint,
+        dir.join("../core/tests/fixtures/tiny/weights.pth")
+    );
+    assert!(
+        c.checkpoint.is_file(),
+        "the example points at the bundled checkpoint"
+    );
 
     let tmp = std::env::temp_dir().join(format!("s2m2d-config-test-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();

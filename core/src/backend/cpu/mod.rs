@@ -284,7 +284,7 @@ impl Backend for CpuBackend {
     }
 
     fn avg_pool2(&self, x: &CpuTensor) -> Result<CpuTensor, BackendError> {
-        if x.shape[2] % 2 != 0 || x.shape[3] % 2 != 0 {
+        if !x.shape[2].is_multiple_of(2) || !x.shape[3].is_multiple_of(2) {
             return Err(BackendError::Shape(format!(
                 "2x2 pooling of odd size {:?}",
                 x.shape
