@@ -102,6 +102,7 @@ fn infer_motorcycle_writes_every_format() {
     let weights = tiny_weights();
     let common = [
         "infer",
+        "--local",
         "--model",
         path_str(&weights),
         "--left",
@@ -134,7 +135,6 @@ fn infer_motorcycle_writes_every_format() {
     assert!(stdout(&out).is_empty(), "stdout: {}", stdout(&out));
 
     let out = s2m2(common.iter().copied().chain([
-        "--local",
         "--iters",
         "1",
         "--out-disparity",
@@ -212,6 +212,7 @@ fn infer_small_synthetic_pair() {
     write_test_png(&right, 70, 45, 4);
     let out = s2m2([
         "infer",
+        "--local",
         "--model",
         path_str(&tiny_weights()),
         "--left",
@@ -244,6 +245,7 @@ fn infer_errors() {
     let run = |model: &Path, right: &Path, extra: &[&str]| {
         let mut args = vec![
             "infer",
+            "--local",
             "--model",
             path_str(model),
             "--left",
@@ -284,6 +286,18 @@ fn infer_errors() {
     std::fs::write(&not_a_model, b"hello").expect("write junk");
     let out = run(&not_a_model, &right, &[]);
     assert_fails_with(&out, &["not-a-model.pth", "not a checkpoint"]);
+
+    let out = s2m2([
+        "infer",
+        "--local",
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--out-disparity",
+        path_str(&disp),
+    ]);
+    assert_fails_with(&out, &["--local needs --model"]);
 
     assert!(!disp.exists(), "no output on failure");
 }

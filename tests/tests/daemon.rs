@@ -840,3 +840,54 @@ fn cli_without_a_daemon_says_so() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no s2m2 daemon"));
     s2m2_tests::daemon::remove_prefix_files(&prefix);
 }
+
+#[test]
+fn a_request_past_its_deadline_is_answered_expired_without_computing() {
+    let prefix = unique_prefix("deadline");
+    let _daemon = Daemon::start(&prefix, &[]);
+    let (a, b) = (client(&prefix), client(&prefix));
+    let (bl, br) = pair(448, 320);
+    let busy = a
+        .submit_copy(
+            &bl,
+            &br,
+            448,
+            320,
+            PixelFormat::Rgb8,
+            &SubmitOptions::default(),
+        )
+        .expect("submit");
+    assert!(wait_until(Duration::from_secs(10), || status(&prefix).engine_busy));
+    let (sl, sr) = pair(64, 32);
+    let hurried = SubmitOptions {
+        deadline: Some(Duration::from_millis(1)),
+        ..SubmitOptions::default()
+    };
+    let late = b
+        .submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &hurried)
+        .expect("submit");
+    match late.wait(WAIT) {
+        Err(WaitError::Rejected { status, .. }) => assert_eq!(status, Status::Expired),
+        other => panic!("expected expired, got {other:?}"),
+    }
+    assert_eq!(
+        busy.wait(WAIT)
+            .expect("busy one finishes")
+            .header()
+            .status(),
+        Ok(Status::Ok)
+    );
+    // A generous deadline is met.
+    let relaxed = SubmitOptions {
+        deadline: Some(Duration::from_secs(60)),
+        ..SubmitOptions::default()
+    };
+    let ok = b
+        .submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &relaxed)
+        .expect("submit")
+        .wait(WAIT)
+        .expect("in time");
+    assert_eq!(ok.header().status(), Ok(Status::Ok));
+    let s = status(&prefix);
+    assert_eq!((s.totals.expired, s.totals.answered), (1, 2));
+}
