@@ -414,6 +414,16 @@ impl Daemon {
 
     /// Removes dead nodes and forgets requests whose client has gone.
     fn cleanup(&mut self) {
+        let idle = self.service.dynamic_config().number_of_clients() == 0
+            && self.scheduler.is_empty()
+            && self.in_flight.is_none()
+            && self.clients.is_empty();
+        if idle {
+            // Nobody to look after: skip the scan of the node registry, so
+            // that an idle daemon really uses no CPU. A client that dies
+            // still counts as a client until it is cleaned up.
+            return;
+        }
         let state = self.node.try_cleanup_dead_nodes();
         if state.cleanups > 0 {
             tracing::info!(
