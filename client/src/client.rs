@@ -110,23 +110,25 @@ fn dbg(e: impl std::fmt::Debug) -> String {
     format!("{e:?}")
 }
 
+/// A node in `prefix` that leaves SIGINT/SIGTERM to the application; on
+/// error, what failed and why.
+pub(crate) fn client_node(prefix: &str) -> Result<Node<Svc>, (&'static str, String)> {
+    let config = iceoryx2_config(prefix).map_err(|e| ("configuration", e.to_string()))?;
+    NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| ("creating the node", dbg(e)))
+}
+
 impl Client {
     /// Opens the daemon's services. Fails with [`ConnectError::NoDaemon`]
     /// when no daemon serves them.
     pub fn connect(options: &ClientOptions) -> Result<Client, ConnectError> {
         let service_name = request_service_name(&options.service);
         let ipc = |what| move |detail| ConnectError::Ipc { what, detail };
-        let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| ConnectError::Ipc {
-            what: "configuration",
-            detail: e.to_string(),
-        })?;
-        let node = NodeBuilder::new()
-            .config(&config)
-            // Leave SIGINT/SIGTERM to the application.
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Svc>()
-            .map_err(dbg)
-            .map_err(ipc("creating the node"))?;
+        let node = client_node(&options.ipc_prefix)
+            .map_err(|(what, detail)| ConnectError::Ipc { what, detail })?;
         let no_daemon = || ConnectError::NoDaemon {
             service: service_name.clone(),
             prefix: options.ipc_prefix.clone(),

@@ -13,7 +13,7 @@
 //! left.fill(128);
 //! right.fill(128);
 //! let pending = frame.submit(&SubmitOptions::default())?;
-//! let result = pending.wait(&client, Duration::from_secs(30))?;
+//! let result = pending.wait(Duration::from_secs(30))?;
 //! let disparity: &[f32] = result.disparity().unwrap_or(&[]);
 //! println!("{} values, {:?}", disparity.len(), result.header().timings);
 //! # Ok(())

@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use s2m2_schemas::{StatusReport, iceoryx2_config, status_service_name};
+use s2m2_schemas::{StatusReport, status_service_name};
 
 use crate::client::ClientOptions;
 
@@ -33,16 +33,8 @@ pub fn read_status(
 ) -> Result<StatusReport, StatusError> {
     let name = status_service_name(&options.service);
     let ipc = |what| move |e: String| StatusError::Ipc { what, detail: e };
-    let config = iceoryx2_config(&options.ipc_prefix).map_err(|e| StatusError::Ipc {
-        what: "configuration",
-        detail: e.to_string(),
-    })?;
-    let node = NodeBuilder::new()
-        .config(&config)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(|e| format!("{e:?}"))
-        .map_err(ipc("creating the node"))?;
+    let node = crate::client::client_node(&options.ipc_prefix)
+        .map_err(|(what, detail)| StatusError::Ipc { what, detail })?;
     let service_name = ServiceName::new(&name)
         .map_err(|e| format!("{e:?}"))
         .map_err(ipc("service name"))?;

@@ -413,12 +413,14 @@ fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
     (results, status(&prefix))
 }
 
-fn overload_with(prefix: &str, a: &Client, b: &Client) -> Vec<Result<Status, WaitError>> {
-    let (bl, br) = pair(448, 320);
+/// Submits a 448x320 frame from `a` (about half a second of work for the tiny
+/// model here) and waits until the engine is busy with it.
+fn occupy_engine<'c>(prefix: &str, a: &'c Client) -> s2m2_client::Pending<'c> {
+    let (l, r) = pair(448, 320);
     let busy = a
         .submit_copy(
-            &bl,
-            &br,
+            &l,
+            &r,
             448,
             320,
             PixelFormat::Rgb8,
@@ -429,27 +431,20 @@ fn overload_with(prefix: &str, a: &Client, b: &Client) -> Vec<Result<Status, Wai
         wait_until(Duration::from_secs(10), || status(prefix).engine_busy),
         "engine never got busy"
     );
-    let (sl, sr) = pair(64, 32);
-    let first = b
-        .submit_copy(
-            &sl,
-            &sr,
-            64,
-            32,
-            PixelFormat::Rgb8,
-            &SubmitOptions::default(),
-        )
-        .expect("submit");
-    let second = b
-        .submit_copy(
-            &sl,
-            &sr,
-            64,
-            32,
-            PixelFormat::Rgb8,
-            &SubmitOptions::default(),
-        )
-        .expect("submit");
+    busy
+}
+
+/// Submits a 64x32 frame.
+fn submit_small<'c>(c: &'c Client, options: &SubmitOptions) -> s2m2_client::Pending<'c> {
+    let (l, r) = pair(64, 32);
+    c.submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, options)
+        .expect("submit")
+}
+
+fn overload_with(prefix: &str, a: &Client, b: &Client) -> Vec<Result<Status, WaitError>> {
+    let busy = occupy_engine(prefix, a);
+    let first = submit_small(b, &SubmitOptions::default());
+    let second = submit_small(b, &SubmitOptions::default());
     let outcome = |p: s2m2_client::Pending<'_>| match p.wait(WAIT) {
         Ok(r) => Ok(r.header().status().expect("status")),
         Err(WaitError::Rejected { status, .. }) => Ok(status),
@@ -504,31 +499,9 @@ fn sigterm_answers_every_queued_request_and_exits_zero() {
     let prefix = unique_prefix("sigterm");
     let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2"]);
     let (a, b) = (client(&prefix), client(&prefix));
-    let (bl, br) = pair(448, 320);
-    let busy = a
-        .submit_copy(
-            &bl,
-            &br,
-            448,
-            320,
-            PixelFormat::Rgb8,
-            &SubmitOptions::default(),
-        )
-        .expect("submit");
-    assert!(wait_until(Duration::from_secs(10), || status(&prefix).engine_busy));
-    let (sl, sr) = pair(64, 32);
+    let busy = occupy_engine(&prefix, &a);
     let queued: Vec<_> = (0..2)
-        .map(|_| {
-            b.submit_copy(
-                &sl,
-                &sr,
-                64,
-                32,
-                PixelFormat::Rgb8,
-                &SubmitOptions::default(),
-            )
-            .expect("submit")
-        })
+        .map(|_| submit_small(&b, &SubmitOptions::default()))
         .collect();
     std::thread::sleep(Duration::from_millis(200));
     let exit = daemon.terminate(Duration::from_secs(60));
@@ -587,11 +560,8 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
     peer.wait().expect("reaped");
 
     let c = client(&prefix);
-    let (l, r) = pair(64, 32);
     for _ in 0..3 {
-        let result = c
-            .submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default())
-            .expect("submit");
+        let result = submit_small(&c, &SubmitOptions::default());
         assert_eq!(
             result.wait(WAIT).expect("served").header().status(),
             Ok(Status::Ok)
@@ -684,17 +654,12 @@ fn responses_carry_the_per_stage_timings_and_the_requested_planes_only() {
     let prefix = unique_prefix("timings");
     let _daemon = Daemon::start(&prefix, &[]);
     let c = client(&prefix);
-    let (l, r) = pair(64, 32);
     let opts = SubmitOptions {
         outputs: Outputs::DISPARITY | Outputs::OCCLUSION,
         iterations: Some(1),
         ..SubmitOptions::default()
     };
-    let result = c
-        .submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &opts)
-        .expect("submit")
-        .wait(WAIT)
-        .expect("result");
+    let result = submit_small(&c, &opts).wait(WAIT).expect("result");
     let h = result.header();
     assert_eq!((h.model_channels, h.model_blocks), (32, 1));
     assert!(result.confidence().is_none());
@@ -846,26 +811,12 @@ fn a_request_past_its_deadline_is_answered_expired_without_computing() {
     let prefix = unique_prefix("deadline");
     let _daemon = Daemon::start(&prefix, &[]);
     let (a, b) = (client(&prefix), client(&prefix));
-    let (bl, br) = pair(448, 320);
-    let busy = a
-        .submit_copy(
-            &bl,
-            &br,
-            448,
-            320,
-            PixelFormat::Rgb8,
-            &SubmitOptions::default(),
-        )
-        .expect("submit");
-    assert!(wait_until(Duration::from_secs(10), || status(&prefix).engine_busy));
-    let (sl, sr) = pair(64, 32);
+    let busy = occupy_engine(&prefix, &a);
     let hurried = SubmitOptions {
         deadline: Some(Duration::from_millis(1)),
         ..SubmitOptions::default()
     };
-    let late = b
-        .submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &hurried)
-        .expect("submit");
+    let late = submit_small(&b, &hurried);
     match late.wait(WAIT) {
         Err(WaitError::Rejected { status, .. }) => assert_eq!(status, Status::Expired),
         other => panic!("expected expired, got {other:?}"),
@@ -882,11 +833,7 @@ fn a_request_past_its_deadline_is_answered_expired_without_computing() {
         deadline: Some(Duration::from_secs(60)),
         ..SubmitOptions::default()
     };
-    let ok = b
-        .submit_copy(&sl, &sr, 64, 32, PixelFormat::Rgb8, &relaxed)
-        .expect("submit")
-        .wait(WAIT)
-        .expect("in time");
+    let ok = submit_small(&b, &relaxed).wait(WAIT).expect("in time");
     assert_eq!(ok.header().status(), Ok(Status::Ok));
     let s = status(&prefix);
     assert_eq!((s.totals.expired, s.totals.answered), (1, 2));
