@@ -501,3 +501,28 @@ fn bench_model_json() {
         assert_fails_with(&out, &["--size"]);
     }
 }
+
+#[test]
+fn devices_lists_the_adapters_as_json() {
+    let out = s2m2(["devices", "--json"]);
+    assert_ok(&out);
+    let list: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("JSON list");
+    let list = list.as_array().expect("an array");
+    if std::env::var_os("CI").is_some() {
+        assert!(
+            !list.is_empty(),
+            "CI installs a Vulkan driver, so there is an adapter"
+        );
+    }
+    for a in list {
+        assert!(
+            a["name"].is_string() && a["max_storage_buffer_binding_size"].is_u64(),
+            "{a}"
+        );
+    }
+    let text = s2m2(["devices"]);
+    assert_ok(&text);
+    if !list.is_empty() {
+        assert!(stdout(&text).contains("storage binding"));
+    }
+}

@@ -12,6 +12,7 @@ macro_rules! outln {
 }
 
 mod bench;
+mod devices;
 mod eval;
 mod golden;
 mod infer;
@@ -73,6 +74,8 @@ pub enum Command {
     Stream(stream::StreamArgs),
     /// Drives the daemon from K client processes; latency per stage.
     Bench(service_bench::ServiceBenchArgs),
+    /// Lists the GPU adapters wgpu finds, with their limits and features.
+    Devices(devices::DevicesArgs),
 }
 
 /// How a subcommand that did not error ended.
@@ -102,6 +105,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Status(args) => status::run(args),
         Command::Stream(args) => stream::run(args),
         Command::Bench(args) => service_bench::run(args),
+        Command::Devices(args) => devices::run(args),
     }
 }
 

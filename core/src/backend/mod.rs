@@ -4,6 +4,7 @@
 //! implements every operation. Shapes are `[batch, channels, height, width]`.
 
 pub mod cpu;
+pub mod gpu;
 
 use crate::tensor::HostTensor;
 

@@ -1,0 +1,149 @@
+//! The GPU foundation on whatever adapter wgpu finds (lavapipe in CI): the
+//! tiled matrix multiply against a float64 reference on awkward shapes, the
+//! row-block split under a forced small binding limit, and buffer reuse.
+//!
+//! Without an adapter the tests print that they skipped; with `CI` set they
+//! fail instead (CI installs Mesa's Vulkan driver).
+
+use s2m2_core::backend::gpu::{AdapterChoice, GpuContext, GpuError, list_adapters};
+
+fn context(limit: Option<u64>) -> Option<GpuContext> {
+    match GpuContext::with_binding_limit(&AdapterChoice::Any, limit) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
+            println!("skipped: {e}");
+            None
+        }
+    }
+}
+
+fn random(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn reference(
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+    (m, k, n): (usize, usize, usize),
+) -> Vec<f64> {
+    let mut c = vec![0f64; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut acc = bias.map_or(0.0, |b| f64::from(b[j]));
+            for p in 0..k {
+                acc += f64::from(a[i * k + p]) * f64::from(b[p * n + j]);
+            }
+            c[i * n + j] = acc;
+        }
+    }
+    c
+}
+
+fn check(ctx: &GpuContext, dims: (usize, usize, usize), with_bias: bool, seed: u64) {
+    let (m, k, n) = dims;
+    let (a, b, bias) = (
+        random(m * k, seed),
+        random(k * n, seed + 1),
+        random(n, seed + 2),
+    );
+    let bias = with_bias.then_some(bias.as_slice());
+    let got = ctx.matmul(&a, &b, bias, dims).expect("matmul runs");
+    let want = reference(&a, &b, bias, dims);
+    assert_eq!(got.len(), want.len());
+    // f32 accumulation of k products of values in [-1, 1].
+    let tol = 1e-6 * (k as f64 + 1.0) * 8.0;
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert!(
+            (f64::from(*g) - w).abs() <= tol,
+            "{dims:?} at {i}: {g} vs {w}"
+        );
+    }
+}
+
+#[test]
+fn adapters_are_listed_with_their_limits() {
+    let list = list_adapters();
+    if list.is_empty() {
+        assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI");
+        println!("skipped: no adapter");
+        return;
+    }
+    for a in &list {
+        assert!(!a.name.is_empty());
+        assert!(a.max_storage_buffer_binding_size >= 1 << 20, "{a:?}");
+        assert!(a.max_compute_invocations_per_workgroup >= 256, "{a:?}");
+    }
+}
+
+#[test]
+fn matmul_matches_a_float64_reference_on_awkward_shapes() {
+    let Some(ctx) = context(None) else { return };
+    for (i, dims) in [
+        (1, 1, 1),
+        (17, 33, 5),
+        (64, 1, 130),
+        (1, 300, 7),
+        (31, 16, 16),
+        (100, 77, 3),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        check(&ctx, dims, i % 2 == 0, i as u64 * 10);
+    }
+    assert_eq!(
+        ctx.matmul(&[], &[], None, (0, 0, 4)).expect("empty"),
+        Vec::<f32>::new()
+    );
+    assert!(matches!(
+        ctx.matmul(&[1.0], &[1.0, 2.0], None, (1, 1, 1)),
+        Err(GpuError::Shape(_))
+    ));
+}
+
+#[test]
+fn results_beyond_the_binding_limit_are_computed_in_row_blocks() {
+    // 2 KiB per binding: 70 rows of 33 floats do not fit one binding.
+    let Some(ctx) = context(Some(2048)) else {
+        return;
+    };
+    check(&ctx, (70, 33, 9), true, 99);
+    // b itself may not exceed the limit.
+    let big_b = vec![0.0; 64 * 64];
+    match ctx.matmul(&vec![0.0; 64], &big_b, None, (1, 64, 64)) {
+        Err(GpuError::TooLarge { what, .. }) => assert_eq!(what, "matrix b"),
+        other => panic!("expected TooLarge, got {other:?}"),
+    }
+}
+
+#[test]
+fn buffers_are_reused_between_calls() {
+    let Some(ctx) = context(None) else { return };
+    check(&ctx, (40, 20, 30), false, 5);
+    let first = ctx.pool_stats();
+    for seed in 0..3 {
+        check(&ctx, (40, 20, 30), false, seed);
+    }
+    let later = ctx.pool_stats();
+    assert_eq!(
+        later.allocations, first.allocations,
+        "{first:?} -> {later:?}"
+    );
+    assert_eq!(later.high_water_bytes, first.high_water_bytes);
+    assert!(later.reuses >= first.reuses + 3 * 6);
+}
