@@ -9,7 +9,7 @@ use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
 use crate::image_io::RgbImage;
 use crate::network::band::BAND_FLOATS;
 use crate::network::params::{MissingParam, ParamSource};
-use crate::network::{ForwardOptions, Network, NetworkConfig, Tap};
+use crate::network::{ForwardOptions, HOLD_LEFT_2X_FLOATS, Network, NetworkConfig, Tap};
 use crate::padding::{PaddedLayout, pad_image};
 
 /// Refinement iterations the released models are trained with.
@@ -71,6 +71,10 @@ pub struct InferOptions {
     /// Floats per intermediate of the row-banded stages (stem, upsampling):
     /// smaller saves memory on large frames at the cost of recomputed halos.
     pub band_floats: usize,
+    /// Largest left 1/2-scale feature map (C·H/2·W/2 floats) kept from the
+    /// stem to the upsampling; a larger one is computed again there, which
+    /// lowers the peak memory of large frames for a few percent more time.
+    pub hold_left_2x_floats: usize,
 }
 
 impl Default for InferOptions {
@@ -79,6 +83,7 @@ impl Default for InferOptions {
             iterations: MAX_ITERATIONS,
             allow_negative: false,
             band_floats: BAND_FLOATS,
+            hold_left_2x_floats: HOLD_LEFT_2X_FLOATS,
         }
     }
 }
@@ -382,6 +387,7 @@ impl<B: Backend> Model<B> {
                 allow_negative: opts.allow_negative,
                 pinned_matches,
                 band_floats: opts.band_floats,
+                hold_left_2x_floats: opts.hold_left_2x_floats,
             },
             tap,
         )?;

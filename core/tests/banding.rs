@@ -59,3 +59,35 @@ fn small_bands_match_one_band() {
         );
     }
 }
+
+/// Large frames compute the left 1/2-scale features again for the upsampling
+/// instead of holding them; both ways give the same maps, bit for bit.
+#[test]
+fn recomputed_half_scale_features_match_held_ones() {
+    let model =
+        Model::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny/weights.pth"))
+            .expect("tiny fixture loads");
+    let (w, h) = (150, 90);
+    let (left, right) = (textured(w, h, 5), textured(w, h, 0));
+    let run = |hold_left_2x_floats| {
+        let opts = InferOptions {
+            iterations: 1,
+            band_floats: 5000,
+            hold_left_2x_floats,
+            ..InferOptions::default()
+        };
+        model
+            .infer(
+                ImageView::rgb(w, h, &left),
+                ImageView::rgb(w, h, &right),
+                &opts,
+            )
+            .expect("inference runs")
+    };
+    let held = run(usize::MAX);
+    let recomputed = run(0);
+    assert_eq!(held.disparity, recomputed.disparity);
+    assert_eq!(held.confidence, recomputed.confidence);
+    assert_eq!(held.occlusion, recomputed.occlusion);
+    assert!(held.disparity.iter().any(|&d| d != 0.0));
+}

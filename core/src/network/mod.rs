@@ -102,6 +102,21 @@ pub struct ForwardOptions<'a> {
     pub pinned_matches: &'a [(usize, usize)],
     /// Floats per band intermediate of the banded stages (memory vs. halo work).
     pub band_floats: usize,
+    /// Largest left 1/2-scale feature map held from the stem to the upsampling.
+    pub hold_left_2x_floats: usize,
+}
+
+/// Default of [`ForwardOptions::hold_left_2x_floats`]: 64 Mi floats
+/// (256 MiB). 2448×2048 at C = 128 is 160 Mi floats and is computed again;
+/// 1216×1024 (40 Mi) is held.
+pub const HOLD_LEFT_2X_FLOATS: usize = 64 << 20;
+
+/// Where [`Network::stem_image`] writes: `x4` rows of batch item `.1`, the
+/// left `x2`, and (golden recording) `x2` of both images.
+struct StemSinks<'a, T> {
+    x4: Option<(&'a mut T, usize)>,
+    left_2x: Option<&'a mut T>,
+    both_2x: Option<(&'a mut T, usize)>,
 }
 
 /// Full-resolution outputs, `[1, 1, H, W]` each.
@@ -384,8 +399,14 @@ impl<W: Send + Sync> Network<W> {
         };
         let clamp = !opts.allow_negative;
 
-        // §1 CNN stem.
-        let (x4, left_2x) = self.stem(be, images, &mut rec)?;
+        // §1 CNN stem. On large frames the left image's 1/2-scale features
+        // (C·H/2·W/2 floats) are not held through the 1/4-scale stages but
+        // computed again for the upsampling: the peak memory sits in local
+        // refinement, and this takes them out of it.
+        let [_, _, h, w] = be.shape(images);
+        let keep_left_2x =
+            rec.recording() || self.config.channels * (h / 2) * (w / 2) <= opts.hold_left_2x_floats;
+        let (x4, left_2x) = self.stem(be, images, keep_left_2x, &mut rec)?;
         rec.stage_done("features");
 
         // §3 pyramid and transformer.
@@ -541,6 +562,10 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done("local_refinement");
 
         // §7 upsampling to full resolution.
+        let left_2x = match left_2x {
+            Some(t) => t,
+            None => self.left_2x(be, images, rec.band_floats)?,
+        };
         let (disparity, confidence, occlusion) =
             self.upsample(be, images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
         drop(hidden);
@@ -553,70 +578,118 @@ impl<W: Send + Sync> Network<W> {
         })
     }
 
-    /// §1 for both images, in row bands: returns `x4` `[2, C, H/4, W/4]` and
-    /// the left image's `x2` `[1, C, H/2, W/2]` (kept for the upsamplers).
+    /// §1 for both images, in row bands: returns `x4` `[2, C, H/4, W/4]` and,
+    /// when `keep_left_2x`, the left image's `x2` `[1, C, H/2, W/2]` for the
+    /// upsamplers (otherwise they get it from [`Network::left_2x`] later).
     fn stem<B: Backend<Weight = W>>(
         &self,
         be: &B,
         images: &B::Tensor,
+        keep_left_2x: bool,
         rec: &mut Recorder<'_, B::Tensor>,
-    ) -> Result<(B::Tensor, B::Tensor)> {
-        let s = &self.stem;
+    ) -> Result<(B::Tensor, Option<B::Tensor>)> {
         let [_, _, h, w] = be.shape(images);
         let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
         let c = self.config.channels;
         let single = rec.recording();
-        let budget = rec.band_floats;
         let mut x4 = be.zeros([2, c, h4, w4])?;
-        let mut left_2x = be.zeros([1, c, h2, w2])?;
+        let mut left_2x = if keep_left_2x {
+            Some(be.zeros([1, c, h2, w2])?)
+        } else {
+            None
+        };
         let mut both_2x = if single {
             Some(be.zeros([2, c, h2, w2])?)
         } else {
             None
         };
         for image in 0..2 {
-            let img = be.batch_item(images, image)?;
-            // Pre-norm x2 in bands of 1/2-scale rows; the 5x5/2 and 3x3 convs reach 2 rows.
-            let band = band::band_rows(64.max(c).max(32), w2, 1, h2, budget, single);
-            let pre = band::banded(be, [1, c, h2, w2], h2, band, 2, 1, 1, |lo, hi| {
-                let rows = be.slice_rows(&img, 2 * lo, 2 * hi)?;
-                let x = s.conv0_0.same(be, &rows, Activation::Gelu)?;
-                let x = s.conv0_2.same(be, &x, Activation::None)?;
-                let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
-                s.down2.same(be, &x, Activation::None)
-            })?;
-            drop(img);
-            // GroupNorm needs whole-image statistics.
-            let x2 = be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?;
-            // conv2 (residual) and conv2_down in bands of 1/4-scale rows (halo 2).
-            let band = band::band_rows(2 * c, 2 * w2, 1, h4, budget, single);
-            let mut a = 0;
-            while a < h4 {
-                let b = (a + band).min(h4);
-                let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h4));
-                let xs = be.slice_rows(&x2, 2 * lo, 2 * hi)?;
-                let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
-                let y = s.conv2_2.same(be, &y, Activation::None)?;
-                let y = be.add(y, &xs)?;
-                drop(xs);
-                let kept = be.slice_rows(&y, 2 * (a - lo), 2 * (b - lo))?;
-                if image == 0 {
-                    be.write_rows(&mut left_2x, &kept, 0, 2 * a)?;
-                }
-                if let Some(both) = both_2x.as_mut() {
-                    be.write_rows(both, &kept, image, 2 * a)?;
-                }
-                drop(kept);
-                let q = s.down2x.forward(be, &y, 2, (1, 1), Activation::None)?;
-                be.write_rows(&mut x4, &be.slice_rows(&q, a - lo, b - lo)?, image, a)?;
-                a = b;
-            }
+            let mut sinks = StemSinks {
+                x4: Some((&mut x4, image)),
+                left_2x: if image == 0 { left_2x.as_mut() } else { None },
+                both_2x: both_2x.as_mut().map(|t| (t, image)),
+            };
+            self.stem_image(be, images, image, rec.band_floats, single, &mut sinks)?;
         }
         rec.tap("cnn.feature_4x", &x4);
         if let Some(both) = &both_2x {
             rec.tap("cnn.feature_2x", both);
         }
         Ok((x4, left_2x))
+    }
+
+    /// The left image's `x2` `[1, C, H/2, W/2]`, computed again (the same
+    /// arithmetic as in [`Network::stem`], so the same values).
+    fn left_2x<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        images: &B::Tensor,
+        band_floats: usize,
+    ) -> Result<B::Tensor> {
+        let [_, _, h, w] = be.shape(images);
+        let mut left_2x = be.zeros([1, self.config.channels, h / 2, w / 2])?;
+        let mut sinks = StemSinks {
+            x4: None,
+            left_2x: Some(&mut left_2x),
+            both_2x: None,
+        };
+        self.stem_image(be, images, 0, band_floats, false, &mut sinks)?;
+        Ok(left_2x)
+    }
+
+    /// §1 for one image, writing the requested outputs.
+    fn stem_image<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        images: &B::Tensor,
+        image: usize,
+        budget: usize,
+        single: bool,
+        sinks: &mut StemSinks<'_, B::Tensor>,
+    ) -> Result<()> {
+        let s = &self.stem;
+        let [_, _, h, w] = be.shape(images);
+        let (h2, w2, h4) = (h / 2, w / 2, h / 4);
+        let c = self.config.channels;
+        let img = be.batch_item(images, image)?;
+        // Pre-norm x2 in bands of 1/2-scale rows; the 5x5/2 and 3x3 convs reach 2 rows.
+        let band = band::band_rows(64.max(c).max(32), w2, 1, h2, budget, single);
+        let pre = band::banded(be, [1, c, h2, w2], h2, band, 2, 1, 1, |lo, hi| {
+            let rows = be.slice_rows(&img, 2 * lo, 2 * hi)?;
+            let x = s.conv0_0.same(be, &rows, Activation::Gelu)?;
+            let x = s.conv0_2.same(be, &x, Activation::None)?;
+            let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
+            s.down2.same(be, &x, Activation::None)
+        })?;
+        drop(img);
+        // GroupNorm needs whole-image statistics.
+        let x2 = be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?;
+        // conv2 (residual) and conv2_down in bands of 1/4-scale rows (halo 2).
+        let band = band::band_rows(2 * c, 2 * w2, 1, h4, budget, single);
+        let mut a = 0;
+        while a < h4 {
+            let b = (a + band).min(h4);
+            let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h4));
+            let xs = be.slice_rows(&x2, 2 * lo, 2 * hi)?;
+            let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
+            let y = s.conv2_2.same(be, &y, Activation::None)?;
+            let y = be.add(y, &xs)?;
+            drop(xs);
+            let kept = be.slice_rows(&y, 2 * (a - lo), 2 * (b - lo))?;
+            if let Some(t) = sinks.left_2x.as_deref_mut() {
+                be.write_rows(t, &kept, 0, 2 * a)?;
+            }
+            if let Some((t, i)) = sinks.both_2x.as_mut() {
+                be.write_rows(t, &kept, *i, 2 * a)?;
+            }
+            drop(kept);
+            if let Some((t, i)) = sinks.x4.as_mut() {
+                let q = s.down2x.forward(be, &y, 2, (1, 1), Activation::None)?;
+                be.write_rows(t, &be.slice_rows(&q, a - lo, b - lo)?, *i, a)?;
+            }
+            a = b;
+        }
+        Ok(())
     }
 
     /// §7: convex ×4 upsampling, then the edge-guided full-resolution filter,
