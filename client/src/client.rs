@@ -13,7 +13,7 @@ use iceoryx2::request_mut::RequestMut;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use s2m2_schemas::{
     DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, Outputs,
-    PAYLOAD_ALIGNMENT, PixelFormat, RequestHeader, ResponseHeader, TILING_AUTO, iceoryx2_config,
+    PAYLOAD_ALIGNMENT, PixelFormat, RequestHeader, ResponseHeader, iceoryx2_config,
     monotonic_now_ns, request_event_service_name, request_service_name,
     response_event_service_name,
 };
@@ -419,9 +419,6 @@ impl<'c> Frame<'c> {
             h.deadline_ns = options.deadline.map_or(0, |d| {
                 monotonic_now_ns().saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
             });
-            if h.tiling == 0 {
-                h.tiling = TILING_AUTO;
-            }
         }
         self.send()
     }
