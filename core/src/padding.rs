@@ -43,16 +43,6 @@ impl PaddedLayout {
             dst.copy_from_slice(&plane[row..row + self.width]);
         }
     }
-
-    /// Crops a padded row-major plane back to the frame.
-    pub fn crop(&self, plane: &[f32]) -> Vec<f32> {
-        let mut out = Vec::with_capacity(self.width * self.height);
-        for y in 0..self.height {
-            let row = (y + self.top) * self.padded_width + self.left;
-            out.extend_from_slice(&plane[row..row + self.width]);
-        }
-        out
-    }
 }
 
 /// Cells of adaptive average pooling of `len` samples into `n` cells:
@@ -163,9 +153,12 @@ mod tests {
         let plane: Vec<f32> = (0..l.padded_width * l.padded_height)
             .map(|i| i as f32)
             .collect();
-        let c = l.crop(&plane);
-        assert_eq!(c.len(), 40 * 33);
+        let mut c = vec![f32::NAN; 40 * 33];
+        l.crop_into(&plane, &mut c);
         assert_eq!(c[0], (l.top * l.padded_width + l.left) as f32);
+        // Last value: bottom-right pixel of the frame inside the padding.
+        let last = (l.top + 32) * l.padded_width + l.left + 39;
+        assert_eq!(c[40 * 33 - 1], last as f32);
     }
 
     #[test]
