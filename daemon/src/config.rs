@@ -459,22 +459,18 @@ fn check_service_name(base: &str) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// The prefix starts every iceoryx2 file name: letters, digits, `.`, `_`, `-`.
+/// The prefix starts every iceoryx2 file name; the schemas' configuration
+/// builder is the one place that knows what it may contain.
 fn check_ipc_prefix(prefix: &str) -> Result<(), ConfigError> {
-    let ok = !prefix.is_empty()
-        && prefix.len() <= 64
-        && prefix
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b"._-".contains(&b));
-    if ok {
-        Ok(())
-    } else {
-        Err(invalid(
-            "ipc_prefix",
-            format!("{prefix:?}"),
-            "1 to 64 of the characters A-Z a-z 0-9 . _ -",
-        ))
-    }
+    s2m2_schemas::iceoryx2_config(prefix)
+        .map(|_| ())
+        .map_err(|_| {
+            invalid(
+                "ipc_prefix",
+                format!("{prefix:?}"),
+                "1 to 64 of the characters A-Z a-z 0-9 . _ -",
+            )
+        })
 }
 
 fn check_log_filter(filter: &str) -> Result<(), ConfigError> {
