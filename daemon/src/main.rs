@@ -173,7 +173,6 @@ fn run(args: Args) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
 
-    let ipc_config = s2m2_schemas::iceoryx2_config(&config.ipc_prefix)?;
     let daemon = Daemon::open(config.clone(), info.clone())?;
     eprintln!(
         "s2m2d: model {} (C {}, N {}, {} parameters) on {}; service {:?}, ipc prefix {:?}",
@@ -193,7 +192,7 @@ fn run(args: Args) -> anyhow::Result<()> {
     let engine = EngineWorker::start(
         model,
         args.transport_only,
-        ipc_config,
+        daemon.ipc_config().clone(),
         daemon.wake_service(),
         done_tx,
     )?;

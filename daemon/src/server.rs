@@ -106,6 +106,8 @@ struct ClientEntry {
 /// The daemon's services and state.
 pub struct Daemon {
     config: DaemonConfig,
+    /// iceoryx2 configuration (the prefix), shared with the engine's node.
+    ipc_config: iceoryx2::config::Config,
     model: ModelInfo,
     node: Node<Svc>,
     service: RequestResponseFactory<Svc, [u8], RequestHeader, [u8], ResponseHeader>,
@@ -274,6 +276,7 @@ impl Daemon {
         let policy = config.queue_policy;
         Ok(Daemon {
             config,
+            ipc_config,
             model,
             node,
             service,
@@ -298,6 +301,11 @@ impl Daemon {
     /// The shared-memory budget the limits imply.
     pub fn budget(&self) -> &ShmBudget {
         &self.budget
+    }
+
+    /// The iceoryx2 configuration the daemon's nodes use.
+    pub fn ipc_config(&self) -> &iceoryx2::config::Config {
+        &self.ipc_config
     }
 
     /// The iceoryx2 name of the service the engine wakes this thread through.
@@ -333,28 +341,16 @@ impl Daemon {
         self.publish_status();
         tracing::info!(service = %self.names.request.as_str(), "serving");
 
-        let mut failure = None;
         let result = waitset.wait_and_process(|id| {
-            let step = if id.has_event_from(&request_guard) {
-                self.on_request_event(&listener, &engine, &done)
+            if id.has_event_from(&request_guard) {
+                self.on_request_event(&listener, &engine, &done);
             } else if id.has_event_from(&tick_guard) {
-                self.housekeeping(&engine)
-            } else {
-                Ok(())
-            };
-            match step {
-                Ok(()) => CallbackProgression::Continue,
-                Err(e) => {
-                    failure = Some(e);
-                    CallbackProgression::Stop
-                }
+                self.housekeeping(&engine);
             }
+            CallbackProgression::Continue
         });
         drop((request_guard, tick_guard));
         drop(waitset);
-        if let Some(e) = failure {
-            return Err(e);
-        }
         match result {
             Ok(WaitSetRunResult::Interrupt | WaitSetRunResult::TerminationRequest) => {
                 tracing::info!("signal received: stopping");
@@ -370,7 +366,7 @@ impl Daemon {
         listener: &Listener<Svc>,
         engine: &EngineWorker,
         done: &Receiver<Done>,
-    ) -> Result<(), ServeError> {
+    ) {
         let mut client_died = false;
         // Drain, or the WaitSet fires again at once.
         let _ = listener.try_wait(|e| {
@@ -381,19 +377,18 @@ impl Daemon {
         while let Ok(d) = done.try_recv() {
             self.finish(d);
         }
-        self.receive_all()?;
+        self.receive_all();
         if client_died {
             self.cleanup();
         }
         self.start_next(engine);
-        Ok(())
     }
 
-    fn housekeeping(&mut self, engine: &EngineWorker) -> Result<(), ServeError> {
+    fn housekeeping(&mut self, engine: &EngineWorker) {
         self.cleanup();
         // A request may have arrived without a wake-up (a client that died
         // between send and notify).
-        self.receive_all()?;
+        self.receive_all();
         self.start_next(engine);
         // A new subscriber gets a fresh report (history delivery alone
         // proved unreliable for subscribers that connect between publishes).
@@ -409,7 +404,6 @@ impl Daemon {
             self.publish_status();
         }
         self.status_subscribers = subscribers;
-        Ok(())
     }
 
     /// Removes dead nodes and forgets requests whose client has gone.
@@ -440,10 +434,7 @@ impl Daemon {
             .scheduler
             .take_where(|k, q| !connected.contains(k) || !q.active.is_connected());
         for (client, _) in gone {
-            self.count(client, |c| {
-                c.pending -= 1;
-                c.abandoned += 1;
-            });
+            self.settle(client, |c| c.abandoned += 1);
         }
         self.scheduler.prune_lanes(|k| connected.contains(k));
         let mut changed = false;
@@ -465,16 +456,16 @@ impl Daemon {
         self.status_dirty |= changed;
     }
 
-    fn receive_all(&mut self) -> Result<(), ServeError> {
+    fn receive_all(&mut self) {
         loop {
             match self.server.receive() {
                 Ok(Some(active)) => self.admit(active),
-                Ok(None) => return Ok(()),
+                Ok(None) => return,
                 Err(e) => {
                     // A receive error concerns one connection (e.g. a corrupt
                     // segment of a crashed client); keep serving the others.
                     tracing::warn!("receiving a request failed: {e:?}");
-                    return Ok(());
+                    return;
                 }
             }
         }
@@ -489,6 +480,14 @@ impl Daemon {
                 v.insert(entry)
             }
         }
+    }
+
+    /// A pending request of `client` reached its final outcome `f`.
+    fn settle(&mut self, client: UniqueClientId, f: impl FnOnce(&mut Counters)) {
+        self.count(client, |c| {
+            c.pending -= 1;
+            f(c);
+        });
     }
 
     fn count(&mut self, client: UniqueClientId, f: impl FnOnce(&mut Counters)) {
@@ -532,10 +531,7 @@ impl Daemon {
         ) {
             Admission::Queued => {}
             Admission::Superseded(old) => {
-                self.count(client, |c| {
-                    c.pending -= 1;
-                    c.dropped += 1;
-                });
+                self.settle(client, |c| c.dropped += 1);
                 self.answer(
                     &old.active,
                     client,
@@ -543,10 +539,7 @@ impl Daemon {
                 );
             }
             Admission::Rejected(new) => {
-                self.count(client, |c| {
-                    c.pending -= 1;
-                    c.rejected += 1;
-                });
+                self.settle(client, |c| c.rejected += 1);
                 self.answer(
                     &new.active,
                     client,
@@ -563,17 +556,11 @@ impl Daemon {
                 return;
             };
             if !q.active.is_connected() {
-                self.count(client, |c| {
-                    c.pending -= 1;
-                    c.abandoned += 1;
-                });
+                self.settle(client, |c| c.abandoned += 1);
                 continue;
             }
             if q.header.deadline_ns != 0 && monotonic_now_ns() > q.header.deadline_ns {
-                self.count(client, |c| {
-                    c.pending -= 1;
-                    c.expired += 1;
-                });
+                self.settle(client, |c| c.expired += 1);
                 self.answer(
                     &q.active,
                     client,
@@ -595,10 +582,7 @@ impl Daemon {
     ) -> Result<(), String> {
         let opts = q.frame.options;
         let engine_error = |this: &mut Self, q: &Queued| {
-            this.count(client, |c| {
-                c.pending -= 1;
-                c.errors += 1;
-            });
+            this.settle(client, |c| c.errors += 1);
             this.answer(
                 &q.active,
                 client,
@@ -693,7 +677,6 @@ impl Daemon {
             queue_wait,
             ..
         } = f;
-        self.count(client, |c| c.pending -= 1);
         match done.result {
             Ok(times) => {
                 let mut h = self.header_for(header.request_id, Status::Ok);
@@ -709,7 +692,7 @@ impl Daemon {
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h;
                 if !active.is_connected() {
-                    self.count(client, |c| c.abandoned += 1);
+                    self.settle(client, |c| c.abandoned += 1);
                     return;
                 }
                 // SAFETY: the engine initialised every byte of the payload
@@ -717,19 +700,19 @@ impl Daemon {
                 let response = unsafe { response.assume_init() };
                 match response.send() {
                     Ok(_) => {
-                        self.count(client, |c| c.answered += 1);
+                        self.settle(client, |c| c.answered += 1);
                         self.notify(client);
                     }
                     Err(e) => {
                         tracing::warn!("sending a response failed: {e:?}");
-                        self.count(client, |c| c.abandoned += 1);
+                        self.settle(client, |c| c.abandoned += 1);
                     }
                 }
             }
             Err(e) => {
                 tracing::error!(request = header.request_id, "engine error: {e}");
                 drop(response);
-                self.count(client, |c| c.errors += 1);
+                self.settle(client, |c| c.errors += 1);
                 self.answer(
                     &active,
                     client,
@@ -840,10 +823,7 @@ impl Daemon {
     /// Stops accepting, answers what waits, finishes the running request.
     fn shutdown(mut self, engine: EngineWorker, done: &Receiver<Done>) -> Counters {
         for (client, q) in self.scheduler.drain() {
-            self.count(client, |c| {
-                c.pending -= 1;
-                c.shutting_down += 1;
-            });
+            self.settle(client, |c| c.shutting_down += 1);
             self.answer(
                 &q.active,
                 client,
