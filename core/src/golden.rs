@@ -27,7 +27,8 @@ use std::path::{Path, PathBuf};
 
 use safetensors::{Dtype, SafeTensors};
 
-use crate::backend::cpu::{CpuBackend, CpuTensor};
+use crate::backend::Backend;
+use crate::backend::cpu::CpuBackend;
 use crate::model::{ImageView, InferError, InferOptions, LoadError, Model};
 use crate::network::position::PositionTables;
 
@@ -218,20 +219,35 @@ pub fn check_case(dir: &Path) -> Result<GoldenReport, GoldenError> {
 
 /// Runs one case directory with the given weights file (`.pth` or `.safetensors`).
 pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenReport, GoldenError> {
+    check_case_on(CpuBackend, dir, weights)
+}
+
+/// Runs one case directory on `backend` with the given weights file.
+pub fn check_case_on<B: Backend>(
+    backend: B,
+    dir: &Path,
+    weights: &Path,
+) -> Result<GoldenReport, GoldenError> {
     let name = dir.file_name().map_or_else(
         || dir.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
     );
     let golden = read_golden(&dir.join("golden.safetensors"))?;
-    let model = Model::load_with(CpuBackend, weights, &mut |_| {})?;
+    let model = Model::load_with(backend, weights, &mut |_| {})?;
     let (w, h, left) = input_image(&golden, "input.left")?;
     let (wr, hr, right) = input_image(&golden, "input.right")?;
     let mut taps: BTreeMap<String, Vec<f64>> = BTreeMap::new();
-    let mut record = |stage: &str, t: &CpuTensor| {
-        taps.insert(
-            stage.to_string(),
-            t.data.iter().map(|&v| v as f64).collect(),
-        );
+    let mut failed_download = None;
+    let mut record = |stage: &str, t: &B::Tensor| match model.backend().download(t) {
+        Ok(host) => {
+            taps.insert(
+                stage.to_string(),
+                host.data.iter().map(|&v| v as f64).collect(),
+            );
+        }
+        Err(e) => {
+            failed_download.get_or_insert(e);
+        }
     };
     let pinned = near_ties(&golden);
     let maps = model.infer_recorded(
@@ -241,6 +257,9 @@ pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenRepor
         Some(&mut record),
         &pinned,
     )?;
+    if let Some(e) = failed_download {
+        return Err(GoldenError::Infer(e.into()));
+    }
     // The cropped outputs are what the padded case records.
     for (stage, plane) in [
         ("out.disp", &maps.disparity),

@@ -125,3 +125,75 @@ fn tiny_pad_size_not_a_multiple_of_32() {
         );
     }
 }
+
+/// The same cases on the wgpu backend (lavapipe in CI), with the same
+/// tolerances.
+mod wgpu {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    use s2m2_core::golden::check_case_on;
+
+    use super::{assert_passes, case};
+
+    /// Any adapter, or `None` (skip) outside CI when there is none.
+    fn backend() -> Option<GpuBackend> {
+        match GpuBackend::new(&AdapterChoice::Any) {
+            Ok(be) => Some(be),
+            Err(e) => {
+                assert!(
+                    std::env::var_os("CI").is_none(),
+                    "no GPU adapter in CI: {e}"
+                );
+                eprintln!("skipped: {e}");
+                None
+            }
+        }
+    }
+
+    fn run(name: &str) -> Option<s2m2_core::golden::GoldenReport> {
+        let dir = case(name)?;
+        let be = backend()?;
+        let report = check_case_on(be, &dir, &dir.join("weights.pth"))
+            .unwrap_or_else(|e| panic!("{name} on wgpu: {e}"));
+        assert_passes(&report);
+        Some(report)
+    }
+
+    #[test]
+    fn tiny() {
+        if let Some(report) = run("tiny") {
+            assert!(report.rows.len() > 50, "tiny records every stage");
+        }
+    }
+
+    #[test]
+    fn tiny_ntr2() {
+        run("tiny_ntr2");
+    }
+
+    #[test]
+    fn tiny_sharp() {
+        if let Some(report) = run("tiny_sharp") {
+            let argmax = report
+                .rows
+                .iter()
+                .find(|r| r.stage == "disp_init.argmax")
+                .expect("argmax compared");
+            assert!(
+                argmax.excluded >= 1,
+                "the near-tie pixels are pinned and excluded"
+            );
+        }
+    }
+
+    #[test]
+    fn tiny_pad() {
+        if let Some(report) = run("tiny_pad") {
+            assert!(report.rows.iter().any(|r| r.stage == "out.disp"));
+        }
+    }
+
+    #[test]
+    fn small_s() {
+        run("small_S");
+    }
+}

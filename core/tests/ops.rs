@@ -2481,6 +2481,57 @@ macro_rules! backend_suite {
             attention_weight_shapes,
         ]);
     };
+    // A backend that may be absent: `$get` returns `Option<&Backend>`.
+    (optional $name:ident, $get:expr) => {
+        backend_suite!(@tests $name, $get, [
+            conv2d_kernels,
+            conv2d_activations,
+            conv2d_batch,
+            conv2d_bands,
+            conv_transpose2d,
+            conv_transpose2d_unsupported,
+            linear,
+            activation,
+            add_mul_scale,
+            concat,
+            slice_and_batch_item,
+            group_norm,
+            layer_norm,
+            avg_pool2,
+            upsample2,
+            gate_mix,
+            gru_mix,
+            attention_row,
+            attention_grid,
+            attention_grid_position,
+            attention_grid_blocks,
+            attention_large_scores,
+            global_matching,
+            global_matching_negative,
+            global_matching_pinned,
+            global_matching_ties,
+            global_matching_narrow,
+            correlation,
+            global_refine,
+            confidence_logits,
+            local_update,
+            convex_combine,
+            shape_errors,
+            attention_weight_shapes,
+        ] optional);
+    };
+    (@tests $name:ident, $get:expr, [$($test:ident),* $(,)?] optional) => {
+        mod $name {
+            $(
+                #[test]
+                fn $test() {
+                    if let Some(be) = $get {
+                        super::$test(be)
+                    }
+                }
+            )*
+        }
+    };
     (@tests $name:ident, $backend:expr, [$($test:ident),* $(,)?]) => {
         mod $name {
             $(
@@ -2494,3 +2545,27 @@ macro_rules! backend_suite {
 }
 
 backend_suite!(cpu, s2m2_core::CpuBackend);
+
+/// The wgpu backend on any adapter (lavapipe in CI), opened once for all
+/// tests. Without an adapter the tests pass vacuously and say so, except
+/// with `CI` set, where they fail: CI installs Mesa's Vulkan driver.
+fn wgpu_backend() -> Option<&'static s2m2_core::backend::gpu::GpuBackend> {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    static BACKEND: std::sync::OnceLock<Option<GpuBackend>> = std::sync::OnceLock::new();
+    let be = BACKEND.get_or_init(|| match GpuBackend::new(&AdapterChoice::Any) {
+        Ok(be) => Some(be),
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
+            None
+        }
+    });
+    if be.is_none() {
+        eprintln!("skipped: no GPU adapter");
+    }
+    be.as_ref()
+}
+
+backend_suite!(optional wgpu, super::wgpu_backend());

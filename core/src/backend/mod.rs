@@ -95,6 +95,18 @@ pub trait Backend: Send + Sync {
     }
     fn shape(&self, t: &Self::Tensor) -> [usize; 4];
 
+    /// A frame starts: device-side stage timing (where there is any)
+    /// begins here.
+    fn begin_frame(&self) {}
+    /// The stage `name` ends after the work issued so far.
+    fn stage_boundary(&self, _name: &'static str) {}
+    /// Device time of each stage since [`Backend::begin_frame`], measured on
+    /// the device (GPU timestamp queries); empty where the backend has none,
+    /// and then the host's wall-clock times are the stage times.
+    fn device_stage_times(&self) -> Result<Vec<(&'static str, std::time::Duration)>, BackendError> {
+        Ok(Vec::new())
+    }
+
     /// Convolution, weight `[co, ci, kh, kw]`, zero padding `(ph, pw)`.
     fn conv2d(
         &self,

@@ -367,7 +367,8 @@ impl<T> Recorder<'_, T> {
     fn recording(&self) -> bool {
         self.tap.is_some()
     }
-    fn stage_done(&mut self, name: &'static str) {
+    fn stage_done<B: Backend<Tensor = T>>(&mut self, be: &B, name: &'static str) {
+        be.stage_boundary(name);
         let now = Instant::now();
         self.times.push((name, now - self.started));
         self.started = now;
@@ -397,6 +398,7 @@ impl<W: Send + Sync> Network<W> {
             times: Vec::new(),
             started: Instant::now(),
         };
+        be.begin_frame();
         let clamp = !opts.allow_negative;
 
         // §1 CNN stem. On large frames the left image's 1/2-scale features
@@ -407,7 +409,7 @@ impl<W: Send + Sync> Network<W> {
         let keep_left_2x =
             rec.recording() || self.config.channels * (h / 2) * (w / 2) <= opts.hold_left_2x_floats;
         let (x4, left_2x) = self.stem(be, images, keep_left_2x, &mut rec)?;
-        rec.stage_done("features");
+        rec.stage_done(be, "features");
 
         // §3 pyramid and transformer.
         let bands = Bands {
@@ -420,7 +422,7 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("pyramid.16x", &levels.z2);
         rec.tap("pyramid.32x", &levels.z3);
         let f4_left = be.batch_item(&levels.z0, 0)?;
-        rec.stage_done("pyramid");
+        rec.stage_done(be, "pyramid");
         let mut levels: Levels<B::Tensor> = levels;
         for mrt in &self.transformer {
             levels = mrt.forward(be, levels, bands)?;
@@ -428,7 +430,7 @@ impl<W: Send + Sync> Network<W> {
         let t4 = levels.z0;
         drop((levels.z1, levels.z2, levels.z3));
         rec.tap("transformer.feature_tr_4x", &t4);
-        rec.stage_done("transformer");
+        rec.stage_done(be, "transformer");
 
         // §4 global matching on layer-normed features.
         let normed = be.layer_norm(&t4, Some((&self.match_norm.0, &self.match_norm.1)))?;
@@ -452,7 +454,7 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("disp_init.disp", &m.disparity);
         rec.tap("disp_init.conf", &m.confidence);
         rec.tap("disp_init.occ", &m.occlusion);
-        rec.stage_done("global_matching");
+        rec.stage_done(be, "global_matching");
 
         // §5 global refinement.
         let g = &self.global;
@@ -479,7 +481,7 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("global.disp_raw", &raw);
         rec.tap("global.disp", &disp);
         let (mut conf, mut occ) = (m.confidence, m.occlusion);
-        rec.stage_done("global_refinement");
+        rec.stage_done(be, "global_refinement");
 
         // §6 local iterative refinement.
         let fu = self.fusion.forward(be, &t4_left, &f4_left, bands)?;
@@ -559,7 +561,7 @@ impl<W: Send + Sync> Network<W> {
             (disp, conf, occ) = (step.disparity, step.confidence, step.occlusion);
         }
         drop((feat_l, feat_r, ctx));
-        rec.stage_done("local_refinement");
+        rec.stage_done(be, "local_refinement");
 
         // §7 upsampling to full resolution.
         let left_2x = match left_2x {
@@ -569,7 +571,13 @@ impl<W: Send + Sync> Network<W> {
         let (disparity, confidence, occlusion) =
             self.upsample(be, images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
         drop(hidden);
-        rec.stage_done("upsampling");
+        rec.stage_done(be, "upsampling");
+        // Where the device timed the stages, its times replace the host's
+        // (which only measure how long recording the work took).
+        let device_times = be.device_stage_times()?;
+        if device_times.len() == rec.times.len() {
+            rec.times = device_times;
+        }
         Ok(ForwardOutput {
             disparity,
             confidence,

@@ -1,6 +1,6 @@
 //! Adapters and the device context.
 
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use super::pool::BufferPool;
 
@@ -125,6 +125,11 @@ pub struct GpuContext {
     pub(crate) pipelines: super::matmul::Pipelines,
     /// Largest storage binding this context uses (the device's, or less for tests).
     pub(crate) binding_limit: u64,
+    /// The first device error wgpu reported outside an error scope (instead
+    /// of its default, a panic); operations check it after waiting.
+    pub(crate) device_error: Arc<Mutex<Option<String>>>,
+    /// Whether the device was opened with timestamp queries.
+    pub(crate) timestamps: bool,
 }
 
 impl GpuContext {
@@ -160,9 +165,10 @@ impl GpuContext {
                 },
             })?;
         let summary = summary(&adapter);
+        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("s2m2"),
-            required_features: wgpu::Features::empty(),
+            required_features: features,
             required_limits: adapter.limits(),
             ..Default::default()
         }))
@@ -172,6 +178,14 @@ impl GpuContext {
         })?;
         let device_limit = summary.max_storage_buffer_binding_size;
         let binding_limit = limit.map_or(device_limit, |l| l.min(device_limit)).max(16);
+        let device_error = Arc::new(Mutex::new(None));
+        let sink = Arc::clone(&device_error);
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            tracing::error!("wgpu device error: {e}");
+            if let Ok(mut slot) = sink.lock() {
+                slot.get_or_insert_with(|| e.to_string());
+            }
+        }));
         let pipelines = super::matmul::Pipelines::new(&device);
         Ok(GpuContext {
             device,
@@ -180,6 +194,8 @@ impl GpuContext {
             pool: Mutex::new(BufferPool::default()),
             pipelines,
             binding_limit,
+            device_error,
+            timestamps: !features.is_empty(),
         })
     }
 
@@ -193,11 +209,28 @@ impl GpuContext {
         self.pool.lock().map(|p| p.stats()).unwrap_or_default()
     }
 
-    /// Waits for submitted work; errors become [`GpuError::Operation`].
+    /// The largest storage binding operations use.
+    pub fn binding_limit(&self) -> u64 {
+        self.binding_limit
+    }
+
+    /// Waits for submitted work; errors (and device errors reported since
+    /// the last wait) become [`GpuError::Operation`].
     pub(crate) fn wait(&self) -> Result<(), GpuError> {
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
-            .map(|_| ())
-            .map_err(|e| GpuError::Operation(e.to_string()))
+            .map_err(|e| GpuError::Operation(e.to_string()))?;
+        self.check_errors()
+    }
+
+    /// A device error reported since the context opened, if any.
+    pub(crate) fn check_errors(&self) -> Result<(), GpuError> {
+        match self.device_error.lock() {
+            Ok(slot) => match slot.as_ref() {
+                Some(e) => Err(GpuError::Operation(format!("device error: {e}"))),
+                None => Ok(()),
+            },
+            Err(_) => Err(GpuError::Operation("device error state poisoned".into())),
+        }
     }
 }

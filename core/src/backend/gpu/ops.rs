@@ -1,0 +1,1124 @@
+//! `Backend` for [`GpuBackend`]: shape checks on the host (the same as the
+//! CPU backend's), then one or a few kernel dispatches per operation.
+
+use super::backend::{GpuBackend, GpuTensor, GpuWeight};
+use super::kernels::{self, GROUP, Params, grid_1d};
+use crate::backend::{
+    Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
+};
+use crate::network::position::{FEATURES_PER_AXIS, PositionTables};
+use crate::tensor::HostTensor;
+
+/// Output columns of one GEMM/convolution workgroup.
+const TILE: usize = 64;
+/// Workgroups per dispatch dimension (the WebGPU default limit, which every
+/// adapter meets).
+const MAX_GROUPS: usize = 65535;
+/// Largest score matrix block of the global matching, per chunk of rows.
+const MATCH_CHUNK_BYTES: u64 = 256 << 20;
+/// The activation code of "none" in the kernels' `activate`.
+const ACT_NONE: u32 = 0;
+
+fn act_code(act: Activation) -> u32 {
+    match act {
+        Activation::None => ACT_NONE,
+        Activation::Gelu => 1,
+        Activation::Relu => 2,
+        Activation::Sigmoid => 3,
+        Activation::Tanh => 4,
+    }
+}
+
+fn shape_err(msg: String) -> BackendError {
+    BackendError::Shape(msg)
+}
+
+fn same_shape(a: &GpuTensor, b: &GpuTensor, what: &str) -> Result<(), BackendError> {
+    if a.shape == b.shape {
+        Ok(())
+    } else {
+        Err(shape_err(format!("{what}: {:?} vs {:?}", a.shape, b.shape)))
+    }
+}
+
+fn single_channel(t: &GpuTensor, what: &str) -> Result<[usize; 2], BackendError> {
+    match t.shape {
+        [1, 1, h, w] => Ok([h, w]),
+        s => Err(shape_err(format!(
+            "{what}: expected a [1, 1, h, w] map, got {s:?}"
+        ))),
+    }
+}
+
+fn bind(t: &GpuTensor) -> (&wgpu::Buffer, u64) {
+    (t.buffer(), t.bytes())
+}
+
+fn bind_w(w: &GpuWeight) -> (&wgpu::Buffer, u64) {
+    (&w.buf, (w.len * 4) as u64)
+}
+
+fn groups_for(len: usize) -> (u32, u32, u32) {
+    let (x, y) = grid_1d(len.div_ceil(GROUP as usize) as u64);
+    (x, y, 1)
+}
+
+impl GpuBackend {
+    fn bias_of<'a>(
+        &'a self,
+        b: Option<&'a GpuWeight>,
+        n: usize,
+        what: &str,
+    ) -> Result<((&'a wgpu::Buffer, u64), bool), BackendError> {
+        match b {
+            Some(b) if b.len != n => Err(shape_err(format!(
+                "{what}: bias of {} values for {n} channels",
+                b.len
+            ))),
+            Some(b) => Ok((bind_w(b), true)),
+            None => Ok(((&self.dummy, 4), false)),
+        }
+    }
+
+    /// Strided batched product through the GEMM kernel (see gemm.wgsl).
+    #[allow(clippy::too_many_arguments)]
+    fn gemm(
+        &self,
+        a: (&wgpu::Buffer, u64),
+        b: (&wgpu::Buffer, u64),
+        bias: ((&wgpu::Buffer, u64), u32),
+        c: (&wgpu::Buffer, u64),
+        (batch, m, n, k): (usize, usize, usize, usize),
+        strides: [usize; 12],
+        act: u32,
+    ) -> Result<(), BackendError> {
+        if batch > MAX_GROUPS || m.div_ceil(TILE) > MAX_GROUPS {
+            return Err(BackendError::Device(format!(
+                "matrix product of {batch}x{m}x{n} exceeds the dispatch limits"
+            )));
+        }
+        let (bias_buf, bias_mode) = bias;
+        let col_groups = n.div_ceil(TILE);
+        for first in (0..col_groups).step_by(MAX_GROUPS) {
+            let count = (col_groups - first).min(MAX_GROUPS);
+            let mut p = Params::new().u(m).u(n).u(k).u(act as usize);
+            for s in strides {
+                p = p.u(s);
+            }
+            let p = p.u(bias_mode as usize).u(first * TILE);
+            self.dispatch(
+                kernels::GEMM,
+                &[],
+                &[a, b, bias_buf, c],
+                p,
+                (count as u32, m.div_ceil(TILE) as u32, batch as u32),
+            )?;
+        }
+        Ok(())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn conv(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuWeight>,
+        co: usize,
+        (kh, kw): (usize, usize),
+        stride: usize,
+        pad: (usize, usize),
+        act: Activation,
+        transposed: bool,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, ci, h, wd] = x.shape;
+        let (bias, has_bias) = self.bias_of(b, co, "conv2d")?;
+        if h + 2 * pad.0 < kh || wd + 2 * pad.1 < kw || stride == 0 {
+            return Err(shape_err(format!(
+                "conv2d: input {h}x{wd} too small for kernel {kh}x{kw}"
+            )));
+        }
+        let ho = (h + 2 * pad.0 - kh) / stride + 1;
+        let wo = (wd + 2 * pad.1 - kw) / stride + 1;
+        let out = self.alloc([n, co, ho, wo])?;
+        let npix = ho * wo;
+        if n > MAX_GROUPS || co.div_ceil(TILE) > MAX_GROUPS {
+            return Err(BackendError::Device(format!(
+                "convolution of {:?} exceeds the dispatch limits",
+                x.shape
+            )));
+        }
+        let col_groups = npix.div_ceil(TILE);
+        for first in (0..col_groups).step_by(MAX_GROUPS) {
+            let count = (col_groups - first).min(MAX_GROUPS);
+            let p = Params::new()
+                .u(co)
+                .u(ci)
+                .u(h)
+                .u(wd)
+                .u(kh)
+                .u(kw)
+                .u(stride)
+                .u(pad.0)
+                .u(pad.1)
+                .u(ho)
+                .u(wo)
+                .u(usize::from(has_bias))
+                .u(act_code(act) as usize)
+                .u(usize::from(transposed))
+                .u(first * TILE);
+            self.dispatch(
+                kernels::CONV2D,
+                &[],
+                &[bind(x), bind_w(w), bias, bind(&out)],
+                p,
+                (count as u32, co.div_ceil(TILE) as u32, n as u32),
+            )?;
+        }
+        Ok(out)
+    }
+
+    /// `y = act(x·scale)` into a new tensor.
+    fn unary(&self, x: &GpuTensor, act: Activation, scale: f32) -> Result<GpuTensor, BackendError> {
+        let out = self.alloc(x.shape)?;
+        let len = x.len();
+        self.dispatch(
+            kernels::UNARY,
+            &[],
+            &[bind(x), bind(&out)],
+            Params::new().u(len).u(act_code(act) as usize).f(scale),
+            groups_for(len),
+        )?;
+        Ok(out)
+    }
+
+    /// `dst[dst_off + q·dst_stride + i] = src[src_off + q·src_stride + i]`.
+    #[allow(clippy::too_many_arguments)]
+    fn copy_planes(
+        &self,
+        src: &GpuTensor,
+        dst: &GpuTensor,
+        planes: usize,
+        len: usize,
+        (src_off, src_stride): (usize, usize),
+        (dst_off, dst_stride): (usize, usize),
+    ) -> Result<(), BackendError> {
+        if planes == 0 || len == 0 {
+            return Ok(());
+        }
+        if planes == 1 || (src_stride == len && dst_stride == len) {
+            // One contiguous run: a buffer copy, free of binding limits.
+            let bytes = (planes * len * 4) as u64;
+            self.encode(|e| {
+                e.copy_buffer_to_buffer(
+                    src.buffer(),
+                    (src_off * 4) as u64,
+                    dst.buffer(),
+                    (dst_off * 4) as u64,
+                    bytes,
+                )
+            })?;
+            return Ok(());
+        }
+        self.dispatch(
+            kernels::COPY_PLANES,
+            &[],
+            &[bind(src), bind(dst)],
+            Params::new()
+                .u(planes)
+                .u(len)
+                .u(src_off)
+                .u(src_stride)
+                .u(dst_off)
+                .u(dst_stride),
+            groups_for(planes * len),
+        )?;
+        Ok(())
+    }
+
+    /// Head-size constants of the attention kernels: the key tile keeps
+    /// both staged tiles within 16 KiB of workgroup memory.
+    fn attention_constants(hd: usize) -> [(&'static str, u32); 2] {
+        let kt = (2048 / hd.max(1)).clamp(1, 32);
+        [("HD", hd as u32), ("KT", kt as u32)]
+    }
+}
+
+impl Backend for GpuBackend {
+    type Tensor = GpuTensor;
+    type Weight = GpuWeight;
+
+    fn describe(&self) -> String {
+        let a = self.ctx.adapter();
+        format!("wgpu ({}, {}, {})", a.name, a.backend, a.driver)
+    }
+
+    fn weight(&self, t: HostTensor) -> Result<GpuWeight, BackendError> {
+        let buf = self.constant(&t.data)?;
+        Ok(GpuWeight {
+            len: t.data.len(),
+            shape: t.shape,
+            buf,
+        })
+    }
+
+    fn weight_shape<'a>(&self, w: &'a GpuWeight) -> &'a [usize] {
+        &w.shape
+    }
+
+    fn upload(&self, shape: [usize; 4], data: Vec<f32>) -> Result<GpuTensor, BackendError> {
+        Ok(self.upload_slice(shape, &data)?)
+    }
+
+    fn download(&self, t: &GpuTensor) -> Result<HostTensor, BackendError> {
+        Ok(self.to_host(t)?)
+    }
+
+    fn read_plane(&self, t: &GpuTensor, f: &mut dyn FnMut(&[f32])) -> Result<(), BackendError> {
+        Ok(self.read_back(t, f)?)
+    }
+
+    fn shape(&self, t: &GpuTensor) -> [usize; 4] {
+        t.shape
+    }
+
+    fn begin_frame(&self) {
+        GpuBackend::begin_frame(self);
+    }
+
+    fn stage_boundary(&self, name: &'static str) {
+        self.mark(name);
+    }
+
+    fn device_stage_times(&self) -> Result<Vec<(&'static str, std::time::Duration)>, BackendError> {
+        Ok(self.stage_times()?)
+    }
+
+    fn conv2d(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuWeight>,
+        stride: usize,
+        pad: (usize, usize),
+        act: Activation,
+    ) -> Result<GpuTensor, BackendError> {
+        if w.shape.len() != 4 {
+            return Err(shape_err(format!(
+                "conv2d: weight of rank {} (want 4)",
+                w.shape.len()
+            )));
+        }
+        if w.shape[1] != x.shape[1] {
+            return Err(shape_err(format!(
+                "conv2d: input has {} channels, weight {:?}",
+                x.shape[1], w.shape
+            )));
+        }
+        self.conv(
+            x,
+            w,
+            b,
+            w.shape[0],
+            (w.shape[2], w.shape[3]),
+            stride,
+            pad,
+            act,
+            false,
+        )
+    }
+
+    fn conv_transpose2d(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuWeight>,
+        stride: usize,
+        pad: usize,
+        act: Activation,
+    ) -> Result<GpuTensor, BackendError> {
+        if w.shape.len() != 4 {
+            return Err(shape_err(format!(
+                "conv_transpose2d: weight of rank {} (want 4)",
+                w.shape.len()
+            )));
+        }
+        let [n, ci, h, wd] = x.shape;
+        let (co, kh, kw) = (w.shape[1], w.shape[2], w.shape[3]);
+        if w.shape[0] != ci {
+            return Err(shape_err(format!(
+                "conv_transpose2d: input has {ci} channels, weight {:?}",
+                w.shape
+            )));
+        }
+        if stride == 1 {
+            if pad >= kh || pad >= kw {
+                return Err(BackendError::Unsupported(format!(
+                    "conv_transpose2d: padding {pad} for kernel {kh}x{kw}"
+                )));
+            }
+            return self.conv(
+                x,
+                w,
+                b,
+                co,
+                (kh, kw),
+                1,
+                (kh - 1 - pad, kw - 1 - pad),
+                act,
+                true,
+            );
+        }
+        if kh != stride || kw != stride || pad != 0 {
+            return Err(BackendError::Unsupported(format!(
+                "conv_transpose2d: kernel {kh}x{kw}, stride {stride}, padding {pad}"
+            )));
+        }
+        let (bias, has_bias) = self.bias_of(b, co, "conv_transpose2d")?;
+        let out = self.alloc([n, co, h * stride, wd * stride])?;
+        self.dispatch(
+            kernels::CONV_T_BLOCK,
+            &[],
+            &[bind(x), bind_w(w), bias, bind(&out)],
+            Params::new()
+                .u(n)
+                .u(ci)
+                .u(co)
+                .u(h)
+                .u(wd)
+                .u(stride)
+                .u(usize::from(has_bias))
+                .u(act_code(act) as usize),
+            groups_for(out.len()),
+        )?;
+        Ok(out)
+    }
+
+    fn linear(
+        &self,
+        x: &GpuTensor,
+        w: &GpuWeight,
+        b: Option<&GpuWeight>,
+        act: Activation,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, ci, h, wd] = x.shape;
+        let co = w.shape.first().copied().unwrap_or(0);
+        if co == 0 || w.len != co * ci {
+            return Err(shape_err(format!(
+                "linear: weight {:?} for {ci} input channels",
+                w.shape
+            )));
+        }
+        let (bias, has_bias) = self.bias_of(b, co, "linear")?;
+        let hw = h * wd;
+        let out = self.alloc([n, co, h, wd])?;
+        self.gemm(
+            bind_w(w),
+            bind(x),
+            (bias, u32::from(has_bias)),
+            bind(&out),
+            (n, co, hw, ci),
+            [0, 0, ci, 1, 0, ci * hw, hw, 1, 0, co * hw, hw, 1],
+            act_code(act),
+        )?;
+        Ok(out)
+    }
+
+    fn activation(&self, x: GpuTensor, act: Activation) -> Result<GpuTensor, BackendError> {
+        if act == Activation::None {
+            return Ok(x);
+        }
+        self.unary(&x, act, 1.0)
+    }
+
+    fn add(&self, a: GpuTensor, b: &GpuTensor) -> Result<GpuTensor, BackendError> {
+        same_shape(&a, b, "add")?;
+        let len = a.len();
+        self.dispatch(
+            kernels::BINARY,
+            &[],
+            &[bind(b), bind(&a)],
+            Params::new().u(len).u(0),
+            groups_for(len),
+        )?;
+        Ok(a)
+    }
+
+    fn mul(&self, a: GpuTensor, b: &GpuTensor) -> Result<GpuTensor, BackendError> {
+        same_shape(&a, b, "mul")?;
+        let len = a.len();
+        self.dispatch(
+            kernels::BINARY,
+            &[],
+            &[bind(b), bind(&a)],
+            Params::new().u(len).u(1),
+            groups_for(len),
+        )?;
+        Ok(a)
+    }
+
+    fn scale(&self, x: &GpuTensor, s: f32) -> Result<GpuTensor, BackendError> {
+        self.unary(x, Activation::None, s)
+    }
+
+    fn concat(&self, parts: &[&GpuTensor]) -> Result<GpuTensor, BackendError> {
+        let first = parts
+            .first()
+            .ok_or_else(|| shape_err("concat of nothing".into()))?;
+        let [n, _, h, w] = first.shape;
+        if parts
+            .iter()
+            .any(|p| p.shape[0] != n || p.shape[2] != h || p.shape[3] != w)
+        {
+            let shapes: Vec<_> = parts.iter().map(|p| p.shape).collect();
+            return Err(shape_err(format!("concat of {shapes:?}")));
+        }
+        let c: usize = parts.iter().map(|p| p.shape[1]).sum();
+        let out = self.alloc([n, c, h, w])?;
+        let hw = h * w;
+        let mut c0 = 0;
+        for p in parts {
+            let per = p.shape[1] * hw;
+            for img in 0..n {
+                self.copy_planes(p, &out, 1, per, (img * per, 0), ((img * c + c0) * hw, 0))?;
+            }
+            c0 += p.shape[1];
+        }
+        Ok(out)
+    }
+
+    fn zeros(&self, shape: [usize; 4]) -> Result<GpuTensor, BackendError> {
+        Ok(self.alloc_zeroed(shape)?)
+    }
+
+    fn slice_rows(
+        &self,
+        x: &GpuTensor,
+        start: usize,
+        end: usize,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if start > end || end > h {
+            return Err(shape_err(format!("rows {start}..{end} of {h}")));
+        }
+        let rows = end - start;
+        let out = self.alloc([n, c, rows, w])?;
+        self.copy_planes(x, &out, n * c, rows * w, (start * w, h * w), (0, rows * w))?;
+        Ok(out)
+    }
+
+    fn write_rows(
+        &self,
+        dst: &mut GpuTensor,
+        src: &GpuTensor,
+        batch: usize,
+        row0: usize,
+    ) -> Result<(), BackendError> {
+        let [n, c, h, w] = dst.shape;
+        let [sn, sc, sh, sw] = src.shape;
+        let same_batch = sn == n && n > 1 && batch == 0;
+        if !(same_batch || sn == 1) || sc != c || sw != w || batch >= n || row0 + sh > h {
+            return Err(shape_err(format!(
+                "write rows {row0}.. of {:?} into image {batch} of {:?}",
+                src.shape, dst.shape
+            )));
+        }
+        let images = if same_batch { n } else { 1 };
+        for img in 0..images {
+            let target = if same_batch { img } else { batch };
+            self.copy_planes(
+                src,
+                dst,
+                c,
+                sh * w,
+                (img * c * sh * w, sh * w),
+                ((target * c * h + row0) * w, h * w),
+            )?;
+        }
+        Ok(())
+    }
+
+    fn slice_channels(
+        &self,
+        x: &GpuTensor,
+        start: usize,
+        len: usize,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if start + len > c {
+            return Err(shape_err(format!(
+                "channels {start}..{} of {c}",
+                start + len
+            )));
+        }
+        let plane = h * w;
+        let out = self.alloc([n, len, h, w])?;
+        for img in 0..n {
+            self.copy_planes(
+                x,
+                &out,
+                1,
+                len * plane,
+                ((img * c + start) * plane, 0),
+                (img * len * plane, 0),
+            )?;
+        }
+        Ok(out)
+    }
+
+    fn batch_item(&self, x: &GpuTensor, index: usize) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if index >= n {
+            return Err(shape_err(format!("batch item {index} of {n}")));
+        }
+        let per = c * h * w;
+        let out = self.alloc([1, c, h, w])?;
+        self.copy_planes(x, &out, 1, per, (index * per, 0), (0, 0))?;
+        Ok(out)
+    }
+
+    fn group_norm(
+        &self,
+        x: GpuTensor,
+        groups: usize,
+        w: &GpuWeight,
+        b: &GpuWeight,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, wd] = x.shape;
+        if groups == 0 || c % groups != 0 || w.len != c || b.len != c {
+            return Err(shape_err(format!(
+                "group_norm: {c} channels, {groups} groups"
+            )));
+        }
+        let total = n * groups;
+        let per = c / groups * h * wd;
+        let stats = self.alloc([1, 1, total, 2])?;
+        let (gx, gy) = grid_1d(total as u64);
+        self.dispatch(
+            kernels::GROUP_STATS,
+            &[],
+            &[bind(&x), bind(&stats)],
+            Params::new().u(per).f(1e-5).u(total),
+            (gx, gy, 1),
+        )?;
+        let out = self.alloc(x.shape)?;
+        let len = x.len();
+        self.dispatch(
+            kernels::GROUP_APPLY,
+            &[],
+            &[bind(&x), bind(&stats), bind_w(w), bind_w(b), bind(&out)],
+            Params::new().u(len).u(h * wd).u(c).u(c / groups),
+            groups_for(len),
+        )?;
+        Ok(out)
+    }
+
+    fn layer_norm(
+        &self,
+        x: &GpuTensor,
+        affine: Option<(&GpuWeight, &GpuWeight)>,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if let Some((g, b)) = affine
+            && (g.len != c || b.len != c)
+        {
+            return Err(shape_err(format!(
+                "layer_norm: affine of {} for {c} channels",
+                g.len
+            )));
+        }
+        let out = self.alloc(x.shape)?;
+        let (g, b) = match affine {
+            Some((g, b)) => (bind_w(g), bind_w(b)),
+            None => ((&self.dummy, 4), (&self.dummy, 4)),
+        };
+        self.dispatch(
+            kernels::LAYER_NORM,
+            &[],
+            &[bind(x), g, b, bind(&out)],
+            Params::new()
+                .u(n)
+                .u(c)
+                .u(h * w)
+                .u(usize::from(affine.is_some()))
+                .f(1e-5),
+            groups_for(n * h * w),
+        )?;
+        Ok(out)
+    }
+
+    fn avg_pool2(&self, x: &GpuTensor) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        if !h.is_multiple_of(2) || !w.is_multiple_of(2) {
+            return Err(shape_err(format!("2x2 pooling of odd size {:?}", x.shape)));
+        }
+        let out = self.alloc([n, c, h / 2, w / 2])?;
+        self.dispatch(
+            kernels::AVG_POOL2,
+            &[],
+            &[bind(x), bind(&out)],
+            Params::new().u(n * c).u(h).u(w),
+            groups_for(out.len()),
+        )?;
+        Ok(out)
+    }
+
+    fn upsample2(&self, x: &GpuTensor) -> Result<GpuTensor, BackendError> {
+        let [n, c, h, w] = x.shape;
+        let out = self.alloc([n, c, 2 * h, 2 * w])?;
+        if x.len() == 0 {
+            return Ok(out);
+        }
+        self.dispatch(
+            kernels::UPSAMPLE2,
+            &[],
+            &[bind(x), bind(&out)],
+            Params::new().u(n * c).u(h).u(w),
+            groups_for(out.len()),
+        )?;
+        Ok(out)
+    }
+
+    fn gate_mix(
+        &self,
+        out: GpuTensor,
+        gate: &GpuTensor,
+        a: &GpuTensor,
+        b: &GpuTensor,
+    ) -> Result<GpuTensor, BackendError> {
+        same_shape(&out, gate, "gate_mix")?;
+        same_shape(&out, a, "gate_mix")?;
+        same_shape(&out, b, "gate_mix")?;
+        let len = out.len();
+        self.dispatch(
+            kernels::MIX,
+            &[],
+            &[bind(gate), bind(a), bind(b), bind(&out)],
+            Params::new().u(len).u(0),
+            groups_for(len),
+        )?;
+        Ok(out)
+    }
+
+    fn gru_mix(
+        &self,
+        h: GpuTensor,
+        z: &GpuTensor,
+        q: &GpuTensor,
+    ) -> Result<GpuTensor, BackendError> {
+        same_shape(&h, z, "gru_mix")?;
+        same_shape(&h, q, "gru_mix")?;
+        let len = h.len();
+        self.dispatch(
+            kernels::MIX,
+            &[],
+            &[bind(z), bind(q), bind(q), bind(&h)],
+            Params::new().u(len).u(1),
+            groups_for(len),
+        )?;
+        Ok(h)
+    }
+
+    fn attention(
+        &self,
+        x: &GpuTensor,
+        w: &AttentionWeights<GpuWeight>,
+        layout: AttentionLayout,
+        cross: bool,
+    ) -> Result<GpuTensor, BackendError> {
+        let [n, d, h, wd] = x.shape;
+        if cross && n != 2 {
+            return Err(shape_err(format!(
+                "cross attention needs a batch of 2, got {n}"
+            )));
+        }
+        if w.heads == 0 || d % w.heads != 0 {
+            return Err(shape_err(format!(
+                "attention: {d} channels in {} heads",
+                w.heads
+            )));
+        }
+        for (name, t) in [("q", &w.q), ("k", &w.k), ("v", &w.v), ("proj", &w.proj)] {
+            if t.shape.first() != Some(&d) || t.len != d * d {
+                return Err(shape_err(format!(
+                    "attention {name} weight {:?} for {d} channels",
+                    t.shape
+                )));
+            }
+        }
+        if w.v_bias.len != d {
+            return Err(shape_err(format!(
+                "attention v bias of {} for {d} channels",
+                w.v_bias.len
+            )));
+        }
+        let hd = d / w.heads;
+        let hw = h * wd;
+        let (seq_len, seqs) = match layout {
+            AttentionLayout::Row => (wd, h),
+            AttentionLayout::Grid => (hw, 1),
+        };
+        if w.position.is_some() && layout == AttentionLayout::Row {
+            return Err(BackendError::Unsupported(
+                "position term on row attention".into(),
+            ));
+        }
+        if let Some((pw, pb)) = &w.position
+            && (pw.len != hd * 2 * FEATURES_PER_AXIS || pb.len != hd)
+        {
+            return Err(shape_err(format!(
+                "pe_proj {:?} for head dim {hd}",
+                pw.shape
+            )));
+        }
+        let q = self.linear(x, &w.q, None, Activation::None)?;
+        let k = self.linear(x, &w.k, None, Activation::None)?;
+        let v = self.linear(x, &w.v, Some(&w.v_bias), Activation::None)?;
+        let out = self.alloc(x.shape)?;
+        let tasks = n * seqs * w.heads;
+        let stats = self.alloc([1, 1, tasks * seq_len, 2])?;
+        let scale = (hd as f32).powf(-0.5);
+        if tasks > MAX_GROUPS || seq_len.div_ceil(64) > MAX_GROUPS {
+            return Err(BackendError::Device(format!(
+                "attention over {:?} exceeds the dispatch limits",
+                x.shape
+            )));
+        }
+        let constants = Self::attention_constants(hd);
+        self.dispatch(
+            kernels::ATTENTION,
+            &constants,
+            &[bind(&q), bind(&k), bind(&v), bind(&out), bind(&stats)],
+            Params::new()
+                .u(d)
+                .u(hw)
+                .u(seq_len)
+                .u(seqs)
+                .u(w.heads)
+                .u(usize::from(cross))
+                .f(scale),
+            (seq_len.div_ceil(64) as u32, tasks as u32, 1),
+        )?;
+        drop(v);
+        if let Some((pw, pb)) = &w.position {
+            let t = PositionTables::new(h, wd);
+            let tx = self.constant(&t.x)?;
+            let ty = self.constant(&t.y)?;
+            self.dispatch(
+                kernels::ATTENTION_POSITION,
+                &constants[..1],
+                &[
+                    bind(&q),
+                    bind(&k),
+                    bind(&stats),
+                    (&tx, (t.x.len() * 4) as u64),
+                    (&ty, (t.y.len() * 4) as u64),
+                    bind_w(pw),
+                    bind_w(pb),
+                    bind(&out),
+                ],
+                Params::new().u(d).u(hw).u(wd).u(h).u(w.heads).f(scale),
+                (hw.div_ceil(64) as u32, tasks as u32, 1),
+            )?;
+        }
+        drop((q, k, stats));
+        self.linear(&out, &w.proj, None, Activation::None)
+    }
+
+    fn global_matching(
+        &self,
+        left: &GpuTensor,
+        right: &GpuTensor,
+        allow_negative: bool,
+        keep_probability: bool,
+        pinned: &[(usize, usize)],
+    ) -> Result<(MatchResult<GpuTensor>, Option<GpuTensor>), BackendError> {
+        let [n, c, h, w] = left.shape;
+        if n != 1 || right.shape != left.shape {
+            return Err(shape_err(format!(
+                "global matching of {:?} and {:?}",
+                left.shape, right.shape
+            )));
+        }
+        let hw = h * w;
+        let disp = self.alloc([1, 1, h, w])?;
+        let conf = self.alloc([1, 1, h, w])?;
+        let occ = self.alloc([1, 1, h, w])?;
+        let prob = if keep_probability {
+            Some(self.alloc([1, h, w, w])?)
+        } else {
+            None
+        };
+        let result = |disp, conf, occ, prob| {
+            Ok((
+                MatchResult {
+                    disparity: disp,
+                    confidence: conf,
+                    occlusion: occ,
+                },
+                prob,
+            ))
+        };
+        if hw == 0 {
+            return result(disp, conf, occ, prob);
+        }
+        let m = w + 1;
+        let log_mu = (1.0f32 / (2 * w) as f32).ln();
+        let log_bin = (w as f32 / (2 * w) as f32).ln();
+        let log_norm = ((2 * w) as f32).ln();
+        let row_bytes = (m * m * 4) as u64;
+        let budget = MATCH_CHUNK_BYTES.min(self.ctx.binding_limit);
+        if row_bytes > budget {
+            return Err(BackendError::Device(format!(
+                "global matching: one row's {m}x{m} score matrix exceeds {budget} bytes"
+            )));
+        }
+        let chunk = ((budget / row_bytes) as usize).clamp(1, h.min(MAX_GROUPS));
+        let scores = self.alloc([1, chunk, m, m])?;
+        let uv = self.alloc([1, 1, chunk, 2 * m])?;
+        let pins: Vec<u32> = pinned
+            .iter()
+            .flat_map(|&(px, col)| {
+                [
+                    u32::try_from(px).unwrap_or(u32::MAX),
+                    u32::try_from(col).unwrap_or(u32::MAX),
+                ]
+            })
+            .collect();
+        let pins = self.constant(&pins)?;
+        let prob_bind = match &prob {
+            Some(p) => bind(p),
+            None => (&self.dummy, 4),
+        };
+        for row0 in (0..h).step_by(chunk) {
+            let rows = chunk.min(h - row0);
+            let s_bytes = (rows * m * m * 4) as u64;
+            self.encode(|e| e.clear_buffer(scores.buffer(), 0, Some(s_bytes)))?;
+            self.gemm(
+                bind(left),
+                bind(right),
+                ((&self.dummy, 4), 0),
+                (scores.buffer(), s_bytes),
+                (rows, w, w, c),
+                [row0 * w, w, 1, hw, row0 * w, w, hw, 1, 0, m * m, m, 1],
+                ACT_NONE,
+            )?;
+            self.dispatch(
+                kernels::SINKHORN,
+                &[],
+                &[
+                    (scores.buffer(), s_bytes),
+                    (uv.buffer(), (rows * 2 * m * 4) as u64),
+                ],
+                Params::new()
+                    .u(w)
+                    .u(usize::from(allow_negative))
+                    .f(log_mu)
+                    .f(log_bin),
+                (rows as u32, 1, 1),
+            )?;
+            self.dispatch(
+                kernels::MATCH_OUTPUT,
+                &[],
+                &[
+                    (scores.buffer(), s_bytes),
+                    (uv.buffer(), (rows * 2 * m * 4) as u64),
+                    (&pins, (pinned.len() * 8).max(4) as u64),
+                    bind(&disp),
+                    bind(&conf),
+                    bind(&occ),
+                    prob_bind,
+                ],
+                Params::new()
+                    .u(w)
+                    .u(row0)
+                    .u(rows)
+                    .u(usize::from(allow_negative))
+                    .f(log_norm)
+                    .u(pinned.len())
+                    .u(usize::from(keep_probability)),
+                groups_for(rows * w),
+            )?;
+        }
+        result(disp, conf, occ, prob)
+    }
+
+    fn correlation(
+        &self,
+        left: &GpuTensor,
+        right: &GpuTensor,
+        disparity: &GpuTensor,
+    ) -> Result<(GpuTensor, GpuTensor), BackendError> {
+        let [n, c, h, w] = left.shape;
+        if n != 1 || right.shape != left.shape || disparity.shape != [1, 1, h, w] {
+            return Err(shape_err(format!(
+                "correlation of {:?}, {:?} with disparity {:?}",
+                left.shape, right.shape, disparity.shape
+            )));
+        }
+        let c1 = self.alloc([1, 9, h, w])?;
+        let c2 = self.alloc([1, 9, h, w])?;
+        self.dispatch(
+            kernels::CORRELATION,
+            &[],
+            &[
+                bind(left),
+                bind(right),
+                bind(disparity),
+                bind(&c1),
+                bind(&c2),
+            ],
+            Params::new().u(c).u(h).u(w),
+            groups_for(h * w),
+        )?;
+        Ok((c1, c2))
+    }
+
+    fn global_refine_input(
+        &self,
+        disparity: &GpuTensor,
+        confidence: &GpuTensor,
+    ) -> Result<(GpuTensor, GpuTensor), BackendError> {
+        let [h, w] = single_channel(disparity, "global refine")?;
+        same_shape(disparity, confidence, "global refine")?;
+        let input = self.alloc([1, 2, h, w])?;
+        let mask = self.alloc([1, 1, h, w])?;
+        self.dispatch(
+            kernels::REFINE_INPUT,
+            &[],
+            &[bind(disparity), bind(confidence), bind(&input), bind(&mask)],
+            Params::new().u(h * w),
+            groups_for(h * w),
+        )?;
+        Ok((input, mask))
+    }
+
+    fn global_refine_merge(
+        &self,
+        disparity: &GpuTensor,
+        confidence: &GpuTensor,
+        update: &GpuTensor,
+        clamp: bool,
+    ) -> Result<(GpuTensor, GpuTensor), BackendError> {
+        single_channel(disparity, "global merge")?;
+        same_shape(disparity, confidence, "global merge")?;
+        same_shape(disparity, update, "global merge")?;
+        let raw = self.alloc(disparity.shape)?;
+        let out = self.alloc(disparity.shape)?;
+        let len = disparity.len();
+        self.dispatch(
+            kernels::REFINE_MERGE,
+            &[],
+            &[
+                bind(disparity),
+                bind(confidence),
+                bind(update),
+                bind(&raw),
+                bind(&out),
+            ],
+            Params::new().u(len).u(usize::from(clamp)),
+            groups_for(len),
+        )?;
+        Ok((raw, out))
+    }
+
+    fn confidence_logits(
+        &self,
+        confidence: &GpuTensor,
+        occlusion: &GpuTensor,
+    ) -> Result<GpuTensor, BackendError> {
+        let [h, w] = single_channel(confidence, "confidence logits")?;
+        same_shape(confidence, occlusion, "confidence logits")?;
+        let out = self.alloc([1, 2, h, w])?;
+        self.dispatch(
+            kernels::CONF_LOGITS,
+            &[],
+            &[bind(confidence), bind(occlusion), bind(&out)],
+            Params::new().u(h * w),
+            groups_for(h * w),
+        )?;
+        Ok(out)
+    }
+
+    fn local_update(
+        &self,
+        disparity: &GpuTensor,
+        delta: &GpuTensor,
+        conf_occ_update: &GpuTensor,
+        logits: &GpuTensor,
+        clamp: bool,
+    ) -> Result<LocalStep<GpuTensor>, BackendError> {
+        let [h, w] = single_channel(disparity, "local update")?;
+        same_shape(disparity, delta, "local update")?;
+        if conf_occ_update.shape != [1, 2, h, w] || logits.shape != [1, 2, h, w] {
+            return Err(shape_err("local update: confidence/occlusion maps".into()));
+        }
+        let step = LocalStep {
+            disparity_raw: self.alloc([1, 1, h, w])?,
+            disparity: self.alloc([1, 1, h, w])?,
+            confidence: self.alloc([1, 1, h, w])?,
+            occlusion_raw: self.alloc([1, 1, h, w])?,
+            occlusion: self.alloc([1, 1, h, w])?,
+        };
+        self.dispatch(
+            kernels::LOCAL_UPDATE,
+            &[],
+            &[
+                bind(disparity),
+                bind(delta),
+                bind(conf_occ_update),
+                bind(logits),
+                bind(&step.disparity_raw),
+                bind(&step.disparity),
+                bind(&step.confidence),
+                bind(&step.occlusion_raw),
+                bind(&step.occlusion),
+            ],
+            Params::new().u(h * w).u(w).u(usize::from(clamp)),
+            groups_for(h * w),
+        )?;
+        Ok(step)
+    }
+
+    fn convex_combine(
+        &self,
+        values: &[&GpuTensor],
+        scales: &[f32],
+        mask: &GpuTensor,
+        factor: usize,
+    ) -> Result<Vec<GpuTensor>, BackendError> {
+        let [mn, mc, mh, mw] = mask.shape;
+        let first = values
+            .first()
+            .ok_or_else(|| shape_err("convex combine of nothing".into()))?;
+        let [_, _, h, w] = first.shape;
+        if mn != 1
+            || mc != 9
+            || mh != h * factor
+            || mw != w * factor
+            || scales.len() != values.len()
+        {
+            return Err(shape_err(format!(
+                "convex combine: mask {:?} for maps {:?}",
+                mask.shape, first.shape
+            )));
+        }
+        if values.iter().any(|v| v.shape != [1, 1, h, w]) {
+            return Err(shape_err("convex combine: maps of different sizes".into()));
+        }
+        values
+            .iter()
+            .zip(scales)
+            .map(|(v, &scale)| {
+                let out = self.alloc([1, 1, mh, mw])?;
+                self.dispatch(
+                    kernels::CONVEX,
+                    &[],
+                    &[bind(v), bind(mask), bind(&out)],
+                    Params::new().u(h).u(w).u(factor).f(scale),
+                    groups_for(mh * mw),
+                )?;
+                Ok(out)
+            })
+            .collect()
+    }
+}
