@@ -10,6 +10,7 @@ pub mod image_io;
 pub mod model;
 pub mod network;
 pub mod padding;
+pub mod select;
 pub mod tensor;
 
 pub use backend::cpu::CpuBackend;
@@ -17,4 +18,5 @@ pub use model::{
     DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes, PixelOrder,
 };
 pub use network::NetworkConfig;
+pub use select::{AnyModel, BackendChoice, SelectError};
 pub use tensor::HostTensor;

@@ -23,6 +23,7 @@ pub const KEYS: &[&str] = &[
     "service_name",
     "checkpoint",
     "backend",
+    "adapter",
     "max_clients",
     "in_flight_per_client",
     "lane_depth",
@@ -186,6 +187,10 @@ pub struct DaemonConfig {
     /// Compute backend.
     #[serde(default = "default_backend")]
     pub backend: Backend,
+    /// The GPU adapter for wgpu/auto: part of its name (case-insensitive);
+    /// empty = the first hardware adapter (wgpu also takes a software one).
+    #[serde(default)]
+    pub adapter: String,
     /// Clients that may connect at once.
     #[serde(default = "default_max_clients")]
     pub max_clients: u32,
@@ -228,6 +233,8 @@ pub struct Overrides {
     pub checkpoint: Option<PathBuf>,
     /// Replaces `backend`.
     pub backend: Option<Backend>,
+    /// Replaces `adapter`.
+    pub adapter: Option<String>,
     /// Replaces `max_clients`.
     pub max_clients: Option<u32>,
     /// Replaces `in_flight_per_client`.
@@ -258,6 +265,7 @@ impl DaemonConfig {
             service_name: default_service_name(),
             checkpoint: checkpoint.into(),
             backend: default_backend(),
+            adapter: String::new(),
             max_clients: default_max_clients(),
             in_flight_per_client: default_in_flight_per_client(),
             lane_depth: default_lane_depth(),
@@ -316,6 +324,9 @@ impl DaemonConfig {
         if let Some(v) = o.backend {
             c.backend = v;
         }
+        if let Some(v) = &o.adapter {
+            c.adapter.clone_from(v);
+        }
         if let Some(v) = o.max_clients {
             c.max_clients = v;
         }
@@ -359,6 +370,20 @@ impl DaemonConfig {
                 "checkpoint",
                 "\"\"",
                 "a path to a .pth or .safetensors file",
+            ));
+        }
+        if self.adapter.len() > 256 || self.adapter.chars().any(char::is_control) {
+            return Err(invalid(
+                "adapter",
+                format!("{:?}", self.adapter),
+                "part of an adapter name: at most 256 bytes, no control characters",
+            ));
+        }
+        if !self.adapter.is_empty() && self.backend == Backend::Cpu {
+            return Err(invalid(
+                "adapter",
+                format!("{:?}", self.adapter),
+                "\"\" with backend = \"cpu\" (an adapter needs wgpu or auto)",
             ));
         }
         check_range("max_clients", self.max_clients, MAX_CLIENTS_RANGE)?;

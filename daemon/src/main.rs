@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use s2m2_core::{CpuBackend, Model};
+use s2m2_core::{AnyModel, BackendChoice};
 use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
 use s2m2_daemon::engine::EngineWorker;
 use s2m2_daemon::server::{Daemon, ModelInfo};
@@ -37,6 +37,9 @@ struct Args {
     /// cpu, wgpu or auto; overrides `backend`.
     #[arg(long, value_parser = parse_backend)]
     backend: Option<Backend>,
+    /// Part of a GPU adapter's name; overrides `adapter`.
+    #[arg(long, value_name = "NAME")]
+    adapter: Option<String>,
     /// Overrides `max_clients`.
     #[arg(long, value_name = "N")]
     max_clients: Option<u32>,
@@ -115,6 +118,7 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
         service_name: args.service_name.clone(),
         checkpoint: args.checkpoint.clone(),
         backend: args.backend,
+        adapter: args.adapter.clone(),
         max_clients: args.max_clients,
         in_flight_per_client: args.in_flight_per_client,
         lane_depth: args.lane_depth,
@@ -140,19 +144,24 @@ fn run(args: Args) -> anyhow::Result<()> {
     // iceoryx2's own log: warnings and worse.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
 
-    match config.backend {
-        Backend::Cpu => {}
-        Backend::Auto => {
-            tracing::info!("backend auto: this build has no GPU backend; using the CPU")
-        }
-        Backend::Wgpu => {
-            bail!("backend \"wgpu\" is not available in this build; use \"cpu\" or \"auto\"")
-        }
-    }
-
+    let choice = match config.backend {
+        Backend::Cpu => BackendChoice::Cpu,
+        Backend::Wgpu => BackendChoice::Wgpu,
+        Backend::Auto => BackendChoice::Auto,
+    };
+    let adapter = (!config.adapter.is_empty()).then_some(config.adapter.as_str());
     let started = Instant::now();
-    let model = Model::load_with(CpuBackend, &config.checkpoint, &mut |_| {})
-        .with_context(|| format!("cannot load the checkpoint {}", config.checkpoint.display()))?;
+    let (model, note) = AnyModel::load(&config.checkpoint, choice, adapter, &mut |_| {})
+        .with_context(|| {
+            format!(
+                "cannot load the checkpoint {} on backend {}",
+                config.checkpoint.display(),
+                config.backend
+            )
+        })?;
+    if let Some(note) = note {
+        tracing::info!("backend auto: {note}");
+    }
     let net = model.config();
     let info = ModelInfo {
         status: ModelStatus {
@@ -162,8 +171,15 @@ fn run(args: Args) -> anyhow::Result<()> {
             size_name: net.size_name().map(str::to_owned),
             checkpoint: config.checkpoint.display().to_string(),
         },
-        backend: BackendKind::Cpu,
-        device: s2m2_core::backend::Backend::describe(model.backend()),
+        backend: match &model {
+            AnyModel::Cpu(_) => BackendKind::Cpu,
+            AnyModel::Gpu(_) => BackendKind::Wgpu,
+        },
+        device: model.describe(),
+        gpu: match &model {
+            AnyModel::Cpu(_) => None,
+            AnyModel::Gpu(m) => Some(m.backend().context_handle()),
+        },
     };
     tracing::info!(
         channels = net.channels,
@@ -189,13 +205,11 @@ fn run(args: Args) -> anyhow::Result<()> {
     if args.transport_only {
         eprintln!("s2m2d: TRANSPORT-ONLY mode: the network does not run, planes are zero");
     }
-    let engine = EngineWorker::start(
-        model,
-        args.transport_only,
-        daemon.ipc_config().clone(),
-        daemon.wake_service(),
-        done_tx,
-    )?;
+    let (ipc, wake) = (daemon.ipc_config().clone(), daemon.wake_service());
+    let engine = match model {
+        AnyModel::Cpu(m) => EngineWorker::start(m, args.transport_only, ipc, wake, done_tx)?,
+        AnyModel::Gpu(m) => EngineWorker::start(m, args.transport_only, ipc, wake, done_tx)?,
+    };
     let totals = daemon.serve(engine, done_rx)?;
     eprintln!(
         "s2m2d: stopped after {} requests ({} answered, {} dropped, {} rejected, {} invalid, \

@@ -7,6 +7,7 @@
 
 use std::collections::HashMap;
 use std::mem::MaybeUninit;
+use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crossbeam::channel::Receiver;
@@ -21,10 +22,11 @@ use iceoryx2::response_mut_uninit::ResponseMutUninit;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use s2m2_core::InferOptions;
+use s2m2_core::backend::gpu::GpuContext;
 use s2m2_schemas::{
-    BackendKind, ClientStatus, Counters, FrameLayout, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT,
-    PROTOCOL_VERSION, RequestHeader, ResponseHeader, Stage, Status, StatusReport, Timings,
-    monotonic_now_ns, response_layout,
+    AdapterStatus, BackendKind, ClientStatus, Counters, FrameLayout, LimitsStatus, ModelStatus,
+    PAYLOAD_ALIGNMENT, PROTOCOL_VERSION, RequestHeader, ResponseHeader, Stage, Status,
+    StatusReport, Timings, monotonic_now_ns, response_layout,
 };
 
 use crate::config::DaemonConfig;
@@ -51,6 +53,8 @@ pub struct ModelInfo {
     pub status: ModelStatus,
     pub backend: BackendKind,
     pub device: String,
+    /// The GPU context on the wgpu backend: adapter and live memory counters.
+    pub gpu: Option<Arc<GpuContext>>,
 }
 
 /// Errors that stop the daemon.
@@ -727,6 +731,7 @@ impl Daemon {
         h.model_channels = self.model.status.channels;
         h.model_blocks = self.model.status.blocks;
         h.backend = self.model.backend as u32;
+        h.set_device(&self.model.device);
         h
     }
 
@@ -786,6 +791,16 @@ impl Daemon {
             model: self.model.status.clone(),
             backend: self.model.backend.name().to_owned(),
             device: self.model.device.clone(),
+            adapter: self.model.gpu.as_ref().map(|gpu| {
+                let a = gpu.adapter();
+                AdapterStatus {
+                    name: a.name.clone(),
+                    backend: a.backend.clone(),
+                    driver: format!("{} {}", a.driver, a.driver_info).trim().to_owned(),
+                    device_type: a.device_type.clone(),
+                    memory_high_water_bytes: gpu.pool_stats().high_water_bytes,
+                }
+            }),
             limits: LimitsStatus {
                 max_clients: self.config.max_clients,
                 in_flight_per_client: self.config.in_flight_per_client,

@@ -200,10 +200,17 @@ pub struct ResponseHeader {
     pub reserved0: u32,
     /// Where the time went.
     pub timings: Timings,
+    /// The device that computed the answer, UTF-8, NUL-padded (all 0 if no
+    /// engine ran): `cpu (N threads)` or `wgpu (adapter, backend, driver)`,
+    /// cut at [`DEVICE_FIELD_SIZE`] bytes on a character boundary.
+    pub device: [u8; DEVICE_FIELD_SIZE],
 }
 
+/// Bytes of [`ResponseHeader::device`].
+pub const DEVICE_FIELD_SIZE: usize = 64;
+
 /// Size of [`ResponseHeader`] in bytes.
-pub const RESPONSE_HEADER_SIZE: usize = 176;
+pub const RESPONSE_HEADER_SIZE: usize = 240;
 
 const _: () = assert!(size_of::<ResponseHeader>() == RESPONSE_HEADER_SIZE);
 const _: () = assert!(align_of::<ResponseHeader>() == HEADER_ALIGN);
@@ -223,6 +230,7 @@ const _: () = {
     assert!(offset_of!(ResponseHeader, backend) == 64);
     assert!(offset_of!(ResponseHeader, reserved0) == 68);
     assert!(offset_of!(ResponseHeader, timings) == 72);
+    assert!(offset_of!(ResponseHeader, device) == 176);
 };
 
 impl Default for ResponseHeader {
@@ -273,6 +281,32 @@ impl ResponseHeader {
             0 => Ok(None),
             v => BackendKind::try_from(v).map(Some),
         }
+    }
+
+    /// The device field up to its first NUL; invalid UTF-8 is cut at the
+    /// first bad byte.
+    pub fn device(&self) -> &str {
+        let end = self
+            .device
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(DEVICE_FIELD_SIZE);
+        let bytes = &self.device[..end];
+        match std::str::from_utf8(bytes) {
+            Ok(s) => s,
+            // The prefix up to `valid_up_to` is valid UTF-8 by definition.
+            Err(e) => std::str::from_utf8(&bytes[..e.valid_up_to()]).unwrap_or_default(),
+        }
+    }
+
+    /// Sets the device field, cut to fit on a character boundary.
+    pub fn set_device(&mut self, device: &str) {
+        let mut end = device.len().min(DEVICE_FIELD_SIZE);
+        while !device.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.device = [0; DEVICE_FIELD_SIZE];
+        self.device[..end].copy_from_slice(&device.as_bytes()[..end]);
     }
 }
 
@@ -330,11 +364,13 @@ mod tests {
             *h.timings.stage_mut(s) = 1000 + i as u64;
         }
         h.timings.total_ns = 99;
+        h.set_device("wgpu (NVIDIA H100, Vulkan, NVIDIA)");
         let bytes = bytemuck::bytes_of(&h);
         assert_eq!(bytes.len(), RESPONSE_HEADER_SIZE);
         let back: ResponseHeader = bytemuck::pod_read_unaligned(bytes);
         assert_eq!(back, h);
         assert_eq!(back.timings.stage(Stage::LocalRefinement), 1005);
+        assert_eq!(back.device(), "wgpu (NVIDIA H100, Vulkan, NVIDIA)");
         #[cfg(target_endian = "little")]
         {
             // status at 16, backend at 64, stage slot k at 88 + 8k, total at 168.
@@ -342,7 +378,23 @@ mod tests {
             assert_eq!(&bytes[64..68], &2u32.to_le_bytes());
             assert_eq!(&bytes[88 + 5 * 8..96 + 5 * 8], &1005u64.to_le_bytes());
             assert_eq!(&bytes[168..176], &99u64.to_le_bytes());
+            assert_eq!(&bytes[176..180], b"wgpu");
         }
+    }
+
+    #[test]
+    fn device_is_cut_on_a_character_boundary() {
+        let mut h = ResponseHeader::default();
+        assert_eq!(h.device(), "");
+        // 63 ASCII bytes then a 2-byte character: it does not fit whole.
+        let long = format!("{}é and more", "a".repeat(63));
+        h.set_device(&long);
+        assert_eq!(h.device(), "a".repeat(63));
+        h.set_device("short");
+        assert_eq!(h.device(), "short", "a shorter name clears the rest");
+        // Bytes from an untrusted writer: invalid UTF-8 is cut, not a panic.
+        h.device[2] = 0xff;
+        assert_eq!(h.device(), "sh");
     }
 
     #[test]

@@ -25,6 +25,9 @@ pub struct StatusReport {
     pub backend: String,
     /// The device the backend runs on, in words.
     pub device: String,
+    /// The GPU adapter on the wgpu backend (`null` on the CPU).
+    #[serde(default)]
+    pub adapter: Option<AdapterStatus>,
     /// The limits requests are held to.
     pub limits: LimitsStatus,
     /// Whether the engine is computing a request right now.
@@ -33,6 +36,21 @@ pub struct StatusReport {
     pub totals: Counters,
     /// One entry per client currently connected or with requests queued.
     pub clients: Vec<ClientStatus>,
+}
+
+/// The GPU adapter the daemon computes on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct AdapterStatus {
+    /// As wgpu names it (`s2m2 devices`).
+    pub name: String,
+    /// Graphics API: `"Vulkan"`, `"Metal"`, `"Dx12"`.
+    pub backend: String,
+    /// Driver name and version.
+    pub driver: String,
+    /// `"DiscreteGpu"`, `"IntegratedGpu"`, `"Cpu"` (software), ...
+    pub device_type: String,
+    /// Most device memory the buffer pool held at once, bytes.
+    pub memory_high_water_bytes: u64,
 }
 
 /// The network the daemon serves.
@@ -204,6 +222,7 @@ mod tests {
             },
             backend: "cpu".into(),
             device: "cpu (2 threads)".into(),
+            adapter: None,
             limits: LimitsStatus {
                 max_clients: 8,
                 in_flight_per_client: 2,

@@ -44,7 +44,7 @@ fn request_and_response_through_a_local_service() {
     );
     assert_eq!(
         (resp.user_header.size(), resp.user_header.alignment()),
-        (176, 8)
+        (240, 8)
     );
 
     // 4x2 gray images, side by side in one 8x2 frame.

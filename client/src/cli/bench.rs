@@ -7,10 +7,12 @@ use anyhow::{Context, bail};
 use clap::Args;
 use s2m2_core::image_io::RgbImage;
 use s2m2_core::model::MAX_ITERATIONS;
-use s2m2_core::{InferOptions, Model};
+use s2m2_core::{AnyModel, InferOptions};
 use serde_json::json;
 
-use super::{Outcome, configure_threads, emit, load_model, ms, parse_threads, size_name};
+use super::{
+    BackendArgs, Outcome, configure_threads, emit, load_model, ms, parse_threads, size_name,
+};
 
 /// Horizontal shift between the synthetic left and right images, in pixels.
 const SHIFT: usize = 8;
@@ -41,6 +43,8 @@ pub struct BenchArgs {
     /// One JSON object on stdout instead of text.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    backend: BackendArgs,
 }
 
 /// Parses `WxH` (also `W×H`, `WXH`), both sides positive.
@@ -72,7 +76,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     let threads = rayon::current_num_threads();
     let (width, height) = args.size;
     let (left, right) = synthetic_pair(width, height)?;
-    let (model, load_time) = load_model(&args.model)?;
+    let (model, load_time) = load_model(&args.model, &args.backend)?;
     let opts = InferOptions {
         iterations: usize::from(args.iters),
         allow_negative: false,
@@ -104,6 +108,12 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         .collect();
     let peak_rss = peak_rss_mib();
     let config = model.config();
+    let device = model.describe();
+    // On the GPU: the most device memory the buffer pool held at once (the
+    // weights, a few MiB, are separate).
+    let device_mib = model
+        .device_memory()
+        .map(|s| s.high_water_bytes as f64 / (1u64 << 20) as f64);
 
     let mut out = String::new();
     if args.json {
@@ -116,6 +126,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
             "height": height,
             "iters": args.iters,
             "threads": threads,
+            "backend": model.backend_name(),
+            "device": device,
+            "device_memory_high_water_mib": device_mib,
             "warmup": args.warmup,
             "runs": args.runs,
             "load_s": load_time.as_secs_f64(),
@@ -138,6 +151,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
             config.blocks,
             size_name(config)
         );
+        outln!(out, "device      {device}");
         outln!(out, "load        {:.3} s", load_time.as_secs_f64());
         outln!(
             out,
@@ -156,13 +170,19 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
             Some(mib) => outln!(out, "peak RSS    {mib:.1} MiB"),
             None => outln!(out, "peak RSS    unknown (no VmHWM in /proc/self/status)"),
         }
+        if let Some(mib) = device_mib {
+            outln!(
+                out,
+                "device mem  {mib:.1} MiB (high-water mark of activations)"
+            );
+        }
     }
     emit(&out)?;
     Ok(Outcome::Success)
 }
 
 fn run_once(
-    model: &Model,
+    model: &AnyModel,
     left: &RgbImage,
     right: &RgbImage,
     opts: &InferOptions,

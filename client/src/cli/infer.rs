@@ -13,7 +13,8 @@ use s2m2_client::SubmitOptions;
 use s2m2_schemas::{PixelFormat, Stage};
 
 use super::{
-    DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads, parse_timeout, size_name,
+    BackendArgs, DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads,
+    parse_timeout, size_name,
 };
 
 #[derive(Debug, Args)]
@@ -52,6 +53,9 @@ pub struct InferArgs {
     /// Run in this process instead of asking the daemon.
     #[arg(long)]
     local: bool,
+    /// With --local: the backend and adapter (the daemon chooses its own).
+    #[command(flatten)]
+    backend: BackendArgs,
     #[command(flatten)]
     daemon: DaemonArgs,
     /// Seconds to wait for the daemon's answer.
@@ -74,6 +78,10 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         configure_threads(args.threads)?;
     } else if args.threads.is_some() {
         bail!("--threads applies to --local runs; the daemon sizes its own thread pool");
+    } else if args.backend.given() {
+        bail!(
+            "--backend and --adapter apply to --local runs; the daemon's config chooses its backend"
+        );
     }
 
     let left = image_io::read_rgb(&args.left).context("cannot read the left image")?;
@@ -99,7 +107,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         let Some(model) = &args.model else {
             bail!("--local needs --model CKPT")
         };
-        infer_local(model, &left, &right, &opts)?
+        infer_local(model, &args.backend, &left, &right, &opts)?
     } else {
         infer_daemon(&args, &left, &right, &opts)?
     };
@@ -109,19 +117,21 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
 
 fn infer_local(
     model_path: &Path,
+    backend: &BackendArgs,
     left: &RgbImage,
     right: &RgbImage,
     opts: &InferOptions,
 ) -> anyhow::Result<DepthMaps> {
-    let (model, load_time) = load_model(model_path)?;
+    let (model, load_time) = load_model(model_path, backend)?;
     let config = model.config();
     eprintln!(
-        "model {}: C {} N {} ({}), loaded in {:.2} s",
+        "model {}: C {} N {} ({}), loaded in {:.2} s on {}",
         model_path.display(),
         config.channels,
         config.blocks,
         size_name(config),
-        load_time.as_secs_f64()
+        load_time.as_secs_f64(),
+        model.describe()
     );
     let started = Instant::now();
     let maps = model.infer(left, right, opts).context("inference failed")?;
@@ -177,12 +187,15 @@ fn infer_daemon(
         opts.iterations,
         result.header().model_channels,
         result.header().model_blocks,
-        result
-            .header()
-            .backend()
-            .ok()
-            .flatten()
-            .map_or("?", |b| b.name()),
+        match result.header().device() {
+            "" => result
+                .header()
+                .backend()
+                .ok()
+                .flatten()
+                .map_or("?", |b| b.name()),
+            device => device,
+        },
     );
     let line = |name: &str, ns: u64| eprintln!("  {name:<18} {:>9.1} ms", ns as f64 / 1e6);
     line("queue", t.queue_wait_ns);

@@ -30,7 +30,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use s2m2_core::checkpoint::{self, LoadProgress, TensorMap};
-use s2m2_core::{CpuBackend, Model};
+use s2m2_core::{AnyModel, BackendChoice};
 use tracing_subscriber::EnvFilter;
 
 /// Exit status of a check that ran and failed.
@@ -226,19 +226,60 @@ impl LoadBar {
     }
 }
 
-/// Loads a model onto the CPU, with a progress bar; returns the load time.
-pub fn load_model(path: &Path) -> anyhow::Result<(Model<CpuBackend>, Duration)> {
+/// Which backend runs the network in-process: `--backend`, `--adapter`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BackendArgs {
+    /// cpu, wgpu, or auto (a hardware GPU when wgpu finds one, else the CPU;
+    /// software adapters such as lavapipe only when asked for by name or
+    /// with wgpu).
+    #[arg(long, value_name = "BACKEND", value_parser = parse_backend)]
+    pub backend: Option<BackendChoice>,
+    /// The GPU adapter to use: a part of its name, as `s2m2 devices` lists
+    /// them (case-insensitive).
+    #[arg(long, value_name = "NAME")]
+    pub adapter: Option<String>,
+}
+
+impl BackendArgs {
+    /// The backend asked for (default auto).
+    pub fn choice(&self) -> BackendChoice {
+        self.backend.unwrap_or_default()
+    }
+
+    /// Whether either flag was given.
+    pub fn given(&self) -> bool {
+        self.backend.is_some() || self.adapter.is_some()
+    }
+}
+
+fn parse_backend(s: &str) -> Result<BackendChoice, String> {
+    s.parse()
+        .map_err(|e: s2m2_core::select::UnknownBackend| e.to_string())
+}
+
+/// Loads a model onto the chosen backend, with a progress bar; returns the
+/// load time.
+pub fn load_model(path: &Path, backend: &BackendArgs) -> anyhow::Result<(AnyModel, Duration)> {
     let started = Instant::now();
     let mut bar = LoadBar::new("loading");
-    let model = Model::load_with(CpuBackend, path, &mut |p| bar.update(p));
+    let model = AnyModel::load(
+        path,
+        backend.choice(),
+        backend.adapter.as_deref(),
+        &mut |p| bar.update(p),
+    );
     bar.finish();
-    let model = model.with_context(|| format!("cannot load model {}", path.display()))?;
+    let (model, note) = model.with_context(|| format!("cannot load model {}", path.display()))?;
+    if let Some(note) = note {
+        tracing::info!("backend auto: {note}");
+    }
     let elapsed = started.elapsed();
     let config = model.config();
     tracing::info!(
         channels = config.channels,
         blocks = config.blocks,
         secs = elapsed.as_secs_f64(),
+        device = model.describe(),
         "model loaded"
     );
     Ok((model, elapsed))

@@ -81,6 +81,17 @@ fn render(r: &StatusReport) -> String {
         r.device,
         if r.engine_busy { ", busy" } else { ", idle" }
     );
+    if let Some(a) = &r.adapter {
+        let _ = writeln!(
+            out,
+            "adapter     {} ({}, {}, driver {}), device memory high-water {:.1} MiB",
+            a.name,
+            a.device_type,
+            a.backend,
+            a.driver,
+            a.memory_high_water_bytes as f64 / (1u64 << 20) as f64
+        );
+    }
     let l = &r.limits;
     let _ = writeln!(
         out,

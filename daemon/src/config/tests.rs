@@ -185,6 +185,24 @@ fn accepted_edge_values() {
     assert_eq!(c.backend, Backend::Wgpu);
     assert_eq!(c.queue_policy, QueuePolicy::Reject);
     assert_eq!(with("backend = \"cpu\"").unwrap().backend, Backend::Cpu);
+    let named = with("backend = \"auto\"\nadapter = \"NVIDIA\"").unwrap();
+    assert_eq!(named.adapter, "NVIDIA");
+}
+
+#[test]
+fn adapter_is_checked() {
+    for (line, needle) in [
+        ("backend = \"cpu\"\nadapter = \"llvmpipe\"", "needs wgpu or auto"),
+        ("adapter = \"a\\u0007b\"", "control characters"),
+    ] {
+        let e = with(line).unwrap_err();
+        assert!(
+            e.to_string().contains("adapter") && e.to_string().contains(needle),
+            "{line}: {e}"
+        );
+    }
+    let long = format!("adapter = \"{}\"", "x".repeat(257));
+    assert!(with(&long).is_err(), "a 257-byte adapter name is refused");
 }
 
 #[test]
@@ -193,7 +211,8 @@ fn overrides_win() {
     let o = Overrides {
         service_name: Some("test/x".into()),
         checkpoint: Some("other.safetensors".into()),
-        backend: Some(Backend::Cpu),
+        backend: Some(Backend::Wgpu),
+        adapter: Some("llvmpipe".into()),
         max_clients: Some(2),
         in_flight_per_client: Some(1),
         lane_depth: Some(1),
@@ -211,7 +230,8 @@ fn overrides_win() {
         DaemonConfig {
             service_name: "test/x".into(),
             checkpoint: "other.safetensors".into(),
-            backend: Backend::Cpu,
+            backend: Backend::Wgpu,
+            adapter: "llvmpipe".into(),
             max_clients: 2,
             in_flight_per_client: 1,
             lane_depth: 1,

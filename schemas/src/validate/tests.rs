@@ -100,12 +100,12 @@ fn bad_magic() {
 #[test]
 fn bad_version() {
     let (mut h, len) = valid();
-    h.version = 2;
+    h.version = PROTOCOL_VERSION + 1;
     let e = validate_request(&h, len, &LIMITS).unwrap_err();
     assert_eq!(
         e,
         RequestError::BadVersion {
-            found: 2,
+            found: PROTOCOL_VERSION + 1,
             expected: PROTOCOL_VERSION
         }
     );

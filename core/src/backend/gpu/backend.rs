@@ -163,6 +163,12 @@ impl GpuBackend {
         &self.ctx
     }
 
+    /// A shared handle to the context, for reading its counters from
+    /// another thread.
+    pub fn context_handle(&self) -> Arc<GpuContext> {
+        Arc::clone(&self.ctx)
+    }
+
     fn recorder(&self) -> Result<std::sync::MutexGuard<'_, Recorder>, GpuError> {
         self.recorder
             .lock()

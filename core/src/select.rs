@@ -1,0 +1,210 @@
+//! Choosing a backend at run time: `cpu`, `wgpu` or `auto`, and a model on
+//! whichever was chosen ([`AnyModel`]), for the CLI and the daemon.
+
+use std::fmt;
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use crate::backend::Backend;
+use crate::backend::cpu::CpuBackend;
+use crate::backend::gpu::{AdapterChoice, AdapterSummary, GpuBackend, GpuError, PoolStats};
+use crate::checkpoint::LoadProgress;
+use crate::model::{
+    DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes,
+};
+use crate::network::NetworkConfig;
+
+/// Which backend runs the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BackendChoice {
+    /// The CPU backend.
+    Cpu,
+    /// The wgpu backend: the named adapter, else the first hardware one,
+    /// else a software one (lavapipe; for testing, it is slow).
+    Wgpu,
+    /// wgpu on a hardware adapter when there is one, else the CPU (never a
+    /// software adapter, which is far slower than the CPU backend).
+    #[default]
+    Auto,
+}
+
+impl BackendChoice {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BackendChoice::Cpu => "cpu",
+            BackendChoice::Wgpu => "wgpu",
+            BackendChoice::Auto => "auto",
+        }
+    }
+}
+
+impl fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// An unknown backend name.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown backend {0:?}: expected cpu, wgpu or auto")]
+pub struct UnknownBackend(pub String);
+
+impl FromStr for BackendChoice {
+    type Err = UnknownBackend;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "cpu" => Ok(BackendChoice::Cpu),
+            "wgpu" => Ok(BackendChoice::Wgpu),
+            "auto" => Ok(BackendChoice::Auto),
+            other => Err(UnknownBackend(other.to_owned())),
+        }
+    }
+}
+
+/// Errors of [`select_backend`] and [`AnyModel::load`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SelectError {
+    #[error("backend wgpu: {0}")]
+    Gpu(#[from] GpuError),
+    #[error("an adapter ({0:?}) was named but the backend is cpu")]
+    AdapterWithCpu(String),
+    #[error(transparent)]
+    Load(#[from] LoadError),
+}
+
+/// An opened backend.
+#[derive(Debug)]
+pub enum SelectedBackend {
+    Cpu(CpuBackend),
+    Gpu(GpuBackend),
+}
+
+/// Opens the backend `choice` asks for. `adapter` (a part of an adapter's
+/// name, case-insensitive) picks the GPU. Returns the backend and, where
+/// `auto` fell back to the CPU, why.
+pub fn select_backend(
+    choice: BackendChoice,
+    adapter: Option<&str>,
+) -> Result<(SelectedBackend, Option<String>), SelectError> {
+    let named = adapter.map(|a| AdapterChoice::Named(a.to_owned()));
+    match choice {
+        BackendChoice::Cpu => match adapter {
+            Some(a) => Err(SelectError::AdapterWithCpu(a.to_owned())),
+            None => Ok((SelectedBackend::Cpu(CpuBackend), None)),
+        },
+        BackendChoice::Wgpu => {
+            let gpu = GpuBackend::new(&named.unwrap_or(AdapterChoice::Any))?;
+            Ok((SelectedBackend::Gpu(gpu), None))
+        }
+        BackendChoice::Auto => {
+            let wanted = named.unwrap_or(AdapterChoice::Hardware);
+            match GpuBackend::new(&wanted) {
+                Ok(gpu) if !gpu.context().adapter().software || adapter.is_some() => {
+                    Ok((SelectedBackend::Gpu(gpu), None))
+                }
+                Ok(gpu) => Ok((
+                    SelectedBackend::Cpu(CpuBackend),
+                    Some(format!(
+                        "{} is a software adapter; using the CPU",
+                        gpu.context().adapter().name
+                    )),
+                )),
+                Err(e) => Ok((
+                    SelectedBackend::Cpu(CpuBackend),
+                    Some(format!("{e}; using the CPU")),
+                )),
+            }
+        }
+    }
+}
+
+/// A model on the CPU or the wgpu backend.
+#[derive(Debug)]
+pub enum AnyModel {
+    Cpu(Model<CpuBackend>),
+    Gpu(Model<GpuBackend>),
+}
+
+impl AnyModel {
+    /// Opens the backend `choice` asks for (see [`select_backend`]) and
+    /// loads the checkpoint onto it. The note says why `auto` took the CPU.
+    pub fn load(
+        path: &Path,
+        choice: BackendChoice,
+        adapter: Option<&str>,
+        progress: &mut dyn FnMut(LoadProgress),
+    ) -> Result<(AnyModel, Option<String>), SelectError> {
+        let (backend, note) = select_backend(choice, adapter)?;
+        let model = match backend {
+            SelectedBackend::Cpu(b) => AnyModel::Cpu(Model::load_with(b, path, progress)?),
+            SelectedBackend::Gpu(b) => AnyModel::Gpu(Model::load_with(b, path, progress)?),
+        };
+        Ok((model, note))
+    }
+
+    pub fn config(&self) -> NetworkConfig {
+        match self {
+            AnyModel::Cpu(m) => m.config(),
+            AnyModel::Gpu(m) => m.config(),
+        }
+    }
+
+    /// The backend and device, in words.
+    pub fn describe(&self) -> String {
+        match self {
+            AnyModel::Cpu(m) => m.backend().describe(),
+            AnyModel::Gpu(m) => m.backend().describe(),
+        }
+    }
+
+    /// `cpu` or `wgpu`.
+    pub fn backend_name(&self) -> &'static str {
+        match self {
+            AnyModel::Cpu(_) => "cpu",
+            AnyModel::Gpu(_) => "wgpu",
+        }
+    }
+
+    /// The GPU adapter, on the wgpu backend.
+    pub fn adapter(&self) -> Option<&AdapterSummary> {
+        match self {
+            AnyModel::Cpu(_) => None,
+            AnyModel::Gpu(m) => Some(m.backend().context().adapter()),
+        }
+    }
+
+    /// Device memory statistics (high-water mark), on the wgpu backend.
+    pub fn device_memory(&self) -> Option<PoolStats> {
+        match self {
+            AnyModel::Cpu(_) => None,
+            AnyModel::Gpu(m) => Some(m.backend().context().pool_stats()),
+        }
+    }
+
+    pub fn infer<'a>(
+        &self,
+        left: impl Into<ImageView<'a>>,
+        right: impl Into<ImageView<'a>>,
+        opts: &InferOptions,
+    ) -> Result<DepthMaps, InferError> {
+        match self {
+            AnyModel::Cpu(m) => m.infer(left, right, opts),
+            AnyModel::Gpu(m) => m.infer(left, right, opts),
+        }
+    }
+
+    pub fn infer_into(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        planes: OutputPlanes<'_>,
+    ) -> Result<Vec<(&'static str, Duration)>, InferError> {
+        match self {
+            AnyModel::Cpu(m) => m.infer_into(left, right, opts, planes),
+            AnyModel::Gpu(m) => m.infer_into(left, right, opts, planes),
+        }
+    }
+}
