@@ -76,6 +76,7 @@ pub enum SelectError {
 
 /// An opened backend.
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)] // one per process, never moved in a loop
 pub enum SelectedBackend {
     Cpu(CpuBackend),
     Gpu(GpuBackend),
@@ -122,6 +123,7 @@ pub fn select_backend(
 
 /// A model on the CPU or the wgpu backend.
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)] // one per process, never moved in a loop
 pub enum AnyModel {
     Cpu(Model<CpuBackend>),
     Gpu(Model<GpuBackend>),
