@@ -12,6 +12,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Parser;
+use s2m2_core::backend::gpu::quiet_gpu_logs;
 use s2m2_core::{AnyModel, BackendChoice};
 use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
 use s2m2_daemon::engine::EngineWorker;
@@ -137,7 +138,7 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
 fn run(args: Args) -> anyhow::Result<()> {
     let config = config_from(&args)?;
     tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_new(&config.log_filter)?)
+        .with_env_filter(EnvFilter::try_new(quiet_gpu_logs(&config.log_filter))?)
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         .init();

@@ -838,3 +838,81 @@ fn a_request_past_its_deadline_is_answered_expired_without_computing() {
     let s = status(&prefix);
     assert_eq!((s.totals.expired, s.totals.answered), (1, 2));
 }
+
+/// The daemon on the wgpu backend (lavapipe in CI, the tiny checkpoint):
+/// it serves requests whose maps match an in-process CPU run, names the
+/// adapter in every response and in its status. Without an adapter the
+/// test says it skipped, except with `CI` set, where it fails.
+#[test]
+fn the_daemon_serves_on_the_wgpu_backend() {
+    if s2m2_core::backend::gpu::list_adapters().is_empty() {
+        assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI");
+        eprintln!("skipped: no GPU adapter");
+        return;
+    }
+    let prefix = unique_prefix("wgpu");
+    let daemon = Daemon::start(&prefix, &["--backend", "wgpu"]);
+    let report = status(&prefix);
+    assert_eq!(report.backend, "wgpu");
+    let adapter = report.adapter.expect("status names the adapter");
+    assert!(!adapter.name.is_empty() && !adapter.backend.is_empty());
+
+    let c = client(&prefix);
+    let (w, h) = (64usize, 32usize);
+    let (l, r) = pair(w as u32, h as u32);
+    let opts = SubmitOptions {
+        iterations: Some(1),
+        ..SubmitOptions::default()
+    };
+    let model = s2m2_core::Model::load(&tiny_checkpoint()).expect("tiny loads");
+    let want = model
+        .infer(
+            s2m2_core::ImageView::rgb(w, h, &l),
+            s2m2_core::ImageView::rgb(w, h, &r),
+            &s2m2_core::InferOptions {
+                iterations: 1,
+                ..s2m2_core::InferOptions::default()
+            },
+        )
+        .expect("cpu run");
+    for round in 0..2 {
+        let result = c
+            .submit_copy(&l, &r, w as u32, h as u32, PixelFormat::Rgb8, &opts)
+            .expect("submit")
+            .wait(WAIT)
+            .unwrap_or_else(|e| panic!("round {round}: {e}\n{}", daemon.log_text()));
+        let header = result.header();
+        assert_eq!(header.backend, s2m2_schemas::BackendKind::Wgpu as u32);
+        assert!(
+            header.device().starts_with("wgpu (") && header.device().contains(&adapter.name[..8]),
+            "device {:?}",
+            header.device()
+        );
+        for (name, got, want) in [
+            ("disparity", result.disparity(), &want.disparity),
+            ("confidence", result.confidence(), &want.confidence),
+            ("occlusion", result.occlusion(), &want.occlusion),
+        ] {
+            let got = got.expect("plane present");
+            assert_eq!(got.len(), want.len());
+            let worst = got
+                .iter()
+                .zip(want)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            // Float32 on both; the GPU sums in another order (golden-level agreement).
+            assert!(worst < 1e-2, "round {round}: {name} differs by {worst}");
+        }
+        let t = result.timings();
+        assert!(
+            t.stage(Stage::GlobalMatching) > 0,
+            "stages timed on the device"
+        );
+    }
+    let after = status(&prefix);
+    assert_eq!(after.totals.answered, 2);
+    assert!(
+        after.adapter.expect("adapter").memory_high_water_bytes > 0,
+        "device memory is counted"
+    );
+}

@@ -29,6 +29,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use s2m2_core::backend::gpu::quiet_gpu_logs;
 use s2m2_core::checkpoint::{self, LoadProgress, TensorMap};
 use s2m2_core::{AnyModel, BackendChoice};
 use tracing_subscriber::EnvFilter;
@@ -113,9 +114,9 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
 pub fn init_logging(verbose: u8) {
     let filter = match verbose {
         0 => EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")),
-        1 => EnvFilter::new("info"),
-        2 => EnvFilter::new("debug"),
-        _ => EnvFilter::new("trace"),
+        1 => EnvFilter::new(quiet_gpu_logs("info")),
+        2 => EnvFilter::new(quiet_gpu_logs("debug")),
+        _ => EnvFilter::new(quiet_gpu_logs("trace")),
     };
     // Fails only when a subscriber is already installed, which main never does.
     let _ = tracing_subscriber::fmt()

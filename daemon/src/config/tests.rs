@@ -192,7 +192,10 @@ fn accepted_edge_values() {
 #[test]
 fn adapter_is_checked() {
     for (line, needle) in [
-        ("backend = \"cpu\"\nadapter = \"llvmpipe\"", "needs wgpu or auto"),
+        (
+            "backend = \"cpu\"\nadapter = \"llvmpipe\"",
+            "needs wgpu or auto",
+        ),
         ("adapter = \"a\\u0007b\"", "control characters"),
     ] {
         let e = with(line).unwrap_err();

@@ -13,3 +13,17 @@ mod pool;
 pub use backend::{GpuBackend, GpuTensor, GpuWeight};
 pub use device::{AdapterChoice, AdapterSummary, GpuContext, GpuError, list_adapters};
 pub use pool::{BufferPool, PoolStats};
+
+/// Log directives that hold wgpu's and naga's own logs at warnings: at
+/// debug level they log every buffer and pipeline (tens of thousands of
+/// lines a frame). Appended to a log filter that does not name them.
+pub const QUIET_GPU_LOGS: &str = "wgpu_core=warn,wgpu_hal=warn,wgpu=warn,naga=warn";
+
+/// `filter` with [`QUIET_GPU_LOGS`] appended, unless it names wgpu or naga.
+pub fn quiet_gpu_logs(filter: &str) -> String {
+    if filter.contains("wgpu") || filter.contains("naga") {
+        filter.to_owned()
+    } else {
+        format!("{filter},{QUIET_GPU_LOGS}")
+    }
+}
