@@ -197,3 +197,33 @@ mod wgpu {
         run("small_S");
     }
 }
+
+/// The whole network on wgpu with a 1 MiB binding limit (the largest
+/// weight of the tiny model is 0.6 MiB): the full-resolution tensors of the
+/// upsampling are larger, so those operations run split, and the outputs
+/// still match the reference with the same tolerances.
+#[test]
+fn tiny_on_wgpu_with_small_bindings() {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    let Some(dir) = case("tiny") else { return };
+    let be = match GpuBackend::with_binding_limit(&AdapterChoice::Any, Some(1 << 20)) {
+        Ok(be) => be,
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
+            eprintln!("skipped: {e}");
+            return;
+        }
+    };
+    let ctx = be.context_handle();
+    let report = s2m2_core::golden::check_case_on(be, &dir, &dir.join("weights.pth"))
+        .unwrap_or_else(|e| panic!("tiny with small bindings: {e}"));
+    assert_passes(&report);
+    assert!(
+        ctx.splits() > 0,
+        "no operation was split: the limit proves nothing"
+    );
+    println!("{} operations split", ctx.splits());
+}

@@ -2569,3 +2569,31 @@ fn wgpu_backend() -> Option<&'static s2m2_core::backend::gpu::GpuBackend> {
 }
 
 backend_suite!(optional wgpu, super::wgpu_backend());
+
+/// Bytes the `wgpu_small_bindings` suite may bind at once: far below every
+/// larger tensor of the suite, so the split paths (windows over pieces of a
+/// tensor, row bands) compute those operations.
+const SMALL_BINDING: u64 = 128 << 10;
+
+/// The wgpu backend again, never binding more than [`SMALL_BINDING`] bytes.
+fn wgpu_small_bindings() -> Option<&'static s2m2_core::backend::gpu::GpuBackend> {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    static BACKEND: std::sync::OnceLock<Option<GpuBackend>> = std::sync::OnceLock::new();
+    BACKEND
+        .get_or_init(|| {
+            match GpuBackend::with_binding_limit(&AdapterChoice::Any, Some(SMALL_BINDING)) {
+                Ok(be) => Some(be),
+                Err(e) => {
+                    assert!(
+                        std::env::var_os("CI").is_none(),
+                        "no GPU adapter in CI: {e}"
+                    );
+                    eprintln!("skipped: no GPU adapter");
+                    None
+                }
+            }
+        })
+        .as_ref()
+}
+
+backend_suite!(optional wgpu_small_bindings, super::wgpu_small_bindings());

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use super::device::{AdapterChoice, GpuContext, GpuError};
-use super::kernels::{Kernel, Kernels, PARAM_WORDS, Params, whole};
+use super::kernels::{Bind, Kernel, Kernels, PARAM_WORDS, Params};
 use crate::backend::BackendError;
 use crate::tensor::HostTensor;
 
@@ -156,6 +156,55 @@ impl GpuBackend {
             timestamps,
             dummy,
         })
+    }
+
+    /// See [`GpuContext::splits`].
+    pub fn splits(&self) -> u64 {
+        self.ctx.splits()
+    }
+
+    pub(crate) fn count_split(&self) {
+        self.ctx
+            .splits
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// The binding for an absent optional input.
+    pub(crate) fn dummy_bind(&self) -> Bind<'_> {
+        Bind::start(&self.dummy, 4)
+    }
+
+    /// Largest binding, bytes.
+    pub(crate) fn limit(&self) -> u64 {
+        self.ctx.binding_limit
+    }
+
+    /// A window of `count` elements of `t` from element `first`: the
+    /// binding starts at the aligned offset at or below, and the element
+    /// delta is what the kernel adds to its indices.
+    pub(crate) fn window<'a>(
+        &self,
+        t: &'a GpuTensor,
+        first: usize,
+        count: usize,
+    ) -> (Bind<'a>, usize) {
+        let align = self.ctx.offset_alignment;
+        let start = (first as u64 * 4) / align * align;
+        let end = (first + count) as u64 * 4;
+        (
+            Bind {
+                buffer: t.buffer(),
+                offset: start,
+                size: end - start,
+            },
+            first - (start / 4) as usize,
+        )
+    }
+
+    /// Elements per chunk of a flat split: a multiple of the offset
+    /// alignment, so every chunk starts aligned.
+    pub(crate) fn chunk_elems(&self) -> usize {
+        (self.ctx.binding_limit / 4) as usize
     }
 
     /// The device context (adapter, pool statistics).
@@ -350,13 +399,12 @@ impl GpuBackend {
     }
 
     /// Records one dispatch of `kernel`: `buffers` are its storage bindings
-    /// in order (buffer, bytes bound from its start), `groups` the
-    /// workgroup counts.
+    /// in order, `groups` the workgroup counts.
     pub(crate) fn dispatch(
         &self,
         kernel: Kernel,
         constants: &[(&'static str, u32)],
-        buffers: &[(&wgpu::Buffer, u64)],
+        buffers: &[Bind<'_>],
         params: Params,
         groups: (u32, u32, u32),
     ) -> Result<(), GpuError> {
@@ -369,13 +417,24 @@ impl GpuBackend {
                 params.0.len()
             )));
         }
-        for &(_, bytes) in buffers {
-            if bytes > self.ctx.binding_limit {
+        for b in buffers {
+            if b.size > self.ctx.binding_limit {
                 return Err(GpuError::TooLarge {
                     what: "storage binding",
-                    bytes,
+                    bytes: b.size,
                     limit: self.ctx.binding_limit,
                 });
+            }
+            if b.offset % self.ctx.offset_alignment != 0
+                || b.offset + b.size.max(4) > b.buffer.size()
+            {
+                return Err(GpuError::Operation(format!(
+                    "kernel {}: binding of {} bytes at {} in a buffer of {}",
+                    kernel.name,
+                    b.size,
+                    b.offset,
+                    b.buffer.size()
+                )));
             }
         }
         let max = self.ctx.adapter().max_compute_workgroups_per_dimension;
@@ -406,9 +465,9 @@ impl GpuBackend {
         let mut entries: Vec<wgpu::BindGroupEntry<'_>> = buffers
             .iter()
             .enumerate()
-            .map(|(i, &(buffer, bytes))| wgpu::BindGroupEntry {
+            .map(|(i, b)| wgpu::BindGroupEntry {
                 binding: i as u32,
-                resource: whole(buffer, bytes),
+                resource: b.resource(),
             })
             .collect();
         entries.push(wgpu::BindGroupEntry {

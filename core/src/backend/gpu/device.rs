@@ -125,11 +125,15 @@ pub struct GpuContext {
     pub(crate) pipelines: super::matmul::Pipelines,
     /// Largest storage binding this context uses (the device's, or less for tests).
     pub(crate) binding_limit: u64,
+    /// Required alignment of a binding's offset, bytes.
+    pub(crate) offset_alignment: u64,
     /// The first device error wgpu reported outside an error scope (instead
     /// of its default, a panic); operations check it after waiting.
     pub(crate) device_error: Arc<Mutex<Option<String>>>,
     /// Whether the device was opened with timestamp queries.
     pub(crate) timestamps: bool,
+    /// Operations split because a tensor exceeded the binding limit.
+    pub(crate) splits: std::sync::atomic::AtomicU64,
 }
 
 impl GpuContext {
@@ -177,7 +181,12 @@ impl GpuContext {
             reason: e.to_string(),
         })?;
         let device_limit = summary.max_storage_buffer_binding_size;
-        let binding_limit = limit.map_or(device_limit, |l| l.min(device_limit)).max(16);
+        let offset_alignment =
+            u64::from(adapter.limits().min_storage_buffer_offset_alignment).max(4);
+        // A multiple of the offset alignment, so that windows tile a buffer.
+        let binding_limit = limit.map_or(device_limit, |l| l.min(device_limit));
+        let binding_limit =
+            (binding_limit / offset_alignment * offset_alignment).max(offset_alignment);
         let device_error = Arc::new(Mutex::new(None));
         let sink = Arc::clone(&device_error);
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -194,8 +203,10 @@ impl GpuContext {
             pool: Mutex::new(BufferPool::default()),
             pipelines,
             binding_limit,
+            offset_alignment,
             device_error,
             timestamps: !features.is_empty(),
+            splits: std::sync::atomic::AtomicU64::new(0),
         })
     }
 
@@ -207,6 +218,12 @@ impl GpuContext {
     /// Allocation statistics of the buffer pool.
     pub fn pool_stats(&self) -> super::PoolStats {
         self.pool.lock().map(|p| p.stats()).unwrap_or_default()
+    }
+
+    /// How many times an operation was split into pieces (windows, row
+    /// bands, images, heads) because a tensor exceeded the binding limit.
+    pub fn splits(&self) -> u64 {
+        self.splits.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The largest storage binding operations use.

@@ -158,14 +158,36 @@ impl Kernels {
     }
 }
 
-/// A storage binding of `bytes` at the start of `buffer` (at least 4 bytes:
-/// empty tensors still bind something).
-pub(crate) fn whole(buffer: &wgpu::Buffer, bytes: u64) -> wgpu::BindingResource<'_> {
-    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-        buffer,
-        offset: 0,
-        size: NonZeroU64::new(bytes.max(4).min(buffer.size())),
-    })
+/// A storage binding: `size` bytes of `buffer` from byte `offset`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Bind<'a> {
+    pub buffer: &'a wgpu::Buffer,
+    pub offset: u64,
+    pub size: u64,
+}
+
+impl<'a> Bind<'a> {
+    /// The first `size` bytes of `buffer`.
+    pub(crate) fn start(buffer: &'a wgpu::Buffer, size: u64) -> Self {
+        Bind {
+            buffer,
+            offset: 0,
+            size,
+        }
+    }
+
+    /// The resource (at least 4 bytes: empty tensors still bind something).
+    pub(crate) fn resource(&self) -> wgpu::BindingResource<'a> {
+        let size = self
+            .size
+            .max(4)
+            .min(self.buffer.size().saturating_sub(self.offset));
+        wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer: self.buffer,
+            offset: self.offset,
+            size: NonZeroU64::new(size),
+        })
+    }
 }
 
 /// A parameter block: up to [`PARAM_WORDS`] words, floats by their bits.

@@ -2,7 +2,7 @@
 //! CPU backend's), then one or a few kernel dispatches per operation.
 
 use super::backend::{GpuBackend, GpuTensor, GpuWeight};
-use super::kernels::{self, GROUP, Params, grid_1d};
+use super::kernels::{self, Bind, GROUP, Params, grid_1d};
 use crate::backend::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
 };
@@ -50,12 +50,12 @@ fn single_channel(t: &GpuTensor, what: &str) -> Result<[usize; 2], BackendError>
     }
 }
 
-fn bind(t: &GpuTensor) -> (&wgpu::Buffer, u64) {
-    (t.buffer(), t.bytes())
+fn bind(t: &GpuTensor) -> Bind<'_> {
+    Bind::start(t.buffer(), t.bytes())
 }
 
-fn bind_w(w: &GpuWeight) -> (&wgpu::Buffer, u64) {
-    (&w.buf, (w.len * 4) as u64)
+fn bind_w(w: &GpuWeight) -> Bind<'_> {
+    Bind::start(&w.buf, (w.len * 4) as u64)
 }
 
 fn groups_for(len: usize) -> (u32, u32, u32) {
@@ -69,14 +69,14 @@ impl GpuBackend {
         b: Option<&'a GpuWeight>,
         n: usize,
         what: &str,
-    ) -> Result<((&'a wgpu::Buffer, u64), bool), BackendError> {
+    ) -> Result<(Bind<'a>, bool), BackendError> {
         match b {
             Some(b) if b.len != n => Err(shape_err(format!(
                 "{what}: bias of {} values for {n} channels",
                 b.len
             ))),
             Some(b) => Ok((bind_w(b), true)),
-            None => Ok(((&self.dummy, 4), false)),
+            None => Ok((self.dummy_bind(), false)),
         }
     }
 
@@ -84,10 +84,10 @@ impl GpuBackend {
     #[allow(clippy::too_many_arguments)]
     fn gemm(
         &self,
-        a: (&wgpu::Buffer, u64),
-        b: (&wgpu::Buffer, u64),
-        bias: ((&wgpu::Buffer, u64), u32),
-        c: (&wgpu::Buffer, u64),
+        a: Bind<'_>,
+        b: Bind<'_>,
+        bias: (Bind<'_>, u32),
+        c: Bind<'_>,
         (batch, m, n, k): (usize, usize, usize, usize),
         strides: [usize; 12],
         act: u32,
@@ -117,6 +117,9 @@ impl GpuBackend {
         Ok(())
     }
 
+    /// Convolution (`transposed`: a stride-1 transposed one, see
+    /// conv2d.wgsl). When the input or output exceeds a binding, the output
+    /// is computed in row bands from row slices of the input.
     #[allow(clippy::too_many_arguments)]
     fn conv(
         &self,
@@ -139,40 +142,89 @@ impl GpuBackend {
         }
         let ho = (h + 2 * pad.0 - kh) / stride + 1;
         let wo = (wd + 2 * pad.1 - kw) / stride + 1;
-        let out = self.alloc([n, co, ho, wo])?;
-        let npix = ho * wo;
         if n > MAX_GROUPS || co.div_ceil(TILE) > MAX_GROUPS {
             return Err(BackendError::Device(format!(
                 "convolution of {:?} exceeds the dispatch limits",
                 x.shape
             )));
         }
-        let col_groups = npix.div_ceil(TILE);
-        for first in (0..col_groups).step_by(MAX_GROUPS) {
-            let count = (col_groups - first).min(MAX_GROUPS);
-            let p = Params::new()
-                .u(co)
-                .u(ci)
-                .u(h)
-                .u(wd)
-                .u(kh)
-                .u(kw)
-                .u(stride)
-                .u(pad.0)
-                .u(pad.1)
-                .u(ho)
-                .u(wo)
-                .u(usize::from(has_bias))
-                .u(act_code(act) as usize)
-                .u(usize::from(transposed))
-                .u(first * TILE);
-            self.dispatch(
-                kernels::CONV2D,
-                &[],
-                &[bind(x), bind_w(w), bias, bind(&out)],
-                p,
-                (count as u32, co.div_ceil(TILE) as u32, n as u32),
-            )?;
+        let mut out = self.alloc([n, co, ho, wo])?;
+        let limit = self.limit();
+        if n > 1 && !self.fits(&[x, &out]) {
+            // One image at a time first: its rows are then shorter.
+            self.count_split();
+            let per_out = co * ho * wo;
+            for img in 0..n {
+                let one = self.batch_item(x, img)?;
+                let y = self.conv(&one, w, b, co, (kh, kw), stride, pad, act, transposed)?;
+                self.copy_planes(&y, &out, 1, per_out, (0, 0), (img * per_out, 0))?;
+            }
+            return Ok(out);
+        }
+        // Bytes per output row, and per output row of the input slice.
+        let out_row = (n * co * wo * 4) as u64;
+        let in_row = (n * ci * wd * 4 * stride) as u64;
+        let halo = (n * ci * wd * 4 * kh) as u64;
+        let rows = if x.bytes() <= limit && out.bytes() <= limit {
+            ho
+        } else {
+            self.count_split();
+            let r = limit.saturating_sub(halo) / out_row.max(in_row).max(1);
+            usize::try_from(r).unwrap_or(usize::MAX).clamp(1, ho.max(1))
+        };
+        let mut oy0 = 0;
+        while oy0 < ho {
+            let oy1 = (oy0 + rows).min(ho);
+            let (iy0, iy1) = if rows >= ho {
+                (0, h)
+            } else {
+                let lo = (oy0 * stride).saturating_sub(pad.0).min(h);
+                let hi = ((oy1 - 1) * stride + kh).saturating_sub(pad.0).min(h);
+                (lo, hi.max(lo))
+            };
+            let slice;
+            let (input, band) = if rows >= ho {
+                (x, None)
+            } else {
+                slice = self.slice_rows(x, iy0, iy1)?;
+                (&slice, Some(self.alloc([n, co, oy1 - oy0, wo])?))
+            };
+            let target = band.as_ref().unwrap_or(&out);
+            let npix = (oy1 - oy0) * wo;
+            let col_groups = npix.div_ceil(TILE);
+            for first in (0..col_groups).step_by(MAX_GROUPS) {
+                let count = (col_groups - first).min(MAX_GROUPS);
+                let p = Params::new()
+                    .u(co)
+                    .u(ci)
+                    .u(h)
+                    .u(wd)
+                    .u(kh)
+                    .u(kw)
+                    .u(stride)
+                    .u(pad.0)
+                    .u(pad.1)
+                    .u(oy1 - oy0)
+                    .u(wo)
+                    .u(usize::from(has_bias))
+                    .u(act_code(act) as usize)
+                    .u(usize::from(transposed))
+                    .u(first * TILE)
+                    .u(iy1 - iy0)
+                    .u(iy0)
+                    .u(oy0);
+                self.dispatch(
+                    kernels::CONV2D,
+                    &[],
+                    &[bind(input), bind_w(w), bias, bind(target)],
+                    p,
+                    (count as u32, co.div_ceil(TILE) as u32, n as u32),
+                )?;
+            }
+            if let Some(band) = band {
+                self.write_rows(&mut out, &band, 0, oy0)?;
+            }
+            oy0 = oy1;
         }
         Ok(out)
     }
@@ -180,15 +232,150 @@ impl GpuBackend {
     /// `y = act(x·scale)` into a new tensor.
     fn unary(&self, x: &GpuTensor, act: Activation, scale: f32) -> Result<GpuTensor, BackendError> {
         let out = self.alloc(x.shape)?;
-        let len = x.len();
-        self.dispatch(
-            kernels::UNARY,
-            &[],
-            &[bind(x), bind(&out)],
-            Params::new().u(len).u(act_code(act) as usize).f(scale),
-            groups_for(len),
-        )?;
+        for (first, len) in self.flat_chunks(x.len()) {
+            self.dispatch(
+                kernels::UNARY,
+                &[],
+                &[
+                    self.window(x, first, len).0,
+                    self.window(&out, first, len).0,
+                ],
+                Params::new().u(len).u(act_code(act) as usize).f(scale),
+                groups_for(len),
+            )?;
+        }
         Ok(out)
+    }
+
+    /// `(first, len)` pieces of `0..total` that each fit a binding; every
+    /// piece starts at an aligned offset.
+    fn flat_chunks(&self, total: usize) -> Vec<(usize, usize)> {
+        let step = self.chunk_elems().max(1);
+        if total > step {
+            self.count_split();
+        }
+        (0..total.max(1))
+            .step_by(step)
+            .map(|first| (first, step.min(total - first.min(total))))
+            .collect()
+    }
+
+    /// Pieces of `0..planes` whose planes of `per` elements fit a binding
+    /// with the alignment slack of an unaligned start.
+    fn plane_chunks(&self, planes: usize, per: usize) -> Result<Vec<(usize, usize)>, BackendError> {
+        let slack = (self.ctx.offset_alignment / 4) as usize;
+        let fit = self.chunk_elems().saturating_sub(slack) / per.max(1);
+        if fit == 0 && planes > 0 {
+            return Err(BackendError::Device(format!(
+                "one plane of {per} values exceeds the binding limit of {} bytes",
+                self.limit()
+            )));
+        }
+        if planes > fit {
+            self.count_split();
+        }
+        Ok((0..planes)
+            .step_by(fit.max(1))
+            .map(|q0| (q0, fit.min(planes - q0)))
+            .collect())
+    }
+
+    /// A plane-to-plane kernel (pooling, upsampling) on pieces of planes
+    /// that fit a binding; `(h, w)` is the input plane.
+    fn per_planes(
+        &self,
+        kernel: kernels::Kernel,
+        x: &GpuTensor,
+        out: &GpuTensor,
+        (h, w): (usize, usize),
+        planes: usize,
+    ) -> Result<(), BackendError> {
+        let (pin, pout) = (h * w, out.len() / planes.max(1));
+        for (q0, count) in self.plane_chunks(planes, pin.max(pout))? {
+            let (x_bind, x_off) = self.window(x, q0 * pin, count * pin);
+            let (y_bind, y_off) = self.window(out, q0 * pout, count * pout);
+            self.dispatch(
+                kernel,
+                &[],
+                &[x_bind, y_bind],
+                Params::new().u(count).u(h).u(w).u(x_off).u(y_off),
+                groups_for(count * pout),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// `mix.wgsl` on `o` in place, piece by piece.
+    fn mix(
+        &self,
+        o: &GpuTensor,
+        gate: &GpuTensor,
+        a: &GpuTensor,
+        b: &GpuTensor,
+        op: usize,
+    ) -> Result<(), BackendError> {
+        for (first, len) in self.flat_chunks(o.len()) {
+            self.dispatch(
+                kernels::MIX,
+                &[],
+                &[
+                    self.window(gate, first, len).0,
+                    self.window(a, first, len).0,
+                    self.window(b, first, len).0,
+                    self.window(o, first, len).0,
+                ],
+                Params::new().u(len).u(op),
+                groups_for(len),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// `a += b` (op 0) or `a *= b` (op 1), piece by piece.
+    fn binary(&self, a: &GpuTensor, b: &GpuTensor, op: usize) -> Result<(), BackendError> {
+        for (first, len) in self.flat_chunks(a.len()) {
+            self.dispatch(
+                kernels::BINARY,
+                &[],
+                &[self.window(b, first, len).0, self.window(a, first, len).0],
+                Params::new().u(len).u(op),
+                groups_for(len),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Runs `f` on row bands of `rows` rows (`f(lo, hi)` returns rows
+    /// `lo..hi` of the result) and assembles them into a tensor of `shape`.
+    fn by_rows(
+        &self,
+        shape: [usize; 4],
+        rows: usize,
+        mut f: impl FnMut(usize, usize) -> Result<GpuTensor, BackendError>,
+    ) -> Result<GpuTensor, BackendError> {
+        let h = shape[2];
+        self.count_split();
+        let mut out = self.alloc(shape)?;
+        let mut lo = 0;
+        while lo < h {
+            let hi = (lo + rows.max(1)).min(h);
+            let band = f(lo, hi)?;
+            self.write_rows(&mut out, &band, 0, lo)?;
+            lo = hi;
+        }
+        Ok(out)
+    }
+
+    /// Rows per band so that `bytes_per_row` times the rows fits a binding
+    /// (with half the limit to spare for what the band computes on).
+    fn rows_within(&self, bytes_per_row: usize, total: usize) -> usize {
+        let fit = (self.limit() / 2) as usize / bytes_per_row.max(1);
+        fit.clamp(1, total.max(1))
+    }
+
+    /// Whether every tensor fits a binding.
+    fn fits(&self, tensors: &[&GpuTensor]) -> bool {
+        tensors.iter().all(|t| t.bytes() <= self.limit())
     }
 
     /// `dst[dst_off + q·dst_stride + i] = src[src_off + q·src_stride + i]`.
@@ -219,19 +406,45 @@ impl GpuBackend {
             })?;
             return Ok(());
         }
-        self.dispatch(
-            kernels::COPY_PLANES,
-            &[],
-            &[bind(src), bind(dst)],
-            Params::new()
-                .u(planes)
-                .u(len)
-                .u(src_off)
-                .u(src_stride)
-                .u(dst_off)
-                .u(dst_stride),
-            groups_for(planes * len),
-        )?;
+        // Pieces of planes whose source and destination spans fit a binding.
+        let slack = (self.ctx.offset_alignment / 4) as usize;
+        let room = self.chunk_elems().saturating_sub(slack);
+        let stride = src_stride.max(dst_stride).max(len);
+        let fit = if room >= len {
+            1 + (room - len) / stride
+        } else {
+            0
+        };
+        if fit == 0 {
+            return Err(BackendError::Device(format!(
+                "a run of {len} values exceeds the binding limit of {} bytes",
+                self.limit()
+            )));
+        }
+        if planes > fit {
+            self.count_split();
+        }
+        for q0 in (0..planes).step_by(fit) {
+            let count = fit.min(planes - q0);
+            let span = |stride: usize| (count - 1) * stride + len;
+            let (src_bind, src_delta) =
+                self.window(src, src_off + q0 * src_stride, span(src_stride));
+            let (dst_bind, dst_delta) =
+                self.window(dst, dst_off + q0 * dst_stride, span(dst_stride));
+            self.dispatch(
+                kernels::COPY_PLANES,
+                &[],
+                &[src_bind, dst_bind],
+                Params::new()
+                    .u(count)
+                    .u(len)
+                    .u(src_delta)
+                    .u(src_stride)
+                    .u(dst_delta)
+                    .u(dst_stride),
+                groups_for(count * len),
+            )?;
+        }
         Ok(())
     }
 
@@ -240,6 +453,85 @@ impl GpuBackend {
     fn attention_constants(hd: usize) -> [(&'static str, u32); 2] {
         let kt = (2048 / hd.max(1)).clamp(1, 32);
         [("HD", hd as u32), ("KT", kt as u32)]
+    }
+}
+
+/// The problem an attention dispatch solves.
+#[derive(Clone, Copy, Debug)]
+struct Heads {
+    n: usize,
+    d: usize,
+    h: usize,
+    w: usize,
+    heads: usize,
+    layout: AttentionLayout,
+    cross: bool,
+}
+
+impl GpuBackend {
+    /// Softmax attention of projected `q`, `k`, `v` into `out` (before
+    /// `proj`), with the relative-position term when `position` is given.
+    fn attend(
+        &self,
+        q: &GpuTensor,
+        k: &GpuTensor,
+        v: &GpuTensor,
+        out: &GpuTensor,
+        p: Heads,
+        position: Option<(&GpuWeight, &GpuWeight)>,
+    ) -> Result<(), BackendError> {
+        let hd = p.d / p.heads;
+        let hw = p.h * p.w;
+        let (seq_len, seqs) = match p.layout {
+            AttentionLayout::Row => (p.w, p.h),
+            AttentionLayout::Grid => (hw, 1),
+        };
+        let tasks = p.n * seqs * p.heads;
+        if tasks > MAX_GROUPS || seq_len.div_ceil(64) > MAX_GROUPS {
+            return Err(BackendError::Device(format!(
+                "attention over {:?} exceeds the dispatch limits",
+                q.shape
+            )));
+        }
+        let stats = self.alloc([1, 1, tasks * seq_len, 2])?;
+        let scale = (hd as f32).powf(-0.5);
+        let constants = Self::attention_constants(hd);
+        self.dispatch(
+            kernels::ATTENTION,
+            &constants,
+            &[bind(q), bind(k), bind(v), bind(out), bind(&stats)],
+            Params::new()
+                .u(p.d)
+                .u(hw)
+                .u(seq_len)
+                .u(seqs)
+                .u(p.heads)
+                .u(usize::from(p.cross))
+                .f(scale),
+            (seq_len.div_ceil(64) as u32, tasks as u32, 1),
+        )?;
+        if let Some((pw, pb)) = position {
+            let t = PositionTables::new(p.h, p.w);
+            let tx = self.constant(&t.x)?;
+            let ty = self.constant(&t.y)?;
+            self.dispatch(
+                kernels::ATTENTION_POSITION,
+                &constants[..1],
+                &[
+                    bind(q),
+                    bind(k),
+                    bind(&stats),
+                    Bind::start(&tx, (t.x.len() * 4) as u64),
+                    Bind::start(&ty, (t.y.len() * 4) as u64),
+                    bind_w(pw),
+                    bind_w(pb),
+                    bind(out),
+                ],
+                Params::new().u(p.d).u(hw).u(p.w).u(p.h).u(p.heads).f(scale),
+                (hw.div_ceil(64) as u32, tasks as u32, 1),
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -374,6 +666,22 @@ impl Backend for GpuBackend {
             )));
         }
         let (bias, has_bias) = self.bias_of(b, co, "conv_transpose2d")?;
+        let out_row = n * co * wd * stride * stride * 4;
+        let rows = self.rows_within(out_row.max(n * ci * wd * 4), h);
+        if (!self.fits(&[x]) || (out_row * h) as u64 > self.limit()) && rows < h {
+            // Input rows lo..hi paint output rows lo·s..hi·s.
+            self.count_split();
+            let mut out = self.alloc([n, co, h * stride, wd * stride])?;
+            let mut lo = 0;
+            while lo < h {
+                let hi = (lo + rows).min(h);
+                let band =
+                    self.conv_transpose2d(&self.slice_rows(x, lo, hi)?, w, b, stride, pad, act)?;
+                self.write_rows(&mut out, &band, 0, lo * stride)?;
+                lo = hi;
+            }
+            return Ok(out);
+        }
         let out = self.alloc([n, co, h * stride, wd * stride])?;
         self.dispatch(
             kernels::CONV_T_BLOCK,
@@ -409,6 +717,12 @@ impl Backend for GpuBackend {
             )));
         }
         let (bias, has_bias) = self.bias_of(b, co, "linear")?;
+        let rows = self.rows_within(n * ci.max(co) * wd * 4, h);
+        if (!self.fits(&[x]) || (n * co * h * wd * 4) as u64 > self.limit()) && rows < h {
+            return self.by_rows([n, co, h, wd], rows, |lo, hi| {
+                self.linear(&self.slice_rows(x, lo, hi)?, w, b, act)
+            });
+        }
         let hw = h * wd;
         let out = self.alloc([n, co, h, wd])?;
         self.gemm(
@@ -432,27 +746,13 @@ impl Backend for GpuBackend {
 
     fn add(&self, a: GpuTensor, b: &GpuTensor) -> Result<GpuTensor, BackendError> {
         same_shape(&a, b, "add")?;
-        let len = a.len();
-        self.dispatch(
-            kernels::BINARY,
-            &[],
-            &[bind(b), bind(&a)],
-            Params::new().u(len).u(0),
-            groups_for(len),
-        )?;
+        self.binary(&a, b, 0)?;
         Ok(a)
     }
 
     fn mul(&self, a: GpuTensor, b: &GpuTensor) -> Result<GpuTensor, BackendError> {
         same_shape(&a, b, "mul")?;
-        let len = a.len();
-        self.dispatch(
-            kernels::BINARY,
-            &[],
-            &[bind(b), bind(&a)],
-            Params::new().u(len).u(1),
-            groups_for(len),
-        )?;
+        self.binary(&a, b, 1)?;
         Ok(a)
     }
 
@@ -592,23 +892,33 @@ impl Backend for GpuBackend {
         let total = n * groups;
         let per = c / groups * h * wd;
         let stats = self.alloc([1, 1, total, 2])?;
-        let (gx, gy) = grid_1d(total as u64);
-        self.dispatch(
-            kernels::GROUP_STATS,
-            &[],
-            &[bind(&x), bind(&stats)],
-            Params::new().u(per).f(1e-5).u(total),
-            (gx, gy, 1),
-        )?;
+        for (g0, count) in self.plane_chunks(total, per)? {
+            let (x_bind, x_off) = self.window(&x, g0 * per, count * per);
+            let (gx, gy) = grid_1d(count as u64);
+            self.dispatch(
+                kernels::GROUP_STATS,
+                &[],
+                &[x_bind, bind(&stats)],
+                Params::new().u(per).f(1e-5).u(count).u(g0).u(x_off),
+                (gx, gy, 1),
+            )?;
+        }
         let out = self.alloc(x.shape)?;
-        let len = x.len();
-        self.dispatch(
-            kernels::GROUP_APPLY,
-            &[],
-            &[bind(&x), bind(&stats), bind_w(w), bind_w(b), bind(&out)],
-            Params::new().u(len).u(h * wd).u(c).u(c / groups),
-            groups_for(len),
-        )?;
+        for (first, len) in self.flat_chunks(x.len()) {
+            self.dispatch(
+                kernels::GROUP_APPLY,
+                &[],
+                &[
+                    self.window(&x, first, len).0,
+                    bind(&stats),
+                    bind_w(w),
+                    bind_w(b),
+                    self.window(&out, first, len).0,
+                ],
+                Params::new().u(len).u(h * wd).u(c).u(c / groups).u(first),
+                groups_for(len),
+            )?;
+        }
         Ok(out)
     }
 
@@ -626,10 +936,16 @@ impl Backend for GpuBackend {
                 g.len
             )));
         }
+        let rows = self.rows_within(n * c * w * 4, h);
+        if !self.fits(&[x]) && rows < h {
+            return self.by_rows(x.shape, rows, |lo, hi| {
+                self.layer_norm(&self.slice_rows(x, lo, hi)?, affine)
+            });
+        }
         let out = self.alloc(x.shape)?;
         let (g, b) = match affine {
             Some((g, b)) => (bind_w(g), bind_w(b)),
-            None => ((&self.dummy, 4), (&self.dummy, 4)),
+            None => (self.dummy_bind(), self.dummy_bind()),
         };
         self.dispatch(
             kernels::LAYER_NORM,
@@ -652,13 +968,7 @@ impl Backend for GpuBackend {
             return Err(shape_err(format!("2x2 pooling of odd size {:?}", x.shape)));
         }
         let out = self.alloc([n, c, h / 2, w / 2])?;
-        self.dispatch(
-            kernels::AVG_POOL2,
-            &[],
-            &[bind(x), bind(&out)],
-            Params::new().u(n * c).u(h).u(w),
-            groups_for(out.len()),
-        )?;
+        self.per_planes(kernels::AVG_POOL2, x, &out, (h, w), n * c)?;
         Ok(out)
     }
 
@@ -668,13 +978,7 @@ impl Backend for GpuBackend {
         if x.len() == 0 {
             return Ok(out);
         }
-        self.dispatch(
-            kernels::UPSAMPLE2,
-            &[],
-            &[bind(x), bind(&out)],
-            Params::new().u(n * c).u(h).u(w),
-            groups_for(out.len()),
-        )?;
+        self.per_planes(kernels::UPSAMPLE2, x, &out, (h, w), n * c)?;
         Ok(out)
     }
 
@@ -688,14 +992,7 @@ impl Backend for GpuBackend {
         same_shape(&out, gate, "gate_mix")?;
         same_shape(&out, a, "gate_mix")?;
         same_shape(&out, b, "gate_mix")?;
-        let len = out.len();
-        self.dispatch(
-            kernels::MIX,
-            &[],
-            &[bind(gate), bind(a), bind(b), bind(&out)],
-            Params::new().u(len).u(0),
-            groups_for(len),
-        )?;
+        self.mix(&out, gate, a, b, 0)?;
         Ok(out)
     }
 
@@ -707,14 +1004,7 @@ impl Backend for GpuBackend {
     ) -> Result<GpuTensor, BackendError> {
         same_shape(&h, z, "gru_mix")?;
         same_shape(&h, q, "gru_mix")?;
-        let len = h.len();
-        self.dispatch(
-            kernels::MIX,
-            &[],
-            &[bind(z), bind(q), bind(q), bind(&h)],
-            Params::new().u(len).u(1),
-            groups_for(len),
-        )?;
+        self.mix(&h, z, q, q, 1)?;
         Ok(h)
     }
 
@@ -753,9 +1043,9 @@ impl Backend for GpuBackend {
         }
         let hd = d / w.heads;
         let hw = h * wd;
-        let (seq_len, seqs) = match layout {
-            AttentionLayout::Row => (wd, h),
-            AttentionLayout::Grid => (hw, 1),
+        let seqs = match layout {
+            AttentionLayout::Row => h,
+            AttentionLayout::Grid => 1,
         };
         if w.position.is_some() && layout == AttentionLayout::Row {
             return Err(BackendError::Unsupported(
@@ -770,57 +1060,68 @@ impl Backend for GpuBackend {
                 pw.shape
             )));
         }
+        let rows = self
+            .rows_within(n * d * wd * 4, h)
+            .min((MAX_GROUPS / (n * w.heads).max(1)).max(1));
+        if layout == AttentionLayout::Row && rows < h {
+            // Rows attend independently: bands of rows are whole problems.
+            return self.by_rows(x.shape, rows, |lo, hi| {
+                self.attention(&self.slice_rows(x, lo, hi)?, w, layout, cross)
+            });
+        }
         let q = self.linear(x, &w.q, None, Activation::None)?;
         let k = self.linear(x, &w.k, None, Activation::None)?;
         let v = self.linear(x, &w.v, Some(&w.v_bias), Activation::None)?;
         let out = self.alloc(x.shape)?;
-        let tasks = n * seqs * w.heads;
-        let stats = self.alloc([1, 1, tasks * seq_len, 2])?;
-        let scale = (hd as f32).powf(-0.5);
-        if tasks > MAX_GROUPS || seq_len.div_ceil(64) > MAX_GROUPS {
-            return Err(BackendError::Device(format!(
-                "attention over {:?} exceeds the dispatch limits",
-                x.shape
-            )));
+        let position = w.position.as_ref().map(|(pw, pb)| (pw, pb));
+        if self.fits(&[&q]) && n * seqs * w.heads <= MAX_GROUPS {
+            let heads = Heads {
+                n,
+                d,
+                h,
+                w: wd,
+                heads: w.heads,
+                layout,
+                cross,
+            };
+            self.attend(&q, &k, &v, &out, heads, position)?;
+        } else {
+            // Grid attention beyond a binding: one head of one image at a
+            // time, its channel block copied out (contiguous in NCHW).
+            self.count_split();
+            let block = hd * hw;
+            for img in 0..n {
+                let kv_img = if cross { 1 - img } else { img };
+                for head in 0..w.heads {
+                    let copy = |t: &GpuTensor, image: usize| -> Result<GpuTensor, BackendError> {
+                        let one = self.alloc([1, hd, h, wd])?;
+                        self.copy_planes(
+                            t,
+                            &one,
+                            1,
+                            block,
+                            ((image * d + head * hd) * hw, 0),
+                            (0, 0),
+                        )?;
+                        Ok(one)
+                    };
+                    let (qh, kh, vh) = (copy(&q, img)?, copy(&k, kv_img)?, copy(&v, kv_img)?);
+                    let oh = self.alloc([1, hd, h, wd])?;
+                    let heads = Heads {
+                        n: 1,
+                        d: hd,
+                        h,
+                        w: wd,
+                        heads: 1,
+                        layout,
+                        cross: false,
+                    };
+                    self.attend(&qh, &kh, &vh, &oh, heads, position)?;
+                    self.copy_planes(&oh, &out, 1, block, (0, 0), ((img * d + head * hd) * hw, 0))?;
+                }
+            }
         }
-        let constants = Self::attention_constants(hd);
-        self.dispatch(
-            kernels::ATTENTION,
-            &constants,
-            &[bind(&q), bind(&k), bind(&v), bind(&out), bind(&stats)],
-            Params::new()
-                .u(d)
-                .u(hw)
-                .u(seq_len)
-                .u(seqs)
-                .u(w.heads)
-                .u(usize::from(cross))
-                .f(scale),
-            (seq_len.div_ceil(64) as u32, tasks as u32, 1),
-        )?;
-        drop(v);
-        if let Some((pw, pb)) = &w.position {
-            let t = PositionTables::new(h, wd);
-            let tx = self.constant(&t.x)?;
-            let ty = self.constant(&t.y)?;
-            self.dispatch(
-                kernels::ATTENTION_POSITION,
-                &constants[..1],
-                &[
-                    bind(&q),
-                    bind(&k),
-                    bind(&stats),
-                    (&tx, (t.x.len() * 4) as u64),
-                    (&ty, (t.y.len() * 4) as u64),
-                    bind_w(pw),
-                    bind_w(pb),
-                    bind(&out),
-                ],
-                Params::new().u(d).u(hw).u(wd).u(h).u(w.heads).f(scale),
-                (hw.div_ceil(64) as u32, tasks as u32, 1),
-            )?;
-        }
-        drop((q, k, stats));
+        drop((q, k, v));
         self.linear(&out, &w.proj, None, Activation::None)
     }
 
@@ -872,7 +1173,13 @@ impl Backend for GpuBackend {
                 "global matching: one row's {m}x{m} score matrix exceeds {budget} bytes"
             )));
         }
-        let chunk = ((budget / row_bytes) as usize).clamp(1, h.min(MAX_GROUPS));
+        let mut chunk = ((budget / row_bytes) as usize).clamp(1, h.min(MAX_GROUPS));
+        // Features beyond a binding: each chunk's rows are sliced out first.
+        let sliced = !self.fits(&[left, right]);
+        if sliced {
+            self.count_split();
+            chunk = chunk.min(self.rows_within(c * w * 4, h));
+        }
         let scores = self.alloc([1, chunk, m, m])?;
         let uv = self.alloc([1, 1, chunk, 2 * m])?;
         let pins: Vec<u32> = pinned
@@ -887,27 +1194,37 @@ impl Backend for GpuBackend {
         let pins = self.constant(&pins)?;
         let prob_bind = match &prob {
             Some(p) => bind(p),
-            None => (&self.dummy, 4),
+            None => self.dummy_bind(),
         };
         for row0 in (0..h).step_by(chunk) {
             let rows = chunk.min(h - row0);
             let s_bytes = (rows * m * m * 4) as u64;
             self.encode(|e| e.clear_buffer(scores.buffer(), 0, Some(s_bytes)))?;
+            let slices;
+            let (l, r, base, plane) = if sliced {
+                slices = (
+                    self.slice_rows(left, row0, row0 + rows)?,
+                    self.slice_rows(right, row0, row0 + rows)?,
+                );
+                (&slices.0, &slices.1, 0, rows * w)
+            } else {
+                (left, right, row0 * w, hw)
+            };
             self.gemm(
-                bind(left),
-                bind(right),
-                ((&self.dummy, 4), 0),
-                (scores.buffer(), s_bytes),
+                bind(l),
+                bind(r),
+                (self.dummy_bind(), 0),
+                Bind::start(scores.buffer(), s_bytes),
                 (rows, w, w, c),
-                [row0 * w, w, 1, hw, row0 * w, w, hw, 1, 0, m * m, m, 1],
+                [base, w, 1, plane, base, w, plane, 1, 0, m * m, m, 1],
                 ACT_NONE,
             )?;
             self.dispatch(
                 kernels::SINKHORN,
                 &[],
                 &[
-                    (scores.buffer(), s_bytes),
-                    (uv.buffer(), (rows * 2 * m * 4) as u64),
+                    Bind::start(scores.buffer(), s_bytes),
+                    Bind::start(uv.buffer(), (rows * 2 * m * 4) as u64),
                 ],
                 Params::new()
                     .u(w)
@@ -920,9 +1237,9 @@ impl Backend for GpuBackend {
                 kernels::MATCH_OUTPUT,
                 &[],
                 &[
-                    (scores.buffer(), s_bytes),
-                    (uv.buffer(), (rows * 2 * m * 4) as u64),
-                    (&pins, (pinned.len() * 8).max(4) as u64),
+                    Bind::start(scores.buffer(), s_bytes),
+                    Bind::start(uv.buffer(), (rows * 2 * m * 4) as u64),
+                    Bind::start(&pins, (pinned.len() * 8).max(4) as u64),
                     bind(&disp),
                     bind(&conf),
                     bind(&occ),
@@ -954,6 +1271,25 @@ impl Backend for GpuBackend {
                 "correlation of {:?}, {:?} with disparity {:?}",
                 left.shape, right.shape, disparity.shape
             )));
+        }
+        let rows = self.rows_within(c.max(9) * w * 4, h);
+        if (!self.fits(&[left, right]) || (9 * h * w * 4) as u64 > self.limit()) && rows < h {
+            // Each row looks up its own row only: bands of rows are whole problems.
+            self.count_split();
+            let (mut c1, mut c2) = (self.alloc([1, 9, h, w])?, self.alloc([1, 9, h, w])?);
+            let mut lo = 0;
+            while lo < h {
+                let hi = (lo + rows).min(h);
+                let (b1, b2) = self.correlation(
+                    &self.slice_rows(left, lo, hi)?,
+                    &self.slice_rows(right, lo, hi)?,
+                    &self.slice_rows(disparity, lo, hi)?,
+                )?;
+                self.write_rows(&mut c1, &b1, 0, lo)?;
+                self.write_rows(&mut c2, &b2, 0, lo)?;
+                lo = hi;
+            }
+            return Ok((c1, c2));
         }
         let c1 = self.alloc([1, 9, h, w])?;
         let c2 = self.alloc([1, 9, h, w])?;
@@ -1105,20 +1441,50 @@ impl Backend for GpuBackend {
         if values.iter().any(|v| v.shape != [1, 1, h, w]) {
             return Err(shape_err("convex combine: maps of different sizes".into()));
         }
-        values
+        // Bands of output rows, the mask sliced to them, when it exceeds a
+        // binding (the source maps are a factor² smaller).
+        let rows = if self.fits(&[mask]) {
+            mh
+        } else {
+            self.count_split();
+            self.rows_within(9 * mw * 4, mh)
+        };
+        let mut outs = values
             .iter()
-            .zip(scales)
-            .map(|(v, &scale)| {
-                let out = self.alloc([1, 1, mh, mw])?;
+            .map(|_| self.alloc([1, 1, mh, mw]))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut lo = 0;
+        while lo < mh.max(1) {
+            let hi = (lo + rows).min(mh);
+            let slice;
+            let band_mask = if rows >= mh {
+                mask
+            } else {
+                slice = self.slice_rows(mask, lo, hi)?;
+                &slice
+            };
+            for ((v, &scale), out) in values.iter().zip(scales).zip(outs.iter_mut()) {
+                let band = if rows >= mh {
+                    None
+                } else {
+                    Some(self.alloc([1, 1, hi - lo, mw])?)
+                };
                 self.dispatch(
                     kernels::CONVEX,
                     &[],
-                    &[bind(v), bind(mask), bind(&out)],
-                    Params::new().u(h).u(w).u(factor).f(scale),
-                    groups_for(mh * mw),
+                    &[bind(v), bind(band_mask), bind(band.as_ref().unwrap_or(out))],
+                    Params::new().u(h).u(w).u(factor).f(scale).u(lo).u(hi - lo),
+                    groups_for((hi - lo) * mw),
                 )?;
-                Ok(out)
-            })
-            .collect()
+                if let Some(band) = band {
+                    self.write_rows(out, &band, 0, lo)?;
+                }
+            }
+            if mh == 0 {
+                break;
+            }
+            lo = hi;
+        }
+        Ok(outs)
     }
 }

@@ -1,6 +1,7 @@
-// 2×2 average pooling, stride 2.
+// 2×2 average pooling, stride 2. x_off / y_off: where the first plane of
+// this dispatch starts in the bound windows.
 
-struct P { planes: u32, h: u32, w: u32, _p: u32 }
+struct P { planes: u32, h: u32, w: u32, x_off: u32, y_off: u32, _p0: u32, _p1: u32, _p2: u32 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read_write> y: array<f32>;
@@ -18,6 +19,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let ox = idx % wo;
     let oy = (idx / wo) % ho;
     let q = idx / (wo * ho);
-    let s = q * p.h * p.w + 2u * oy * p.w + 2u * ox;
-    y[idx] = (x[s] + x[s + 1u] + x[s + p.w] + x[s + p.w + 1u]) * 0.25;
+    let s = p.x_off + q * p.h * p.w + 2u * oy * p.w + 2u * ox;
+    y[p.y_off + idx] = (x[s] + x[s + 1u] + x[s + p.w] + x[s + p.w + 1u]) * 0.25;
 }

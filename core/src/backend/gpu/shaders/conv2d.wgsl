@@ -7,12 +7,17 @@
 // staged in workgroup memory, the im2col matrix is never stored.
 // `transposed`: W is a stride-1 transposed convolution's [ci, co, kh, kw]
 // weight read flipped (the padding passed is already kh−1−pad).
+// Banded use (tensors beyond the binding limit): this dispatch computes the
+// `ho` output rows from `oy_base` on, reading input rows `iy_base` ..
+// `iy_base + h_win` from a slice; `h` is the whole input's height, so the
+// zero padding is only applied at the real image borders.
 
 struct P {
     co: u32, ci: u32, h: u32, w: u32,
     kh: u32, kw: u32, stride: u32, ph: u32,
     pw: u32, ho: u32, wo: u32, has_bias: u32,
-    act: u32, transposed: u32, n_base: u32, _pad: u32,
+    act: u32, transposed: u32, n_base: u32, h_win: u32,
+    iy_base: u32, oy_base: u32, _p0: u32, _p1: u32,
 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
@@ -48,19 +53,19 @@ fn load_x(z: u32, k: u32, n: u32) -> f32 {
     }
     let c = k / kk;
     if (kk == 1u && p.stride == 1u && p.ph == 0u && p.pw == 0u) {
-        return x[(z * p.ci + c) * p.h * p.w + n];
+        return x[(z * p.ci + c) * p.h_win * p.w + (p.oy_base - p.iy_base) * p.w + n];
     }
     let r = k % kk;
     let ky = r / p.kw;
     let kx = r % p.kw;
-    let oy = n / p.wo;
+    let oy = p.oy_base + n / p.wo;
     let ox = n % p.wo;
     let iy = i32(oy * p.stride + ky) - i32(p.ph);
     let ix = i32(ox * p.stride + kx) - i32(p.pw);
     if (iy < 0 || ix < 0 || iy >= i32(p.h) || ix >= i32(p.w)) {
         return 0.0;
     }
-    return x[((z * p.ci + c) * p.h + u32(iy)) * p.w + u32(ix)];
+    return x[((z * p.ci + c) * p.h_win + u32(iy) - p.iy_base) * p.w + u32(ix)];
 }
 
 @compute @workgroup_size(16, 16)

@@ -1,8 +1,10 @@
 // Convex 3×3 combination (NETWORK.md §7): output pixel (Y, X) is the
 // softmax(mask[:, Y, X])-weighted sum of the replicate-padded 3×3
 // neighbourhood of source pixel (Y/f, X/f), each value scaled first.
+// This dispatch computes `rows` output rows from `oy_base` on; `mask` and
+// `out` hold just those rows.
 
-struct P { h: u32, w: u32, factor: u32, scale: f32 }
+struct P { h: u32, w: u32, factor: u32, scale: f32, oy_base: u32, rows: u32, _p0: u32, _p1: u32 }
 
 @group(0) @binding(0) var<storage, read> values: array<f32>;
 @group(0) @binding(1) var<storage, read> mask: array<f32>;
@@ -13,13 +15,12 @@ struct P { h: u32, w: u32, factor: u32, scale: f32 }
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(local_invocation_index) li: u32) {
     let idx = linear_id(wid, nwg, li);
-    let mh = p.h * p.factor;
     let mw = p.w * p.factor;
-    let plane = mh * mw;
+    let plane = p.rows * mw;
     if (idx >= plane) {
         return;
     }
-    let oy = idx / mw;
+    let oy = p.oy_base + idx / mw;
     let ox = idx % mw;
     let sy = oy / p.factor;
     let sx = ox / p.factor;

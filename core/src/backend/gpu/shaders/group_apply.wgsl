@@ -1,6 +1,7 @@
 // y = (x − mean_g)·inv_g·weight[c] + bias[c] for channel c in group g.
+// x and y are bound from element `base` of the tensor on.
 
-struct P { len: u32, plane: u32, channels: u32, per_group: u32 }
+struct P { len: u32, plane: u32, channels: u32, per_group: u32, base: u32, _p0: u32, _p1: u32, _p2: u32 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read> stats: array<f32>;
@@ -16,7 +17,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if (i >= p.len) {
         return;
     }
-    let q = i / p.plane;          // image·channels + channel
+    let q = (p.base + i) / p.plane; // image·channels + channel
     let c = q % p.channels;
     let groups = p.channels / p.per_group;
     let g = (q / p.channels) * groups + c / p.per_group;

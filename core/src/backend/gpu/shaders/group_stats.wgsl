@@ -1,7 +1,9 @@
 // Mean and 1/sqrt(var + eps) of each contiguous group of `per` values, one
 // workgroup per group; compensated sums keep large groups accurate.
 
-struct P { per: u32, eps: f32, total: u32, _p1: u32 }
+// This dispatch covers groups g0 .. g0 + total; its first group starts at
+// x_off in the bound window of x.
+struct P { per: u32, eps: f32, total: u32, g0: u32, x_off: u32, _p0: u32, _p1: u32, _p2: u32 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read_write> stats: array<f32>;
@@ -29,7 +31,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     if (g >= p.total) {
         return;
     }
-    let base = g * p.per;
+    let base = p.x_off + g * p.per;
     var sum = 0.0;
     var comp = 0.0;
     for (var i = li; i < p.per; i += 256u) {
@@ -50,7 +52,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     }
     let var_ = reduce(li, sum) / f32(p.per);
     if (li == 0u) {
-        stats[2u * g] = mean;
-        stats[2u * g + 1u] = inverseSqrt(var_ + p.eps);
+        stats[2u * (p.g0 + g)] = mean;
+        stats[2u * (p.g0 + g) + 1u] = inverseSqrt(var_ + p.eps);
     }
 }

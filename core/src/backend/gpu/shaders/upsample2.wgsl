@@ -1,6 +1,7 @@
-// Bilinear ×2 upsampling, align_corners = false.
+// Bilinear ×2 upsampling, align_corners = false. x_off / y_off: where the
+// first plane of this dispatch starts in the bound windows.
 
-struct P { planes: u32, h: u32, w: u32, _p: u32 }
+struct P { planes: u32, h: u32, w: u32, x_off: u32, y_off: u32, _p0: u32, _p1: u32, _p2: u32 }
 
 @group(0) @binding(0) var<storage, read> x: array<f32>;
 @group(0) @binding(1) var<storage, read_write> y: array<f32>;
@@ -28,12 +29,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let q = idx / (wo * ho);
     let tx = taps(ox, p.w);
     let ty = taps(oy, p.h);
-    let base = q * p.h * p.w;
+    let base = p.x_off + q * p.h * p.w;
     let x0 = u32(tx.x);
     let x1 = u32(tx.y);
     let y0 = u32(ty.x);
     let y1 = u32(ty.y);
     let top = x[base + y0 * p.w + x0] * (1.0 - tx.z) + x[base + y0 * p.w + x1] * tx.z;
     let bot = x[base + y1 * p.w + x0] * (1.0 - tx.z) + x[base + y1 * p.w + x1] * tx.z;
-    y[idx] = top * (1.0 - ty.z) + bot * ty.z;
+    y[p.y_off + idx] = top * (1.0 - ty.z) + bot * ty.z;
 }
