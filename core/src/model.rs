@@ -164,7 +164,7 @@ impl<'a> ImageView<'a> {
 
     /// RGB of pixel (x, y); in bounds after [`ImageView::check`].
     #[inline]
-    fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
+    pub(crate) fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
         let row = y * self.row_stride;
         match self.format {
             PixelOrder::Rgb => {
@@ -181,6 +181,30 @@ impl<'a> ImageView<'a> {
             }
         }
     }
+}
+
+/// 0..255 to the network's [-1, 1].
+#[inline]
+fn normalise(v: f32) -> f32 {
+    (v / 255.0 - 0.5) * 2.0
+}
+
+/// The network input `[2, 3, Hp, Wp]` of a checked pair, built on the host.
+pub(crate) fn host_input(
+    left: ImageView<'_>,
+    right: ImageView<'_>,
+    layout: &PaddedLayout,
+) -> Vec<f32> {
+    let mut input = host_image(left, layout);
+    input.extend(host_image(right, layout));
+    input
+}
+
+/// One image of the network input, `[3, Hp, Wp]`, built on the host.
+pub(crate) fn host_image(view: ImageView<'_>, layout: &PaddedLayout) -> Vec<f32> {
+    let mut padded = pad_image(layout, |x, y| view.pixel(x, y));
+    padded.iter_mut().for_each(|v| *v = normalise(*v));
+    padded
 }
 
 /// Caller-owned destinations of [`Model::infer_into`]: each present slice
@@ -368,16 +392,20 @@ impl<B: Backend> Model<B> {
         let started = Instant::now();
         let layout = PaddedLayout::new(width, height);
         let (hp, wp) = (layout.padded_height, layout.padded_width);
-        let mut input = Vec::with_capacity(2 * 3 * hp * wp);
         let mut tap = tap;
-        for (view, name) in [(left, "pad.left"), (right, "pad.right")] {
-            let padded = pad_image(&layout, |x, y| view.pixel(x, y));
-            if let Some(f) = tap.as_mut() {
-                f(name, &self.backend.upload([1, 3, hp, wp], padded.clone())?);
+        let images = match tap.as_mut() {
+            // Recording: the padded images are stages of their own.
+            Some(f) => {
+                let mut input = Vec::with_capacity(2 * 3 * hp * wp);
+                for (view, name) in [(left, "pad.left"), (right, "pad.right")] {
+                    let padded = pad_image(&layout, |x, y| view.pixel(x, y));
+                    f(name, &self.backend.upload([1, 3, hp, wp], padded.clone())?);
+                    input.extend(padded.into_iter().map(normalise));
+                }
+                self.backend.upload([2, 3, hp, wp], input)?
             }
-            input.extend(padded.into_iter().map(|v| (v / 255.0 - 0.5) * 2.0));
-        }
-        let images = self.backend.upload([2, 3, hp, wp], input)?;
+            None => self.backend.prepare_input(left, right, &layout)?,
+        };
         let mut stage_times = vec![("padding", started.elapsed())];
         let out = self.network.forward(
             &self.backend,

@@ -55,7 +55,7 @@ fn pool_ranges(len: usize, n: usize) -> Vec<(usize, usize)> {
 
 /// Bilinear taps from `n` cells to `out` samples, align_corners = false.
 fn upsample_taps(n: usize, out: usize) -> Vec<(usize, usize, f32)> {
-    let scale = n as f32 / out as f32;
+    let scale = upsample_scale(n, out);
     (0..out)
         .map(|o| {
             let src = ((o as f32 + 0.5) * scale - 0.5).max(0.0);
@@ -66,12 +66,20 @@ fn upsample_taps(n: usize, out: usize) -> Vec<(usize, usize, f32)> {
         .collect()
 }
 
-/// The padded planar image `[3, Hp, Wp]` (values 0..255) of an interleaved
-/// RGB frame given by `pixel(x, y) -> [r, g, b]`.
-pub fn pad_image(layout: &PaddedLayout, pixel: impl Fn(usize, usize) -> [u8; 3]) -> Vec<f32> {
-    let (wp, hp) = (layout.padded_width, layout.padded_height);
-    let mut out = vec![0.0f32; 3 * wp * hp];
-    if !layout.is_identity() {
+/// The blurred border of a padded frame: adaptive average pooling of the
+/// zero-padded canvas into `ny × nx` cells per channel (`[3, ny, nx]`),
+/// bilinearly upsampled back to the canvas outside the frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BorderCells {
+    pub ny: usize,
+    pub nx: usize,
+    pub cells: Vec<f32>,
+}
+
+impl BorderCells {
+    /// The cells of the frame `pixel(x, y) -> [r, g, b]` in `layout`.
+    pub fn new(layout: &PaddedLayout, pixel: impl Fn(usize, usize) -> [u8; 3]) -> Self {
+        let (wp, hp) = (layout.padded_width, layout.padded_height);
         // Cells from the *original* size; at least one per axis for tiny frames.
         let ny = (layout.height / 32).max(1);
         let nx = (layout.width / 32).max(1);
@@ -102,6 +110,23 @@ pub fn pad_image(layout: &PaddedLayout, pixel: impl Fn(usize, usize) -> [u8; 3])
                 }
             }
         }
+        BorderCells { ny, nx, cells }
+    }
+}
+
+/// `n / out` in f32: the scale of the bilinear taps from `n` cells to `out`
+/// samples (a GPU kernel computes the same taps from it).
+pub fn upsample_scale(n: usize, out: usize) -> f32 {
+    n as f32 / out as f32
+}
+
+/// The padded planar image `[3, Hp, Wp]` (values 0..255) of an interleaved
+/// RGB frame given by `pixel(x, y) -> [r, g, b]`.
+pub fn pad_image(layout: &PaddedLayout, pixel: impl Fn(usize, usize) -> [u8; 3]) -> Vec<f32> {
+    let (wp, hp) = (layout.padded_width, layout.padded_height);
+    let mut out = vec![0.0f32; 3 * wp * hp];
+    if !layout.is_identity() {
+        let BorderCells { ny, nx, cells } = BorderCells::new(layout, &pixel);
         let ty = upsample_taps(ny, hp);
         let tx = upsample_taps(nx, wp);
         for c in 0..3 {

@@ -146,3 +146,66 @@ fn bad_views_and_planes_are_errors() {
         Err(InferError::OutputSize { .. })
     ));
 }
+
+/// The wgpu backend builds the network input from the raw pixels on the
+/// device (one upload of the view's bytes): it must equal the host's
+/// construction for every pixel order, odd strides, and frames with and
+/// without padding (the blurred border).
+#[test]
+fn the_gpu_builds_the_same_network_input_as_the_host() {
+    use s2m2_core::CpuBackend;
+    use s2m2_core::backend::Backend;
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    use s2m2_core::padding::PaddedLayout;
+
+    let gpu = match GpuBackend::new(&AdapterChoice::Any) {
+        Ok(be) => be,
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
+            eprintln!("skipped: {e}");
+            return;
+        }
+    };
+    for (w, h) in [(64, 32), (77, 45), (33, 70), (5, 3)] {
+        let (l, r) = (textured(w, h, 3), textured(w, h, 0));
+        for order in [PixelOrder::Rgb, PixelOrder::Bgr, PixelOrder::Gray] {
+            // A stride that is not a multiple of 4, and the packed one.
+            for stride in [w * order.bytes_per_pixel(), w * order.bytes_per_pixel() + 3] {
+                let (lb, rb) = (
+                    relayout(&l, w, h, order, stride),
+                    relayout(&r, w, h, order, stride),
+                );
+                let view = |data| ImageView {
+                    width: w,
+                    height: h,
+                    row_stride: stride,
+                    format: order,
+                    data,
+                };
+                let layout = PaddedLayout::new(w, h);
+                let want = CpuBackend
+                    .prepare_input(view(&lb), view(&rb), &layout)
+                    .expect("host input");
+                let got = gpu
+                    .prepare_input(view(&lb), view(&rb), &layout)
+                    .expect("device input");
+                let got = gpu.download(&got).expect("download");
+                assert_eq!(got.shape, [2, 3, layout.padded_height, layout.padded_width]);
+                let worst = got
+                    .data
+                    .iter()
+                    .zip(&want.data)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                // One rounding of the division apart at most.
+                assert!(
+                    worst <= 1e-6,
+                    "{w}x{h} {order:?} stride {stride}: differs by {worst}"
+                );
+            }
+        }
+    }
+}

@@ -6,6 +6,8 @@
 pub mod cpu;
 pub mod gpu;
 
+use crate::model::ImageView;
+use crate::padding::PaddedLayout;
 use crate::tensor::HostTensor;
 
 /// Activation fused into the epilogue of a convolution.
@@ -94,6 +96,20 @@ pub trait Backend: Send + Sync {
         Ok(())
     }
     fn shape(&self, t: &Self::Tensor) -> [usize; 4];
+
+    /// The network input `[2, 3, Hp, Wp]` from a checked pair of views:
+    /// padded as `layout` says and normalised to [-1, 1]. The default builds
+    /// it on the host and uploads it; a device backend may upload the raw
+    /// pixels (one copy, straight from the views) and convert them there.
+    fn prepare_input(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        layout: &PaddedLayout,
+    ) -> Result<Self::Tensor, BackendError> {
+        let data = crate::model::host_input(left, right, layout);
+        self.upload([2, 3, layout.padded_height, layout.padded_width], data)
+    }
 
     /// A frame starts: device-side stage timing (where there is any)
     /// begins here.

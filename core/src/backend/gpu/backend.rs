@@ -38,6 +38,10 @@ pub(crate) struct PooledBuffer {
 }
 
 impl PooledBuffer {
+    pub(crate) fn buffer(&self) -> &wgpu::Buffer {
+        self.get()
+    }
+
     pub(crate) fn get(&self) -> &wgpu::Buffer {
         // Only `drop` takes the buffer out.
         self.buffer.as_ref().unwrap_or_else(|| unreachable!())
@@ -319,6 +323,32 @@ impl GpuBackend {
                 .write_buffer(t.buffer(), 0, bytemuck::cast_slice(data));
         }
         Ok(t)
+    }
+
+    /// A pooled buffer holding `bytes` (padded to a multiple of 4): one
+    /// copy from the caller's memory into the queue's staging.
+    pub(crate) fn upload_bytes(&self, bytes: &[u8]) -> Result<PooledBuffer, GpuError> {
+        let padded = bytes.len().next_multiple_of(4).max(4);
+        let buffer = self
+            .ctx
+            .pool
+            .lock()
+            .map_err(|_| GpuError::Operation("buffer pool poisoned".into()))?
+            .take(&self.ctx.device, padded as u64, TENSOR_USAGE);
+        self.flush()?;
+        let whole = bytes.len() / 4 * 4;
+        if whole > 0 {
+            self.ctx.queue.write_buffer(&buffer, 0, &bytes[..whole]);
+        }
+        if whole < bytes.len() {
+            let mut tail = [0u8; 4];
+            tail[..bytes.len() - whole].copy_from_slice(&bytes[whole..]);
+            self.ctx.queue.write_buffer(&buffer, whole as u64, &tail);
+        }
+        Ok(PooledBuffer {
+            buffer: Some(buffer),
+            ctx: Arc::clone(&self.ctx),
+        })
     }
 
     /// A device buffer of `data` that is not pooled (weights, tables).

@@ -64,6 +64,7 @@ kernel!(REFINE_MERGE, "refine_merge", 3, 2);
 kernel!(CONF_LOGITS, "conf_logits", 2, 1);
 kernel!(LOCAL_UPDATE, "local_update", 4, 5);
 kernel!(CONVEX, "convex", 2, 1);
+kernel!(PREPARE, "prepare", 2, 1);
 
 const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
 

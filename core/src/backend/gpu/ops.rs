@@ -6,7 +6,9 @@ use super::kernels::{self, Bind, GROUP, Params, grid_1d};
 use crate::backend::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
 };
+use crate::model::{ImageView, PixelOrder};
 use crate::network::position::{FEATURES_PER_AXIS, PositionTables};
+use crate::padding::{BorderCells, PaddedLayout, upsample_scale};
 use crate::tensor::HostTensor;
 
 /// Output columns of one GEMM/convolution workgroup.
@@ -571,6 +573,72 @@ impl Backend for GpuBackend {
 
     fn shape(&self, t: &GpuTensor) -> [usize; 4] {
         t.shape
+    }
+
+    fn prepare_input(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        layout: &PaddedLayout,
+    ) -> Result<GpuTensor, BackendError> {
+        let (wp, hp) = (layout.padded_width, layout.padded_height);
+        let out = self.alloc([2, 3, hp, wp])?;
+        let per_image = 3 * hp * wp;
+        for (img, view) in [left, right].into_iter().enumerate() {
+            let bpp = view.format.bytes_per_pixel();
+            let used = (view.height - 1) * view.row_stride + view.width * bpp;
+            let raw = view.data.get(..used).ok_or_else(|| {
+                shape_err(format!("image of {} bytes, {used} needed", view.data.len()))
+            })?;
+            let (out_bind, out_off) = self.window(&out, img * per_image, per_image);
+            if raw.len() as u64 > self.limit() || out_off != 0 || out_bind.size > self.limit() {
+                // Beyond a binding: the host builds this image.
+                let host = crate::model::host_image(view, layout);
+                let t = self.upload_slice([1, 3, hp, wp], &host)?;
+                self.copy_planes(&t, &out, 1, per_image, (0, 0), (img * per_image, 0))?;
+                continue;
+            }
+            let bytes = self.upload_bytes(raw)?;
+            let cells = if layout.is_identity() {
+                BorderCells {
+                    ny: 1,
+                    nx: 1,
+                    cells: vec![0.0; 3],
+                }
+            } else {
+                BorderCells::new(layout, |x, y| view.pixel(x, y))
+            };
+            let cell_buf = self.constant(&cells.cells)?;
+            let order = match view.format {
+                PixelOrder::Rgb => 0,
+                PixelOrder::Bgr => 1,
+                PixelOrder::Gray => 2,
+            };
+            self.dispatch(
+                kernels::PREPARE,
+                &[],
+                &[
+                    Bind::start(bytes.buffer(), (raw.len().next_multiple_of(4)) as u64),
+                    Bind::start(&cell_buf, (cells.cells.len() * 4) as u64),
+                    out_bind,
+                ],
+                Params::new()
+                    .u(view.width)
+                    .u(view.height)
+                    .u(view.row_stride)
+                    .u(order)
+                    .u(wp)
+                    .u(hp)
+                    .u(layout.left)
+                    .u(layout.top)
+                    .u(cells.ny)
+                    .u(cells.nx)
+                    .f(upsample_scale(cells.ny, hp))
+                    .f(upsample_scale(cells.nx, wp)),
+                groups_for(per_image),
+            )?;
+        }
+        Ok(out)
     }
 
     fn begin_frame(&self) {
