@@ -77,11 +77,20 @@ pub struct GoldenReport {
     pub rows: Vec<StageRow>,
     /// Share of output pixels within 1e-3 px of the reference disparity.
     pub output_share: f64,
+    /// |output − reference| of the disparity, per pixel (empty if the case
+    /// has no output reference).
+    pub output_errors: Vec<f64>,
 }
 
 impl GoldenReport {
     pub fn passed(&self) -> bool {
         self.rows.iter().all(|r| r.passed) && self.output_share >= OUTPUT_PX_SHARE
+    }
+
+    /// Share of output pixels whose disparity is within `px` of the reference.
+    pub fn output_share_within(&self, px: f64) -> f64 {
+        let close = self.output_errors.iter().filter(|&&e| e <= px).count();
+        close as f64 / self.output_errors.len().max(1) as f64
     }
 }
 
@@ -284,23 +293,22 @@ pub fn check_case_on<B: Backend>(
         }
     }
     let rows = compare(&golden, &taps);
-    let output_share = match (golden.get("f64.out.disp"), taps.get("out.disp")) {
+    let output_errors: Vec<f64> = match (golden.get("f64.out.disp"), taps.get("out.disp")) {
         (Some(r), Some(o)) if r.data.len() == o.len() => {
-            let close = r
-                .data
-                .iter()
-                .zip(o)
-                .filter(|(a, b)| (*a - *b).abs() <= OUTPUT_PX_TOLERANCE)
-                .count();
-            close as f64 / o.len().max(1) as f64
+            r.data.iter().zip(o).map(|(a, b)| (a - b).abs()).collect()
         }
-        _ => 0.0,
+        _ => Vec::new(),
     };
-    Ok(GoldenReport {
+    let mut report = GoldenReport {
         name,
         rows,
-        output_share,
-    })
+        output_share: 0.0,
+        output_errors,
+    };
+    if !report.output_errors.is_empty() {
+        report.output_share = report.output_share_within(OUTPUT_PX_TOLERANCE);
+    }
+    Ok(report)
 }
 
 /// Top-2 gap below which an argmax may flip in a correct float32 run.

@@ -18,5 +18,5 @@ pub use model::{
     DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes, PixelOrder,
 };
 pub use network::NetworkConfig;
-pub use select::{AnyModel, BackendChoice, SelectError};
+pub use select::{AnyModel, BackendChoice, BackendRequest, SelectError};
 pub use tensor::HostTensor;

@@ -8,7 +8,9 @@ use std::time::Duration;
 
 use crate::backend::Backend;
 use crate::backend::cpu::CpuBackend;
-use crate::backend::gpu::{AdapterChoice, AdapterSummary, GpuBackend, GpuError, PoolStats};
+use crate::backend::gpu::{
+    AdapterChoice, AdapterSummary, GpuBackend, GpuError, GpuOptions, PoolStats,
+};
 use crate::checkpoint::LoadProgress;
 use crate::model::{
     DepthMaps, ImageView, InferError, InferOptions, LoadError, Model, OutputPlanes,
@@ -70,8 +72,21 @@ pub enum SelectError {
     Gpu(#[from] GpuError),
     #[error("an adapter ({0:?}) was named but the backend is cpu")]
     AdapterWithCpu(String),
+    #[error("half precision (f16) is a wgpu option; the backend is cpu")]
+    HalfWithCpu,
     #[error(transparent)]
     Load(#[from] LoadError),
+}
+
+/// What to open: the backend, optionally a named adapter, and whether the
+/// GPU's matrix products run in half precision.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BackendRequest {
+    pub choice: BackendChoice,
+    /// Part of an adapter's name (case-insensitive).
+    pub adapter: Option<String>,
+    /// See [`GpuOptions::f16`].
+    pub f16: bool,
 }
 
 /// An opened backend.
@@ -82,26 +97,30 @@ pub enum SelectedBackend {
     Gpu(GpuBackend),
 }
 
-/// Opens the backend `choice` asks for. `adapter` (a part of an adapter's
-/// name, case-insensitive) picks the GPU. Returns the backend and, where
+/// Opens the backend `request` asks for. Returns the backend and, where
 /// `auto` fell back to the CPU, why.
 pub fn select_backend(
-    choice: BackendChoice,
-    adapter: Option<&str>,
+    request: &BackendRequest,
 ) -> Result<(SelectedBackend, Option<String>), SelectError> {
+    let adapter = request.adapter.as_deref();
     let named = adapter.map(|a| AdapterChoice::Named(a.to_owned()));
-    match choice {
-        BackendChoice::Cpu => match adapter {
-            Some(a) => Err(SelectError::AdapterWithCpu(a.to_owned())),
-            None => Ok((SelectedBackend::Cpu(CpuBackend), None)),
+    let options = GpuOptions {
+        f16: request.f16,
+        ..GpuOptions::default()
+    };
+    match request.choice {
+        BackendChoice::Cpu => match (adapter, request.f16) {
+            (Some(a), _) => Err(SelectError::AdapterWithCpu(a.to_owned())),
+            (None, true) => Err(SelectError::HalfWithCpu),
+            (None, false) => Ok((SelectedBackend::Cpu(CpuBackend), None)),
         },
         BackendChoice::Wgpu => {
-            let gpu = GpuBackend::new(&named.unwrap_or(AdapterChoice::Any))?;
+            let gpu = GpuBackend::with_options(&named.unwrap_or(AdapterChoice::Any), &options)?;
             Ok((SelectedBackend::Gpu(gpu), None))
         }
         BackendChoice::Auto => {
             let wanted = named.unwrap_or(AdapterChoice::Hardware);
-            match GpuBackend::new(&wanted) {
+            match GpuBackend::with_options(&wanted, &options) {
                 Ok(gpu) if !gpu.context().adapter().software || adapter.is_some() => {
                     Ok((SelectedBackend::Gpu(gpu), None))
                 }
@@ -130,15 +149,14 @@ pub enum AnyModel {
 }
 
 impl AnyModel {
-    /// Opens the backend `choice` asks for (see [`select_backend`]) and
+    /// Opens the backend `request` asks for (see [`select_backend`]) and
     /// loads the checkpoint onto it. The note says why `auto` took the CPU.
     pub fn load(
         path: &Path,
-        choice: BackendChoice,
-        adapter: Option<&str>,
+        request: &BackendRequest,
         progress: &mut dyn FnMut(LoadProgress),
     ) -> Result<(AnyModel, Option<String>), SelectError> {
-        let (backend, note) = select_backend(choice, adapter)?;
+        let (backend, note) = select_backend(request)?;
         let model = match backend {
             SelectedBackend::Cpu(b) => AnyModel::Cpu(Model::load_with(b, path, progress)?),
             SelectedBackend::Gpu(b) => AnyModel::Gpu(Model::load_with(b, path, progress)?),

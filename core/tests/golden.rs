@@ -227,3 +227,43 @@ fn tiny_on_wgpu_with_small_bindings() {
     );
     println!("{} operations split", ctx.splits());
 }
+
+/// Half precision (`GpuOptions::f16`) on the golden cases: it does not meet
+/// the float32 tolerances, so this measures instead: the report is printed
+/// (the numbers in the README come from it) and the output disparity must
+/// stay within 0.05 px of the reference everywhere.
+#[test]
+fn half_precision_error_on_wgpu() {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend, GpuOptions, list_adapters};
+    if !list_adapters().iter().any(|a| a.shader_f16) {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "no adapter with SHADER_F16 in CI"
+        );
+        eprintln!("skipped: no adapter with SHADER_F16");
+        return;
+    }
+    for name in ["tiny", "small_S"] {
+        let Some(dir) = case(name) else { continue };
+        let options = GpuOptions {
+            f16: true,
+            ..GpuOptions::default()
+        };
+        let be = GpuBackend::with_options(&AdapterChoice::Any, &options).expect("f16 backend");
+        assert!(be.half_precision());
+        let report = s2m2_core::golden::check_case_on(be, &dir, &dir.join("weights.pth"))
+            .unwrap_or_else(|e| panic!("{name} in f16: {e}"));
+        println!("{name}, f16:\n{report}");
+        let worst = report.output_errors.iter().fold(0.0f64, |m, &e| m.max(e));
+        println!(
+            "{name}, f16: out.disp max error {worst:.3e} px; within 1e-3 px {:.2} %, 1e-2 px {:.2} %",
+            report.output_share_within(1e-3) * 100.0,
+            report.output_share_within(1e-2) * 100.0
+        );
+        assert!(
+            !report.output_errors.is_empty(),
+            "{name} has an output reference"
+        );
+        assert!(worst <= 0.05, "{name}: f16 disparity off by {worst} px");
+    }
+}

@@ -24,6 +24,7 @@ pub const KEYS: &[&str] = &[
     "checkpoint",
     "backend",
     "adapter",
+    "f16",
     "max_clients",
     "in_flight_per_client",
     "lane_depth",
@@ -191,6 +192,9 @@ pub struct DaemonConfig {
     /// empty = the first hardware adapter (wgpu also takes a software one).
     #[serde(default)]
     pub adapter: String,
+    /// On wgpu: matrix products in half precision (needs SHADER_F16).
+    #[serde(default)]
+    pub f16: bool,
     /// Clients that may connect at once.
     #[serde(default = "default_max_clients")]
     pub max_clients: u32,
@@ -235,6 +239,8 @@ pub struct Overrides {
     pub backend: Option<Backend>,
     /// Replaces `adapter`.
     pub adapter: Option<String>,
+    /// Replaces `f16`.
+    pub f16: Option<bool>,
     /// Replaces `max_clients`.
     pub max_clients: Option<u32>,
     /// Replaces `in_flight_per_client`.
@@ -266,6 +272,7 @@ impl DaemonConfig {
             checkpoint: checkpoint.into(),
             backend: default_backend(),
             adapter: String::new(),
+            f16: false,
             max_clients: default_max_clients(),
             in_flight_per_client: default_in_flight_per_client(),
             lane_depth: default_lane_depth(),
@@ -327,6 +334,9 @@ impl DaemonConfig {
         if let Some(v) = &o.adapter {
             c.adapter.clone_from(v);
         }
+        if let Some(v) = o.f16 {
+            c.f16 = v;
+        }
         if let Some(v) = o.max_clients {
             c.max_clients = v;
         }
@@ -377,6 +387,13 @@ impl DaemonConfig {
                 "adapter",
                 format!("{:?}", self.adapter),
                 "part of an adapter name: at most 256 bytes, no control characters",
+            ));
+        }
+        if self.f16 && self.backend == Backend::Cpu {
+            return Err(invalid(
+                "f16",
+                "true",
+                "false with backend = \"cpu\" (half precision needs wgpu or auto)",
             ));
         }
         if !self.adapter.is_empty() && self.backend == Backend::Cpu {

@@ -13,7 +13,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::Parser;
 use s2m2_core::backend::gpu::quiet_gpu_logs;
-use s2m2_core::{AnyModel, BackendChoice};
+use s2m2_core::{AnyModel, BackendChoice, BackendRequest};
 use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
 use s2m2_daemon::engine::EngineWorker;
 use s2m2_daemon::server::{Daemon, ModelInfo};
@@ -41,6 +41,9 @@ struct Args {
     /// Part of a GPU adapter's name; overrides `adapter`.
     #[arg(long, value_name = "NAME")]
     adapter: Option<String>,
+    /// Half-precision matrix products on wgpu; sets `f16 = true`.
+    #[arg(long)]
+    f16: bool,
     /// Overrides `max_clients`.
     #[arg(long, value_name = "N")]
     max_clients: Option<u32>,
@@ -120,6 +123,7 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
         checkpoint: args.checkpoint.clone(),
         backend: args.backend,
         adapter: args.adapter.clone(),
+        f16: args.f16.then_some(true),
         max_clients: args.max_clients,
         in_flight_per_client: args.in_flight_per_client,
         lane_depth: args.lane_depth,
@@ -150,10 +154,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         Backend::Wgpu => BackendChoice::Wgpu,
         Backend::Auto => BackendChoice::Auto,
     };
-    let adapter = (!config.adapter.is_empty()).then_some(config.adapter.as_str());
+    let request = BackendRequest {
+        choice,
+        adapter: (!config.adapter.is_empty()).then(|| config.adapter.clone()),
+        f16: config.f16,
+    };
     let started = Instant::now();
-    let (model, note) = AnyModel::load(&config.checkpoint, choice, adapter, &mut |_| {})
-        .with_context(|| {
+    let (model, note) =
+        AnyModel::load(&config.checkpoint, &request, &mut |_| {}).with_context(|| {
             format!(
                 "cannot load the checkpoint {} on backend {}",
                 config.checkpoint.display(),

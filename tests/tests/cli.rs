@@ -526,3 +526,116 @@ fn devices_lists_the_adapters_as_json() {
         assert!(stdout(&text).contains("storage binding"));
     }
 }
+
+/// Whether wgpu finds an adapter; outside CI the GPU tests skip without one.
+fn gpu_available() -> bool {
+    let any = !s2m2_core::backend::gpu::list_adapters().is_empty();
+    if !any {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI installs a Vulkan driver"
+        );
+        eprintln!("skipped: no GPU adapter");
+    }
+    any
+}
+
+#[test]
+fn bench_model_and_check_golden_on_wgpu() {
+    if !gpu_available() {
+        return;
+    }
+    let out = s2m2([
+        "bench-model",
+        "--model",
+        path_str(&tiny_weights()),
+        "--size",
+        "64x40",
+        "--runs",
+        "2",
+        "--warmup",
+        "1",
+        "--iters",
+        "1",
+        "--backend",
+        "wgpu",
+        "--json",
+    ]);
+    assert_ok(&out);
+    let report: serde_json::Value =
+        serde_json::from_str(stdout(&out).trim()).expect("bench --json prints JSON");
+    assert_eq!(report["backend"].as_str(), Some("wgpu"), "{report}");
+    assert!(
+        report["device"]
+            .as_str()
+            .is_some_and(|d| d.starts_with("wgpu (")),
+        "{report}"
+    );
+    let mib = report["device_memory_high_water_mib"]
+        .as_f64()
+        .expect("device memory reported");
+    assert!(mib > 0.0 && mib < 1024.0, "{report}");
+    let stages = report["stages_median_ms"].as_array().expect("stages");
+    assert!(
+        stages.iter().any(|s| s["stage"] == "global_matching"),
+        "{report}"
+    );
+    assert!(
+        report["median_ms"].as_f64().is_some_and(|v| v > 0.0),
+        "{report}"
+    );
+
+    let tiny = workspace_root().join("core/tests/fixtures/tiny");
+    let out = s2m2(["check-golden", path_str(&tiny), "--backend", "wgpu"]);
+    assert_ok(&out);
+    let text = stdout(&out);
+    assert!(
+        text.starts_with("on wgpu (") && text.contains("golden tiny: PASS"),
+        "{text}"
+    );
+}
+
+#[test]
+fn backend_flags_are_checked() {
+    let dir = scratch("flags");
+    let (l, r, d) = (dir.join("l.png"), dir.join("r.png"), dir.join("d.pfm"));
+    write_test_png(&l, 40, 24, 2);
+    write_test_png(&r, 40, 24, 0);
+    let common = [
+        "infer",
+        "--left",
+        path_str(&l),
+        "--right",
+        path_str(&r),
+        "--out-disparity",
+        path_str(&d),
+    ];
+    // Backend flags without --local: the daemon chooses its own backend.
+    let out = s2m2(common.iter().copied().chain(["--backend", "cpu"]));
+    assert_fails_with(&out, &["--backend", "--local"]);
+    let weights = tiny_weights();
+    let local = ["--local", "--model", path_str(&weights)];
+    let out = s2m2(
+        common
+            .iter()
+            .copied()
+            .chain(local)
+            .chain(["--backend", "metal"]),
+    );
+    assert_fails_with(&out, &["unknown backend", "cpu, wgpu or auto"]);
+    let out = s2m2(
+        common
+            .iter()
+            .copied()
+            .chain(local)
+            .chain(["--backend", "cpu", "--f16"]),
+    );
+    assert_fails_with(&out, &["half precision", "cpu"]);
+    let out = s2m2(common.iter().copied().chain(local).chain([
+        "--backend",
+        "wgpu",
+        "--adapter",
+        "no-such-adapter-xyz",
+    ]));
+    assert_fails_with(&out, &["no-such-adapter-xyz"]);
+}

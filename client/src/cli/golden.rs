@@ -19,8 +19,8 @@ pub struct GoldenArgs {
 }
 
 pub fn run(args: GoldenArgs) -> anyhow::Result<Outcome> {
-    let (backend, note) = select_backend(args.backend.choice(), args.backend.adapter.as_deref())
-        .context("cannot open the backend")?;
+    let (backend, note) =
+        select_backend(&args.backend.request()).context("cannot open the backend")?;
     if let Some(note) = note {
         tracing::info!("backend auto: {note}");
     }

@@ -80,7 +80,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         bail!("--threads applies to --local runs; the daemon sizes its own thread pool");
     } else if args.backend.given() {
         bail!(
-            "--backend and --adapter apply to --local runs; the daemon's config chooses its backend"
+            "--backend, --adapter and --f16 apply to --local runs; the daemon's config chooses its backend"
         );
     }
 

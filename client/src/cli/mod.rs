@@ -31,7 +31,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use s2m2_core::backend::gpu::quiet_gpu_logs;
 use s2m2_core::checkpoint::{self, LoadProgress, TensorMap};
-use s2m2_core::{AnyModel, BackendChoice};
+use s2m2_core::{AnyModel, BackendChoice, BackendRequest};
 use tracing_subscriber::EnvFilter;
 
 /// Exit status of a check that ran and failed.
@@ -239,6 +239,10 @@ pub struct BackendArgs {
     /// them (case-insensitive).
     #[arg(long, value_name = "NAME")]
     pub adapter: Option<String>,
+    /// On wgpu: convolutions and linear layers in half precision (needs the
+    /// adapter's SHADER_F16; about 1e-2 px of disparity error, see README).
+    #[arg(long)]
+    pub f16: bool,
 }
 
 impl BackendArgs {
@@ -247,9 +251,18 @@ impl BackendArgs {
         self.backend.unwrap_or_default()
     }
 
-    /// Whether either flag was given.
+    /// Whether any of the flags was given.
     pub fn given(&self) -> bool {
-        self.backend.is_some() || self.adapter.is_some()
+        self.backend.is_some() || self.adapter.is_some() || self.f16
+    }
+
+    /// The request for `s2m2_core::select`.
+    pub fn request(&self) -> BackendRequest {
+        BackendRequest {
+            choice: self.choice(),
+            adapter: self.adapter.clone(),
+            f16: self.f16,
+        }
     }
 }
 
@@ -263,12 +276,7 @@ fn parse_backend(s: &str) -> Result<BackendChoice, String> {
 pub fn load_model(path: &Path, backend: &BackendArgs) -> anyhow::Result<(AnyModel, Duration)> {
     let started = Instant::now();
     let mut bar = LoadBar::new("loading");
-    let model = AnyModel::load(
-        path,
-        backend.choice(),
-        backend.adapter.as_deref(),
-        &mut |p| bar.update(p),
-    );
+    let model = AnyModel::load(path, &backend.request(), &mut |p| bar.update(p));
     bar.finish();
     let (model, note) = model.with_context(|| format!("cannot load model {}", path.display()))?;
     if let Some(note) = note {

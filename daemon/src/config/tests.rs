@@ -204,6 +204,8 @@ fn adapter_is_checked() {
             "{line}: {e}"
         );
     }
+    let e = with("backend = \"cpu\"\nf16 = true").unwrap_err();
+    assert!(e.to_string().contains("half precision needs wgpu"), "{e}");
     let long = format!("adapter = \"{}\"", "x".repeat(257));
     assert!(with(&long).is_err(), "a 257-byte adapter name is refused");
 }
@@ -216,6 +218,7 @@ fn overrides_win() {
         checkpoint: Some("other.safetensors".into()),
         backend: Some(Backend::Wgpu),
         adapter: Some("llvmpipe".into()),
+        f16: Some(true),
         max_clients: Some(2),
         in_flight_per_client: Some(1),
         lane_depth: Some(1),
@@ -235,6 +238,7 @@ fn overrides_win() {
             checkpoint: "other.safetensors".into(),
             backend: Backend::Wgpu,
             adapter: "llvmpipe".into(),
+            f16: true,
             max_clients: 2,
             in_flight_per_client: 1,
             lane_depth: 1,

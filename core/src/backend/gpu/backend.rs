@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use super::device::{AdapterChoice, GpuContext, GpuError};
-use super::kernels::{Bind, Kernel, Kernels, PARAM_WORDS, Params};
+use super::kernels::{Bind, F16, Kernel, Kernels, PARAM_WORDS, Params};
 use crate::backend::BackendError;
 use crate::tensor::HostTensor;
 
@@ -83,6 +83,18 @@ pub struct GpuWeight {
     pub(crate) buf: wgpu::Buffer,
 }
 
+/// How to open the wgpu backend.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GpuOptions {
+    /// Bind at most this many bytes at once (default: the device's limit);
+    /// tests lower it to exercise the split paths.
+    pub binding_limit: Option<u64>,
+    /// Convolutions and linear layers multiply in half precision (f16
+    /// operands, sums of 16 products in f16, running totals in f32); needs
+    /// `SHADER_F16`. Off by default: see the README for its error.
+    pub f16: bool,
+}
+
 /// Pending commands: one encoder that dispatches are appended to.
 #[derive(Debug, Default)]
 struct Recorder {
@@ -122,7 +134,25 @@ impl GpuBackend {
         choice: &AdapterChoice,
         limit: Option<u64>,
     ) -> Result<GpuBackend, GpuError> {
-        let ctx = Arc::new(GpuContext::with_binding_limit(choice, limit)?);
+        Self::with_options(
+            choice,
+            &GpuOptions {
+                binding_limit: limit,
+                f16: false,
+            },
+        )
+    }
+
+    /// Opens `choice` with `options`.
+    pub fn with_options(
+        choice: &AdapterChoice,
+        options: &GpuOptions,
+    ) -> Result<GpuBackend, GpuError> {
+        let ctx = Arc::new(GpuContext::open(
+            choice,
+            options.binding_limit,
+            options.f16,
+        )?);
         let dev = &ctx.device;
         let dummy = dev.create_buffer(&wgpu::BufferDescriptor {
             label: Some("s2m2-dummy"),
@@ -160,6 +190,16 @@ impl GpuBackend {
             timestamps,
             dummy,
         })
+    }
+
+    /// The constants that select the precision of the matrix products.
+    pub(crate) fn product_constants(&self) -> &'static [(&'static str, u32)] {
+        if self.ctx.f16 { &[(F16, 1)] } else { &[] }
+    }
+
+    /// Whether the matrix products run in half precision.
+    pub fn half_precision(&self) -> bool {
+        self.ctx.f16
     }
 
     /// See [`GpuContext::splits`].

@@ -132,6 +132,8 @@ pub struct GpuContext {
     pub(crate) device_error: Arc<Mutex<Option<String>>>,
     /// Whether the device was opened with timestamp queries.
     pub(crate) timestamps: bool,
+    /// Whether the matrix products run in half precision.
+    pub(crate) f16: bool,
     /// Operations split because a tensor exceeded the binding limit.
     pub(crate) splits: std::sync::atomic::AtomicU64,
 }
@@ -147,6 +149,16 @@ impl GpuContext {
     pub fn with_binding_limit(
         choice: &AdapterChoice,
         limit: Option<u64>,
+    ) -> Result<GpuContext, GpuError> {
+        Self::open(choice, limit, false)
+    }
+
+    /// Opens `choice`, binding at most `limit` bytes, with `SHADER_F16`
+    /// enabled when `f16` (an error if the adapter lacks it).
+    pub fn open(
+        choice: &AdapterChoice,
+        limit: Option<u64>,
+        f16: bool,
     ) -> Result<GpuContext, GpuError> {
         let all = adapters();
         let seen = all.len();
@@ -169,7 +181,16 @@ impl GpuContext {
                 },
             })?;
         let summary = summary(&adapter);
-        let features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        if f16 && !summary.shader_f16 {
+            return Err(GpuError::Device {
+                adapter: summary.name.clone(),
+                reason: "half precision was asked for but the adapter has no SHADER_F16".into(),
+            });
+        }
+        let mut features = adapter.features() & wgpu::Features::TIMESTAMP_QUERY;
+        if f16 {
+            features |= wgpu::Features::SHADER_F16;
+        }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("s2m2"),
             required_features: features,
@@ -205,7 +226,8 @@ impl GpuContext {
             binding_limit,
             offset_alignment,
             device_error,
-            timestamps: !features.is_empty(),
+            timestamps: features.contains(wgpu::Features::TIMESTAMP_QUERY),
+            f16,
             splits: std::sync::atomic::AtomicU64::new(0),
         })
     }

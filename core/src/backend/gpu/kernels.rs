@@ -8,7 +8,8 @@
 //! 32-bit words). A common prelude (activations, erf, the linear thread id)
 //! is prepended to each source; `{{NAME}}` placeholders are replaced by
 //! compile-time constants (the attention head size) so a kernel can keep
-//! fixed-size arrays in registers.
+//! fixed-size arrays in registers. `T` is an alias for the element type of
+//! the matrix kernels' products: `f32`, or `f16` with the constant [`F16`].
 
 use std::collections::HashMap;
 use std::num::NonZeroU64;
@@ -18,6 +19,10 @@ use super::device::GpuError;
 
 /// Words in a kernel's parameter block.
 pub(crate) const PARAM_WORDS: usize = 32;
+
+/// The constant that selects half-precision products (`("F16", 1)`) in the
+/// matrix kernels; it needs the device feature `SHADER_F16`.
+pub(crate) const F16: &str = "F16";
 
 /// Threads per workgroup of the one-dimensional kernels.
 pub(crate) const GROUP: u32 = 256;
@@ -99,7 +104,14 @@ impl Kernels {
         if let Some(c) = map.get(&key) {
             return Ok(c.clone());
         }
-        let mut source = format!("{PRELUDE}\n{}", kernel.source);
+        // ("F16", 1) asks for the half-precision variant of the products.
+        let half = constants.contains(&(F16, 1));
+        let header = if half {
+            "enable f16;\nalias T = f16;\n"
+        } else {
+            "alias T = f32;\n"
+        };
+        let mut source = format!("{header}{PRELUDE}\n{}", kernel.source);
         for (name, value) in constants {
             source = source.replace(&format!("{{{{{name}}}}}"), &value.to_string());
         }

@@ -10,7 +10,7 @@ mod matmul;
 mod ops;
 mod pool;
 
-pub use backend::{GpuBackend, GpuTensor, GpuWeight};
+pub use backend::{GpuBackend, GpuOptions, GpuTensor, GpuWeight};
 pub use device::{AdapterChoice, AdapterSummary, GpuContext, GpuError, list_adapters};
 pub use pool::{BufferPool, PoolStats};
 

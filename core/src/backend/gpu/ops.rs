@@ -93,6 +93,7 @@ impl GpuBackend {
         (batch, m, n, k): (usize, usize, usize, usize),
         strides: [usize; 12],
         act: u32,
+        half: bool,
     ) -> Result<(), BackendError> {
         if batch > MAX_GROUPS || m.div_ceil(TILE) > MAX_GROUPS {
             return Err(BackendError::Device(format!(
@@ -110,7 +111,7 @@ impl GpuBackend {
             let p = p.u(bias_mode as usize).u(first * TILE);
             self.dispatch(
                 kernels::GEMM,
-                &[],
+                if half { self.product_constants() } else { &[] },
                 &[a, b, bias_buf, c],
                 p,
                 (count as u32, m.div_ceil(TILE) as u32, batch as u32),
@@ -217,7 +218,7 @@ impl GpuBackend {
                     .u(oy0);
                 self.dispatch(
                     kernels::CONV2D,
-                    &[],
+                    self.product_constants(),
                     &[bind(input), bind_w(w), bias, bind(target)],
                     p,
                     (count as u32, co.div_ceil(TILE) as u32, n as u32),
@@ -801,6 +802,7 @@ impl Backend for GpuBackend {
             (n, co, hw, ci),
             [0, 0, ci, 1, 0, ci * hw, hw, 1, 0, co * hw, hw, 1],
             act_code(act),
+            true,
         )?;
         Ok(out)
     }
@@ -1286,6 +1288,8 @@ impl Backend for GpuBackend {
                 (rows, w, w, c),
                 [base, w, 1, plane, base, w, plane, 1, 0, m * m, m, 1],
                 ACT_NONE,
+                // The matching scores stay in f32: Sinkhorn exponentiates them.
+                false,
             )?;
             self.dispatch(
                 kernels::SINKHORN,

@@ -26,8 +26,11 @@ struct P {
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 @group(0) @binding(4) var<uniform> p: P;
 
-var<workgroup> tile_w: array<array<f32, 64>, 16>; // [k][m]
-var<workgroup> tile_x: array<array<f32, 64>, 16>; // [k][n]
+// T is f32, or f16 when the backend runs these products in half precision
+// (the kernel cache defines it); sums over each 16-deep slice are in T, the
+// running total in f32.
+var<workgroup> tile_w: array<array<T, 64>, 16>; // [k][m]
+var<workgroup> tile_x: array<array<T, 64>, 16>; // [k][n]
 
 fn load_w(m: u32, k: u32) -> f32 {
     let kk = p.kh * p.kw;
@@ -83,22 +86,29 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>,
     for (var k0 = 0u; k0 < kdim; k0 += 16u) {
         for (var r = 0u; r < 4u; r++) {
             let e = li + 256u * r;
-            tile_w[e % 16u][e / 16u] = load_w(m0 + e / 16u, k0 + e % 16u);
-            tile_x[e / 64u][e % 64u] = load_x(z, k0 + e / 64u, n0 + e % 64u);
+            tile_w[e % 16u][e / 16u] = T(load_w(m0 + e / 16u, k0 + e % 16u));
+            tile_x[e / 64u][e % 64u] = T(load_x(z, k0 + e / 64u, n0 + e % 64u));
         }
         workgroupBarrier();
+        var part: array<T, 16>;
+        for (var i = 0u; i < 16u; i++) {
+            part[i] = T(0.0);
+        }
         for (var kk = 0u; kk < 16u; kk++) {
-            var a: array<f32, 4>;
-            var b: array<f32, 4>;
+            var a: array<T, 4>;
+            var b: array<T, 4>;
             for (var i = 0u; i < 4u; i++) {
                 a[i] = tile_w[kk][lid.y + 16u * i];
                 b[i] = tile_x[kk][lid.x + 16u * i];
             }
             for (var i = 0u; i < 4u; i++) {
                 for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = fma(a[i], b[j], acc[i * 4u + j]);
+                    part[i * 4u + j] = fma(a[i], b[j], part[i * 4u + j]);
                 }
             }
+        }
+        for (var i = 0u; i < 16u; i++) {
+            acc[i] += f32(part[i]);
         }
         workgroupBarrier();
     }

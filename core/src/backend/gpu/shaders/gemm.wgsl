@@ -17,8 +17,9 @@ struct P {
 @group(0) @binding(3) var<storage, read_write> c: array<f32>;
 @group(0) @binding(4) var<uniform> p: P;
 
-var<workgroup> tile_a: array<array<f32, 64>, 16>; // [k][m]
-var<workgroup> tile_b: array<array<f32, 64>, 16>; // [k][n]
+// T: f32 or f16, as in conv2d.wgsl.
+var<workgroup> tile_a: array<array<T, 64>, 16>; // [k][m]
+var<workgroup> tile_b: array<array<T, 64>, 16>; // [k][n]
 
 fn load_a(z: u32, m: u32, k: u32) -> f32 {
     if (m >= p.m || k >= p.k) {
@@ -48,22 +49,29 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>,
     for (var k0 = 0u; k0 < p.k; k0 += 16u) {
         for (var r = 0u; r < 4u; r++) {
             let e = li + 256u * r;
-            tile_a[e % 16u][e / 16u] = load_a(z, m0 + e / 16u, k0 + e % 16u);
-            tile_b[e / 64u][e % 64u] = load_b(z, k0 + e / 64u, n0 + e % 64u);
+            tile_a[e % 16u][e / 16u] = T(load_a(z, m0 + e / 16u, k0 + e % 16u));
+            tile_b[e / 64u][e % 64u] = T(load_b(z, k0 + e / 64u, n0 + e % 64u));
         }
         workgroupBarrier();
+        var part: array<T, 16>;
+        for (var i = 0u; i < 16u; i++) {
+            part[i] = T(0.0);
+        }
         for (var kk = 0u; kk < 16u; kk++) {
-            var av: array<f32, 4>;
-            var bv: array<f32, 4>;
+            var av: array<T, 4>;
+            var bv: array<T, 4>;
             for (var i = 0u; i < 4u; i++) {
                 av[i] = tile_a[kk][lid.y + 16u * i];
                 bv[i] = tile_b[kk][lid.x + 16u * i];
             }
             for (var i = 0u; i < 4u; i++) {
                 for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = fma(av[i], bv[j], acc[i * 4u + j]);
+                    part[i * 4u + j] = fma(av[i], bv[j], part[i * 4u + j]);
                 }
             }
+        }
+        for (var i = 0u; i < 16u; i++) {
+            acc[i] += f32(part[i]);
         }
         workgroupBarrier();
     }
