@@ -2442,9 +2442,12 @@ fn attention_weight_shapes<B: Backend>(be: &B) {
 // ---------------------------------------------------------------------------
 // instantiation per backend
 
+/// `backend_suite!(name, get)`: every test above as `name::test`, on the
+/// backend `get` returns (`Option<&Backend>`: `None` skips, for a GPU that
+/// may be absent).
 macro_rules! backend_suite {
-    ($name:ident, $backend:expr) => {
-        backend_suite!(@tests $name, $backend, [
+    ($name:ident, $get:expr) => {
+        backend_suite!(@tests $name, $get, [
             conv2d_kernels,
             conv2d_activations,
             conv2d_batch,
@@ -2481,46 +2484,7 @@ macro_rules! backend_suite {
             attention_weight_shapes,
         ]);
     };
-    // A backend that may be absent: `$get` returns `Option<&Backend>`.
-    (optional $name:ident, $get:expr) => {
-        backend_suite!(@tests $name, $get, [
-            conv2d_kernels,
-            conv2d_activations,
-            conv2d_batch,
-            conv2d_bands,
-            conv_transpose2d,
-            conv_transpose2d_unsupported,
-            linear,
-            activation,
-            add_mul_scale,
-            concat,
-            slice_and_batch_item,
-            group_norm,
-            layer_norm,
-            avg_pool2,
-            upsample2,
-            gate_mix,
-            gru_mix,
-            attention_row,
-            attention_grid,
-            attention_grid_position,
-            attention_grid_blocks,
-            attention_large_scores,
-            global_matching,
-            global_matching_negative,
-            global_matching_pinned,
-            global_matching_ties,
-            global_matching_narrow,
-            correlation,
-            global_refine,
-            confidence_logits,
-            local_update,
-            convex_combine,
-            shape_errors,
-            attention_weight_shapes,
-        ] optional);
-    };
-    (@tests $name:ident, $get:expr, [$($test:ident),* $(,)?] optional) => {
+    (@tests $name:ident, $get:expr, [$($test:ident),* $(,)?]) => {
         mod $name {
             $(
                 #[test]
@@ -2532,19 +2496,9 @@ macro_rules! backend_suite {
             )*
         }
     };
-    (@tests $name:ident, $backend:expr, [$($test:ident),* $(,)?]) => {
-        mod $name {
-            $(
-                #[test]
-                fn $test() {
-                    super::$test(&$backend)
-                }
-            )*
-        }
-    };
 }
 
-backend_suite!(cpu, s2m2_core::CpuBackend);
+backend_suite!(cpu, Some(&s2m2_core::CpuBackend));
 
 /// The wgpu backend on any adapter (lavapipe in CI), opened once for all
 /// tests. Without an adapter the tests pass vacuously and say so, except
@@ -2568,7 +2522,7 @@ fn wgpu_backend() -> Option<&'static s2m2_core::backend::gpu::GpuBackend> {
     be.as_ref()
 }
 
-backend_suite!(optional wgpu, super::wgpu_backend());
+backend_suite!(wgpu, super::wgpu_backend());
 
 /// Bytes the `wgpu_small_bindings` suite may bind at once: far below every
 /// larger tensor of the suite, so the split paths (windows over pieces of a
@@ -2596,4 +2550,4 @@ fn wgpu_small_bindings() -> Option<&'static s2m2_core::backend::gpu::GpuBackend>
         .as_ref()
 }
 
-backend_suite!(optional wgpu_small_bindings, super::wgpu_small_bindings());
+backend_suite!(wgpu_small_bindings, super::wgpu_small_bindings());

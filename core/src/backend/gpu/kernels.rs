@@ -45,10 +45,22 @@ macro_rules! kernel {
             writes: $writes,
         };
     };
+    // A matrix kernel: the shared tile product first.
+    ($ident:ident, $file:literal, $reads:expr, $writes:expr, tiled) => {
+        pub(crate) const $ident: Kernel = Kernel {
+            name: $file,
+            source: concat!(
+                include_str!("shaders/tiles.wgsl"),
+                include_str!(concat!("shaders/", $file, ".wgsl"))
+            ),
+            reads: $reads,
+            writes: $writes,
+        };
+    };
 }
 
-kernel!(CONV2D, "conv2d", 3, 1);
-kernel!(GEMM, "gemm", 3, 1);
+kernel!(CONV2D, "conv2d", 3, 1, tiled);
+kernel!(GEMM, "gemm", 3, 1, tiled);
 kernel!(CONV_T_BLOCK, "conv_t_block", 3, 1);
 kernel!(UNARY, "unary", 1, 1);
 kernel!(BINARY, "binary", 1, 1);

@@ -1,10 +1,8 @@
 // Convolution as an implicit GEMM, one image per z:
 //   out[z, m, n] = act(bias[m] + Σ_k W(m, k) · X(z, k, n))
 // m = output channel, n = output pixel (oy·wo + ox), k = (ci, ky, kx).
-// 64×64 output tiles per 256-thread workgroup, each thread 4×4 outputs
-// (rows ty + 16i, columns tx + 16j, so neighbouring threads touch
-// neighbouring pixels); 16-deep slices of W and of the im2col matrix are
-// staged in workgroup memory, the im2col matrix is never stored.
+// The tiles are tiles.wgsl's: 16-deep slices of W and of the im2col matrix
+// are staged in workgroup memory, the im2col matrix is never stored.
 // `transposed`: W is a stride-1 transposed convolution's [ci, co, kh, kw]
 // weight read flipped (the padding passed is already kh−1−pad).
 // Banded use (tensors beyond the binding limit): this dispatch computes the
@@ -25,12 +23,6 @@ struct P {
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read_write> y: array<f32>;
 @group(0) @binding(4) var<uniform> p: P;
-
-// T is f32, or f16 when the backend runs these products in half precision
-// (the kernel cache defines it); sums over each 16-deep slice are in T, the
-// running total in f32.
-var<workgroup> tile_w: array<array<T, 64>, 16>; // [k][m]
-var<workgroup> tile_x: array<array<T, 64>, 16>; // [k][n]
 
 fn load_w(m: u32, k: u32) -> f32 {
     let kk = p.kh * p.kw;
@@ -86,30 +78,11 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>,
     for (var k0 = 0u; k0 < kdim; k0 += 16u) {
         for (var r = 0u; r < 4u; r++) {
             let e = li + 256u * r;
-            tile_w[e % 16u][e / 16u] = T(load_w(m0 + e / 16u, k0 + e % 16u));
-            tile_x[e / 64u][e % 64u] = T(load_x(z, k0 + e / 64u, n0 + e % 64u));
+            tile_a[e % 16u][e / 16u] = T(load_w(m0 + e / 16u, k0 + e % 16u));
+            tile_b[e / 64u][e % 64u] = T(load_x(z, k0 + e / 64u, n0 + e % 64u));
         }
         workgroupBarrier();
-        var part: array<T, 16>;
-        for (var i = 0u; i < 16u; i++) {
-            part[i] = T(0.0);
-        }
-        for (var kk = 0u; kk < 16u; kk++) {
-            var a: array<T, 4>;
-            var b: array<T, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                a[i] = tile_w[kk][lid.y + 16u * i];
-                b[i] = tile_x[kk][lid.x + 16u * i];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    part[i * 4u + j] = fma(a[i], b[j], part[i * 4u + j]);
-                }
-            }
-        }
-        for (var i = 0u; i < 16u; i++) {
-            acc[i] += f32(part[i]);
-        }
+        accumulate_slice(lid, &acc);
         workgroupBarrier();
     }
     let npix = p.ho * p.wo;

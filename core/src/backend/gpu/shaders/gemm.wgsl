@@ -1,7 +1,7 @@
 // Batched strided matrix product, one batch item per z:
 //   C(z, m, n) = act(Σ_k A(z, m, k) · B(z, k, n) + bias)
 // with A(z, m, k) = a[a_off + z·a_z + m·a_m + k·a_k] and likewise B and C,
-// bias per m (bias_mode 1) or per n (2). The tiling is conv2d's.
+// bias per m (bias_mode 1) or per n (2). The tiles are tiles.wgsl's.
 
 struct P {
     m: u32, n: u32, k: u32, act: u32,
@@ -16,10 +16,6 @@ struct P {
 @group(0) @binding(2) var<storage, read> bias: array<f32>;
 @group(0) @binding(3) var<storage, read_write> c: array<f32>;
 @group(0) @binding(4) var<uniform> p: P;
-
-// T: f32 or f16, as in conv2d.wgsl.
-var<workgroup> tile_a: array<array<T, 64>, 16>; // [k][m]
-var<workgroup> tile_b: array<array<T, 64>, 16>; // [k][n]
 
 fn load_a(z: u32, m: u32, k: u32) -> f32 {
     if (m >= p.m || k >= p.k) {
@@ -53,26 +49,7 @@ fn main(@builtin(local_invocation_id) lid: vec3<u32>,
             tile_b[e / 64u][e % 64u] = T(load_b(z, k0 + e / 64u, n0 + e % 64u));
         }
         workgroupBarrier();
-        var part: array<T, 16>;
-        for (var i = 0u; i < 16u; i++) {
-            part[i] = T(0.0);
-        }
-        for (var kk = 0u; kk < 16u; kk++) {
-            var av: array<T, 4>;
-            var bv: array<T, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                av[i] = tile_a[kk][lid.y + 16u * i];
-                bv[i] = tile_b[kk][lid.x + 16u * i];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    part[i * 4u + j] = fma(av[i], bv[j], part[i * 4u + j]);
-                }
-            }
-        }
-        for (var i = 0u; i < 16u; i++) {
-            acc[i] += f32(part[i]);
-        }
+        accumulate_slice(lid, &acc);
         workgroupBarrier();
     }
     for (var i = 0u; i < 4u; i++) {
