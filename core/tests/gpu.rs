@@ -1,4 +1,4 @@
-//! The GPU foundation on whatever adapter wgpu finds (lavapipe in CI): the
+//! The GPU device layer on whatever adapter wgpu finds (lavapipe in CI): the
 //! tiled matrix multiply against a float64 reference on awkward shapes, the
 //! row-block split under a forced small binding limit, and buffer reuse.
 //!

@@ -127,8 +127,8 @@ pub struct GpuContext {
     pub(crate) binding_limit: u64,
     /// Required alignment of a binding's offset, bytes.
     pub(crate) offset_alignment: u64,
-    /// The first device error wgpu reported outside an error scope (instead
-    /// of its default, a panic); operations check it after waiting.
+    /// The first device error wgpu reported outside an error scope since the
+    /// last check (instead of its default, a panic); waits check it.
     pub(crate) device_error: Arc<Mutex<Option<String>>>,
     /// Whether the device was opened with timestamp queries.
     pub(crate) timestamps: bool,
@@ -262,10 +262,12 @@ impl GpuContext {
         self.check_errors()
     }
 
-    /// A device error reported since the context opened, if any.
+    /// The device error reported since the last check, if any. It is
+    /// reported once: the operation that waited fails, and later work (the
+    /// next frame) may run again, as after an out-of-memory.
     pub(crate) fn check_errors(&self) -> Result<(), GpuError> {
         match self.device_error.lock() {
-            Ok(slot) => match slot.as_ref() {
+            Ok(mut slot) => match slot.take() {
                 Some(e) => Err(GpuError::Operation(format!("device error: {e}"))),
                 None => Ok(()),
             },
