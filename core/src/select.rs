@@ -26,7 +26,8 @@ pub enum BackendChoice {
     /// else a software one (lavapipe; for testing, it is slow).
     Wgpu,
     /// wgpu on a hardware adapter when there is one, else the CPU (never a
-    /// software adapter, which is far slower than the CPU backend).
+    /// software adapter, which is far slower than the CPU backend, unless
+    /// it is named; a named adapter that is missing is an error).
     #[default]
     Auto,
 }
@@ -131,6 +132,8 @@ pub fn select_backend(
                         gpu.context().adapter().name
                     )),
                 )),
+                // An adapter asked for by name must be there.
+                Err(e) if adapter.is_some() => Err(e.into()),
                 Err(e) => Ok((
                     SelectedBackend::Cpu(CpuBackend),
                     Some(format!("{e}; using the CPU")),

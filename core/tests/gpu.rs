@@ -147,3 +147,38 @@ fn buffers_are_reused_between_calls() {
     assert_eq!(later.high_water_bytes, first.high_water_bytes);
     assert!(later.reuses >= first.reuses + 3 * 6);
 }
+
+/// The backend choice: refusals, a named adapter that must exist, and
+/// `auto` never taking a software adapter unless it is named.
+#[test]
+fn backend_selection() {
+    use s2m2_core::BackendChoice;
+    use s2m2_core::select::{BackendRequest, SelectedBackend, select_backend};
+    let req = |choice, adapter: Option<&str>, f16| BackendRequest {
+        choice,
+        adapter: adapter.map(str::to_owned),
+        f16,
+    };
+    for bad in [
+        req(BackendChoice::Cpu, Some("llvmpipe"), false),
+        req(BackendChoice::Cpu, None, true),
+        req(BackendChoice::Auto, Some("no-such-adapter-xyz"), false),
+        req(BackendChoice::Wgpu, Some("no-such-adapter-xyz"), false),
+    ] {
+        assert!(select_backend(&bad).is_err(), "{bad:?} accepted");
+    }
+    let (cpu, note) = select_backend(&req(BackendChoice::Cpu, None, false)).expect("cpu");
+    assert!(matches!(cpu, SelectedBackend::Cpu(_)) && note.is_none());
+    let hardware = list_adapters().iter().any(|a| !a.software);
+    let (auto, note) = select_backend(&req(BackendChoice::Auto, None, false)).expect("auto");
+    match auto {
+        SelectedBackend::Gpu(g) => assert!(hardware && !g.context().adapter().software),
+        SelectedBackend::Cpu(_) => assert!(!hardware && note.is_some(), "says why: {note:?}"),
+    }
+    // A software adapter by name is taken, by auto too.
+    if let Some(soft) = list_adapters().into_iter().find(|a| a.software) {
+        let (b, _) = select_backend(&req(BackendChoice::Auto, Some(&soft.name), false))
+            .expect("named software adapter");
+        assert!(matches!(b, SelectedBackend::Gpu(_)));
+    }
+}

@@ -310,7 +310,12 @@ impl GpuBackend {
     /// A tensor of `shape` (uninitialised) from the pool.
     pub(crate) fn alloc(&self, shape: [usize; 4]) -> Result<GpuTensor, GpuError> {
         let bytes = (shape.iter().product::<usize>() * 4) as u64;
-        let max = self.ctx.adapter().max_buffer_size;
+        // The kernels index elements with u32.
+        let max = self
+            .ctx
+            .adapter()
+            .max_buffer_size
+            .min(4 * u64::from(u32::MAX));
         if bytes > max {
             return Err(GpuError::TooLarge {
                 what: "tensor",
