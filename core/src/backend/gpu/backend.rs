@@ -38,10 +38,6 @@ pub(crate) struct PooledBuffer {
 }
 
 impl PooledBuffer {
-    pub(crate) fn buffer(&self) -> &wgpu::Buffer {
-        self.get()
-    }
-
     pub(crate) fn get(&self) -> &wgpu::Buffer {
         // Only `drop` takes the buffer out.
         self.buffer.as_ref().unwrap_or_else(|| unreachable!())

@@ -619,7 +619,7 @@ impl Backend for GpuBackend {
                 kernels::PREPARE,
                 &[],
                 &[
-                    Bind::start(bytes.buffer(), (raw.len().next_multiple_of(4)) as u64),
+                    Bind::start(bytes.get(), (raw.len().next_multiple_of(4)) as u64),
                     Bind::start(&cell_buf, (cells.cells.len() * 4) as u64),
                     out_bind,
                 ],
