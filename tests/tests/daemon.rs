@@ -556,6 +556,13 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
         "{:?}",
         lines.lock()
     );
+    // Submitted is not yet received: under load the daemon may not have
+    // taken the two requests off the channel when READY is printed.
+    assert!(
+        wait_until(WAIT, || status(&prefix).totals.received >= 2),
+        "the daemon never received the held requests: {:?}",
+        status(&prefix).totals
+    );
     peer.kill().expect("kill -9");
     peer.wait().expect("reaped");
 
