@@ -3,6 +3,7 @@
 //! The graph (`crate::network`) is plain code over [`Backend`]; each backend
 //! implements every operation. Shapes are `[batch, channels, height, width]`.
 
+mod checks;
 pub mod cpu;
 pub mod gpu;
 

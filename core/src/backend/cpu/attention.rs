@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use super::CpuTensor;
 use super::gemm::{MatMut, MatRef, matmul};
 use super::ops::{SyncPtr, threads};
-use crate::backend::{AttentionLayout, AttentionWeights, BackendError};
+use crate::backend::{AttentionLayout, AttentionWeights, BackendError, checks};
 use crate::network::position::{FEATURES_PER_AXIS, PositionTables};
 use crate::tensor::HostTensor;
 
@@ -20,14 +20,8 @@ pub(crate) fn linear(
     w: &HostTensor,
     b: Option<&HostTensor>,
 ) -> Result<CpuTensor, BackendError> {
+    let co = checks::linear(x.shape, w, b)?;
     let [n, ci, h, wd] = x.shape;
-    let co = w.shape.first().copied().unwrap_or(0);
-    if co == 0 || w.data.len() != co * ci {
-        return Err(BackendError::Shape(format!(
-            "linear: weight {:?} for {ci} input channels",
-            w.shape
-        )));
-    }
     let hw = h * wd;
     let mut out = CpuTensor::zeros([n, co, h, wd]);
     for img in 0..n {
@@ -40,12 +34,6 @@ pub(crate) fn linear(
         );
     }
     if let Some(b) = b {
-        if b.data.len() != co {
-            return Err(BackendError::Shape(format!(
-                "linear: bias of {} for {co} outputs",
-                b.data.len()
-            )));
-        }
         out.data
             .par_chunks_mut(hw)
             .enumerate()
@@ -66,58 +54,17 @@ pub(crate) fn attention(
     layout: AttentionLayout,
     cross: bool,
 ) -> Result<CpuTensor, BackendError> {
+    let hd = checks::attention(x.shape, w, layout, cross)?;
     let [n, d, h, wd] = x.shape;
-    if cross && n != 2 {
-        return Err(BackendError::Shape(format!(
-            "cross attention needs a batch of 2, got {n}"
-        )));
-    }
-    if w.heads == 0 || d % w.heads != 0 {
-        return Err(BackendError::Shape(format!(
-            "attention: {d} channels in {} heads",
-            w.heads
-        )));
-    }
-    for (name, t) in [("q", &w.q), ("k", &w.k), ("v", &w.v), ("proj", &w.proj)] {
-        if t.shape.first() != Some(&d) || t.data.len() != d * d {
-            return Err(BackendError::Shape(format!(
-                "attention {name} weight {:?} for {d} channels",
-                t.shape
-            )));
-        }
-    }
-    if w.v_bias.data.len() != d {
-        return Err(BackendError::Shape(format!(
-            "attention v bias of {} for {d} channels",
-            w.v_bias.data.len()
-        )));
-    }
     let q = linear(x, &w.q, None)?;
     let k = linear(x, &w.k, None)?;
     let v = linear(x, &w.v, Some(&w.v_bias))?;
-    let hd = d / w.heads;
     let hw = h * wd;
     let (seq_len, seqs) = match layout {
         AttentionLayout::Row => (wd, h),
         AttentionLayout::Grid => (hw, 1),
     };
-    let tables = match (&w.position, layout) {
-        (Some(_), AttentionLayout::Grid) => Some(PositionTables::new(h, wd)),
-        (Some(_), AttentionLayout::Row) => {
-            return Err(BackendError::Unsupported(
-                "position term on row attention".into(),
-            ));
-        }
-        (None, _) => None,
-    };
-    if let Some((pw, pb)) = &w.position
-        && (pw.data.len() != hd * 2 * FEATURES_PER_AXIS || pb.data.len() != hd)
-    {
-        return Err(BackendError::Shape(format!(
-            "pe_proj {:?} for head dim {hd}",
-            pw.shape
-        )));
-    }
+    let tables = w.position.as_ref().map(|_| PositionTables::new(h, wd));
     let qblock = (SCORE_BUDGET / seq_len.max(1)).clamp(1, seq_len.max(1));
     let qblocks = seq_len.div_ceil(qblock);
     let mut out = CpuTensor::zeros([n, d, h, wd]);

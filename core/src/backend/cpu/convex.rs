@@ -4,7 +4,7 @@
 use rayon::prelude::*;
 
 use super::CpuTensor;
-use crate::backend::BackendError;
+use crate::backend::{BackendError, checks};
 
 #[inline]
 fn softmax9(logits: [f32; 9]) -> [f32; 9] {
@@ -25,22 +25,9 @@ pub(crate) fn convex_combine(
     mask: &CpuTensor,
     factor: usize,
 ) -> Result<Vec<CpuTensor>, BackendError> {
-    let [mn, mc, mh, mw] = mask.shape;
-    let first = values
-        .first()
-        .ok_or_else(|| BackendError::Shape("convex combine of nothing".into()))?;
-    let [_, _, h, w] = first.shape;
-    if mn != 1 || mc != 9 || mh != h * factor || mw != w * factor || scales.len() != values.len() {
-        return Err(BackendError::Shape(format!(
-            "convex combine: mask {:?} for maps {:?}",
-            mask.shape, first.shape
-        )));
-    }
-    if values.iter().any(|v| v.shape != [1, 1, h, w]) {
-        return Err(BackendError::Shape(
-            "convex combine: maps of different sizes".into(),
-        ));
-    }
+    let shapes: Vec<_> = values.iter().map(|v| v.shape).collect();
+    let [h, w] = checks::convex_combine(&shapes, scales.len(), mask.shape, factor)?;
+    let [_, _, mh, mw] = mask.shape;
     let plane = mh * mw;
     let mut outs: Vec<CpuTensor> = values
         .iter()

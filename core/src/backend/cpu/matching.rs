@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use super::CpuTensor;
 use super::gemm::{MatMut, MatRef, matmul};
 use super::ops::SyncPtr;
-use crate::backend::{BackendError, MatchResult};
+use crate::backend::{BackendError, MatchResult, checks};
 
 /// Value that masks negative-disparity matches (the reference's −1e4, not −∞).
 const MASKED: f32 = -1e4;
@@ -29,13 +29,8 @@ pub(crate) fn global_matching(
     keep_probability: bool,
     pinned: &[(usize, usize)],
 ) -> Result<(MatchResult<CpuTensor>, Option<CpuTensor>), BackendError> {
-    let [n, c, h, w] = left.shape;
-    if n != 1 || right.shape != left.shape {
-        return Err(BackendError::Shape(format!(
-            "global matching of {:?} and {:?}",
-            left.shape, right.shape
-        )));
-    }
+    checks::global_matching(left.shape, right.shape)?;
+    let [_, c, h, w] = left.shape;
     let hw = h * w;
     let mut disp = CpuTensor::zeros([1, 1, h, w]);
     let mut conf = CpuTensor::zeros([1, 1, h, w]);
@@ -183,13 +178,8 @@ pub(crate) fn correlation(
     right: &CpuTensor,
     disp: &CpuTensor,
 ) -> Result<(CpuTensor, CpuTensor), BackendError> {
-    let [n, c, h, w] = left.shape;
-    if n != 1 || right.shape != left.shape || disp.shape != [1, 1, h, w] {
-        return Err(BackendError::Shape(format!(
-            "correlation of {:?}, {:?} with disparity {:?}",
-            left.shape, right.shape, disp.shape
-        )));
-    }
+    checks::correlation(left.shape, right.shape, disp.shape)?;
+    let [_, c, h, w] = left.shape;
     let hw = h * w;
     let w2 = w / 2;
     let mut c1 = CpuTensor::zeros([1, 9, h, w]);

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 
 use super::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
+    checks,
 };
 use crate::tensor::HostTensor;
 
@@ -32,26 +33,6 @@ impl CpuTensor {
 /// The CPU backend; uses the current rayon thread pool.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct CpuBackend;
-
-fn same_shape(a: &CpuTensor, b: &CpuTensor, what: &str) -> Result<(), BackendError> {
-    if a.shape == b.shape {
-        Ok(())
-    } else {
-        Err(BackendError::Shape(format!(
-            "{what}: {:?} vs {:?}",
-            a.shape, b.shape
-        )))
-    }
-}
-
-fn single_channel(t: &CpuTensor, what: &str) -> Result<[usize; 2], BackendError> {
-    match t.shape {
-        [1, 1, h, w] => Ok([h, w]),
-        s => Err(BackendError::Shape(format!(
-            "{what}: expected a [1, 1, h, w] map, got {s:?}"
-        ))),
-    }
-}
 
 /// `logit(x, e)` with x clamped to [e, 1−e].
 #[inline]
@@ -144,7 +125,7 @@ impl Backend for CpuBackend {
     }
 
     fn add(&self, mut a: CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
-        same_shape(&a, b, "add")?;
+        checks::same_shape(a.shape, b.shape, "add")?;
         a.data
             .par_iter_mut()
             .zip(&b.data)
@@ -153,7 +134,7 @@ impl Backend for CpuBackend {
     }
 
     fn mul(&self, mut a: CpuTensor, b: &CpuTensor) -> Result<CpuTensor, BackendError> {
-        same_shape(&a, b, "mul")?;
+        checks::same_shape(a.shape, b.shape, "mul")?;
         a.data
             .par_iter_mut()
             .zip(&b.data)
@@ -183,9 +164,7 @@ impl Backend for CpuBackend {
         end: usize,
     ) -> Result<CpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
-        if start > end || end > h {
-            return Err(BackendError::Shape(format!("rows {start}..{end} of {h}")));
-        }
+        checks::rows(start, end, h)?;
         let rows = end - start;
         let mut data = Vec::with_capacity(n * c * rows * w);
         for plane in x.data.chunks(h * w) {
@@ -205,20 +184,14 @@ impl Backend for CpuBackend {
         row0: usize,
     ) -> Result<(), BackendError> {
         let [n, c, h, w] = dst.shape;
-        let [sn, sc, sh, sw] = src.shape;
-        if sn == n && n > 1 && batch == 0 {
+        let sh = src.shape[2];
+        if checks::write_rows(dst.shape, src.shape, batch, row0)? {
             // Same batch: every image's rows.
             for img in 0..n {
                 let one = self.batch_item(src, img)?;
                 self.write_rows(dst, &one, img, row0)?;
             }
             return Ok(());
-        }
-        if sn != 1 || sc != c || sw != w || batch >= n || row0 + sh > h {
-            return Err(BackendError::Shape(format!(
-                "write rows {row0}.. of {:?} into image {batch} of {:?}",
-                src.shape, dst.shape
-            )));
         }
         for ch in 0..c {
             let d = &mut dst.data[((batch * c + ch) * h + row0) * w..][..sh * w];
@@ -234,12 +207,7 @@ impl Backend for CpuBackend {
         len: usize,
     ) -> Result<CpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
-        if start + len > c {
-            return Err(BackendError::Shape(format!(
-                "channels {start}..{} of {c}",
-                start + len
-            )));
-        }
+        checks::channels(start, len, c)?;
         let plane = h * w;
         let mut data = Vec::with_capacity(n * len * plane);
         for img in 0..n {
@@ -255,9 +223,7 @@ impl Backend for CpuBackend {
 
     fn batch_item(&self, x: &CpuTensor, index: usize) -> Result<CpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
-        if index >= n {
-            return Err(BackendError::Shape(format!("batch item {index} of {n}")));
-        }
+        checks::batch_item(index, n)?;
         let per = c * h * w;
         Ok(CpuTensor {
             shape: [1, c, h, w],
@@ -284,12 +250,7 @@ impl Backend for CpuBackend {
     }
 
     fn avg_pool2(&self, x: &CpuTensor) -> Result<CpuTensor, BackendError> {
-        if !x.shape[2].is_multiple_of(2) || !x.shape[3].is_multiple_of(2) {
-            return Err(BackendError::Shape(format!(
-                "2x2 pooling of odd size {:?}",
-                x.shape
-            )));
-        }
+        checks::avg_pool2(x.shape)?;
         Ok(ops::avg_pool2(x))
     }
 
@@ -304,9 +265,9 @@ impl Backend for CpuBackend {
         a: &CpuTensor,
         b: &CpuTensor,
     ) -> Result<CpuTensor, BackendError> {
-        same_shape(&out, gate, "gate_mix")?;
-        same_shape(&out, a, "gate_mix")?;
-        same_shape(&out, b, "gate_mix")?;
+        checks::same_shape(out.shape, gate.shape, "gate_mix")?;
+        checks::same_shape(out.shape, a.shape, "gate_mix")?;
+        checks::same_shape(out.shape, b.shape, "gate_mix")?;
         out.data
             .par_iter_mut()
             .zip(&gate.data)
@@ -325,8 +286,8 @@ impl Backend for CpuBackend {
         z: &CpuTensor,
         q: &CpuTensor,
     ) -> Result<CpuTensor, BackendError> {
-        same_shape(&h, z, "gru_mix")?;
-        same_shape(&h, q, "gru_mix")?;
+        checks::same_shape(h.shape, z.shape, "gru_mix")?;
+        checks::same_shape(h.shape, q.shape, "gru_mix")?;
         h.data
             .par_iter_mut()
             .zip(&z.data)
@@ -372,8 +333,8 @@ impl Backend for CpuBackend {
         disparity: &CpuTensor,
         confidence: &CpuTensor,
     ) -> Result<(CpuTensor, CpuTensor), BackendError> {
-        let [h, w] = single_channel(disparity, "global refine")?;
-        same_shape(disparity, confidence, "global refine")?;
+        let [h, w] = checks::single_channel(disparity.shape, "global refine")?;
+        checks::same_shape(disparity.shape, confidence.shape, "global refine")?;
         let plane = h * w;
         let mut input = CpuTensor::zeros([1, 2, h, w]);
         let mut mask = CpuTensor::zeros([1, 1, h, w]);
@@ -393,9 +354,9 @@ impl Backend for CpuBackend {
         update: &CpuTensor,
         clamp: bool,
     ) -> Result<(CpuTensor, CpuTensor), BackendError> {
-        single_channel(disparity, "global merge")?;
-        same_shape(disparity, confidence, "global merge")?;
-        same_shape(disparity, update, "global merge")?;
+        checks::single_channel(disparity.shape, "global merge")?;
+        checks::same_shape(disparity.shape, confidence.shape, "global merge")?;
+        checks::same_shape(disparity.shape, update.shape, "global merge")?;
         let raw: Vec<f32> = (0..disparity.data.len())
             .map(|i| {
                 let m = if confidence.data[i] > 0.2 { 1.0 } else { 0.0 };
@@ -423,8 +384,8 @@ impl Backend for CpuBackend {
         confidence: &CpuTensor,
         occlusion: &CpuTensor,
     ) -> Result<CpuTensor, BackendError> {
-        let [h, w] = single_channel(confidence, "confidence logits")?;
-        same_shape(confidence, occlusion, "confidence logits")?;
+        let [h, w] = checks::single_channel(confidence.shape, "confidence logits")?;
+        checks::same_shape(confidence.shape, occlusion.shape, "confidence logits")?;
         let mut data: Vec<f32> = confidence.data.iter().map(|&c| logit(c, 0.01)).collect();
         data.extend(occlusion.data.iter().map(|&o| logit(o, 0.01)));
         Ok(CpuTensor {
@@ -441,13 +402,12 @@ impl Backend for CpuBackend {
         logits: &CpuTensor,
         clamp: bool,
     ) -> Result<LocalStep<CpuTensor>, BackendError> {
-        let [h, w] = single_channel(disparity, "local update")?;
-        same_shape(disparity, delta, "local update")?;
-        if conf_occ_update.shape != [1, 2, h, w] || logits.shape != [1, 2, h, w] {
-            return Err(BackendError::Shape(
-                "local update: confidence/occlusion maps".into(),
-            ));
-        }
+        let [h, w] = checks::local_update(
+            disparity.shape,
+            delta.shape,
+            conf_occ_update.shape,
+            logits.shape,
+        )?;
         let plane = h * w;
         let mut step = LocalStep {
             disparity_raw: CpuTensor::zeros([1, 1, h, w]),

@@ -5,6 +5,7 @@ use rayon::prelude::*;
 
 use super::CpuTensor;
 use super::gemm::{MatMut, MatRef, matmul};
+use crate::backend::checks::{self, ConvTranspose};
 use crate::backend::{Activation, BackendError};
 use crate::tensor::HostTensor;
 
@@ -63,29 +64,13 @@ fn bias_and_activation(data: &mut [f32], plane: usize, bias: Option<&[f32]>, act
         });
 }
 
-fn check_weight(w: &HostTensor, dims: usize, what: &str) -> Result<(), BackendError> {
-    if w.shape.len() != dims {
-        return Err(BackendError::Shape(format!(
-            "{what}: weight of rank {} (want {dims})",
-            w.shape.len()
-        )));
-    }
-    Ok(())
-}
-
 fn bias_slice<'a>(
     b: Option<&'a HostTensor>,
     n: usize,
     what: &str,
 ) -> Result<Option<&'a [f32]>, BackendError> {
-    match b {
-        Some(b) if b.data.len() != n => Err(BackendError::Shape(format!(
-            "{what}: bias of {} values for {n} channels",
-            b.data.len()
-        ))),
-        Some(b) => Ok(Some(&b.data)),
-        None => Ok(None),
-    }
+    checks::bias(b, n, what)?;
+    Ok(b.map(|b| b.data.as_slice()))
 }
 
 /// 2-D convolution, weight `[co, ci, kh, kw]`, zero padding `(ph, pw)`.
@@ -97,23 +82,11 @@ pub(crate) fn conv2d(
     pad: (usize, usize),
     act: Activation,
 ) -> Result<CpuTensor, BackendError> {
-    check_weight(w, 4, "conv2d")?;
+    checks::conv2d(x.shape, w)?;
     let [n, ci, h, wd] = x.shape;
     let (co, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
-    if w.shape[1] != ci {
-        return Err(BackendError::Shape(format!(
-            "conv2d: input has {ci} channels, weight {:?}",
-            w.shape
-        )));
-    }
     let bias = bias_slice(b, co, "conv2d")?;
-    if h + 2 * pad.0 < kh || wd + 2 * pad.1 < kw || stride == 0 {
-        return Err(BackendError::Shape(format!(
-            "conv2d: input {h}x{wd} too small for kernel {kh}x{kw}"
-        )));
-    }
-    let ho = (h + 2 * pad.0 - kh) / stride + 1;
-    let wo = (wd + 2 * pad.1 - kw) / stride + 1;
+    let (ho, wo) = checks::conv_output((h, wd), (kh, kw), stride, pad)?;
     let mut out = CpuTensor::zeros([n, co, ho, wo]);
     let k = ci * kh * kw;
     let wmat = MatRef::row_major(&w.data, co, k);
@@ -212,21 +185,10 @@ pub(crate) fn conv_transpose2d(
     pad: usize,
     act: Activation,
 ) -> Result<CpuTensor, BackendError> {
-    check_weight(w, 4, "conv_transpose2d")?;
+    let kind = checks::conv_transpose2d(x.shape, w, stride, pad)?;
     let [n, ci, h, wd] = x.shape;
     let (co, kh, kw) = (w.shape[1], w.shape[2], w.shape[3]);
-    if w.shape[0] != ci {
-        return Err(BackendError::Shape(format!(
-            "conv_transpose2d: input has {ci} channels, weight {:?}",
-            w.shape
-        )));
-    }
-    if stride == 1 {
-        if pad >= kh || pad >= kw {
-            return Err(BackendError::Unsupported(format!(
-                "conv_transpose2d: padding {pad} for kernel {kh}x{kw}"
-            )));
-        }
+    if kind == ConvTranspose::AsConvolution {
         // y[o] = Σ x[i] w[i,o,k] at o = i + k - pad: a convolution with the
         // kernel flipped, channels swapped and padding k-1-pad.
         let mut flipped = HostTensor::zeros(vec![co, ci, kh, kw]);
@@ -241,11 +203,6 @@ pub(crate) fn conv_transpose2d(
             }
         }
         return conv2d(x, &flipped, b, 1, (kh - 1 - pad, kw - 1 - pad), act);
-    }
-    if kh != stride || kw != stride || pad != 0 {
-        return Err(BackendError::Unsupported(format!(
-            "conv_transpose2d: kernel {kh}x{kw}, stride {stride}, padding {pad}"
-        )));
     }
     let bias = bias_slice(b, co, "conv_transpose2d")?;
     let (ho, wo) = (h * stride, wd * stride);
@@ -291,12 +248,8 @@ pub(crate) fn group_norm(
     bias: &HostTensor,
     eps: f64,
 ) -> Result<CpuTensor, BackendError> {
-    let [n, c, h, w] = x.shape;
-    if groups == 0 || c % groups != 0 || weight.data.len() != c || bias.data.len() != c {
-        return Err(BackendError::Shape(format!(
-            "group_norm: {c} channels, {groups} groups"
-        )));
-    }
+    checks::group_norm(x.shape, groups, weight, bias)?;
+    let [_, c, h, w] = x.shape;
     let per = c / groups * h * w;
     let cg = c / groups;
     x.data
@@ -319,7 +272,6 @@ pub(crate) fn group_norm(
                 }
             }
         });
-    let _ = n;
     Ok(x)
 }
 
@@ -329,15 +281,8 @@ pub(crate) fn layer_norm(
     affine: Option<(&HostTensor, &HostTensor)>,
     eps: f64,
 ) -> Result<CpuTensor, BackendError> {
+    checks::layer_norm(x.shape, affine)?;
     let [n, c, h, w] = x.shape;
-    if let Some((g, b)) = affine
-        && (g.data.len() != c || b.data.len() != c)
-    {
-        return Err(BackendError::Shape(format!(
-            "layer_norm: affine of {} for {c} channels",
-            g.data.len()
-        )));
-    }
     let mut out = CpuTensor::zeros(x.shape);
     let hw = h * w;
     // Parallel over blocks of pixels; each block walks the channels.
@@ -453,18 +398,8 @@ pub(crate) fn upsample_bilinear2(x: &CpuTensor) -> CpuTensor {
 
 /// Channel concatenation of tensors with equal batch and spatial size.
 pub(crate) fn concat_channels(parts: &[&CpuTensor]) -> Result<CpuTensor, BackendError> {
-    let first = parts
-        .first()
-        .ok_or_else(|| BackendError::Shape("concat of nothing".into()))?;
-    let [n, _, h, w] = first.shape;
-    if parts
-        .iter()
-        .any(|p| p.shape[0] != n || p.shape[2] != h || p.shape[3] != w)
-    {
-        let shapes: Vec<_> = parts.iter().map(|p| p.shape).collect();
-        return Err(BackendError::Shape(format!("concat of {shapes:?}")));
-    }
-    let c: usize = parts.iter().map(|p| p.shape[1]).sum();
+    let shapes: Vec<_> = parts.iter().map(|p| p.shape).collect();
+    let [n, c, h, w] = checks::concat(&shapes)?;
     let mut data = Vec::with_capacity(n * c * h * w);
     for img in 0..n {
         for p in parts {

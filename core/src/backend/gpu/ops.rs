@@ -1,13 +1,14 @@
-//! `Backend` for [`GpuBackend`]: shape checks on the host (the same as the
-//! CPU backend's), then one or a few kernel dispatches per operation.
+//! `Backend` for [`GpuBackend`]: the shared shape checks on the host
+//! (`backend::checks`), then one or a few kernel dispatches per operation.
 
 use super::backend::{GpuBackend, GpuTensor, GpuWeight};
 use super::kernels::{self, Bind, GROUP, Params, grid_1d};
+use crate::backend::checks::{self, ConvTranspose, WeightDims};
 use crate::backend::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
 };
 use crate::model::{ImageView, PixelOrder};
-use crate::network::position::{FEATURES_PER_AXIS, PositionTables};
+use crate::network::position::PositionTables;
 use crate::padding::{BorderCells, PaddedLayout, upsample_scale};
 use crate::tensor::HostTensor;
 
@@ -31,24 +32,13 @@ fn act_code(act: Activation) -> u32 {
     }
 }
 
-fn shape_err(msg: String) -> BackendError {
-    BackendError::Shape(msg)
-}
-
-fn same_shape(a: &GpuTensor, b: &GpuTensor, what: &str) -> Result<(), BackendError> {
-    if a.shape == b.shape {
-        Ok(())
-    } else {
-        Err(shape_err(format!("{what}: {:?} vs {:?}", a.shape, b.shape)))
+impl WeightDims for GpuWeight {
+    fn dims(&self) -> &[usize] {
+        &self.shape
     }
-}
 
-fn single_channel(t: &GpuTensor, what: &str) -> Result<[usize; 2], BackendError> {
-    match t.shape {
-        [1, 1, h, w] => Ok([h, w]),
-        s => Err(shape_err(format!(
-            "{what}: expected a [1, 1, h, w] map, got {s:?}"
-        ))),
+    fn values(&self) -> usize {
+        self.len
     }
 }
 
@@ -72,14 +62,11 @@ impl GpuBackend {
         n: usize,
         what: &str,
     ) -> Result<(Bind<'a>, bool), BackendError> {
-        match b {
-            Some(b) if b.len != n => Err(shape_err(format!(
-                "{what}: bias of {} values for {n} channels",
-                b.len
-            ))),
-            Some(b) => Ok((bind_w(b), true)),
-            None => Ok((self.dummy_bind(), false)),
-        }
+        checks::bias(b, n, what)?;
+        Ok(match b {
+            Some(b) => (bind_w(b), true),
+            None => (self.dummy_bind(), false),
+        })
     }
 
     /// Strided batched product through the GEMM kernel (see gemm.wgsl).
@@ -138,13 +125,7 @@ impl GpuBackend {
     ) -> Result<GpuTensor, BackendError> {
         let [n, ci, h, wd] = x.shape;
         let (bias, has_bias) = self.bias_of(b, co, "conv2d")?;
-        if h + 2 * pad.0 < kh || wd + 2 * pad.1 < kw || stride == 0 {
-            return Err(shape_err(format!(
-                "conv2d: input {h}x{wd} too small for kernel {kh}x{kw}"
-            )));
-        }
-        let ho = (h + 2 * pad.0 - kh) / stride + 1;
-        let wo = (wd + 2 * pad.1 - kw) / stride + 1;
+        let (ho, wo) = checks::conv_output((h, wd), (kh, kw), stride, pad)?;
         if n > MAX_GROUPS || co.div_ceil(TILE) > MAX_GROUPS {
             return Err(BackendError::Device(format!(
                 "convolution of {:?} exceeds the dispatch limits",
@@ -589,7 +570,7 @@ impl Backend for GpuBackend {
             let bpp = view.format.bytes_per_pixel();
             let used = (view.height - 1) * view.row_stride + view.width * bpp;
             let raw = view.data.get(..used).ok_or_else(|| {
-                shape_err(format!("image of {} bytes, {used} needed", view.data.len()))
+                BackendError::Shape(format!("image of {} bytes, {used} needed", view.data.len()))
             })?;
             let (out_bind, out_off) = self.window(&out, img * per_image, per_image);
             if raw.len() as u64 > self.limit() || out_off != 0 || out_bind.size > self.limit() {
@@ -663,18 +644,7 @@ impl Backend for GpuBackend {
         pad: (usize, usize),
         act: Activation,
     ) -> Result<GpuTensor, BackendError> {
-        if w.shape.len() != 4 {
-            return Err(shape_err(format!(
-                "conv2d: weight of rank {} (want 4)",
-                w.shape.len()
-            )));
-        }
-        if w.shape[1] != x.shape[1] {
-            return Err(shape_err(format!(
-                "conv2d: input has {} channels, weight {:?}",
-                x.shape[1], w.shape
-            )));
-        }
+        checks::conv2d(x.shape, w)?;
         self.conv(
             x,
             w,
@@ -697,26 +667,10 @@ impl Backend for GpuBackend {
         pad: usize,
         act: Activation,
     ) -> Result<GpuTensor, BackendError> {
-        if w.shape.len() != 4 {
-            return Err(shape_err(format!(
-                "conv_transpose2d: weight of rank {} (want 4)",
-                w.shape.len()
-            )));
-        }
+        let kind = checks::conv_transpose2d(x.shape, w, stride, pad)?;
         let [n, ci, h, wd] = x.shape;
         let (co, kh, kw) = (w.shape[1], w.shape[2], w.shape[3]);
-        if w.shape[0] != ci {
-            return Err(shape_err(format!(
-                "conv_transpose2d: input has {ci} channels, weight {:?}",
-                w.shape
-            )));
-        }
-        if stride == 1 {
-            if pad >= kh || pad >= kw {
-                return Err(BackendError::Unsupported(format!(
-                    "conv_transpose2d: padding {pad} for kernel {kh}x{kw}"
-                )));
-            }
+        if kind == ConvTranspose::AsConvolution {
             return self.conv(
                 x,
                 w,
@@ -728,11 +682,6 @@ impl Backend for GpuBackend {
                 act,
                 true,
             );
-        }
-        if kh != stride || kw != stride || pad != 0 {
-            return Err(BackendError::Unsupported(format!(
-                "conv_transpose2d: kernel {kh}x{kw}, stride {stride}, padding {pad}"
-            )));
         }
         let (bias, has_bias) = self.bias_of(b, co, "conv_transpose2d")?;
         let out_row = n * co * wd * stride * stride * 4;
@@ -777,14 +726,8 @@ impl Backend for GpuBackend {
         b: Option<&GpuWeight>,
         act: Activation,
     ) -> Result<GpuTensor, BackendError> {
+        let co = checks::linear(x.shape, w, b)?;
         let [n, ci, h, wd] = x.shape;
-        let co = w.shape.first().copied().unwrap_or(0);
-        if co == 0 || w.len != co * ci {
-            return Err(shape_err(format!(
-                "linear: weight {:?} for {ci} input channels",
-                w.shape
-            )));
-        }
         let (bias, has_bias) = self.bias_of(b, co, "linear")?;
         let rows = self.rows_within(n * ci.max(co) * wd * 4, h);
         if (!self.fits(&[x]) || (n * co * h * wd * 4) as u64 > self.limit()) && rows < h {
@@ -815,13 +758,13 @@ impl Backend for GpuBackend {
     }
 
     fn add(&self, a: GpuTensor, b: &GpuTensor) -> Result<GpuTensor, BackendError> {
-        same_shape(&a, b, "add")?;
+        checks::same_shape(a.shape, b.shape, "add")?;
         self.binary(&a, b, 0)?;
         Ok(a)
     }
 
     fn mul(&self, a: GpuTensor, b: &GpuTensor) -> Result<GpuTensor, BackendError> {
-        same_shape(&a, b, "mul")?;
+        checks::same_shape(a.shape, b.shape, "mul")?;
         self.binary(&a, b, 1)?;
         Ok(a)
     }
@@ -831,18 +774,8 @@ impl Backend for GpuBackend {
     }
 
     fn concat(&self, parts: &[&GpuTensor]) -> Result<GpuTensor, BackendError> {
-        let first = parts
-            .first()
-            .ok_or_else(|| shape_err("concat of nothing".into()))?;
-        let [n, _, h, w] = first.shape;
-        if parts
-            .iter()
-            .any(|p| p.shape[0] != n || p.shape[2] != h || p.shape[3] != w)
-        {
-            let shapes: Vec<_> = parts.iter().map(|p| p.shape).collect();
-            return Err(shape_err(format!("concat of {shapes:?}")));
-        }
-        let c: usize = parts.iter().map(|p| p.shape[1]).sum();
+        let shapes: Vec<_> = parts.iter().map(|p| p.shape).collect();
+        let [n, c, h, w] = checks::concat(&shapes)?;
         let out = self.alloc([n, c, h, w])?;
         let hw = h * w;
         let mut c0 = 0;
@@ -867,9 +800,7 @@ impl Backend for GpuBackend {
         end: usize,
     ) -> Result<GpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
-        if start > end || end > h {
-            return Err(shape_err(format!("rows {start}..{end} of {h}")));
-        }
+        checks::rows(start, end, h)?;
         let rows = end - start;
         let out = self.alloc([n, c, rows, w])?;
         self.copy_planes(x, &out, n * c, rows * w, (start * w, h * w), (0, rows * w))?;
@@ -883,15 +814,9 @@ impl Backend for GpuBackend {
         batch: usize,
         row0: usize,
     ) -> Result<(), BackendError> {
+        let same_batch = checks::write_rows(dst.shape, src.shape, batch, row0)?;
         let [n, c, h, w] = dst.shape;
-        let [sn, sc, sh, sw] = src.shape;
-        let same_batch = sn == n && n > 1 && batch == 0;
-        if !(same_batch || sn == 1) || sc != c || sw != w || batch >= n || row0 + sh > h {
-            return Err(shape_err(format!(
-                "write rows {row0}.. of {:?} into image {batch} of {:?}",
-                src.shape, dst.shape
-            )));
-        }
+        let sh = src.shape[2];
         let images = if same_batch { n } else { 1 };
         for img in 0..images {
             let target = if same_batch { img } else { batch };
@@ -914,12 +839,7 @@ impl Backend for GpuBackend {
         len: usize,
     ) -> Result<GpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
-        if start + len > c {
-            return Err(shape_err(format!(
-                "channels {start}..{} of {c}",
-                start + len
-            )));
-        }
+        checks::channels(start, len, c)?;
         let plane = h * w;
         let out = self.alloc([n, len, h, w])?;
         for img in 0..n {
@@ -937,9 +857,7 @@ impl Backend for GpuBackend {
 
     fn batch_item(&self, x: &GpuTensor, index: usize) -> Result<GpuTensor, BackendError> {
         let [n, c, h, w] = x.shape;
-        if index >= n {
-            return Err(shape_err(format!("batch item {index} of {n}")));
-        }
+        checks::batch_item(index, n)?;
         let per = c * h * w;
         let out = self.alloc([1, c, h, w])?;
         self.copy_planes(x, &out, 1, per, (index * per, 0), (0, 0))?;
@@ -953,12 +871,8 @@ impl Backend for GpuBackend {
         w: &GpuWeight,
         b: &GpuWeight,
     ) -> Result<GpuTensor, BackendError> {
+        checks::group_norm(x.shape, groups, w, b)?;
         let [n, c, h, wd] = x.shape;
-        if groups == 0 || c % groups != 0 || w.len != c || b.len != c {
-            return Err(shape_err(format!(
-                "group_norm: {c} channels, {groups} groups"
-            )));
-        }
         let total = n * groups;
         let per = c / groups * h * wd;
         let stats = self.alloc([1, 1, total, 2])?;
@@ -997,15 +911,8 @@ impl Backend for GpuBackend {
         x: &GpuTensor,
         affine: Option<(&GpuWeight, &GpuWeight)>,
     ) -> Result<GpuTensor, BackendError> {
+        checks::layer_norm(x.shape, affine)?;
         let [n, c, h, w] = x.shape;
-        if let Some((g, b)) = affine
-            && (g.len != c || b.len != c)
-        {
-            return Err(shape_err(format!(
-                "layer_norm: affine of {} for {c} channels",
-                g.len
-            )));
-        }
         let rows = self.rows_within(n * c * w * 4, h);
         if !self.fits(&[x]) && rows < h {
             return self.by_rows(x.shape, rows, |lo, hi| {
@@ -1033,10 +940,8 @@ impl Backend for GpuBackend {
     }
 
     fn avg_pool2(&self, x: &GpuTensor) -> Result<GpuTensor, BackendError> {
+        checks::avg_pool2(x.shape)?;
         let [n, c, h, w] = x.shape;
-        if !h.is_multiple_of(2) || !w.is_multiple_of(2) {
-            return Err(shape_err(format!("2x2 pooling of odd size {:?}", x.shape)));
-        }
         let out = self.alloc([n, c, h / 2, w / 2])?;
         self.per_planes(kernels::AVG_POOL2, x, &out, (h, w), n * c)?;
         Ok(out)
@@ -1059,9 +964,9 @@ impl Backend for GpuBackend {
         a: &GpuTensor,
         b: &GpuTensor,
     ) -> Result<GpuTensor, BackendError> {
-        same_shape(&out, gate, "gate_mix")?;
-        same_shape(&out, a, "gate_mix")?;
-        same_shape(&out, b, "gate_mix")?;
+        checks::same_shape(out.shape, gate.shape, "gate_mix")?;
+        checks::same_shape(out.shape, a.shape, "gate_mix")?;
+        checks::same_shape(out.shape, b.shape, "gate_mix")?;
         self.mix(&out, gate, a, b, 0)?;
         Ok(out)
     }
@@ -1072,8 +977,8 @@ impl Backend for GpuBackend {
         z: &GpuTensor,
         q: &GpuTensor,
     ) -> Result<GpuTensor, BackendError> {
-        same_shape(&h, z, "gru_mix")?;
-        same_shape(&h, q, "gru_mix")?;
+        checks::same_shape(h.shape, z.shape, "gru_mix")?;
+        checks::same_shape(h.shape, q.shape, "gru_mix")?;
         self.mix(&h, z, q, q, 1)?;
         Ok(h)
     }
@@ -1085,51 +990,13 @@ impl Backend for GpuBackend {
         layout: AttentionLayout,
         cross: bool,
     ) -> Result<GpuTensor, BackendError> {
+        let hd = checks::attention(x.shape, w, layout, cross)?;
         let [n, d, h, wd] = x.shape;
-        if cross && n != 2 {
-            return Err(shape_err(format!(
-                "cross attention needs a batch of 2, got {n}"
-            )));
-        }
-        if w.heads == 0 || d % w.heads != 0 {
-            return Err(shape_err(format!(
-                "attention: {d} channels in {} heads",
-                w.heads
-            )));
-        }
-        for (name, t) in [("q", &w.q), ("k", &w.k), ("v", &w.v), ("proj", &w.proj)] {
-            if t.shape.first() != Some(&d) || t.len != d * d {
-                return Err(shape_err(format!(
-                    "attention {name} weight {:?} for {d} channels",
-                    t.shape
-                )));
-            }
-        }
-        if w.v_bias.len != d {
-            return Err(shape_err(format!(
-                "attention v bias of {} for {d} channels",
-                w.v_bias.len
-            )));
-        }
-        let hd = d / w.heads;
         let hw = h * wd;
         let seqs = match layout {
             AttentionLayout::Row => h,
             AttentionLayout::Grid => 1,
         };
-        if w.position.is_some() && layout == AttentionLayout::Row {
-            return Err(BackendError::Unsupported(
-                "position term on row attention".into(),
-            ));
-        }
-        if let Some((pw, pb)) = &w.position
-            && (pw.len != hd * 2 * FEATURES_PER_AXIS || pb.len != hd)
-        {
-            return Err(shape_err(format!(
-                "pe_proj {:?} for head dim {hd}",
-                pw.shape
-            )));
-        }
         let rows = self
             .rows_within(n * d * wd * 4, h)
             .min((MAX_GROUPS / (n * w.heads).max(1)).max(1));
@@ -1203,13 +1070,8 @@ impl Backend for GpuBackend {
         keep_probability: bool,
         pinned: &[(usize, usize)],
     ) -> Result<(MatchResult<GpuTensor>, Option<GpuTensor>), BackendError> {
-        let [n, c, h, w] = left.shape;
-        if n != 1 || right.shape != left.shape {
-            return Err(shape_err(format!(
-                "global matching of {:?} and {:?}",
-                left.shape, right.shape
-            )));
-        }
+        checks::global_matching(left.shape, right.shape)?;
+        let [_, c, h, w] = left.shape;
         let hw = h * w;
         let disp = self.alloc([1, 1, h, w])?;
         let conf = self.alloc([1, 1, h, w])?;
@@ -1337,13 +1199,8 @@ impl Backend for GpuBackend {
         right: &GpuTensor,
         disparity: &GpuTensor,
     ) -> Result<(GpuTensor, GpuTensor), BackendError> {
-        let [n, c, h, w] = left.shape;
-        if n != 1 || right.shape != left.shape || disparity.shape != [1, 1, h, w] {
-            return Err(shape_err(format!(
-                "correlation of {:?}, {:?} with disparity {:?}",
-                left.shape, right.shape, disparity.shape
-            )));
-        }
+        checks::correlation(left.shape, right.shape, disparity.shape)?;
+        let [_, c, h, w] = left.shape;
         let rows = self.rows_within(c.max(9) * w * 4, h);
         if (!self.fits(&[left, right]) || (9 * h * w * 4) as u64 > self.limit()) && rows < h {
             // Each row looks up its own row only: bands of rows are whole problems.
@@ -1386,8 +1243,8 @@ impl Backend for GpuBackend {
         disparity: &GpuTensor,
         confidence: &GpuTensor,
     ) -> Result<(GpuTensor, GpuTensor), BackendError> {
-        let [h, w] = single_channel(disparity, "global refine")?;
-        same_shape(disparity, confidence, "global refine")?;
+        let [h, w] = checks::single_channel(disparity.shape, "global refine")?;
+        checks::same_shape(disparity.shape, confidence.shape, "global refine")?;
         let input = self.alloc([1, 2, h, w])?;
         let mask = self.alloc([1, 1, h, w])?;
         self.dispatch(
@@ -1407,9 +1264,9 @@ impl Backend for GpuBackend {
         update: &GpuTensor,
         clamp: bool,
     ) -> Result<(GpuTensor, GpuTensor), BackendError> {
-        single_channel(disparity, "global merge")?;
-        same_shape(disparity, confidence, "global merge")?;
-        same_shape(disparity, update, "global merge")?;
+        checks::single_channel(disparity.shape, "global merge")?;
+        checks::same_shape(disparity.shape, confidence.shape, "global merge")?;
+        checks::same_shape(disparity.shape, update.shape, "global merge")?;
         let raw = self.alloc(disparity.shape)?;
         let out = self.alloc(disparity.shape)?;
         let len = disparity.len();
@@ -1434,8 +1291,8 @@ impl Backend for GpuBackend {
         confidence: &GpuTensor,
         occlusion: &GpuTensor,
     ) -> Result<GpuTensor, BackendError> {
-        let [h, w] = single_channel(confidence, "confidence logits")?;
-        same_shape(confidence, occlusion, "confidence logits")?;
+        let [h, w] = checks::single_channel(confidence.shape, "confidence logits")?;
+        checks::same_shape(confidence.shape, occlusion.shape, "confidence logits")?;
         let out = self.alloc([1, 2, h, w])?;
         self.dispatch(
             kernels::CONF_LOGITS,
@@ -1455,11 +1312,12 @@ impl Backend for GpuBackend {
         logits: &GpuTensor,
         clamp: bool,
     ) -> Result<LocalStep<GpuTensor>, BackendError> {
-        let [h, w] = single_channel(disparity, "local update")?;
-        same_shape(disparity, delta, "local update")?;
-        if conf_occ_update.shape != [1, 2, h, w] || logits.shape != [1, 2, h, w] {
-            return Err(shape_err("local update: confidence/occlusion maps".into()));
-        }
+        let [h, w] = checks::local_update(
+            disparity.shape,
+            delta.shape,
+            conf_occ_update.shape,
+            logits.shape,
+        )?;
         let step = LocalStep {
             disparity_raw: self.alloc([1, 1, h, w])?,
             disparity: self.alloc([1, 1, h, w])?,
@@ -1494,25 +1352,9 @@ impl Backend for GpuBackend {
         mask: &GpuTensor,
         factor: usize,
     ) -> Result<Vec<GpuTensor>, BackendError> {
-        let [mn, mc, mh, mw] = mask.shape;
-        let first = values
-            .first()
-            .ok_or_else(|| shape_err("convex combine of nothing".into()))?;
-        let [_, _, h, w] = first.shape;
-        if mn != 1
-            || mc != 9
-            || mh != h * factor
-            || mw != w * factor
-            || scales.len() != values.len()
-        {
-            return Err(shape_err(format!(
-                "convex combine: mask {:?} for maps {:?}",
-                mask.shape, first.shape
-            )));
-        }
-        if values.iter().any(|v| v.shape != [1, 1, h, w]) {
-            return Err(shape_err("convex combine: maps of different sizes".into()));
-        }
+        let shapes: Vec<_> = values.iter().map(|v| v.shape).collect();
+        let [h, w] = checks::convex_combine(&shapes, scales.len(), mask.shape, factor)?;
+        let [_, _, mh, mw] = mask.shape;
         // Bands of output rows, the mask sliced to them, when it exceeds a
         // binding (the source maps are a factor² smaller).
         let rows = if self.fits(&[mask]) {
