@@ -1,6 +1,7 @@
 //! The GPU device layer on whatever adapter wgpu finds (lavapipe in CI): the
 //! tiled matrix multiply against a float64 reference on awkward shapes, the
-//! row-block split under a forced small binding limit, and buffer reuse.
+//! row-block split under a forced small binding limit, buffer reuse and the
+//! freeing of buffers no frame uses any more.
 //!
 //! Without an adapter the tests print that they skipped; with `CI` set they
 //! fail instead (CI installs Mesa's Vulkan driver).
@@ -146,6 +147,56 @@ fn buffers_are_reused_between_calls() {
     );
     assert_eq!(later.high_water_bytes, first.high_water_bytes);
     assert!(later.reuses >= first.reuses + 3 * 6);
+}
+
+/// Frames age idle buffers: a size no frame asks for any more is freed after
+/// `IDLE_FRAMES` frames, while a size every frame uses is reused, never
+/// allocated again.
+#[test]
+fn idle_buffers_of_a_size_no_longer_used_are_freed() {
+    use s2m2_core::backend::Backend;
+    use s2m2_core::backend::gpu::{GpuBackend, IDLE_FRAMES};
+    let be = match GpuBackend::new(&AdapterChoice::Any) {
+        Ok(b) => b,
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
+            return;
+        }
+    };
+    let stats = || be.context().pool_stats();
+    // 1 MiB and 4 KiB buffers: distinct size classes.
+    let (large, small) = ([1, 1, 512, 512], [1, 1, 32, 32]);
+    Backend::begin_frame(&be);
+    drop(be.zeros(large).expect("large"));
+    drop(be.zeros(small).expect("small"));
+    let held = stats();
+    // Frames of the small size only: the large buffer stays for IDLE_FRAMES
+    // frames, then goes.
+    for frame in 1..=IDLE_FRAMES + 1 {
+        Backend::begin_frame(&be);
+        drop(be.zeros(small).expect("small"));
+        let now = stats();
+        if frame <= IDLE_FRAMES {
+            assert_eq!(
+                now.allocated_bytes, held.allocated_bytes,
+                "frame {frame}: {now:?}"
+            );
+        } else {
+            assert_eq!(now.frees, held.frees + 1, "{held:?} -> {now:?}");
+            assert_eq!(now.allocated_bytes, held.allocated_bytes - (1 << 20));
+        }
+        assert_eq!(
+            now.allocations, held.allocations,
+            "the small buffer is reused"
+        );
+    }
+    // Asked for again, the large size is allocated anew.
+    Backend::begin_frame(&be);
+    drop(be.zeros(large).expect("large"));
+    assert_eq!(stats().allocations, held.allocations + 1);
 }
 
 /// The backend choice: refusals, a named adapter that must exist, and

@@ -564,8 +564,12 @@ impl GpuBackend {
         })
     }
 
-    /// Starts timing a frame: forgets earlier marks.
+    /// Starts a frame: ages the idle pooled buffers and forgets earlier
+    /// timing marks.
     pub(crate) fn begin_frame(&self) {
+        if let Ok(mut pool) = self.ctx.pool.lock() {
+            pool.next_frame();
+        }
         if let Some(Ok(mut ts)) = self.timestamps.as_ref().map(Mutex::lock) {
             ts.names.clear();
         }

@@ -12,7 +12,7 @@ mod pool;
 
 pub use backend::{GpuBackend, GpuOptions, GpuTensor, GpuWeight};
 pub use device::{AdapterChoice, AdapterSummary, GpuContext, GpuError, list_adapters};
-pub use pool::{BufferPool, PoolStats};
+pub use pool::{BufferPool, IDLE_FRAMES, PoolStats};
 
 /// Log directives that hold wgpu's and naga's own logs at warnings: at
 /// debug level they log every buffer and pipeline (tens of thousands of

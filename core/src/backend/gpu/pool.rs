@@ -4,6 +4,11 @@
 //! bytes) and usage; a released buffer goes back to its class and the next
 //! request of that class takes it instead of allocating. The high-water mark
 //! is the most bytes ever allocated at once (in use plus idle in the pool).
+//!
+//! Frames age the idle buffers: one that no frame has taken for
+//! [`IDLE_FRAMES`] frames is freed, so a long-running service that moves to
+//! another frame size gives the old size's memory back, while a steady
+//! stream of one size reuses every buffer and allocates nothing.
 
 use std::collections::HashMap;
 
@@ -18,12 +23,18 @@ pub struct PoolStats {
     pub allocations: u64,
     /// Requests served from the pool without allocating.
     pub reuses: u64,
+    /// Idle buffers freed after [`IDLE_FRAMES`] frames without use.
+    pub frees: u64,
 }
 
-/// Idle buffers by (size class, usage).
+/// Frames an idle buffer is kept for before it is freed.
+pub const IDLE_FRAMES: u64 = 8;
+
+/// Idle buffers by (size class, usage), each with the frame it went idle in.
 #[derive(Debug, Default)]
 pub struct BufferPool {
-    idle: HashMap<(u64, u32), Vec<wgpu::Buffer>>,
+    idle: HashMap<(u64, u32), Vec<(wgpu::Buffer, u64)>>,
+    frame: u64,
     stats: PoolStats,
 }
 
@@ -41,7 +52,8 @@ impl BufferPool {
         usage: wgpu::BufferUsages,
     ) -> wgpu::Buffer {
         let class = size_class(bytes);
-        if let Some(buffer) = self.idle.get_mut(&(class, usage.bits())).and_then(Vec::pop) {
+        // The most recently returned first: older ones are left to age out.
+        if let Some((buffer, _)) = self.idle.get_mut(&(class, usage.bits())).and_then(Vec::pop) {
             self.stats.reuses += 1;
             return buffer;
         }
@@ -61,14 +73,36 @@ impl BufferPool {
         self.idle
             .entry((buffer.size(), buffer.usage().bits()))
             .or_default()
-            .push(buffer);
+            .push((buffer, self.frame));
+    }
+
+    /// Starts a frame: frees the buffers idle for more than [`IDLE_FRAMES`]
+    /// frames.
+    pub fn next_frame(&mut self) {
+        self.frame += 1;
+        let oldest_kept = self.frame.saturating_sub(IDLE_FRAMES);
+        let stats = &mut self.stats;
+        self.idle.retain(|_, list| {
+            list.retain(|(buffer, since)| {
+                let keep = *since >= oldest_kept;
+                if !keep {
+                    // Dropped, not destroyed: wgpu frees the memory once no
+                    // recorded or running command refers to it.
+                    stats.allocated_bytes -= buffer.size();
+                    stats.frees += 1;
+                }
+                keep
+            });
+            !list.is_empty()
+        });
     }
 
     /// Frees every idle buffer.
     pub fn trim(&mut self) {
         for (_, list) in self.idle.drain() {
-            for b in list {
+            for (b, _) in list {
                 self.stats.allocated_bytes -= b.size();
+                self.stats.frees += 1;
                 b.destroy();
             }
         }
