@@ -793,12 +793,14 @@ impl Daemon {
             device: self.model.device.clone(),
             adapter: self.model.gpu.as_ref().map(|gpu| {
                 let a = gpu.adapter();
+                let pool = gpu.pool_stats();
                 AdapterStatus {
                     name: a.name.clone(),
                     backend: a.backend.clone(),
                     driver: format!("{} {}", a.driver, a.driver_info).trim().to_owned(),
                     device_type: a.device_type.clone(),
-                    memory_high_water_bytes: gpu.pool_stats().high_water_bytes,
+                    memory_high_water_bytes: pool.high_water_bytes,
+                    memory_held_bytes: pool.allocated_bytes,
                 }
             }),
             limits: LimitsStatus {

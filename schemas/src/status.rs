@@ -51,6 +51,10 @@ pub struct AdapterStatus {
     pub device_type: String,
     /// Most device memory the buffer pool held at once, bytes.
     pub memory_high_water_bytes: u64,
+    /// Device memory the buffer pool holds now (in use and idle), bytes;
+    /// idle buffers no frame used for 8 frames are freed.
+    #[serde(default)]
+    pub memory_held_bytes: u64,
 }
 
 /// The network the daemon serves.

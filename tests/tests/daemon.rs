@@ -918,8 +918,10 @@ fn the_daemon_serves_on_the_wgpu_backend() {
     }
     let after = status(&prefix);
     assert_eq!(after.totals.answered, 2);
+    let adapter = after.adapter.expect("adapter");
     assert!(
-        after.adapter.expect("adapter").memory_high_water_bytes > 0,
-        "device memory is counted"
+        adapter.memory_held_bytes > 0
+            && adapter.memory_held_bytes <= adapter.memory_high_water_bytes,
+        "device memory is counted: {adapter:?}"
     );
 }

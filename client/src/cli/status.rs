@@ -84,11 +84,13 @@ fn render(r: &StatusReport) -> String {
     if let Some(a) = &r.adapter {
         let _ = writeln!(
             out,
-            "adapter     {} ({}, {}, driver {}), device memory high-water {:.1} MiB",
+            "adapter     {} ({}, {}, driver {}), device memory {:.1} MiB held, \
+             {:.1} MiB high-water",
             a.name,
             a.device_type,
             a.backend,
             a.driver,
+            a.memory_held_bytes as f64 / (1u64 << 20) as f64,
             a.memory_high_water_bytes as f64 / (1u64 << 20) as f64
         );
     }
