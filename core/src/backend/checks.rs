@@ -217,7 +217,7 @@ pub(crate) fn group_norm<W: WeightDims>(
     b: &W,
 ) -> Result<(), BackendError> {
     let c = x[1];
-    if groups == 0 || c % groups != 0 || w.values() != c || b.values() != c {
+    if groups == 0 || !c.is_multiple_of(groups) || w.values() != c || b.values() != c {
         return Err(shape_err(format!(
             "group_norm: {c} channels, {groups} groups"
         )));
