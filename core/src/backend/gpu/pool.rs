@@ -97,17 +97,6 @@ impl BufferPool {
         });
     }
 
-    /// Frees every idle buffer.
-    pub fn trim(&mut self) {
-        for (_, list) in self.idle.drain() {
-            for (b, _) in list {
-                self.stats.allocated_bytes -= b.size();
-                self.stats.frees += 1;
-                b.destroy();
-            }
-        }
-    }
-
     pub fn stats(&self) -> PoolStats {
         self.stats
     }
