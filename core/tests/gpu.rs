@@ -8,9 +8,10 @@
 
 use s2m2_core::backend::gpu::{AdapterChoice, GpuContext, GpuError, list_adapters};
 
-fn context(limit: Option<u64>) -> Option<GpuContext> {
-    match GpuContext::with_binding_limit(&AdapterChoice::Any, limit) {
-        Ok(c) => Some(c),
+/// What was opened, or `None` (skip) without an adapter outside CI.
+fn opened<T>(result: Result<T, GpuError>) -> Option<T> {
+    match result {
+        Ok(t) => Some(t),
         Err(e) => {
             assert!(
                 std::env::var_os("CI").is_none(),
@@ -20,6 +21,10 @@ fn context(limit: Option<u64>) -> Option<GpuContext> {
             None
         }
     }
+}
+
+fn context(limit: Option<u64>) -> Option<GpuContext> {
+    opened(GpuContext::with_binding_limit(&AdapterChoice::Any, limit))
 }
 
 fn random(n: usize, seed: u64) -> Vec<f32> {
@@ -156,15 +161,8 @@ fn buffers_are_reused_between_calls() {
 fn idle_buffers_of_a_size_no_longer_used_are_freed() {
     use s2m2_core::backend::Backend;
     use s2m2_core::backend::gpu::{GpuBackend, IDLE_FRAMES};
-    let be = match GpuBackend::new(&AdapterChoice::Any) {
-        Ok(b) => b,
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            return;
-        }
+    let Some(be) = opened(GpuBackend::new(&AdapterChoice::Any)) else {
+        return;
     };
     let stats = || be.context().pool_stats();
     // 1 MiB and 4 KiB buffers: distinct size classes.
