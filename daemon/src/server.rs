@@ -817,6 +817,8 @@ impl Daemon {
             engine_busy: self.in_flight.is_some(),
             totals,
             clients,
+            scheduling: Default::default(),
+            in_progress: Vec::new(),
         }
     }
 

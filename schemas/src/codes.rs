@@ -97,8 +97,9 @@ wire_enum! {
     Status, "status" {
         /// Final result; the requested planes are present.
         Ok = 1 => "ok",
-        /// An early coarse result; planes present (possibly at a reduced output
-        /// size), a final response with another status follows on the same request.
+        /// An early coarse result; planes present at the request's size divided
+        /// by the response's `scale` (rounded up), a final response with another
+        /// status follows on the same request.
         Preview = 2 => "preview",
         /// The request failed validation; `reason` says why. No planes.
         InvalidRequest = 3 => "invalid-request",
@@ -138,8 +139,16 @@ wire_enum! {
         PayloadTooShort = 8 => "payload-too-short",
         /// A pixel byte of the left image is also a pixel byte of the right one.
         ImagesOverlap = 9 => "images-overlap",
-        /// An option field has a value outside its range.
+        /// An option field has a value outside its range (including
+        /// `preview_scale` not 0, 2 or 4, and non-zero `reserved` bytes).
         BadOptions = 10 => "bad-options",
+        /// The memory budget — the request's `memory_budget_mib` or the
+        /// daemon's — is below the minimum the planner can reach for this
+        /// frame; the response's `memory_bytes` names that minimum. Decided by
+        /// the daemon's planner, not by [`validate_request`](crate::validate_request).
+        BudgetTooSmall = 11 => "budget-too-small",
+        /// `memory_budget_mib` asks for more than the daemon's `memory_budget`.
+        BudgetAboveLimit = 12 => "budget-above-limit",
     }
 }
 
@@ -297,7 +306,7 @@ mod tests {
         assert!(Status::try_from(0).is_err());
         assert!(Status::try_from(9).is_err());
         assert!(Reason::try_from(0).is_err());
-        assert!(Reason::try_from(11).is_err());
+        assert!(Reason::try_from(13).is_err());
         assert!(BackendKind::try_from(0).is_err());
     }
 
@@ -309,7 +318,9 @@ mod tests {
         let statuses: Vec<u32> = Status::ALL.iter().map(|&s| s as u32).collect();
         assert_eq!(statuses, (1..=8).collect::<Vec<_>>());
         let reasons: Vec<u32> = Reason::ALL.iter().map(|&r| r as u32).collect();
-        assert_eq!(reasons, (1..=10).collect::<Vec<_>>());
+        assert_eq!(reasons, (1..=12).collect::<Vec<_>>());
+        assert_eq!(Reason::BudgetTooSmall.name(), "budget-too-small");
+        assert_eq!(Reason::BudgetAboveLimit.name(), "budget-above-limit");
         assert_eq!(Stage::ALL.map(Stage::index), [0, 1, 2, 3, 4, 5, 6, 7]);
     }
 

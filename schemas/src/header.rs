@@ -23,6 +23,12 @@ pub const MAX_REFINEMENT_ITERATIONS: u8 = 3;
 pub const TILING_AUTO: u32 = 0;
 /// Largest `tiling` value (number of horizontal strips) accepted.
 pub const MAX_TILING_STRIPS: u32 = 64;
+/// `preview_scale` value meaning "the default scale", [`PREVIEW_SCALE_DEFAULT`].
+pub const PREVIEW_SCALE_AUTO: u8 = 0;
+/// The preview scale used when `preview_scale` is [`PREVIEW_SCALE_AUTO`].
+pub const PREVIEW_SCALE_DEFAULT: u32 = 4;
+/// `memory_budget_mib` value meaning "use the daemon's budget".
+pub const MEMORY_BUDGET_DAEMON: u32 = 0;
 
 /// Header of every request: the frame's geometry, where the two images lie in
 /// the payload, and the options. Filled by the client in the loaned request.
@@ -68,10 +74,20 @@ pub struct RequestHeader {
     pub allow_negative_disparity: u8,
     /// 0..=3 local refinement iterations, or [`ITERATIONS_SERVER_DEFAULT`] (255).
     pub refinement_iterations: u8,
+    /// [`MEMORY_BUDGET_DAEMON`] (0) = use the daemon's budget; otherwise this
+    /// request's working-memory budget in MiB (1 MiB = 2^20 bytes), at most the
+    /// daemon's own budget.
+    pub memory_budget_mib: u32,
+    /// [`PREVIEW_SCALE_AUTO`] (0) = the default scale
+    /// ([`PREVIEW_SCALE_DEFAULT`], 4) when `preview` is 1; otherwise 2 or 4:
+    /// the preview pass runs on the frame downscaled by this factor.
+    pub preview_scale: u8,
+    /// Reserved, must be zero.
+    pub reserved: [u8; 3],
 }
 
 /// Size of [`RequestHeader`] in bytes.
-pub const REQUEST_HEADER_SIZE: usize = 72;
+pub const REQUEST_HEADER_SIZE: usize = 80;
 /// Alignment of both headers in bytes.
 pub const HEADER_ALIGN: usize = 8;
 
@@ -94,12 +110,16 @@ const _: () = {
     assert!(offset_of!(RequestHeader, preview) == 69);
     assert!(offset_of!(RequestHeader, allow_negative_disparity) == 70);
     assert!(offset_of!(RequestHeader, refinement_iterations) == 71);
+    assert!(offset_of!(RequestHeader, memory_budget_mib) == 72);
+    assert!(offset_of!(RequestHeader, preview_scale) == 76);
+    assert!(offset_of!(RequestHeader, reserved) == 77);
 };
 
 impl Default for RequestHeader {
     /// Magic and version set, all three outputs, the server's default
-    /// iterations, automatic tiling; everything else 0 (so still invalid until
-    /// the geometry is filled in).
+    /// iterations, automatic tiling, the daemon's memory budget, the default
+    /// preview scale; everything else 0 (so still invalid until the geometry
+    /// is filled in).
     fn default() -> Self {
         RequestHeader {
             magic: PROTOCOL_MAGIC,
@@ -107,6 +127,9 @@ impl Default for RequestHeader {
             outputs: Outputs::ALL.bits(),
             refinement_iterations: ITERATIONS_SERVER_DEFAULT,
             tiling: TILING_AUTO,
+            memory_budget_mib: MEMORY_BUDGET_DAEMON,
+            preview_scale: PREVIEW_SCALE_AUTO,
+            reserved: [0; 3],
             ..bytemuck::Zeroable::zeroed()
         }
     }
@@ -196,21 +219,33 @@ pub struct ResponseHeader {
     pub model_blocks: u32,
     /// A [`BackendKind`] value, 0 if no engine ran.
     pub backend: u32,
-    /// Reserved, 0.
-    pub reserved0: u32,
+    /// The factor the planes are downscaled by relative to the request: 1 for
+    /// a final answer with planes, 2 or 4 for a [`Status::Preview`] response
+    /// (planes of `ceil(width / scale)` × `ceil(height / scale)`, disparities
+    /// in the preview's own pixels), 0 for responses without planes.
+    pub scale: u32,
     /// Where the time went.
     pub timings: Timings,
     /// The device that computed the answer, UTF-8, NUL-padded (all 0 if no
     /// engine ran): `cpu (N threads)` or `wgpu (adapter, backend, driver)`,
     /// cut at [`DEVICE_FIELD_SIZE`] bytes on a character boundary.
     pub device: [u8; DEVICE_FIELD_SIZE],
+    /// For [`Status::Ok`] and [`Status::Preview`] answers: the planner's
+    /// predicted peak working memory of that pass, bytes. For
+    /// [`Status::InvalidRequest`] with [`Reason::BudgetTooSmall`]: the minimum
+    /// budget in bytes this frame needs. 0 otherwise.
+    pub memory_bytes: u64,
+    /// The number of work units the pass ran as (0 when none ran).
+    pub units: u32,
+    /// Reserved, 0.
+    pub reserved1: u32,
 }
 
 /// Bytes of [`ResponseHeader::device`].
 pub const DEVICE_FIELD_SIZE: usize = 64;
 
 /// Size of [`ResponseHeader`] in bytes.
-pub const RESPONSE_HEADER_SIZE: usize = 240;
+pub const RESPONSE_HEADER_SIZE: usize = 256;
 
 const _: () = assert!(size_of::<ResponseHeader>() == RESPONSE_HEADER_SIZE);
 const _: () = assert!(align_of::<ResponseHeader>() == HEADER_ALIGN);
@@ -228,9 +263,12 @@ const _: () = {
     assert!(offset_of!(ResponseHeader, model_channels) == 56);
     assert!(offset_of!(ResponseHeader, model_blocks) == 60);
     assert!(offset_of!(ResponseHeader, backend) == 64);
-    assert!(offset_of!(ResponseHeader, reserved0) == 68);
+    assert!(offset_of!(ResponseHeader, scale) == 68);
     assert!(offset_of!(ResponseHeader, timings) == 72);
     assert!(offset_of!(ResponseHeader, device) == 176);
+    assert!(offset_of!(ResponseHeader, memory_bytes) == 240);
+    assert!(offset_of!(ResponseHeader, units) == 248);
+    assert!(offset_of!(ResponseHeader, reserved1) == 252);
 };
 
 impl Default for ResponseHeader {
@@ -259,6 +297,16 @@ impl ResponseHeader {
         ResponseHeader {
             reason: reason as u32,
             ..Self::new(request_id, Status::InvalidRequest)
+        }
+    }
+
+    /// A [`Status::InvalidRequest`] answer with [`Reason::BudgetTooSmall`]:
+    /// the memory budget is below the `minimum_bytes` the planner can reach
+    /// for this frame, which `memory_bytes` carries.
+    pub fn budget_too_small(request_id: u64, minimum_bytes: u64) -> Self {
+        ResponseHeader {
+            memory_bytes: minimum_bytes,
+            ..Self::rejected(request_id, Reason::BudgetTooSmall)
         }
     }
 
@@ -331,6 +379,8 @@ mod tests {
             preview: 1,
             allow_negative_disparity: 1,
             refinement_iterations: 2,
+            memory_budget_mib: 0x0A0B_0C0D,
+            preview_scale: 2,
             ..RequestHeader::default()
         }
     }
@@ -348,6 +398,8 @@ mod tests {
             assert_eq!(&bytes[0..4], b"S2M2");
             assert_eq!(&bytes[8..16], &0x0102_0304_0506_0708u64.to_le_bytes());
             assert_eq!(bytes[68..72], [5, 1, 1, 2]);
+            assert_eq!(&bytes[72..76], &0x0A0B_0C0Du32.to_le_bytes());
+            assert_eq!(bytes[76..80], [2, 0, 0, 0]);
         }
     }
 
@@ -360,6 +412,9 @@ mod tests {
         h.backend = BackendKind::Wgpu as u32;
         h.model_channels = 128;
         h.model_blocks = 1;
+        h.scale = 1;
+        h.memory_bytes = 0x1122_3344_5566_7788;
+        h.units = 12;
         for (i, s) in Stage::ALL.into_iter().enumerate() {
             *h.timings.stage_mut(s) = 1000 + i as u64;
         }
@@ -376,9 +431,13 @@ mod tests {
             // status at 16, backend at 64, stage slot k at 88 + 8k, total at 168.
             assert_eq!(&bytes[16..20], &1u32.to_le_bytes());
             assert_eq!(&bytes[64..68], &2u32.to_le_bytes());
+            assert_eq!(&bytes[68..72], &1u32.to_le_bytes());
             assert_eq!(&bytes[88 + 5 * 8..96 + 5 * 8], &1005u64.to_le_bytes());
             assert_eq!(&bytes[168..176], &99u64.to_le_bytes());
             assert_eq!(&bytes[176..180], b"wgpu");
+            assert_eq!(&bytes[240..248], &0x1122_3344_5566_7788u64.to_le_bytes());
+            assert_eq!(&bytes[248..252], &12u32.to_le_bytes());
+            assert_eq!(&bytes[252..256], &[0; 4]);
         }
     }
 
@@ -404,6 +463,10 @@ mod tests {
         assert_eq!(r.version, PROTOCOL_VERSION);
         assert_eq!(r.outputs, 7);
         assert_eq!(r.refinement_iterations, ITERATIONS_SERVER_DEFAULT);
+        assert_eq!(
+            (r.memory_budget_mib, r.preview_scale, r.reserved),
+            (0, 0, [0; 3])
+        );
         assert!(r.pixel_format().is_err());
         assert_eq!(sample_request().pixel_format(), Ok(PixelFormat::Rgb8));
 
@@ -415,6 +478,14 @@ mod tests {
         assert_eq!(bad.request_id, 7);
         assert_eq!(bad.status(), Ok(Status::InvalidRequest));
         assert_eq!(bad.reason(), Ok(Some(Reason::ImagesOverlap)));
+        assert_eq!((bad.scale, bad.memory_bytes, bad.units), (0, 0, 0));
+        let small = ResponseHeader::budget_too_small(8, 3 << 30);
+        assert_eq!(small.request_id, 8);
+        assert_eq!(small.status(), Ok(Status::InvalidRequest));
+        assert_eq!(small.reason(), Ok(Some(Reason::BudgetTooSmall)));
+        assert_eq!(small.memory_bytes, 3 << 30);
+        assert_eq!((small.scale, small.units, small.reserved1), (0, 0, 0));
+        assert_eq!(small.width, 0);
         let garbage = ResponseHeader {
             status: 77,
             reason: 99,

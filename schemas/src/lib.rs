@@ -27,8 +27,9 @@ pub use codes::{
 };
 pub use header::{
     DEVICE_FIELD_SIZE, HEADER_ALIGN, ITERATIONS_SERVER_DEFAULT, MAX_REFINEMENT_ITERATIONS,
-    MAX_TILING_STRIPS, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE, RequestHeader, ResponseHeader,
-    TILING_AUTO, TIMINGS_SIZE, Timings,
+    MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON, PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT,
+    REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE, RequestHeader, ResponseHeader, TILING_AUTO,
+    TIMINGS_SIZE, Timings,
 };
 pub use response::{
     PLANE_ALIGN, PLANES_START, Plane, ResponseLayout, ResponseLayoutError, response_layout,
@@ -38,7 +39,10 @@ pub use service::{
     monotonic_now_ns, request_event_service_name, request_service_name,
     response_event_service_name, status_service_name,
 };
-pub use status::{AdapterStatus, ClientStatus, Counters, LimitsStatus, ModelStatus, StatusReport};
+pub use status::{
+    AdapterStatus, ClientStatus, Counters, InProgressStatus, LimitsStatus, ModelStatus,
+    SchedulingStatus, StatusReport,
+};
 pub use validate::{Eye, FrameLayout, Limits, RequestError, RequestOptions, validate_request};
 
 /// First field of both headers: the bytes `"S2M2"` read as a little-endian `u32`
@@ -47,6 +51,6 @@ pub const PROTOCOL_MAGIC: u32 = u32::from_le_bytes(*b"S2M2");
 
 /// Second field of both headers. Bumped on any change to either header or to
 /// the payload layout.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 const _: () = assert!(PROTOCOL_MAGIC == 0x324D_3253);

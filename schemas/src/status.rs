@@ -36,6 +36,72 @@ pub struct StatusReport {
     pub totals: Counters,
     /// One entry per client currently connected or with requests queued.
     pub clients: Vec<ClientStatus>,
+    /// How the engine is shared between requests: preemption, work units and
+    /// the memory budget.
+    #[serde(default)]
+    pub scheduling: SchedulingStatus,
+    /// The requests started and not yet finished (computing, or suspended
+    /// between work units), oldest first.
+    #[serde(default)]
+    pub in_progress: Vec<InProgressStatus>,
+}
+
+/// How the daemon schedules work on its one engine.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct SchedulingStatus {
+    /// Whether a request may be suspended between work units so that another
+    /// one runs.
+    #[serde(default)]
+    pub preemption: bool,
+    /// The duration the planner aims at for one work unit, ms.
+    #[serde(default)]
+    pub unit_target_ms: f64,
+    /// The daemon's working-memory budget in bytes (`null` = none).
+    #[serde(default)]
+    pub memory_budget_bytes: Option<u64>,
+    /// The sum of the plans' predicted peaks of the requests in progress, bytes.
+    #[serde(default)]
+    pub memory_reserved_bytes: u64,
+    /// Most requests that may be in progress (started, not finished) at once.
+    #[serde(default)]
+    pub max_in_progress: u32,
+    /// The longest work unit measured so far, ms: the bound on how long a
+    /// newly arrived request waits for the engine beyond its own compute.
+    #[serde(default)]
+    pub longest_unit_ms: f64,
+}
+
+/// One request in progress.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct InProgressStatus {
+    /// The request's `request_id`.
+    #[serde(default)]
+    pub request_id: u64,
+    /// The name of the client port that sent it ([`ClientStatus::name`]).
+    #[serde(default)]
+    pub client: String,
+    /// Frame width, pixels.
+    #[serde(default)]
+    pub width: u32,
+    /// Frame height, pixels.
+    #[serde(default)]
+    pub height: u32,
+    /// Work units planned for the request.
+    #[serde(default)]
+    pub units_total: u32,
+    /// Work units of those already done.
+    #[serde(default)]
+    pub units_done: u32,
+    /// Memory reserved for it: its plan's predicted peak, bytes.
+    #[serde(default)]
+    pub reserved_bytes: u64,
+    /// Whether the request asked for a preview (`preview` = 1).
+    #[serde(default)]
+    pub preview: bool,
+    /// Whether it holds the engine right now; `false` = suspended between
+    /// units or waiting for its first unit.
+    #[serde(default)]
+    pub running: bool,
 }
 
 /// The GPU adapter the daemon computes on.
@@ -247,6 +313,25 @@ mod tests {
                 queued: 0,
                 counters: Counters::default(),
             }],
+            scheduling: SchedulingStatus {
+                preemption: true,
+                unit_target_ms: 50.0,
+                memory_budget_bytes: Some(8 << 30),
+                memory_reserved_bytes: 3 << 30,
+                max_in_progress: 4,
+                longest_unit_ms: 61.5,
+            },
+            in_progress: vec![InProgressStatus {
+                request_id: 9,
+                client: "c1-0".into(),
+                width: 2448,
+                height: 2048,
+                units_total: 12,
+                units_done: 5,
+                reserved_bytes: 3 << 30,
+                preview: false,
+                running: true,
+            }],
         };
         let bytes = r.to_json();
         assert_eq!(StatusReport::from_json(&bytes).unwrap(), r);
@@ -257,5 +342,24 @@ mod tests {
             r
         );
         assert!(StatusReport::from_json(b"{").is_err());
+
+        // A report of an older daemon, without the scheduling fields, parses
+        // with their defaults.
+        let mut old = v.clone();
+        let obj = old.as_object_mut().unwrap();
+        obj.remove("scheduling");
+        obj.remove("in_progress");
+        let parsed = StatusReport::from_json(old.to_string().as_bytes()).unwrap();
+        assert_eq!(parsed.scheduling, SchedulingStatus::default());
+        assert!(parsed.in_progress.is_empty());
+        assert_eq!(parsed.clients, r.clients);
+        // And partial objects fill in what is missing.
+        v["scheduling"] = serde_json::json!({ "preemption": true });
+        v["in_progress"] = serde_json::json!([{ "request_id": 3, "running": true }]);
+        let parsed = StatusReport::from_json(v.to_string().as_bytes()).unwrap();
+        assert!(parsed.scheduling.preemption);
+        assert_eq!(parsed.scheduling.memory_budget_bytes, None);
+        assert_eq!(parsed.in_progress[0].request_id, 3);
+        assert!(parsed.in_progress[0].running && !parsed.in_progress[0].preview);
     }
 }

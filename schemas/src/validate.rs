@@ -10,8 +10,8 @@ use core::fmt;
 
 use crate::codes::{Outputs, PixelFormat, Reason};
 use crate::header::{
-    ITERATIONS_SERVER_DEFAULT, MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, RequestHeader,
-    TILING_AUTO,
+    ITERATIONS_SERVER_DEFAULT, MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON,
+    PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT, RequestHeader, TILING_AUTO,
 };
 use crate::{PROTOCOL_MAGIC, PROTOCOL_VERSION};
 
@@ -26,12 +26,17 @@ pub struct Limits {
     pub max_height: u32,
     /// Largest accepted request payload in bytes.
     pub max_payload_bytes: usize,
+    /// The daemon's working-memory budget in bytes, the most a request's
+    /// `memory_budget_mib` may ask for; `None` = no daemon budget, any request
+    /// budget is accepted.
+    pub max_memory_budget: Option<u64>,
 }
 
 impl Limits {
     /// Limits for frames up to `max_width` × `max_height`, allowing a payload of
     /// two images of up to 4 bytes per pixel (3-byte pixels plus room for
-    /// padded row strides): `2 · max_width · max_height · 4`, saturating.
+    /// padded row strides): `2 · max_width · max_height · 4`, saturating; no
+    /// memory budget.
     pub fn for_max_frame(max_width: u32, max_height: u32) -> Limits {
         let per_image = u64::from(max_width)
             .saturating_mul(u64::from(max_height))
@@ -41,6 +46,7 @@ impl Limits {
             max_width,
             max_height,
             max_payload_bytes: usize::try_from(bytes).unwrap_or(usize::MAX),
+            max_memory_budget: None,
         }
     }
 }
@@ -76,6 +82,12 @@ pub struct RequestOptions {
     pub refinement_iterations: Option<u8>,
     /// Forced number of horizontal strips, `None` = the planner decides.
     pub tiling_strips: Option<u32>,
+    /// This request's working-memory budget in bytes (`memory_budget_mib`
+    /// · 2^20), `None` = the daemon's budget (the field was 0).
+    pub memory_budget: Option<u64>,
+    /// The effective preview scale: [`PREVIEW_SCALE_DEFAULT`] (4) when the
+    /// field is 0, else 2 or 4. Meaningful only when `preview` is set.
+    pub preview_scale: u32,
 }
 
 /// Where the two images of a validated request lie in its payload.
@@ -276,6 +288,28 @@ pub enum RequestError {
         /// [`MAX_TILING_STRIPS`].
         max: u32,
     },
+    /// `preview_scale` is not 0, 2 or 4.
+    #[error("preview_scale = {value}, expected 0 (default), 2 or 4")]
+    BadPreviewScale {
+        /// The byte found.
+        value: u8,
+    },
+    /// A `reserved` byte is not zero.
+    #[error("reserved bytes {bytes:?} of the request header are not zero")]
+    ReservedNotZero {
+        /// The bytes found.
+        bytes: [u8; 3],
+    },
+    /// `memory_budget_mib` asks for more than the daemon's budget.
+    #[error("memory_budget_mib = {mib} ({bytes} bytes) exceeds the daemon's budget of {max} bytes")]
+    BudgetAboveLimit {
+        /// The field found, MiB.
+        mib: u32,
+        /// The same in bytes.
+        bytes: u64,
+        /// [`Limits::max_memory_budget`].
+        max: u64,
+    },
 }
 
 impl RequestError {
@@ -299,7 +333,10 @@ impl RequestError {
             | RequestError::UnknownOutputBits { .. }
             | RequestError::BadFlag { .. }
             | RequestError::BadIterations { .. }
-            | RequestError::BadTiling { .. } => Reason::BadOptions,
+            | RequestError::BadTiling { .. }
+            | RequestError::BadPreviewScale { .. }
+            | RequestError::ReservedNotZero { .. } => Reason::BadOptions,
+            RequestError::BudgetAboveLimit { .. } => Reason::BudgetAboveLimit,
         }
     }
 }
@@ -316,7 +353,11 @@ impl From<RequestError> for Reason {
 ///
 /// Checks, in this order: magic, version, non-zero size, pixel format, size and
 /// payload limits, stride ≥ width · bytes per pixel, each image inside the
-/// payload (left, then right), no overlap, options.
+/// payload (left, then right), no overlap, options (outputs, flags,
+/// iterations, tiling, preview scale, reserved bytes), then the memory budget
+/// against [`Limits::max_memory_budget`]. Whether the budget is large enough
+/// for the frame ([`Reason::BudgetTooSmall`]) is the daemon planner's call,
+/// not checked here.
 pub fn validate_request(
     h: &RequestHeader,
     payload_len: usize,
@@ -381,7 +422,7 @@ pub fn validate_request(
             row_bytes,
         });
     }
-    let options = check_options(h)?;
+    let options = check_options(h, limits)?;
 
     // u32 → usize is lossless on every target this crate builds for (asserted below).
     let stride = h.row_stride as usize;
@@ -454,7 +495,7 @@ fn rows_overlap(a: u64, b: u64, stride: u64, row_bytes: u64, height: u64) -> boo
     (q <= last && m < row_bytes) || (q < last && stride - m < row_bytes)
 }
 
-fn check_options(h: &RequestHeader) -> Result<RequestOptions, RequestError> {
+fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, RequestError> {
     let outputs = Outputs::from_bits(h.outputs).ok_or(if h.outputs == 0 {
         RequestError::NoOutputs
     } else {
@@ -485,12 +526,35 @@ fn check_options(h: &RequestHeader) -> Result<RequestOptions, RequestError> {
             });
         }
     };
+    let preview_scale = match h.preview_scale {
+        PREVIEW_SCALE_AUTO => PREVIEW_SCALE_DEFAULT,
+        n @ (2 | 4) => u32::from(n),
+        value => return Err(RequestError::BadPreviewScale { value }),
+    };
+    if h.reserved != [0; 3] {
+        return Err(RequestError::ReservedNotZero { bytes: h.reserved });
+    }
+    let memory_budget = match h.memory_budget_mib {
+        MEMORY_BUDGET_DAEMON => None,
+        mib => {
+            // u32 · 2^20 always fits in u64.
+            let bytes = u64::from(mib) << 20;
+            if let Some(max) = limits.max_memory_budget
+                && bytes > max
+            {
+                return Err(RequestError::BudgetAboveLimit { mib, bytes, max });
+            }
+            Some(bytes)
+        }
+    };
     Ok(RequestOptions {
         outputs,
         preview,
         allow_negative_disparity,
         refinement_iterations,
         tiling_strips,
+        memory_budget,
+        preview_scale,
     })
 }
 

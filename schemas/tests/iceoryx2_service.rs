@@ -33,7 +33,7 @@ fn request_and_response_through_a_local_service() {
     assert_eq!(req.user_header.type_name().to_string(), "S2m2RequestHeader");
     assert_eq!(
         (req.user_header.size(), req.user_header.alignment()),
-        (72, 8)
+        (80, 8)
     );
     assert_eq!(req.payload.type_name().to_string(), "u8");
     assert_eq!(req.payload.alignment(), PAYLOAD_ALIGNMENT);
@@ -44,7 +44,7 @@ fn request_and_response_through_a_local_service() {
     );
     assert_eq!(
         (resp.user_header.size(), resp.user_header.alignment()),
-        (240, 8)
+        (256, 8)
     );
 
     // 4x2 gray images, side by side in one 8x2 frame.
@@ -91,6 +91,7 @@ fn request_and_response_through_a_local_service() {
     let mut header = ResponseHeader::new(active.user_header().request_id, Status::Ok);
     layout.write_to(&mut header);
     header.backend = BackendKind::Cpu as u32;
+    header.scale = 1;
     *response.user_header_mut() = header;
     let out = response.payload_mut();
     let disparity: &mut [f32] =
@@ -109,6 +110,7 @@ fn request_and_response_through_a_local_service() {
         (77, Ok(Status::Ok), Ok(None))
     );
     assert_eq!(h.occlusion_offset, 0);
+    assert_eq!(h.scale, 1);
     let bytes = answer.payload();
     assert_eq!(bytes.as_ptr() as usize % PAYLOAD_ALIGNMENT, 0);
     let start = h.disparity_offset as usize;

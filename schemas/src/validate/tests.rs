@@ -1,11 +1,19 @@
 use proptest::prelude::*;
 
 use super::*;
+use crate::ResponseHeader;
 
 const LIMITS: Limits = Limits {
     max_width: 2448,
     max_height: 2048,
     max_payload_bytes: 64 << 20,
+    max_memory_budget: None,
+};
+
+/// [`LIMITS`] with a daemon budget of 1 GiB.
+const BUDGETED: Limits = Limits {
+    max_memory_budget: Some(1 << 30),
+    ..LIMITS
 };
 
 /// 8×4 RGB8, packed rows (stride 24), left at 0, right right after it (96).
@@ -45,6 +53,8 @@ fn a_valid_request_passes() {
             allow_negative_disparity: false,
             refinement_iterations: None,
             tiling_strips: None,
+            memory_budget: None,
+            preview_scale: 4,
         }
     );
     let payload: Vec<u8> = (0..len as u32).map(|i| i as u8).collect();
@@ -62,7 +72,11 @@ fn options_are_decoded() {
     h.allow_negative_disparity = 1;
     h.refinement_iterations = 0;
     h.tiling = MAX_TILING_STRIPS;
+    h.memory_budget_mib = 1;
+    h.preview_scale = 2;
     let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert_eq!(o.memory_budget, Some(1 << 20));
+    assert_eq!(o.preview_scale, 2);
     assert_eq!(o.outputs, Outputs::DISPARITY | Outputs::OCCLUSION);
     assert!(o.preview && o.allow_negative_disparity);
     assert_eq!(o.refinement_iterations, Some(0));
@@ -74,6 +88,81 @@ fn options_are_decoded() {
         (o.refinement_iterations, o.tiling_strips),
         (Some(3), Some(1))
     );
+    h.preview_scale = 4;
+    h.memory_budget_mib = 0;
+    let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert_eq!((o.preview_scale, o.memory_budget), (4, None));
+    h.preview_scale = 0;
+    h.preview = 0;
+    let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert_eq!((o.preview, o.preview_scale), (false, PREVIEW_SCALE_DEFAULT));
+}
+
+#[test]
+fn memory_budget_against_the_daemon_budget() {
+    let (mut h, len) = valid();
+    // No daemon budget: any request budget, up to u32::MAX MiB, is accepted.
+    h.memory_budget_mib = u32::MAX;
+    let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert_eq!(o.memory_budget, Some(u64::from(u32::MAX) << 20));
+    // A daemon budget of 1 GiB: 1024 MiB fits exactly, 1025 does not.
+    h.memory_budget_mib = 1024;
+    let o = validate_request(&h, len, &BUDGETED).unwrap().options;
+    assert_eq!(o.memory_budget, Some(1 << 30));
+    h.memory_budget_mib = 1025;
+    let e = validate_request(&h, len, &BUDGETED).unwrap_err();
+    assert_eq!(
+        e,
+        RequestError::BudgetAboveLimit {
+            mib: 1025,
+            bytes: 1025 << 20,
+            max: 1 << 30
+        }
+    );
+    assert_eq!(e.reason(), Reason::BudgetAboveLimit);
+    assert!(e.to_string().contains("1025"), "{e}");
+    h.memory_budget_mib = u32::MAX;
+    assert_eq!(
+        validate_request(&h, len, &BUDGETED).unwrap_err().reason(),
+        Reason::BudgetAboveLimit
+    );
+    // 0 = the daemon's budget, whatever it is.
+    h.memory_budget_mib = 0;
+    let o = validate_request(&h, len, &BUDGETED).unwrap().options;
+    assert_eq!(o.memory_budget, None);
+    // A daemon budget that is not a whole number of MiB.
+    let odd = Limits {
+        max_memory_budget: Some((3 << 20) - 1),
+        ..LIMITS
+    };
+    h.memory_budget_mib = 2;
+    assert!(validate_request(&h, len, &odd).is_ok());
+    h.memory_budget_mib = 3;
+    assert_eq!(
+        validate_request(&h, len, &odd).unwrap_err().reason(),
+        Reason::BudgetAboveLimit
+    );
+    // Bad option bytes are reported before the budget.
+    h.memory_budget_mib = 4096;
+    h.preview_scale = 3;
+    assert_eq!(
+        validate_request(&h, len, &BUDGETED).unwrap_err(),
+        RequestError::BadPreviewScale { value: 3 }
+    );
+}
+
+#[test]
+fn budget_too_small_is_not_decided_here() {
+    // However small, a request budget is the planner's to judge.
+    let (mut h, len) = valid();
+    h.memory_budget_mib = 1;
+    assert!(validate_request(&h, len, &BUDGETED).is_ok());
+    let tiny = Limits {
+        max_memory_budget: Some(1),
+        ..LIMITS
+    };
+    h.memory_budget_mib = 0;
+    assert!(validate_request(&h, len, &tiny).is_ok());
 }
 
 #[test]
@@ -141,6 +230,7 @@ fn frame_too_large() {
         max_width: 7,
         max_height: 4,
         max_payload_bytes: 1 << 20,
+        max_memory_budget: None,
     };
     let (h, len) = valid();
     let e = validate_request(&h, len, &small).unwrap_err();
@@ -162,6 +252,7 @@ fn frame_too_large() {
         max_width: 8,
         max_height: 4,
         max_payload_bytes: len - 1,
+        max_memory_budget: None,
     };
     let e = validate_request(&h, len, &tiny_payload).unwrap_err();
     assert_eq!(e, RequestError::PayloadTooLarge { len, max: len - 1 });
@@ -170,6 +261,7 @@ fn frame_too_large() {
         max_width: 8,
         max_height: 4,
         max_payload_bytes: len,
+        max_memory_budget: None,
     };
     assert!(validate_request(&h, len, &exact).is_ok());
 }
@@ -238,6 +330,7 @@ fn extent_overflow_is_payload_too_short() {
         max_width: u32::MAX,
         max_height: u32::MAX,
         max_payload_bytes: usize::MAX,
+        max_memory_budget: None,
     };
     let (mut h, _) = valid();
     h.row_stride = u32::MAX;
@@ -292,7 +385,7 @@ fn interleaved_rows_that_do_not_share_bytes_are_accepted() {
 #[test]
 fn bad_options() {
     type Case = (fn(&mut RequestHeader), RequestError);
-    let cases: [Case; 6] = [
+    let cases: [Case; 12] = [
         (|h| h.outputs = 0, RequestError::NoOutputs),
         (
             |h| h.outputs = 8,
@@ -319,6 +412,36 @@ fn bad_options() {
         (
             |h| h.tiling = MAX_TILING_STRIPS + 1,
             RequestError::BadTiling { value: 65, max: 64 },
+        ),
+        (
+            |h| h.preview_scale = 1,
+            RequestError::BadPreviewScale { value: 1 },
+        ),
+        (
+            |h| h.preview_scale = 3,
+            RequestError::BadPreviewScale { value: 3 },
+        ),
+        (
+            |h| h.preview_scale = 8,
+            RequestError::BadPreviewScale { value: 8 },
+        ),
+        (
+            // Also when no preview is asked for.
+            |h| {
+                h.preview = 0;
+                h.preview_scale = 255;
+            },
+            RequestError::BadPreviewScale { value: 255 },
+        ),
+        (
+            |h| h.reserved = [0, 0, 1],
+            RequestError::ReservedNotZero { bytes: [0, 0, 1] },
+        ),
+        (
+            |h| h.reserved = [0x80, 0, 0],
+            RequestError::ReservedNotZero {
+                bytes: [0x80, 0, 0],
+            },
         ),
     ];
     for (mutate, expected) in cases {
@@ -372,6 +495,22 @@ fn every_reason_has_a_case() {
         },
         len,
     );
+    seen.push(
+        validate_request(
+            &RequestHeader {
+                memory_budget_mib: 1 << 20,
+                ..v
+            },
+            len,
+            &BUDGETED,
+        )
+        .unwrap_err()
+        .reason(),
+    );
+    // Decided by the daemon's planner, not by validation: the constructor of
+    // its answer stands in.
+    let small = ResponseHeader::budget_too_small(v.request_id, 5 << 20);
+    seen.push(small.reason().unwrap().unwrap());
     for &r in Reason::ALL {
         assert!(seen.contains(&r), "no test case for {r:?}");
     }
@@ -382,6 +521,7 @@ fn limits_for_max_frame() {
     let l = Limits::for_max_frame(2448, 2048);
     assert_eq!((l.max_width, l.max_height), (2448, 2048));
     assert_eq!(l.max_payload_bytes, 2 * 2448 * 2048 * 4);
+    assert_eq!(l.max_memory_budget, None);
     let big = Limits::for_max_frame(u32::MAX, u32::MAX);
     assert!(big.max_payload_bytes > 0);
 }
@@ -415,7 +555,31 @@ fn bitmap_overlap(h: &RequestHeader, payload_len: usize) -> Option<bool> {
     Some(shared)
 }
 
-/// Headers near the valid region, so that both outcomes are common.
+/// `preview_scale` bytes, mostly valid.
+fn preview_scale_byte() -> impl Strategy<Value = u8> {
+    prop_oneof![
+        8 => prop_oneof![Just(0u8), Just(2u8), Just(4u8)],
+        1 => any::<u8>(),
+    ]
+}
+
+/// `reserved` bytes, mostly zero.
+fn reserved_bytes() -> impl Strategy<Value = [u8; 3]> {
+    prop_oneof![9 => Just([0u8; 3]), 1 => any::<[u8; 3]>()]
+}
+
+/// `memory_budget_mib` values around [`BUDGETED`]'s 1024 MiB.
+fn budget_mib() -> impl Strategy<Value = u32> {
+    prop_oneof![
+        3 => Just(0u32),
+        3 => 1u32..=1024,
+        1 => 1025u32..=4096,
+        1 => any::<u32>(),
+    ]
+}
+
+/// Headers near the valid region, so that both outcomes are common; to be
+/// checked against [`BUDGETED`].
 fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
     (
         (1u32..=12, 1u32..=10, 1u32..=3, 0u32..=40),
@@ -427,9 +591,15 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
             prop_oneof![0u8..=4, Just(255u8)],
             0u32..=66,
         ),
+        (budget_mib(), preview_scale_byte(), reserved_bytes()),
     )
         .prop_map(
-            |((w, h, fmt, pad), (lo, ro, len), (outputs, pv, neg, it, tiling))| {
+            |(
+                (w, h, fmt, pad),
+                (lo, ro, len),
+                (outputs, pv, neg, it, tiling),
+                (mib, scale, reserved),
+            )| {
                 let bpp = PixelFormat::try_from(fmt).map_or(1, |f| f.bytes_per_pixel());
                 let header = RequestHeader {
                     width: w,
@@ -444,6 +614,9 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
                     allow_negative_disparity: neg,
                     refinement_iterations: it,
                     tiling,
+                    memory_budget_mib: mib,
+                    preview_scale: scale,
+                    reserved,
                     ..RequestHeader::default()
                 };
                 (header, len)
@@ -463,9 +636,14 @@ fn arbitrary_header() -> impl Strategy<Value = RequestHeader> {
         (any::<u32>(), any::<u32>(), any::<u32>(), any::<u32>()),
         (any::<u64>(), any::<u64>(), any::<u32>()),
         (any::<u8>(), any::<u8>(), any::<u8>(), any::<u8>()),
+        (
+            prop_oneof![Just(0u32), any::<u32>()],
+            prop_oneof![preview_scale_byte(), any::<u8>()],
+            prop_oneof![Just([0u8; 3]), any::<[u8; 3]>()],
+        ),
         any::<bool>(),
     )
-        .prop_map(|(a, b, c, d, keep_magic)| RequestHeader {
+        .prop_map(|(a, b, c, d, e, keep_magic)| RequestHeader {
             magic: if keep_magic { PROTOCOL_MAGIC } else { a.0 },
             version: if keep_magic { PROTOCOL_VERSION } else { a.1 },
             request_id: a.2,
@@ -482,7 +660,65 @@ fn arbitrary_header() -> impl Strategy<Value = RequestHeader> {
             preview: d.1,
             allow_negative_disparity: d.2,
             refinement_iterations: d.3,
+            memory_budget_mib: e.0,
+            preview_scale: e.1,
+            reserved: e.2,
         })
+}
+
+/// Writes validated options back into header fields (the inverse of
+/// decoding, up to `preview_scale` 0 becoming 4).
+fn encode_options(o: &RequestOptions, h: &mut RequestHeader) {
+    h.outputs = o.outputs.bits();
+    h.preview = u8::from(o.preview);
+    h.allow_negative_disparity = u8::from(o.allow_negative_disparity);
+    h.refinement_iterations = o.refinement_iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
+    h.tiling = o.tiling_strips.unwrap_or(TILING_AUTO);
+    h.memory_budget_mib = o
+        .memory_budget
+        .map_or(0, |b| u32::try_from(b >> 20).unwrap());
+    h.preview_scale = u8::try_from(o.preview_scale).unwrap();
+    h.reserved = [0; 3];
+}
+
+/// What validation must answer for `h`, given its answer for the same header
+/// with the protocol-3 fields cleared (they are checked after everything else).
+fn expected_with_v3_fields(
+    h: &RequestHeader,
+    without: Result<FrameLayout, RequestError>,
+    limits: &Limits,
+) -> Result<FrameLayout, RequestError> {
+    let mut f = without?;
+    f.options.preview_scale = match h.preview_scale {
+        0 => 4,
+        2 => 2,
+        4 => 4,
+        value => return Err(RequestError::BadPreviewScale { value }),
+    };
+    if h.reserved.iter().any(|&b| b != 0) {
+        return Err(RequestError::ReservedNotZero { bytes: h.reserved });
+    }
+    let bytes = u64::from(h.memory_budget_mib) * 1024 * 1024;
+    f.options.memory_budget = (h.memory_budget_mib != 0).then_some(bytes);
+    match limits.max_memory_budget {
+        Some(max) if h.memory_budget_mib != 0 && bytes > max => {
+            Err(RequestError::BudgetAboveLimit {
+                mib: h.memory_budget_mib,
+                bytes,
+                max,
+            })
+        }
+        _ => Ok(f),
+    }
+}
+
+fn without_v3_fields(h: &RequestHeader) -> RequestHeader {
+    RequestHeader {
+        memory_budget_mib: 0,
+        preview_scale: 0,
+        reserved: [0; 3],
+        ..*h
+    }
 }
 
 proptest! {
@@ -497,9 +733,30 @@ proptest! {
         max_w in 0u32..=64,
         max_h in 0u32..=64,
         max_payload in any::<usize>(),
+        max_budget in prop_oneof![Just(None), any::<u64>().prop_map(Some), (0u64..=1 << 34).prop_map(Some)],
     ) {
-        let limits = Limits { max_width: max_w, max_height: max_h, max_payload_bytes: max_payload };
-        if let Ok(f) = validate_request(&h, len, &limits) {
+        let limits = Limits {
+            max_width: max_w,
+            max_height: max_h,
+            max_payload_bytes: max_payload,
+            max_memory_budget: max_budget,
+        };
+        let result = validate_request(&h, len, &limits);
+        // The bytes of any header read back as the same header, with the same verdict.
+        let back: RequestHeader = bytemuck::pod_read_unaligned(bytemuck::bytes_of(&h));
+        prop_assert_eq!(back, h);
+        prop_assert_eq!(validate_request(&back, len, &limits), result);
+        let without = validate_request(&without_v3_fields(&h), len, &limits);
+        prop_assert_eq!(&result, &expected_with_v3_fields(&h, without, &limits));
+        if let Ok(f) = result {
+            // Valid options round trip through the header fields.
+            let mut again = h;
+            encode_options(&f.options, &mut again);
+            prop_assert_eq!(validate_request(&again, len, &limits), Ok(f));
+            prop_assert!(matches!(f.options.preview_scale, 2 | 4));
+            if let (Some(b), Some(m)) = (f.options.memory_budget, limits.max_memory_budget) {
+                prop_assert!(b <= m);
+            }
             let row = u128::from(h.width) * u128::from(f.format.bytes_per_pixel());
             let stride = u128::from(h.row_stride);
             for off in [h.left_offset, h.right_offset] {
@@ -520,7 +777,15 @@ proptest! {
     /// the payload and owned by one image only; an overlap verdict is exact.
     #[test]
     fn success_means_inside_and_disjoint((h, len) in plausible()) {
-        match validate_request(&h, len, &LIMITS) {
+        let result = validate_request(&h, len, &BUDGETED);
+        let without = validate_request(&without_v3_fields(&h), len, &BUDGETED);
+        prop_assert_eq!(&result, &expected_with_v3_fields(&h, without, &BUDGETED));
+        if let Ok(f) = &result {
+            let mut again = h;
+            encode_options(&f.options, &mut again);
+            prop_assert_eq!(validate_request(&again, len, &BUDGETED), Ok(*f));
+        }
+        match result {
             Ok(f) => {
                 prop_assert_eq!(bitmap_overlap(&h, len), Some(false));
                 let payload = vec![0u8; len];
@@ -562,17 +827,31 @@ fn plausible_strategy_reaches_every_outcome() {
     let mut runner = TestRunner::deterministic();
     let strategy = plausible();
     let (mut ok, mut overlap, mut short) = (0, 0, 0);
+    let (mut scale, mut reserved, mut budget, mut budgeted_ok) = (0, 0, 0, 0);
     for _ in 0..2000 {
         let (h, len) = strategy.new_tree(&mut runner).unwrap().current();
-        match validate_request(&h, len, &LIMITS) {
-            Ok(_) => ok += 1,
+        match validate_request(&h, len, &BUDGETED) {
+            Ok(f) => {
+                ok += 1;
+                if f.options.memory_budget.is_some() {
+                    budgeted_ok += 1;
+                }
+            }
             Err(RequestError::ImagesOverlap { .. }) => overlap += 1,
             Err(RequestError::PayloadTooShort { .. }) => short += 1,
+            Err(RequestError::BadPreviewScale { .. }) => scale += 1,
+            Err(RequestError::ReservedNotZero { .. }) => reserved += 1,
+            Err(RequestError::BudgetAboveLimit { .. }) => budget += 1,
             Err(_) => {}
         }
     }
     assert!(
         ok >= 50 && overlap >= 20 && short >= 50,
         "ok {ok}, overlap {overlap}, short {short}"
+    );
+    assert!(
+        scale >= 5 && reserved >= 5 && budget >= 5 && budgeted_ok >= 10,
+        "bad preview scale {scale}, reserved {reserved}, above budget {budget}, \
+         ok with a budget {budgeted_ok}"
     );
 }
