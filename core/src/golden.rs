@@ -226,6 +226,14 @@ pub fn check_case(dir: &Path) -> Result<GoldenReport, GoldenError> {
     check_case_with_weights(dir, &dir.join("weights.pth"))
 }
 
+/// The case's input pair: width, height, left and right packed RGB.
+pub fn case_input(dir: &Path) -> Result<(usize, usize, Vec<u8>, Vec<u8>), GoldenError> {
+    let golden = read_golden(&dir.join("golden.safetensors"))?;
+    let (w, h, left) = input_image(&golden, "input.left")?;
+    let (_, _, right) = input_image(&golden, "input.right")?;
+    Ok((w, h, left, right))
+}
+
 /// Runs one case directory with the given weights file (`.pth` or `.safetensors`).
 pub fn check_case_with_weights(dir: &Path, weights: &Path) -> Result<GoldenReport, GoldenError> {
     check_case_on(CpuBackend, dir, weights)

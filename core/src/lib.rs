@@ -7,9 +7,11 @@ pub mod checkpoint;
 pub mod eval;
 pub mod golden;
 pub mod image_io;
+pub mod input;
 pub mod model;
 pub mod network;
 pub mod padding;
+pub mod plan;
 pub mod select;
 pub mod tensor;
 

@@ -6,10 +6,12 @@ use std::time::{Duration, Instant};
 use crate::backend::cpu::CpuBackend;
 use crate::backend::{Backend, BackendError};
 use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
-use crate::image_io::RgbImage;
+pub use crate::input::{ImageView, PixelOrder, ViewError};
+use crate::input::normalise;
 use crate::network::band::BAND_FLOATS;
 use crate::network::params::{MissingParam, ParamSource};
 use crate::network::{ForwardOptions, HOLD_LEFT_2X_FLOATS, Network, NetworkConfig, Tap};
+use crate::network::band::UnitGate;
 use crate::padding::{PaddedLayout, pad_image};
 
 /// Refinement iterations the released models are trained with.
@@ -49,6 +51,8 @@ pub enum InferError {
         height: usize,
         stride: usize,
     },
+    #[error("stopped between work units: {0}")]
+    Stopped(String),
     #[error("output plane of {len} values does not hold {width}x{height}")]
     OutputSize {
         len: usize,
@@ -59,6 +63,25 @@ pub enum InferError {
     Iterations { iterations: usize },
     #[error("network: {0}")]
     Backend(#[from] BackendError),
+}
+
+impl From<ViewError> for InferError {
+    fn from(e: ViewError) -> Self {
+        match e {
+            ViewError::Empty { width, height } => InferError::Empty { width, height },
+            ViewError::ShortBuffer {
+                len,
+                width,
+                height,
+                stride,
+            } => InferError::ShortBuffer {
+                len,
+                width,
+                height,
+                stride,
+            },
+        }
+    }
 }
 
 /// Options of one inference.
@@ -75,6 +98,12 @@ pub struct InferOptions {
     /// stem to the upsampling; a larger one is computed again there, which
     /// lowers the peak memory of large frames for a few percent more time.
     pub hold_left_2x_floats: usize,
+    /// Gather the stem's GroupNorm statistics band by band and compute the
+    /// pre-norm features again instead of holding them (CPU backend only;
+    /// same values, less memory, more time). The planner sets it.
+    pub stem_two_pass: bool,
+    /// Rows of 1/4 scale per work unit of the global matching (0: one unit).
+    pub match_band_rows: usize,
 }
 
 impl Default for InferOptions {
@@ -84,127 +113,10 @@ impl Default for InferOptions {
             allow_negative: false,
             band_floats: BAND_FLOATS,
             hold_left_2x_floats: HOLD_LEFT_2X_FLOATS,
+            stem_two_pass: false,
+            match_band_rows: 0,
         }
     }
-}
-
-/// Byte order of one pixel of an [`ImageView`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PixelOrder {
-    /// 3 bytes: R, G, B.
-    Rgb,
-    /// 3 bytes: B, G, R (OpenCV's default).
-    Bgr,
-    /// 1 byte of luminance, used for all three channels.
-    Gray,
-}
-
-impl PixelOrder {
-    pub const fn bytes_per_pixel(self) -> usize {
-        match self {
-            PixelOrder::Rgb | PixelOrder::Bgr => 3,
-            PixelOrder::Gray => 1,
-        }
-    }
-}
-
-/// An 8-bit image borrowed from elsewhere (a decoded file, shared memory),
-/// read in place: rows `row_stride` bytes apart, pixels in `format` order.
-#[derive(Clone, Copy, Debug)]
-pub struct ImageView<'a> {
-    pub width: usize,
-    pub height: usize,
-    /// Bytes from one row to the next (≥ width · bytes per pixel).
-    pub row_stride: usize,
-    pub format: PixelOrder,
-    pub data: &'a [u8],
-}
-
-impl<'a> From<&'a RgbImage> for ImageView<'a> {
-    fn from(img: &'a RgbImage) -> Self {
-        Self::rgb(img.width, img.height, &img.data)
-    }
-}
-
-impl<'a> ImageView<'a> {
-    /// Packed RGB rows (`row_stride = 3 · width`).
-    pub fn rgb(width: usize, height: usize, data: &'a [u8]) -> Self {
-        Self {
-            width,
-            height,
-            row_stride: 3 * width,
-            format: PixelOrder::Rgb,
-            data,
-        }
-    }
-
-    fn check(&self) -> Result<(), InferError> {
-        if self.width == 0 || self.height == 0 {
-            return Err(InferError::Empty {
-                width: self.width,
-                height: self.height,
-            });
-        }
-        let row = self.width.checked_mul(self.format.bytes_per_pixel());
-        let needed = row.filter(|&r| self.row_stride >= r).and_then(|r| {
-            self.row_stride
-                .checked_mul(self.height - 1)
-                .and_then(|v| v.checked_add(r))
-        });
-        match needed {
-            Some(n) if n <= self.data.len() => Ok(()),
-            _ => Err(InferError::ShortBuffer {
-                len: self.data.len(),
-                width: self.width,
-                height: self.height,
-                stride: self.row_stride,
-            }),
-        }
-    }
-
-    /// RGB of pixel (x, y); in bounds after [`ImageView::check`].
-    #[inline]
-    pub(crate) fn pixel(&self, x: usize, y: usize) -> [u8; 3] {
-        let row = y * self.row_stride;
-        match self.format {
-            PixelOrder::Rgb => {
-                let i = row + 3 * x;
-                [self.data[i], self.data[i + 1], self.data[i + 2]]
-            }
-            PixelOrder::Bgr => {
-                let i = row + 3 * x;
-                [self.data[i + 2], self.data[i + 1], self.data[i]]
-            }
-            PixelOrder::Gray => {
-                let v = self.data[row + x];
-                [v, v, v]
-            }
-        }
-    }
-}
-
-/// 0..255 to the network's [-1, 1].
-#[inline]
-fn normalise(v: f32) -> f32 {
-    (v / 255.0 - 0.5) * 2.0
-}
-
-/// The network input `[2, 3, Hp, Wp]` of a checked pair, built on the host.
-pub(crate) fn host_input(
-    left: ImageView<'_>,
-    right: ImageView<'_>,
-    layout: &PaddedLayout,
-) -> Vec<f32> {
-    let mut input = host_image(left, layout);
-    input.extend(host_image(right, layout));
-    input
-}
-
-/// One image of the network input, `[3, Hp, Wp]`, built on the host.
-pub(crate) fn host_image(view: ImageView<'_>, layout: &PaddedLayout) -> Vec<f32> {
-    let mut padded = pad_image(layout, |x, y| view.pixel(x, y));
-    padded.iter_mut().for_each(|v| *v = normalise(*v));
-    padded
 }
 
 /// Caller-owned destinations of [`Model::infer_into`]: each present slice
@@ -319,7 +231,21 @@ impl<B: Backend> Model<B> {
         opts: &InferOptions,
         planes: OutputPlanes<'_>,
     ) -> Result<Vec<(&'static str, Duration)>, InferError> {
-        self.run(left, right, opts, None, &[], planes)
+        self.run(left, right, opts, None, &[], planes, None)
+    }
+
+    /// As [`Model::infer_into`], telling `gate` of every work unit's end:
+    /// a scheduler runs other requests there, and an error from the gate
+    /// stops this pass (its error is returned).
+    pub fn infer_into_gated(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        planes: OutputPlanes<'_>,
+        gate: &dyn UnitGate,
+    ) -> Result<Vec<(&'static str, Duration)>, InferError> {
+        self.run(left, right, opts, None, &[], planes, Some(gate))
     }
 
     /// As [`Model::infer`], handing every named intermediate to `tap` and
@@ -341,7 +267,7 @@ impl<B: Backend> Model<B> {
             confidence: Some(&mut confidence),
             occlusion: Some(&mut occlusion),
         };
-        let stage_times = self.run(left, right, opts, tap, pinned_matches, planes)?;
+        let stage_times = self.run(left, right, opts, tap, pinned_matches, planes, None)?;
         Ok(DepthMaps {
             width: left.width,
             height: left.height,
@@ -352,6 +278,7 @@ impl<B: Backend> Model<B> {
         })
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run(
         &self,
         left: ImageView<'_>,
@@ -360,6 +287,7 @@ impl<B: Backend> Model<B> {
         tap: Tap<'_, B::Tensor>,
         pinned_matches: &[(usize, usize)],
         planes: OutputPlanes<'_>,
+        gate: Option<&dyn UnitGate>,
     ) -> Result<Vec<(&'static str, Duration)>, InferError> {
         left.check()?;
         right.check()?;
@@ -409,17 +337,19 @@ impl<B: Backend> Model<B> {
         let mut stage_times = vec![("padding", started.elapsed())];
         let out = self.network.forward(
             &self.backend,
-            &images,
+            images,
             ForwardOptions {
                 iterations: opts.iterations,
                 allow_negative: opts.allow_negative,
                 pinned_matches,
                 band_floats: opts.band_floats,
                 hold_left_2x_floats: opts.hold_left_2x_floats,
+                match_band_rows: opts.match_band_rows,
+                stem_two_pass: opts.stem_two_pass,
+                gate,
             },
             tap,
         )?;
-        drop(images);
         stage_times.extend(out.stage_times);
         let started = Instant::now();
         for (tensor, dst) in [

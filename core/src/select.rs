@@ -1,6 +1,8 @@
 //! Choosing a backend at run time: `cpu`, `wgpu` or `auto`, and a model on
 //! whichever was chosen ([`AnyModel`]), for the CLI and the daemon.
 
+use crate::network::band::UnitGate;
+use crate::plan::PlanBackend;
 use std::fmt;
 use std::path::Path;
 use std::str::FromStr;
@@ -228,6 +230,29 @@ impl AnyModel {
         match self {
             AnyModel::Cpu(m) => m.infer_into(left, right, opts, planes),
             AnyModel::Gpu(m) => m.infer_into(left, right, opts, planes),
+        }
+    }
+
+    /// As [`Model::infer_into_gated`].
+    pub fn infer_into_gated(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        planes: OutputPlanes<'_>,
+        gate: &dyn UnitGate,
+    ) -> Result<Vec<(&'static str, Duration)>, InferError> {
+        match self {
+            AnyModel::Cpu(m) => m.infer_into_gated(left, right, opts, planes, gate),
+            AnyModel::Gpu(m) => m.infer_into_gated(left, right, opts, planes, gate),
+        }
+    }
+
+    /// The planner's backend kind for this model.
+    pub fn plan_backend(&self) -> PlanBackend {
+        match self {
+            AnyModel::Cpu(_) => PlanBackend::Cpu,
+            AnyModel::Gpu(_) => PlanBackend::Wgpu,
         }
     }
 }

@@ -13,6 +13,7 @@ use std::time::Duration;
 use iceoryx2::prelude::ServiceName;
 use serde::Deserialize;
 
+use s2m2_core::plan::{MIB, parse_bytes};
 use s2m2_schemas::{
     DEFAULT_SERVICE_BASE, Limits, MAX_REFINEMENT_ITERATIONS, request_event_service_name,
     request_service_name, response_event_service_name, status_service_name,
@@ -35,7 +36,16 @@ pub const KEYS: &[&str] = &[
     "log_filter",
     "housekeeping_interval_ms",
     "ipc_prefix",
+    "memory_budget",
+    "unit_target_ms",
+    "preemption",
+    "max_in_progress",
 ];
+
+/// Accepted range of `unit_target_ms`.
+pub const UNIT_TARGET_MS_RANGE: (u32, u32) = (1, 60_000);
+/// Accepted range of `max_in_progress`.
+pub const MAX_IN_PROGRESS_RANGE: (u32, u32) = (1, 16);
 
 /// Accepted range of `max_clients`.
 pub const MAX_CLIENTS_RANGE: (u32, u32) = (1, 64);
@@ -167,6 +177,15 @@ fn default_housekeeping_interval_ms() -> u64 {
     500
 }
 
+fn default_unit_target_ms() -> u32 {
+    200
+}
+fn default_preemption() -> bool {
+    true
+}
+fn default_max_in_progress() -> u32 {
+    4
+}
 fn default_lane_depth() -> u32 {
     1
 }
@@ -226,6 +245,21 @@ pub struct DaemonConfig {
     /// clients only see each other under the same prefix.
     #[serde(default = "default_ipc_prefix")]
     pub ipc_prefix: String,
+    /// Working memory all requests in progress may hold together, e.g.
+    /// `"1.25GiB"`; empty = no limit (only `max_in_progress` bounds them).
+    #[serde(default)]
+    pub memory_budget: String,
+    /// How long one work unit should take, ms: the planner cuts the
+    /// matching and the banded chains to about this.
+    #[serde(default = "default_unit_target_ms")]
+    pub unit_target_ms: u32,
+    /// Switch between requests of different clients at work-unit
+    /// boundaries; off = whole frames one at a time.
+    #[serde(default = "default_preemption")]
+    pub preemption: bool,
+    /// Requests (of different clients) in progress at once.
+    #[serde(default = "default_max_in_progress")]
+    pub max_in_progress: u32,
 }
 
 /// Values given on the command line; each `Some` replaces the file's value.
@@ -261,6 +295,10 @@ pub struct Overrides {
     pub housekeeping_interval_ms: Option<u64>,
     /// Replaces `ipc_prefix`.
     pub ipc_prefix: Option<String>,
+    pub memory_budget: Option<String>,
+    pub unit_target_ms: Option<u32>,
+    pub preemption: Option<bool>,
+    pub max_in_progress: Option<u32>,
 }
 
 impl DaemonConfig {
@@ -283,6 +321,10 @@ impl DaemonConfig {
             log_filter: default_log_filter(),
             housekeeping_interval_ms: default_housekeeping_interval_ms(),
             ipc_prefix: default_ipc_prefix(),
+            memory_budget: String::new(),
+            unit_target_ms: default_unit_target_ms(),
+            preemption: default_preemption(),
+            max_in_progress: default_max_in_progress(),
         }
     }
 
@@ -367,6 +409,18 @@ impl DaemonConfig {
         if let Some(v) = &o.ipc_prefix {
             c.ipc_prefix.clone_from(v);
         }
+        if let Some(v) = &o.memory_budget {
+            c.memory_budget.clone_from(v);
+        }
+        if let Some(v) = o.unit_target_ms {
+            c.unit_target_ms = v;
+        }
+        if let Some(v) = o.preemption {
+            c.preemption = v;
+        }
+        if let Some(v) = o.max_in_progress {
+            c.max_in_progress = v;
+        }
         c.validate()?;
         *self = c;
         Ok(())
@@ -434,12 +488,48 @@ impl DaemonConfig {
             HOUSEKEEPING_MS_RANGE,
         )?;
         check_ipc_prefix(&self.ipc_prefix)?;
+        if !self.memory_budget.trim().is_empty() {
+            match parse_bytes(&self.memory_budget) {
+                Ok(b) if b >= MIB => {}
+                _ => {
+                    return Err(invalid(
+                        "memory_budget",
+                        format!("{:?}", self.memory_budget),
+                        "a size of at least 1 MiB such as \"768MiB\" or \"1.25GiB\", or \"\" for none",
+                    ));
+                }
+            }
+        }
+        check_range("unit_target_ms", self.unit_target_ms, UNIT_TARGET_MS_RANGE)?;
+        check_range("max_in_progress", self.max_in_progress, MAX_IN_PROGRESS_RANGE)?;
         Ok(())
+    }
+
+    /// `memory_budget` in bytes (`None`: no limit). Validated values parse.
+    pub fn memory_budget_bytes(&self) -> Option<u64> {
+        let t = self.memory_budget.trim();
+        if t.is_empty() {
+            None
+        } else {
+            parse_bytes(t).ok()
+        }
+    }
+
+    /// Requests in progress at once: 1 without preemption.
+    pub fn in_progress_limit(&self) -> usize {
+        if self.preemption {
+            self.max_in_progress as usize
+        } else {
+            1
+        }
     }
 
     /// The request limits the server checks frames against.
     pub fn limits(&self) -> Limits {
-        Limits::for_max_frame(self.max_frame_width, self.max_frame_height)
+        Limits {
+            max_memory_budget: self.memory_budget_bytes(),
+            ..Limits::for_max_frame(self.max_frame_width, self.max_frame_height)
+        }
     }
 
     /// The housekeeping period.

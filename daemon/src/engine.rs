@@ -1,22 +1,29 @@
-//! The engine worker: one thread that owns the model and computes one request
-//! at a time, reading the request's pixels in place from shared memory and
-//! writing the planes straight into the loaned response.
+//! The engine: it owns the model and computes requests unit by unit,
+//! reading each request's pixels in place from shared memory and writing the
+//! planes straight into the loaned responses.
 //!
 //! The IPC thread keeps every iceoryx2 object (ports are `!Send`) and hands
-//! the worker only a [`Job`]: raw views of the two shared-memory payloads,
-//! which stay mapped while the IPC thread holds the request and the loan.
-//! When a job is done the worker sends [`Done`] back over a channel and wakes
-//! the IPC thread through the request event service.
+//! the engine only [`Job`]s: raw views of the shared-memory payloads, which
+//! stay mapped while the IPC thread holds the request and the loans. Each
+//! job runs on a thread of its own; the [`UnitScheduler`] lets one of them
+//! compute at a time and switches between them at work-unit boundaries.
+//! Previews and finished jobs go back as [`EngineEvent`]s over a channel,
+//! with a wake-up through the request event service.
 
 use std::fmt;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use crossbeam::channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
-use s2m2_core::backend::Backend;
+use s2m2_core::backend::{Backend, BackendError};
+use s2m2_core::input::downscale;
+use s2m2_core::network::band::UnitGate;
 use s2m2_core::{ImageView, InferOptions, Model, OutputPlanes, PixelOrder};
 use s2m2_schemas::{FrameLayout, PixelFormat, Plane, ResponseLayout, STAGE_COUNT, Stage};
+
+use crate::units::{Cut, UnitScheduler};
 
 /// Event id the worker notifies the request event service with.
 pub const ENGINE_EVENT_ID: usize = 2;
@@ -70,67 +77,110 @@ impl SharedOutput {
     }
 }
 
-/// One request for the worker.
+/// One pass of a job: where its planes go and how it runs.
 #[derive(Debug)]
-pub struct Job {
-    /// Chosen by the IPC thread, echoed in [`Done`].
-    pub token: u64,
-    pub input: SharedInput,
+pub struct PassJob {
     pub output: SharedOutput,
-    /// The validated geometry of the request.
-    pub frame: FrameLayout,
     /// Where the planes go in the response payload.
     pub layout: ResponseLayout,
+    /// Executor settings (the plan's) and iterations.
     pub options: InferOptions,
+    /// Predicted GFLOP of each of the pass's work units (the plan's).
+    pub unit_gflop: Vec<f64>,
+}
+
+/// One request for the engine: the full pass, and optionally a preview pass
+/// on the pair downscaled by `preview.0`, answered first.
+#[derive(Debug)]
+pub struct Job {
+    /// Chosen by the IPC thread, echoed in every event of the job.
+    pub token: u64,
+    /// The client's lane (fair share is per lane).
+    pub lane: u64,
+    /// `CLOCK_MONOTONIC` deadline, 0 = none.
+    pub deadline_ns: u64,
+    pub input: SharedInput,
+    /// The validated geometry of the request.
+    pub frame: FrameLayout,
+    pub preview: Option<(usize, PassJob)>,
+    pub full: PassJob,
 }
 
 // SAFETY: the pointers refer to shared-memory mappings that the IPC thread
 // keeps alive and leaves untouched until it has received the job's `Done`
-// (see `SharedInput::new` / `SharedOutput::new`); the worker is the only
-// writer of the output meanwhile.
+// (see `SharedInput::new` / `SharedOutput::new`); the job's thread is the
+// only writer of the outputs meanwhile.
 unsafe impl Send for Job {}
 
-/// Nanoseconds spent in each part of one job.
+/// Nanoseconds spent in each part of one pass.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct EngineTimes {
     /// Input conversion and padding (the "upload" to the CPU backend's tensors).
     pub upload_ns: u64,
-    /// Network stages in [`Stage`] slot order.
+    /// Network stages in [`Stage`] slot order: engine time only, without
+    /// the time the request was suspended while others ran.
     pub stages_ns: [u64; STAGE_COUNT],
     /// Cropping the planes into the response, including initialising it.
     pub download_ns: u64,
+    /// Time suspended between units while other requests held the engine.
+    pub suspended_ns: u64,
+    /// Work units run.
+    pub units: u32,
 }
 
 /// Why a job failed.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct EngineFailure(pub String);
+pub enum EngineFailure {
+    /// The engine reported an error.
+    Failed(String),
+    /// The scheduler stopped it between units.
+    Cut(Cut),
+}
 
 impl fmt::Display for EngineFailure {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
+        match self {
+            EngineFailure::Failed(e) => f.write_str(e),
+            EngineFailure::Cut(c) => write!(f, "stopped between work units: {}", c.as_str()),
+        }
     }
+}
+
+/// What the engine tells the IPC thread.
+#[derive(Debug)]
+pub enum EngineEvent {
+    /// The preview pass of a job is written (or failed); the full pass goes on.
+    Preview {
+        token: u64,
+        result: Result<EngineTimes, EngineFailure>,
+    },
+    /// The job is finished; its payloads may be sent or dropped.
+    Done(Done),
 }
 
 /// A finished job.
 #[derive(Debug)]
 pub struct Done {
     pub token: u64,
-    /// When the worker started and finished it.
+    /// When its thread started and finished it.
     pub started: Instant,
     pub finished: Instant,
     pub result: Result<EngineTimes, EngineFailure>,
 }
 
-/// The engine worker has stopped and takes no more jobs.
+/// The engine has stopped and takes no more jobs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("the engine worker has stopped")]
 pub struct EngineStopped;
 
-/// The worker thread's handle.
+/// The engine's dispatcher thread: it starts a thread per job, whose units
+/// the [`UnitScheduler`] interleaves, and relays their events to the IPC
+/// thread (waking it through the request event service).
 #[derive(Debug)]
 pub struct EngineWorker {
     jobs: Option<Sender<Job>>,
     thread: Option<JoinHandle<()>>,
+    scheduler: Arc<UnitScheduler>,
 }
 
 /// Why the worker could not start.
@@ -143,32 +193,36 @@ pub enum EngineStartError {
 }
 
 impl EngineWorker {
-    /// Starts the worker with `model`. It wakes the IPC thread by notifying
+    /// Starts the engine with `model`. It wakes the IPC thread by notifying
     /// `wake_service` (the request event service) under `ipc_config`.
     /// With `transport_only`, jobs skip the network and answer zero planes
     /// (for measuring the shared-memory transport on its own).
-    pub fn start<B: Backend + Send + 'static>(
+    pub fn start<B: Backend + Send + Sync + 'static>(
         model: Model<B>,
         transport_only: bool,
+        scheduler: Arc<UnitScheduler>,
         ipc_config: iceoryx2::config::Config,
         wake_service: ServiceName,
-        done: Sender<Done>,
+        events: Sender<EngineEvent>,
     ) -> Result<EngineWorker, EngineStartError>
     where
-        Model<B>: Send,
+        Model<B>: Send + Sync,
     {
-        let (jobs_tx, jobs_rx) = crossbeam::channel::bounded::<Job>(1);
+        let (jobs_tx, jobs_rx) = crossbeam::channel::unbounded::<Job>();
         let (ready_tx, ready_rx) = crossbeam::channel::bounded::<Result<(), String>>(1);
+        let model = Arc::new(model);
+        let sched = Arc::clone(&scheduler);
         let thread = std::thread::Builder::new()
             .name("s2m2d-engine".into())
             .spawn(move || {
-                worker(
+                dispatcher(
                     model,
                     transport_only,
+                    sched,
                     ipc_config,
                     wake_service,
                     jobs_rx,
-                    done,
+                    events,
                     ready_tx,
                 )
             })
@@ -177,6 +231,7 @@ impl EngineWorker {
             Ok(Ok(())) => Ok(EngineWorker {
                 jobs: Some(jobs_tx),
                 thread: Some(thread),
+                scheduler,
             }),
             Ok(Err(e)) => Err(EngineStartError::Wakeup(e)),
             Err(_) => Err(EngineStartError::Wakeup(
@@ -185,8 +240,7 @@ impl EngineWorker {
         }
     }
 
-    /// Hands a job to the worker (which takes one at a time). Fails, dropping
-    /// the job, if the worker has stopped.
+    /// Hands a job to the engine. Fails, dropping the job, if it has stopped.
     pub fn submit(&self, job: Job) -> Result<(), EngineStopped> {
         match &self.jobs {
             Some(tx) => tx.send(job).map_err(|_| EngineStopped),
@@ -194,7 +248,12 @@ impl EngineWorker {
         }
     }
 
-    /// Stops the worker after its current job and waits for it.
+    /// The unit scheduler the jobs run under.
+    pub fn scheduler(&self) -> &Arc<UnitScheduler> {
+        &self.scheduler
+    }
+
+    /// Stops taking jobs, waits for those in progress, and stops.
     pub fn stop(mut self) {
         self.shutdown();
     }
@@ -213,15 +272,19 @@ impl Drop for EngineWorker {
     }
 }
 
-fn worker<B: Backend>(
-    model: Model<B>,
+#[allow(clippy::too_many_arguments)]
+fn dispatcher<B: Backend + Send + Sync + 'static>(
+    model: Arc<Model<B>>,
     transport_only: bool,
+    scheduler: Arc<UnitScheduler>,
     ipc_config: iceoryx2::config::Config,
     wake_service: ServiceName,
     jobs: Receiver<Job>,
-    done: Sender<Done>,
+    events: Sender<EngineEvent>,
     ready: Sender<Result<(), String>>,
-) {
+) where
+    Model<B>: Send + Sync,
+{
     let notifier = match open_wakeup(&ipc_config, &wake_service) {
         Ok(n) => n,
         Err(e) => {
@@ -231,26 +294,297 @@ fn worker<B: Backend>(
     };
     let _ = ready.send(Ok(()));
     let (_node, notifier) = notifier;
-    for job in jobs.iter() {
-        let started = Instant::now();
-        let token = job.token;
-        let result = run_job(&model, job, transport_only);
-        let finished = Instant::now();
-        if done
-            .send(Done {
-                token,
-                started,
-                finished,
-                result,
-            })
-            .is_err()
-        {
+    let (relay_tx, relay_rx) = crossbeam::channel::unbounded::<EngineEvent>();
+    let mut running: Vec<JoinHandle<()>> = Vec::new();
+    let mut jobs_open = true;
+    loop {
+        running.retain(|t| !t.is_finished());
+        if !jobs_open && running.is_empty() {
+            // Events sent just before the last thread ended are still queued.
+            while let Ok(ev) = relay_rx.try_recv() {
+                forward(&events, &notifier, ev);
+            }
             return;
         }
-        if let Err(e) = notifier.notify_with_custom_event_id(EventId::new(ENGINE_EVENT_ID)) {
-            tracing::error!("engine cannot wake the IPC thread: {e:?}");
+        crossbeam::channel::select! {
+            recv(jobs) -> job => match job {
+                Ok(job) => {
+                    let (m, s, tx) = (Arc::clone(&model), Arc::clone(&scheduler), relay_tx.clone());
+                    let token = job.token;
+                    let spawned = std::thread::Builder::new()
+                        .name(format!("s2m2d-job-{token}"))
+                        .spawn(move || run_job(&m, &s, job, transport_only, &tx));
+                    match spawned {
+                        Ok(t) => running.push(t),
+                        Err(e) => {
+                            tracing::error!("cannot start a job thread: {e}");
+                            let now = Instant::now();
+                            forward(&events, &notifier, EngineEvent::Done(Done {
+                                token,
+                                started: now,
+                                finished: now,
+                                result: Err(EngineFailure::Failed(format!("cannot start a job thread: {e}"))),
+                            }));
+                        }
+                    }
+                }
+                Err(_) => jobs_open = false,
+            },
+            recv(relay_rx) -> ev => {
+                if let Ok(ev) = ev {
+                    forward(&events, &notifier, ev);
+                }
+            },
+            default(Duration::from_millis(50)) => {}
         }
     }
+}
+
+fn forward(
+    events: &Sender<EngineEvent>,
+    notifier: &iceoryx2::port::notifier::Notifier<ipc::Service>,
+    ev: EngineEvent,
+) {
+    if events.send(ev).is_err() {
+        return;
+    }
+    if let Err(e) = notifier.notify_with_custom_event_id(EventId::new(ENGINE_EVENT_ID)) {
+        tracing::error!("engine cannot wake the IPC thread: {e:?}");
+    }
+}
+
+/// The gate of one job: accounts each unit's engine time to its stage and
+/// hands the engine over between units.
+struct JobGate<'a> {
+    scheduler: &'a UnitScheduler,
+    token: u64,
+    clock: Mutex<GateClock>,
+}
+
+#[derive(Debug)]
+struct GateClock {
+    unit_started: Instant,
+    suspended: Duration,
+    stages_ns: [u64; STAGE_COUNT],
+    units: u32,
+    cut: Option<Cut>,
+}
+
+impl GateClock {
+    fn new() -> Self {
+        Self {
+            unit_started: Instant::now(),
+            suspended: Duration::ZERO,
+            stages_ns: [0; STAGE_COUNT],
+            units: 0,
+            cut: None,
+        }
+    }
+}
+
+impl JobGate<'_> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, GateClock> {
+        self.clock.lock().unwrap_or_else(|p| p.into_inner())
+    }
+    /// Starts a pass: fresh stage times, the clock from now.
+    fn begin_pass(&self) {
+        let mut c = self.lock();
+        c.stages_ns = [0; STAGE_COUNT];
+        c.units = 0;
+        c.suspended = Duration::ZERO;
+        c.unit_started = Instant::now();
+    }
+}
+
+fn stage_slot(name: &str) -> Option<usize> {
+    Stage::ALL.iter().find(|s| s.name() == name).map(|s| s.index())
+}
+
+impl UnitGate for JobGate<'_> {
+    fn unit_done(&self, stage: &'static str) -> Result<(), BackendError> {
+        let spent = {
+            let mut c = self.lock();
+            let now = Instant::now();
+            let spent = now - c.unit_started;
+            if let Some(i) = stage_slot(stage) {
+                c.stages_ns[i] += ns(spent);
+            }
+            c.units += 1;
+            spent
+        };
+        let turn = self.scheduler.unit_done(self.token, spent);
+        let mut c = self.lock();
+        let now = Instant::now();
+        // Whatever passed since the unit ended was spent waiting for a turn.
+        let ended = c.unit_started + spent;
+        c.suspended += now.saturating_duration_since(ended);
+        c.unit_started = now;
+        match turn {
+            Ok(()) => Ok(()),
+            Err(cut) => {
+                c.cut = Some(cut);
+                Err(BackendError::Device(format!(
+                    "stopped between work units: {}",
+                    cut.as_str()
+                )))
+            }
+        }
+    }
+}
+
+fn ns(d: Duration) -> u64 {
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// One job on its own thread: waits for the engine, runs the preview pass
+/// (answered at once) and the full pass, unit by unit.
+fn run_job<B: Backend>(
+    model: &Model<B>,
+    scheduler: &UnitScheduler,
+    job: Job,
+    transport_only: bool,
+    events: &Sender<EngineEvent>,
+) {
+    let token = job.token;
+    let started = Instant::now();
+    let mut units: Vec<f64> = job
+        .preview
+        .as_ref()
+        .map(|(_, p)| p.unit_gflop.clone())
+        .unwrap_or_default();
+    units.extend(job.full.unit_gflop.iter().copied());
+    scheduler.register(token, job.lane, job.deadline_ns, units);
+    let gate = JobGate {
+        scheduler,
+        token,
+        clock: Mutex::new(GateClock::new()),
+    };
+    let result = match scheduler.acquire(token) {
+        Err(cut) => Err(EngineFailure::Cut(cut)),
+        Ok(()) => {
+            let waited = started.elapsed();
+            let mut result = Ok(EngineTimes::default());
+            if let Some((scale, pass)) = &job.preview {
+                gate.begin_pass();
+                let r = run_pass(model, &job, Some(*scale), pass, transport_only, &gate);
+                let failed = r.is_err();
+                let _ = events.send(EngineEvent::Preview { token, result: r.clone() });
+                if failed {
+                    result = r;
+                }
+            }
+            if result.is_ok() {
+                gate.begin_pass();
+                result = run_pass(model, &job, None, &job.full, transport_only, &gate);
+            }
+            result.map(|mut t| {
+                t.suspended_ns += ns(waited);
+                t
+            })
+        }
+    };
+    // The engine goes on to the next request before this one is answered.
+    scheduler.release(token);
+    let _ = events.send(EngineEvent::Done(Done {
+        token,
+        started,
+        finished: Instant::now(),
+        result,
+    }));
+}
+
+fn pixel_order(format: PixelFormat) -> PixelOrder {
+    match format {
+        PixelFormat::Rgb8 => PixelOrder::Rgb,
+        PixelFormat::Bgr8 => PixelOrder::Bgr,
+        PixelFormat::Gray8 => PixelOrder::Gray,
+    }
+}
+
+/// One pass into its output: the full frame, or (with `preview`) the pair
+/// downscaled by that factor.
+fn run_pass<B: Backend>(
+    model: &Model<B>,
+    job: &Job,
+    preview: Option<usize>,
+    pass: &PassJob,
+    transport_only: bool,
+    gate: &JobGate<'_>,
+) -> Result<EngineTimes, EngineFailure> {
+    let fail = |what: &str| EngineFailure::Failed(what.to_owned());
+    // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
+    let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
+    let zero_started = Instant::now();
+    let output = {
+        // SAFETY: see `SharedOutput::new`: valid for `len` bytes and ours alone
+        // until `Done`. Zeroing first makes every byte initialised, so the
+        // `&mut [u8]` below is sound (and the reserved and padding bytes are 0).
+        unsafe {
+            std::ptr::write_bytes(pass.output.ptr, 0, pass.output.len);
+            std::slice::from_raw_parts_mut(pass.output.ptr, pass.output.len)
+        }
+    };
+    let zero_ns = ns(zero_started.elapsed());
+    let f = &job.frame;
+    let view = |offset: usize| -> Result<ImageView<'_>, EngineFailure> {
+        Ok(ImageView {
+            width: f.width as usize,
+            height: f.height as usize,
+            row_stride: f.stride,
+            format: pixel_order(f.format),
+            data: input
+                .get(offset..)
+                .ok_or_else(|| fail("image offset past the payload"))?,
+        })
+    };
+    let (left, right) = (view(f.left_offset)?, view(f.right_offset)?);
+    let planes = split_planes(output, &pass.layout)?;
+    if transport_only {
+        return Ok(EngineTimes {
+            download_ns: zero_ns,
+            ..EngineTimes::default()
+        });
+    }
+    let small;
+    let (left, right) = match preview {
+        None => (left, right),
+        Some(scale) => {
+            let down = |v| downscale(v, scale).map_err(|e| EngineFailure::Failed(e.to_string()));
+            small = (down(left)?, down(right)?);
+            (ImageView::from(&small.0), ImageView::from(&small.1))
+        }
+    };
+    let stage_times = model
+        .infer_into_gated(left, right, &pass.options, planes, gate)
+        .map_err(|e| {
+            match gate.lock().cut {
+                Some(cut) => EngineFailure::Cut(cut),
+                None => EngineFailure::Failed(e.to_string()),
+            }
+        })?;
+    let clock = gate.lock();
+    let mut times = EngineTimes {
+        stages_ns: clock.stages_ns,
+        suspended_ns: ns(clock.suspended),
+        // The pass ends at its last boundary.
+        units: clock.units,
+        ..EngineTimes::default()
+    };
+    drop(clock);
+    for (name, d) in stage_times {
+        match name {
+            "padding" => times.upload_ns += ns(d),
+            "output" => times.download_ns += ns(d),
+            _ => {}
+        }
+    }
+    // The first unit's time includes the padding (it runs before the first
+    // boundary); it is reported as the upload.
+    if let Some(i) = stage_slot("features") {
+        times.stages_ns[i] = times.stages_ns[i].saturating_sub(times.upload_ns);
+    }
+    times.download_ns += zero_ns;
+    Ok(times)
 }
 
 fn open_wakeup(
@@ -279,79 +613,12 @@ fn open_wakeup(
     Ok((node, notifier))
 }
 
-fn pixel_order(format: PixelFormat) -> PixelOrder {
-    match format {
-        PixelFormat::Rgb8 => PixelOrder::Rgb,
-        PixelFormat::Bgr8 => PixelOrder::Bgr,
-        PixelFormat::Gray8 => PixelOrder::Gray,
-    }
-}
-
-fn run_job<B: Backend>(
-    model: &Model<B>,
-    job: Job,
-    transport_only: bool,
-) -> Result<EngineTimes, EngineFailure> {
-    let fail = |what: &str| EngineFailure(what.to_owned());
-    // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
-    let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
-    let zero_started = Instant::now();
-    let output = {
-        // SAFETY: see `SharedOutput::new`: valid for `len` bytes and ours alone
-        // until `Done`. Zeroing first makes every byte initialised, so the
-        // `&mut [u8]` below is sound (and the reserved and padding bytes are 0).
-        unsafe {
-            std::ptr::write_bytes(job.output.ptr, 0, job.output.len);
-            std::slice::from_raw_parts_mut(job.output.ptr, job.output.len)
-        }
-    };
-    let zero_ns = u64::try_from(zero_started.elapsed().as_nanos()).unwrap_or(u64::MAX);
-    let f = &job.frame;
-    let view = |offset: usize| -> Result<ImageView<'_>, EngineFailure> {
-        Ok(ImageView {
-            width: f.width as usize,
-            height: f.height as usize,
-            row_stride: f.stride,
-            format: pixel_order(f.format),
-            data: input
-                .get(offset..)
-                .ok_or_else(|| fail("image offset past the payload"))?,
-        })
-    };
-    let (left, right) = (view(f.left_offset)?, view(f.right_offset)?);
-    let planes = split_planes(output, &job.layout)?;
-    if transport_only {
-        return Ok(EngineTimes {
-            download_ns: zero_ns,
-            ..EngineTimes::default()
-        });
-    }
-    let stage_times = model
-        .infer_into(left, right, &job.options, planes)
-        .map_err(|e| EngineFailure(e.to_string()))?;
-    let mut times = EngineTimes::default();
-    for (name, d) in stage_times {
-        let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
-        match name {
-            "padding" => times.upload_ns += ns,
-            "output" => times.download_ns += ns,
-            _ => {
-                if let Some(s) = Stage::ALL.iter().find(|s| s.name() == name) {
-                    times.stages_ns[s.index()] += ns;
-                }
-            }
-        }
-    }
-    times.download_ns += zero_ns;
-    Ok(times)
-}
-
 /// The requested planes of a response payload as `f32` slices.
 fn split_planes<'a>(
     mut bytes: &'a mut [u8],
     layout: &ResponseLayout,
 ) -> Result<OutputPlanes<'a>, EngineFailure> {
-    let bad = || EngineFailure("response payload does not match its layout".into());
+    let bad = || EngineFailure::Failed("response payload does not match its layout".into());
     let mut planes = OutputPlanes::default();
     let mut consumed = 0usize;
     for plane in Plane::ALL {

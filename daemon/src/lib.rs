@@ -5,6 +5,7 @@
 //!   validation, answering, status.
 //! * [`scheduler`]: per-client lanes, round-robin, the queue policies.
 //! * [`engine`]: the worker thread that runs the model in place on shared memory.
+//! * [`units`]: which request in progress computes its next work unit.
 //! * [`shm`]: service names and the shared-memory budget.
 
 pub mod config;
@@ -12,5 +13,6 @@ pub mod engine;
 pub mod scheduler;
 pub mod server;
 pub mod shm;
+pub mod units;
 
 pub use config::{Backend, ConfigError, DaemonConfig, Overrides, QueuePolicy};

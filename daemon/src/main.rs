@@ -8,6 +8,7 @@
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
@@ -17,6 +18,7 @@ use s2m2_core::{AnyModel, BackendChoice, BackendRequest};
 use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
 use s2m2_daemon::engine::EngineWorker;
 use s2m2_daemon::server::{Daemon, ModelInfo};
+use s2m2_daemon::units::UnitScheduler;
 use s2m2_schemas::{BackendKind, ModelStatus};
 use tracing_subscriber::EnvFilter;
 
@@ -71,10 +73,30 @@ struct Args {
     /// Overrides `ipc_prefix`.
     #[arg(long, value_name = "PREFIX")]
     ipc_prefix: Option<String>,
+    /// Overrides `memory_budget` (e.g. 1.25GiB; "" for none).
+    #[arg(long, value_name = "SIZE")]
+    memory_budget: Option<String>,
+    /// Overrides `unit_target_ms`.
+    #[arg(long, value_name = "MS")]
+    unit_target_ms: Option<u32>,
+    /// Overrides `preemption` (on or off).
+    #[arg(long, value_name = "on|off", value_parser = parse_on_off)]
+    preemption: Option<bool>,
+    /// Overrides `max_in_progress`.
+    #[arg(long, value_name = "N")]
+    max_in_progress: Option<u32>,
     /// Benchmarking aid: answer every request with zero planes without
     /// running the network, to measure the transport alone (`s2m2 bench`).
     #[arg(long)]
     transport_only: bool,
+}
+
+fn parse_on_off(s: &str) -> Result<bool, String> {
+    match s {
+        "on" | "true" => Ok(true),
+        "off" | "false" => Ok(false),
+        _ => Err("expected on or off".into()),
+    }
 }
 
 fn parse_backend(s: &str) -> Result<Backend, String> {
@@ -134,6 +156,10 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
         log_filter: args.log.clone(),
         housekeeping_interval_ms: args.housekeeping_ms,
         ipc_prefix: args.ipc_prefix.clone(),
+        memory_budget: args.memory_budget.clone(),
+        unit_target_ms: args.unit_target_ms,
+        preemption: args.preemption,
+        max_in_progress: args.max_in_progress,
     };
     config.apply_overrides(&overrides)?;
     Ok(config)
@@ -215,9 +241,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("s2m2d: TRANSPORT-ONLY mode: the network does not run, planes are zero");
     }
     let (ipc, wake) = (daemon.ipc_config().clone(), daemon.wake_service());
+    let units = Arc::new(UnitScheduler::new(config.preemption));
     let engine = match model {
-        AnyModel::Cpu(m) => EngineWorker::start(m, args.transport_only, ipc, wake, done_tx)?,
-        AnyModel::Gpu(m) => EngineWorker::start(m, args.transport_only, ipc, wake, done_tx)?,
+        AnyModel::Cpu(m) => {
+            EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?
+        }
+        AnyModel::Gpu(m) => {
+            EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?
+        }
     };
     let totals = daemon.serve(engine, done_rx)?;
     eprintln!(

@@ -99,6 +99,24 @@ impl<K: PartialEq + Copy, T> Scheduler<K, T> {
         None
     }
 
+    /// As [`Scheduler::pop`], skipping lanes whose key `eligible` refuses
+    /// (clients with a request in progress already); the cursor moves only
+    /// past the lane served.
+    pub fn pop_where(&mut self, mut eligible: impl FnMut(&K) -> bool) -> Option<(K, T)> {
+        let n = self.lanes.len();
+        for step in 0..n {
+            let i = (self.cursor + step) % n;
+            if !eligible(&self.lanes[i].key) {
+                continue;
+            }
+            if let Some(item) = self.lanes[i].items.pop_front() {
+                self.cursor = i + 1;
+                return Some((self.lanes[i].key, item));
+            }
+        }
+        None
+    }
+
     /// Removes and returns every waiting item that `keep` refuses, in lane order.
     pub fn take_where(&mut self, mut remove: impl FnMut(&K, &T) -> bool) -> Vec<(K, T)> {
         let mut out = Vec::new();
@@ -190,6 +208,18 @@ mod tests {
         assert_eq!(s.pop(), Some(('a', 3)));
         assert_eq!(s.pop(), Some(('b', 9)));
         assert_eq!(s.pop(), Some(('a', 4)));
+    }
+
+    #[test]
+    fn pop_where_skips_busy_lanes_and_keeps_their_turn() {
+        let mut s = Scheduler::new(3, QueuePolicy::Reject);
+        s.push('a', 1);
+        s.push('a', 2);
+        s.push('b', 10);
+        assert_eq!(s.pop_where(|k| *k != 'a'), Some(('b', 10)));
+        assert_eq!(s.pop_where(|k| *k != 'a'), None);
+        assert_eq!(s.pop_where(|_| true), Some(('a', 1)));
+        assert_eq!(s.queued(&'a'), 1);
     }
 
     #[test]

@@ -22,17 +22,24 @@ use iceoryx2::response_mut_uninit::ResponseMutUninit;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use s2m2_core::InferOptions;
+use s2m2_core::NetworkConfig;
 use s2m2_core::backend::gpu::GpuContext;
+use s2m2_core::plan::{self, Plan, PlanBackend, PlanError, PlanRequest};
 use s2m2_schemas::{
-    AdapterStatus, BackendKind, ClientStatus, Counters, FrameLayout, LimitsStatus, ModelStatus,
-    PAYLOAD_ALIGNMENT, PROTOCOL_VERSION, RequestHeader, ResponseHeader, Stage, Status,
-    StatusReport, Timings, monotonic_now_ns, response_layout,
+    AdapterStatus, BackendKind, ClientStatus, Counters, FrameLayout, InProgressStatus,
+    LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION, RequestHeader,
+    ResponseHeader, ResponseLayout, SchedulingStatus, Stage, Status, StatusReport, Timings,
+    monotonic_now_ns, response_layout,
 };
 
 use crate::config::DaemonConfig;
-use crate::engine::{Done, EngineWorker, Job, SharedInput, SharedOutput};
+use crate::engine::{
+    Done, EngineEvent, EngineFailure, EngineTimes, EngineWorker, Job, PassJob, SharedInput,
+    SharedOutput,
+};
 use crate::scheduler::{Admission, Scheduler};
 use crate::shm::{ServiceNames, ShmBudget};
+use crate::units::Cut;
 
 type Svc = ipc::Service;
 type Active = ActiveRequest<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
@@ -85,17 +92,43 @@ struct Queued {
     received: Instant,
 }
 
-/// The request the engine is computing.
+/// A request in progress: its loans stay here, untouched, until the
+/// engine's `Done` for its token.
 #[derive(Debug)]
 struct InFlight {
-    token: u64,
     client: UniqueClientId,
     active: Active,
     response: ResponseLoan,
+    /// The preview's loan until it is sent, its layout and scale.
+    preview: Option<(Option<ResponseLoan>, ResponseLayout, u32)>,
     header: RequestHeader,
-    layout: s2m2_schemas::ResponseLayout,
+    layout: ResponseLayout,
     received: Instant,
     queue_wait: Duration,
+    /// The plan's predicted peak (reserved from the memory budget), and of
+    /// the full pass and the preview.
+    reserved_bytes: u64,
+    full_peak_bytes: u64,
+    preview_peak_bytes: u64,
+    width: u32,
+    height: u32,
+}
+
+/// Unit progress of the requests in progress.
+#[derive(Debug, Default)]
+struct ProgressSnapshot {
+    entries: Vec<crate::units::Progress>,
+    longest_unit_ms: f64,
+    units_run: u64,
+    ms_per_gflop: Option<f64>,
+}
+
+/// A request taken from its lane that waits for memory to be free.
+#[derive(Debug)]
+struct Parked {
+    client: UniqueClientId,
+    queued: Queued,
+    plan: Plan,
 }
 
 /// What the daemon knows of one client port.
@@ -128,7 +161,13 @@ pub struct Daemon {
     clients: HashMap<UniqueClientId, ClientEntry>,
     /// Counters of clients that left, so the totals stay complete.
     retired: Counters,
-    in_flight: Option<InFlight>,
+    /// Requests in progress, by token.
+    in_flight: HashMap<u64, InFlight>,
+    /// The next request, waiting until the memory budget has room for it.
+    parked: Option<Parked>,
+    /// The unit scheduler's view of the requests in progress, as of the
+    /// last event or tick.
+    progress: ProgressSnapshot,
     next_token: u64,
     started_unix_ms: u64,
     status_dirty: bool,
@@ -150,6 +189,29 @@ fn unix_ms() -> u64 {
 
 fn ns(d: Duration) -> u64 {
     u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// A response header naming the model, backend and device.
+fn header_for(model: &ModelInfo, request_id: u64, status: Status) -> ResponseHeader {
+    let mut h = ResponseHeader::new(request_id, status);
+    h.model_channels = model.status.channels;
+    h.model_blocks = model.status.blocks;
+    h.backend = model.backend as u32;
+    h.set_device(&model.device);
+    h
+}
+
+/// A pass's timings for its response: the time it waited in its lane and
+/// suspended between units counts as queue wait; stages are engine time.
+fn timings_of(times: &EngineTimes, queue_wait: Duration, received: Instant) -> Timings {
+    Timings {
+        queue_wait_ns: ns(queue_wait).saturating_add(times.suspended_ns),
+        upload_ns: times.upload_ns,
+        stages_ns: times.stages_ns,
+        tiling_merge_ns: 0,
+        download_ns: times.download_ns,
+        total_ns: ns(received.elapsed()),
+    }
 }
 
 impl Daemon {
@@ -200,8 +262,9 @@ impl Daemon {
             .max_nodes(max_clients + 2)
             .max_active_requests_per_client(in_flight)
             .max_loaned_requests(1)
-            .max_response_buffer_size(1)
-            .max_borrowed_responses_per_pending_response(1)
+            // A preview and the final answer per request.
+            .max_response_buffer_size(2)
+            .max_borrowed_responses_per_pending_response(2)
             .enable_fire_and_forget_requests(false)
             // Outstanding requests are already bounded per client; a full
             // response buffer cannot happen with one response per request.
@@ -213,7 +276,7 @@ impl Daemon {
             .server_builder()
             .initial_max_slice_len(budget.max_response_bytes)
             .allocation_strategy(AllocationStrategy::Static)
-            .max_loaned_responses_per_request(1)
+            .max_loaned_responses_per_request(2)
             .create()
             .map_err(|e| {
                 if format!("{e:?}").contains("ExceedsMaxSupportedServers") {
@@ -295,7 +358,9 @@ impl Daemon {
             scheduler: Scheduler::new(depth, policy),
             clients: HashMap::new(),
             retired: Counters::default(),
-            in_flight: None,
+            in_flight: HashMap::new(),
+            parked: None,
+            progress: ProgressSnapshot::default(),
             next_token: 1,
             started_unix_ms: unix_ms(),
             status_dirty: true,
@@ -321,7 +386,7 @@ impl Daemon {
     pub fn serve(
         mut self,
         engine: EngineWorker,
-        done: Receiver<Done>,
+        done: Receiver<EngineEvent>,
     ) -> Result<Counters, ServeError> {
         let listener = self
             .request_listener
@@ -369,7 +434,7 @@ impl Daemon {
         &mut self,
         listener: &Listener<Svc>,
         engine: &EngineWorker,
-        done: &Receiver<Done>,
+        done: &Receiver<EngineEvent>,
     ) {
         let mut client_died = false;
         // Drain, or the WaitSet fires again at once.
@@ -378,18 +443,39 @@ impl Daemon {
                 client_died = true;
             }
         });
-        while let Ok(d) = done.try_recv() {
-            self.finish(d);
+        while let Ok(ev) = done.try_recv() {
+            self.on_engine_event(ev);
         }
         self.receive_all();
         if client_died {
-            self.cleanup();
+            self.cleanup(engine);
         }
         self.start_next(engine);
+        self.refresh_progress(engine);
+    }
+
+    fn refresh_progress(&mut self, engine: &EngineWorker) {
+        let s = engine.scheduler();
+        self.progress = ProgressSnapshot {
+            entries: s.progress(),
+            longest_unit_ms: s.longest_unit().as_secs_f64() * 1e3,
+            units_run: s.units_run(),
+            ms_per_gflop: s.ms_per_gflop(),
+        };
+    }
+
+    fn on_engine_event(&mut self, ev: EngineEvent) {
+        match ev {
+            EngineEvent::Preview { token, result } => self.send_preview(token, result),
+            EngineEvent::Done(d) => self.finish(d),
+        }
     }
 
     fn housekeeping(&mut self, engine: &EngineWorker) {
-        self.cleanup();
+        self.cleanup(engine);
+        // Unit progress of the requests in progress.
+        self.status_dirty |= !self.in_flight.is_empty();
+        self.refresh_progress(engine);
         // A request may have arrived without a wake-up (a client that died
         // between send and notify).
         self.receive_all();
@@ -411,10 +497,11 @@ impl Daemon {
     }
 
     /// Removes dead nodes and forgets requests whose client has gone.
-    fn cleanup(&mut self) {
+    fn cleanup(&mut self, engine: &EngineWorker) {
         let idle = self.service.dynamic_config().number_of_clients() == 0
             && self.scheduler.is_empty()
-            && self.in_flight.is_none()
+            && self.in_flight.is_empty()
+            && self.parked.is_none()
             && self.clients.is_empty();
         if idle {
             // Nobody to look after: skip the scan of the node registry, so
@@ -440,6 +527,17 @@ impl Daemon {
         for (client, _) in gone {
             self.settle(client, |c| c.abandoned += 1);
         }
+        if let Some(p) = self.parked.take_if(|p| {
+            !connected.contains(&p.client) || !p.queued.active.is_connected()
+        }) {
+            self.settle(p.client, |c| c.abandoned += 1);
+        }
+        // A request in progress whose client left stops at its next unit.
+        for (token, f) in &self.in_flight {
+            if !connected.contains(&f.client) || !f.active.is_connected() {
+                engine.scheduler().cut(*token, Cut::Abandoned);
+            }
+        }
         self.scheduler.prune_lanes(|k| connected.contains(k));
         let mut changed = false;
         for (id, entry) in self.clients.iter_mut() {
@@ -447,11 +545,16 @@ impl Daemon {
             changed |= entry.connected != now;
             entry.connected = now;
         }
-        let in_flight = self.in_flight.as_ref().map(|f| f.client);
+        let busy: Vec<UniqueClientId> = self
+            .in_flight
+            .values()
+            .map(|f| f.client)
+            .chain(self.parked.as_ref().map(|p| p.client))
+            .collect();
         let scheduler = &self.scheduler;
         let retired = &mut self.retired;
         self.clients.retain(|id, e| {
-            let keep = e.connected || scheduler.queued(id) > 0 || in_flight == Some(*id);
+            let keep = e.connected || scheduler.queued(id) > 0 || busy.contains(id);
             if !keep {
                 retired.add(&e.counters);
             }
@@ -553,29 +656,128 @@ impl Daemon {
         }
     }
 
-    /// Starts the next waiting request if the engine is idle.
+    /// Starts waiting requests while there is room: at most
+    /// `max_in_progress` at once (1 without preemption), one per client, and
+    /// their plans' predicted peaks within the memory budget together.
     fn start_next(&mut self, engine: &EngineWorker) {
-        while self.in_flight.is_none() {
-            let Some((client, q)) = self.scheduler.pop() else {
-                return;
+        while self.in_flight.len() < self.config.in_progress_limit() {
+            let (client, q, plan) = match self.parked.take() {
+                Some(p) => (p.client, p.queued, p.plan),
+                None => {
+                    let busy: Vec<UniqueClientId> =
+                        self.in_flight.values().map(|f| f.client).collect();
+                    let Some((client, q)) = self.scheduler.pop_where(|k| !busy.contains(k)) else {
+                        return;
+                    };
+                    if !q.active.is_connected() {
+                        self.settle(client, |c| c.abandoned += 1);
+                        continue;
+                    }
+                    let now = monotonic_now_ns();
+                    if q.header.deadline_ns != 0 && now > q.header.deadline_ns {
+                        self.expire(client, &q);
+                        continue;
+                    }
+                    let plan = match self.plan_for(&q.frame, engine) {
+                        Ok(p) => p,
+                        Err(PlanError::BudgetTooSmall { minimum, .. }) => {
+                            self.settle(client, |c| c.invalid += 1);
+                            self.answer(
+                                &q.active,
+                                client,
+                                ResponseHeader::budget_too_small(q.header.request_id, minimum),
+                            );
+                            continue;
+                        }
+                        Err(e) => {
+                            tracing::error!(request = q.header.request_id, "no plan: {e}");
+                            self.settle(client, |c| c.errors += 1);
+                            self.answer(
+                                &q.active,
+                                client,
+                                ResponseHeader::new(q.header.request_id, Status::EngineError),
+                            );
+                            continue;
+                        }
+                    };
+                    // Admission by prediction, once this device's speed is
+                    // measured: the plan's work at the current share of the
+                    // engine must end before the deadline.
+                    if q.header.deadline_ns != 0 {
+                        if let Some(rate) = engine.scheduler().ms_per_gflop() {
+                            let share = engine.scheduler().active_lanes() + 1;
+                            let gflop = plan.full.gflop()
+                                + plan.preview.as_ref().map_or(0.0, |(_, p)| p.gflop());
+                            let ms = gflop * rate * share as f64;
+                            if now.saturating_add((ms * 1e6) as u64) > q.header.deadline_ns {
+                                self.expire(client, &q);
+                                continue;
+                            }
+                        }
+                    }
+                    (client, q, plan)
+                }
             };
-            if !q.active.is_connected() {
-                self.settle(client, |c| c.abandoned += 1);
-                continue;
+            if let Some(budget) = self.config.memory_budget_bytes() {
+                let reserved: u64 = self.in_flight.values().map(|f| f.reserved_bytes).sum();
+                if reserved + plan.peak_bytes() > budget && !self.in_flight.is_empty() {
+                    // Waits for the memory the requests in progress hold.
+                    self.parked = Some(Parked { client, queued: q, plan });
+                    return;
+                }
             }
-            if q.header.deadline_ns != 0 && monotonic_now_ns() > q.header.deadline_ns {
-                self.settle(client, |c| c.expired += 1);
-                self.answer(
-                    &q.active,
-                    client,
-                    ResponseHeader::new(q.header.request_id, Status::Expired),
-                );
-                continue;
-            }
-            if let Err(reason) = self.launch(engine, client, q) {
+            if let Err(reason) = self.launch(engine, client, q, plan) {
                 tracing::error!("cannot start a request: {reason}");
             }
         }
+    }
+
+    fn expire(&mut self, client: UniqueClientId, q: &Queued) {
+        self.settle(client, |c| c.expired += 1);
+        self.answer(
+            &q.active,
+            client,
+            ResponseHeader::new(q.header.request_id, Status::Expired),
+        );
+    }
+
+    /// The plan of a validated request under its budget (the smaller of
+    /// the request's and the daemon's).
+    fn plan_for(&self, frame: &FrameLayout, engine: &EngineWorker) -> Result<Plan, PlanError> {
+        let opts = frame.options;
+        let iterations = opts
+            .refinement_iterations
+            .unwrap_or(self.config.refinement_iterations);
+        let budget = match (opts.memory_budget, self.config.memory_budget_bytes()) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        let backend = match self.model.backend {
+            BackendKind::Wgpu => PlanBackend::Wgpu,
+            BackendKind::Cpu => PlanBackend::Cpu,
+        };
+        let gflops = engine
+            .scheduler()
+            .ms_per_gflop()
+            .map(|ms| 1e3 / ms.max(1e-9))
+            .unwrap_or(match backend {
+                PlanBackend::Cpu => plan::DEFAULT_GFLOPS_CPU,
+                PlanBackend::Wgpu => plan::DEFAULT_GFLOPS_GPU,
+            });
+        let config = NetworkConfig {
+            channels: self.model.status.channels as usize,
+            blocks: self.model.status.blocks as usize,
+        };
+        plan::plan(&PlanRequest {
+            iterations: usize::from(iterations),
+            backend,
+            memory_budget: budget,
+            bands: opts.tiling_strips.map(|n| n as usize),
+            preview_scale: opts.preview.then_some(opts.preview_scale as usize),
+            unit_target_ms: self.config.preemption.then_some(f64::from(self.config.unit_target_ms)),
+            gflops,
+            ..PlanRequest::new(config, frame.width as usize, frame.height as usize)
+        })
     }
 
     fn launch(
@@ -583,6 +785,7 @@ impl Daemon {
         engine: &EngineWorker,
         client: UniqueClientId,
         q: Queued,
+        plan: Plan,
     ) -> Result<(), String> {
         let opts = q.frame.options;
         let engine_error = |this: &mut Self, q: &Queued| {
@@ -600,6 +803,18 @@ impl Daemon {
                 return Err(e.to_string());
             }
         };
+        let preview_layout = match &plan.preview {
+            None => None,
+            Some((scale, pv)) => {
+                match response_layout(pv.width as u32, pv.height as u32, opts.outputs) {
+                    Ok(l) => Some((l, *scale as u32)),
+                    Err(e) => {
+                        engine_error(self, &q);
+                        return Err(e.to_string());
+                    }
+                }
+            }
+        };
         let mut response = match q.active.loan_slice_uninit(layout.total_len) {
             Ok(r) => r,
             Err(e) => {
@@ -610,11 +825,24 @@ impl Daemon {
                 ));
             }
         };
+        let mut preview_loan = match &preview_layout {
+            None => None,
+            Some((l, _)) => match q.active.loan_slice_uninit(l.total_len) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    drop(response);
+                    engine_error(self, &q);
+                    return Err(format!("loaning a preview of {} bytes: {e:?}", l.total_len));
+                }
+            },
+        };
         let token = self.next_token;
         self.next_token += 1;
-        // SAFETY: `q.active` (the request) and `response` (the loan) move into
+        // SAFETY: `q.active` (the request) and the loans move into
         // `self.in_flight` below and stay there, untouched, until `finish`
-        // receives this token's `Done`; shutdown waits for it too.
+        // receives this token's `Done` (a preview's loan is sent only after
+        // its `Preview` event, when the engine no longer writes it);
+        // shutdown waits for every `Done` too.
         let (input, output) = unsafe {
             (
                 SharedInput::new(q.active.payload()),
@@ -625,52 +853,127 @@ impl Daemon {
             request = q.header.request_id,
             request_payload = format_args!("{:#x}+{}", input.addr(), q.active.payload().len()),
             response_payload = format_args!("{:#x}+{}", output.addr(), layout.total_len),
+            units = plan.unit_count(),
+            peak = plan.peak_bytes(),
             "engine start"
         );
         let iterations = opts
             .refinement_iterations
             .unwrap_or(self.config.refinement_iterations);
+        let base = InferOptions {
+            iterations: usize::from(iterations),
+            allow_negative: opts.allow_negative_disparity,
+            ..InferOptions::default()
+        };
+        let pass_job = |output: SharedOutput, layout: ResponseLayout, pass: &s2m2_core::plan::PassPlan| {
+            let mut options = base;
+            pass.settings.apply(&mut options);
+            PassJob {
+                output,
+                layout,
+                options,
+                unit_gflop: pass.units.iter().map(|u| u.gflop).collect(),
+            }
+        };
+        let preview = match (&plan.preview, preview_loan.as_mut(), &preview_layout) {
+            (Some((scale, pv)), Some(loan), Some((l, _))) => {
+                // SAFETY: as above.
+                let out = unsafe { SharedOutput::new(loan.payload_mut()) };
+                Some((*scale, pass_job(out, *l, pv)))
+            }
+            _ => None,
+        };
+        let lane = {
+            use std::hash::{Hash, Hasher};
+            let mut h = std::collections::hash_map::DefaultHasher::new();
+            client.hash(&mut h);
+            h.finish()
+        };
         let job = Job {
             token,
+            lane,
+            deadline_ns: q.header.deadline_ns,
             input,
-            output,
             frame: q.frame,
-            layout,
-            options: InferOptions {
-                iterations: usize::from(iterations),
-                allow_negative: opts.allow_negative_disparity,
-                ..InferOptions::default()
-            },
+            preview,
+            full: pass_job(output, layout, &plan.full),
         };
         let queue_wait = q.received.elapsed();
         if engine.submit(job).is_err() {
             drop(response);
+            drop(preview_loan);
             engine_error(self, &q);
             return Err("the engine worker has stopped".into());
         }
-        self.in_flight = Some(InFlight {
+        let preview_peak = plan.preview.as_ref().map_or(0, |(_, p)| p.peak_bytes);
+        self.in_flight.insert(
             token,
-            client,
-            active: q.active,
-            response,
-            header: q.header,
-            layout,
-            received: q.received,
-            queue_wait,
-        });
+            InFlight {
+                client,
+                active: q.active,
+                response,
+                preview: preview_layout.map(|(l, scale)| (preview_loan, l, scale)),
+                header: q.header,
+                layout,
+                received: q.received,
+                queue_wait,
+                reserved_bytes: plan.peak_bytes(),
+                full_peak_bytes: plan.full.peak_bytes,
+                preview_peak_bytes: preview_peak,
+                width: q.frame.width,
+                height: q.frame.height,
+            },
+        );
         self.status_dirty = true;
         Ok(())
     }
 
+    /// Sends a request's preview as soon as its pass is written.
+    fn send_preview(&mut self, token: u64, result: Result<EngineTimes, EngineFailure>) {
+        let Some(f) = self.in_flight.get_mut(&token) else {
+            tracing::error!(token, "preview of a job that is not in flight");
+            return;
+        };
+        let Some((loan, layout, scale)) = f.preview.as_mut() else {
+            return;
+        };
+        let Some(mut loan) = loan.take() else {
+            return;
+        };
+        let Ok(times) = result else {
+            // The final answer reports the failure.
+            return;
+        };
+        let (client, request_id) = (f.client, f.header.request_id);
+        let mut h = header_for(&self.model, request_id, Status::Preview);
+        layout.write_to(&mut h);
+        h.scale = *scale;
+        h.memory_bytes = f.preview_peak_bytes;
+        h.units = times.units;
+        h.timings = timings_of(&times, f.queue_wait, f.received);
+        *loan.user_header_mut() = h;
+        if !f.active.is_connected() {
+            return;
+        }
+        // SAFETY: the engine initialised every byte of the preview payload
+        // (it zeroes the loan before writing the planes) before its event.
+        let loan = unsafe { loan.assume_init() };
+        match loan.send() {
+            Ok(_) => self.notify(client),
+            Err(e) => tracing::warn!("sending a preview failed: {e:?}"),
+        }
+    }
+
     /// Sends the result of a finished job.
     fn finish(&mut self, done: Done) {
-        let Some(f) = self.in_flight.take_if(|f| f.token == done.token) else {
+        let Some(f) = self.in_flight.remove(&done.token) else {
             tracing::error!(
                 token = done.token,
                 "engine finished a job that is not in flight"
             );
             return;
         };
+        self.status_dirty = true;
         let InFlight {
             client,
             active,
@@ -679,20 +982,17 @@ impl Daemon {
             layout,
             received,
             queue_wait,
+            full_peak_bytes,
             ..
         } = f;
         match done.result {
             Ok(times) => {
                 let mut h = self.header_for(header.request_id, Status::Ok);
                 layout.write_to(&mut h);
-                h.timings = Timings {
-                    queue_wait_ns: ns(queue_wait),
-                    upload_ns: times.upload_ns,
-                    stages_ns: times.stages_ns,
-                    tiling_merge_ns: 0,
-                    download_ns: times.download_ns,
-                    total_ns: ns(received.elapsed()),
-                };
+                h.scale = 1;
+                h.memory_bytes = full_peak_bytes;
+                h.units = times.units;
+                h.timings = timings_of(&times, queue_wait, received);
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h;
                 if !active.is_connected() {
@@ -713,7 +1013,25 @@ impl Daemon {
                     }
                 }
             }
-            Err(e) => {
+            Err(EngineFailure::Cut(cut)) => {
+                drop(response);
+                let status = match cut {
+                    Cut::Abandoned => {
+                        self.settle(client, |c| c.abandoned += 1);
+                        return;
+                    }
+                    Cut::Expired => {
+                        self.settle(client, |c| c.expired += 1);
+                        Status::Expired
+                    }
+                    Cut::ShuttingDown => {
+                        self.settle(client, |c| c.shutting_down += 1);
+                        Status::ShuttingDown
+                    }
+                };
+                self.answer(&active, client, ResponseHeader::new(header.request_id, status));
+            }
+            Err(EngineFailure::Failed(e)) => {
                 tracing::error!(request = header.request_id, "engine error: {e}");
                 drop(response);
                 self.settle(client, |c| c.errors += 1);
@@ -727,12 +1045,7 @@ impl Daemon {
     }
 
     fn header_for(&self, request_id: u64, status: Status) -> ResponseHeader {
-        let mut h = ResponseHeader::new(request_id, status);
-        h.model_channels = self.model.status.channels;
-        h.model_blocks = self.model.status.blocks;
-        h.backend = self.model.backend as u32;
-        h.set_device(&self.model.device);
-        h
+        header_for(&self.model, request_id, status)
     }
 
     /// Sends a response without planes.
@@ -814,12 +1127,48 @@ impl Daemon {
                 queue_policy: self.config.queue_policy.as_str().to_owned(),
                 default_refinement_iterations: self.config.refinement_iterations,
             },
-            engine_busy: self.in_flight.is_some(),
+            engine_busy: !self.in_flight.is_empty(),
             totals,
             clients,
-            scheduling: Default::default(),
-            in_progress: Vec::new(),
+            scheduling: SchedulingStatus {
+                preemption: self.config.preemption,
+                unit_target_ms: f64::from(self.config.unit_target_ms),
+                memory_budget_bytes: self.config.memory_budget_bytes(),
+                memory_reserved_bytes: self.in_flight.values().map(|f| f.reserved_bytes).sum(),
+                max_in_progress: self.config.in_progress_limit() as u32,
+                longest_unit_ms: self.progress.longest_unit_ms,
+                units_run: self.progress.units_run,
+                ms_per_gflop: self.progress.ms_per_gflop,
+            },
+            in_progress: self.in_progress_report(),
         }
+    }
+
+    fn in_progress_report(&self) -> Vec<InProgressStatus> {
+        let mut out: Vec<InProgressStatus> = self
+            .progress
+            .entries
+            .iter()
+            .filter_map(|p| {
+                let f = self.in_flight.get(&p.token)?;
+                Some(InProgressStatus {
+                    request_id: f.header.request_id,
+                    client: self
+                        .clients
+                        .get(&f.client)
+                        .map_or_else(String::new, |e| e.name.clone()),
+                    width: f.width,
+                    height: f.height,
+                    units_total: p.units_total,
+                    units_done: p.units_done,
+                    reserved_bytes: f.reserved_bytes,
+                    preview: f.preview.is_some(),
+                    running: p.running,
+                })
+            })
+            .collect();
+        out.sort_by_key(|s| s.request_id);
+        out
     }
 
     fn publish_status(&mut self) {
@@ -840,7 +1189,7 @@ impl Daemon {
     }
 
     /// Stops accepting, answers what waits, finishes the running request.
-    fn shutdown(mut self, engine: EngineWorker, done: &Receiver<Done>) -> Counters {
+    fn shutdown(mut self, engine: EngineWorker, done: &Receiver<EngineEvent>) -> Counters {
         for (client, q) in self.scheduler.drain() {
             self.settle(client, |c| c.shutting_down += 1);
             self.answer(
@@ -849,11 +1198,27 @@ impl Daemon {
                 ResponseHeader::new(q.header.request_id, Status::ShuttingDown),
             );
         }
-        if self.in_flight.is_some() {
-            tracing::info!("waiting for the running request to finish");
+        if let Some(p) = self.parked.take() {
+            self.settle(p.client, |c| c.shutting_down += 1);
+            self.answer(
+                &p.queued.active,
+                p.client,
+                ResponseHeader::new(p.queued.header.request_id, Status::ShuttingDown),
+            );
+        }
+        if !self.in_flight.is_empty() {
+            tracing::info!(
+                requests = self.in_flight.len(),
+                "waiting for the requests in progress to finish"
+            );
+        }
+        while !self.in_flight.is_empty() {
             match done.recv() {
-                Ok(d) => self.finish(d),
-                Err(_) => tracing::error!("the engine stopped without finishing its request"),
+                Ok(ev) => self.on_engine_event(ev),
+                Err(_) => {
+                    tracing::error!("the engine stopped without finishing its requests");
+                    break;
+                }
             }
         }
         // Whatever arrived meanwhile is answered, not computed.

@@ -60,8 +60,9 @@ impl ShmBudget {
                 .map_or(usize::MAX, |l| l.total_len);
         let clients = c.max_clients as usize;
         let in_flight = c.in_flight_per_client as usize;
-        // max_clients × 2 × active requests × (response buffer + borrowed + loaned), all 1.
-        let response_chunks = clients * 2 * in_flight * 3;
+        // max_clients × 2 × active requests × (response buffer + borrowed +
+        // loaned), 2 each: a preview and the final answer.
+        let response_chunks = clients * 2 * in_flight * 6;
         // max_servers × 2 × active requests + loaned requests.
         let request_chunks_per_client = 2 * in_flight + 1;
         ShmBudget {
@@ -70,7 +71,8 @@ impl ShmBudget {
             response_chunks,
             server_reserved_bytes: response_chunks.saturating_mul(max_response_bytes),
             request_chunks_per_client,
-            server_touched_bytes: (clients + 1).saturating_mul(max_response_bytes),
+            // Each client's request in progress holds its final and preview loans.
+            server_touched_bytes: (2 * clients + 1).saturating_mul(max_response_bytes),
         }
     }
 }
@@ -101,10 +103,10 @@ mod tests {
         let b = ShmBudget::for_config(&DaemonConfig::new("m.pth"));
         assert_eq!(b.max_request_bytes, 2 * 2448 * 2048 * 4);
         assert_eq!(b.max_response_bytes, 64 + 3 * 2448 * 2048 * 4);
-        assert_eq!(b.response_chunks, 8 * 2 * 2 * 3);
-        assert_eq!(b.server_reserved_bytes, 96 * b.max_response_bytes);
+        assert_eq!(b.response_chunks, 8 * 2 * 2 * 6);
+        assert_eq!(b.server_reserved_bytes, 192 * b.max_response_bytes);
         assert_eq!(b.request_chunks_per_client, 5);
-        assert_eq!(b.server_touched_bytes, 9 * b.max_response_bytes);
-        assert!(b.to_string().contains("96 chunks"));
+        assert_eq!(b.server_touched_bytes, 17 * b.max_response_bytes);
+        assert!(b.to_string().contains("192 chunks"));
     }
 }

@@ -69,6 +69,14 @@ pub struct SchedulingStatus {
     /// newly arrived request waits for the engine beyond its own compute.
     #[serde(default)]
     pub longest_unit_ms: f64,
+    /// Work units the engine has run since the daemon started.
+    #[serde(default)]
+    pub units_run: u64,
+    /// Measured cost of the work on this device, ms per GFLOP of the
+    /// planner's count (`null` until a unit has been timed); the deadline
+    /// predictions use it.
+    #[serde(default)]
+    pub ms_per_gflop: Option<f64>,
 }
 
 /// One request in progress.
@@ -320,6 +328,8 @@ mod tests {
                 memory_reserved_bytes: 3 << 30,
                 max_in_progress: 4,
                 longest_unit_ms: 61.5,
+                units_run: 40,
+                ms_per_gflop: Some(12.5),
             },
             in_progress: vec![InProgressStatus {
                 request_id: 9,

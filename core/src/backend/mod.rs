@@ -7,7 +7,7 @@ mod checks;
 pub mod cpu;
 pub mod gpu;
 
-use crate::model::ImageView;
+use crate::input::ImageView;
 use crate::padding::PaddedLayout;
 use crate::tensor::HostTensor;
 
@@ -64,6 +64,50 @@ pub struct LocalStep<T> {
     pub occlusion: T,
 }
 
+/// GroupNorm statistics gathered row by row: `(Σx, Σx²)` in f64 for every
+/// channel and row of a batch-1 tensor, so that bands of rows add up to the
+/// whole frame's statistics, reduced in one fixed order whatever the bands.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RowMoments {
+    pub channels: usize,
+    pub rows: usize,
+    pub width: usize,
+    /// `[channel · rows + row]`.
+    pub sums: Vec<[f64; 2]>,
+}
+
+impl RowMoments {
+    pub fn new(channels: usize, rows: usize, width: usize) -> Self {
+        Self {
+            channels,
+            rows,
+            width,
+            sums: vec![[0.0; 2]; channels * rows],
+        }
+    }
+
+    /// `(mean, 1/sqrt(var + eps))` of each of `groups` channel groups, the
+    /// sums taken channel by channel, row by row.
+    pub fn group_stats(&self, groups: usize, eps: f64) -> Vec<(f64, f64)> {
+        let per = self.channels / groups.max(1);
+        let count = (per * self.rows * self.width).max(1) as f64;
+        (0..groups)
+            .map(|g| {
+                let (mut s, mut q) = (0.0f64, 0.0f64);
+                for ch in g * per..(g + 1) * per {
+                    for m in &self.sums[ch * self.rows..(ch + 1) * self.rows] {
+                        s += m[0];
+                        q += m[1];
+                    }
+                }
+                let mean = s / count;
+                let var = (q / count - mean * mean).max(0.0);
+                (mean, 1.0 / (var + eps).sqrt())
+            })
+            .collect()
+    }
+}
+
 /// Errors of backend operations.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -108,7 +152,7 @@ pub trait Backend: Send + Sync {
         right: ImageView<'_>,
         layout: &PaddedLayout,
     ) -> Result<Self::Tensor, BackendError> {
-        let data = crate::model::host_input(left, right, layout);
+        let data = crate::input::host_input(left, right, layout);
         self.upload([2, 3, layout.padded_height, layout.padded_width], data)
     }
 
@@ -191,6 +235,33 @@ pub trait Backend: Send + Sync {
         w: &Self::Weight,
         b: &Self::Weight,
     ) -> Result<Self::Tensor, BackendError>;
+    /// Adds the rows of batch-1 `x` to `into` as rows `row0..` (GroupNorm
+    /// statistics gathered band by band).
+    fn add_row_moments(
+        &self,
+        _x: &Self::Tensor,
+        _row0: usize,
+        _into: &mut RowMoments,
+    ) -> Result<(), BackendError> {
+        Err(BackendError::Unsupported(format!(
+            "GroupNorm statistics gathered by bands on {}",
+            self.describe()
+        )))
+    }
+    /// GroupNorm (eps 1e-5) of `x` with statistics gathered beforehand.
+    fn group_norm_with(
+        &self,
+        _x: Self::Tensor,
+        _groups: usize,
+        _moments: &RowMoments,
+        _w: &Self::Weight,
+        _b: &Self::Weight,
+    ) -> Result<Self::Tensor, BackendError> {
+        Err(BackendError::Unsupported(format!(
+            "GroupNorm with gathered statistics on {}",
+            self.describe()
+        )))
+    }
     /// LayerNorm over channels (eps 1e-5), optionally affine.
     fn layer_norm(
         &self,

@@ -8,6 +8,23 @@
 
 use crate::backend::{Backend, BackendError};
 
+/// Called by the executor after every work unit (one band of a banded
+/// chain, or the rest of a stage): the boundary where a scheduler may run
+/// another request's units, or stop this pass. `Err` ends the pass with that
+/// error; nothing is left half-written that a later unit would read.
+pub trait UnitGate: Sync {
+    /// One unit of `stage` is done.
+    fn unit_done(&self, stage: &'static str) -> Result<(), BackendError>;
+}
+
+/// Marks a unit boundary on `gate`, if any.
+pub fn unit_done(gate: Option<&dyn UnitGate>, stage: &'static str) -> Result<(), BackendError> {
+    match gate {
+        Some(g) => g.unit_done(stage),
+        None => Ok(()),
+    }
+}
+
 /// Default floats per band intermediate (≈ 32 MiB).
 pub const BAND_FLOATS: usize = 8 << 20;
 
@@ -30,15 +47,35 @@ pub fn band_rows(
 }
 
 /// How a forward pass bands its local chains.
-#[derive(Clone, Copy, Debug)]
-pub struct Bands {
+#[derive(Clone, Copy)]
+pub struct Bands<'g> {
     /// Floats per band intermediate.
     pub floats: usize,
     /// One band for everything (recording wants whole tensors).
     pub single: bool,
+    /// Told after every band (a work unit).
+    pub gate: Option<&'g dyn UnitGate>,
+    /// The stage the bands belong to (for the gate).
+    pub stage: &'static str,
 }
 
-impl Bands {
+impl std::fmt::Debug for Bands<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bands")
+            .field("floats", &self.floats)
+            .field("single", &self.single)
+            .field("gated", &self.gate.is_some())
+            .field("stage", &self.stage)
+            .finish()
+    }
+}
+
+impl<'g> Bands<'g> {
+    /// The same banding for another stage.
+    pub fn in_stage(self, stage: &'static str) -> Self {
+        Self { stage, ..self }
+    }
+
     /// Rows per band for a chain with `channels × width` floats per row.
     pub fn rows(&self, channels: usize, width: usize, align: usize, total: usize) -> usize {
         band_rows(channels, width, align, total, self.floats, self.single)
@@ -55,11 +92,55 @@ impl Bands {
     ) -> Result<B::Tensor, BackendError> {
         let [n, _, h, w] = out_shape;
         let band = self.rows(channels * n, w, 1, h);
-        banded(be, out_shape, h, band, halo, 1, 1, f)
+        banded(be, self.gate, self.stage, out_shape, h, band, halo, 1, 1, f)
     }
-}
 
-impl Bands {
+    /// A same-shape chain over the rows of `z` that consumes `z`: as
+    /// [`Bands::run`], but each band's result is written back into `z` once
+    /// the next band has read the rows it reaches (the `halo` rows above its
+    /// start), so the output needs no second full-size tensor. `f(z, lo, hi)`
+    /// reads rows `lo..hi` of `z`, which are still the input there.
+    pub fn run_in_place<B: Backend>(
+        &self,
+        be: &B,
+        mut z: B::Tensor,
+        channels: usize,
+        halo: usize,
+        mut f: impl FnMut(&B::Tensor, usize, usize) -> Result<B::Tensor, BackendError>,
+    ) -> Result<B::Tensor, BackendError> {
+        let [n, _, h, w] = be.shape(&z);
+        let band = self.rows(channels * n, w, 1, h).max(halo.max(1));
+        if band >= h {
+            return f(&z, 0, h);
+        }
+        // The finished band not yet written back, and its first row.
+        let mut pending: Option<(B::Tensor, usize)> = None;
+        let mut a = 0;
+        while a < h {
+            let b = (a + band).min(h);
+            let lo = a.saturating_sub(halo);
+            let hi = (b + halo).min(h);
+            let t = f(&z, lo, hi)?;
+            let out = be.slice_rows(&t, a - lo, b - lo)?;
+            drop(t);
+            // This band has read rows ≥ a − halo ≥ the pending band's start
+            // + band − halo; the pending band ends at a, and nothing later
+            // reads above a − halo, so rows before `a` may now be replaced.
+            if let Some((done, row)) = pending.take() {
+                be.write_rows(&mut z, &done, 0, row)?;
+            }
+            pending = Some((out, a));
+            a = b;
+            if a < h {
+                unit_done(self.gate, self.stage)?;
+            }
+        }
+        if let Some((done, row)) = pending {
+            be.write_rows(&mut z, &done, 0, row)?;
+        }
+        Ok(z)
+    }
+
     /// Replaces `z` band by band with `f(lo, hi, rows)`, for chains that only mix
     /// pixels within a row (no halo): each band's input is read before its
     /// rows are overwritten, so no second full-size tensor exists.
@@ -80,7 +161,11 @@ impl Bands {
             let b = (a + band).min(h);
             let out = f(a, b, be.slice_rows(&z, a, b)?)?;
             be.write_rows(&mut z, &out, 0, a)?;
+            drop(out);
             a = b;
+            if a < h {
+                unit_done(self.gate, self.stage)?;
+            }
         }
         Ok(z)
     }
@@ -90,10 +175,13 @@ impl Bands {
 ///
 /// `f(lo, hi)` computes the chain for unit rows `lo..hi` and returns a tensor
 /// of `(hi − lo)·up` rows (and the batch of `out_shape`); `lo` and `hi` are multiples of `align`
-/// (or `total`). `out_shape` is the shape of the assembled result.
+/// (or `total`). `out_shape` is the shape of the assembled result. `gate`
+/// hears of every band but the last (the caller's next boundary ends that one).
 #[allow(clippy::too_many_arguments)]
 pub fn banded<B: Backend>(
     be: &B,
+    gate: Option<&dyn UnitGate>,
+    stage: &'static str,
     out_shape: [usize; 4],
     total: usize,
     band: usize,
@@ -116,7 +204,11 @@ pub fn banded<B: Backend>(
         let crop = be.slice_rows(&t, (a - lo) * up, (b - lo) * up)?;
         drop(t);
         be.write_rows(&mut out, &crop, 0, a * up)?;
+        drop(crop);
         a = b;
+        if a < total {
+            unit_done(gate, stage)?;
+        }
     }
     Ok(out)
 }

@@ -149,7 +149,7 @@ impl<W> FeatureFusion<W> {
         be: &B,
         a: &B::Tensor,
         b: &B::Tensor,
-        bands: Bands,
+        bands: Bands<'_>,
     ) -> Result<B::Tensor> {
         let shape = be.shape(a);
         let halo = be.weight_shape(&self.gate0.weight)[2] / 2;
@@ -165,7 +165,7 @@ impl<W> FeatureFusion<W> {
         be: &B,
         a: B::Tensor,
         b: &B::Tensor,
-        bands: Bands,
+        bands: Bands<'_>,
     ) -> Result<B::Tensor> {
         if be.weight_shape(&self.gate0.weight)[2] != 1 {
             return self.forward(be, &a, b, bands);
@@ -173,6 +173,25 @@ impl<W> FeatureFusion<W> {
         let channels = be.shape(&a)[1];
         bands.map_rows_in_place(be, a, 6 * channels, |lo, hi, rows| {
             self.whole(be, &rows, &be.slice_rows(b, lo, hi)?)
+        })
+    }
+
+    /// As [`FeatureFusion::forward_into`], with `b`'s rows made on demand by
+    /// `b_rows(lo, hi)` (so `b` need not exist whole when the kernels are 1x1).
+    pub fn forward_into_rows<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        a: B::Tensor,
+        bands: Bands<'_>,
+        b_rows: impl Fn(usize, usize) -> Result<B::Tensor>,
+    ) -> Result<B::Tensor> {
+        let [_, channels, h, _] = be.shape(&a);
+        if be.weight_shape(&self.gate0.weight)[2] != 1 {
+            let b = b_rows(0, h)?;
+            return self.forward(be, &a, &b, bands);
+        }
+        bands.map_rows_in_place(be, a, 6 * channels, |lo, hi, rows| {
+            self.whole(be, &rows, &b_rows(lo, hi)?)
         })
     }
 
@@ -212,12 +231,26 @@ impl<W> ConvBlock<W> {
             p2: Conv::load(p, &x.at(2), d, d, (1, 1))?,
         })
     }
+    /// As [`ConvBlock::forward`], consuming `z`: each band's result replaces
+    /// its rows of `z` (no second full-size tensor).
+    pub fn forward_owned<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        z: B::Tensor,
+        bands: Bands<'_>,
+    ) -> Result<B::Tensor> {
+        let channels = be.shape(&z)[1];
+        bands.run_in_place(be, z, 5 * channels, 2, |z, lo, hi| {
+            self.whole(be, &be.slice_rows(z, lo, hi)?)
+        })
+    }
+
     /// In row bands (two 3x3 convolutions: halo 2).
     pub fn forward<B: Backend<Weight = W>>(
         &self,
         be: &B,
         z: &B::Tensor,
-        bands: Bands,
+        bands: Bands<'_>,
     ) -> Result<B::Tensor> {
         let shape = be.shape(z);
         bands.run(be, shape, 5 * shape[1], 2, |lo, hi| {
@@ -329,7 +362,7 @@ impl<W> RowBlock<W> {
         &self,
         be: &B,
         z: B::Tensor,
-        bands: Bands,
+        bands: Bands<'_>,
     ) -> Result<B::Tensor> {
         let channels = be.shape(&z)[1];
         bands.map_rows_in_place(be, z, 8 * channels, |_, _, rows| self.whole(be, rows))

@@ -8,12 +8,12 @@ pub mod unet;
 
 use std::time::{Duration, Instant};
 
-use band::Bands;
+use band::{Bands, UnitGate, unit_done};
 use layers::{Conv, FeatureFusion};
 use params::{LoadResult, ParamSource, Prefix, ShapeRecorder};
 use unet::{Levels, Mrt, UNet};
 
-use crate::backend::{Activation, Backend, BackendError};
+use crate::backend::{Activation, Backend, BackendError, MatchResult, RowMoments};
 
 type Result<T> = std::result::Result<T, BackendError>;
 
@@ -93,7 +93,7 @@ pub const STAGES: [&str; 7] = [
 ];
 
 /// What one forward pass is asked to do.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Default)]
 pub struct ForwardOptions<'a> {
     pub iterations: usize,
     pub allow_negative: bool,
@@ -104,6 +104,30 @@ pub struct ForwardOptions<'a> {
     pub band_floats: usize,
     /// Largest left 1/2-scale feature map held from the stem to the upsampling.
     pub hold_left_2x_floats: usize,
+    /// Rows of 1/4 scale per unit of the global matching (0: one unit).
+    pub match_band_rows: usize,
+    /// The stem's GroupNorm statistics are gathered band by band and the
+    /// pre-norm 1/2-scale features computed again for each band of the
+    /// residual convolutions, instead of holding them whole (C·H/2·W/2
+    /// floats). Same values: the statistics are reduced in one fixed order.
+    pub stem_two_pass: bool,
+    /// Hears of every work unit's end (scheduling, cancellation, planning).
+    pub gate: Option<&'a dyn UnitGate>,
+}
+
+impl std::fmt::Debug for ForwardOptions<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ForwardOptions")
+            .field("iterations", &self.iterations)
+            .field("allow_negative", &self.allow_negative)
+            .field("pinned_matches", &self.pinned_matches.len())
+            .field("band_floats", &self.band_floats)
+            .field("hold_left_2x_floats", &self.hold_left_2x_floats)
+            .field("match_band_rows", &self.match_band_rows)
+            .field("stem_two_pass", &self.stem_two_pass)
+            .field("gated", &self.gate.is_some())
+            .finish()
+    }
 }
 
 /// Default of [`ForwardOptions::hold_left_2x_floats`]: 64 Mi floats
@@ -117,6 +141,13 @@ struct StemSinks<'a, T> {
     x4: Option<(&'a mut T, usize)>,
     left_2x: Option<&'a mut T>,
     both_2x: Option<(&'a mut T, usize)>,
+}
+
+/// The left image's 1/2-scale features for the upsampling: held whole, or
+/// computed again band by band from the stem's GroupNorm statistics.
+enum Left2x<T> {
+    Whole(T),
+    Rows(RowMoments),
 }
 
 /// Full-resolution outputs, `[1, 1, H, W]` each.
@@ -350,15 +381,16 @@ impl<W> Network<W> {
     }
 }
 
-/// Times stages and forwards taps.
-struct Recorder<'a, T> {
+/// Times stages, forwards taps and marks unit boundaries.
+struct Recorder<'a, 'g, T> {
     tap: Tap<'a, T>,
+    gate: Option<&'g dyn UnitGate>,
     band_floats: usize,
     times: Vec<(&'static str, Duration)>,
     started: Instant,
 }
 
-impl<T> Recorder<'_, T> {
+impl<'g, T> Recorder<'_, 'g, T> {
     fn tap(&mut self, name: &str, t: &T) {
         if let Some(f) = self.tap.as_mut() {
             f(name, t);
@@ -367,11 +399,20 @@ impl<T> Recorder<'_, T> {
     fn recording(&self) -> bool {
         self.tap.is_some()
     }
-    fn stage_done<B: Backend<Tensor = T>>(&mut self, be: &B, name: &'static str) {
+    fn stage_done<B: Backend<Tensor = T>>(&mut self, be: &B, name: &'static str) -> Result<()> {
         be.stage_boundary(name);
         let now = Instant::now();
         self.times.push((name, now - self.started));
         self.started = now;
+        unit_done(self.gate, name)
+    }
+    fn bands(&self, stage: &'static str) -> Bands<'g> {
+        Bands {
+            floats: self.band_floats,
+            single: self.recording(),
+            gate: self.gate,
+            stage,
+        }
     }
 }
 
@@ -381,11 +422,11 @@ impl<W: Send + Sync> Network<W> {
     pub fn forward<B: Backend<Weight = W>>(
         &self,
         be: &B,
-        images: &B::Tensor,
+        images: B::Tensor,
         opts: ForwardOptions<'_>,
         tap: Tap<'_, B::Tensor>,
     ) -> Result<ForwardOutput<B::Tensor>> {
-        let [n, ch, h, w] = be.shape(images);
+        let [n, ch, h, w] = be.shape(&images);
         if n != 2 || ch != 3 || h % 32 != 0 || w % 32 != 0 || h == 0 || w == 0 {
             return Err(BackendError::Shape(format!(
                 "network input {:?}: want [2, 3, 32k, 32m]",
@@ -394,6 +435,7 @@ impl<W: Send + Sync> Network<W> {
         }
         let mut rec = Recorder {
             tap,
+            gate: opts.gate,
             band_floats: opts.band_floats.max(1),
             times: Vec::new(),
             started: Instant::now(),
@@ -405,32 +447,36 @@ impl<W: Send + Sync> Network<W> {
         // (C·H/2·W/2 floats) are not held through the 1/4-scale stages but
         // computed again for the upsampling: the peak memory sits in local
         // refinement, and this takes them out of it.
-        let [_, _, h, w] = be.shape(images);
+        let [_, _, h, w] = be.shape(&images);
         let keep_left_2x =
             rec.recording() || self.config.channels * (h / 2) * (w / 2) <= opts.hold_left_2x_floats;
-        let (x4, left_2x) = self.stem(be, images, keep_left_2x, &mut rec)?;
-        rec.stage_done(be, "features");
+        let two_pass = opts.stem_two_pass && !rec.recording();
+        let (x4, left_2x, left_moments) = self.stem(be, &images, keep_left_2x, two_pass, &mut rec)?;
+        // From here on only the left image is read (the upsampling's guide).
+        let images = {
+            let left = be.batch_item(&images, 0)?;
+            drop(images);
+            left
+        };
+        rec.stage_done(be, "features")?;
 
         // §3 pyramid and transformer.
-        let bands = Bands {
-            floats: rec.band_floats,
-            single: rec.recording(),
-        };
+        let bands = rec.bands("pyramid");
         let levels = self.pyramid.forward(be, x4, bands)?;
         rec.tap("pyramid.4x", &levels.z0);
         rec.tap("pyramid.8x", &levels.z1);
         rec.tap("pyramid.16x", &levels.z2);
         rec.tap("pyramid.32x", &levels.z3);
         let f4_left = be.batch_item(&levels.z0, 0)?;
-        rec.stage_done(be, "pyramid");
+        rec.stage_done(be, "pyramid")?;
         let mut levels: Levels<B::Tensor> = levels;
         for mrt in &self.transformer {
-            levels = mrt.forward(be, levels, bands)?;
+            levels = mrt.forward(be, levels, bands.in_stage("transformer"))?;
         }
         let t4 = levels.z0;
         drop((levels.z1, levels.z2, levels.z3));
         rec.tap("transformer.feature_tr_4x", &t4);
-        rec.stage_done(be, "transformer");
+        rec.stage_done(be, "transformer")?;
 
         // §4 global matching on layer-normed features.
         let normed = be.layer_norm(&t4, Some((&self.match_norm.0, &self.match_norm.1)))?;
@@ -441,22 +487,17 @@ impl<W: Send + Sync> Network<W> {
         drop(normed);
         rec.tap("disp_init.left_features", &feat_l);
         rec.tap("disp_init.right_features", &feat_r);
-        let (m, prob) = be.global_matching(
-            &feat_l,
-            &feat_r,
-            opts.allow_negative,
-            rec.recording(),
-            opts.pinned_matches,
-        )?;
+        let (m, prob) = self.match_rows(be, &feat_l, &feat_r, &opts, &rec)?;
         if let Some(prob) = &prob {
             rec.tap("disp_init.prob", prob);
         }
         rec.tap("disp_init.disp", &m.disparity);
         rec.tap("disp_init.conf", &m.confidence);
         rec.tap("disp_init.occ", &m.occlusion);
-        rec.stage_done(be, "global_matching");
+        rec.stage_done(be, "global_matching")?;
 
         // §5 global refinement.
+        let bands = bands.in_stage("global_refinement");
         let g = &self.global;
         let (prefix, mask) = be.global_refine_input(&m.disparity, &m.confidence)?;
         rec.tap("global.mask", &mask);
@@ -481,9 +522,10 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("global.disp_raw", &raw);
         rec.tap("global.disp", &disp);
         let (mut conf, mut occ) = (m.confidence, m.occlusion);
-        rec.stage_done(be, "global_refinement");
+        rec.stage_done(be, "global_refinement")?;
 
         // §6 local iterative refinement.
+        let bands = bands.in_stage("local_refinement");
         let fu = self.fusion.forward(be, &t4_left, &f4_left, bands)?;
         drop((t4_left, f4_left));
         rec.tap("fusion.feature0_fusion_4x", &fu);
@@ -522,8 +564,8 @@ impl<W: Send + Sync> Network<W> {
             drop((corr1, corr2));
             let x = l.unet.forward(be, x, bands)?.z0;
             // The ConvGRU: 3x1 then 1x3 convolutions, q after r: 2 rows of reach.
-            hidden = bands.run(be, [1, c, h4, w4], 6 * c, 2, |lo, hi| {
-                let mut hidden = be.slice_rows(&hidden, lo, hi)?;
+            hidden = bands.run_in_place(be, hidden, 6 * c, 2, |hidden, lo, hi| {
+                let mut hidden = be.slice_rows(hidden, lo, hi)?;
                 let x = be.slice_rows(&x, lo, hi)?;
                 for k in 0..2 {
                     let hx = be.concat(&[&hidden, &x])?;
@@ -559,19 +601,25 @@ impl<W: Send + Sync> Network<W> {
             rec.tap(&name("disp"), &step.disparity);
             rec.tap(&name("occ"), &step.occlusion);
             (disp, conf, occ) = (step.disparity, step.confidence, step.occlusion);
+            if iter + 1 < opts.iterations {
+                unit_done(rec.gate, "local_refinement")?;
+            }
         }
         drop((feat_l, feat_r, ctx));
-        rec.stage_done(be, "local_refinement");
+        rec.stage_done(be, "local_refinement")?;
 
         // §7 upsampling to full resolution.
-        let left_2x = match left_2x {
-            Some(t) => t,
-            None => self.left_2x(be, images, rec.band_floats)?,
+        // Not held: its rows are computed again where each band needs them
+        // (from the stem's statistics), or whole when there are none.
+        let left_2x = match (left_2x, left_moments) {
+            (Some(t), _) => Left2x::Whole(t),
+            (None, Some(m)) => Left2x::Rows(m),
+            (None, None) => Left2x::Whole(self.left_2x(be, &images, &rec)?),
         };
         let (disparity, confidence, occlusion) =
-            self.upsample(be, images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
+            self.upsample(be, &images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
         drop(hidden);
-        rec.stage_done(be, "upsampling");
+        rec.stage_done(be, "upsampling")?;
         // Where the device timed the stages, its times replace the host's
         // (which only measure how long recording the work took).
         let device_times = be.device_stage_times()?;
@@ -594,8 +642,9 @@ impl<W: Send + Sync> Network<W> {
         be: &B,
         images: &B::Tensor,
         keep_left_2x: bool,
-        rec: &mut Recorder<'_, B::Tensor>,
-    ) -> Result<(B::Tensor, Option<B::Tensor>)> {
+        two_pass: bool,
+        rec: &mut Recorder<'_, '_, B::Tensor>,
+    ) -> Result<(B::Tensor, Option<B::Tensor>, Option<RowMoments>)> {
         let [_, _, h, w] = be.shape(images);
         let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
         let c = self.config.channels;
@@ -611,19 +660,25 @@ impl<W: Send + Sync> Network<W> {
         } else {
             None
         };
+        let mut left_moments = None;
         for image in 0..2 {
             let mut sinks = StemSinks {
                 x4: Some((&mut x4, image)),
                 left_2x: if image == 0 { left_2x.as_mut() } else { None },
                 both_2x: both_2x.as_mut().map(|t| (t, image)),
             };
-            self.stem_image(be, images, image, rec.band_floats, single, &mut sinks)?;
+            let moments =
+                self.stem_image(be, images, image, rec, two_pass, "features", &mut sinks)?;
+            if image == 0 {
+                left_moments = moments;
+                unit_done(rec.gate, "features")?;
+            }
         }
         rec.tap("cnn.feature_4x", &x4);
         if let Some(both) = &both_2x {
             rec.tap("cnn.feature_2x", both);
         }
-        Ok((x4, left_2x))
+        Ok((x4, left_2x, left_moments))
     }
 
     /// The left image's `x2` `[1, C, H/2, W/2]`, computed again (the same
@@ -632,7 +687,7 @@ impl<W: Send + Sync> Network<W> {
         &self,
         be: &B,
         images: &B::Tensor,
-        band_floats: usize,
+        rec: &Recorder<'_, '_, B::Tensor>,
     ) -> Result<B::Tensor> {
         let [_, _, h, w] = be.shape(images);
         let mut left_2x = be.zeros([1, self.config.channels, h / 2, w / 2])?;
@@ -641,44 +696,65 @@ impl<W: Send + Sync> Network<W> {
             left_2x: Some(&mut left_2x),
             both_2x: None,
         };
-        self.stem_image(be, images, 0, band_floats, false, &mut sinks)?;
+        self.stem_image(be, images, 0, rec, false, "upsampling", &mut sinks)?;
         Ok(left_2x)
     }
 
-    /// §1 for one image, writing the requested outputs.
+    /// §1 for one image, writing the requested outputs. With `two_pass` the
+    /// pre-norm features are never whole: a first pass over bands gathers the
+    /// GroupNorm statistics, and each band of the residual convolutions
+    /// computes its pre-norm rows again.
+    #[allow(clippy::too_many_arguments)]
     fn stem_image<B: Backend<Weight = W>>(
         &self,
         be: &B,
         images: &B::Tensor,
         image: usize,
-        budget: usize,
-        single: bool,
+        rec: &Recorder<'_, '_, B::Tensor>,
+        two_pass: bool,
+        stage: &'static str,
         sinks: &mut StemSinks<'_, B::Tensor>,
-    ) -> Result<()> {
+    ) -> Result<Option<RowMoments>> {
         let s = &self.stem;
+        let (budget, single, gate) = (rec.band_floats, rec.recording(), rec.gate);
         let [_, _, h, w] = be.shape(images);
         let (h2, w2, h4) = (h / 2, w / 2, h / 4);
         let c = self.config.channels;
         let img = be.batch_item(images, image)?;
-        // Pre-norm x2 in bands of 1/2-scale rows; the 5x5/2 and 3x3 convs reach 2 rows.
-        let band = band::band_rows(64.max(c).max(32), w2, 1, h2, budget, single);
-        let pre = band::banded(be, [1, c, h2, w2], h2, band, 2, 1, 1, |lo, hi| {
-            let rows = be.slice_rows(&img, 2 * lo, 2 * hi)?;
-            let x = s.conv0_0.same(be, &rows, Activation::Gelu)?;
-            let x = s.conv0_2.same(be, &x, Activation::None)?;
-            let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
-            s.down2.same(be, &x, Activation::None)
-        })?;
-        drop(img);
-        // GroupNorm needs whole-image statistics.
-        let x2 = be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?;
+        let pre_chain = |lo: usize, hi: usize| self.pre_chain(be, &img, lo, hi);
+        let pre_rows = |a: usize, b: usize| self.pre_rows(be, &img, a, b);
+        let pre_band = band::band_rows(64.max(c).max(32), w2, 1, h2, budget, single);
+        let held = if two_pass {
+            let mut moments = RowMoments::new(c, h2, w2);
+            let mut a = 0;
+            while a < h2 {
+                let b = (a + pre_band).min(h2);
+                be.add_row_moments(&pre_rows(a, b)?, a, &mut moments)?;
+                a = b;
+                unit_done(gate, stage)?;
+            }
+            Err(moments)
+        } else {
+            let pre = band::banded(be, gate, stage, [1, c, h2, w2], h2, pre_band, 2, 1, 1, &pre_chain)?;
+            // GroupNorm needs whole-image statistics.
+            Ok(be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?)
+        };
         // conv2 (residual) and conv2_down in bands of 1/4-scale rows (halo 2).
         let band = band::band_rows(2 * c, 2 * w2, 1, h4, budget, single);
         let mut a = 0;
         while a < h4 {
             let b = (a + band).min(h4);
             let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h4));
-            let xs = be.slice_rows(&x2, 2 * lo, 2 * hi)?;
+            let xs = match &held {
+                Ok(x2) => be.slice_rows(x2, 2 * lo, 2 * hi)?,
+                Err(moments) => be.group_norm_with(
+                    pre_rows(2 * lo, 2 * hi)?,
+                    8,
+                    moments,
+                    &s.norm_w,
+                    &s.norm_b,
+                )?,
+            };
             let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
             let y = s.conv2_2.same(be, &y, Activation::None)?;
             let y = be.add(y, &xs)?;
@@ -696,8 +772,121 @@ impl<W: Send + Sync> Network<W> {
                 be.write_rows(t, &be.slice_rows(&q, a - lo, b - lo)?, *i, a)?;
             }
             a = b;
+            if a < h4 {
+                unit_done(gate, stage)?;
+            }
         }
-        Ok(())
+        Ok(held.err())
+    }
+
+    /// Pre-norm x2 of 1/2-scale rows `lo..hi` of one image `[1, 3, H, W]`
+    /// as computed from those image rows alone: the 5x5/2 and 3x3 convs
+    /// reach 2 rows, so rows within 2 of a cut that is not the border are wrong.
+    fn pre_chain<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        img: &B::Tensor,
+        lo: usize,
+        hi: usize,
+    ) -> Result<B::Tensor> {
+        let s = &self.stem;
+        let rows = be.slice_rows(img, 2 * lo, 2 * hi)?;
+        let x = s.conv0_0.same(be, &rows, Activation::Gelu)?;
+        let x = s.conv0_2.same(be, &x, Activation::None)?;
+        let x = s.down0.forward(be, &x, 2, (2, 2), Activation::Gelu)?;
+        s.down2.same(be, &x, Activation::None)
+    }
+
+    /// Exactly rows `a..b` of the pre-norm x2 of `img`.
+    fn pre_rows<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        img: &B::Tensor,
+        a: usize,
+        b: usize,
+    ) -> Result<B::Tensor> {
+        let h2 = be.shape(img)[2] / 2;
+        let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h2));
+        let t = self.pre_chain(be, img, lo, hi)?;
+        if lo == a && hi == b {
+            return Ok(t);
+        }
+        be.slice_rows(&t, a - lo, b - lo)
+    }
+
+    /// Exactly rows `a..b` of the left image's x2 (after the residual
+    /// convolutions), from the image and the stem's GroupNorm statistics.
+    fn left_2x_rows<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        img: &B::Tensor,
+        moments: &RowMoments,
+        a: usize,
+        b: usize,
+    ) -> Result<B::Tensor> {
+        let s = &self.stem;
+        let h2 = be.shape(img)[2] / 2;
+        let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h2));
+        let xs = be.group_norm_with(self.pre_rows(be, img, lo, hi)?, 8, moments, &s.norm_w, &s.norm_b)?;
+        let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
+        let y = s.conv2_2.same(be, &y, Activation::None)?;
+        let y = be.add(y, &xs)?;
+        if lo == a && hi == b {
+            return Ok(y);
+        }
+        be.slice_rows(&y, a - lo, b - lo)
+    }
+
+    /// §4 on layer-normed features, in bands of rows where nothing is
+    /// recorded or pinned: each row's matching is independent (epipolar
+    /// lines stay whole), so bands give the same maps.
+    #[allow(clippy::type_complexity)]
+    fn match_rows<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        feat_l: &B::Tensor,
+        feat_r: &B::Tensor,
+        opts: &ForwardOptions<'_>,
+        rec: &Recorder<'_, '_, B::Tensor>,
+    ) -> Result<(MatchResult<B::Tensor>, Option<B::Tensor>)> {
+        let [_, _, h4, w4] = be.shape(feat_l);
+        let rows = opts.match_band_rows;
+        if rec.recording() || !opts.pinned_matches.is_empty() || rows == 0 || rows >= h4 {
+            return be.global_matching(
+                feat_l,
+                feat_r,
+                opts.allow_negative,
+                rec.recording(),
+                opts.pinned_matches,
+            );
+        }
+        let maps = band::banded(
+            be,
+            rec.gate,
+            "global_matching",
+            [1, 3, h4, w4],
+            h4,
+            rows,
+            0,
+            1,
+            1,
+            |lo, hi| {
+                let (m, _) = be.global_matching(
+                    &be.slice_rows(feat_l, lo, hi)?,
+                    &be.slice_rows(feat_r, lo, hi)?,
+                    opts.allow_negative,
+                    false,
+                    &[],
+                )?;
+                be.concat(&[&m.disparity, &m.confidence, &m.occlusion])
+            },
+        )?;
+        let m = MatchResult {
+            disparity: be.slice_channels(&maps, 0, 1)?,
+            confidence: be.slice_channels(&maps, 1, 1)?,
+            occlusion: be.slice_channels(&maps, 2, 1)?,
+        };
+        Ok((m, None))
     }
 
     /// §7: convex ×4 upsampling, then the edge-guided full-resolution filter,
@@ -707,21 +896,29 @@ impl<W: Send + Sync> Network<W> {
         be: &B,
         images: &B::Tensor,
         hidden: &B::Tensor,
-        left_2x: B::Tensor,
+        left_2x: Left2x<B::Tensor>,
         maps: [&B::Tensor; 3],
-        rec: &mut Recorder<'_, B::Tensor>,
+        rec: &mut Recorder<'_, '_, B::Tensor>,
     ) -> Result<(B::Tensor, B::Tensor, B::Tensor)> {
+        const STAGE: &str = "upsampling";
         let u = &self.upsample;
         let [_, _, h, w] = be.shape(images);
         let (h2, w2) = (h / 2, w / 2);
+        let left_image = be.batch_item(images, 0)?;
+        let left_rows = |a: usize, b: usize| -> Result<B::Tensor> {
+            match &left_2x {
+                Left2x::Whole(t) => be.slice_rows(t, a, b),
+                Left2x::Rows(m) => self.left_2x_rows(be, &left_image, m, a, b),
+            }
+        };
         let single = rec.recording();
         let budget = rec.band_floats;
         // m4 from 1/2-scale bands (conv_y and conv_concat.0 reach 2 rows).
         let band = band::band_rows(2 * 128, w2, 2, h2, budget, single);
-        let m4 = band::banded(be, [1, 9, h, w], h2, band, 2, 2, 2, |lo, hi| {
+        let m4 = band::banded(be, rec.gate, STAGE, [1, 9, h, w], h2, band, 2, 2, 2, |lo, hi| {
             let hs = be.slice_rows(hidden, lo / 2, hi / 2)?;
             let a = u.x4.transposed(be, &hs, 2, 0, Activation::None)?;
-            let ls = be.slice_rows(&left_2x, lo, hi)?;
+            let ls = left_rows(lo, hi)?;
             let b = u.y4.same(be, &ls, Activation::None)?;
             let ab = be.concat(&[&a, &b])?;
             drop((a, b));
@@ -738,10 +935,10 @@ impl<W: Send + Sync> Network<W> {
         rec.tap("up4x.occ", &occ_up);
         rec.tap("up4x.conf", &conf_up);
         // The full-resolution filter in bands (ConvT 3x3, conv 3x3, combine: 3 rows, aligned to 2).
-        let left_image = be.batch_item(images, 0)?;
         let band = band::band_rows(2 * 48, w, 2, h, budget, single);
         let mut filter_tap: Option<B::Tensor> = None;
-        let out = band::banded(be, [1, 3, h, w], h, band, 4, 2, 1, |lo, hi| {
+        unit_done(rec.gate, STAGE)?;
+        let out = band::banded(be, rec.gate, STAGE, [1, 3, h, w], h, band, 4, 2, 1, |lo, hi| {
             let d = be.slice_rows(&disp_up, lo, hi)?;
             let o = be.slice_rows(&occ_up, lo, hi)?;
             let c = be.slice_rows(&conf_up, lo, hi)?;
@@ -755,7 +952,7 @@ impl<W: Send + Sync> Network<W> {
             )?;
             let cx = u.ctx1.transposed(
                 be,
-                &be.slice_rows(&left_2x, lo / 2, hi / 2)?,
+                &left_rows(lo / 2, hi / 2)?,
                 2,
                 0,
                 Activation::None,

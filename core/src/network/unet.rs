@@ -57,6 +57,28 @@ impl<W> Resamplers<W> {
         let up = be.upsample2(x)?;
         self.up[i].same(be, &up, Activation::None)
     }
+    /// Exactly rows `a..b` of `up(i, coarse)`, from the coarse rows they
+    /// reach: fine row r blends coarse rows ⌊r/2⌋−1..⌈r/2⌉, and the 1x1
+    /// convolution reaches no further, so one coarse row of margin (cropped)
+    /// keeps the slice's own edge clamping away from the rows kept.
+    fn up_rows<B: Backend<Weight = W>>(
+        &self,
+        be: &B,
+        i: usize,
+        coarse: &B::Tensor,
+        a: usize,
+        b: usize,
+    ) -> Result<B::Tensor> {
+        let hc = be.shape(coarse)[2];
+        let lo = (a / 2).saturating_sub(1);
+        let hi = (b.div_ceil(2) + 1).min(hc);
+        if lo == 0 && hi == hc {
+            let up = self.up(be, i, coarse)?;
+            return if 2 * hc == b - a { Ok(up) } else { be.slice_rows(&up, a, b) };
+        }
+        let up = self.up(be, i, &be.slice_rows(coarse, lo, hi)?)?;
+        be.slice_rows(&up, a - 2 * lo, b - 2 * lo)
+    }
 }
 
 /// UNet(d0, d1, d2, n_attn, pe).
@@ -104,21 +126,22 @@ impl<W> UNet<W> {
         &self,
         be: &B,
         z: B::Tensor,
-        bands: Bands,
+        bands: Bands<'_>,
     ) -> Result<Levels<B::Tensor>> {
-        let z0 = self.enc[0].forward(be, &z, bands)?;
-        drop(z);
-        let z1 = self.enc[1].forward(be, &self.resample.down(be, 0, &z0)?, bands)?;
-        let z2 = self.enc[2].forward(be, &self.resample.down(be, 1, &z1)?, bands)?;
+        let z0 = self.enc[0].forward_owned(be, z, bands)?;
+        let z1 = self.enc[1].forward_owned(be, self.resample.down(be, 0, &z0)?, bands)?;
+        let z2 = self.enc[2].forward_owned(be, self.resample.down(be, 1, &z1)?, bands)?;
         let mut z3 = self.resample.down(be, 2, &z2)?;
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
         }
+        // The upsampled coarse level is made band by band inside the fusion,
+        // so it never exists whole beside the skip tensor.
         let merge = |level: usize, skip: B::Tensor, coarse: &B::Tensor| -> Result<B::Tensor> {
-            let up = self.resample.up(be, level, coarse)?;
-            let fused = self.concat[level].forward_into(be, skip, &up, bands)?;
-            drop(up);
-            self.dec[level].forward(be, &fused, bands)
+            let fused = self.concat[level].forward_into_rows(be, skip, bands, |lo, hi| {
+                self.resample.up_rows(be, level, coarse, lo, hi)
+            })?;
+            self.dec[level].forward_owned(be, fused, bands)
         };
         let y2 = merge(2, z2, &z3)?;
         let y1 = merge(1, z1, &y2)?;
@@ -178,7 +201,7 @@ impl<W> Mrt<W> {
         &self,
         be: &B,
         z: Levels<B::Tensor>,
-        bands: Bands,
+        bands: Bands<'_>,
     ) -> Result<Levels<B::Tensor>> {
         let Levels { z0, z1, z2, z3 } = z;
         // Each level is consumed when merged, so no stale copy outlives its use.
@@ -187,9 +210,9 @@ impl<W> Mrt<W> {
             self.down_concat[level].forward_into(be, skip, &down, bands)
         };
         let up = |level: usize, skip: B::Tensor, coarse: &B::Tensor| -> Result<B::Tensor> {
-            let up = self.resample.up(be, level, coarse)?;
-            let fused = self.up_concat[level].forward_into(be, skip, &up, bands)?;
-            drop(up);
+            let fused = self.up_concat[level].forward_into_rows(be, skip, bands, |lo, hi| {
+                self.resample.up_rows(be, level, coarse, lo, hi)
+            })?;
             self.dec[level].forward(be, fused, bands)
         };
         let z0 = self.enc[0].forward(be, z0, bands)?;

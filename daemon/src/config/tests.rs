@@ -229,6 +229,10 @@ fn overrides_win() {
         log_filter: Some("debug".into()),
         housekeeping_interval_ms: Some(250),
         ipc_prefix: Some("t_1_".into()),
+        memory_budget: Some("768MiB".into()),
+        unit_target_ms: Some(50),
+        preemption: Some(false),
+        max_in_progress: Some(2),
     };
     c.apply_overrides(&o).unwrap();
     assert_eq!(
@@ -249,6 +253,10 @@ fn overrides_win() {
             log_filter: "debug".into(),
             housekeeping_interval_ms: 250,
             ipc_prefix: "t_1_".into(),
+            memory_budget: "768MiB".into(),
+            unit_target_ms: 50,
+            preemption: false,
+            max_in_progress: 2,
         }
     );
 }
@@ -283,4 +291,30 @@ fn new_is_not_valid_without_a_checkpoint() {
     let e = DaemonConfig::new("").validate().unwrap_err();
     assert_eq!(invalid_key(&e), Some("checkpoint"));
     assert!(DaemonConfig::new("m.pth").validate().is_ok());
+}
+
+#[test]
+fn scheduling_keys_parse_and_are_checked() {
+    let c = DaemonConfig::from_toml_str(
+        "checkpoint = \"m.pth\"\nmemory_budget = \"1.25GiB\"\nunit_target_ms = 100\npreemption = false\nmax_in_progress = 3\n",
+    )
+    .unwrap();
+    assert_eq!(c.memory_budget_bytes(), Some(1280 << 20));
+    assert_eq!(c.limits().max_memory_budget, Some(1280 << 20));
+    assert_eq!(c.unit_target_ms, 100);
+    assert_eq!(c.in_progress_limit(), 1, "no preemption: one at a time");
+    let d = DaemonConfig::new("m.pth");
+    assert_eq!(d.memory_budget_bytes(), None);
+    assert!(d.preemption);
+    assert_eq!(d.in_progress_limit(), 4);
+    for bad in [
+        "memory_budget = \"lots\"",
+        "memory_budget = \"10KiB\"",
+        "unit_target_ms = 0",
+        "max_in_progress = 0",
+        "max_in_progress = 17",
+    ] {
+        let text = format!("checkpoint = \"m.pth\"\n{bad}\n");
+        assert!(DaemonConfig::from_toml_str(&text).is_err(), "{bad} accepted");
+    }
 }

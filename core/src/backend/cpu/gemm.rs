@@ -95,6 +95,46 @@ impl<'a> MatMut<'a> {
 ///
 /// Panics on shape or bounds mismatch: those are programming errors of the
 /// caller inside this crate, never driven by user input.
+/// Fewest output columns sent to the kernel as they are. `gemm` takes other
+/// paths for small products (a different split of the inner dimension when
+/// both sides are ≤ 64, a direct kernel when m·n ≤ 256), which round
+/// differently; a row band of a few pixels would then not give the bits of
+/// the whole frame. Narrower products are padded to this many columns, so
+/// every column is summed the same way whatever the band.
+const MIN_COLS: usize = 65;
+
+/// `matmul` of a product with fewer than [`MIN_COLS`] columns, computed
+/// with zero columns added.
+fn matmul_padded(a: MatRef<'_>, b: MatRef<'_>, dst: MatMut<'_>, accumulate: bool, threads: usize) {
+    let (m, n, k) = (dst.rows, dst.cols, a.cols);
+    let mut bp = vec![0.0f32; k * MIN_COLS];
+    for r in 0..k {
+        for c in 0..n {
+            bp[r * MIN_COLS + c] = b.data[b.offset + r * b.row_stride + c * b.col_stride];
+        }
+    }
+    let mut dp = vec![0.0f32; m * MIN_COLS];
+    if accumulate {
+        for r in 0..m {
+            for c in 0..n {
+                dp[r * MIN_COLS + c] = dst.data[dst.offset + r * dst.row_stride + c * dst.col_stride];
+            }
+        }
+    }
+    matmul(
+        a,
+        MatRef::row_major(&bp, k, MIN_COLS),
+        MatMut::row_major(&mut dp, m, MIN_COLS),
+        accumulate,
+        threads,
+    );
+    for r in 0..m {
+        for c in 0..n {
+            dst.data[dst.offset + r * dst.row_stride + c * dst.col_stride] = dp[r * MIN_COLS + c];
+        }
+    }
+}
+
 pub fn matmul(a: MatRef<'_>, b: MatRef<'_>, dst: MatMut<'_>, accumulate: bool, threads: usize) {
     assert_eq!(a.cols, b.rows, "matmul inner dimensions");
     assert_eq!(a.rows, dst.rows, "matmul rows");
@@ -115,6 +155,9 @@ pub fn matmul(a: MatRef<'_>, b: MatRef<'_>, dst: MatMut<'_>, accumulate: bool, t
             }
         }
         return;
+    }
+    if dst.cols < MIN_COLS && dst.rows > 1 {
+        return matmul_padded(a, b, dst, accumulate, threads);
     }
     let parallelism = if threads > 1 {
         Parallelism::Rayon(threads)

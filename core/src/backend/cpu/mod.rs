@@ -9,7 +9,7 @@ mod ops;
 use rayon::prelude::*;
 
 use super::{
-    Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
+    Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult, RowMoments,
     checks,
 };
 use crate::tensor::HostTensor;
@@ -239,6 +239,42 @@ impl Backend for CpuBackend {
         b: &HostTensor,
     ) -> Result<CpuTensor, BackendError> {
         ops::group_norm(x, groups, w, b, 1e-5)
+    }
+
+    fn add_row_moments(
+        &self,
+        x: &CpuTensor,
+        row0: usize,
+        into: &mut RowMoments,
+    ) -> Result<(), BackendError> {
+        let [n, c, h, w] = x.shape;
+        checks::batch_item(0, n)?;
+        if n != 1 {
+            return Err(BackendError::Shape(format!(
+                "row moments of a batch of {n}: want 1"
+            )));
+        }
+        ops::add_row_moments(&x.data, [c, h, w], row0, into)
+    }
+
+    fn group_norm_with(
+        &self,
+        mut x: CpuTensor,
+        groups: usize,
+        moments: &RowMoments,
+        w: &HostTensor,
+        b: &HostTensor,
+    ) -> Result<CpuTensor, BackendError> {
+        checks::group_norm(x.shape, groups, w, b)?;
+        let [n, c, h, wd] = x.shape;
+        if n != 1 || moments.channels != c || moments.width != wd {
+            return Err(BackendError::Shape(format!(
+                "GroupNorm of {:?} with statistics of [{}, {}, {}]",
+                x.shape, moments.channels, moments.rows, moments.width
+            )));
+        }
+        ops::apply_group_norm(&mut x.data, [c, h, wd], groups, moments, w, b, 1e-5);
+        Ok(x)
     }
 
     fn layer_norm(

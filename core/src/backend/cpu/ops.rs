@@ -6,7 +6,7 @@ use rayon::prelude::*;
 use super::CpuTensor;
 use super::gemm::{MatMut, MatRef, matmul};
 use crate::backend::checks::{self, ConvTranspose};
-use crate::backend::{Activation, BackendError};
+use crate::backend::{Activation, BackendError, RowMoments};
 use crate::tensor::HostTensor;
 
 /// Upper bound on the im2col buffer of one band, in floats (16 MiB).
@@ -249,30 +249,71 @@ pub(crate) fn group_norm(
     eps: f64,
 ) -> Result<CpuTensor, BackendError> {
     checks::group_norm(x.shape, groups, weight, bias)?;
-    let [_, c, h, w] = x.shape;
-    let per = c / groups * h * w;
-    let cg = c / groups;
-    x.data
-        .par_chunks_mut(per)
-        .enumerate()
-        .for_each(|(idx, chunk)| {
-            let g = idx % groups;
-            let mean = chunk.iter().map(|&v| v as f64).sum::<f64>() / per as f64;
-            let var = chunk
-                .iter()
-                .map(|&v| (v as f64 - mean).powi(2))
-                .sum::<f64>()
-                / per as f64;
-            let inv = 1.0 / (var + eps).sqrt();
-            for (ci, plane) in chunk.chunks_mut(h * w).enumerate() {
-                let ch = g * cg + ci;
-                let (gw, gb) = (weight.data[ch] as f64, bias.data[ch] as f64);
-                for v in plane {
-                    *v = ((*v as f64 - mean) * inv * gw + gb) as f32;
+    let [n, c, h, w] = x.shape;
+    // Per image: the same row-by-row statistics as a frame gathered in bands,
+    // so both ways give the same values bit for bit.
+    for img in 0..n {
+        let plane = &mut x.data[img * c * h * w..(img + 1) * c * h * w];
+        let mut moments = RowMoments::new(c, h, w);
+        add_row_moments(plane, [c, h, w], 0, &mut moments)?;
+        apply_group_norm(plane, [c, h, w], groups, &moments, weight, bias, eps);
+    }
+    Ok(x)
+}
+
+/// Adds `(Σx, Σx²)` of every channel row of one image `[c, h, w]` to `into`
+/// at rows `row0..row0 + h`.
+pub(crate) fn add_row_moments(
+    data: &[f32],
+    [c, h, w]: [usize; 3],
+    row0: usize,
+    into: &mut RowMoments,
+) -> Result<(), BackendError> {
+    if into.channels != c || into.width != w || row0 + h > into.rows {
+        return Err(BackendError::Shape(format!(
+            "row moments of [{c}, {h}, {w}] at row {row0} into [{}, {}, {}]",
+            into.channels, into.rows, into.width
+        )));
+    }
+    let rows = into.rows;
+    into.sums
+        .par_chunks_mut(rows)
+        .zip(data.par_chunks(h * w))
+        .for_each(|(dst, plane)| {
+            for (y, row) in plane.chunks(w).enumerate() {
+                let (mut s, mut q) = (0.0f64, 0.0f64);
+                for &v in row {
+                    let v = v as f64;
+                    s += v;
+                    q += v * v;
                 }
+                dst[row0 + y] = [s, q];
             }
         });
-    Ok(x)
+    Ok(())
+}
+
+/// GroupNorm of one image `[c, h, w]` with statistics gathered beforehand.
+pub(crate) fn apply_group_norm(
+    data: &mut [f32],
+    [c, h, w]: [usize; 3],
+    groups: usize,
+    moments: &RowMoments,
+    weight: &HostTensor,
+    bias: &HostTensor,
+    eps: f64,
+) {
+    let stats = moments.group_stats(groups, eps);
+    let cg = c / groups.max(1);
+    data.par_chunks_mut(h * w)
+        .enumerate()
+        .for_each(|(ch, plane)| {
+            let (mean, inv) = stats[ch / cg.max(1)];
+            let (gw, gb) = (weight.data[ch] as f64, bias.data[ch] as f64);
+            for v in plane {
+                *v = ((*v as f64 - mean) * inv * gw + gb) as f32;
+            }
+        });
 }
 
 /// LayerNorm over the channels of every pixel, optionally affine.

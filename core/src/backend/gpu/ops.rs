@@ -575,7 +575,7 @@ impl Backend for GpuBackend {
             let (out_bind, out_off) = self.window(&out, img * per_image, per_image);
             if raw.len() as u64 > self.limit() || out_off != 0 || out_bind.size > self.limit() {
                 // Beyond a binding: the host builds this image.
-                let host = crate::model::host_image(view, layout);
+                let host = crate::input::host_image(view, layout);
                 let t = self.upload_slice([1, 3, hp, wp], &host)?;
                 self.copy_planes(&t, &out, 1, per_image, (0, 0), (img * per_image, 0))?;
                 continue;
