@@ -5,6 +5,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::pending_response::PendingResponse;
+use iceoryx2::port::ReceiveError;
 use iceoryx2::port::client::Client as ClientPort;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -12,14 +13,14 @@ use iceoryx2::prelude::*;
 use iceoryx2::request_mut::RequestMut;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use s2m2_schemas::{
-    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, Outputs,
-    PAYLOAD_ALIGNMENT, PixelFormat, RequestHeader, ResponseHeader, iceoryx2_config,
-    monotonic_now_ns, request_event_service_name, request_service_name,
-    response_event_service_name,
+    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, MEMORY_BUDGET_DAEMON,
+    Outputs, PAYLOAD_ALIGNMENT, PREVIEW_SCALE_AUTO, PixelFormat, RequestHeader, ResponseHeader,
+    Status, TILING_AUTO, iceoryx2_config, monotonic_now_ns, request_event_service_name,
+    request_service_name, response_event_service_name,
 };
 
 use crate::error::{ConnectError, SubmitError, WaitError};
-use crate::result::DepthResult;
+use crate::result::{Answer, DepthResult};
 
 type Svc = ipc::Service;
 type RawPending = PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
@@ -67,6 +68,17 @@ pub struct SubmitOptions {
     pub deadline: Option<Duration>,
     /// Capture time of the frame (`CLOCK_MONOTONIC` ns), 0 if unknown.
     pub capture_timestamp_ns: u64,
+    /// Working-memory budget of this request in bytes, rounded up to whole
+    /// MiB on the wire; `None` = the daemon's budget. It may not exceed the
+    /// daemon's (`budget-above-limit`); below the frame's minimum the answer
+    /// is [`WaitError::BudgetTooSmall`] with that minimum.
+    pub memory_budget: Option<u64>,
+    /// Also send an early coarse answer computed on the frame downscaled by
+    /// 2 or 4 (`Some(0)`: the daemon's default, 4); `None` = no preview. See
+    /// [`Pending::next`].
+    pub preview: Option<u8>,
+    /// Force this many bands (0 = the planner decides).
+    pub tiling: u32,
 }
 
 impl Default for SubmitOptions {
@@ -77,7 +89,30 @@ impl Default for SubmitOptions {
             allow_negative: false,
             deadline: None,
             capture_timestamp_ns: 0,
+            memory_budget: None,
+            preview: None,
+            tiling: TILING_AUTO,
         }
+    }
+}
+
+/// `memory_budget_mib` for a budget of `bytes`: whole MiB, rounded up.
+pub(crate) fn budget_mib(bytes: Option<u64>) -> Result<u32, SubmitError> {
+    let invalid = |detail: String| SubmitError::InvalidOption {
+        option: "memory_budget",
+        detail,
+    };
+    match bytes {
+        None => Ok(MEMORY_BUDGET_DAEMON),
+        Some(0) => Err(invalid(
+            "a budget of 0 bytes (use None for the daemon's budget)".into(),
+        )),
+        Some(b) => u32::try_from(b.div_ceil(1 << 20)).map_err(|_| {
+            invalid(format!(
+                "{b} bytes is more than the {} MiB a request can ask for",
+                u32::MAX
+            ))
+        }),
     }
 }
 
@@ -410,8 +445,13 @@ impl<'c> Frame<'c> {
 
     /// Applies `options` and sends the frame, then wakes the daemon.
     pub fn submit(mut self, options: &SubmitOptions) -> Result<Pending<'c>, SubmitError> {
+        let memory_budget_mib = budget_mib(options.memory_budget)?;
         {
             let h = self.request.user_header_mut();
+            h.memory_budget_mib = memory_budget_mib;
+            h.preview = u8::from(options.preview.is_some());
+            h.preview_scale = options.preview.unwrap_or(PREVIEW_SCALE_AUTO);
+            h.tiling = options.tiling;
             h.outputs = options.outputs.bits();
             h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
             h.allow_negative_disparity = u8::from(options.allow_negative);
@@ -447,18 +487,26 @@ impl<'c> Frame<'c> {
             inner,
             request_id,
             sent_at,
+            finished: Cell::new(false),
         })
     }
 }
 
 /// A submitted request. Dropping it abandons the request (the daemon skips
 /// it if it has not started).
+///
+/// A request asked for with a preview gets two answers, in this order: the
+/// preview, then the final answer. [`Pending::next`] returns each;
+/// [`Pending::wait`] and [`Pending::try_receive`] return the final one and
+/// drop the preview.
 #[derive(Debug)]
 pub struct Pending<'c> {
     client: &'c Client,
     inner: RawPending,
     request_id: u64,
     sent_at: Instant,
+    /// The final answer (or a final error) has been returned.
+    finished: Cell<bool>,
 }
 
 impl Pending<'_> {
@@ -467,33 +515,66 @@ impl Pending<'_> {
         self.request_id
     }
 
-    /// The response if it is there, without waiting.
-    pub fn try_receive(&self) -> Result<Option<DepthResult>, WaitError> {
-        match self.inner.receive() {
-            Ok(Some(r)) => DepthResult::new(r, self.sent_at.elapsed()).map(Some),
-            Ok(None) => Ok(None),
-            Err(e) => Err(WaitError::Ipc {
-                what: "receiving the response",
-                detail: dbg(e),
-            }),
+    /// The next answer if it is there, without waiting: a preview or the
+    /// final answer. After the final answer: [`WaitError::Finished`].
+    pub fn try_next(&self) -> Result<Option<Answer>, WaitError> {
+        if self.finished.get() {
+            return Err(WaitError::Finished {
+                request_id: self.request_id,
+            });
         }
+        let response = match self.inner.receive() {
+            Ok(Some(r)) => r,
+            Ok(None) => return Ok(None),
+            Err(ReceiveError::ExceedsMaxBorrows) => {
+                return Err(WaitError::ResponseHeld {
+                    request_id: self.request_id,
+                });
+            }
+            Err(e) => {
+                return Err(WaitError::Ipc {
+                    what: "receiving the response",
+                    detail: dbg(e),
+                });
+            }
+        };
+        let preview = response.user_header().status == Status::Preview as u32;
+        // Anything but a preview ends the request, an error included.
+        self.finished.set(!preview);
+        let request = self.inner.user_header();
+        let result = DepthResult::new(
+            response,
+            self.sent_at.elapsed(),
+            (request.width, request.height),
+        )?;
+        Ok(Some(if preview {
+            Answer::Preview(result)
+        } else {
+            Answer::Final(result)
+        }))
     }
 
-    /// Waits up to `timeout` for the response. Answers other than `ok` are
-    /// [`WaitError::Rejected`] with the status and reason. After a timeout the
-    /// client removes what a crashed daemon left, so that the next request
-    /// reaches a restarted one.
-    pub fn wait(&self, timeout: Duration) -> Result<DepthResult, WaitError> {
+    /// Waits up to `timeout` for the next answer: the preview, if one was
+    /// asked for and has not been returned yet, else the final answer. Final
+    /// answers other than `ok` are errors, as with [`Pending::wait`]; after
+    /// the final answer, [`WaitError::Finished`].
+    ///
+    /// A preview borrows the daemon's response memory: drop it before asking
+    /// for the final answer ([`WaitError::ResponseHeld`] otherwise, when the
+    /// daemon lends one response per request at a time). A preview not yet
+    /// received when the final answer arrives may be replaced by it, so
+    /// `next` can return the final answer first.
+    pub fn next(&self, timeout: Duration) -> Result<Answer, WaitError> {
         let deadline = Instant::now() + timeout;
         loop {
-            if let Some(r) = self.try_receive()? {
-                return Ok(r);
+            if let Some(a) = self.try_next()? {
+                return Ok(a);
             }
             if !self.inner.is_connected() {
                 // The daemon let go of the request: a response sent just before
                 // is still in the buffer; otherwise it is gone for good.
-                if let Some(r) = self.try_receive()? {
-                    return Ok(r);
+                if let Some(a) = self.try_next()? {
+                    return Ok(a);
                 }
                 let _ = self.client.node.try_cleanup_dead_nodes();
                 return Err(WaitError::Disconnected);
@@ -511,5 +592,76 @@ impl Pending<'_> {
                 });
             }
         }
+    }
+
+    /// The final answer if it is there, without waiting; a preview that has
+    /// arrived is dropped.
+    pub fn try_receive(&self) -> Result<Option<DepthResult>, WaitError> {
+        loop {
+            match self.try_next()? {
+                None => return Ok(None),
+                Some(Answer::Preview(_)) => continue,
+                Some(Answer::Final(r)) => return Ok(Some(r)),
+            }
+        }
+    }
+
+    /// Waits up to `timeout` for the final answer, dropping a preview on
+    /// the way. Answers other than `ok` are [`WaitError::Rejected`] with the
+    /// status and reason ([`WaitError::BudgetTooSmall`] with the minimum for
+    /// a budget too small). After a timeout the client removes what a crashed
+    /// daemon left, so that the next request reaches a restarted one.
+    pub fn wait(&self, timeout: Duration) -> Result<DepthResult, WaitError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.next(left) {
+                Ok(Answer::Preview(_)) => continue,
+                Ok(Answer::Final(r)) => return Ok(r),
+                Err(WaitError::Timeout(_)) => return Err(WaitError::Timeout(timeout)),
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn budgets_round_up_to_whole_mib() {
+        assert_eq!(budget_mib(None).unwrap(), MEMORY_BUDGET_DAEMON);
+        assert_eq!(budget_mib(Some(1)).unwrap(), 1);
+        assert_eq!(budget_mib(Some(1 << 20)).unwrap(), 1);
+        assert_eq!(budget_mib(Some((1 << 20) + 1)).unwrap(), 2);
+        assert_eq!(budget_mib(Some(3 << 30)).unwrap(), 3072);
+        assert_eq!(
+            budget_mib(Some(u64::from(u32::MAX) << 20)).unwrap(),
+            u32::MAX
+        );
+        for bad in [0, (u64::from(u32::MAX) << 20) + 1, u64::MAX] {
+            let e = budget_mib(Some(bad)).unwrap_err();
+            assert!(
+                matches!(
+                    e,
+                    SubmitError::InvalidOption {
+                        option: "memory_budget",
+                        ..
+                    }
+                ),
+                "{bad}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn default_options_ask_for_nothing_new() {
+        let o = SubmitOptions::default();
+        assert_eq!(
+            (o.memory_budget, o.preview, o.tiling),
+            (None, None, TILING_AUTO)
+        );
     }
 }

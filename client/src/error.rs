@@ -1,5 +1,6 @@
 //! The client's typed errors, one enum per operation.
 
+use s2m2_core::plan::fmt_bytes;
 use s2m2_schemas::{Reason, Status};
 
 /// Why [`Client::connect`](crate::Client::connect) failed.
@@ -41,6 +42,12 @@ pub enum SubmitError {
         format: &'static str,
         expected: usize,
     },
+    /// A [`SubmitOptions`](crate::SubmitOptions) field cannot be put on the wire.
+    #[error("invalid option {option}: {detail}")]
+    InvalidOption {
+        option: &'static str,
+        detail: String,
+    },
     /// The client already has as many requests outstanding as the daemon allows.
     #[error("too many requests in flight; wait for one first")]
     TooManyInFlight,
@@ -66,6 +73,25 @@ pub enum WaitError {
         status: Status,
         reason: Option<Reason>,
     },
+    /// The daemon's planner found no plan within the memory budget (the
+    /// request's or the daemon's): an `invalid-request` answer with reason
+    /// `budget-too-small`. `minimum_bytes` is the least budget this frame needs.
+    #[error(
+        "request {request_id}: the memory budget is too small; this frame needs at least {} ({minimum_bytes} bytes)",
+        fmt_bytes(*minimum_bytes)
+    )]
+    BudgetTooSmall { request_id: u64, minimum_bytes: u64 },
+    /// The request's final answer has already been returned: nothing more
+    /// comes on it.
+    #[error("request {request_id} has already had its final answer")]
+    Finished { request_id: u64 },
+    /// The previous response of this request is still held: the daemon lends
+    /// one response per request at a time, so drop a preview before waiting
+    /// for the final answer.
+    #[error(
+        "request {request_id}: a response of it is still held; drop the preview before receiving the next answer"
+    )]
+    ResponseHeld { request_id: u64 },
     /// The response does not follow the protocol (version, status, layout).
     #[error("malformed response: {0}")]
     ProtocolMismatch(String),

@@ -34,5 +34,5 @@ mod status;
 
 pub use client::{Client, ClientOptions, Frame, Pending, SubmitOptions};
 pub use error::{ConnectError, SubmitError, WaitError};
-pub use result::DepthResult;
+pub use result::{Answer, DepthResult};
 pub use status::{StatusError, read_status};

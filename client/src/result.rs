@@ -6,13 +6,45 @@ use iceoryx2::prelude::ipc;
 use iceoryx2::response::Response;
 use ndarray::ArrayView2;
 use s2m2_schemas::{
-    Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, ResponseHeader, Status, Timings,
+    Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, Reason, ResponseHeader, Status, Timings,
     response_layout,
 };
 
 use crate::error::WaitError;
 
 pub(crate) type RawResponse = Response<ipc::Service, [u8], ResponseHeader>;
+
+/// One answer of [`Pending::next`](crate::Pending::next), in the order the
+/// daemon sends them: at most one preview, then the final answer.
+#[derive(Debug)]
+pub enum Answer {
+    /// The early coarse answer (status `preview`), planes at
+    /// `ceil(width / scale) × ceil(height / scale)`; the final one follows.
+    Preview(DepthResult),
+    /// The final answer (status `ok`), planes at the request's size.
+    Final(DepthResult),
+}
+
+impl Answer {
+    /// The result, preview or final.
+    pub fn result(&self) -> &DepthResult {
+        match self {
+            Answer::Preview(r) | Answer::Final(r) => r,
+        }
+    }
+
+    /// The result, preview or final, by value.
+    pub fn into_result(self) -> DepthResult {
+        match self {
+            Answer::Preview(r) | Answer::Final(r) => r,
+        }
+    }
+
+    /// Whether this is the preview.
+    pub fn is_preview(&self) -> bool {
+        matches!(self, Answer::Preview(_))
+    }
+}
 
 /// A finished request: the header and the planes, borrowed from shared
 /// memory. Dropping it hands the chunk back to the daemon.
@@ -24,31 +56,19 @@ pub struct DepthResult {
 }
 
 impl DepthResult {
-    /// Checks the response header against its payload: every present plane
-    /// must lie inside it, be 4-byte aligned, and hold width·height values.
+    /// Checks the response header against its payload and the request: an
+    /// `ok` answer has `scale` 1 and the request's size, a `preview` has
+    /// `scale` 2 or 4 and `ceil(size / scale)`; every present plane must lie
+    /// inside the payload, be 4-byte aligned, and hold width·height values.
     pub(crate) fn new(
         response: RawResponse,
         round_trip: Duration,
+        request_size: (u32, u32),
     ) -> Result<DepthResult, WaitError> {
         let header = *response.user_header();
-        let bad = |what: String| Err(WaitError::ProtocolMismatch(what));
-        if header.magic != PROTOCOL_MAGIC || header.version != PROTOCOL_VERSION {
-            return bad(format!(
-                "magic {:#x} version {}",
-                header.magic, header.version
-            ));
-        }
-        let status = header
-            .status()
-            .map_err(|e| WaitError::ProtocolMismatch(e.to_string()))?;
-        if status != Status::Ok && status != Status::Preview {
-            return Err(WaitError::Rejected {
-                request_id: header.request_id,
-                status,
-                reason: header.reason().ok().flatten(),
-            });
-        }
+        check_header(&header, request_size)?;
         let payload = response.payload();
+        let bad = |what: String| Err(WaitError::ProtocolMismatch(what));
         let mut outputs = 0u8;
         for (plane, offset) in [
             (Plane::Disparity, header.disparity_offset),
@@ -118,6 +138,29 @@ impl DepthResult {
         self.header.height as usize
     }
 
+    /// Whether this is an early coarse answer (`preview` status); a final
+    /// one follows on the same request.
+    pub fn is_preview(&self) -> bool {
+        self.header.status == Status::Preview as u32
+    }
+
+    /// The factor the planes are downscaled by relative to the request: 1 for
+    /// the final answer, 2 or 4 for a preview (whose disparities are in its
+    /// own pixels: multiply by `scale` for full-resolution pixels).
+    pub fn scale(&self) -> u32 {
+        self.header.scale
+    }
+
+    /// The number of work units the daemon ran this pass as.
+    pub fn units(&self) -> u32 {
+        self.header.units
+    }
+
+    /// The daemon planner's predicted peak working memory of this pass, bytes.
+    pub fn memory_bytes(&self) -> u64 {
+        self.header.memory_bytes
+    }
+
     /// A plane as a slice into shared memory, `None` if it was not requested.
     pub fn plane(&self, plane: Plane) -> Option<&[f32]> {
         let offset = match plane {
@@ -134,7 +177,9 @@ impl DepthResult {
         bytemuck::try_cast_slice(bytes).ok()
     }
 
-    /// Disparity in pixels (row-major, width·height).
+    /// Disparity in pixels of this answer's planes (row-major, width·height):
+    /// full-resolution pixels for the final answer, the preview's own for a
+    /// preview.
     pub fn disparity(&self) -> Option<&[f32]> {
         self.plane(Plane::Disparity)
     }
@@ -159,5 +204,135 @@ impl DepthResult {
     pub fn payload_span(&self) -> (usize, usize) {
         let p = self.response.payload();
         (p.as_ptr() as usize, p.len())
+    }
+}
+
+/// The checks of [`DepthResult::new`] that need only the header: magic and
+/// version, a status with planes (other final statuses are errors), and the
+/// plane size and `scale` against the request's `request_size`.
+pub(crate) fn check_header(h: &ResponseHeader, request_size: (u32, u32)) -> Result<(), WaitError> {
+    let bad = |what: String| Err(WaitError::ProtocolMismatch(what));
+    if h.magic != PROTOCOL_MAGIC || h.version != PROTOCOL_VERSION {
+        return bad(format!("magic {:#x} version {}", h.magic, h.version));
+    }
+    let status = h
+        .status()
+        .map_err(|e| WaitError::ProtocolMismatch(e.to_string()))?;
+    let reason = h.reason().ok().flatten();
+    if status == Status::InvalidRequest && reason == Some(Reason::BudgetTooSmall) {
+        return Err(WaitError::BudgetTooSmall {
+            request_id: h.request_id,
+            minimum_bytes: h.memory_bytes,
+        });
+    }
+    if status != Status::Ok && status != Status::Preview {
+        return Err(WaitError::Rejected {
+            request_id: h.request_id,
+            status,
+            reason,
+        });
+    }
+    let (rw, rh) = request_size;
+    let expected = match (status, h.scale) {
+        (Status::Ok, 1) => (rw, rh),
+        (Status::Preview, s @ (2 | 4)) => (rw.div_ceil(s), rh.div_ceil(s)),
+        (_, s) => return bad(format!("{status} response with scale {s}")),
+    };
+    if (h.width, h.height) != expected {
+        return bad(format!(
+            "{status} planes of {}x{} (scale {}) for a {rw}x{rh} request, expected {}x{}",
+            h.width, h.height, h.scale, expected.0, expected.1
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn answer(status: Status, scale: u32, w: u32, h: u32) -> ResponseHeader {
+        ResponseHeader {
+            scale,
+            width: w,
+            height: h,
+            ..ResponseHeader::new(3, status)
+        }
+    }
+
+    #[test]
+    fn final_answers_have_the_request_size_and_scale_1() {
+        assert!(check_header(&answer(Status::Ok, 1, 640, 480), (640, 480)).is_ok());
+        for (scale, w, h) in [(0, 640, 480), (2, 640, 480), (1, 320, 240), (1, 640, 479)] {
+            let e = check_header(&answer(Status::Ok, scale, w, h), (640, 480)).unwrap_err();
+            assert!(matches!(e, WaitError::ProtocolMismatch(_)), "{e}");
+        }
+    }
+
+    #[test]
+    fn previews_are_the_request_size_divided_by_the_scale_rounded_up() {
+        assert!(check_header(&answer(Status::Preview, 4, 160, 120), (640, 480)).is_ok());
+        assert!(check_header(&answer(Status::Preview, 2, 371, 250), (741, 500)).is_ok());
+        assert!(check_header(&answer(Status::Preview, 4, 186, 125), (741, 500)).is_ok());
+        for (scale, w, h) in [
+            (4, 185, 125),
+            (2, 186, 125),
+            (1, 741, 500),
+            (3, 247, 167),
+            (0, 0, 0),
+        ] {
+            let e = check_header(&answer(Status::Preview, scale, w, h), (741, 500)).unwrap_err();
+            assert!(
+                matches!(e, WaitError::ProtocolMismatch(_)),
+                "{scale} {w}x{h}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn rejections_are_errors_and_a_budget_too_small_carries_the_minimum() {
+        let e =
+            check_header(&ResponseHeader::budget_too_small(9, 3 << 29), (640, 480)).unwrap_err();
+        match &e {
+            WaitError::BudgetTooSmall {
+                request_id: 9,
+                minimum_bytes,
+            } => assert_eq!(*minimum_bytes, 3 << 29),
+            other => panic!("{other:?}"),
+        }
+        let text = e.to_string();
+        assert!(
+            text.contains("1.50 GiB") && text.contains("1610612736 bytes"),
+            "{text}"
+        );
+
+        let e =
+            check_header(&ResponseHeader::rejected(4, Reason::BadOptions), (64, 48)).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                WaitError::Rejected {
+                    request_id: 4,
+                    status: Status::InvalidRequest,
+                    reason: Some(Reason::BadOptions)
+                }
+            ),
+            "{e:?}"
+        );
+        let overloaded = ResponseHeader::new(5, Status::Overloaded);
+        assert!(matches!(
+            check_header(&overloaded, (64, 48)),
+            Err(WaitError::Rejected {
+                status: Status::Overloaded,
+                ..
+            })
+        ));
+        let mut old = answer(Status::Ok, 1, 64, 48);
+        old.version = 2;
+        assert!(matches!(
+            check_header(&old, (64, 48)),
+            Err(WaitError::ProtocolMismatch(_))
+        ));
     }
 }
