@@ -1,17 +1,20 @@
 //! `s2m2 infer`: one stereo pair in, disparity/confidence/occlusion maps out.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
 use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
+use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
+use s2m2_core::plan::{PlanRequest, fmt_bytes};
 use s2m2_core::{DepthMaps, InferOptions};
 
-use s2m2_client::SubmitOptions;
+use s2m2_client::{Answer, SubmitOptions, WaitError};
 use s2m2_schemas::{PixelFormat, Stage};
 
+use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget, parse_preview_scale};
 use super::{
     BackendArgs, DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads,
     parse_timeout, size_name,
@@ -53,6 +56,23 @@ pub struct InferArgs {
     /// Run in this process instead of asking the daemon.
     #[arg(long)]
     local: bool,
+    /// Working-memory budget of the pass (e.g. 768MiB, 1.5GiB): the planner
+    /// cuts the frame into work units that fit it (default: the daemon's
+    /// budget; none with --local). The maps are the same.
+    #[arg(long, value_name = "SIZE", value_parser = parse_budget)]
+    memory_budget: Option<u64>,
+    /// Force this many bands for the 1/4-scale refinement chains.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+    bands: Option<u32>,
+    /// Also compute a coarse preview first, on the pair downscaled by
+    /// --preview-scale, and write its disparity here (.pfm or .png, in the
+    /// preview's own pixels) as soon as it is ready.
+    #[arg(long, value_name = "OUT")]
+    preview: Option<PathBuf>,
+    /// Downscale factor of the preview: 2 or 4.
+    #[arg(long, value_name = "SCALE", default_value = "4", value_parser = parse_preview_scale,
+          requires = "preview")]
+    preview_scale: usize,
     /// With --local: the backend and adapter (the daemon chooses its own).
     #[command(flatten)]
     backend: BackendArgs,
@@ -69,6 +89,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     for (path, flag) in [
         (&args.out_confidence, "--out-confidence"),
         (&args.out_occlusion, "--out-occlusion"),
+        (&args.preview, "--preview"),
     ] {
         if let Some(path) = path {
             check_map_extension(path, flag)?;
@@ -107,7 +128,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         let Some(model) = &args.model else {
             bail!("--local needs --model CKPT")
         };
-        infer_local(model, &args.backend, &left, &right, &opts)?
+        infer_local(&args, model, &left, &right, &opts)?
     } else {
         infer_daemon(&args, &left, &right, &opts)?
     };
@@ -116,13 +137,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
 }
 
 fn infer_local(
+    args: &InferArgs,
     model_path: &Path,
-    backend: &BackendArgs,
     left: &RgbImage,
     right: &RgbImage,
     opts: &InferOptions,
 ) -> anyhow::Result<DepthMaps> {
-    let (model, load_time) = load_model(model_path, backend)?;
+    let (model, load_time) = load_model(model_path, &args.backend)?;
     let config = model.config();
     eprintln!(
         "model {}: C {} N {} ({}), loaded in {:.2} s on {}",
@@ -133,9 +154,64 @@ fn infer_local(
         load_time.as_secs_f64(),
         model.describe()
     );
+    let planned = args.memory_budget.is_some() || args.bands.is_some() || args.preview.is_some();
+    let plan = if planned {
+        let backend = model.plan_backend();
+        let req = PlanRequest {
+            iterations: opts.iterations,
+            backend,
+            threads: rayon::current_num_threads(),
+            memory_budget: args.memory_budget,
+            bands: args.bands.map(|b| b as usize),
+            preview_scale: args.preview.as_ref().map(|_| args.preview_scale),
+            gflops: default_gflops(backend),
+            ..PlanRequest::new(config, left.width, left.height)
+        };
+        let plan = make_plan(&req)?;
+        eprintln!(
+            "plan: {} units, predicted peak {} (minimum {}), budget {}",
+            plan.unit_count(),
+            fmt_bytes(plan.peak_bytes()),
+            fmt_bytes(minimum_bytes(&plan)),
+            args.memory_budget.map_or("none".into(), fmt_bytes)
+        );
+        Some(plan)
+    } else {
+        None
+    };
     let started = Instant::now();
-    let maps = model.infer(left, right, opts).context("inference failed")?;
+    if let (Some((scale, pass)), Some(path)) = (
+        plan.as_ref().and_then(|p| p.preview.as_ref()),
+        &args.preview,
+    ) {
+        let small_left =
+            downscale(left.into(), *scale).context("cannot downscale the left image")?;
+        let small_right =
+            downscale(right.into(), *scale).context("cannot downscale the right image")?;
+        let mut preview_opts = *opts;
+        pass.settings.apply(&mut preview_opts);
+        let maps = model
+            .infer(&small_left, &small_right, &preview_opts)
+            .context("the preview failed")?;
+        write_preview(path, maps.width, maps.height, maps.disparity)?;
+        eprintln!(
+            "preview (1/{scale}, {}x{}) after {:.1} s",
+            maps.width,
+            maps.height,
+            started.elapsed().as_secs_f64()
+        );
+    }
+    let mut full_opts = *opts;
+    if let Some(p) = &plan {
+        p.full.settings.apply(&mut full_opts);
+    }
+    let maps = model
+        .infer(left, right, &full_opts)
+        .context("inference failed")?;
     let total = started.elapsed();
+    if args.preview.is_some() {
+        eprintln!("final after {:.1} s", total.as_secs_f64());
+    }
     eprintln!(
         "{}x{}, {} iteration(s){}",
         maps.width,
@@ -152,6 +228,19 @@ fn infer_local(
     }
     eprintln!("  {:<18} {:>9.1} ms", "total", ms(total));
     Ok(maps)
+}
+
+/// Writes a preview's disparity (in its own pixels) like the main output.
+fn write_preview(
+    path: &Path,
+    width: usize,
+    height: usize,
+    disparity: Vec<f32>,
+) -> anyhow::Result<()> {
+    let map = FloatMap::new(width, height, disparity)
+        .context("the preview has a map of the wrong size")?;
+    image_io::write_map(path, &map, Png16Kind::Disparity)
+        .with_context(|| format!("cannot write the preview {}", path.display()))
 }
 
 /// Sends the pair to the daemon and copies the planes out of shared memory
@@ -171,14 +260,51 @@ fn infer_daemon(
     let submit = SubmitOptions {
         iterations: Some(opts.iterations as u8),
         allow_negative: opts.allow_negative,
+        memory_budget: args.memory_budget,
+        preview: args.preview.as_ref().map(|_| args.preview_scale as u8),
+        tiling: args.bands.unwrap_or(0),
         ..SubmitOptions::default()
     };
     let pending = client
         .submit_copy(&left.data, &right.data, w, h, PixelFormat::Rgb8, &submit)
         .context("cannot submit the pair")?;
-    let result = pending
-        .wait(timeout)
-        .context("the daemon did not deliver a result")?;
+    let deadline = Instant::now() + timeout;
+    let mut previewed = false;
+    let result = loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let answer = match pending.next(left) {
+            Err(WaitError::Timeout(_)) => Err(WaitError::Timeout(timeout)),
+            other => other,
+        };
+        match answer.context("the daemon did not deliver a result")? {
+            Answer::Preview(p) => {
+                let Some(path) = &args.preview else {
+                    continue;
+                };
+                let disparity = p
+                    .disparity()
+                    .context("the daemon's preview lacks the disparity")?
+                    .to_vec();
+                let (pw, ph, scale, after) = (p.width(), p.height(), p.scale(), p.round_trip());
+                // Give the response back before the final answer comes.
+                drop(p);
+                write_preview(path, pw, ph, disparity)?;
+                eprintln!("preview (1/{scale}, {pw}x{ph}) after {:.1} s", secs(after));
+                previewed = true;
+            }
+            Answer::Final(r) => break r,
+        }
+    };
+    if let Some(path) = &args.preview {
+        if previewed {
+            eprintln!("final after {:.1} s", secs(result.round_trip()));
+        } else {
+            eprintln!(
+                "warning: no preview arrived before the final answer; {} not written",
+                path.display()
+            );
+        }
+    }
     let t = result.timings();
     eprintln!(
         "{}x{}, {} iteration(s), model C {} N {} on {}",
@@ -208,6 +334,13 @@ fn infer_daemon(
     line("output", t.download_ns);
     line("daemon total", t.total_ns);
     eprintln!("  {:<18} {:>9.1} ms", "round trip", ms(result.round_trip()));
+    if result.units() > 0 {
+        eprintln!(
+            "  {} work unit(s), predicted peak {}",
+            result.units(),
+            fmt_bytes(result.memory_bytes())
+        );
+    }
     let plane = |p: Option<&[f32]>| {
         p.map(<[f32]>::to_vec)
             .context("the daemon's response lacks a plane")
@@ -220,6 +353,10 @@ fn infer_daemon(
         occlusion: plane(result.occlusion())?,
         stage_times: Vec::new(),
     })
+}
+
+fn secs(d: Duration) -> f64 {
+    d.as_secs_f64()
 }
 
 fn dimension(v: usize) -> anyhow::Result<u32> {

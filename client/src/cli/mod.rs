@@ -17,6 +17,7 @@ mod eval;
 mod golden;
 mod infer;
 mod inspect;
+mod plan;
 mod service_bench;
 mod status;
 mod stream;
@@ -69,6 +70,8 @@ pub enum Command {
     Inspect(inspect::InspectArgs),
     /// Times inference on a synthetic stereo pair.
     BenchModel(bench::BenchArgs),
+    /// Plans a frame's work units within a memory budget (peak memory, units, time).
+    Plan(plan::PlanArgs),
     /// Shows the running daemon's model, limits and per-client counters.
     Status(status::StatusArgs),
     /// Replays image pairs to the daemon at a fixed frame rate, like a camera.
@@ -103,6 +106,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Eval(args) => eval::run(args),
         Command::Inspect(args) => inspect::run(args),
         Command::BenchModel(args) => bench::run(args),
+        Command::Plan(args) => plan::run(args),
         Command::Status(args) => status::run(args),
         Command::Stream(args) => stream::run(args),
         Command::Bench(args) => service_bench::run(args),
