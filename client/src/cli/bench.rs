@@ -7,9 +7,11 @@ use anyhow::{Context, bail};
 use clap::Args;
 use s2m2_core::image_io::RgbImage;
 use s2m2_core::model::MAX_ITERATIONS;
+use s2m2_core::plan::{PlanRequest, fmt_bytes};
 use s2m2_core::{AnyModel, InferOptions};
 use serde_json::json;
 
+use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget};
 use super::{
     BackendArgs, Outcome, configure_threads, emit, load_model, ms, parse_threads, size_name,
 };
@@ -40,6 +42,10 @@ pub struct BenchArgs {
     #[arg(long, value_name = "N", default_value_t = MAX_ITERATIONS as u8,
           value_parser = clap::value_parser!(u8).range(0..=MAX_ITERATIONS as i64))]
     iters: u8,
+    /// Run under the plan for this working-memory budget (e.g. 768MiB); the
+    /// report compares its predicted peak with the measured working memory.
+    #[arg(long, value_name = "SIZE", value_parser = parse_budget)]
+    memory_budget: Option<u64>,
     /// One JSON object on stdout instead of text.
     #[arg(long)]
     json: bool,
@@ -77,16 +83,28 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
     let (width, height) = args.size;
     let (left, right) = synthetic_pair(width, height)?;
     let (model, load_time) = load_model(&args.model, &args.backend)?;
-    let opts = InferOptions {
+    let rss_after_load = proc_status_bytes("VmRSS");
+    let backend = model.plan_backend();
+    let plan = make_plan(&PlanRequest {
+        iterations: usize::from(args.iters),
+        backend,
+        threads,
+        memory_budget: args.memory_budget,
+        gflops: default_gflops(backend),
+        ..PlanRequest::new(model.config(), width, height)
+    })?;
+    let mut opts = InferOptions {
         iterations: usize::from(args.iters),
         allow_negative: false,
         ..InferOptions::default()
     };
+    plan.full.settings.apply(&mut opts);
 
     for i in 0..args.warmup {
         tracing::info!("warmup {}/{}", i + 1, args.warmup);
         run_once(&model, &left, &right, &opts)?;
     }
+    let memory = WorkingMemory::start(rss_after_load);
     let mut walls = Vec::with_capacity(args.runs as usize);
     let mut stages: Vec<(&'static str, Vec<Duration>)> = Vec::new();
     for i in 0..args.runs {
@@ -100,6 +118,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
             }
         }
     }
+    let working = memory.finish();
     let median_wall = median(&mut walls);
     let min_wall = walls.iter().min().copied().unwrap_or_default();
     let stage_medians: Vec<(&str, Duration)> = stages
@@ -140,6 +159,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
                 .map(|(name, d)| json!({ "stage": name, "ms": ms(*d) }))
                 .collect::<Vec<_>>(),
             "peak_rss_mib": peak_rss,
+            "memory_budget_bytes": args.memory_budget,
+            "predicted_peak_bytes": plan.full.peak_bytes,
+            "minimum_budget_bytes": minimum_bytes(&plan),
+            "units": plan.full.units.len(),
+            "baseline_rss_bytes": working.map(|w| w.baseline),
+            "working_peak_bytes": working.map(|w| w.working),
+            "peak_reset": working.map(|w| w.reset),
         });
         outln!(out, "{report}");
     } else {
@@ -169,6 +195,34 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         match peak_rss {
             Some(mib) => outln!(out, "peak RSS    {mib:.1} MiB"),
             None => outln!(out, "peak RSS    unknown (no VmHWM in /proc/self/status)"),
+        }
+        outln!(
+            out,
+            "plan        {} units, predicted peak {} (budget {}, minimum {})",
+            plan.full.units.len(),
+            fmt_bytes(plan.full.peak_bytes),
+            args.memory_budget.map_or("none".into(), fmt_bytes),
+            fmt_bytes(minimum_bytes(&plan))
+        );
+        match working {
+            Some(w) if w.reset => outln!(
+                out,
+                "working     {} measured in the timed runs (peak RSS above the {} after loading \
+                 and warm-up)",
+                fmt_bytes(w.working),
+                fmt_bytes(w.baseline)
+            ),
+            Some(w) => outln!(
+                out,
+                "working     {} measured (peak RSS above the {} right after loading; \
+                 /proc/self/clear_refs is not writable, so the peak includes loading and warm-up)",
+                fmt_bytes(w.working),
+                fmt_bytes(w.baseline)
+            ),
+            None => outln!(
+                out,
+                "working     unknown (no VmRSS/VmHWM in /proc/self/status)"
+            ),
         }
         if let Some(mib) = device_mib {
             outln!(
@@ -245,16 +299,96 @@ fn hash(a: u64, b: u64) -> u64 {
 
 /// Peak resident set size of this process (`VmHWM`), in MiB.
 fn peak_rss_mib() -> Option<f64> {
+    proc_status_bytes("VmHWM").map(|b| b as f64 / (1u64 << 20) as f64)
+}
+
+/// A `kB` field of `/proc/self/status` (`VmRSS`, `VmHWM`), in bytes.
+fn proc_status_bytes(field: &str) -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kib: f64 = line
-        .trim_start_matches("VmHWM:")
+    parse_status_kib(&status, field).map(|kib| kib * 1024)
+}
+
+/// The value of `field:  1234 kB` in a `/proc/<pid>/status` text, in kB.
+fn parse_status_kib(status: &str, field: &str) -> Option<u64> {
+    let line = status
+        .lines()
+        .find(|l| l.split_once(':').is_some_and(|(k, _)| k == field))?;
+    line.split_once(':')?
+        .1
         .trim()
         .trim_end_matches("kB")
         .trim()
         .parse()
-        .ok()?;
-    Some(kib / 1024.0)
+        .ok()
+}
+
+/// Working memory of the timed runs: the peak resident set during them
+/// above the resident set before them.
+#[derive(Clone, Copy, Debug)]
+struct Working {
+    /// Resident set before the timed runs (after loading and warm-up when
+    /// the peak could be reset, else right after loading), bytes.
+    baseline: u64,
+    /// Peak resident set during the timed runs above `baseline`, bytes.
+    working: u64,
+    /// Whether the kernel's peak was reset before the timed runs.
+    reset: bool,
+}
+
+/// The measurement in progress.
+#[derive(Debug)]
+struct WorkingMemory {
+    baseline: Option<u64>,
+    reset: bool,
+}
+
+impl WorkingMemory {
+    /// Gives the allocator's free pages back to the system (so that memory
+    /// freed by the warm-up does not hide the runs' growth), resets the
+    /// kernel's peak RSS to the current RSS (`5` to `/proc/self/clear_refs`)
+    /// and reads the baseline. Without the reset the baseline is
+    /// `rss_after_load`.
+    fn start(rss_after_load: Option<u64>) -> Self {
+        trim_heap();
+        let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
+        if !reset {
+            tracing::warn!(
+                "/proc/self/clear_refs is not writable: working memory is measured from right after loading"
+            );
+        }
+        let baseline = if reset {
+            proc_status_bytes("VmRSS")
+        } else {
+            rss_after_load
+        };
+        Self { baseline, reset }
+    }
+
+    /// The peak since [`WorkingMemory::start`] above the baseline.
+    fn finish(self) -> Option<Working> {
+        let baseline = self.baseline?;
+        let peak = proc_status_bytes("VmHWM")?;
+        Some(Working {
+            baseline,
+            working: peak.saturating_sub(baseline),
+            reset: self.reset,
+        })
+    }
+}
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+unsafe extern "C" {
+    /// glibc: returns free memory of every arena to the system. No
+    /// preconditions.
+    safe fn malloc_trim(pad: usize) -> std::ffi::c_int;
+}
+
+/// Returns the heap's free pages to the system where the allocator can.
+fn trim_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        malloc_trim(0);
+    }
 }
 
 #[cfg(test)]
@@ -281,6 +415,18 @@ mod tests {
         assert_eq!(r.pixel(5, 3), l.pixel(5 + SHIFT, 3));
         assert_ne!(l.data, r.data);
         assert_eq!(synthetic_pair(40, 10).expect("again").0, l);
+    }
+
+    #[test]
+    fn status_fields_parse() {
+        let status = "Name:\ts2m2\nVmHWM:\t  204800 kB\nVmRSS:\t   10240 kB\nVmRSSX:\t1 kB\n";
+        assert_eq!(parse_status_kib(status, "VmHWM"), Some(204_800));
+        assert_eq!(parse_status_kib(status, "VmRSS"), Some(10_240));
+        assert_eq!(parse_status_kib(status, "VmSwap"), None);
+        assert_eq!(parse_status_kib("VmRSS: lots", "VmRSS"), None);
+        if cfg!(target_os = "linux") {
+            assert!(proc_status_bytes("VmRSS").is_some_and(|b| b > 0));
+        }
     }
 
     #[test]
