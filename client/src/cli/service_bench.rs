@@ -7,19 +7,28 @@
 //! client saw, and the transport overhead (round trip minus daemon-side time),
 //! per client and overall. `--compare-socket` also times a Unix-socket copy of
 //! the same bytes in this process, for scale.
+//!
+//! `--preview` adds the time to the preview beside the time to the final
+//! answer. `--mix 2448x2048:1,640x480:3` runs several frame sizes at once:
+//! the clients of the largest size send `--frames` frames each, the others
+//! loop their size until those are done (the parent closes their stdin), and
+//! the summary gives each size's latency and the large frames' throughput.
 
 use std::io::{Read, Write};
 use std::os::unix::net::UnixStream;
-use std::process::{Command, Stdio};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use s2m2_client::SubmitOptions;
+use s2m2_client::{Answer, SubmitOptions, WaitError};
 use s2m2_schemas::{Outputs, PixelFormat, STAGE_COUNT, Stage, response_layout};
 use serde::{Deserialize, Serialize};
 
 use super::bench::{parse_size, synthetic_pair};
+use super::plan::{parse_budget, parse_preview_scale};
 use super::{DaemonArgs, Outcome, emit, parse_timeout};
 
 #[derive(Debug, Args)]
@@ -36,8 +45,20 @@ pub struct ServiceBenchArgs {
     #[arg(long, value_name = "W", default_value_t = 2)]
     warmup: u32,
     /// Frame size, WIDTHxHEIGHT.
-    #[arg(long, value_name = "WxH", value_parser = parse_size)]
-    size: (usize, usize),
+    #[arg(long, value_name = "WxH", value_parser = parse_size,
+          required_unless_present = "mix", conflicts_with = "mix")]
+    size: Option<(usize, usize)>,
+    /// Mixed workload: SIZE:CLIENTS pairs, e.g. 2448x2048:1,640x480:3. The
+    /// largest size's clients send --frames frames each; the others loop
+    /// their size until those are done.
+    #[arg(long, value_name = "WxH:K,...", value_parser = parse_mix, conflicts_with = "clients")]
+    mix: Option<Mix>,
+    /// Ask for a preview at this downscale (2 or 4) and time it too.
+    #[arg(long, value_name = "SCALE", value_parser = parse_preview_scale)]
+    preview: Option<usize>,
+    /// Working-memory budget per request (e.g. 768MiB; default: the daemon's).
+    #[arg(long, value_name = "SIZE", value_parser = parse_budget)]
+    memory_budget: Option<u64>,
     /// Refinement iterations (default: the daemon's).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(0..=3))]
     iters: Option<u8>,
@@ -54,6 +75,74 @@ pub struct ServiceBenchArgs {
     /// Internal: run as one of the client processes.
     #[arg(long, hide = true)]
     worker: bool,
+    /// Internal (worker): send frames until stdin is closed, not --frames.
+    #[arg(long, hide = true)]
+    until_eof: bool,
+}
+
+/// One size of a mixed workload and its client count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Group {
+    width: usize,
+    height: usize,
+    clients: u32,
+}
+
+/// The groups of `--mix`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Mix(Vec<Group>);
+
+/// Parses `--mix`: comma-separated `WxH:K`, K from 1 to 64, 64 clients in all.
+fn parse_mix(s: &str) -> Result<Mix, String> {
+    let mut groups = Vec::new();
+    for part in s.split(',').map(str::trim) {
+        let (size, k) = part
+            .rsplit_once(':')
+            .ok_or_else(|| format!("{part:?} is not SIZE:CLIENTS (e.g. 640x480:3)"))?;
+        let (width, height) = parse_size(size)?;
+        let clients: u32 = k
+            .trim()
+            .parse()
+            .ok()
+            .filter(|k| (1..=64).contains(k))
+            .ok_or_else(|| format!("{k:?} in {part:?}: the client count is 1 to 64"))?;
+        groups.push(Group {
+            width,
+            height,
+            clients,
+        });
+    }
+    if groups.iter().map(|g| g.clients).sum::<u32>() > 64 {
+        return Err("more than 64 clients in all".into());
+    }
+    Ok(Mix(groups))
+}
+
+impl ServiceBenchArgs {
+    /// The groups to run: `--mix`, or `--clients` of `--size`.
+    fn groups(&self) -> anyhow::Result<Vec<Group>> {
+        match (&self.mix, self.size) {
+            (Some(Mix(groups)), _) => Ok(groups.clone()),
+            (None, Some((width, height))) => Ok(vec![Group {
+                width,
+                height,
+                clients: self.clients,
+            }]),
+            (None, None) => bail!("--size or --mix is needed"),
+        }
+    }
+}
+
+/// The index of the largest group (by pixels; the first of equals).
+fn largest(groups: &[Group]) -> usize {
+    let mut best = 0;
+    for (i, g) in groups.iter().enumerate() {
+        let b = &groups[best];
+        if g.width * g.height > b.width * b.height {
+            best = i;
+        }
+    }
+    best
 }
 
 /// One measured frame.
@@ -66,12 +155,20 @@ struct Sample {
     stages_ns: [u64; STAGE_COUNT],
     download_ns: u64,
     daemon_total_ns: u64,
+    /// From submitting to receiving the preview, when one came.
+    #[serde(default)]
+    preview_ns: Option<u64>,
 }
 
 /// What one worker reports.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct WorkerReport {
     client: String,
+    /// The frame size it sent.
+    #[serde(default)]
+    width: usize,
+    #[serde(default)]
+    height: usize,
     samples: Vec<Sample>,
     /// Requests answered with something other than ok (status name → count).
     failures: Vec<(String, u64)>,
@@ -83,77 +180,155 @@ pub fn run(args: ServiceBenchArgs) -> anyhow::Result<Outcome> {
         return worker(&args);
     }
     let exe = std::env::current_exe().context("cannot find the s2m2 executable")?;
-    let (w, h) = args.size;
+    let groups = args.groups()?;
+    let large = largest(&groups);
+    let (lw, lh) = (groups[large].width, groups[large].height);
+    // Only sizes other than the largest loop until the large ones are done.
+    let loops = |g: &Group| args.mix.is_some() && (g.width, g.height) != (lw, lh);
+    let spawn = |g: &Group| -> anyhow::Result<Child> {
+        let mut c = Command::new(&exe);
+        c.args([
+            "bench",
+            "--worker",
+            "--size",
+            &format!("{}x{}", g.width, g.height),
+        ])
+        .args([
+            "--frames",
+            &args.frames.to_string(),
+            "--warmup",
+            &args.warmup.to_string(),
+        ])
+        .args(["--timeout", &args.timeout.to_string()])
+        .args([
+            "--service",
+            &args.daemon.service,
+            "--ipc-prefix",
+            &args.daemon.ipc_prefix,
+        ]);
+        if let Some(n) = args.iters {
+            c.args(["--iters", &n.to_string()]);
+        }
+        if let Some(p) = args.preview {
+            c.args(["--preview", &p.to_string()]);
+        }
+        if let Some(b) = args.memory_budget {
+            c.args(["--memory-budget", &b.to_string()]);
+        }
+        if loops(g) {
+            c.arg("--until-eof").stdin(Stdio::piped());
+        } else {
+            c.stdin(Stdio::null());
+        }
+        c.stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .context("cannot start a client process")
+    };
     let started = Instant::now();
-    let children: Vec<_> = (0..args.clients)
-        .map(|_| {
-            let mut c = Command::new(&exe);
-            c.args(["bench", "--worker", "--size", &format!("{w}x{h}")])
-                .args([
-                    "--frames",
-                    &args.frames.to_string(),
-                    "--warmup",
-                    &args.warmup.to_string(),
-                ])
-                .args(["--timeout", &args.timeout.to_string()])
-                .args([
-                    "--service",
-                    &args.daemon.service,
-                    "--ipc-prefix",
-                    &args.daemon.ipc_prefix,
-                ]);
-            if let Some(n) = args.iters {
-                c.args(["--iters", &n.to_string()]);
+    let mut timed = Vec::new();
+    let mut looping = Vec::new();
+    for g in &groups {
+        for _ in 0..g.clients {
+            let mut child = spawn(g)?;
+            if loops(g) {
+                let stdin = child.stdin.take();
+                looping.push((child, stdin));
+            } else {
+                timed.push(child);
             }
-            c.stdout(Stdio::piped())
-                .stderr(Stdio::inherit())
-                .spawn()
-                .context("cannot start a client process")
-        })
-        .collect::<anyhow::Result<_>>()?;
+        }
+    }
     let mut reports = Vec::new();
-    for child in children {
+    let collect = |child: Child, reports: &mut Vec<WorkerReport>| -> anyhow::Result<()> {
         let out = child
             .wait_with_output()
             .context("a client process failed")?;
         if !out.status.success() {
             bail!("a client process failed ({})", out.status);
         }
-        let report: WorkerReport =
-            serde_json::from_slice(&out.stdout).context("unreadable client report")?;
-        reports.push(report);
+        reports.push(serde_json::from_slice(&out.stdout).context("unreadable client report")?);
+        Ok(())
+    };
+    for child in timed {
+        collect(child, &mut reports)?;
     }
     let wall = started.elapsed();
+    // The large frames are done: stop the looping clients.
+    let (children, stdins): (Vec<Child>, Vec<Option<ChildStdin>>) = looping.into_iter().unzip();
+    drop(stdins);
+    for child in children {
+        collect(child, &mut reports)?;
+    }
     let socket = if args.compare_socket {
-        Some(socket_round_trips(w, h, args.frames.max(10))?)
+        Some(socket_round_trips(lw, lh, args.frames.max(10))?)
     } else {
         None
     };
     if args.json {
-        emit(&format!(
-            "{}\n",
-            json_summary(&args, &reports, wall, socket.as_deref())
-        ))?;
+        let mut summary = json_summary(&args, &groups[large], &reports, wall, socket.as_deref());
+        if let Some(obj) = summary.as_object_mut() {
+            if args.preview.is_some() {
+                let all: Vec<&Sample> = reports.iter().flat_map(|r| &r.samples).collect();
+                obj.insert("preview".into(), preview_json(&all));
+            }
+            if args.mix.is_some() {
+                obj.insert("mix".into(), mix_json(&groups, large, &reports, wall));
+            }
+        }
+        emit(&format!("{summary}\n"))?;
+    } else if args.mix.is_some() {
+        emit(&mix_summary(&args, &groups, large, &reports, wall))?;
     } else {
-        emit(&text_summary(&args, &reports, wall, socket.as_deref()))?;
+        emit(&text_summary(
+            &args,
+            &groups[large],
+            &reports,
+            wall,
+            socket.as_deref(),
+        ))?;
     }
     Ok(Outcome::Success)
 }
 
 fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
-    let (w, h) = args.size;
+    let Some((w, h)) = args.size else {
+        bail!("a worker needs --size");
+    };
     let (left, right) = synthetic_pair(w, h)?;
     let client = args.daemon.connect()?;
     let timeout = parse_timeout(args.timeout)?;
     let options = SubmitOptions {
         iterations: args.iters,
+        preview: args.preview.map(|p| p as u8),
+        memory_budget: args.memory_budget,
         ..SubmitOptions::default()
     };
+    // With --until-eof: frames until the parent closes stdin.
+    let stop = Arc::new(AtomicBool::new(false));
+    if args.until_eof {
+        let stop = Arc::clone(&stop);
+        std::thread::spawn(move || {
+            let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+            stop.store(true, Ordering::Relaxed);
+        });
+    }
     let (wu, hu) = (u32::try_from(w)?, u32::try_from(h)?);
     let mut samples = Vec::new();
     let mut failures: Vec<(String, u64)> = Vec::new();
     let started = Instant::now();
-    for i in 0..args.warmup + args.frames {
+    let mut i = 0;
+    loop {
+        let more = if args.until_eof {
+            !stop.load(Ordering::Relaxed)
+        } else {
+            i < args.warmup + args.frames
+        };
+        if !more {
+            break;
+        }
+        let warmup = i < args.warmup;
+        i += 1;
         let fill = Instant::now();
         let mut frame = client.loan_frame(wu, hu, PixelFormat::Rgb8)?;
         let (l, r) = frame.images_mut();
@@ -161,9 +336,18 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
         r.copy_from_slice(&right.data);
         let fill_ns = fill.elapsed().as_nanos() as u64;
         let pending = frame.submit(&options)?;
-        match pending.wait(timeout) {
+        let deadline = Instant::now() + timeout;
+        let mut preview_ns = None;
+        let outcome = loop {
+            match pending.next(deadline.saturating_duration_since(Instant::now())) {
+                Ok(Answer::Preview(p)) => preview_ns = Some(p.round_trip().as_nanos() as u64),
+                Ok(Answer::Final(r)) => break Ok(r),
+                Err(e) => break Err(e),
+            }
+        };
+        match outcome {
             Ok(result) => {
-                if i < args.warmup {
+                if warmup {
                     continue;
                 }
                 let t = result.timings();
@@ -175,9 +359,10 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
                     stages_ns: t.stages_ns,
                     download_ns: t.download_ns,
                     daemon_total_ns: t.total_ns,
+                    preview_ns,
                 });
             }
-            Err(s2m2_client::WaitError::Rejected { status, .. }) => {
+            Err(WaitError::Rejected { status, .. }) => {
                 match failures.iter_mut().find(|(n, _)| n == status.name()) {
                     Some((_, c)) => *c += 1,
                     None => failures.push((status.name().to_owned(), 1)),
@@ -188,6 +373,8 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
     }
     let report = WorkerReport {
         client: client.name().to_owned(),
+        width: w,
+        height: h,
         samples,
         failures,
         wall_ns: started.elapsed().as_nanos() as u64,
@@ -267,18 +454,19 @@ fn table(out: &mut String, title: &str, samples: &[&Sample]) {
 
 fn text_summary(
     args: &ServiceBenchArgs,
+    group: &Group,
     reports: &[WorkerReport],
     wall: Duration,
     socket: Option<&[u64]>,
 ) -> String {
     use std::fmt::Write as _;
-    let (w, h) = args.size;
+    let (w, h) = (group.width, group.height);
     let mut out = String::new();
     let all: Vec<&Sample> = reports.iter().flat_map(|r| &r.samples).collect();
     let _ = writeln!(
         out,
         "{} client(s) x {} frame(s) of {w}x{h}: {} answered in {:.2} s, {:.2} frames/s",
-        args.clients,
+        group.clients,
         args.frames,
         all.len(),
         wall.as_secs_f64(),
@@ -303,6 +491,9 @@ fn text_summary(
         }
     }
     table(&mut out, "overall", &all);
+    if args.preview.is_some() {
+        preview_lines(&mut out, &all);
+    }
     if let Some(rtt) = socket {
         let mut v = rtt.to_vec();
         let p = percentiles(&mut v);
@@ -327,6 +518,7 @@ fn text_summary(
 
 fn json_summary(
     args: &ServiceBenchArgs,
+    group: &Group,
     reports: &[WorkerReport],
     wall: Duration,
     socket: Option<&[u64]>,
@@ -361,8 +553,8 @@ fn json_summary(
         serde_json::json!({"round_trips": rtt.len(), "p50_ns": p50, "p90_ns": p90, "p99_ns": p99, "max_ns": max})
     });
     serde_json::json!({
-        "size": [args.size.0, args.size.1],
-        "clients": args.clients,
+        "size": [group.width, group.height],
+        "clients": group.clients,
         "frames_per_client": args.frames,
         "answered": all.len(),
         "wall_s": wall.as_secs_f64(),
@@ -370,6 +562,200 @@ fn json_summary(
         "overall": stats(&all),
         "per_client": clients,
         "unix_socket": socket,
+    })
+}
+
+/// The percentiles of `values` (ns) as JSON.
+fn percentiles_json(values: &mut [u64]) -> serde_json::Value {
+    let [p50, p90, p99, max] = percentiles(values);
+    serde_json::json!({"p50_ns": p50, "p90_ns": p90, "p99_ns": p99, "max_ns": max})
+}
+
+/// Time to the preview (frames that had one) and to the final answer.
+fn preview_times(samples: &[&Sample]) -> (Vec<u64>, Vec<u64>) {
+    let previews = samples.iter().filter_map(|s| s.preview_ns).collect();
+    let finals = samples.iter().map(|s| s.round_trip_ns).collect();
+    (previews, finals)
+}
+
+fn preview_lines(out: &mut String, samples: &[&Sample]) {
+    use std::fmt::Write as _;
+    let (mut previews, mut finals) = preview_times(samples);
+    let ms = |ns: u64| ns as f64 / 1e6;
+    for (name, v) in [("to preview", &mut previews), ("to final", &mut finals)] {
+        let n = v.len();
+        let p = percentiles(v);
+        let _ = writeln!(
+            out,
+            "  {name:<20} {:>10.3} {:>10.3} {:>10.3} {:>10.3}   ({n} frames)",
+            ms(p[0]),
+            ms(p[1]),
+            ms(p[2]),
+            ms(p[3])
+        );
+    }
+    if previews.len() < samples.len() {
+        let _ = writeln!(
+            out,
+            "  {} of {} answers came without a preview",
+            samples.len() - previews.len(),
+            samples.len()
+        );
+    }
+}
+
+fn preview_json(samples: &[&Sample]) -> serde_json::Value {
+    let (mut previews, mut finals) = preview_times(samples);
+    serde_json::json!({
+        "frames_with_preview": previews.len(),
+        "frames": finals.len(),
+        "to_preview": percentiles_json(&mut previews),
+        "to_final": percentiles_json(&mut finals),
+    })
+}
+
+/// The reports of one group (its clients sent that size).
+fn group_samples<'a>(
+    g: &Group,
+    reports: &'a [WorkerReport],
+) -> (Vec<&'a WorkerReport>, Vec<&'a Sample>) {
+    let of: Vec<&WorkerReport> = reports
+        .iter()
+        .filter(|r| (r.width, r.height) == (g.width, g.height))
+        .collect();
+    let samples = of.iter().flat_map(|r| &r.samples).collect();
+    (of, samples)
+}
+
+/// Frames per second of a group: its answers over its longest client's run.
+fn group_rate(of: &[&WorkerReport], answered: usize) -> f64 {
+    let wall = of.iter().map(|r| r.wall_ns).max().unwrap_or(0) as f64 / 1e9;
+    if wall > 0.0 {
+        answered as f64 / wall
+    } else {
+        0.0
+    }
+}
+
+/// Groups of the same size are reported together.
+fn distinct(groups: &[Group]) -> Vec<Group> {
+    let mut out: Vec<Group> = Vec::new();
+    for g in groups {
+        match out
+            .iter_mut()
+            .find(|o| (o.width, o.height) == (g.width, g.height))
+        {
+            Some(o) => o.clients += g.clients,
+            None => out.push(*g),
+        }
+    }
+    out
+}
+
+fn mix_summary(
+    args: &ServiceBenchArgs,
+    groups: &[Group],
+    large: usize,
+    reports: &[WorkerReport],
+    wall: Duration,
+) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let l = &groups[large];
+    let described: Vec<String> = distinct(groups)
+        .iter()
+        .map(|g| format!("{}x{} x{}", g.width, g.height, g.clients))
+        .collect();
+    let _ = writeln!(
+        out,
+        "mixed workload: {}; the {}x{} clients sent {} frame(s) each in {:.2} s, the others looped",
+        described.join(", "),
+        l.width,
+        l.height,
+        args.frames,
+        wall.as_secs_f64()
+    );
+    let _ = writeln!(
+        out,
+        "  {:<12} {:>7} {:>9} {:>10} {:>10} {:>10}",
+        "size", "clients", "answered", "p50 ms", "p99 ms", "frames/s"
+    );
+    let ms = |ns: u64| ns as f64 / 1e6;
+    for g in distinct(groups) {
+        let (of, samples) = group_samples(&g, reports);
+        let mut rtt: Vec<u64> = samples.iter().map(|s| s.round_trip_ns).collect();
+        let p = percentiles(&mut rtt);
+        let _ = writeln!(
+            out,
+            "  {:<12} {:>7} {:>9} {:>10.1} {:>10.1} {:>10.3}",
+            format!("{}x{}", g.width, g.height),
+            g.clients,
+            samples.len(),
+            ms(p[0]),
+            ms(p[2]),
+            group_rate(&of, samples.len())
+        );
+    }
+    let (_, large_samples) = group_samples(l, reports);
+    let _ = writeln!(
+        out,
+        "large frames ({}x{}): {:.3} frames/s ({} in {:.2} s)",
+        l.width,
+        l.height,
+        large_samples.len() as f64 / wall.as_secs_f64(),
+        large_samples.len(),
+        wall.as_secs_f64()
+    );
+    for r in reports {
+        if !r.failures.is_empty() {
+            let _ = writeln!(
+                out,
+                "client {}: not answered ok: {:?}",
+                r.client, r.failures
+            );
+        }
+    }
+    for g in distinct(groups) {
+        let (_, samples) = group_samples(&g, reports);
+        table(&mut out, &format!("{}x{}", g.width, g.height), &samples);
+        if args.preview.is_some() {
+            preview_lines(&mut out, &samples);
+        }
+    }
+    out
+}
+
+fn mix_json(
+    groups: &[Group],
+    large: usize,
+    reports: &[WorkerReport],
+    wall: Duration,
+) -> serde_json::Value {
+    let l = &groups[large];
+    let sizes: Vec<_> = distinct(groups)
+        .iter()
+        .map(|g| {
+            let (of, samples) = group_samples(g, reports);
+            let mut rtt: Vec<u64> = samples.iter().map(|s| s.round_trip_ns).collect();
+            serde_json::json!({
+                "size": [g.width, g.height],
+                "clients": g.clients,
+                "answered": samples.len(),
+                "frames_per_s": group_rate(&of, samples.len()),
+                "round_trip": percentiles_json(&mut rtt),
+                "preview": preview_json(&samples),
+            })
+        })
+        .collect();
+    let (_, large_samples) = group_samples(l, reports);
+    serde_json::json!({
+        "sizes": sizes,
+        "large": {
+            "size": [l.width, l.height],
+            "answered": large_samples.len(),
+            "wall_s": wall.as_secs_f64(),
+            "frames_per_s": large_samples.len() as f64 / wall.as_secs_f64(),
+        },
     })
 }
 
@@ -405,6 +791,42 @@ fn socket_round_trips(w: usize, h: usize, n: u32) -> anyhow::Result<Vec<u64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mixes_parse() {
+        let Mix(g) = parse_mix("2448x2048:1, 640x480:3").expect("a mix");
+        assert_eq!(
+            g,
+            [
+                Group {
+                    width: 2448,
+                    height: 2048,
+                    clients: 1
+                },
+                Group {
+                    width: 640,
+                    height: 480,
+                    clients: 3
+                }
+            ]
+        );
+        assert_eq!(largest(&g), 0);
+        assert_eq!(largest(&parse_mix("64x48:2,128x96:1").expect("mix").0), 1);
+        for bad in [
+            "",
+            "640x480",
+            "640x480:0",
+            "640x480:65",
+            "640x480:x",
+            "0x4:1",
+            "640x480:40,64x48:30",
+        ] {
+            assert!(parse_mix(bad).is_err(), "{bad:?}");
+        }
+        let d = distinct(&parse_mix("64x48:2,128x96:1,64x48:3").expect("mix").0);
+        assert_eq!(d.len(), 2);
+        assert_eq!(d[0].clients, 5);
+    }
 
     #[test]
     fn nearest_rank_percentiles() {
