@@ -5,7 +5,8 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
 use clap::Args;
-use s2m2_schemas::{Counters, StatusReport};
+use s2m2_core::plan::fmt_bytes;
+use s2m2_schemas::{Counters, InProgressStatus, SchedulingStatus, StatusReport};
 
 use super::{DaemonArgs, Outcome, emit, parse_timeout};
 
@@ -49,6 +50,56 @@ fn counters_row(out: &mut String, name: &str, queued: &str, c: &Counters) {
         c.shutting_down,
         c.pending
     );
+}
+
+/// The scheduling section and the requests in progress.
+fn scheduling(out: &mut String, s: &SchedulingStatus, in_progress: &[InProgressStatus]) {
+    let _ = writeln!(
+        out,
+        "scheduling  preemption {}, unit target {:.0} ms, longest unit {:.1} ms (the most a new \
+         request waits for the engine beyond its own work), up to {} in progress",
+        if s.preemption { "on" } else { "off" },
+        s.unit_target_ms,
+        s.longest_unit_ms,
+        s.max_in_progress
+    );
+    let _ = writeln!(
+        out,
+        "memory      budget {}, {} reserved by the requests in progress",
+        s.memory_budget_bytes.map_or("none".into(), fmt_bytes),
+        fmt_bytes(s.memory_reserved_bytes)
+    );
+    let _ = writeln!(
+        out,
+        "units       {} run, {}",
+        s.units_run,
+        s.ms_per_gflop
+            .map_or("speed not measured yet".into(), |r| format!(
+                "{r:.2} ms per GFLOP measured"
+            ))
+    );
+    if in_progress.is_empty() {
+        let _ = writeln!(out, "in progress none");
+        return;
+    }
+    let _ = writeln!(
+        out,
+        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {:<9}",
+        "request", "client", "size", "units", "reserved", "preview", "state"
+    );
+    for p in in_progress {
+        let _ = writeln!(
+            out,
+            "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {:<9}",
+            p.request_id,
+            p.client,
+            format!("{}x{}", p.width, p.height),
+            format!("{}/{}", p.units_done, p.units_total),
+            fmt_bytes(p.reserved_bytes),
+            if p.preview { "yes" } else { "no" },
+            if p.running { "running" } else { "waiting" }
+        );
+    }
 }
 
 fn render(r: &StatusReport) -> String {
@@ -107,6 +158,7 @@ fn render(r: &StatusReport) -> String {
         l.max_frame_height,
         l.default_refinement_iterations
     );
+    scheduling(&mut out, &r.scheduling, &r.in_progress);
     let _ = writeln!(
         out,
         "  {:<16} {:>6} {:>9} {:>8} {:>7} {:>8} {:>7} {:>7} {:>6} {:>9} {:>9} {:>7}",
@@ -133,4 +185,60 @@ fn render(r: &StatusReport) -> String {
     let queued: u32 = r.clients.iter().map(|c| c.queued).sum();
     counters_row(&mut out, "total", &queued.to_string(), &r.totals);
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_scheduling_section_shows_budget_units_and_progress() {
+        let mut out = String::new();
+        scheduling(&mut out, &SchedulingStatus::default(), &[]);
+        assert!(
+            out.contains("preemption off") && out.contains("budget none"),
+            "{out}"
+        );
+        assert!(out.contains("in progress none"), "{out}");
+        assert!(out.contains("speed not measured yet"), "{out}");
+
+        let s = SchedulingStatus {
+            preemption: true,
+            unit_target_ms: 50.0,
+            memory_budget_bytes: Some(8 << 30),
+            memory_reserved_bytes: 3 << 30,
+            max_in_progress: 4,
+            longest_unit_ms: 61.5,
+            units_run: 17,
+            ms_per_gflop: Some(2.5),
+        };
+        let p = [InProgressStatus {
+            request_id: 9,
+            client: "c1-0".into(),
+            width: 2448,
+            height: 2048,
+            units_total: 12,
+            units_done: 5,
+            reserved_bytes: 3 << 30,
+            preview: true,
+            running: true,
+        }];
+        let mut out = String::new();
+        scheduling(&mut out, &s, &p);
+        for needle in [
+            "preemption on",
+            "unit target 50 ms",
+            "longest unit 61.5 ms",
+            "budget 8.00 GiB",
+            "3.00 GiB reserved",
+            "2448x2048",
+            "5/12",
+            "running",
+            "c1-0",
+            "17 run",
+            "2.50 ms per GFLOP",
+        ] {
+            assert!(out.contains(needle), "{needle:?} not in\n{out}");
+        }
+    }
 }
