@@ -639,3 +639,324 @@ fn backend_flags_are_checked() {
     ]));
     assert_fails_with(&out, &["no-such-adapter-xyz"]);
 }
+
+/// `s2m2 plan --json` for the tiny fixture: 1 iteration, 2 threads, `extra`.
+fn plan_json(size: &str, extra: &[&str]) -> serde_json::Value {
+    let weights = tiny_weights();
+    let mut args = vec![
+        "plan",
+        "--model",
+        path_str(&weights),
+        "--size",
+        size,
+        "--iters",
+        "1",
+        "--threads",
+        "2",
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let out = s2m2(args);
+    assert_ok(&out);
+    serde_json::from_str(stdout(&out).trim()).expect("plan --json prints JSON")
+}
+
+fn field_u64(v: &serde_json::Value, key: &str) -> u64 {
+    v[key]
+        .as_u64()
+        .unwrap_or_else(|| panic!("no integer {key} in {v}"))
+}
+
+/// The request's minimum and open (unbudgeted) peak for a frame.
+fn minimum_and_open_peak(size: &str, extra: &[&str]) -> (u64, u64) {
+    let open = plan_json(size, extra);
+    let (min, peak) = (
+        field_u64(&open, "minimum_bytes"),
+        field_u64(&open, "peak_bytes"),
+    );
+    assert!(0 < min && min <= peak, "{open}");
+    (min, peak)
+}
+
+#[test]
+fn plan_fits_the_budget_and_names_the_minimum_below_it() {
+    for (size, (w, h)) in [
+        ("64x40", (64, 40)),
+        ("320x240", (320, 240)),
+        ("741x500", (741, 500)),
+    ] {
+        let open = plan_json(size, &[]);
+        let (min, peak) = (
+            field_u64(&open, "minimum_bytes"),
+            field_u64(&open, "peak_bytes"),
+        );
+        assert!(0 < min && min <= peak, "{open}");
+        assert_eq!(
+            (field_u64(&open, "width"), field_u64(&open, "height")),
+            (w, h)
+        );
+        assert!(
+            open["memory_budget_bytes"].is_null() && open["preview"].is_null(),
+            "{open}"
+        );
+        let units = open["full"]["units"].as_array().expect("units");
+        assert_eq!(units.len() as u64, field_u64(&open, "units"), "{open}");
+        for u in units {
+            assert!(u["stage"].is_string() && u["gflop"].is_f64(), "{u}");
+            assert!(
+                u["predicted_ms"].is_f64() && u["peak_bytes"].is_u64(),
+                "{u}"
+            );
+        }
+        assert!(open["full"]["settings"]["band_floats"].is_u64(), "{open}");
+
+        for budget in [min, min + (peak - min) / 2, peak] {
+            let b = budget.to_string();
+            let p = plan_json(size, &["--memory-budget", &b]);
+            assert!(
+                field_u64(&p, "peak_bytes") <= budget,
+                "{size} under {budget}: {p}"
+            );
+            assert_eq!(field_u64(&p, "memory_budget_bytes"), budget, "{p}");
+            assert!(field_u64(&p, "units") >= field_u64(&open, "units"), "{p}");
+        }
+
+        // One byte short of the minimum: refused, naming the minimum the
+        // unbudgeted plan reports.
+        let weights = tiny_weights();
+        let short = (min - 1).to_string();
+        let out = s2m2([
+            "plan",
+            "--model",
+            path_str(&weights),
+            "--size",
+            size,
+            "--iters",
+            "1",
+            "--threads",
+            "2",
+            "--memory-budget",
+            &short,
+        ]);
+        let minimum = format!("minimum {min} bytes");
+        let readable = s2m2_core::plan::fmt_bytes(min);
+        assert_fails_with(&out, &[&minimum, &readable, size]);
+    }
+
+    // A preview pass: its own size, counted in the request's units and peak.
+    let p = plan_json("741x500", &["--preview", "4"]);
+    let preview = &p["preview"];
+    assert_eq!(field_u64(preview, "scale"), 4, "{p}");
+    assert_eq!(
+        (field_u64(preview, "width"), field_u64(preview, "height")),
+        (186, 125)
+    );
+    let units = preview["units"].as_array().map(Vec::len).unwrap_or(0)
+        + p["full"]["units"].as_array().map(Vec::len).unwrap_or(0);
+    assert_eq!(units as u64, field_u64(&p, "units"), "{p}");
+    assert!(
+        field_u64(&p, "peak_bytes") >= field_u64(preview, "peak_bytes"),
+        "{p}"
+    );
+
+    // The text form names the passes; bad values are refused.
+    let weights = tiny_weights();
+    let base = ["plan", "--model", path_str(&weights), "--size", "64x40"];
+    let out = s2m2(base.iter().copied().chain(["--preview", "2"]));
+    assert_ok(&out);
+    let text = stdout(&out);
+    for needle in ["full pass", "preview pass (1/2)", "units", "minimum"] {
+        assert!(text.contains(needle), "{needle:?} not in\n{text}");
+    }
+    let out = s2m2(base.iter().copied().chain(["--preview", "3"]));
+    assert_fails_with(&out, &["--preview", "2 or 4"]);
+    let out = s2m2(base.iter().copied().chain(["--memory-budget", "lots"]));
+    assert_fails_with(&out, &["--memory-budget", "lots"]);
+    let out = s2m2(base.iter().copied().chain(["--backend", "auto"]));
+    assert_fails_with(&out, &["--backend", "cpu or wgpu"]);
+}
+
+#[test]
+fn infer_local_under_a_budget_with_a_preview_matches_the_open_run() {
+    let dir = scratch("infer-budget");
+    let (left, right) = (dir.join("l.png"), dir.join("r.png"));
+    write_test_png(&left, 320, 240, 0);
+    write_test_png(&right, 320, 240, 5);
+    let weights = tiny_weights();
+    let infer = |extra: &[&str]| {
+        let mut args = vec![
+            "infer",
+            "--local",
+            "--backend",
+            "cpu",
+            "--model",
+            path_str(&weights),
+            "--left",
+            path_str(&left),
+            "--right",
+            path_str(&right),
+            "--iters",
+            "1",
+            "--threads",
+            "2",
+        ];
+        args.extend_from_slice(extra);
+        s2m2(args)
+    };
+    let (open, banded) = (dir.join("open.pfm"), dir.join("banded.pfm"));
+    let out = infer(&["--out-disparity", path_str(&open)]);
+    assert_ok(&out);
+
+    // A budget a third of the way from the minimum to the open peak, for
+    // the frame and its 1/4 preview: the plan must band the frame.
+    let (min, peak) = minimum_and_open_peak("320x240", &["--preview", "4"]);
+    let budget = (min + (peak - min) / 3).to_string();
+    let budgeted = plan_json("320x240", &["--preview", "4", "--memory-budget", &budget]);
+    let open_plan = plan_json("320x240", &["--preview", "4"]);
+    assert!(
+        field_u64(&budgeted, "units") > field_u64(&open_plan, "units"),
+        "the budget should cut the frame into more units: {budgeted}"
+    );
+    let preview = dir.join("preview.pfm");
+    let out = infer(&[
+        "--out-disparity",
+        path_str(&banded),
+        "--memory-budget",
+        &budget,
+        "--preview",
+        path_str(&preview),
+    ]);
+    assert_ok(&out);
+    let err = stderr(&out);
+    let units = format!("plan: {} units", field_u64(&budgeted, "units"));
+    for needle in [units.as_str(), "preview (1/4, 80x60) after", "final after"] {
+        assert!(err.contains(needle), "{needle:?} not in\n{err}");
+    }
+    assert!(
+        err.find("preview (1/4")
+            .is_some_and(|p| err.find("final after").is_some_and(|f| p < f)),
+        "the preview comes first:\n{err}"
+    );
+    let bits = |m: &FloatMap| m.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let a = image_io::read_pfm(&open).expect("read the open disparity");
+    let b = image_io::read_pfm(&banded).expect("read the banded disparity");
+    assert_eq!((b.width, b.height), (320, 240));
+    assert!(
+        bits(&a) == bits(&b),
+        "the budgeted run changed the disparity"
+    );
+    let p = image_io::read_pfm(&preview).expect("read the preview");
+    assert_eq!((p.width, p.height), (80, 60));
+    assert!(p.data.iter().all(|v| v.is_finite()), "non-finite preview");
+
+    // A 1/2 preview as 16-bit PNG, by extension.
+    let (preview_png, again) = (dir.join("preview.png"), dir.join("again.pfm"));
+    let out = infer(&[
+        "--out-disparity",
+        path_str(&again),
+        "--preview",
+        path_str(&preview_png),
+        "--preview-scale",
+        "2",
+    ]);
+    assert_ok(&out);
+    assert!(
+        stderr(&out).contains("preview (1/2, 160x120) after"),
+        "{}",
+        stderr(&out)
+    );
+    let p = image_io::read_png16(&preview_png, Png16Kind::Disparity).expect("read the png preview");
+    assert_eq!((p.width, p.height), (160, 120));
+
+    // Below the minimum: refused with the minimum, nothing written.
+    let (failed, failed_preview) = (dir.join("failed.pfm"), dir.join("failed-preview.pfm"));
+    let short = (min - 1).to_string();
+    let out = infer(&[
+        "--out-disparity",
+        path_str(&failed),
+        "--memory-budget",
+        &short,
+        "--preview",
+        path_str(&failed_preview),
+    ]);
+    let minimum = format!("minimum {min} bytes");
+    assert_fails_with(&out, &[&minimum]);
+    assert!(
+        !failed.exists() && !failed_preview.exists(),
+        "no output on failure"
+    );
+
+    // --preview-scale needs --preview; the preview needs a map extension.
+    let out = infer(&["--out-disparity", path_str(&failed), "--preview-scale", "2"]);
+    assert_fails_with(&out, &["--preview"]);
+    let out = infer(&["--out-disparity", path_str(&failed), "--preview", "p.tiff"]);
+    assert_fails_with(&out, &["--preview", ".pfm or .png"]);
+}
+
+#[test]
+fn bench_model_working_memory_stays_within_the_budget() {
+    // 640x480 needs bands below its open peak; the budget lies halfway
+    // between the minimum and that peak.
+    let (min, peak) = minimum_and_open_peak("640x480", &[]);
+    let budget = min + (peak - min) / 2;
+    let b = budget.to_string();
+    let weights = tiny_weights();
+    let out = s2m2([
+        "bench-model",
+        "--model",
+        path_str(&weights),
+        "--backend",
+        "cpu",
+        "--size",
+        "640x480",
+        "--runs",
+        "1",
+        "--warmup",
+        "1",
+        "--iters",
+        "1",
+        "--threads",
+        "2",
+        "--memory-budget",
+        &b,
+        "--json",
+    ]);
+    assert_ok(&out);
+    let report: serde_json::Value =
+        serde_json::from_str(stdout(&out).trim()).expect("bench --json prints JSON");
+    let predicted = field_u64(&report, "predicted_peak_bytes");
+    assert_eq!(
+        field_u64(&report, "memory_budget_bytes"),
+        budget,
+        "{report}"
+    );
+    assert_eq!(field_u64(&report, "minimum_budget_bytes"), min, "{report}");
+    assert!(predicted <= budget, "{report}");
+    let budgeted_plan = plan_json("640x480", &["--memory-budget", &b]);
+    assert_eq!(
+        predicted,
+        field_u64(&budgeted_plan, "peak_bytes"),
+        "{report}"
+    );
+    assert_eq!(
+        field_u64(&report, "units"),
+        field_u64(&budgeted_plan, "units"),
+        "{report}"
+    );
+    if !cfg!(target_os = "linux") {
+        return;
+    }
+    let baseline = field_u64(&report, "baseline_rss_bytes");
+    let working = field_u64(&report, "working_peak_bytes");
+    println!(
+        "640x480 under {budget} B: predicted {predicted} B, measured {working} B above {baseline} B (reset: {})",
+        report["peak_reset"]
+    );
+    assert!(baseline > 0, "{report}");
+    // The pass holds at least the network input and its output planes.
+    assert!(working >= 3 * 4 * 640 * 480, "{report}");
+    assert!(
+        working <= budget,
+        "measured {working} B above the budget {budget} B: {report}"
+    );
+}
