@@ -221,3 +221,57 @@ fn the_preview_input_is_the_downscaled_pair() {
     }
 }
 
+
+/// On wgpu (lavapipe in CI) the plans' settings keep the maps within the
+/// golden tolerance of the unbudgeted GPU run (the device sums in other
+/// orders, so bits may differ); the stem's two-pass GroupNorm is a CPU
+/// setting, and the planner never picks it for wgpu.
+#[test]
+fn on_wgpu_every_plan_stays_within_tolerance_of_the_unbudgeted_run() {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    use s2m2_core::plan::PlanBackend;
+    let backend = match GpuBackend::new(&AdapterChoice::Any) {
+        Ok(b) => b,
+        Err(e) => {
+            assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI: {e}");
+            eprintln!("skipped: {e}");
+            return;
+        }
+    };
+    let model = Model::load_with(backend, &fixture("tiny/weights.pth"), &mut |_| {}).expect("loads on wgpu");
+    let (w, h) = (97, 65);
+    let (l, r) = (textured(w, h, 7), textured(w, h, 0));
+    let reference = model
+        .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &InferOptions::default())
+        .expect("runs");
+    let base = PlanRequest {
+        backend: PlanBackend::Wgpu,
+        ..PlanRequest::new(model.config(), w, h)
+    };
+    let open = plan(&base).expect("plans");
+    let mut tried = 0;
+    for p in [
+        plan(&PlanRequest { bands: Some(3), ..base.clone() }).expect("plans"),
+        plan(&PlanRequest { memory_budget: Some(open.full.minimum_bytes), ..base.clone() }).expect("plans"),
+        plan(&PlanRequest { unit_target_ms: Some(open.full.longest_unit_ms() / 8.0), ..base.clone() }).expect("plans"),
+    ] {
+        assert!(!p.full.settings.stem_two_pass);
+        let mut opts = InferOptions::default();
+        p.full.settings.apply(&mut opts);
+        let maps = model
+            .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &opts)
+            .expect("runs");
+        let worst = maps
+            .disparity
+            .iter()
+            .zip(&reference.disparity)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        // The golden tolerance of out.disp (1e-3 px on ≥ 97 % of pixels); the
+        // same device and kernels give far less.
+        let within = maps.disparity.iter().zip(&reference.disparity).filter(|(a, b)| (*a - *b).abs() <= 1e-3).count();
+        assert!(within as f64 >= 0.97 * maps.disparity.len() as f64, "{:?}: worst {worst}", p.full.settings);
+        tried += 1;
+    }
+    assert_eq!(tried, 3);
+}

@@ -166,7 +166,7 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let config = config_from(&args)?;
+    let mut config = config_from(&args)?;
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_new(quiet_gpu_logs(&config.log_filter))?)
         .with_writer(std::io::stderr)
@@ -224,6 +224,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
 
+    if info.backend == BackendKind::Wgpu && config.preemption {
+        // The device's stage timestamps and command recording are per frame:
+        // interleaving two frames' units on one device is not supported yet.
+        tracing::info!("preemption is not available on wgpu yet: frames run whole, one at a time");
+        config.preemption = false;
+    }
     let daemon = Daemon::open(config.clone(), info.clone())?;
     eprintln!(
         "s2m2d: model {} (C {}, N {}, {} parameters) on {}; service {:?}, ipc prefix {:?}",

@@ -403,7 +403,11 @@ fn pair(w: u32, h: u32) -> (Vec<u8>, Vec<u8>) {
 /// two small ones into its one-deep lane.
 fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
     let prefix = unique_prefix(&format!("overload_{policy}"));
-    let _daemon = Daemon::start(&prefix, &["--lane-depth", "1", "--queue-policy", policy]);
+    // Whole frames one at a time, so that b's frames wait in its lane.
+    let _daemon = Daemon::start(
+        &prefix,
+        &["--lane-depth", "1", "--queue-policy", policy, "--preemption", "off"],
+    );
     let (a, b) = (client(&prefix), client(&prefix));
     let results = overload_with(&prefix, &a, &b);
     assert!(wait_until(Duration::from_secs(5), || status(&prefix)
@@ -497,7 +501,7 @@ fn overload_reject_refuses_the_new_frame() {
 #[test]
 fn sigterm_answers_every_queued_request_and_exits_zero() {
     let prefix = unique_prefix("sigterm");
-    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2"]);
+    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
     let (a, b) = (client(&prefix), client(&prefix));
     let busy = occupy_engine(&prefix, &a);
     let queued: Vec<_> = (0..2)
@@ -540,7 +544,7 @@ fn collect_lines(child: &mut std::process::Child) -> Arc<Mutex<Vec<String>>> {
 #[test]
 fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_files() {
     let prefix = unique_prefix("killclient");
-    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2"]);
+    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
     let mut peer = Command::new(PEER)
         .args(["hold", &prefix, "2"])
         .stdout(Stdio::piped())
@@ -816,7 +820,7 @@ fn cli_without_a_daemon_says_so() {
 #[test]
 fn a_request_past_its_deadline_is_answered_expired_without_computing() {
     let prefix = unique_prefix("deadline");
-    let _daemon = Daemon::start(&prefix, &[]);
+    let _daemon = Daemon::start(&prefix, &["--preemption", "off"]);
     let (a, b) = (client(&prefix), client(&prefix));
     let busy = occupy_engine(&prefix, &a);
     let hurried = SubmitOptions {
