@@ -141,7 +141,6 @@ pub(crate) fn host_image(view: ImageView<'_>, layout: &PaddedLayout) -> Vec<f32>
     padded
 }
 
-
 /// The pair's preview input: `view` downscaled by `factor` (2 or 4 in
 /// practice) to `ceil(w/f) × ceil(h/f)` packed RGB pixels, each the rounded
 /// mean of its `f × f` block (blocks at the right and bottom edges average
@@ -188,7 +187,9 @@ mod tests {
     #[test]
     fn downscale_averages_blocks_and_keeps_partial_edges() {
         // 5x3 gray ramp: value = 10·x + y.
-        let data: Vec<u8> = (0..3).flat_map(|y| (0..5).map(move |x| (10 * x + y) as u8)).collect();
+        let data: Vec<u8> = (0..3)
+            .flat_map(|y| (0..5).map(move |x| (10 * x + y) as u8))
+            .collect();
         let view = ImageView {
             width: 5,
             height: 3,
@@ -206,9 +207,21 @@ mod tests {
         assert_eq!(small.data[15..18], [42, 42, 42]);
         // BGR order is read as RGB.
         let bgr = [1u8, 2, 3, 4, 5, 6];
-        let v = ImageView { width: 2, height: 1, row_stride: 6, format: PixelOrder::Bgr, data: &bgr };
+        let v = ImageView {
+            width: 2,
+            height: 1,
+            row_stride: 6,
+            format: PixelOrder::Bgr,
+            data: &bgr,
+        };
         assert_eq!(downscale(v, 2).unwrap().data, [5, 4, 3]);
-        let bad = ImageView { width: 4, height: 4, row_stride: 4, format: PixelOrder::Gray, data: &bgr };
+        let bad = ImageView {
+            width: 4,
+            height: 4,
+            row_stride: 4,
+            format: PixelOrder::Gray,
+            data: &bgr,
+        };
         assert!(downscale(bad, 2).is_err());
     }
 }

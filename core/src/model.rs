@@ -6,12 +6,12 @@ use std::time::{Duration, Instant};
 use crate::backend::cpu::CpuBackend;
 use crate::backend::{Backend, BackendError};
 use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
-pub use crate::input::{ImageView, PixelOrder, ViewError};
 use crate::input::normalise;
+pub use crate::input::{ImageView, PixelOrder, ViewError};
 use crate::network::band::BAND_FLOATS;
+use crate::network::band::UnitGate;
 use crate::network::params::{MissingParam, ParamSource};
 use crate::network::{ForwardOptions, HOLD_LEFT_2X_FLOATS, Network, NetworkConfig, Tap};
-use crate::network::band::UnitGate;
 use crate::padding::{PaddedLayout, pad_image};
 
 /// Refinement iterations the released models are trained with.

@@ -12,7 +12,9 @@ use s2m2_core::plan::{Plan, PlanRequest, plan};
 use s2m2_core::{DepthMaps, ImageView, InferError, InferOptions, Model, OutputPlanes};
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
 fn golden_dir() -> PathBuf {
@@ -56,7 +58,15 @@ impl UnitGate for Recorder {
     }
 }
 
-fn run(model: &Model, w: usize, h: usize, l: &[u8], r: &[u8], opts: &InferOptions, gate: &dyn UnitGate) -> Result<DepthMaps, InferError> {
+fn run(
+    model: &Model,
+    w: usize,
+    h: usize,
+    l: &[u8],
+    r: &[u8],
+    opts: &InferOptions,
+    gate: &dyn UnitGate,
+) -> Result<DepthMaps, InferError> {
     let n = w * h;
     let (mut d, mut c, mut o) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let stage_times = model.infer_into_gated(
@@ -107,17 +117,28 @@ fn plans_for(model: &Model, w: usize, h: usize, iterations: usize) -> Vec<(Strin
     let (min, peak) = (open.full.minimum_bytes, open.full.peak_bytes);
     let mut out = vec![("open".to_string(), open.clone())];
     for bands in [2, 3, 5] {
-        if let Ok(p) = plan(&PlanRequest { bands: Some(bands), ..base.clone() }) {
+        if let Ok(p) = plan(&PlanRequest {
+            bands: Some(bands),
+            ..base.clone()
+        }) {
             out.push((format!("{bands} bands"), p));
         }
     }
     for budget in [min, min + (peak - min) / 3, min + 2 * (peak - min) / 3] {
-        let p = plan(&PlanRequest { memory_budget: Some(budget), ..base.clone() }).expect("fits");
+        let p = plan(&PlanRequest {
+            memory_budget: Some(budget),
+            ..base.clone()
+        })
+        .expect("fits");
         assert!(p.full.peak_bytes <= budget);
         out.push((format!("budget {budget}"), p));
     }
     let target = open.full.longest_unit_ms() / 8.0;
-    let p = plan(&PlanRequest { unit_target_ms: Some(target), ..base.clone() }).expect("plans");
+    let p = plan(&PlanRequest {
+        unit_target_ms: Some(target),
+        ..base.clone()
+    })
+    .expect("plans");
     out.push(("unit target".into(), p));
     out
 }
@@ -145,13 +166,30 @@ fn every_plan_gives_the_unbudgeted_maps_bit_for_bit() {
     for (w, h) in [(97, 65), (320, 240)] {
         let (l, r) = (textured(w, h, 7), textured(w, h, 0));
         let reference = model
-            .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &InferOptions::default())
+            .infer(
+                ImageView::rgb(w, h, &l),
+                ImageView::rgb(w, h, &r),
+                &InferOptions::default(),
+            )
             .expect("runs");
         let mut distinct = std::collections::HashSet::new();
         for (name, p) in plans_for(&model, w, h, 3) {
             distinct.insert(format!("{:?}", p.full.settings));
-            let maps = run(&model, w, h, &l, &r, &options_of(&p, 3), &Recorder::default()).expect("runs");
-            assert!(same_bits(&maps, &reference), "{w}x{h} {name}: {:?}", p.full.settings);
+            let maps = run(
+                &model,
+                w,
+                h,
+                &l,
+                &r,
+                &options_of(&p, 3),
+                &Recorder::default(),
+            )
+            .expect("runs");
+            assert!(
+                same_bits(&maps, &reference),
+                "{w}x{h} {name}: {:?}",
+                p.full.settings
+            );
         }
         // The plans really differ (bands, two-pass stem, recomputed features, matching bands).
         assert!(distinct.len() >= 4, "{w}x{h}: {distinct:?}");
@@ -166,19 +204,39 @@ fn every_golden_case_is_bit_identical_under_budgets_and_bands() {
         if dir.join("golden.safetensors").exists() {
             cases.push(dir);
         } else {
-            assert!(std::env::var_os("CI").is_none(), "golden case {name} missing in CI");
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "golden case {name} missing in CI"
+            );
             eprintln!("skipped: golden case {name} not found at {}", dir.display());
         }
     }
     for dir in cases {
-        let weights = if dir.join("weights.pth").exists() { dir.join("weights.pth") } else { fixture("tiny/weights.pth") };
+        let weights = if dir.join("weights.pth").exists() {
+            dir.join("weights.pth")
+        } else {
+            fixture("tiny/weights.pth")
+        };
         let model = Model::load(&weights).expect("loads");
         let (w, h, l, r) = case_input(&dir).expect("case input");
         let reference = model
-            .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &InferOptions::default())
+            .infer(
+                ImageView::rgb(w, h, &l),
+                ImageView::rgb(w, h, &r),
+                &InferOptions::default(),
+            )
             .expect("runs");
         for (name, p) in plans_for(&model, w, h, 3) {
-            let maps = run(&model, w, h, &l, &r, &options_of(&p, 3), &Recorder::default()).expect("runs");
+            let maps = run(
+                &model,
+                w,
+                h,
+                &l,
+                &r,
+                &options_of(&p, 3),
+                &Recorder::default(),
+            )
+            .expect("runs");
             assert!(same_bits(&maps, &reference), "{} {name}", dir.display());
         }
     }
@@ -189,15 +247,26 @@ fn a_gate_error_stops_the_pass_and_the_next_pass_runs() {
     let model = tiny();
     let (w, h) = (200, 130);
     let (l, r) = (textured(w, h, 5), textured(w, h, 0));
-    let p = plan(&PlanRequest { bands: Some(4), ..PlanRequest::new(model.config(), w, h) }).expect("plans");
+    let p = plan(&PlanRequest {
+        bands: Some(4),
+        ..PlanRequest::new(model.config(), w, h)
+    })
+    .expect("plans");
     let opts = options_of(&p, 3);
-    let stopping = Recorder { stop_after: Some(5), ..Recorder::default() };
+    let stopping = Recorder {
+        stop_after: Some(5),
+        ..Recorder::default()
+    };
     let err = run(&model, w, h, &l, &r, &opts, &stopping).expect_err("stopped");
     assert!(err.to_string().contains("stopped by the test"), "{err}");
     assert_eq!(stopping.stages.lock().expect("not poisoned").len(), 5);
     let again = run(&model, w, h, &l, &r, &opts, &Recorder::default()).expect("runs again");
     let reference = model
-        .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &InferOptions::default())
+        .infer(
+            ImageView::rgb(w, h, &l),
+            ImageView::rgb(w, h, &r),
+            &InferOptions::default(),
+        )
         .expect("runs");
     assert!(same_bits(&again, &reference));
 }
@@ -217,10 +286,12 @@ fn the_preview_input_is_the_downscaled_pair() {
                 sum += u32::from(l[3 * (y * w + x) + c]);
             }
         }
-        assert_eq!(u32::from(small.data[3 * (by * 25 + bx) + c]), (sum + 8) / 16);
+        assert_eq!(
+            u32::from(small.data[3 * (by * 25 + bx) + c]),
+            (sum + 8) / 16
+        );
     }
 }
-
 
 /// On wgpu (lavapipe in CI) the plans' settings keep the maps within the
 /// golden tolerance of the unbudgeted GPU run (the device sums in other
@@ -233,16 +304,24 @@ fn on_wgpu_every_plan_stays_within_tolerance_of_the_unbudgeted_run() {
     let backend = match GpuBackend::new(&AdapterChoice::Any) {
         Ok(b) => b,
         Err(e) => {
-            assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI: {e}");
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
             eprintln!("skipped: {e}");
             return;
         }
     };
-    let model = Model::load_with(backend, &fixture("tiny/weights.pth"), &mut |_| {}).expect("loads on wgpu");
+    let model = Model::load_with(backend, &fixture("tiny/weights.pth"), &mut |_| {})
+        .expect("loads on wgpu");
     let (w, h) = (97, 65);
     let (l, r) = (textured(w, h, 7), textured(w, h, 0));
     let reference = model
-        .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &InferOptions::default())
+        .infer(
+            ImageView::rgb(w, h, &l),
+            ImageView::rgb(w, h, &r),
+            &InferOptions::default(),
+        )
         .expect("runs");
     let base = PlanRequest {
         backend: PlanBackend::Wgpu,
@@ -251,9 +330,21 @@ fn on_wgpu_every_plan_stays_within_tolerance_of_the_unbudgeted_run() {
     let open = plan(&base).expect("plans");
     let mut tried = 0;
     for p in [
-        plan(&PlanRequest { bands: Some(3), ..base.clone() }).expect("plans"),
-        plan(&PlanRequest { memory_budget: Some(open.full.minimum_bytes), ..base.clone() }).expect("plans"),
-        plan(&PlanRequest { unit_target_ms: Some(open.full.longest_unit_ms() / 8.0), ..base.clone() }).expect("plans"),
+        plan(&PlanRequest {
+            bands: Some(3),
+            ..base.clone()
+        })
+        .expect("plans"),
+        plan(&PlanRequest {
+            memory_budget: Some(open.full.minimum_bytes),
+            ..base.clone()
+        })
+        .expect("plans"),
+        plan(&PlanRequest {
+            unit_target_ms: Some(open.full.longest_unit_ms() / 8.0),
+            ..base.clone()
+        })
+        .expect("plans"),
     ] {
         assert!(!p.full.settings.stem_two_pass);
         let mut opts = InferOptions::default();
@@ -269,8 +360,17 @@ fn on_wgpu_every_plan_stays_within_tolerance_of_the_unbudgeted_run() {
             .fold(0.0f32, f32::max);
         // The golden tolerance of out.disp (1e-3 px on ≥ 97 % of pixels); the
         // same device and kernels give far less.
-        let within = maps.disparity.iter().zip(&reference.disparity).filter(|(a, b)| (*a - *b).abs() <= 1e-3).count();
-        assert!(within as f64 >= 0.97 * maps.disparity.len() as f64, "{:?}: worst {worst}", p.full.settings);
+        let within = maps
+            .disparity
+            .iter()
+            .zip(&reference.disparity)
+            .filter(|(a, b)| (*a - *b).abs() <= 1e-3)
+            .count();
+        assert!(
+            within as f64 >= 0.97 * maps.disparity.len() as f64,
+            "{:?}: worst {worst}",
+            p.full.settings
+        );
         tried += 1;
     }
     assert_eq!(tried, 3);

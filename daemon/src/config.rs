@@ -501,7 +501,11 @@ impl DaemonConfig {
             }
         }
         check_range("unit_target_ms", self.unit_target_ms, UNIT_TARGET_MS_RANGE)?;
-        check_range("max_in_progress", self.max_in_progress, MAX_IN_PROGRESS_RANGE)?;
+        check_range(
+            "max_in_progress",
+            self.max_in_progress,
+            MAX_IN_PROGRESS_RANGE,
+        )?;
         Ok(())
     }
 

@@ -397,7 +397,10 @@ impl JobGate<'_> {
 }
 
 fn stage_slot(name: &str) -> Option<usize> {
-    Stage::ALL.iter().find(|s| s.name() == name).map(|s| s.index())
+    Stage::ALL
+        .iter()
+        .find(|s| s.name() == name)
+        .map(|s| s.index())
 }
 
 impl UnitGate for JobGate<'_> {
@@ -468,7 +471,10 @@ fn run_job<B: Backend>(
                 gate.begin_pass();
                 let r = run_pass(model, &job, Some(*scale), pass, transport_only, &gate);
                 let failed = r.is_err();
-                let _ = events.send(EngineEvent::Preview { token, result: r.clone() });
+                let _ = events.send(EngineEvent::Preview {
+                    token,
+                    result: r.clone(),
+                });
                 if failed {
                     result = r;
                 }
@@ -556,11 +562,9 @@ fn run_pass<B: Backend>(
     };
     let stage_times = model
         .infer_into_gated(left, right, &pass.options, planes, gate)
-        .map_err(|e| {
-            match gate.lock().cut {
-                Some(cut) => EngineFailure::Cut(cut),
-                None => EngineFailure::Failed(e.to_string()),
-            }
+        .map_err(|e| match gate.lock().cut {
+            Some(cut) => EngineFailure::Cut(cut),
+            None => EngineFailure::Failed(e.to_string()),
         })?;
     let clock = gate.lock();
     let mut times = EngineTimes {

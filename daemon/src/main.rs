@@ -249,12 +249,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     let (ipc, wake) = (daemon.ipc_config().clone(), daemon.wake_service());
     let units = Arc::new(UnitScheduler::new(config.preemption));
     let engine = match model {
-        AnyModel::Cpu(m) => {
-            EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?
-        }
-        AnyModel::Gpu(m) => {
-            EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?
-        }
+        AnyModel::Cpu(m) => EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?,
+        AnyModel::Gpu(m) => EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?,
     };
     let totals = daemon.serve(engine, done_rx)?;
     eprintln!(

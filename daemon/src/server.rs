@@ -27,9 +27,9 @@ use s2m2_core::backend::gpu::GpuContext;
 use s2m2_core::plan::{self, Plan, PlanBackend, PlanError, PlanRequest};
 use s2m2_schemas::{
     AdapterStatus, BackendKind, ClientStatus, Counters, FrameLayout, InProgressStatus,
-    LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION, RequestHeader,
-    ResponseHeader, ResponseLayout, SchedulingStatus, Stage, Status, StatusReport, Timings,
-    monotonic_now_ns, response_layout,
+    LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION, RequestHeader, ResponseHeader,
+    ResponseLayout, SchedulingStatus, Stage, Status, StatusReport, Timings, monotonic_now_ns,
+    response_layout,
 };
 
 use crate::config::DaemonConfig;
@@ -527,9 +527,10 @@ impl Daemon {
         for (client, _) in gone {
             self.settle(client, |c| c.abandoned += 1);
         }
-        if let Some(p) = self.parked.take_if(|p| {
-            !connected.contains(&p.client) || !p.queued.active.is_connected()
-        }) {
+        if let Some(p) = self
+            .parked
+            .take_if(|p| !connected.contains(&p.client) || !p.queued.active.is_connected())
+        {
             self.settle(p.client, |c| c.abandoned += 1);
         }
         // A request in progress whose client left stops at its next unit.
@@ -703,16 +704,16 @@ impl Daemon {
                     // Admission by prediction, once this device's speed is
                     // measured: the plan's work at the current share of the
                     // engine must end before the deadline.
-                    if q.header.deadline_ns != 0 {
-                        if let Some(rate) = engine.scheduler().ms_per_gflop() {
-                            let share = engine.scheduler().active_lanes() + 1;
-                            let gflop = plan.full.gflop()
-                                + plan.preview.as_ref().map_or(0.0, |(_, p)| p.gflop());
-                            let ms = gflop * rate * share as f64;
-                            if now.saturating_add((ms * 1e6) as u64) > q.header.deadline_ns {
-                                self.expire(client, &q);
-                                continue;
-                            }
+                    if q.header.deadline_ns != 0
+                        && let Some(rate) = engine.scheduler().ms_per_gflop()
+                    {
+                        let share = engine.scheduler().active_lanes() + 1;
+                        let gflop = plan.full.gflop()
+                            + plan.preview.as_ref().map_or(0.0, |(_, p)| p.gflop());
+                        let ms = gflop * rate * share as f64;
+                        if now.saturating_add((ms * 1e6) as u64) > q.header.deadline_ns {
+                            self.expire(client, &q);
+                            continue;
                         }
                     }
                     (client, q, plan)
@@ -722,7 +723,11 @@ impl Daemon {
                 let reserved: u64 = self.in_flight.values().map(|f| f.reserved_bytes).sum();
                 if reserved + plan.peak_bytes() > budget && !self.in_flight.is_empty() {
                     // Waits for the memory the requests in progress hold.
-                    self.parked = Some(Parked { client, queued: q, plan });
+                    self.parked = Some(Parked {
+                        client,
+                        queued: q,
+                        plan,
+                    });
                     return;
                 }
             }
@@ -774,7 +779,10 @@ impl Daemon {
             memory_budget: budget,
             bands: opts.tiling_strips.map(|n| n as usize),
             preview_scale: opts.preview.then_some(opts.preview_scale as usize),
-            unit_target_ms: self.config.preemption.then_some(f64::from(self.config.unit_target_ms)),
+            unit_target_ms: self
+                .config
+                .preemption
+                .then_some(f64::from(self.config.unit_target_ms)),
             gflops,
             ..PlanRequest::new(config, frame.width as usize, frame.height as usize)
         })
@@ -865,16 +873,17 @@ impl Daemon {
             allow_negative: opts.allow_negative_disparity,
             ..InferOptions::default()
         };
-        let pass_job = |output: SharedOutput, layout: ResponseLayout, pass: &s2m2_core::plan::PassPlan| {
-            let mut options = base;
-            pass.settings.apply(&mut options);
-            PassJob {
-                output,
-                layout,
-                options,
-                unit_gflop: pass.units.iter().map(|u| u.gflop).collect(),
-            }
-        };
+        let pass_job =
+            |output: SharedOutput, layout: ResponseLayout, pass: &s2m2_core::plan::PassPlan| {
+                let mut options = base;
+                pass.settings.apply(&mut options);
+                PassJob {
+                    output,
+                    layout,
+                    options,
+                    unit_gflop: pass.units.iter().map(|u| u.gflop).collect(),
+                }
+            };
         let preview = match (&plan.preview, preview_loan.as_mut(), &preview_layout) {
             (Some((scale, pv)), Some(loan), Some((l, _))) => {
                 // SAFETY: as above.
@@ -1029,7 +1038,11 @@ impl Daemon {
                         Status::ShuttingDown
                     }
                 };
-                self.answer(&active, client, ResponseHeader::new(header.request_id, status));
+                self.answer(
+                    &active,
+                    client,
+                    ResponseHeader::new(header.request_id, status),
+                );
             }
             Err(EngineFailure::Failed(e)) => {
                 tracing::error!(request = header.request_id, "engine error: {e}");

@@ -161,14 +161,20 @@ impl UnitScheduler {
         let ms = spent.as_secs_f64() * 1e3;
         s.longest_unit = s.longest_unit.max(spent);
         s.units_run += 1;
-        let (lane, gflop, deadline_ns, remaining) = match s.entries.iter_mut().find(|e| e.token == token) {
-            Some(e) => {
-                e.units_done += 1;
-                let g = e.remaining_gflop.pop_front().unwrap_or(0.0);
-                (Some(e.lane), g, e.deadline_ns, e.remaining_gflop.iter().sum::<f64>())
-            }
-            None => (None, 0.0, 0, 0.0),
-        };
+        let (lane, gflop, deadline_ns, remaining) =
+            match s.entries.iter_mut().find(|e| e.token == token) {
+                Some(e) => {
+                    e.units_done += 1;
+                    let g = e.remaining_gflop.pop_front().unwrap_or(0.0);
+                    (
+                        Some(e.lane),
+                        g,
+                        e.deadline_ns,
+                        e.remaining_gflop.iter().sum::<f64>(),
+                    )
+                }
+                None => (None, 0.0, 0, 0.0),
+            };
         // Units too small to time well say little about the device's speed.
         if gflop > 0.05 {
             let sample = ms / gflop;
@@ -180,14 +186,12 @@ impl UnitScheduler {
         if let Some(l) = lane {
             *s.lane_ms.entry(l).or_insert(0.0) += ms;
         }
-        if deadline_ns != 0 {
-            if let Some(rate) = s.ms_per_gflop {
-                let finish = monotonic_now_ns().saturating_add((remaining * rate * 1e6) as u64);
-                if finish > deadline_ns {
-                    if let Some(e) = s.entries.iter_mut().find(|e| e.token == token) {
-                        e.cut.get_or_insert(Cut::Expired);
-                    }
-                }
+        if let Some(rate) = s.ms_per_gflop.filter(|_| deadline_ns != 0) {
+            let finish = monotonic_now_ns().saturating_add((remaining * rate * 1e6) as u64);
+            if finish > deadline_ns
+                && let Some(e) = s.entries.iter_mut().find(|e| e.token == token)
+            {
+                e.cut.get_or_insert(Cut::Expired);
             }
         }
         if let Some(cut) = entry(&s, token).and_then(|e| e.cut) {
@@ -287,8 +291,16 @@ fn pick(s: &State) -> Option<u64> {
         .min_by(|a, b| {
             let la = s.lane_ms.get(&a.lane).copied().unwrap_or(0.0);
             let lb = s.lane_ms.get(&b.lane).copied().unwrap_or(0.0);
-            let da = if a.deadline_ns == 0 { u64::MAX } else { a.deadline_ns };
-            let db = if b.deadline_ns == 0 { u64::MAX } else { b.deadline_ns };
+            let da = if a.deadline_ns == 0 {
+                u64::MAX
+            } else {
+                a.deadline_ns
+            };
+            let db = if b.deadline_ns == 0 {
+                u64::MAX
+            } else {
+                b.deadline_ns
+            };
             la.total_cmp(&lb)
                 .then(da.cmp(&db))
                 .then(a.token.cmp(&b.token))

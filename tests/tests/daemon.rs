@@ -406,7 +406,14 @@ fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
     // Whole frames one at a time, so that b's frames wait in its lane.
     let _daemon = Daemon::start(
         &prefix,
-        &["--lane-depth", "1", "--queue-policy", policy, "--preemption", "off"],
+        &[
+            "--lane-depth",
+            "1",
+            "--queue-policy",
+            policy,
+            "--preemption",
+            "off",
+        ],
     );
     let (a, b) = (client(&prefix), client(&prefix));
     let results = overload_with(&prefix, &a, &b);

@@ -63,7 +63,11 @@ fn local(w: usize, h: usize) -> DepthMaps {
     let model = Model::load(&tiny_checkpoint()).expect("tiny loads");
     let (l, r) = pair(w, h);
     model
-        .infer(ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r), &InferOptions::default())
+        .infer(
+            ImageView::rgb(w, h, &l),
+            ImageView::rgb(w, h, &r),
+            &InferOptions::default(),
+        )
         .expect("in-process run")
 }
 
@@ -92,7 +96,10 @@ fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() 
         .wait(WAIT)
         .expect("small frame answered");
     // The large frame is still in progress: not answered, units left.
-    assert!(big.try_receive().expect("no error").is_none(), "the large frame finished first");
+    assert!(
+        big.try_receive().expect("no error").is_none(),
+        "the large frame finished first"
+    );
     let s = status(&prefix);
     let p = s
         .in_progress
@@ -103,10 +110,16 @@ fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() 
     assert!(s.scheduling.preemption);
     assert!(s.scheduling.longest_unit_ms > 0.0);
     // Both answers equal their in-process runs.
-    assert!(same(small.disparity().expect("disparity"), &local(sw, sh).disparity));
+    assert!(same(
+        small.disparity().expect("disparity"),
+        &local(sw, sh).disparity
+    ));
     let big = big.wait(WAIT).expect("large frame answered");
     assert!(big.units() as usize > p.units_done as usize);
-    assert!(same(big.disparity().expect("disparity"), &local(bw, bh).disparity));
+    assert!(same(
+        big.disparity().expect("disparity"),
+        &local(bw, bh).disparity
+    ));
     let s = status(&prefix);
     assert_eq!(s.totals.answered, 2);
     assert!(s.in_progress.is_empty());
@@ -133,7 +146,11 @@ fn a_preview_comes_first_and_equals_the_downscaled_run() {
     let small = |v: &[u8]| downscale(ImageView::rgb(w, h, v), 4).expect("downscales");
     let (sl, sr) = (small(&l), small(&r));
     let expected = model
-        .infer(ImageView::from(&sl), ImageView::from(&sr), &InferOptions::default())
+        .infer(
+            ImageView::from(&sl),
+            ImageView::from(&sr),
+            &InferOptions::default(),
+        )
         .expect("in-process preview");
     match pending.next(WAIT).expect("first answer") {
         Answer::Preview(p) => {
@@ -141,8 +158,14 @@ fn a_preview_comes_first_and_equals_the_downscaled_run() {
             assert_eq!(p.scale(), 4);
             assert_eq!((p.width(), p.height()), (63, 33));
             assert!(p.units() > 0 && p.memory_bytes() > 0);
-            assert!(same(p.disparity().expect("preview disparity"), &expected.disparity));
-            assert!(same(p.confidence().expect("preview confidence"), &expected.confidence));
+            assert!(same(
+                p.disparity().expect("preview disparity"),
+                &expected.disparity
+            ));
+            assert!(same(
+                p.confidence().expect("preview confidence"),
+                &expected.confidence
+            ));
         }
         Answer::Final(_) => panic!("the final answer came before the preview"),
     }
@@ -150,11 +173,17 @@ fn a_preview_comes_first_and_equals_the_downscaled_run() {
         Answer::Final(f) => {
             assert_eq!(f.scale(), 1);
             assert_eq!((f.width(), f.height()), (w, h));
-            assert!(same(f.disparity().expect("disparity"), &local(w, h).disparity));
+            assert!(same(
+                f.disparity().expect("disparity"),
+                &local(w, h).disparity
+            ));
         }
         Answer::Preview(_) => panic!("two previews"),
     }
-    assert!(matches!(pending.next(Duration::from_secs(1)), Err(WaitError::Finished { .. })));
+    assert!(matches!(
+        pending.next(Duration::from_secs(1)),
+        Err(WaitError::Finished { .. })
+    ));
 }
 
 #[test]
@@ -181,9 +210,18 @@ fn a_budget_below_the_frames_minimum_is_refused_naming_the_minimum() {
         memory_budget: Some(minimum),
         ..SubmitOptions::default()
     };
-    let r = submit(&c, w, h, &at_min).wait(WAIT).expect("runs at its minimum");
-    assert!(r.memory_bytes() <= minimum.div_ceil(1 << 20) << 20, "{}", r.memory_bytes());
-    assert!(same(r.disparity().expect("disparity"), &local(w, h).disparity));
+    let r = submit(&c, w, h, &at_min)
+        .wait(WAIT)
+        .expect("runs at its minimum");
+    assert!(
+        r.memory_bytes() <= minimum.div_ceil(1 << 20) << 20,
+        "{}",
+        r.memory_bytes()
+    );
+    assert!(same(
+        r.disparity().expect("disparity"),
+        &local(w, h).disparity
+    ));
     let s = status(&prefix);
     assert_eq!((s.totals.invalid, s.totals.answered), (1, 1));
 }
@@ -194,7 +232,9 @@ fn a_deadline_the_plan_cannot_meet_is_expired_before_any_work() {
     let _daemon = Daemon::start(&prefix, &[]);
     let c = client(&prefix);
     // One frame first, so that the daemon has measured this machine's speed.
-    submit(&c, 320, 240, &SubmitOptions::default()).wait(WAIT).expect("warm-up");
+    submit(&c, 320, 240, &SubmitOptions::default())
+        .wait(WAIT)
+        .expect("warm-up");
     let before = status(&prefix);
     assert!(before.scheduling.ms_per_gflop.is_some());
     let rate = before.scheduling.ms_per_gflop.unwrap_or_default();
@@ -229,10 +269,15 @@ fn the_daemons_memory_budget_plans_every_request_within_it() {
     let budget_mib = (min + (peak - min) / 2).div_ceil(1 << 20);
     let _daemon = Daemon::start(&prefix, &["--memory-budget", &format!("{budget_mib}MiB")]);
     let c = client(&prefix);
-    let r = submit(&c, w, h, &SubmitOptions::default()).wait(WAIT).expect("answered");
+    let r = submit(&c, w, h, &SubmitOptions::default())
+        .wait(WAIT)
+        .expect("answered");
     assert!(r.memory_bytes() <= budget_mib << 20);
     assert!(r.memory_bytes() < peak, "the budget changed nothing");
-    assert!(same(r.disparity().expect("disparity"), &local(w, h).disparity));
+    assert!(same(
+        r.disparity().expect("disparity"),
+        &local(w, h).disparity
+    ));
     let s = status(&prefix);
     assert_eq!(s.scheduling.memory_budget_bytes, Some(budget_mib << 20));
     // A request asking for more than the daemon allows is refused.

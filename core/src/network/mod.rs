@@ -143,6 +143,10 @@ struct StemSinks<'a, T> {
     both_2x: Option<(&'a mut T, usize)>,
 }
 
+/// What the stem hands on: `x4`, the left `x2` if held, and the left
+/// image's GroupNorm statistics if gathered (two-pass).
+type StemOutput<T> = (T, Option<T>, Option<RowMoments>);
+
 /// The left image's 1/2-scale features for the upsampling: held whole, or
 /// computed again band by band from the stem's GroupNorm statistics.
 enum Left2x<T> {
@@ -451,7 +455,8 @@ impl<W: Send + Sync> Network<W> {
         let keep_left_2x =
             rec.recording() || self.config.channels * (h / 2) * (w / 2) <= opts.hold_left_2x_floats;
         let two_pass = opts.stem_two_pass && !rec.recording();
-        let (x4, left_2x, left_moments) = self.stem(be, &images, keep_left_2x, two_pass, &mut rec)?;
+        let (x4, left_2x, left_moments) =
+            self.stem(be, &images, keep_left_2x, two_pass, &mut rec)?;
         // From here on only the left image is read (the upsampling's guide).
         let images = {
             let left = be.batch_item(&images, 0)?;
@@ -616,8 +621,14 @@ impl<W: Send + Sync> Network<W> {
             (None, Some(m)) => Left2x::Rows(m),
             (None, None) => Left2x::Whole(self.left_2x(be, &images, &rec)?),
         };
-        let (disparity, confidence, occlusion) =
-            self.upsample(be, &images, &hidden, left_2x, [&disp, &occ, &conf], &mut rec)?;
+        let (disparity, confidence, occlusion) = self.upsample(
+            be,
+            &images,
+            &hidden,
+            left_2x,
+            [&disp, &occ, &conf],
+            &mut rec,
+        )?;
         drop(hidden);
         rec.stage_done(be, "upsampling")?;
         // Where the device timed the stages, its times replace the host's
@@ -644,7 +655,7 @@ impl<W: Send + Sync> Network<W> {
         keep_left_2x: bool,
         two_pass: bool,
         rec: &mut Recorder<'_, '_, B::Tensor>,
-    ) -> Result<(B::Tensor, Option<B::Tensor>, Option<RowMoments>)> {
+    ) -> Result<StemOutput<B::Tensor>> {
         let [_, _, h, w] = be.shape(images);
         let (h2, w2, h4, w4) = (h / 2, w / 2, h / 4, w / 4);
         let c = self.config.channels;
@@ -735,7 +746,18 @@ impl<W: Send + Sync> Network<W> {
             }
             Err(moments)
         } else {
-            let pre = band::banded(be, gate, stage, [1, c, h2, w2], h2, pre_band, 2, 1, 1, &pre_chain)?;
+            let pre = band::banded(
+                be,
+                gate,
+                stage,
+                [1, c, h2, w2],
+                h2,
+                pre_band,
+                2,
+                1,
+                1,
+                &pre_chain,
+            )?;
             // GroupNorm needs whole-image statistics.
             Ok(be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?)
         };
@@ -747,13 +769,9 @@ impl<W: Send + Sync> Network<W> {
             let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h4));
             let xs = match &held {
                 Ok(x2) => be.slice_rows(x2, 2 * lo, 2 * hi)?,
-                Err(moments) => be.group_norm_with(
-                    pre_rows(2 * lo, 2 * hi)?,
-                    8,
-                    moments,
-                    &s.norm_w,
-                    &s.norm_b,
-                )?,
+                Err(moments) => {
+                    be.group_norm_with(pre_rows(2 * lo, 2 * hi)?, 8, moments, &s.norm_w, &s.norm_b)?
+                }
             };
             let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
             let y = s.conv2_2.same(be, &y, Activation::None)?;
@@ -827,7 +845,13 @@ impl<W: Send + Sync> Network<W> {
         let s = &self.stem;
         let h2 = be.shape(img)[2] / 2;
         let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h2));
-        let xs = be.group_norm_with(self.pre_rows(be, img, lo, hi)?, 8, moments, &s.norm_w, &s.norm_b)?;
+        let xs = be.group_norm_with(
+            self.pre_rows(be, img, lo, hi)?,
+            8,
+            moments,
+            &s.norm_w,
+            &s.norm_b,
+        )?;
         let y = s.conv2_0.same(be, &xs, Activation::Gelu)?;
         let y = s.conv2_2.same(be, &y, Activation::None)?;
         let y = be.add(y, &xs)?;
@@ -915,16 +939,27 @@ impl<W: Send + Sync> Network<W> {
         let budget = rec.band_floats;
         // m4 from 1/2-scale bands (conv_y and conv_concat.0 reach 2 rows).
         let band = band::band_rows(2 * 128, w2, 2, h2, budget, single);
-        let m4 = band::banded(be, rec.gate, STAGE, [1, 9, h, w], h2, band, 2, 2, 2, |lo, hi| {
-            let hs = be.slice_rows(hidden, lo / 2, hi / 2)?;
-            let a = u.x4.transposed(be, &hs, 2, 0, Activation::None)?;
-            let ls = left_rows(lo, hi)?;
-            let b = u.y4.same(be, &ls, Activation::None)?;
-            let ab = be.concat(&[&a, &b])?;
-            drop((a, b));
-            let m = u.cat4_0.same(be, &ab, Activation::Relu)?;
-            u.cat4_2.transposed(be, &m, 2, 0, Activation::None)
-        })?;
+        let m4 = band::banded(
+            be,
+            rec.gate,
+            STAGE,
+            [1, 9, h, w],
+            h2,
+            band,
+            2,
+            2,
+            2,
+            |lo, hi| {
+                let hs = be.slice_rows(hidden, lo / 2, hi / 2)?;
+                let a = u.x4.transposed(be, &hs, 2, 0, Activation::None)?;
+                let ls = left_rows(lo, hi)?;
+                let b = u.y4.same(be, &ls, Activation::None)?;
+                let ab = be.concat(&[&a, &b])?;
+                drop((a, b));
+                let m = u.cat4_0.same(be, &ab, Activation::Relu)?;
+                u.cat4_2.transposed(be, &m, 2, 0, Activation::None)
+            },
+        )?;
         rec.tap("up4x.mask", &m4);
         let up = be.convex_combine(&maps, &[4.0, 1.0, 1.0], &m4, 4)?;
         drop(m4);
@@ -938,37 +973,44 @@ impl<W: Send + Sync> Network<W> {
         let band = band::band_rows(2 * 48, w, 2, h, budget, single);
         let mut filter_tap: Option<B::Tensor> = None;
         unit_done(rec.gate, STAGE)?;
-        let out = band::banded(be, rec.gate, STAGE, [1, 3, h, w], h, band, 4, 2, 1, |lo, hi| {
-            let d = be.slice_rows(&disp_up, lo, hi)?;
-            let o = be.slice_rows(&occ_up, lo, hi)?;
-            let c = be.slice_rows(&conf_up, lo, hi)?;
-            let a = u.disp1.transposed(be, &d, 1, 1, Activation::Relu)?;
-            let b = u.rgb1.transposed(
-                be,
-                &be.slice_rows(&left_image, lo, hi)?,
-                1,
-                1,
-                Activation::Relu,
-            )?;
-            let cx = u.ctx1.transposed(
-                be,
-                &left_rows(lo / 2, hi / 2)?,
-                2,
-                0,
-                Activation::None,
-            )?;
-            let abc = be.concat(&[&a, &b, &cx])?;
-            drop((a, b, cx));
-            let m = u.cat1_0.same(be, &abc, Activation::Relu)?;
-            drop(abc);
-            let m1 = u.cat1_2.transposed(be, &m, 1, 0, Activation::None)?;
-            let out = be.convex_combine(&[&d, &o, &c], &[1.0; 3], &m1, 1)?;
-            if single {
-                filter_tap = Some(m1);
-            }
-            let refs: Vec<&B::Tensor> = out.iter().collect();
-            be.concat(&refs)
-        })?;
+        let out = band::banded(
+            be,
+            rec.gate,
+            STAGE,
+            [1, 3, h, w],
+            h,
+            band,
+            4,
+            2,
+            1,
+            |lo, hi| {
+                let d = be.slice_rows(&disp_up, lo, hi)?;
+                let o = be.slice_rows(&occ_up, lo, hi)?;
+                let c = be.slice_rows(&conf_up, lo, hi)?;
+                let a = u.disp1.transposed(be, &d, 1, 1, Activation::Relu)?;
+                let b = u.rgb1.transposed(
+                    be,
+                    &be.slice_rows(&left_image, lo, hi)?,
+                    1,
+                    1,
+                    Activation::Relu,
+                )?;
+                let cx =
+                    u.ctx1
+                        .transposed(be, &left_rows(lo / 2, hi / 2)?, 2, 0, Activation::None)?;
+                let abc = be.concat(&[&a, &b, &cx])?;
+                drop((a, b, cx));
+                let m = u.cat1_0.same(be, &abc, Activation::Relu)?;
+                drop(abc);
+                let m1 = u.cat1_2.transposed(be, &m, 1, 0, Activation::None)?;
+                let out = be.convex_combine(&[&d, &o, &c], &[1.0; 3], &m1, 1)?;
+                if single {
+                    filter_tap = Some(m1);
+                }
+                let refs: Vec<&B::Tensor> = out.iter().collect();
+                be.concat(&refs)
+            },
+        )?;
         if let Some(m1) = &filter_tap {
             rec.tap("up1x.filter_weights", m1);
         }

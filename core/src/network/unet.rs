@@ -74,7 +74,11 @@ impl<W> Resamplers<W> {
         let hi = (b.div_ceil(2) + 1).min(hc);
         if lo == 0 && hi == hc {
             let up = self.up(be, i, coarse)?;
-            return if 2 * hc == b - a { Ok(up) } else { be.slice_rows(&up, a, b) };
+            return if 2 * hc == b - a {
+                Ok(up)
+            } else {
+                be.slice_rows(&up, a, b)
+            };
         }
         let up = self.up(be, i, &be.slice_rows(coarse, lo, hi)?)?;
         be.slice_rows(&up, a - 2 * lo, b - 2 * lo)

@@ -169,7 +169,13 @@ fn numel(s: [usize; 4]) -> f64 {
     s.iter().product::<usize>() as f64
 }
 
-fn conv_out(h: usize, w: usize, k: (usize, usize), stride: usize, pad: (usize, usize)) -> (usize, usize) {
+fn conv_out(
+    h: usize,
+    w: usize,
+    k: (usize, usize),
+    stride: usize,
+    pad: (usize, usize),
+) -> (usize, usize) {
     let ho = (h + 2 * pad.0).saturating_sub(k.0) / stride.max(1) + 1;
     let wo = (w + 2 * pad.1).saturating_sub(k.1) / stride.max(1) + 1;
     (ho, wo)
@@ -205,7 +211,11 @@ impl Backend for LedgerBackend {
     fn download(&self, _t: &LedgerTensor) -> Result<HostTensor, BackendError> {
         Err(BackendError::Unsupported("download from the ledger".into()))
     }
-    fn read_plane(&self, _t: &LedgerTensor, _f: &mut dyn FnMut(&[f32])) -> Result<(), BackendError> {
+    fn read_plane(
+        &self,
+        _t: &LedgerTensor,
+        _f: &mut dyn FnMut(&[f32]),
+    ) -> Result<(), BackendError> {
         Ok(())
     }
     fn shape(&self, t: &LedgerTensor) -> [usize; 4] {
@@ -237,7 +247,11 @@ impl Backend for LedgerBackend {
         let k = ci * kh * kw;
         let pointwise = kh == 1 && kw == 1 && stride == 1 && pad == (0, 0);
         let flops = 2.0 * (n * co * k * ho * wo) as f64;
-        Ok(self.make([n, co, ho, wo], Self::im2col_bytes(k, ho, wo, pointwise), flops))
+        Ok(self.make(
+            [n, co, ho, wo],
+            Self::im2col_bytes(k, ho, wo, pointwise),
+            flops,
+        ))
     }
     fn conv_transpose2d(
         &self,
@@ -298,7 +312,12 @@ impl Backend for LedgerBackend {
     fn zeros(&self, shape: [usize; 4]) -> Result<LedgerTensor, BackendError> {
         Ok(self.make(shape, 0, 0.0))
     }
-    fn slice_rows(&self, x: &LedgerTensor, start: usize, end: usize) -> Result<LedgerTensor, BackendError> {
+    fn slice_rows(
+        &self,
+        x: &LedgerTensor,
+        start: usize,
+        end: usize,
+    ) -> Result<LedgerTensor, BackendError> {
         let [n, c, _, w] = x.shape;
         Ok(self.make([n, c, end.saturating_sub(start), w], 0, 0.0))
     }
@@ -311,7 +330,12 @@ impl Backend for LedgerBackend {
     ) -> Result<(), BackendError> {
         Ok(())
     }
-    fn slice_channels(&self, x: &LedgerTensor, _start: usize, len: usize) -> Result<LedgerTensor, BackendError> {
+    fn slice_channels(
+        &self,
+        x: &LedgerTensor,
+        _start: usize,
+        len: usize,
+    ) -> Result<LedgerTensor, BackendError> {
         let [n, _, h, w] = x.shape;
         Ok(self.make([n, len, h, w], 0, 0.0))
     }
@@ -329,7 +353,12 @@ impl Backend for LedgerBackend {
         let s = x.shape;
         Ok(self.reuse(x, s, 4.0 * numel(s)))
     }
-    fn add_row_moments(&self, x: &LedgerTensor, _row0: usize, _into: &mut RowMoments) -> Result<(), BackendError> {
+    fn add_row_moments(
+        &self,
+        x: &LedgerTensor,
+        _row0: usize,
+        _into: &mut RowMoments,
+    ) -> Result<(), BackendError> {
         let mut s = self.state();
         s.unit_flops += 2.0 * numel(x.shape);
         Ok(())
@@ -370,7 +399,12 @@ impl Backend for LedgerBackend {
         let s = out.shape;
         Ok(self.reuse(out, s, 4.0 * numel(s)))
     }
-    fn gru_mix(&self, h: LedgerTensor, _z: &LedgerTensor, _q: &LedgerTensor) -> Result<LedgerTensor, BackendError> {
+    fn gru_mix(
+        &self,
+        h: LedgerTensor,
+        _z: &LedgerTensor,
+        _q: &LedgerTensor,
+    ) -> Result<LedgerTensor, BackendError> {
         let s = h.shape;
         Ok(self.reuse(h, s, 3.0 * numel(s)))
     }
@@ -441,7 +475,10 @@ impl Backend for LedgerBackend {
         _confidence: &LedgerTensor,
     ) -> Result<(LedgerTensor, LedgerTensor), BackendError> {
         let [_, _, h, w] = disparity.shape;
-        Ok((self.make([1, 2, h, w], 0, 0.0), self.make([1, 1, h, w], 0, 0.0)))
+        Ok((
+            self.make([1, 2, h, w], 0, 0.0),
+            self.make([1, 1, h, w], 0, 0.0),
+        ))
     }
     fn global_refine_merge(
         &self,

@@ -176,7 +176,10 @@ impl PassPlan {
         self.units.iter().map(|u| u.predicted_ms).sum()
     }
     pub fn longest_unit_ms(&self) -> f64 {
-        self.units.iter().map(|u| u.predicted_ms).fold(0.0, f64::max)
+        self.units
+            .iter()
+            .map(|u| u.predicted_ms)
+            .fold(0.0, f64::max)
     }
 }
 
@@ -264,7 +267,11 @@ pub fn parse_bytes(s: &str) -> Result<u64, String> {
         "m" | "mib" | "mb" => 1 << 20,
         "g" | "gib" | "gb" => 1 << 30,
         "t" | "tib" | "tb" => 1 << 40,
-        other => return Err(format!("unknown size unit '{other}' in '{s}' (B, KiB, MiB, GiB)")),
+        other => {
+            return Err(format!(
+                "unknown size unit '{other}' in '{s}' (B, KiB, MiB, GiB)"
+            ));
+        }
     };
     let bytes = value * mult as f64;
     if !bytes.is_finite() || bytes < 0.0 || bytes > u64::MAX as f64 {
@@ -533,7 +540,11 @@ fn write_pass(f: &mut fmt::Formatter<'_>, name: &str, p: &PassPlan) -> fmt::Resu
         "  band intermediates {} floats, left 1/2-scale features {}, stem {}, matching {}",
         s.band_floats,
         if s.hold_left_2x { "held" } else { "recomputed" },
-        if s.stem_two_pass { "two-pass (statistics first)" } else { "held whole" },
+        if s.stem_two_pass {
+            "two-pass (statistics first)"
+        } else {
+            "held whole"
+        },
         if s.match_band_rows == 0 {
             "one unit".to_string()
         } else {
@@ -551,7 +562,12 @@ fn write_pass(f: &mut fmt::Formatter<'_>, name: &str, p: &PassPlan) -> fmt::Resu
                 .filter(|x| x.stage == stage)
                 .map(|x| x.predicted_ms)
                 .fold(0.0, f64::max);
-            let gflop: f64 = p.units.iter().filter(|x| x.stage == stage).map(|x| x.gflop).sum();
+            let gflop: f64 = p
+                .units
+                .iter()
+                .filter(|x| x.stage == stage)
+                .map(|x| x.gflop)
+                .sum();
             writeln!(
                 f,
                 "  {stage:<18} {n:>4} units  {gflop:>8.2} GFLOP  longest {longest:>8.1} ms"

@@ -17,7 +17,14 @@ fn req(w: usize, h: usize, budget: Option<u64>) -> PlanRequest {
 
 #[test]
 fn every_plan_fits_its_budget_or_names_the_minimum() {
-    let sizes = [(64, 32), (100, 75), (640, 480), (741, 500), (1216, 1024), (2448, 2048)];
+    let sizes = [
+        (64, 32),
+        (100, 75),
+        (640, 480),
+        (741, 500),
+        (1216, 1024),
+        (2448, 2048),
+    ];
     let budgets = [64 * MIB, 384 * MIB, 768 * MIB, 1280 * MIB, 4096 * MIB];
     for (w, h) in sizes {
         let open = plan(&req(w, h, None)).unwrap();
@@ -26,10 +33,16 @@ fn every_plan_fits_its_budget_or_names_the_minimum() {
         for b in budgets {
             match plan(&req(w, h, Some(b))) {
                 Ok(p) => {
-                    assert!(p.full.peak_bytes <= b, "{w}x{h} under {b}: {}", p.full.peak_bytes);
+                    assert!(
+                        p.full.peak_bytes <= b,
+                        "{w}x{h} under {b}: {}",
+                        p.full.peak_bytes
+                    );
                     assert_eq!(p.full.minimum_bytes, minimum, "{w}x{h}");
                 }
-                Err(PlanError::BudgetTooSmall { minimum: m, budget, .. }) => {
+                Err(PlanError::BudgetTooSmall {
+                    minimum: m, budget, ..
+                }) => {
                     assert_eq!(budget, b);
                     assert_eq!(m, minimum, "{w}x{h}");
                     assert!(b < minimum, "{w}x{h}: {b} refused with minimum {minimum}");
@@ -54,7 +67,15 @@ fn every_plan_fits_its_budget_or_names_the_minimum() {
 #[test]
 fn the_minimum_grows_with_the_frame() {
     let mut last = 0;
-    for (w, h) in [(32, 32), (96, 64), (320, 240), (641, 479), (1280, 960), (2448, 2048), (3000, 2500)] {
+    for (w, h) in [
+        (32, 32),
+        (96, 64),
+        (320, 240),
+        (641, 479),
+        (1280, 960),
+        (2448, 2048),
+        (3000, 2500),
+    ] {
         let m = plan(&req(w, h, None)).unwrap().full.minimum_bytes;
         assert!(m > last, "{w}x{h}: minimum {m} not above {last}");
         last = m;
@@ -72,28 +93,58 @@ fn a_tighter_budget_never_plans_more_memory_and_costs_at_least_as_much() {
 
 #[test]
 fn forced_bands_and_bad_requests() {
-    let one = plan(&PlanRequest { bands: Some(1), ..req(640, 480, None) }).unwrap();
-    let four = plan(&PlanRequest { bands: Some(4), ..req(640, 480, None) }).unwrap();
-    let lr = |p: &Plan| p.full.units.iter().filter(|u| u.stage == "local_refinement").count();
+    let one = plan(&PlanRequest {
+        bands: Some(1),
+        ..req(640, 480, None)
+    })
+    .unwrap();
+    let four = plan(&PlanRequest {
+        bands: Some(4),
+        ..req(640, 480, None)
+    })
+    .unwrap();
+    let lr = |p: &Plan| {
+        p.full
+            .units
+            .iter()
+            .filter(|u| u.stage == "local_refinement")
+            .count()
+    };
     assert!(lr(&four) > lr(&one), "{} vs {}", lr(&four), lr(&one));
     assert!(matches!(
-        plan(&PlanRequest { bands: Some(0), ..req(640, 480, None) }),
+        plan(&PlanRequest {
+            bands: Some(0),
+            ..req(640, 480, None)
+        }),
         Err(PlanError::Bands { .. })
     ));
     assert!(matches!(
-        plan(&PlanRequest { bands: Some(10_000), ..req(640, 480, None) }),
+        plan(&PlanRequest {
+            bands: Some(10_000),
+            ..req(640, 480, None)
+        }),
         Err(PlanError::Bands { .. })
     ));
-    assert!(matches!(plan(&req(0, 480, None)), Err(PlanError::Empty { .. })));
     assert!(matches!(
-        plan(&PlanRequest { preview_scale: Some(3), ..req(640, 480, None) }),
+        plan(&req(0, 480, None)),
+        Err(PlanError::Empty { .. })
+    ));
+    assert!(matches!(
+        plan(&PlanRequest {
+            preview_scale: Some(3),
+            ..req(640, 480, None)
+        }),
         Err(PlanError::PreviewScale(3))
     ));
 }
 
 #[test]
 fn the_preview_is_planned_on_the_downscaled_frame() {
-    let p = plan(&PlanRequest { preview_scale: Some(4), ..req(2448, 2048, None) }).unwrap();
+    let p = plan(&PlanRequest {
+        preview_scale: Some(4),
+        ..req(2448, 2048, None)
+    })
+    .unwrap();
     let (scale, pv) = p.preview.as_ref().unwrap();
     assert_eq!(*scale, 4);
     assert_eq!((pv.width, pv.height), (612, 512));
@@ -105,11 +156,20 @@ fn the_preview_is_planned_on_the_downscaled_frame() {
 fn a_unit_target_cuts_long_units() {
     let open = plan(&req(1216, 1024, None)).unwrap();
     let matching = |p: &Plan| -> Vec<f64> {
-        p.full.units.iter().filter(|u| u.stage == "global_matching").map(|u| u.predicted_ms).collect()
+        p.full
+            .units
+            .iter()
+            .filter(|u| u.stage == "global_matching")
+            .map(|u| u.predicted_ms)
+            .collect()
     };
     assert_eq!(matching(&open).len(), 1);
     let target = matching(&open)[0] / 4.0;
-    let cut = plan(&PlanRequest { unit_target_ms: Some(target), ..req(1216, 1024, None) }).unwrap();
+    let cut = plan(&PlanRequest {
+        unit_target_ms: Some(target),
+        ..req(1216, 1024, None)
+    })
+    .unwrap();
     assert!(cut.full.units.len() > open.full.units.len());
     // The matching is cut into row bands of at most the target each.
     let m = matching(&cut);
@@ -138,10 +198,38 @@ fn print_plans() {
     let p = plan(&req(2448, 2048, Some(1367 * MIB))).unwrap();
     println!("{p}");
     let mut st = "";
-    for u in &p.full.units { if u.stage != st { st = u.stage; let m = p.full.units.iter().filter(|x| x.stage == st).map(|x| x.peak_bytes).max().unwrap(); println!("{st} max peak {}", fmt_bytes(m)); } }
-    let lr: Vec<_> = p.full.units.iter().filter(|u| u.stage == "local_refinement").take(200).map(|u| format!("{:.0}/{:.0}", u.peak_bytes as f64 / 1048576.0, u.held_bytes as f64 / 1048576.0)).collect();
+    for u in &p.full.units {
+        if u.stage != st {
+            st = u.stage;
+            let m = p
+                .full
+                .units
+                .iter()
+                .filter(|x| x.stage == st)
+                .map(|x| x.peak_bytes)
+                .max()
+                .unwrap();
+            println!("{st} max peak {}", fmt_bytes(m));
+        }
+    }
+    let lr: Vec<_> = p
+        .full
+        .units
+        .iter()
+        .filter(|u| u.stage == "local_refinement")
+        .take(200)
+        .map(|u| {
+            format!(
+                "{:.0}/{:.0}",
+                u.peak_bytes as f64 / 1048576.0,
+                u.held_bytes as f64 / 1048576.0
+            )
+        })
+        .collect();
     println!("{}", lr.join(" "));
     let mut v: Vec<_> = p.full.units.iter().enumerate().collect();
     v.sort_by(|a, b| b.1.gflop.partial_cmp(&a.1.gflop).unwrap());
-    for (i, u) in v.iter().take(8) { println!("unit {i} {} {:.1} GFLOP", u.stage, u.gflop); }
+    for (i, u) in v.iter().take(8) {
+        println!("unit {i} {} {:.1} GFLOP", u.stage, u.gflop);
+    }
 }

@@ -315,6 +315,9 @@ fn scheduling_keys_parse_and_are_checked() {
         "max_in_progress = 17",
     ] {
         let text = format!("checkpoint = \"m.pth\"\n{bad}\n");
-        assert!(DaemonConfig::from_toml_str(&text).is_err(), "{bad} accepted");
+        assert!(
+            DaemonConfig::from_toml_str(&text).is_err(),
+            "{bad} accepted"
+        );
     }
 }

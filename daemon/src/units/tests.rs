@@ -45,7 +45,11 @@ fn a_newcomer_runs_between_the_units_of_a_long_request() {
     assert!(last_b <= 3, "{log:?}");
     assert_eq!(log.len(), 12);
     // Units of one request stay in order.
-    let a_units: Vec<u32> = log.iter().filter(|(t, _)| *t == 1).map(|(_, i)| *i).collect();
+    let a_units: Vec<u32> = log
+        .iter()
+        .filter(|(t, _)| *t == 1)
+        .map(|(_, i)| *i)
+        .collect();
     assert_eq!(a_units, (0..10).collect::<Vec<_>>());
 }
 
@@ -90,7 +94,10 @@ fn a_cut_request_stops_at_its_next_boundary_and_frees_the_engine() {
     s.acquire(1).unwrap();
     s.unit_done(1, Duration::from_millis(1)).unwrap();
     s.cut(1, Cut::Abandoned);
-    assert_eq!(s.unit_done(1, Duration::from_millis(1)), Err(Cut::Abandoned));
+    assert_eq!(
+        s.unit_done(1, Duration::from_millis(1)),
+        Err(Cut::Abandoned)
+    );
     s.release(1);
     // A request cut before its first unit never runs.
     s.register(2, 200, 0, vec![1.0; 4]);
@@ -107,7 +114,10 @@ fn a_request_that_cannot_meet_its_deadline_is_cut() {
     let deadline = monotonic_now_ns() + 300_000_000;
     s.register(1, 100, deadline, vec![1.0; 12]);
     s.acquire(1).unwrap();
-    assert_eq!(s.unit_done(1, Duration::from_millis(100)), Err(Cut::Expired));
+    assert_eq!(
+        s.unit_done(1, Duration::from_millis(100)),
+        Err(Cut::Expired)
+    );
     s.release(1);
     // Without a deadline the same unit goes on.
     s.register(2, 100, 0, vec![1.0; 12]);

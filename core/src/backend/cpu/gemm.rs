@@ -117,7 +117,8 @@ fn matmul_padded(a: MatRef<'_>, b: MatRef<'_>, dst: MatMut<'_>, accumulate: bool
     if accumulate {
         for r in 0..m {
             for c in 0..n {
-                dp[r * MIN_COLS + c] = dst.data[dst.offset + r * dst.row_stride + c * dst.col_stride];
+                dp[r * MIN_COLS + c] =
+                    dst.data[dst.offset + r * dst.row_stride + c * dst.col_stride];
             }
         }
     }

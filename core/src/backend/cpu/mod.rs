@@ -9,8 +9,8 @@ mod ops;
 use rayon::prelude::*;
 
 use super::{
-    Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult, RowMoments,
-    checks,
+    Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
+    RowMoments, checks,
 };
 use crate::tensor::HostTensor;
 
