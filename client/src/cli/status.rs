@@ -82,15 +82,16 @@ fn scheduling(out: &mut String, s: &SchedulingStatus, in_progress: &[InProgressS
         let _ = writeln!(out, "in progress none");
         return;
     }
+    let _ = writeln!(out, "in progress {} request(s)", in_progress.len());
     let _ = writeln!(
         out,
-        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {:<9}",
+        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {}",
         "request", "client", "size", "units", "reserved", "preview", "state"
     );
     for p in in_progress {
         let _ = writeln!(
             out,
-            "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {:<9}",
+            "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {}",
             p.request_id,
             p.client,
             format!("{}x{}", p.width, p.height),
@@ -235,6 +236,7 @@ mod tests {
             "5/12",
             "running",
             "c1-0",
+            "in progress 1 request(s)",
             "17 run",
             "2.50 ms per GFLOP",
         ] {
