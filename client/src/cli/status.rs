@@ -85,8 +85,8 @@ fn scheduling(out: &mut String, s: &SchedulingStatus, in_progress: &[InProgressS
     let _ = writeln!(out, "in progress {} request(s)", in_progress.len());
     let _ = writeln!(
         out,
-        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {}",
-        "request", "client", "size", "units", "reserved", "preview", "state"
+        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} state",
+        "request", "client", "size", "units", "reserved", "preview"
     );
     for p in in_progress {
         let _ = writeln!(
