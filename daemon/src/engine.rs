@@ -295,17 +295,13 @@ fn dispatcher<B: Backend + Send + Sync + 'static>(
     let _ = ready.send(Ok(()));
     let (_node, notifier) = notifier;
     let (relay_tx, relay_rx) = crossbeam::channel::unbounded::<EngineEvent>();
-    let mut running: Vec<JoinHandle<()>> = Vec::new();
+    let mut threads: Vec<JoinHandle<()>> = Vec::new();
+    // Jobs started whose `Done` has not been relayed yet.
+    let mut open = 0usize;
     let mut jobs_open = true;
-    loop {
-        running.retain(|t| !t.is_finished());
-        if !jobs_open && running.is_empty() {
-            // Events sent just before the last thread ended are still queued.
-            while let Ok(ev) = relay_rx.try_recv() {
-                forward(&events, &notifier, ev);
-            }
-            return;
-        }
+    // Blocks on the two channels: an idle engine uses no CPU.
+    while jobs_open || open > 0 {
+        threads.retain(|t| !t.is_finished());
         crossbeam::channel::select! {
             recv(jobs) -> job => match job {
                 Ok(job) => {
@@ -313,9 +309,27 @@ fn dispatcher<B: Backend + Send + Sync + 'static>(
                     let token = job.token;
                     let spawned = std::thread::Builder::new()
                         .name(format!("s2m2d-job-{token}"))
-                        .spawn(move || run_job(&m, &s, job, transport_only, &tx));
+                        .spawn(move || {
+                            // A panic must still hand the engine on and answer.
+                            let run = std::panic::AssertUnwindSafe(|| {
+                                run_job(&m, &s, job, transport_only, &tx)
+                            });
+                            if std::panic::catch_unwind(run).is_err() {
+                                s.release(token);
+                                let now = Instant::now();
+                                let _ = tx.send(EngineEvent::Done(Done {
+                                    token,
+                                    started: now,
+                                    finished: now,
+                                    result: Err(EngineFailure::Failed("the engine panicked".into())),
+                                }));
+                            }
+                        });
                     match spawned {
-                        Ok(t) => running.push(t),
+                        Ok(t) => {
+                            threads.push(t);
+                            open += 1;
+                        }
                         Err(e) => {
                             tracing::error!("cannot start a job thread: {e}");
                             let now = Instant::now();
@@ -332,11 +346,16 @@ fn dispatcher<B: Backend + Send + Sync + 'static>(
             },
             recv(relay_rx) -> ev => {
                 if let Ok(ev) = ev {
+                    if matches!(ev, EngineEvent::Done(_)) {
+                        open = open.saturating_sub(1);
+                    }
                     forward(&events, &notifier, ev);
                 }
             },
-            default(Duration::from_millis(50)) => {}
         }
+    }
+    for t in threads {
+        let _ = t.join();
     }
 }
 
