@@ -559,11 +559,10 @@ impl Pending<'_> {
     /// answers other than `ok` are errors, as with [`Pending::wait`]; after
     /// the final answer, [`WaitError::Finished`].
     ///
-    /// A preview borrows the daemon's response memory: drop it before asking
-    /// for the final answer ([`WaitError::ResponseHeld`] otherwise, when the
-    /// daemon lends one response per request at a time). A preview not yet
-    /// received when the final answer arrives may be replaced by it, so
-    /// `next` can return the final answer first.
+    /// A preview borrows the daemon's response memory while it lives. The
+    /// daemon lends two responses per request, so it may be held while the
+    /// final answer is received; a service that lends one makes this fail
+    /// with [`WaitError::ResponseHeld`] until the preview is dropped.
     pub fn next(&self, timeout: Duration) -> Result<Answer, WaitError> {
         let deadline = Instant::now() + timeout;
         loop {

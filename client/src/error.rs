@@ -85,9 +85,9 @@ pub enum WaitError {
     /// comes on it.
     #[error("request {request_id} has already had its final answer")]
     Finished { request_id: u64 },
-    /// The previous response of this request is still held: the daemon lends
-    /// one response per request at a time, so drop a preview before waiting
-    /// for the final answer.
+    /// The previous response of this request is still held and the service
+    /// lends one response per request at a time: drop the preview before
+    /// receiving the final answer.
     #[error(
         "request {request_id}: a response of it is still held; drop the preview before receiving the next answer"
     )]
