@@ -168,6 +168,9 @@ pub struct Daemon {
     /// The unit scheduler's view of the requests in progress, as of the
     /// last event or tick.
     progress: ProgressSnapshot,
+    /// A dead process's nodes wait for cleanup until its requests in
+    /// progress are dropped.
+    cleanup_pending: bool,
     next_token: u64,
     started_unix_ms: u64,
     status_dirty: bool,
@@ -189,6 +192,16 @@ fn unix_ms() -> u64 {
 
 fn ns(d: Duration) -> u64 {
     u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// Whether process `pid` still exists (signal 0 probes without sending).
+fn process_alive(pid: u32) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else {
+        return true;
+    };
+    // SAFETY: kill with signal 0 only checks that the process exists.
+    let r = unsafe { libc::kill(pid, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
 }
 
 /// A response header naming the model, backend and device.
@@ -361,6 +374,7 @@ impl Daemon {
             in_flight: HashMap::new(),
             parked: None,
             progress: ProgressSnapshot::default(),
+            cleanup_pending: false,
             next_token: 1,
             started_unix_ms: unix_ms(),
             status_dirty: true,
@@ -447,7 +461,7 @@ impl Daemon {
             self.on_engine_event(ev);
         }
         self.receive_all();
-        if client_died {
+        if client_died || self.cleanup_pending {
             self.cleanup(engine);
         }
         self.start_next(engine);
@@ -509,12 +523,45 @@ impl Daemon {
             // still counts as a client until it is cleaned up.
             return;
         }
-        let state = self.node.try_cleanup_dead_nodes();
-        if state.cleanups > 0 {
-            tracing::info!(
-                cleanups = state.cleanups,
-                "removed dead processes' resources"
-            );
+        // Requests of processes that died are let go of *before* their nodes
+        // are cleaned up: iceoryx2 gives a cleaned-up client's connection to
+        // the next client that connects, and a request still held on it
+        // would then read as that client's (its answer delivered there, the
+        // newcomer's own request seen as disconnected). So the waiting ones
+        // are dropped now, the ones in progress are stopped, and the cleanup
+        // waits until those have finished and been dropped.
+        let dead: Vec<UniqueClientId> = self
+            .clients
+            .iter()
+            .filter(|(_, e)| e.pid.is_some_and(|p| !process_alive(p)))
+            .map(|(id, _)| *id)
+            .collect();
+        if !dead.is_empty() {
+            for (client, _) in self.scheduler.take_where(|k, _| dead.contains(k)) {
+                self.settle(client, |c| c.abandoned += 1);
+            }
+            if let Some(p) = self.parked.take_if(|p| dead.contains(&p.client)) {
+                self.settle(p.client, |c| c.abandoned += 1);
+            }
+            for (token, f) in &self.in_flight {
+                if dead.contains(&f.client) {
+                    engine.scheduler().cut(*token, Cut::Abandoned);
+                }
+            }
+        }
+        let holding_dead = self.in_flight.values().any(|f| dead.contains(&f.client));
+        if holding_dead {
+            // Cleaned up once their requests in progress are dropped.
+            self.cleanup_pending = true;
+        } else {
+            self.cleanup_pending = false;
+            let state = self.node.try_cleanup_dead_nodes();
+            if state.cleanups > 0 {
+                tracing::info!(
+                    cleanups = state.cleanups,
+                    "removed dead processes' resources"
+                );
+            }
         }
         let mut connected = Vec::new();
         self.service.dynamic_config().list_clients(|c| {
@@ -526,12 +573,14 @@ impl Daemon {
             .take_where(|k, q| !connected.contains(k) || !q.active.is_connected());
         for (client, _) in gone {
             self.settle(client, |c| c.abandoned += 1);
+            tracing::debug!("abandoned: gone from its lane");
         }
         if let Some(p) = self
             .parked
             .take_if(|p| !connected.contains(&p.client) || !p.queued.active.is_connected())
         {
             self.settle(p.client, |c| c.abandoned += 1);
+            tracing::debug!("abandoned: parked, client gone");
         }
         // A request in progress whose client left stops at its next unit.
         for (token, f) in &self.in_flight {
@@ -672,6 +721,7 @@ impl Daemon {
                     };
                     if !q.active.is_connected() {
                         self.settle(client, |c| c.abandoned += 1);
+                        tracing::debug!("abandoned: not connected at its turn");
                         continue;
                     }
                     let now = monotonic_now_ns();
@@ -1006,6 +1056,7 @@ impl Daemon {
                 *response.user_header_mut() = h;
                 if !active.is_connected() {
                     self.settle(client, |c| c.abandoned += 1);
+                    tracing::debug!("abandoned: finished, client gone");
                     return;
                 }
                 // SAFETY: the engine initialised every byte of the payload
@@ -1019,6 +1070,7 @@ impl Daemon {
                     Err(e) => {
                         tracing::warn!("sending a response failed: {e:?}");
                         self.settle(client, |c| c.abandoned += 1);
+                        tracing::debug!("abandoned: send failed");
                     }
                 }
             }
@@ -1027,6 +1079,7 @@ impl Daemon {
                 let status = match cut {
                     Cut::Abandoned => {
                         self.settle(client, |c| c.abandoned += 1);
+                        tracing::debug!("abandoned: cut: client gone");
                         return;
                     }
                     Cut::Expired => {

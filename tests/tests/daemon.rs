@@ -576,14 +576,23 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
     );
     peer.kill().expect("kill -9");
     peer.wait().expect("reaped");
+    // The daemon lets go of the dead client's requests before another client
+    // connects: iceoryx2 hands a cleaned-up client's connection to the next
+    // one, and a request still held on it would read as the newcomer's (a
+    // known limit, see daemon/README.md).
+    assert!(
+        wait_until(WAIT, || status(&prefix).totals.pending == 0),
+        "the dead client's requests were never settled: {:?}",
+        status(&prefix).totals
+    );
 
     let c = client(&prefix);
     for _ in 0..3 {
         let result = submit_small(&c, &SubmitOptions::default());
-        assert_eq!(
-            result.wait(WAIT).expect("served").header().status(),
-            Ok(Status::Ok)
-        );
+        let answer = result
+            .wait(WAIT)
+            .unwrap_or_else(|e| panic!("served: {e}\n{}", daemon.log_text()));
+        assert_eq!(answer.header().status(), Ok(Status::Ok));
     }
     assert!(
         wait_until(Duration::from_secs(10), || status(&prefix)

@@ -39,9 +39,11 @@ pub const MIB: u64 = 1 << 20;
 /// books (GEMM packing, per-task vectors), measured.
 const THREAD_OVERHEAD: u64 = 6 * MIB;
 
-/// The smallest band intermediate the planner goes down to (floats): below
-/// this the halos cost more than the memory saved.
-const MIN_BAND_FLOATS: usize = 1 << 16;
+/// The smallest band intermediate the planner goes down to (floats, 4 MiB):
+/// below it the halos cost far more than the memory saved (measured with S
+/// at 1216x1024: 64 Ki-float bands held 300 MiB against 354 MiB at 4 Mi
+/// floats, but took 4.2x as long).
+const MIN_BAND_FLOATS: usize = 1 << 20;
 
 /// Default device speed for cost predictions, GFLOP/s, until the daemon has
 /// measured its own (two CPU cores; a GPU is far faster).
