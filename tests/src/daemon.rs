@@ -5,6 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+use s2m2_client::{Client, ClientOptions};
+use s2m2_schemas::StatusReport;
+
 use crate::{s2m2d_bin, workspace_root};
 
 /// The tiny checkpoint shipped with the repository.
@@ -206,4 +209,39 @@ pub fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
         std::thread::sleep(Duration::from_millis(20));
     }
     cond()
+}
+
+/// A client of the daemon under `prefix`.
+pub fn client(prefix: &str) -> Client {
+    Client::connect(&ClientOptions {
+        ipc_prefix: prefix.to_owned(),
+        ..ClientOptions::default()
+    })
+    .expect("client connects")
+}
+
+/// The daemon's status report under `prefix` (waits up to 10 s for it).
+pub fn status(prefix: &str) -> StatusReport {
+    s2m2_client::read_status(
+        &ClientOptions {
+            ipc_prefix: prefix.to_owned(),
+            ..ClientOptions::default()
+        },
+        Duration::from_secs(10),
+    )
+    .expect("status report")
+}
+
+/// A deterministic textured RGB image, shifted right by `shift` pixels.
+pub fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
+    let mut v = Vec::with_capacity(w * h * 3);
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let xs = x + shift;
+                v.push(((xs * 37 + y * 11 + c * 53) % 97 + (xs * xs / 7 + y * 3) % 61 + 40) as u8);
+            }
+        }
+    }
+    v
 }

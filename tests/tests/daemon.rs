@@ -8,48 +8,19 @@ use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use s2m2_client::{Client, ClientOptions, SubmitOptions, WaitError};
+use s2m2_client::{Client, SubmitOptions, WaitError};
 use s2m2_schemas::{
     Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, PixelFormat, Reason, RequestHeader, Stage, Status,
     StatusReport,
 };
-use s2m2_tests::daemon::{Daemon, leftover_shm_files, tiny_checkpoint, unique_prefix, wait_until};
+use s2m2_tests::daemon::{
+    Daemon, client, leftover_shm_files, status, textured, tiny_checkpoint, unique_prefix,
+    wait_until,
+};
 use s2m2_tests::s2m2_bin;
 
 const PEER: &str = env!("CARGO_BIN_EXE_s2m2-test-peer");
 const WAIT: Duration = Duration::from_secs(60);
-
-fn client(prefix: &str) -> Client {
-    Client::connect(&ClientOptions {
-        ipc_prefix: prefix.to_owned(),
-        ..ClientOptions::default()
-    })
-    .expect("client connects")
-}
-
-fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
-    let mut v = Vec::with_capacity(w * h * 3);
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let xs = x + shift;
-                v.push(((xs * 37 + y * 11 + c * 53) % 97 + (xs * xs / 7 + y * 3) % 61 + 40) as u8);
-            }
-        }
-    }
-    v
-}
-
-fn status(prefix: &str) -> StatusReport {
-    s2m2_client::read_status(
-        &ClientOptions {
-            ipc_prefix: prefix.to_owned(),
-            ..ClientOptions::default()
-        },
-        Duration::from_secs(10),
-    )
-    .expect("status report")
-}
 
 fn tmp(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))

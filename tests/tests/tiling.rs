@@ -8,46 +8,16 @@
 
 use std::time::Duration;
 
-use s2m2_client::{Answer, Client, ClientOptions, Pending, SubmitOptions, WaitError};
+use s2m2_client::{Answer, Client, Pending, SubmitOptions, WaitError};
 use s2m2_core::input::downscale;
 use s2m2_core::plan::{PlanRequest, plan};
 use s2m2_core::{DepthMaps, ImageView, InferOptions, Model};
-use s2m2_schemas::{PixelFormat, Status, StatusReport};
-use s2m2_tests::daemon::{Daemon, tiny_checkpoint, unique_prefix, wait_until};
+use s2m2_schemas::{PixelFormat, Status};
+use s2m2_tests::daemon::{
+    Daemon, client, status, textured, tiny_checkpoint, unique_prefix, wait_until,
+};
 
 const WAIT: Duration = Duration::from_secs(120);
-
-fn client(prefix: &str) -> Client {
-    Client::connect(&ClientOptions {
-        ipc_prefix: prefix.to_owned(),
-        ..ClientOptions::default()
-    })
-    .expect("client connects")
-}
-
-fn status(prefix: &str) -> StatusReport {
-    s2m2_client::read_status(
-        &ClientOptions {
-            ipc_prefix: prefix.to_owned(),
-            ..ClientOptions::default()
-        },
-        Duration::from_secs(10),
-    )
-    .expect("status report")
-}
-
-fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
-    let mut v = Vec::with_capacity(w * h * 3);
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let xs = x + shift;
-                v.push(((xs * 37 + y * 11 + c * 53) % 97 + (xs * xs / 7 + y * 3) % 61 + 40) as u8);
-            }
-        }
-    }
-    v
-}
 
 fn pair(w: usize, h: usize) -> (Vec<u8>, Vec<u8>) {
     (textured(w, h, 6), textured(w, h, 0))
