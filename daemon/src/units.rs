@@ -18,7 +18,7 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Condvar, Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use s2m2_schemas::monotonic_now_ns;
 
@@ -307,36 +307,6 @@ fn pick(s: &State) -> Option<u64> {
         })
         .map(|e| e.token)
         .or_else(|| s.entries.first().map(|e| e.token))
-}
-
-/// Measures one request's units: engine time per unit and per stage, and
-/// the time it spent suspended while other requests ran.
-#[derive(Debug)]
-pub struct UnitClock {
-    unit_started: Instant,
-    pub suspended: Duration,
-}
-
-impl UnitClock {
-    pub fn start() -> Self {
-        Self {
-            unit_started: Instant::now(),
-            suspended: Duration::ZERO,
-        }
-    }
-    /// Engine time of the unit that just ended.
-    pub fn lap(&mut self) -> Duration {
-        let now = Instant::now();
-        let spent = now - self.unit_started;
-        self.unit_started = now;
-        spent
-    }
-    /// Time since the last lap (suspended, when called after a turn).
-    pub fn resume(&mut self) {
-        let now = Instant::now();
-        self.suspended += now - self.unit_started;
-        self.unit_started = now;
-    }
 }
 
 #[cfg(test)]
