@@ -13,6 +13,7 @@ pub mod network;
 pub mod padding;
 pub mod plan;
 pub mod select;
+pub mod sgm;
 pub mod tensor;
 
 pub use backend::cpu::CpuBackend;

@@ -1,0 +1,473 @@
+//! Matching costs and their 8-path aggregation over strips of rows.
+//!
+//! Two workers aggregate each strip at once, each into its own `u16` sum
+//! volume: one the four paths that come from above and from the left
+//! (↓ ↘ ↙ →), the other the four from below and from the right (↑ ↖ ↗ ←).
+//! The paths from above carry their last row from one strip to the next. The
+//! paths from below would need the strips in the other order, so with more
+//! than one strip a first pass runs them alone from the bottom up and keeps
+//! their rows at each strip boundary: every strip then starts from exactly
+//! the values a whole-frame pass has there, and the sums are the same bits.
+
+use rayon::prelude::*;
+
+use super::census::Census;
+use super::select::{self, Selected};
+use super::{MIN_STRIP_ROWS, SgmError, SgmParams, SgmPlan, default_max_disparity, unit_done};
+use crate::network::band::UnitGate;
+
+/// Cost of a disparity whose match lies outside the right image: about the
+/// cost of a poor match, so the smoothness terms carry the surface's
+/// disparity into the left border instead of the cost choosing one.
+const OUTSIDE_COST: u8 = 24;
+
+/// Guard value beside each pixel's disparities in the path buffers: larger
+/// than any aggregated cost, so `d ± 1` never reaches past the range.
+const SENTINEL: u16 = 0x7fff;
+
+/// Largest P2: keeps the sum of eight paths (each ≤ 62 + P2) inside `u16`.
+const MAX_P2: u16 = 8000;
+
+/// Volume bytes per pixel and disparity: the cost (`u8`) and two sums.
+const VOLUME_BYTES: u64 = 5;
+
+/// Without a budget, strips keep the working memory near this.
+pub const DEFAULT_BUDGET: u64 = 1 << 30;
+
+/// Bytes per pixel that live for the whole pass: both census images, the
+/// luminance, and the selected disparity, margin and class.
+const FRAME_BYTES: u64 = 8 + 8 + 1 + 4 + 4 + 1;
+
+/// Bytes per pixel of the post-processing scratch (median output, speckle
+/// labels, fill candidates).
+const POST_BYTES: u64 = 4 + 4 + 16;
+
+fn check(
+    width: usize,
+    height: usize,
+    params: &SgmParams,
+) -> Result<(i32, usize), SgmError> {
+    if width == 0 || height == 0 {
+        return Err(SgmError::View(crate::input::ViewError::Empty { width, height }));
+    }
+    let min = params.min_disparity;
+    let max = params.max_disparity.unwrap_or_else(|| default_max_disparity(width).max(min + 16));
+    let w = i64::try_from(width).unwrap_or(i64::MAX);
+    let (lo, hi) = (i64::from(min), i64::from(max));
+    if hi <= lo || hi - lo > 4096 || hi > w || lo <= -w {
+        return Err(SgmError::Range { min, max, width });
+    }
+    if params.p1 == 0 || params.p2 <= params.p1 || params.p2 > MAX_P2 {
+        return Err(SgmError::Param {
+            name: "p2",
+            value: format!("{} (p1 {})", params.p2, params.p1),
+            why: "needs 0 < p1 < p2 ≤ 8000",
+        });
+    }
+    if params.uniqueness >= 100 {
+        return Err(SgmError::Param {
+            name: "uniqueness",
+            value: params.uniqueness.to_string(),
+            why: "is a percentage below 100",
+        });
+    }
+    if !(params.speckle_range >= 0.0 && params.speckle_range.is_finite()) {
+        return Err(SgmError::Param {
+            name: "speckle_range",
+            value: params.speckle_range.to_string(),
+            why: "must be a finite number ≥ 0",
+        });
+    }
+    Ok((min, (hi - lo) as usize))
+}
+
+/// Predicted peak of a plan with `strips` strips.
+fn peak(width: usize, height: usize, d: usize, strips: usize) -> u64 {
+    let (w, h, dd) = (width as u64, height as u64, d as u64);
+    let rows = height.div_ceil(strips) as u64;
+    let row_buf = w * (dd + 2) * 2 + w * 2;
+    // Per worker: three path rows from the previous row, three being
+    // written, and the horizontal path's two pixels.
+    let buffers = 2 * 6 * row_buf;
+    let boundaries = (strips as u64 - 1) * 3 * row_buf;
+    let strip = rows * w * dd * VOLUME_BYTES + buffers + boundaries;
+    h * w * FRAME_BYTES + strip.max(h * w * POST_BYTES)
+}
+
+pub(super) fn plan(
+    width: usize,
+    height: usize,
+    params: &SgmParams,
+    memory_budget: Option<u64>,
+) -> Result<SgmPlan, SgmError> {
+    let (min_disparity, disparities) = check(width, height, params)?;
+    let most = height.div_ceil(MIN_STRIP_ROWS).max(1);
+    let (mut minimum, mut best_k) = (u64::MAX, 1);
+    for k in 1..=most {
+        let p = peak(width, height, disparities, k);
+        if p < minimum {
+            (minimum, best_k) = (p, k);
+        }
+    }
+    let budget = memory_budget.unwrap_or(DEFAULT_BUDGET.max(minimum));
+    if budget < minimum {
+        return Err(SgmError::BudgetTooSmall {
+            width,
+            height,
+            disparities,
+            budget,
+            minimum,
+        });
+    }
+    let strips = (1..=best_k)
+        .find(|&k| peak(width, height, disparities, k) <= budget)
+        .unwrap_or(best_k);
+    let strip_rows = height.div_ceil(strips);
+    Ok(SgmPlan {
+        width,
+        height,
+        min_disparity,
+        disparities,
+        strip_rows,
+        strips: height.div_ceil(strip_rows),
+        peak_bytes: peak(width, height, disparities, strips),
+        minimum_bytes: minimum,
+    })
+}
+
+/// One path direction's rows: the previous row's aggregated costs and the
+/// row being written, each pixel's `d` values framed by two sentinels, and
+/// each pixel's minimum.
+struct PathRows {
+    prev: Vec<u16>,
+    prev_min: Vec<u16>,
+    cur: Vec<u16>,
+    cur_min: Vec<u16>,
+}
+
+impl PathRows {
+    fn new(w: usize, d: usize) -> Self {
+        let mut row = vec![0u16; w * (d + 2)];
+        for px in row.chunks_exact_mut(d + 2) {
+            px[0] = SENTINEL;
+            px[d + 1] = SENTINEL;
+        }
+        Self {
+            prev: row.clone(),
+            prev_min: vec![0; w],
+            cur: row,
+            cur_min: vec![0; w],
+        }
+    }
+
+    fn swap(&mut self) {
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        std::mem::swap(&mut self.prev_min, &mut self.cur_min);
+    }
+
+    fn copy_prev_from(&mut self, other: &PathRows) {
+        self.prev.copy_from_slice(&other.prev);
+        self.prev_min.copy_from_slice(&other.prev_min);
+    }
+}
+
+/// One path step at one pixel: `L(p, d) = C(p, d) + min(L(p−r, d),
+/// L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to `out`
+/// (framed like `prev`) and stored or added into `sum`. Returns `min L(p)`.
+#[inline(always)]
+fn step<const SET: bool>(
+    cost: &[u8],
+    prev: &[u16],
+    prev_min: u16,
+    p1: u16,
+    p2: u16,
+    out: &mut [u16],
+    sum: &mut [u16],
+) -> u16 {
+    let d = cost.len();
+    let (centre, lower, upper) = (&prev[1..=d], &prev[..d], &prev[2..d + 2]);
+    let out = &mut out[1..=d];
+    let sum = &mut sum[..d];
+    let jump = prev_min.saturating_add(p2);
+    let mut m = u16::MAX;
+    for i in 0..d {
+        let best = centre[i]
+            .min(lower[i].saturating_add(p1))
+            .min(upper[i].saturating_add(p1))
+            .min(jump);
+        // best ≥ prev_min, and best − prev_min ≤ P2: no overflow anywhere.
+        let v = u16::from(cost[i]).wrapping_add(best.wrapping_sub(prev_min));
+        out[i] = v;
+        sum[i] = if SET { v } else { sum[i].wrapping_add(v) };
+        m = m.min(v);
+    }
+    m
+}
+
+/// The path start: `L = C` (an all-zero previous pixel gives exactly that).
+fn zero_pixel(d: usize) -> Vec<u16> {
+    let mut z = vec![0u16; d + 2];
+    z[0] = SENTINEL;
+    z[d + 1] = SENTINEL;
+    z
+}
+
+/// Everything a strip's workers read.
+struct Frame<'a> {
+    w: usize,
+    h: usize,
+    d: usize,
+    p1: u16,
+    /// P2 after the intensity adaptation, by the intensity step.
+    p2: [u16; 256],
+    gray: &'a [u8],
+}
+
+impl Frame<'_> {
+    #[inline]
+    fn p2_between(&self, a: usize, b: usize) -> u16 {
+        self.p2[usize::from(self.gray[a].abs_diff(self.gray[b]))]
+    }
+}
+
+fn p2_table(params: &SgmParams) -> [u16; 256] {
+    let mut t = [params.p2; 256];
+    if params.p2_gamma > 0 {
+        let g = u32::from(params.p2_gamma);
+        for (delta, v) in t.iter_mut().enumerate() {
+            let adapted = u32::from(params.p2) * g / (g + delta as u32);
+            *v = adapted.max(u32::from(params.p1) + 1) as u16;
+        }
+    }
+    t
+}
+
+/// Matching costs of rows `y0..y0 + rows`: `C(y, x, d) = popcount(L(y, x) ^
+/// R(y, x − min − d))`, [`OUTSIDE_COST`] where that column is outside.
+fn costs(lc: &Census, rc: &Census, w: usize, d: usize, min: i32, y0: usize, out: &mut [u8]) {
+    out.par_chunks_mut(w * d).enumerate().for_each(|(r, row)| {
+        let y = y0 + r;
+        let (lrow, rrow) = (&lc[y * w..(y + 1) * w], &rc[y * w..(y + 1) * w]);
+        for (x, px) in row.chunks_exact_mut(d).enumerate() {
+            let l = lrow[x];
+            // Match column x − min − i lies inside for i in lo..hi.
+            let first = x as i64 - i64::from(min);
+            let hi = (first + 1).clamp(0, d as i64) as usize;
+            let lo = (first - w as i64 + 1).clamp(0, d as i64) as usize;
+            px[..lo].fill(OUTSIDE_COST);
+            px[hi.max(lo)..].fill(OUTSIDE_COST);
+            for (i, c) in px.iter_mut().enumerate().take(hi).skip(lo) {
+                let xr = (first - i as i64) as usize;
+                *c = (l ^ rrow[xr]).count_ones() as u8;
+            }
+        }
+    });
+}
+
+/// The paths from above and from the left over one strip, stored in `sum`.
+fn paths_down(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: &mut [u16]) {
+    let (w, d) = (f.w, f.d);
+    let zero = zero_pixel(d);
+    let mut horiz = [zero.clone(), zero.clone()];
+    let n = cost.len() / (w * d);
+    for r in 0..n {
+        let y = y0 + r;
+        let [down, diag, anti] = rows;
+        let mut hmin = 0u16;
+        for x in 0..w {
+            let i = y * w + x;
+            let c = &cost[(r * w + x) * d..][..d];
+            let s = &mut sum[(r * w + x) * d..][..d];
+            let slot = x * (d + 2)..(x + 1) * (d + 2);
+            // ↓ from (x, y − 1)
+            let (p, pm, p2) = if y > 0 {
+                (&down.prev[slot.clone()], down.prev_min[x], f.p2_between(i, i - w))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            down.cur_min[x] = step::<true>(c, p, pm, f.p1, p2, &mut down.cur[slot.clone()], s);
+            // ↘ from (x − 1, y − 1)
+            let (p, pm, p2) = if y > 0 && x > 0 {
+                let ps = (x - 1) * (d + 2)..x * (d + 2);
+                (&diag.prev[ps], diag.prev_min[x - 1], f.p2_between(i, i - w - 1))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            diag.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut diag.cur[slot.clone()], s);
+            // ↙ from (x + 1, y − 1)
+            let (p, pm, p2) = if y > 0 && x + 1 < w {
+                let ps = (x + 1) * (d + 2)..(x + 2) * (d + 2);
+                (&anti.prev[ps], anti.prev_min[x + 1], f.p2_between(i, i - w + 1))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            anti.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut anti.cur[slot], s);
+            // → from (x − 1, y)
+            let [hp, hc] = &mut horiz;
+            let (p, pm, p2) = if x > 0 {
+                (&hp[..], hmin, f.p2_between(i, i - 1))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            hmin = step::<false>(c, p, pm, f.p1, p2, hc, s);
+            horiz.swap(0, 1);
+        }
+        for pr in rows.iter_mut() {
+            pr.swap();
+        }
+    }
+}
+
+/// The paths from below (and, with `sum`, from the right) over one strip,
+/// bottom row first. Without `sum` only the paths from below run (the
+/// first pass), summing into a scratch pixel.
+fn paths_up(
+    f: &Frame<'_>,
+    y0: usize,
+    cost: &[u8],
+    rows: &mut [PathRows; 3],
+    mut sum: Option<&mut [u16]>,
+) {
+    let (w, h, d) = (f.w, f.h, f.d);
+    let zero = zero_pixel(d);
+    let mut horiz = [zero.clone(), zero.clone()];
+    let mut scratch = vec![0u16; d];
+    let horizontal = sum.is_some();
+    let n = cost.len() / (w * d);
+    for r in (0..n).rev() {
+        let y = y0 + r;
+        let [up, diag, anti] = rows;
+        let mut hmin = 0u16;
+        for x in (0..w).rev() {
+            let i = y * w + x;
+            let c = &cost[(r * w + x) * d..][..d];
+            let s = match sum.as_deref_mut() {
+                Some(v) => &mut v[(r * w + x) * d..][..d],
+                None => &mut scratch[..],
+            };
+            let slot = x * (d + 2)..(x + 1) * (d + 2);
+            // ↑ from (x, y + 1)
+            let (p, pm, p2) = if y + 1 < h {
+                (&up.prev[slot.clone()], up.prev_min[x], f.p2_between(i, i + w))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            up.cur_min[x] = step::<true>(c, p, pm, f.p1, p2, &mut up.cur[slot.clone()], s);
+            // ↖ from (x + 1, y + 1)
+            let (p, pm, p2) = if y + 1 < h && x + 1 < w {
+                let ps = (x + 1) * (d + 2)..(x + 2) * (d + 2);
+                (&diag.prev[ps], diag.prev_min[x + 1], f.p2_between(i, i + w + 1))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            diag.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut diag.cur[slot.clone()], s);
+            // ↗ from (x − 1, y + 1)
+            let (p, pm, p2) = if y + 1 < h && x > 0 {
+                let ps = (x - 1) * (d + 2)..x * (d + 2);
+                (&anti.prev[ps], anti.prev_min[x - 1], f.p2_between(i, i + w - 1))
+            } else {
+                (&zero[..], 0, f.p2[0])
+            };
+            anti.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut anti.cur[slot], s);
+            if horizontal {
+                // ← from (x + 1, y)
+                let [hp, hc] = &mut horiz;
+                let (p, pm, p2) = if x + 1 < w {
+                    (&hp[..], hmin, f.p2_between(i, i + 1))
+                } else {
+                    (&zero[..], 0, f.p2[0])
+                };
+                hmin = step::<false>(c, p, pm, f.p1, p2, hc, s);
+                horiz.swap(0, 1);
+            }
+        }
+        for pr in rows.iter_mut() {
+            pr.swap();
+        }
+    }
+}
+
+fn path_rows(w: usize, d: usize) -> [PathRows; 3] {
+    [PathRows::new(w, d), PathRows::new(w, d), PathRows::new(w, d)]
+}
+
+/// Aggregates every strip of `plan` and selects each row's disparities.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn run(
+    lc: &Census,
+    rc: &Census,
+    gray: &[u8],
+    w: usize,
+    h: usize,
+    params: &SgmParams,
+    plan: &SgmPlan,
+    gate: Option<&dyn UnitGate>,
+) -> Result<Selected, SgmError> {
+    let d = plan.disparities;
+    let min = plan.min_disparity;
+    let f = Frame {
+        w,
+        h,
+        d,
+        p1: params.p1,
+        p2: p2_table(params),
+        gray,
+    };
+    let strip_rows = plan.strip_rows.max(1);
+    let strips: Vec<(usize, usize)> = (0..h)
+        .step_by(strip_rows)
+        .map(|y0| (y0, strip_rows.min(h - y0)))
+        .collect();
+    let mut cost = vec![0u8; strip_rows * w * d];
+
+    // First pass (several strips only): the paths from below, bottom strip
+    // first, keeping their rows at the top of every strip but the first.
+    let mut boundaries: Vec<Option<[PathRows; 3]>> = (0..strips.len()).map(|_| None).collect();
+    if strips.len() > 1 {
+        let mut rows = path_rows(w, d);
+        for (s, &(y0, n)) in strips.iter().enumerate().skip(1).rev() {
+            let cost = &mut cost[..n * w * d];
+            costs(lc, rc, w, d, min, y0, cost);
+            paths_up(&f, y0, cost, &mut rows, None);
+            let mut kept = path_rows(w, d);
+            for (k, r) in kept.iter_mut().zip(&rows) {
+                k.copy_prev_from(r);
+            }
+            boundaries[s] = Some(kept);
+            unit_done(gate, "aggregate")?;
+        }
+    }
+
+    let mut selected = Selected::new(w, h);
+    let mut sum_down = vec![0u16; strip_rows * w * d];
+    let mut sum_up = vec![0u16; strip_rows * w * d];
+    let mut down_rows = path_rows(w, d);
+    for (s, &(y0, n)) in strips.iter().enumerate() {
+        let len = n * w * d;
+        let cost = &mut cost[..len];
+        costs(lc, rc, w, d, min, y0, cost);
+        let cost = &*cost;
+        // The paths from below start from the next strip's kept rows.
+        let mut up_rows = match boundaries.get_mut(s + 1).and_then(Option::take) {
+            Some(kept) => kept,
+            None => path_rows(w, d),
+        };
+        let (a, b) = (&mut sum_down[..len], &mut sum_up[..len]);
+        rayon::join(
+            || paths_down(&f, y0, cost, &mut down_rows, a),
+            || paths_up(&f, y0, cost, &mut up_rows, Some(b)),
+        );
+        select::strip(
+            &sum_down[..len],
+            &sum_up[..len],
+            w,
+            d,
+            min,
+            params,
+            y0,
+            &mut selected,
+        );
+        unit_done(gate, "aggregate")?;
+    }
+    Ok(selected)
+}

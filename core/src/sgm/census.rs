@@ -1,0 +1,72 @@
+//! Luminance and the 9×7 census transform.
+
+use rayon::prelude::*;
+
+use crate::input::ImageView;
+
+/// Half window: 9 columns (±4) × 7 rows (±3), the centre left out: 62 bits.
+const HALF_W: usize = 4;
+const HALF_H: usize = 3;
+
+/// Census bits of a window (row-major, one `u64` per pixel).
+pub(super) type Census = Vec<u64>;
+
+/// The 8-bit luminance of a view, row-major (BT.601 weights).
+pub(super) fn luminance(view: ImageView<'_>) -> Vec<u8> {
+    let (w, h) = (view.width, view.height);
+    let mut out = vec![0u8; w * h];
+    out.par_chunks_mut(w.max(1)).enumerate().for_each(|(y, row)| {
+        for (x, v) in row.iter_mut().enumerate() {
+            let [r, g, b] = view.pixel(x, y);
+            let l = (77 * u32::from(r) + 150 * u32::from(g) + 29 * u32::from(b) + 128) >> 8;
+            *v = l.min(255) as u8;
+        }
+    });
+    out
+}
+
+/// The census transform of a luminance image: bit set where the neighbour
+/// is darker than the centre; borders replicate the edge pixels.
+pub(super) fn census(gray: &[u8], w: usize, h: usize) -> Census {
+    // Rows padded by replication so the inner loop has no bounds to clamp.
+    let pw = w + 2 * HALF_W;
+    let mut padded = vec![0u8; pw * h];
+    padded.par_chunks_mut(pw).enumerate().for_each(|(y, row)| {
+        let src = &gray[y * w..(y + 1) * w];
+        row[..HALF_W].fill(src[0]);
+        row[HALF_W..HALF_W + w].copy_from_slice(src);
+        row[HALF_W + w..].fill(src[w - 1]);
+    });
+    let mut out = vec![0u64; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(y, bits)| {
+        let centre = &gray[y * w..(y + 1) * w];
+        for dy in -(HALF_H as isize)..=HALF_H as isize {
+            let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+            let src = &padded[sy * pw..(sy + 1) * pw];
+            for dx in 0..=2 * HALF_W {
+                if dy == 0 && dx == HALF_W {
+                    continue;
+                }
+                let n = &src[dx..dx + w];
+                for ((b, &c), &v) in bits.iter_mut().zip(centre).zip(n) {
+                    *b = (*b << 1) | u64::from(v < c);
+                }
+            }
+        }
+    });
+    out
+}
+
+/// The left and right census and the left luminance (for the adaptive P2).
+pub(super) fn census_pair(left: ImageView<'_>, right: ImageView<'_>) -> (Census, Census, Vec<u8>) {
+    let (w, h) = (left.width, left.height);
+    let ((lg, lc), rc) = rayon::join(
+        || {
+            let g = luminance(left);
+            let c = census(&g, w, h);
+            (g, c)
+        },
+        || census(&luminance(right), w, h),
+    );
+    (lc, rc, lg)
+}
