@@ -12,6 +12,7 @@
 use rayon::prelude::*;
 
 use super::census::Census;
+use super::simd::{Level, multiversion};
 use super::select::{self, Selected};
 use super::{MIN_STRIP_ROWS, SgmError, SgmParams, SgmPlan, default_max_disparity, unit_done};
 use crate::network::band::UnitGate;
@@ -51,7 +52,12 @@ fn check(
         return Err(SgmError::View(crate::input::ViewError::Empty { width, height }));
     }
     let min = params.min_disparity;
-    let max = params.max_disparity.unwrap_or_else(|| default_max_disparity(width).max(min + 16));
+    let width_i32 = i32::try_from(width).unwrap_or(i32::MAX);
+    let max = params.max_disparity.unwrap_or_else(|| {
+        default_max_disparity(width)
+            .min(width_i32)
+            .max(min.saturating_add(1))
+    });
     let w = i64::try_from(width).unwrap_or(i64::MAX);
     let (lo, hi) = (i64::from(min), i64::from(max));
     if hi <= lo || hi - lo > 4096 || hi > w || lo <= -w {
@@ -174,6 +180,7 @@ impl PathRows {
 /// One path step at one pixel: `L(p, d) = C(p, d) + min(L(p−r, d),
 /// L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to `out`
 /// (framed like `prev`) and stored or added into `sum`. Returns `min L(p)`.
+/// Written in lanes of 16 so that it vectorises whatever the range.
 #[inline(always)]
 fn step<const SET: bool>(
     cost: &[u8],
@@ -184,20 +191,38 @@ fn step<const SET: bool>(
     out: &mut [u16],
     sum: &mut [u16],
 ) -> u16 {
+    const LANES: usize = 16;
     let d = cost.len();
-    let (centre, lower, upper) = (&prev[1..=d], &prev[..d], &prev[2..d + 2]);
-    let out = &mut out[1..=d];
-    let sum = &mut sum[..d];
     let jump = prev_min.saturating_add(p2);
-    let mut m = u16::MAX;
-    for i in 0..d {
-        let best = centre[i]
-            .min(lower[i].saturating_add(p1))
-            .min(upper[i].saturating_add(p1))
+    // best ≥ prev_min, and best − prev_min ≤ P2: no overflow anywhere.
+    let one = |c: u8, centre: u16, lower: u16, upper: u16| {
+        let best = centre
+            .min(lower.saturating_add(p1))
+            .min(upper.saturating_add(p1))
             .min(jump);
-        // best ≥ prev_min, and best − prev_min ≤ P2: no overflow anywhere.
-        let v = u16::from(cost[i]).wrapping_add(best.wrapping_sub(prev_min));
-        out[i] = v;
+        u16::from(c).wrapping_add(best.wrapping_sub(prev_min))
+    };
+    let full = d / LANES * LANES;
+    let mut mins = [u16::MAX; LANES];
+    for (((((c, ce), lo), up), o), s) in cost[..full]
+        .chunks_exact(LANES)
+        .zip(prev[1..=full].chunks_exact(LANES))
+        .zip(prev[..full].chunks_exact(LANES))
+        .zip(prev[2..full + 2].chunks_exact(LANES))
+        .zip(out[1..=full].chunks_exact_mut(LANES))
+        .zip(sum[..full].chunks_exact_mut(LANES))
+    {
+        for k in 0..LANES {
+            let v = one(c[k], ce[k], lo[k], up[k]);
+            o[k] = v;
+            s[k] = if SET { v } else { s[k].wrapping_add(v) };
+            mins[k] = mins[k].min(v);
+        }
+    }
+    let mut m = mins.into_iter().fold(u16::MAX, u16::min);
+    for i in full..d {
+        let v = one(cost[i], prev[i + 1], prev[i], prev[i + 2]);
+        out[i + 1] = v;
         sum[i] = if SET { v } else { sum[i].wrapping_add(v) };
         m = m.min(v);
     }
@@ -244,28 +269,60 @@ fn p2_table(params: &SgmParams) -> [u16; 256] {
 
 /// Matching costs of rows `y0..y0 + rows`: `C(y, x, d) = popcount(L(y, x) ^
 /// R(y, x − min − d))`, [`OUTSIDE_COST`] where that column is outside.
-fn costs(lc: &Census, rc: &Census, w: usize, d: usize, min: i32, y0: usize, out: &mut [u8]) {
+#[allow(clippy::too_many_arguments)]
+fn costs(
+    level: Level,
+    lc: &Census,
+    rc: &Census,
+    w: usize,
+    d: usize,
+    min: i32,
+    y0: usize,
+    out: &mut [u8],
+) {
     out.par_chunks_mut(w * d).enumerate().for_each(|(r, row)| {
         let y = y0 + r;
-        let (lrow, rrow) = (&lc[y * w..(y + 1) * w], &rc[y * w..(y + 1) * w]);
-        for (x, px) in row.chunks_exact_mut(d).enumerate() {
-            let l = lrow[x];
-            // Match column x − min − i lies inside for i in lo..hi.
-            let first = x as i64 - i64::from(min);
-            let hi = (first + 1).clamp(0, d as i64) as usize;
-            let lo = (first - w as i64 + 1).clamp(0, d as i64) as usize;
-            px[..lo].fill(OUTSIDE_COST);
-            px[hi.max(lo)..].fill(OUTSIDE_COST);
-            for (i, c) in px.iter_mut().enumerate().take(hi).skip(lo) {
-                let xr = (first - i as i64) as usize;
-                *c = (l ^ rrow[xr]).count_ones() as u8;
-            }
-        }
+        cost_row(level, &lc[y * w..(y + 1) * w], &rc[y * w..(y + 1) * w], d, min, row);
     });
 }
 
-/// The paths from above and from the left over one strip, stored in `sum`.
-fn paths_down(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: &mut [u16]) {
+multiversion! {
+    fn cost_row(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
+}
+
+#[inline(always)]
+fn cost_row_body(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) {
+    let w = lrow.len() as i64;
+    for (x, px) in out.chunks_exact_mut(d).enumerate() {
+        let l = lrow[x];
+        // Disparity index i matches column x − min − i: inside for lo..hi.
+        let first = x as i64 - i64::from(min);
+        let hi = (first + 1).clamp(0, d as i64) as usize;
+        let lo = ((first - w + 1).clamp(0, d as i64) as usize).min(hi);
+        px[..lo].fill(OUTSIDE_COST);
+        px[hi..].fill(OUTSIDE_COST);
+        if hi > lo {
+            // Columns first − (hi − 1) ..= first − lo, read backwards.
+            let src = &rrow[(first - hi as i64 + 1) as usize..=(first - lo as i64) as usize];
+            for (c, &r) in px[lo..hi].iter_mut().zip(src.iter().rev()) {
+                *c = (l ^ r).count_ones() as u8;
+            }
+        }
+    }
+}
+
+// The paths from above and from the left over one strip, stored in `sum`;
+// those from below (and, with `sum`, from the right), bottom row first.
+multiversion! {
+    fn paths_down(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: &mut [u16]) = paths_down_body;
+}
+
+multiversion! {
+    fn paths_up(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: Option<&mut [u16]>) = paths_up_body;
+}
+
+#[inline(always)]
+fn paths_down_body(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: &mut [u16]) {
     let (w, d) = (f.w, f.d);
     let zero = zero_pixel(d);
     let mut horiz = [zero.clone(), zero.clone()];
@@ -321,7 +378,8 @@ fn paths_down(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], s
 /// The paths from below (and, with `sum`, from the right) over one strip,
 /// bottom row first. Without `sum` only the paths from below run (the
 /// first pass), summing into a scratch pixel.
-fn paths_up(
+#[inline(always)]
+fn paths_up_body(
     f: &Frame<'_>,
     y0: usize,
     cost: &[u8],
@@ -419,6 +477,7 @@ pub(super) fn run(
         .map(|y0| (y0, strip_rows.min(h - y0)))
         .collect();
     let mut cost = vec![0u8; strip_rows * w * d];
+    let level = Level::detect();
 
     // First pass (several strips only): the paths from below, bottom strip
     // first, keeping their rows at the top of every strip but the first.
@@ -427,8 +486,8 @@ pub(super) fn run(
         let mut rows = path_rows(w, d);
         for (s, &(y0, n)) in strips.iter().enumerate().skip(1).rev() {
             let cost = &mut cost[..n * w * d];
-            costs(lc, rc, w, d, min, y0, cost);
-            paths_up(&f, y0, cost, &mut rows, None);
+            costs(level, lc, rc, w, d, min, y0, cost);
+            paths_up(level, &f, y0, cost, &mut rows, None);
             let mut kept = path_rows(w, d);
             for (k, r) in kept.iter_mut().zip(&rows) {
                 k.copy_prev_from(r);
@@ -445,7 +504,7 @@ pub(super) fn run(
     for (s, &(y0, n)) in strips.iter().enumerate() {
         let len = n * w * d;
         let cost = &mut cost[..len];
-        costs(lc, rc, w, d, min, y0, cost);
+        costs(level, lc, rc, w, d, min, y0, cost);
         let cost = &*cost;
         // The paths from below start from the next strip's kept rows.
         let mut up_rows = match boundaries.get_mut(s + 1).and_then(Option::take) {
@@ -454,10 +513,12 @@ pub(super) fn run(
         };
         let (a, b) = (&mut sum_down[..len], &mut sum_up[..len]);
         rayon::join(
-            || paths_down(&f, y0, cost, &mut down_rows, a),
-            || paths_up(&f, y0, cost, &mut up_rows, Some(b)),
+            || paths_down(level, &f, y0, cost, &mut down_rows, a),
+            || paths_up(level, &f, y0, cost, &mut up_rows, Some(b)),
         );
         select::strip(
+            level,
+            cost,
             &sum_down[..len],
             &sum_up[..len],
             w,

@@ -19,6 +19,7 @@ mod aggregate;
 mod census;
 mod post;
 mod select;
+mod simd;
 #[cfg(test)]
 mod tests;
 
@@ -36,7 +37,8 @@ pub struct SgmParams {
     pub min_disparity: i32,
     /// Disparities searched are `min_disparity ≤ d < max_disparity` (as
     /// OpenCV's `numDisparities` when the minimum is 0). `None`: a quarter
-    /// of the width rounded up to a multiple of 16 ([`default_max_disparity`]).
+    /// of the width rounded up to a multiple of 16 ([`default_max_disparity`]),
+    /// at most the width, and at least `min_disparity + 1`.
     pub max_disparity: Option<i32>,
     /// Penalty for a disparity change of one pixel between neighbours.
     pub p1: u16,
@@ -152,11 +154,11 @@ pub struct SgmPlan {
 }
 
 impl SgmPlan {
-    /// Work units the pass runs as: one per strip, one per strip of the
-    /// first pass, and the whole-frame census and post-processing.
+    /// Work units the pass runs as: one per strip, one per strip but the
+    /// first in the first pass, and the whole-frame census and
+    /// post-processing.
     pub fn units(&self) -> usize {
-        let first = if self.strips > 1 { self.strips } else { 0 };
-        self.strips + first + 2
+        self.strips + (self.strips - 1) + 2
     }
 
     /// Cost relative to a one-strip pass (the first pass recomputes the

@@ -7,9 +7,6 @@ use super::select::{Selected, class};
 use super::{SgmParams, SgmPlan};
 use crate::model::OutputPlanes;
 
-/// Margin (`1 − best / second best`) that maps to confidence 1.
-pub const FULL_CONFIDENCE_MARGIN: f32 = 0.25;
-
 pub(super) fn finish(
     mut sel: Selected,
     w: usize,
@@ -29,7 +26,7 @@ pub(super) fn finish(
             .zip(&sel.class)
             .for_each(|((c, &m), &k)| {
                 *c = if k == class::VALID {
-                    (m / FULL_CONFIDENCE_MARGIN).clamp(0.0, 1.0)
+                    m
                 } else {
                     0.0
                 };

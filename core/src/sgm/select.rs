@@ -4,6 +4,7 @@
 use rayon::prelude::*;
 
 use super::SgmParams;
+use super::simd::{Level, multiversion};
 
 /// What a pixel's selection found.
 pub(super) mod class {
@@ -19,8 +20,9 @@ pub(super) mod class {
     pub const OUTSIDE: u8 = 3;
 }
 
-/// The whole frame's selection: disparity (pixels, sub-pixel), the cost
-/// margin `1 − best / second best` and the class of every pixel.
+/// The whole frame's selection: disparity (pixels, sub-pixel), the
+/// confidence the cost curve gives (see [`confidence`]) and the class of
+/// every pixel.
 pub(super) struct Selected {
     pub disp: Vec<f32>,
     pub margin: Vec<f32>,
@@ -40,6 +42,8 @@ impl Selected {
 /// Selects the rows `y0..` of one strip from its two path-sum volumes.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn strip(
+    level: Level,
+    cost: &[u8],
     down: &[u16],
     up: &[u16],
     w: usize,
@@ -54,6 +58,11 @@ pub(super) fn strip(
     let disp = &mut out.disp[range.clone()];
     let margin = &mut out.margin[range.clone()];
     let class = &mut out.class[range];
+    let checks = Checks {
+        uniqueness: u32::from(params.uniqueness),
+        lr_tolerance: i32::from(params.lr_tolerance),
+        min,
+    };
     disp.par_chunks_mut(w)
         .zip(margin.par_chunks_mut(w))
         .zip(class.par_chunks_mut(w))
@@ -62,9 +71,40 @@ pub(super) fn strip(
             || Row::new(w, d),
             |scratch, (r, ((disp, margin), class))| {
                 let vol = r * w * d..(r + 1) * w * d;
-                scratch.select(&down[vol.clone()], &up[vol], min, params, disp, margin, class);
+                let (c, a, b) = (&cost[vol.clone()], &down[vol.clone()], &up[vol]);
+                select_row(level, scratch, c, a, b, checks, disp, margin, class);
             },
         );
+}
+
+/// Aggregated-cost margin (`1 − best / second best`, the second best more
+/// than one disparity away) that counts as fully confident.
+pub const FULL_MARGIN: f32 = 0.25;
+
+/// Census distance of an unrelated match (half of the 62 bits).
+pub const RANDOM_COST: f32 = 31.0;
+
+/// A pixel's confidence in [0, 1] from its cost curve: the winner's margin
+/// over the runner-up, `min(1, margin / FULL_MARGIN)`, times how much better
+/// than chance its own census distance is, `max(0, 1 − cost / RANDOM_COST)`.
+/// The margin alone trusts a pixel whose costs are all poor but smoothed
+/// into agreement by its neighbours; the raw cost says it matched nothing.
+#[inline(always)]
+pub(super) fn confidence(best: u16, second: u16, raw_cost: u8) -> f32 {
+    let margin = if second == u16::MAX || second == 0 {
+        1.0
+    } else {
+        1.0 - f32::from(best) / f32::from(second)
+    };
+    let matched = (1.0 - f32::from(raw_cost) / RANDOM_COST).max(0.0);
+    (margin / FULL_MARGIN).clamp(0.0, 1.0) * matched
+}
+
+#[derive(Clone, Copy)]
+struct Checks {
+    uniqueness: u32,
+    lr_tolerance: i32,
+    min: i32,
 }
 
 /// Per-thread scratch of one row.
@@ -83,88 +123,105 @@ impl Row {
             right: vec![u32::MAX; w],
         }
     }
+}
 
-    #[allow(clippy::too_many_arguments)]
-    fn select(
-        &mut self,
-        down: &[u16],
-        up: &[u16],
-        min: i32,
-        params: &SgmParams,
-        disp: &mut [f32],
-        margin: &mut [f32],
-        class: &mut [u8],
-    ) {
-        let w = disp.len();
-        let d = self.sum.len();
-        self.right.fill(u32::MAX);
-        let uniq = u32::from(params.uniqueness);
-        for x in 0..w {
-            let (a, b) = (&down[x * d..(x + 1) * d], &up[x * d..(x + 1) * d]);
-            let s = &mut self.sum;
-            for i in 0..d {
-                s[i] = a[i].wrapping_add(b[i]);
-            }
-            let (mut bi, mut bs) = (0usize, u16::MAX);
-            for (i, &v) in s.iter().enumerate() {
-                if v < bs {
-                    (bi, bs) = (i, v);
-                }
-            }
-            // Second best away from the winner's neighbours.
-            let second = s
-                .iter()
-                .enumerate()
-                .filter(|&(i, _)| i.abs_diff(bi) > 1)
-                .map(|(_, &v)| v)
-                .min()
-                .unwrap_or(u16::MAX);
-            // The right view's best match for each of its columns.
-            let first = x as i64 - i64::from(min);
-            for (i, &v) in s.iter().enumerate() {
-                let xr = first - i as i64;
-                if (0..w as i64).contains(&xr) {
-                    let key = (u32::from(v) << 16) | i as u32;
-                    let slot = &mut self.right[xr as usize];
-                    *slot = (*slot).min(key);
-                }
-            }
-            // Parabola through the winner and its neighbours.
-            let mut sub = bi as f32;
-            if bi > 0 && bi + 1 < d {
-                let (l, c, r) = (f32::from(s[bi - 1]), f32::from(bs), f32::from(s[bi + 1]));
-                let denom = l + r - 2.0 * c;
-                if denom > 0.0 {
-                    sub += ((l - r) / (2.0 * denom)).clamp(-0.5, 0.5);
-                }
-            }
-            self.best[x] = bi as u16;
-            disp[x] = min as f32 + sub;
-            margin[x] = if second == u16::MAX || second == 0 {
-                1.0
-            } else {
-                1.0 - f32::from(bs) / f32::from(second)
-            };
-            // Unique: every cost away from the winner beats it by `uniq` %.
-            let unique = u32::from(second) * (100 - uniq) >= u32::from(bs) * 100;
-            class[x] = if unique { class::VALID } else { class::MISMATCH };
+multiversion! {
+    fn select_row(row: &mut Row, cost: &[u8], down: &[u16], up: &[u16], checks: Checks, disp: &mut [f32], margin: &mut [f32], class: &mut [u8]) = select_row_body;
+}
+
+#[inline(always)]
+fn select_row_body(
+    row: &mut Row,
+    cost: &[u8],
+    down: &[u16],
+    up: &[u16],
+    checks: Checks,
+    disp: &mut [f32],
+    margin: &mut [f32],
+    class: &mut [u8],
+) {
+    let w = disp.len();
+    let d = row.sum.len();
+    let min = checks.min;
+    row.right.fill(u32::MAX);
+    for x in 0..w {
+        let (a, b) = (&down[x * d..(x + 1) * d], &up[x * d..(x + 1) * d]);
+        let s = &mut row.sum[..d];
+        for ((v, &p), &q) in s.iter_mut().zip(a).zip(b) {
+            *v = p.wrapping_add(q);
         }
-        let tol = i32::from(params.lr_tolerance);
-        for x in 0..w {
-            if class[x] != class::VALID {
-                continue;
+        // The winner: the smallest (sum, d) key.
+        let key = s
+            .iter()
+            .zip(0u32..)
+            .map(|(&v, i)| (u32::from(v) << 16) | i)
+            .fold(u32::MAX, u32::min);
+        let (bi, bs) = ((key & 0xffff) as usize, (key >> 16) as u16);
+        // The right view's best match for each of its columns: disparity
+        // index i of column x is column x − min − i there.
+        let first = x as i64 - i64::from(min);
+        let hi = (first + 1).clamp(0, d as i64) as usize;
+        let lo = ((first - w as i64 + 1).clamp(0, d as i64) as usize).min(hi);
+        if hi > lo {
+            let cols = (first - hi as i64 + 1) as usize..=(first - lo as i64) as usize;
+            for (r, i) in row.right[cols].iter_mut().rev().zip(lo as u32..) {
+                *r = (*r).min((u32::from(s[i as usize]) << 16) | i);
             }
-            let bi = i64::from(self.best[x]);
-            let xr = x as i64 - i64::from(min) - bi;
-            if !(0..w as i64).contains(&xr) {
-                class[x] = class::OUTSIDE;
-                continue;
+        }
+        // Parabola through the winner and its neighbours.
+        let mut sub = bi as f32;
+        if bi > 0 && bi + 1 < d {
+            let (l, c, r) = (f32::from(s[bi - 1]), f32::from(bs), f32::from(s[bi + 1]));
+            let denom = l + r - 2.0 * c;
+            if denom > 0.0 {
+                sub += ((l - r) / (2.0 * denom)).clamp(-0.5, 0.5);
             }
-            let dr = (self.right[xr as usize] & 0xffff) as i32;
-            let bl = bi as i32;
-            if (dr - bl).abs() > tol {
-                class[x] = if dr > bl { class::OCCLUDED } else { class::MISMATCH };
+        }
+        // Second best away from the winner's neighbours.
+        s[bi.saturating_sub(1)..(bi + 2).min(d)].fill(u16::MAX);
+        let second = s.iter().copied().fold(u16::MAX, u16::min);
+        row.best[x] = bi as u16;
+        disp[x] = min as f32 + sub;
+        margin[x] = confidence(bs, second, cost[x * d + bi]);
+        // Unique: every cost away from the winner beats it by the margin.
+        let unique = u32::from(second) * (100 - checks.uniqueness) >= u32::from(bs) * 100;
+        class[x] = if unique { class::VALID } else { class::MISMATCH };
+    }
+    // Left-right check of the unique winners.
+    for x in 0..w {
+        if class[x] != class::VALID {
+            continue;
+        }
+        let bi = i64::from(row.best[x]);
+        let xr = x as i64 - i64::from(min) - bi;
+        if !(0..w as i64).contains(&xr) {
+            class[x] = class::OUTSIDE;
+            continue;
+        }
+        let dr = (row.right[xr as usize] & 0xffff) as i32;
+        if (dr - bi as i32).abs() > checks.lr_tolerance {
+            class[x] = class::MISMATCH;
+        }
+    }
+    // Occluded or mismatched: a failed pixel is occluded when, matched at
+    // the disparity of the background on its left (the nearest valid pixel
+    // there), it lands where the right view sees something nearer.
+    let mut background: Option<i64> = None;
+    for x in 0..w {
+        match class[x] {
+            class::VALID => background = Some(i64::from(row.best[x])),
+            class::MISMATCH => {
+                if let Some(bg) = background {
+                    let xr = x as i64 - i64::from(min) - bg;
+                    if (0..w as i64).contains(&xr) {
+                        let dr = i64::from(row.right[xr as usize] & 0xffff);
+                        if dr > bg + i64::from(checks.lr_tolerance) {
+                            class[x] = class::OCCLUDED;
+                        }
+                    }
+                }
             }
+            _ => {}
         }
     }
 }
