@@ -9,11 +9,13 @@ use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
 use s2m2_core::plan::{PlanRequest, fmt_bytes};
-use s2m2_core::{DepthMaps, InferOptions};
+use s2m2_core::sgm::{self, SgmParams};
+use s2m2_core::{DepthMaps, InferOptions, OutputPlanes};
 
 use s2m2_client::{Answer, SubmitOptions, WaitError};
 use s2m2_schemas::{PixelFormat, Stage};
 
+use super::engine::{EngineChoice, SgmArgs};
 use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget, parse_preview_scale};
 use super::{
     BackendArgs, DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads,
@@ -22,9 +24,17 @@ use super::{
 
 #[derive(Debug, Args)]
 pub struct InferArgs {
-    /// Checkpoint (.pth or .safetensors); needed with --local.
+    /// S²M² checkpoint (.pth or .safetensors). Without it, --local runs the
+    /// classical engine.
     #[arg(long, value_name = "CKPT")]
     model: Option<PathBuf>,
+    /// The engine: `sgm` (classical, no weights) or `s2m2` (the network,
+    /// needs --model with --local). Default with --local: s2m2 when --model
+    /// is given, else sgm; through the daemon: the daemon's default.
+    #[arg(long, value_enum, value_name = "ENGINE")]
+    engine: Option<EngineChoice>,
+    #[command(flatten)]
+    sgm: SgmArgs,
     /// Left image (PNG, JPEG or PNM).
     #[arg(long, value_name = "L")]
     left: PathBuf,
@@ -125,10 +135,22 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     };
 
     let maps = if args.local {
-        let Some(model) = &args.model else {
-            bail!("--local needs --model CKPT")
+        let engine = match (args.engine, &args.model) {
+            (Some(e), _) => e,
+            (None, Some(_)) => EngineChoice::S2m2,
+            (None, None) => {
+                eprintln!(
+                    "no --model given: using the classical engine (census + SGM); \
+                     pass --model CKPT for S²M²"
+                );
+                EngineChoice::Sgm
+            }
         };
-        infer_local(&args, model, &left, &right, &opts)?
+        match (engine, &args.model) {
+            (EngineChoice::Sgm, _) => infer_classical(&args, &left, &right)?,
+            (EngineChoice::S2m2, Some(model)) => infer_local(&args, model, &left, &right, &opts)?,
+            (EngineChoice::S2m2, None) => bail!("--engine s2m2 with --local needs --model CKPT"),
+        }
     } else {
         infer_daemon(&args, &left, &right, &opts)?
     };
@@ -228,6 +250,85 @@ fn infer_local(
     }
     eprintln!("  {:<18} {:>9.1} ms", "total", ms(total));
     Ok(maps)
+}
+
+/// The classical engine in this process.
+fn infer_classical(
+    args: &InferArgs,
+    left: &RgbImage,
+    right: &RgbImage,
+) -> anyhow::Result<DepthMaps> {
+    if args.bands.is_some() {
+        bail!("--bands applies to the network; the classical engine cuts strips by --memory-budget");
+    }
+    let params = args.sgm.params();
+    let started = Instant::now();
+    let plan = sgm::plan(left.width, left.height, &params, args.memory_budget)
+        .context("cannot run the classical engine")?;
+    eprintln!(
+        "classical engine: disparities {}..{}, P1 {} P2 {}, {} strip(s) of {} rows, predicted peak {}{}",
+        plan.min_disparity,
+        plan.min_disparity + plan.disparities as i32,
+        params.p1,
+        params.p2,
+        plan.strips,
+        plan.strip_rows,
+        fmt_bytes(plan.peak_bytes),
+        args.memory_budget
+            .map_or(String::new(), |b| format!(", budget {}", fmt_bytes(b)))
+    );
+    if let Some(path) = &args.preview {
+        let (small_left, small_right) = (
+            downscale(left.into(), args.preview_scale).context("cannot downscale the left image")?,
+            downscale(right.into(), args.preview_scale).context("cannot downscale the right image")?,
+        );
+        let small = SgmParams {
+            min_disparity: params.min_disparity / args.preview_scale as i32,
+            max_disparity: params
+                .max_disparity
+                .map(|m| (m + args.preview_scale as i32 - 1) / args.preview_scale as i32),
+            ..params.clone()
+        };
+        let maps = sgm::match_pair((&small_left).into(), (&small_right).into(), &small)
+            .context("the preview failed")?;
+        write_preview(path, maps.width, maps.height, maps.disparity)?;
+        eprintln!(
+            "preview (1/{}, {}x{}) after {:.1} ms",
+            args.preview_scale,
+            maps.width,
+            maps.height,
+            ms(started.elapsed())
+        );
+    }
+    let n = left.width * left.height;
+    let (mut disparity, mut confidence, mut occlusion) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let stage_times = sgm::match_into(
+        left.into(),
+        right.into(),
+        &params,
+        &plan,
+        OutputPlanes {
+            disparity: Some(&mut disparity),
+            confidence: Some(&mut confidence),
+            occlusion: Some(&mut occlusion),
+        },
+        None,
+    )
+    .context("the classical engine failed")?;
+    let total = started.elapsed();
+    eprintln!("{}x{} on the CPU ({} thread(s))", left.width, left.height, rayon::current_num_threads());
+    for (stage, time) in &stage_times {
+        eprintln!("  {stage:<18} {:>9.1} ms", ms(*time));
+    }
+    eprintln!("  {:<18} {:>9.1} ms", "total", ms(total));
+    Ok(DepthMaps {
+        width: left.width,
+        height: left.height,
+        disparity,
+        confidence,
+        occlusion,
+        stage_times,
+    })
 }
 
 /// Writes a preview's disparity (in its own pixels) like the main output.

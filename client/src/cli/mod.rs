@@ -13,6 +13,7 @@ macro_rules! outln {
 
 mod bench;
 mod devices;
+mod engine;
 mod eval;
 mod golden;
 mod infer;
