@@ -130,11 +130,11 @@ def opencv_child(a):
     print(json.dumps(out))
 
 
-def bench_opencv(args, left, right, ndisp, mode, threads, work):
+def bench_opencv(runs, left, right, ndisp, mode, threads, work):
     save = work / f"opencv_{mode}_{threads}_{ndisp}.npy"
     cmd = [sys.executable, __file__, "opencv-child", "--left", str(left), "--right", str(right),
            "--ndisp", str(ndisp), "--mode", mode, "--threads", str(threads),
-           "--runs", str(args.runs), "--save", str(save)]
+           "--runs", str(runs), "--save", str(save)]
     _, rss, out = run_child(cmd)
     res = json.loads(out)
     raw = np.load(save) if mode != "none" else None
@@ -147,14 +147,14 @@ def ours_supports_engine(binary):
     return r.returncode == 0 and "--engine" in r.stdout
 
 
-def bench_ours(args, left, right, ndisp, threads, work):
+def bench_ours(args, runs, left, right, ndisp, threads, work):
     d, c = work / f"ours_{threads}_{ndisp}_disp.pfm", work / f"ours_{threads}_{ndisp}_conf.pfm"
     cmd = [args.bin, "infer", "--local", "--engine", "sgm", "--max-disparity", str(ndisp),
            "--left", str(left), "--right", str(right), "--out-disparity", str(d),
            "--out-confidence", str(c), "--threads", str(threads)]
     run_child(cmd)  # warm-up (page cache)
     walls, rsss = [], []
-    for _ in range(args.runs):
+    for _ in range(runs):
         wall, rss, _ = run_child(cmd)
         walls.append(1000 * wall)
         rsss.append(rss)
@@ -180,6 +180,7 @@ def main():
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--bin", default=str(ROOT / "target" / "release" / "s2m2"))
     ap.add_argument("--runs", type=int, default=7, help="timed runs per configuration (median reported)")
+    ap.add_argument("--large-runs", type=int, default=3, help="timed runs at the two large sizes")
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--large-modes", default="SGBM,SGBM_3WAY", help="OpenCV modes at the two large sizes")
     ap.add_argument("--no-large", action="store_true", help="only the Motorcycle size")
@@ -196,7 +197,8 @@ def main():
         print(f"note: {args.bin} is missing or has no --engine; running OpenCV only", file=sys.stderr)
         ours = False
     info = machine()
-    res = {"machine": info, "settings": {"runs": args.runs, "block": BLOCK, "threads": threads},
+    res = {"machine": info, "settings": {"runs": args.runs, "large_runs": args.large_runs,
+                                         "block": BLOCK, "threads": threads},
            "accuracy": [], "speed": [], "notes": []}
 
     gt = read_pfm(args.data / "motorcycle_disp0GT.pfm")
@@ -210,24 +212,27 @@ def main():
         shape = cv2.imread(str(left)).shape
         size = f"{shape[1]}x{shape[0]}"
         modes = MODES if w is None else args.large_modes.split(",")
-        base = bench_opencv(args, left, right, ndisp, "none", 1, work)[1]
+        runs = args.runs if w is None else args.large_runs
+        base = bench_opencv(runs, left, right, ndisp, "none", 1, work)[1]
         for mode in modes:
             for t in threads:
                 print(f"[{size}] OpenCV {mode}, {t} thread(s)", file=sys.stderr, flush=True)
-                r, rss, disp = bench_opencv(args, left, right, ndisp, mode, t, work)
+                r, rss, disp = bench_opencv(runs, left, right, ndisp, mode, t, work)
                 row = {"size": size, "ndisp": ndisp, "method": f"OpenCV {mode}", "threads": t,
                        "time_ms": statistics.median(r["times_ms"]), "times_ms": r["times_ms"],
-                       "timed": "compute() call", "peak_rss_mib": rss, "baseline_rss_mib": base}
+                       "timed": "compute() call", "peak_rss_mib": rss, "baseline_rss_mib": base,
+                       "loadavg_1min_after": os.getloadavg()[0]}
                 res["speed"].append(row)
                 if w is None:
                     res["accuracy"].append({**row, **metrics(disp, gt)})
         if ours:
             for t in threads:
                 print(f"[{size}] s2m2 sgm, {t} thread(s)", file=sys.stderr, flush=True)
-                walls, rss, disp, conf = bench_ours(args, left, right, ndisp, t, work)
+                walls, rss, disp, conf = bench_ours(args, runs, left, right, ndisp, t, work)
                 row = {"size": size, "ndisp": ndisp, "method": "s2m2 sgm", "threads": t,
                        "time_ms": statistics.median(walls), "times_ms": walls,
-                       "timed": "whole process", "peak_rss_mib": rss}
+                       "timed": "whole process", "peak_rss_mib": rss,
+                       "loadavg_1min_after": os.getloadavg()[0]}
                 res["speed"].append(row)
                 if w is None:
                     res["accuracy"].append({**row, **metrics(disp, gt)})
@@ -273,7 +278,8 @@ def report(res):
         f"CPU: {m['cpu']}, {m['cores']} cores, avx512f: {'yes' if m['avx512f'] else 'no'}; "
         f"OpenCV {m['opencv']}, numpy {m['numpy']}, Python {m['python']}; "
         f"load average at start {m['loadavg_start'][0]:.2f}, at end {m['loadavg_end'][0]:.2f}.", "",
-        f"Times are medians of {res['settings']['runs']} runs after one warm-up. OpenCV: the `compute` "
+        f"Times are medians of {res['settings']['runs']} runs ({res['settings']['large_runs']} at the "
+        "large sizes) after one warm-up. OpenCV: the `compute` "
         "call only (cv2.setNumThreads). s2m2: the whole `s2m2 infer --local --engine sgm` process "
         "(start-up, PNG decode, PFM writes included).", "",
         "## Accuracy, Motorcycle (quarter size, 80 disparities)", "",
@@ -297,12 +303,15 @@ def report(res):
                   "| oracle | " + " | ".join(f"{v:.1f}" for v in s["bad2_oracle"][1::2]) + " |"]
     lines += ["", "## Speed and memory", "",
               "Peak RSS is the child process's maximum resident set (wait4). An OpenCV child is a Python "
-              "process; its baseline (Python + cv2 + the decoded images, no matcher) is given beside it.", "",
-              "| size | disparities | method | threads | time ms | timed | peak RSS MiB | baseline MiB |",
-              "|---|---|---|---|---|---|---|---|"]
+              "process; its baseline (Python + cv2 + the decoded images, no matcher) is given beside it. "
+              "'load after' is the 1-minute load average when the row finished (2 cores: above ~1 "
+              "with 2 threads, or ~1 with 1 thread, means something else was running).", "",
+              "| size | disparities | method | threads | time ms | timed | peak RSS MiB | baseline MiB | load after |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for r in res["speed"]:
         lines.append(f"| {r['size']} | {r['ndisp']} | {r['method']} | {r['threads']} | {r['time_ms']:.0f} | "
-                     f"{r['timed']} | {r['peak_rss_mib']:.0f} | {fmt(r.get('baseline_rss_mib'), 0)} |")
+                     f"{r['timed']} | {r['peak_rss_mib']:.0f} | {fmt(r.get('baseline_rss_mib'), 0)} | "
+                     f"{r['loadavg_1min_after']:.1f} |")
     lines += [""] + [f"Note: {n}" for n in res["notes"]]
     return "\n".join(lines) + "\n"
 
