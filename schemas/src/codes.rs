@@ -149,6 +149,27 @@ wire_enum! {
         BudgetTooSmall = 11 => "budget-too-small",
         /// `memory_budget_mib` asks for more than the daemon's `memory_budget`.
         BudgetAboveLimit = 12 => "budget-above-limit",
+        /// `engine` is not 0 (the daemon's default) or an [`Engine`] value.
+        UnknownEngine = 13 => "unknown-engine",
+        /// `engine` names an engine this daemon does not serve: the S²M²
+        /// network when it has no checkpoint.
+        EngineUnavailable = 14 => "engine-unavailable",
+        /// The classical engine's disparity range (`min_disparity`,
+        /// `max_disparity`) is empty, wider than 4096, or does not fit the
+        /// frame's width.
+        BadDisparityRange = 15 => "bad-disparity-range",
+    }
+}
+
+wire_enum! {
+    /// The engine that computes a request: asked for in the request's
+    /// `engine` byte (0 there = the daemon's default), named in the
+    /// response's `engine` byte (0 there = none ran).
+    Engine, "engine" {
+        /// The S²M² network (needs the daemon to have a checkpoint).
+        S2m2 = 1 => "s2m2",
+        /// The classical engine: census + semi-global matching on the CPU.
+        Classical = 2 => "classical",
     }
 }
 
@@ -292,6 +313,11 @@ mod tests {
         for &b in BackendKind::ALL {
             assert_eq!(BackendKind::try_from(b as u32), Ok(b));
         }
+        for &e in Engine::ALL {
+            assert_eq!(Engine::try_from(e as u32), Ok(e));
+        }
+        assert!(Engine::try_from(0).is_err());
+        assert!(Engine::try_from(3).is_err());
         for bad in [0, 4, 99, u32::MAX] {
             let e = PixelFormat::try_from(bad).unwrap_err();
             assert_eq!(
@@ -306,7 +332,7 @@ mod tests {
         assert!(Status::try_from(0).is_err());
         assert!(Status::try_from(9).is_err());
         assert!(Reason::try_from(0).is_err());
-        assert!(Reason::try_from(13).is_err());
+        assert!(Reason::try_from(16).is_err());
         assert!(BackendKind::try_from(0).is_err());
     }
 
@@ -318,7 +344,15 @@ mod tests {
         let statuses: Vec<u32> = Status::ALL.iter().map(|&s| s as u32).collect();
         assert_eq!(statuses, (1..=8).collect::<Vec<_>>());
         let reasons: Vec<u32> = Reason::ALL.iter().map(|&r| r as u32).collect();
-        assert_eq!(reasons, (1..=12).collect::<Vec<_>>());
+        assert_eq!(reasons, (1..=15).collect::<Vec<_>>());
+        assert_eq!(Reason::UnknownEngine.name(), "unknown-engine");
+        assert_eq!(Reason::EngineUnavailable.name(), "engine-unavailable");
+        assert_eq!(Reason::BadDisparityRange.name(), "bad-disparity-range");
+        assert_eq!((Engine::S2m2 as u32, Engine::Classical as u32), (1, 2));
+        assert_eq!(
+            (Engine::S2m2.name(), Engine::Classical.name()),
+            ("s2m2", "classical")
+        );
         assert_eq!(Reason::BudgetTooSmall.name(), "budget-too-small");
         assert_eq!(Reason::BudgetAboveLimit.name(), "budget-above-limit");
         assert_eq!(Stage::ALL.map(Stage::index), [0, 1, 2, 3, 4, 5, 6, 7]);

@@ -11,7 +11,7 @@ use core::mem::{align_of, offset_of, size_of};
 use iceoryx2::prelude::ZeroCopySend;
 
 use crate::codes::{
-    BackendKind, Outputs, PixelFormat, Reason, STAGE_COUNT, Stage, Status, UnknownCode,
+    BackendKind, Engine, Outputs, PixelFormat, Reason, STAGE_COUNT, Stage, Status, UnknownCode,
 };
 use crate::{PROTOCOL_MAGIC, PROTOCOL_VERSION};
 
@@ -20,9 +20,15 @@ pub const ITERATIONS_SERVER_DEFAULT: u8 = 255;
 /// Largest explicit `refinement_iterations` value.
 pub const MAX_REFINEMENT_ITERATIONS: u8 = 3;
 /// `tiling` value meaning "let the daemon's planner decide".
-pub const TILING_AUTO: u32 = 0;
+pub const TILING_AUTO: u8 = 0;
 /// Largest `tiling` value (number of horizontal strips) accepted.
-pub const MAX_TILING_STRIPS: u32 = 64;
+pub const MAX_TILING_STRIPS: u8 = 64;
+/// `engine` value meaning "the daemon's default engine" (S²M² when the
+/// daemon has a checkpoint, else the classical engine).
+pub const ENGINE_DAEMON_DEFAULT: u8 = 0;
+/// `max_disparity` value meaning "the default maximum"
+/// ([`default_max_disparity`](crate::default_max_disparity)).
+pub const MAX_DISPARITY_DEFAULT: i16 = 0;
 /// `preview_scale` value meaning "the default scale", [`PREVIEW_SCALE_DEFAULT`].
 pub const PREVIEW_SCALE_AUTO: u8 = 0;
 /// The preview scale used when `preview_scale` is [`PREVIEW_SCALE_AUTO`].
@@ -65,7 +71,13 @@ pub struct RequestHeader {
     pub right_offset: u64,
     /// [`TILING_AUTO`] (0), or force that many full-width horizontal strips
     /// (1 = the whole frame in one pass), at most [`MAX_TILING_STRIPS`].
-    pub tiling: u32,
+    /// (Protocol 3 had a `u32` here; see [`RequestHeader::tiling_v3`].)
+    pub tiling: u8,
+    /// 1 = when the network cannot meet `deadline_ns`, answer with the
+    /// classical engine instead of [`Status::Expired`]; 0 = don't.
+    pub fallback: u8,
+    /// Smallest disparity the classical engine searches (may be negative).
+    pub min_disparity: i16,
     /// [`Outputs`] bits: 1 disparity, 2 confidence, 4 occlusion; non-zero.
     pub outputs: u8,
     /// 1 = also send an early coarse [`Status::Preview`] response, 0 = don't.
@@ -82,8 +94,12 @@ pub struct RequestHeader {
     /// ([`PREVIEW_SCALE_DEFAULT`], 4) when `preview` is 1; otherwise 2 or 4:
     /// the preview pass runs on the frame downscaled by this factor.
     pub preview_scale: u8,
-    /// Reserved, must be zero.
-    pub reserved: [u8; 3],
+    /// [`ENGINE_DAEMON_DEFAULT`] (0), or an [`Engine`] value: 1 the S²M²
+    /// network, 2 the classical engine.
+    pub engine: u8,
+    /// The classical engine searches `min_disparity ≤ d < max_disparity`;
+    /// [`MAX_DISPARITY_DEFAULT`] (0) = the default maximum.
+    pub max_disparity: i16,
 }
 
 /// Size of [`RequestHeader`] in bytes.
@@ -106,20 +122,24 @@ const _: () = {
     assert!(offset_of!(RequestHeader, left_offset) == 48);
     assert!(offset_of!(RequestHeader, right_offset) == 56);
     assert!(offset_of!(RequestHeader, tiling) == 64);
+    assert!(offset_of!(RequestHeader, fallback) == 65);
+    assert!(offset_of!(RequestHeader, min_disparity) == 66);
     assert!(offset_of!(RequestHeader, outputs) == 68);
     assert!(offset_of!(RequestHeader, preview) == 69);
     assert!(offset_of!(RequestHeader, allow_negative_disparity) == 70);
     assert!(offset_of!(RequestHeader, refinement_iterations) == 71);
     assert!(offset_of!(RequestHeader, memory_budget_mib) == 72);
     assert!(offset_of!(RequestHeader, preview_scale) == 76);
-    assert!(offset_of!(RequestHeader, reserved) == 77);
+    assert!(offset_of!(RequestHeader, engine) == 77);
+    assert!(offset_of!(RequestHeader, max_disparity) == 78);
 };
 
 impl Default for RequestHeader {
     /// Magic and version set, all three outputs, the server's default
     /// iterations, automatic tiling, the daemon's memory budget, the default
-    /// preview scale; everything else 0 (so still invalid until the geometry
-    /// is filled in).
+    /// preview scale, the daemon's default engine, no fallback, the default
+    /// disparity range; everything else 0 (so still invalid until the
+    /// geometry is filled in).
     fn default() -> Self {
         RequestHeader {
             magic: PROTOCOL_MAGIC,
@@ -129,7 +149,10 @@ impl Default for RequestHeader {
             tiling: TILING_AUTO,
             memory_budget_mib: MEMORY_BUDGET_DAEMON,
             preview_scale: PREVIEW_SCALE_AUTO,
-            reserved: [0; 3],
+            engine: ENGINE_DAEMON_DEFAULT,
+            fallback: 0,
+            min_disparity: 0,
+            max_disparity: MAX_DISPARITY_DEFAULT,
             ..bytemuck::Zeroable::zeroed()
         }
     }
@@ -139,6 +162,31 @@ impl RequestHeader {
     /// The pixel format field, decoded.
     pub fn pixel_format(&self) -> Result<PixelFormat, UnknownCode> {
         PixelFormat::try_from(self.pixel_format)
+    }
+
+    /// Bytes 64..68 read as protocol 3's `tiling: u32` (native byte order).
+    /// A version-3 request is decoded with this, and bytes 77..80 (its
+    /// `reserved`, see [`RequestHeader::reserved_v3`]) must be zero; on a
+    /// little-endian host every valid version-3 request reads the same in
+    /// the version-4 layout (its `fallback`, `min_disparity`, `engine` and
+    /// `max_disparity` bytes are zero).
+    pub fn tiling_v3(&self) -> u32 {
+        let b = bytemuck::bytes_of(self);
+        u32::from_ne_bytes([b[64], b[65], b[66], b[67]])
+    }
+
+    /// Bytes 77..80: protocol 3's `reserved`.
+    pub fn reserved_v3(&self) -> [u8; 3] {
+        let b = bytemuck::bytes_of(self);
+        [b[77], b[78], b[79]]
+    }
+
+    /// The `engine` field, decoded: `Ok(None)` for the daemon's default.
+    pub fn engine(&self) -> Result<Option<Engine>, UnknownCode> {
+        match self.engine {
+            ENGINE_DAEMON_DEFAULT => Ok(None),
+            v => Engine::try_from(u32::from(v)).map(Some),
+        }
     }
 }
 
@@ -237,8 +285,15 @@ pub struct ResponseHeader {
     pub memory_bytes: u64,
     /// The number of work units the pass ran as (0 when none ran).
     pub units: u32,
+    /// The [`Engine`] that computed the planes (1 S²M², 2 classical); 0 when
+    /// no engine ran (no planes). Version 4.
+    pub engine: u8,
+    /// 1 = the classical engine answered because the network could not meet
+    /// the request's deadline and the request allowed a fallback; else 0.
+    /// Version 4.
+    pub fallback: u8,
     /// Reserved, 0.
-    pub reserved1: u32,
+    pub reserved1: [u8; 2],
 }
 
 /// Bytes of [`ResponseHeader::device`].
@@ -268,7 +323,9 @@ const _: () = {
     assert!(offset_of!(ResponseHeader, device) == 176);
     assert!(offset_of!(ResponseHeader, memory_bytes) == 240);
     assert!(offset_of!(ResponseHeader, units) == 248);
-    assert!(offset_of!(ResponseHeader, reserved1) == 252);
+    assert!(offset_of!(ResponseHeader, engine) == 252);
+    assert!(offset_of!(ResponseHeader, fallback) == 253);
+    assert!(offset_of!(ResponseHeader, reserved1) == 254);
 };
 
 impl Default for ResponseHeader {
@@ -310,6 +367,22 @@ impl ResponseHeader {
         }
     }
 
+    /// This header as the answer to a request of protocol `version`: a
+    /// version-3 request is answered in version 3 (its bytes 252..256, the
+    /// `engine` and `fallback` of version 4, zeroed), any other with
+    /// [`PROTOCOL_VERSION`].
+    pub fn for_request_version(mut self, version: u32) -> Self {
+        if version == crate::MIN_PROTOCOL_VERSION {
+            self.version = version;
+            self.engine = 0;
+            self.fallback = 0;
+            self.reserved1 = [0; 2];
+        } else {
+            self.version = PROTOCOL_VERSION;
+        }
+        self
+    }
+
     /// The status field, decoded.
     pub fn status(&self) -> Result<Status, UnknownCode> {
         Status::try_from(self.status)
@@ -329,6 +402,20 @@ impl ResponseHeader {
             0 => Ok(None),
             v => BackendKind::try_from(v).map(Some),
         }
+    }
+
+    /// The engine field, decoded; `None` for 0 (no engine ran).
+    pub fn engine(&self) -> Result<Option<Engine>, UnknownCode> {
+        match self.engine {
+            0 => Ok(None),
+            v => Engine::try_from(u32::from(v)).map(Some),
+        }
+    }
+
+    /// Whether the classical engine answered in place of the network, which
+    /// could not meet the deadline (`fallback` = 1).
+    pub fn is_fallback(&self) -> bool {
+        self.fallback == 1
     }
 
     /// The device field up to its first NUL; invalid UTF-8 is cut at the
@@ -381,6 +468,10 @@ mod tests {
             refinement_iterations: 2,
             memory_budget_mib: 0x0A0B_0C0D,
             preview_scale: 2,
+            engine: Engine::Classical as u8,
+            fallback: 1,
+            min_disparity: -0x0102,
+            max_disparity: 0x0304,
             ..RequestHeader::default()
         }
     }
@@ -397,10 +488,39 @@ mod tests {
         {
             assert_eq!(&bytes[0..4], b"S2M2");
             assert_eq!(&bytes[8..16], &0x0102_0304_0506_0708u64.to_le_bytes());
+            assert_eq!(bytes[64..66], [2, 1]);
+            assert_eq!(&bytes[66..68], &(-0x0102i16).to_le_bytes());
             assert_eq!(bytes[68..72], [5, 1, 1, 2]);
             assert_eq!(&bytes[72..76], &0x0A0B_0C0Du32.to_le_bytes());
-            assert_eq!(bytes[76..80], [2, 0, 0, 0]);
+            assert_eq!(bytes[76..78], [2, 2]);
+            assert_eq!(&bytes[78..80], &0x0304i16.to_le_bytes());
         }
+    }
+
+    #[test]
+    fn version_3_fields_read_from_the_same_bytes() {
+        // A protocol-3 client wrote `tiling: u32` at 64 and `reserved: [u8; 3]`
+        // at 77 (zero in every valid request).
+        let mut bytes = [0u8; REQUEST_HEADER_SIZE];
+        bytes[64..68].copy_from_slice(&37u32.to_ne_bytes());
+        let h: RequestHeader = bytemuck::pod_read_unaligned(&bytes);
+        assert_eq!(h.tiling_v3(), 37);
+        assert_eq!(h.reserved_v3(), [0; 3]);
+        #[cfg(target_endian = "little")]
+        assert_eq!(
+            (
+                h.tiling,
+                h.fallback,
+                h.min_disparity,
+                h.engine,
+                h.max_disparity
+            ),
+            (37, 0, 0, 0, 0),
+            "a valid version-3 request reads the same in the version-4 layout"
+        );
+        bytes[77..80].copy_from_slice(&[0, 9, 0]);
+        let h: RequestHeader = bytemuck::pod_read_unaligned(&bytes);
+        assert_eq!(h.reserved_v3(), [0, 9, 0]);
     }
 
     #[test]
@@ -415,6 +535,8 @@ mod tests {
         h.scale = 1;
         h.memory_bytes = 0x1122_3344_5566_7788;
         h.units = 12;
+        h.engine = Engine::Classical as u8;
+        h.fallback = 1;
         for (i, s) in Stage::ALL.into_iter().enumerate() {
             *h.timings.stage_mut(s) = 1000 + i as u64;
         }
@@ -426,6 +548,8 @@ mod tests {
         assert_eq!(back, h);
         assert_eq!(back.timings.stage(Stage::LocalRefinement), 1005);
         assert_eq!(back.device(), "wgpu (NVIDIA H100, Vulkan, NVIDIA)");
+        assert_eq!(back.engine(), Ok(Some(Engine::Classical)));
+        assert!(back.is_fallback());
         #[cfg(target_endian = "little")]
         {
             // status at 16, backend at 64, stage slot k at 88 + 8k, total at 168.
@@ -437,7 +561,7 @@ mod tests {
             assert_eq!(&bytes[176..180], b"wgpu");
             assert_eq!(&bytes[240..248], &0x1122_3344_5566_7788u64.to_le_bytes());
             assert_eq!(&bytes[248..252], &12u32.to_le_bytes());
-            assert_eq!(&bytes[252..256], &[0; 4]);
+            assert_eq!(&bytes[252..256], &[2, 1, 0, 0]);
         }
     }
 
@@ -463,10 +587,14 @@ mod tests {
         assert_eq!(r.version, PROTOCOL_VERSION);
         assert_eq!(r.outputs, 7);
         assert_eq!(r.refinement_iterations, ITERATIONS_SERVER_DEFAULT);
+        assert_eq!((r.memory_budget_mib, r.preview_scale), (0, 0));
         assert_eq!(
-            (r.memory_budget_mib, r.preview_scale, r.reserved),
-            (0, 0, [0; 3])
+            (r.engine, r.fallback, r.min_disparity, r.max_disparity),
+            (0, 0, 0, 0)
         );
+        assert_eq!(r.engine(), Ok(None));
+        assert_eq!(sample_request().engine(), Ok(Some(Engine::Classical)));
+        assert!(RequestHeader { engine: 7, ..r }.engine().is_err());
         assert!(r.pixel_format().is_err());
         assert_eq!(sample_request().pixel_format(), Ok(PixelFormat::Rgb8));
 
@@ -484,14 +612,27 @@ mod tests {
         assert_eq!(small.status(), Ok(Status::InvalidRequest));
         assert_eq!(small.reason(), Ok(Some(Reason::BudgetTooSmall)));
         assert_eq!(small.memory_bytes, 3 << 30);
-        assert_eq!((small.scale, small.units, small.reserved1), (0, 0, 0));
+        assert_eq!((small.scale, small.units, small.reserved1), (0, 0, [0; 2]));
+        assert_eq!((ok.engine(), ok.is_fallback()), (Ok(None), false));
+        let classical = ResponseHeader {
+            engine: Engine::Classical as u8,
+            fallback: 1,
+            ..ok
+        };
+        let v3 = classical.for_request_version(3);
+        assert_eq!((v3.version, v3.engine, v3.fallback), (3, 0, 0));
+        let v4 = classical.for_request_version(4);
+        assert_eq!((v4.version, v4.engine, v4.fallback), (4, 2, 1));
+        assert_eq!(classical.for_request_version(99).version, PROTOCOL_VERSION);
         assert_eq!(small.width, 0);
         let garbage = ResponseHeader {
             status: 77,
             reason: 99,
             backend: 9,
+            engine: 3,
             ..ok
         };
+        assert!(garbage.engine().is_err());
         assert!(garbage.status().is_err());
         assert!(garbage.reason().is_err());
         assert!(garbage.backend().is_err());

@@ -4,8 +4,8 @@
 //! * [`RequestHeader`] / [`ResponseHeader`]: the `#[repr(C)]` user headers of
 //!   the request-response service, with pinned iceoryx2 type names
 //!   (`"S2m2RequestHeader"`, `"S2m2ResponseHeader"`).
-//! * [`PixelFormat`], [`Status`], [`Reason`], [`BackendKind`], [`Stage`],
-//!   [`Outputs`]: the codes those headers carry as plain integers.
+//! * [`PixelFormat`], [`Status`], [`Reason`], [`BackendKind`], [`Engine`],
+//!   [`Stage`], [`Outputs`]: the codes those headers carry as plain integers.
 //! * [`validate_request`]: the one check of an untrusted request against its
 //!   payload, giving a [`FrameLayout`] that is safe to read pixels with.
 //! * [`response_layout`]: where the float32 planes go in a response payload.
@@ -23,13 +23,13 @@ mod status;
 mod validate;
 
 pub use codes::{
-    BackendKind, Outputs, PixelFormat, Reason, STAGE_COUNT, Stage, Status, UnknownCode,
+    BackendKind, Engine, Outputs, PixelFormat, Reason, STAGE_COUNT, Stage, Status, UnknownCode,
 };
 pub use header::{
-    DEVICE_FIELD_SIZE, HEADER_ALIGN, ITERATIONS_SERVER_DEFAULT, MAX_REFINEMENT_ITERATIONS,
-    MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON, PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT,
-    REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE, RequestHeader, ResponseHeader, TILING_AUTO,
-    TIMINGS_SIZE, Timings,
+    DEVICE_FIELD_SIZE, ENGINE_DAEMON_DEFAULT, HEADER_ALIGN, ITERATIONS_SERVER_DEFAULT,
+    MAX_DISPARITY_DEFAULT, MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON,
+    PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE,
+    RequestHeader, ResponseHeader, TILING_AUTO, TIMINGS_SIZE, Timings,
 };
 pub use response::{
     PLANE_ALIGN, PLANES_START, Plane, ResponseLayout, ResponseLayoutError, response_layout,
@@ -40,17 +40,27 @@ pub use service::{
     response_event_service_name, status_service_name,
 };
 pub use status::{
-    AdapterStatus, ClientStatus, Counters, InProgressStatus, LimitsStatus, ModelStatus,
-    SchedulingStatus, StatusReport,
+    AdapterStatus, ClientStatus, Counters, EnginesStatus, InProgressStatus, LimitsStatus,
+    ModelStatus, SchedulingStatus, StatusReport,
 };
-pub use validate::{Eye, FrameLayout, Limits, RequestError, RequestOptions, validate_request};
+pub use validate::{
+    DisparityRange, Eye, FrameLayout, Limits, MAX_DISPARITY_SPAN, RequestError, RequestOptions,
+    default_max_disparity, validate_request,
+};
 
 /// First field of both headers: the bytes `"S2M2"` read as a little-endian `u32`
 /// (`0x324D_3253`).
 pub const PROTOCOL_MAGIC: u32 = u32::from_le_bytes(*b"S2M2");
 
 /// Second field of both headers. Bumped on any change to either header or to
-/// the payload layout.
-pub const PROTOCOL_VERSION: u32 = 3;
+/// the payload layout. 4 added the engine choice, the deadline fallback and
+/// the classical engine's disparity range to the request, and the engine
+/// that answered to the response.
+pub const PROTOCOL_VERSION: u32 = 4;
+
+/// The oldest request version the daemon still accepts. A version-3 request
+/// is read in the version-3 layout (its new fields at their defaults) and
+/// answered with version 3 (the response's `engine` and `fallback` bytes 0).
+pub const MIN_PROTOCOL_VERSION: u32 = 3;
 
 const _: () = assert!(PROTOCOL_MAGIC == 0x324D_3253);

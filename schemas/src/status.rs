@@ -44,6 +44,32 @@ pub struct StatusReport {
     /// between work units), oldest first.
     #[serde(default)]
     pub in_progress: Vec<InProgressStatus>,
+    /// Which engines the daemon serves, its default, and how many answers
+    /// each gave (absent from a protocol-3 daemon's report: empty).
+    #[serde(default)]
+    pub engines: EnginesStatus,
+}
+
+/// The engines a daemon serves ([`Engine`](crate::Engine) names).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct EnginesStatus {
+    /// The engines requests may ask for: `["s2m2", "classical"]` with a
+    /// checkpoint, `["classical"]` without.
+    #[serde(default)]
+    pub served: Vec<String>,
+    /// The engine of requests that ask for the daemon's default (`engine` 0).
+    #[serde(default)]
+    pub default: String,
+    /// Answers (`ok`) computed by the network.
+    #[serde(default)]
+    pub network_answers: u64,
+    /// Answers (`ok`) computed by the classical engine, fallbacks included.
+    #[serde(default)]
+    pub classical_answers: u64,
+    /// Of those, answers given by the classical engine in place of the
+    /// network, which could not meet the request's deadline.
+    #[serde(default)]
+    pub fallback_answers: u64,
 }
 
 /// How the daemon schedules work on its one engine.
@@ -110,6 +136,10 @@ pub struct InProgressStatus {
     /// units or waiting for its first unit.
     #[serde(default)]
     pub running: bool,
+    /// The engine computing it (`"s2m2"`, `"classical"`; empty from a
+    /// protocol-3 daemon).
+    #[serde(default)]
+    pub engine: String,
 }
 
 /// The GPU adapter the daemon computes on.
@@ -341,7 +371,15 @@ mod tests {
                 reserved_bytes: 3 << 30,
                 preview: false,
                 running: true,
+                engine: "s2m2".into(),
             }],
+            engines: EnginesStatus {
+                served: vec!["s2m2".into(), "classical".into()],
+                default: "s2m2".into(),
+                network_answers: 3,
+                classical_answers: 2,
+                fallback_answers: 1,
+            },
         };
         let bytes = r.to_json();
         assert_eq!(StatusReport::from_json(&bytes).unwrap(), r);
@@ -359,7 +397,9 @@ mod tests {
         let obj = old.as_object_mut().unwrap();
         obj.remove("scheduling");
         obj.remove("in_progress");
+        obj.remove("engines");
         let parsed = StatusReport::from_json(old.to_string().as_bytes()).unwrap();
+        assert_eq!(parsed.engines, EnginesStatus::default());
         assert_eq!(parsed.scheduling, SchedulingStatus::default());
         assert!(parsed.in_progress.is_empty());
         assert_eq!(parsed.clients, r.clients);

@@ -8,12 +8,13 @@
 
 use core::fmt;
 
-use crate::codes::{Outputs, PixelFormat, Reason};
+use crate::codes::{Engine, Outputs, PixelFormat, Reason};
 use crate::header::{
-    ITERATIONS_SERVER_DEFAULT, MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON,
-    PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT, RequestHeader, TILING_AUTO,
+    ENGINE_DAEMON_DEFAULT, ITERATIONS_SERVER_DEFAULT, MAX_DISPARITY_DEFAULT,
+    MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON, PREVIEW_SCALE_AUTO,
+    PREVIEW_SCALE_DEFAULT, RequestHeader, TILING_AUTO,
 };
-use crate::{PROTOCOL_MAGIC, PROTOCOL_VERSION};
+use crate::{MIN_PROTOCOL_VERSION, PROTOCOL_MAGIC, PROTOCOL_VERSION};
 
 const _: () = assert!(usize::BITS >= 32);
 
@@ -30,13 +31,16 @@ pub struct Limits {
     /// `memory_budget_mib` may ask for; `None` = no daemon budget, any request
     /// budget is accepted.
     pub max_memory_budget: Option<u64>,
+    /// Whether the daemon serves the S²M² network (it has a checkpoint); a
+    /// request that asks for it otherwise is [`Reason::EngineUnavailable`].
+    pub network: bool,
 }
 
 impl Limits {
     /// Limits for frames up to `max_width` × `max_height`, allowing a payload of
     /// two images of up to 4 bytes per pixel (3-byte pixels plus room for
     /// padded row strides): `2 · max_width · max_height · 4`, saturating; no
-    /// memory budget.
+    /// memory budget; the network served.
     pub fn for_max_frame(max_width: u32, max_height: u32) -> Limits {
         let per_image = u64::from(max_width)
             .saturating_mul(u64::from(max_height))
@@ -47,8 +51,45 @@ impl Limits {
             max_height,
             max_payload_bytes: usize::try_from(bytes).unwrap_or(usize::MAX),
             max_memory_budget: None,
+            network: true,
         }
     }
+}
+
+/// Widest disparity range the classical engine searches (`max − min`).
+pub const MAX_DISPARITY_SPAN: i32 = 4096;
+
+/// The disparities the classical engine searches: `min ≤ d < max`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DisparityRange {
+    /// Smallest disparity searched.
+    pub min: i32,
+    /// One past the largest disparity searched.
+    pub max: i32,
+}
+
+impl DisparityRange {
+    /// How many disparities are searched (`max − min`, ≥ 1 when valid).
+    pub fn count(&self) -> u32 {
+        u32::try_from(i64::from(self.max) - i64::from(self.min)).unwrap_or(0)
+    }
+}
+
+/// The `max_disparity` a request with `max_disparity` = 0 gets for a frame
+/// `width` pixels wide and its `min_disparity`: a quarter of the width
+/// rounded up to a multiple of 16, at least `min + 16`, at most the width
+/// and at most `min + 4096` ([`MAX_DISPARITY_SPAN`]). With `min` = 0 it is
+/// always a valid range.
+pub fn default_max_disparity(width: u32, min: i32) -> i32 {
+    let quarter = i64::from(width.div_ceil(4).div_ceil(16).max(1)) * 16;
+    let min = i64::from(min);
+    let max = quarter
+        .max(min + 16)
+        .min(i64::from(width))
+        .min(min + i64::from(MAX_DISPARITY_SPAN));
+    // Between min − … and width ≤ u32::MAX: clamp into i32 (a value that
+    // does not fit cannot be a valid range anyway).
+    i32::try_from(max.clamp(i64::from(i32::MIN), i64::from(i32::MAX))).unwrap_or(i32::MAX)
 }
 
 /// Which of the two images.
@@ -88,6 +129,18 @@ pub struct RequestOptions {
     /// The effective preview scale: [`PREVIEW_SCALE_DEFAULT`] (4) when the
     /// field is 0, else 2 or 4. Meaningful only when `preview` is set.
     pub preview_scale: u32,
+    /// The engine asked for; `None` = the daemon's default.
+    pub engine: Option<Engine>,
+    /// Answer with the classical engine when the network cannot meet the
+    /// deadline (instead of `Expired`).
+    pub fallback: bool,
+    /// The request's `min_disparity`.
+    pub min_disparity: i32,
+    /// The request's `max_disparity`, `None` for 0 (the default).
+    pub max_disparity: Option<i32>,
+    /// The range the classical engine searches, with the default maximum
+    /// resolved ([`default_max_disparity`]); valid for the frame.
+    pub disparity_range: DisparityRange,
 }
 
 /// Where the two images of a validated request lie in its payload.
@@ -110,6 +163,9 @@ pub struct FrameLayout {
     pub left_offset: usize,
     /// Byte offset of the right image.
     pub right_offset: usize,
+    /// The request's protocol version ([`MIN_PROTOCOL_VERSION`] ..=
+    /// [`PROTOCOL_VERSION`]): the daemon answers in the same version.
+    pub version: u32,
     /// The decoded options.
     pub options: RequestOptions,
 }
@@ -155,12 +211,14 @@ pub enum RequestError {
         expected: u32,
     },
     /// Wrong `version`.
-    #[error("protocol version {found} is not supported, expected {expected}")]
+    #[error("protocol version {found} is not supported, expected {oldest}..={newest}")]
     BadVersion {
         /// The value found.
         found: u32,
+        /// [`MIN_PROTOCOL_VERSION`].
+        oldest: u32,
         /// [`PROTOCOL_VERSION`].
-        expected: u32,
+        newest: u32,
     },
     /// Width or height is zero.
     #[error("frame size {width}x{height} is empty")]
@@ -283,7 +341,7 @@ pub enum RequestError {
     /// `tiling` out of range.
     #[error("tiling = {value}, expected 0 (auto) or 1..={max} strips")]
     BadTiling {
-        /// The value found.
+        /// The value found (a `u32` in version 3, a `u8` since).
         value: u32,
         /// [`MAX_TILING_STRIPS`].
         max: u32,
@@ -294,11 +352,36 @@ pub enum RequestError {
         /// The byte found.
         value: u8,
     },
-    /// A `reserved` byte is not zero.
+    /// A `reserved` byte of a version-3 request (bytes 77..80) is not zero.
     #[error("reserved bytes {bytes:?} of the request header are not zero")]
     ReservedNotZero {
         /// The bytes found.
         bytes: [u8; 3],
+    },
+    /// `engine` is not 0, 1 or 2.
+    #[error("engine = {value}, expected 0 (the daemon's default), 1 (s2m2) or 2 (classical)")]
+    UnknownEngine {
+        /// The byte found.
+        value: u8,
+    },
+    /// `engine` names an engine the daemon does not serve.
+    #[error("engine {engine} is not served by this daemon (it has no checkpoint)")]
+    EngineUnavailable {
+        /// The engine asked for.
+        engine: Engine,
+    },
+    /// The classical engine's disparity range does not fit the frame.
+    #[error(
+        "disparity range {min}..{max} is not valid for a frame {width} pixels wide \
+         (need min < max, max − min ≤ 4096, max ≤ width, min > −width)"
+    )]
+    BadDisparityRange {
+        /// `min_disparity`.
+        min: i32,
+        /// `max_disparity`, with the default resolved.
+        max: i32,
+        /// The frame's width.
+        width: u32,
     },
     /// `memory_budget_mib` asks for more than the daemon's budget.
     #[error("memory_budget_mib = {mib} ({bytes} bytes) exceeds the daemon's budget of {max} bytes")]
@@ -337,6 +420,9 @@ impl RequestError {
             | RequestError::BadPreviewScale { .. }
             | RequestError::ReservedNotZero { .. } => Reason::BadOptions,
             RequestError::BudgetAboveLimit { .. } => Reason::BudgetAboveLimit,
+            RequestError::UnknownEngine { .. } => Reason::UnknownEngine,
+            RequestError::EngineUnavailable { .. } => Reason::EngineUnavailable,
+            RequestError::BadDisparityRange { .. } => Reason::BadDisparityRange,
         }
     }
 }
@@ -351,13 +437,20 @@ impl From<RequestError> for Reason {
 /// limits. On success every pixel row of both images is inside the payload and
 /// the two images share no byte; nothing in `h` is trusted before that.
 ///
-/// Checks, in this order: magic, version, non-zero size, pixel format, size and
-/// payload limits, stride ≥ width · bytes per pixel, each image inside the
-/// payload (left, then right), no overlap, options (outputs, flags,
-/// iterations, tiling, preview scale, reserved bytes), then the memory budget
-/// against [`Limits::max_memory_budget`]. Whether the budget is large enough
-/// for the frame ([`Reason::BudgetTooSmall`]) is the daemon planner's call,
-/// not checked here.
+/// Checks, in this order: magic, version ([`MIN_PROTOCOL_VERSION`] ..=
+/// [`PROTOCOL_VERSION`]), non-zero size, pixel format, size and payload
+/// limits, stride ≥ width · bytes per pixel, each image inside the payload
+/// (left, then right), no overlap, options (outputs, flags, iterations,
+/// tiling, preview scale; in version 3 the reserved bytes), the memory budget
+/// against [`Limits::max_memory_budget`], then (version 4) the engine code,
+/// whether that engine is served ([`Limits::network`]), and the classical
+/// engine's disparity range (checked whichever engine runs). Whether the
+/// budget is large enough for the frame ([`Reason::BudgetTooSmall`]) is the
+/// daemon planner's call, not checked here.
+///
+/// A version-3 request is read in the version-3 layout: `tiling` is the
+/// `u32` at bytes 64..68 ([`RequestHeader::tiling_v3`]), bytes 77..80 must be
+/// zero, and the version-4 options take their defaults.
 pub fn validate_request(
     h: &RequestHeader,
     payload_len: usize,
@@ -369,10 +462,11 @@ pub fn validate_request(
             expected: PROTOCOL_MAGIC,
         });
     }
-    if h.version != PROTOCOL_VERSION {
+    if !(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&h.version) {
         return Err(RequestError::BadVersion {
             found: h.version,
-            expected: PROTOCOL_VERSION,
+            oldest: MIN_PROTOCOL_VERSION,
+            newest: PROTOCOL_VERSION,
         });
     }
     let (width, height) = (h.width, h.height);
@@ -433,6 +527,7 @@ pub fn validate_request(
         format,
         left_offset: left,
         right_offset: right,
+        version: h.version,
         options,
     })
 }
@@ -496,6 +591,7 @@ fn rows_overlap(a: u64, b: u64, stride: u64, row_bytes: u64, height: u64) -> boo
 }
 
 fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, RequestError> {
+    let v3 = h.version == MIN_PROTOCOL_VERSION;
     let outputs = Outputs::from_bits(h.outputs).ok_or(if h.outputs == 0 {
         RequestError::NoOutputs
     } else {
@@ -511,18 +607,28 @@ fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, R
     };
     let preview = flag("preview", h.preview)?;
     let allow_negative_disparity = flag("allow_negative_disparity", h.allow_negative_disparity)?;
+    let fallback = if v3 {
+        false
+    } else {
+        flag("fallback", h.fallback)?
+    };
     let refinement_iterations = match h.refinement_iterations {
         ITERATIONS_SERVER_DEFAULT => None,
         n if n <= MAX_REFINEMENT_ITERATIONS => Some(n),
         value => return Err(RequestError::BadIterations { value }),
     };
-    let tiling_strips = match h.tiling {
-        TILING_AUTO => None,
-        n if n <= MAX_TILING_STRIPS => Some(n),
+    let tiling = if v3 {
+        h.tiling_v3()
+    } else {
+        u32::from(h.tiling)
+    };
+    let tiling_strips = match tiling {
+        t if t == u32::from(TILING_AUTO) => None,
+        n if n <= u32::from(MAX_TILING_STRIPS) => Some(n),
         value => {
             return Err(RequestError::BadTiling {
                 value,
-                max: MAX_TILING_STRIPS,
+                max: u32::from(MAX_TILING_STRIPS),
             });
         }
     };
@@ -531,8 +637,10 @@ fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, R
         n @ (2 | 4) => u32::from(n),
         value => return Err(RequestError::BadPreviewScale { value }),
     };
-    if h.reserved != [0; 3] {
-        return Err(RequestError::ReservedNotZero { bytes: h.reserved });
+    if v3 && h.reserved_v3() != [0; 3] {
+        return Err(RequestError::ReservedNotZero {
+            bytes: h.reserved_v3(),
+        });
     }
     let memory_budget = match h.memory_budget_mib {
         MEMORY_BUDGET_DAEMON => None,
@@ -547,6 +655,24 @@ fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, R
             Some(bytes)
         }
     };
+    let (engine_byte, min_disparity, max_byte) = if v3 {
+        (ENGINE_DAEMON_DEFAULT, 0, MAX_DISPARITY_DEFAULT)
+    } else {
+        (h.engine, i32::from(h.min_disparity), h.max_disparity)
+    };
+    let engine = match engine_byte {
+        ENGINE_DAEMON_DEFAULT => None,
+        v => Some(
+            Engine::try_from(u32::from(v)).map_err(|_| RequestError::UnknownEngine { value: v })?,
+        ),
+    };
+    if engine == Some(Engine::S2m2) && !limits.network {
+        return Err(RequestError::EngineUnavailable {
+            engine: Engine::S2m2,
+        });
+    }
+    let max_disparity = (max_byte != MAX_DISPARITY_DEFAULT).then_some(i32::from(max_byte));
+    let disparity_range = check_disparity_range(h.width, min_disparity, max_disparity)?;
     Ok(RequestOptions {
         outputs,
         preview,
@@ -555,7 +681,28 @@ fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, R
         tiling_strips,
         memory_budget,
         preview_scale,
+        engine,
+        fallback,
+        min_disparity,
+        max_disparity,
+        disparity_range,
     })
+}
+
+/// The classical engine's range for a frame `width` pixels wide: `min <
+/// max`, `max − min ≤ 4096`, `max ≤ width`, `min > −width`, with `None` for
+/// the maximum resolved by [`default_max_disparity`].
+fn check_disparity_range(
+    width: u32,
+    min: i32,
+    max: Option<i32>,
+) -> Result<DisparityRange, RequestError> {
+    let max = max.unwrap_or_else(|| default_max_disparity(width, min));
+    let (lo, hi, w) = (i64::from(min), i64::from(max), i64::from(width));
+    if hi <= lo || hi - lo > i64::from(MAX_DISPARITY_SPAN) || hi > w || lo <= -w {
+        return Err(RequestError::BadDisparityRange { min, max, width });
+    }
+    Ok(DisparityRange { min, max })
 }
 
 #[cfg(test)]

@@ -8,7 +8,23 @@ const LIMITS: Limits = Limits {
     max_height: 2048,
     max_payload_bytes: 64 << 20,
     max_memory_budget: None,
+    network: true,
 };
+
+/// [`LIMITS`] of a daemon without a checkpoint.
+const CLASSICAL_ONLY: Limits = Limits {
+    network: false,
+    ..LIMITS
+};
+
+/// Writes bytes 64..68 as protocol 3's `tiling: u32` and 77..80 as its
+/// `reserved`, and sets version 3.
+fn as_v3(h: &mut RequestHeader, tiling: u32, reserved: [u8; 3]) {
+    h.version = MIN_PROTOCOL_VERSION;
+    let b = bytemuck::bytes_of_mut(h);
+    b[64..68].copy_from_slice(&tiling.to_ne_bytes());
+    b[77..80].copy_from_slice(&reserved);
+}
 
 /// [`LIMITS`] with a daemon budget of 1 GiB.
 const BUDGETED: Limits = Limits {
@@ -55,8 +71,15 @@ fn a_valid_request_passes() {
             tiling_strips: None,
             memory_budget: None,
             preview_scale: 4,
+            engine: None,
+            fallback: false,
+            min_disparity: 0,
+            max_disparity: None,
+            // 8 pixels wide: the default maximum is the width.
+            disparity_range: DisparityRange { min: 0, max: 8 },
         }
     );
+    assert_eq!(f.version, PROTOCOL_VERSION);
     let payload: Vec<u8> = (0..len as u32).map(|i| i as u8).collect();
     assert_eq!(f.row(&payload, Eye::Left, 0), Some(&payload[0..24]));
     assert_eq!(f.row(&payload, Eye::Right, 3), Some(&payload[168..192]));
@@ -74,13 +97,30 @@ fn options_are_decoded() {
     h.tiling = MAX_TILING_STRIPS;
     h.memory_budget_mib = 1;
     h.preview_scale = 2;
+    h.engine = Engine::Classical as u8;
+    h.fallback = 1;
+    h.min_disparity = -3;
+    h.max_disparity = 5;
     let o = validate_request(&h, len, &LIMITS).unwrap().options;
     assert_eq!(o.memory_budget, Some(1 << 20));
     assert_eq!(o.preview_scale, 2);
     assert_eq!(o.outputs, Outputs::DISPARITY | Outputs::OCCLUSION);
     assert!(o.preview && o.allow_negative_disparity);
     assert_eq!(o.refinement_iterations, Some(0));
-    assert_eq!(o.tiling_strips, Some(MAX_TILING_STRIPS));
+    assert_eq!(o.tiling_strips, Some(u32::from(MAX_TILING_STRIPS)));
+    assert_eq!((o.engine, o.fallback), (Some(Engine::Classical), true));
+    assert_eq!((o.min_disparity, o.max_disparity), (-3, Some(5)));
+    assert_eq!(o.disparity_range, DisparityRange { min: -3, max: 5 });
+    assert_eq!(o.disparity_range.count(), 8);
+    h.engine = Engine::S2m2 as u8;
+    h.max_disparity = 0;
+    let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert_eq!(o.engine, Some(Engine::S2m2));
+    // The default maximum: at least min + 16, at most the width.
+    assert_eq!(o.disparity_range, DisparityRange { min: -3, max: 8 });
+    h.engine = 0;
+    h.fallback = 0;
+    h.min_disparity = 0;
     h.refinement_iterations = 3;
     h.tiling = 1;
     let o = validate_request(&h, len, &LIMITS).unwrap().options;
@@ -195,10 +235,202 @@ fn bad_version() {
         e,
         RequestError::BadVersion {
             found: PROTOCOL_VERSION + 1,
-            expected: PROTOCOL_VERSION
+            oldest: MIN_PROTOCOL_VERSION,
+            newest: PROTOCOL_VERSION,
         }
     );
     assert_eq!(e.reason(), Reason::BadVersion);
+    h.version = MIN_PROTOCOL_VERSION - 1;
+    assert_eq!(reason_of(&h, len), Reason::BadVersion);
+}
+
+#[test]
+fn version_3_requests_are_read_in_their_own_layout() {
+    let (mut h, len) = valid();
+    // tiling = 3 as protocol 3's u32, reserved zero.
+    as_v3(&mut h, 3, [0; 3]);
+    let f = validate_request(&h, len, &LIMITS).unwrap();
+    assert_eq!(f.version, 3);
+    assert_eq!(f.options.tiling_strips, Some(3));
+    assert_eq!(
+        (
+            f.options.engine,
+            f.options.fallback,
+            f.options.min_disparity
+        ),
+        (None, false, 0)
+    );
+    assert_eq!(f.options.disparity_range, DisparityRange { min: 0, max: 8 });
+    // The whole u32 counts: 65 and 256 are out of range.
+    as_v3(&mut h, 65, [0; 3]);
+    assert_eq!(
+        validate_request(&h, len, &LIMITS).unwrap_err(),
+        RequestError::BadTiling { value: 65, max: 64 }
+    );
+    as_v3(&mut h, 256, [0; 3]);
+    assert_eq!(
+        validate_request(&h, len, &LIMITS).unwrap_err(),
+        RequestError::BadTiling {
+            value: 256,
+            max: 64
+        }
+    );
+    // Its reserved bytes (the version-4 engine and max_disparity) must be 0.
+    as_v3(&mut h, 0, [2, 0, 0]);
+    assert_eq!(
+        validate_request(&h, len, &LIMITS).unwrap_err(),
+        RequestError::ReservedNotZero { bytes: [2, 0, 0] }
+    );
+    assert_eq!(reason_of(&h, len), Reason::BadOptions);
+    // A version-3 request asks for no engine: accepted without a network.
+    as_v3(&mut h, 0, [0; 3]);
+    assert!(validate_request(&h, len, &CLASSICAL_ONLY).is_ok());
+}
+
+#[test]
+fn engines() {
+    let (mut h, len) = valid();
+    for (byte, engine) in [
+        (0, None),
+        (1, Some(Engine::S2m2)),
+        (2, Some(Engine::Classical)),
+    ] {
+        h.engine = byte;
+        let o = validate_request(&h, len, &LIMITS).unwrap().options;
+        assert_eq!(o.engine, engine);
+    }
+    for value in [3, 7, 255] {
+        h.engine = value;
+        let e = validate_request(&h, len, &LIMITS).unwrap_err();
+        assert_eq!(e, RequestError::UnknownEngine { value });
+        assert_eq!(e.reason(), Reason::UnknownEngine);
+        assert!(e.to_string().contains(&value.to_string()), "{e}");
+    }
+    // Without a checkpoint: the network is unavailable, the default and
+    // the classical engine are served.
+    h.engine = 1;
+    let e = validate_request(&h, len, &CLASSICAL_ONLY).unwrap_err();
+    assert_eq!(
+        e,
+        RequestError::EngineUnavailable {
+            engine: Engine::S2m2
+        }
+    );
+    assert_eq!(e.reason(), Reason::EngineUnavailable);
+    for byte in [0, 2] {
+        h.engine = byte;
+        assert!(validate_request(&h, len, &CLASSICAL_ONLY).is_ok());
+    }
+    // An unknown code is reported before availability, the budget before both.
+    h.engine = 9;
+    assert_eq!(reason_of(&h, len), Reason::UnknownEngine);
+    h.memory_budget_mib = 1 << 20;
+    assert_eq!(
+        validate_request(
+            &h,
+            len,
+            &Limits {
+                max_memory_budget: Some(1 << 20),
+                ..CLASSICAL_ONLY
+            }
+        )
+        .unwrap_err()
+        .reason(),
+        Reason::BudgetAboveLimit
+    );
+}
+
+#[test]
+fn disparity_ranges() {
+    let (mut h, len) = valid();
+    let range =
+        |h: &RequestHeader| validate_request(h, len, &LIMITS).map(|f| f.options.disparity_range);
+    // 8 pixels wide: min > −8, max ≤ 8, min < max.
+    for (min, max, ok) in [
+        (0, 0, Some((0, 8))),
+        (0, 1, Some((0, 1))),
+        (-7, 8, Some((-7, 8))),
+        (-7, 0, Some((-7, 8))), // 0 = the default maximum
+        (7, 0, Some((7, 8))),
+        (8, 0, None),  // the default is clamped to the width: empty
+        (3, 3, None),  // min = max
+        (4, 3, None),  // min > max
+        (0, 9, None),  // max > width
+        (-8, 4, None), // min ≤ −width
+        (-1, -1, None),
+        (-5, -2, Some((-5, -2))),
+    ] {
+        h.min_disparity = min;
+        h.max_disparity = max;
+        match (range(&h), ok) {
+            (Ok(r), Some((a, b))) => assert_eq!((r.min, r.max), (a, b), "{min}..{max}"),
+            (Err(e), None) => {
+                assert_eq!(e.reason(), Reason::BadDisparityRange, "{min}..{max}");
+                assert!(matches!(
+                    e,
+                    RequestError::BadDisparityRange { width: 8, .. }
+                ));
+            }
+            (got, want) => panic!("{min}..{max}: got {got:?}, want {want:?}"),
+        }
+    }
+    // Checked whichever engine runs (as preview_scale is checked without a preview).
+    h.min_disparity = 5;
+    h.max_disparity = 2;
+    h.engine = Engine::S2m2 as u8;
+    assert_eq!(reason_of(&h, len), Reason::BadDisparityRange);
+    // Wide frames: at most 4096 disparities.
+    let wide = Limits::for_max_frame(16384, 4);
+    let (w, rows) = (16384u32, 1u32);
+    let mut h = RequestHeader {
+        width: w,
+        height: rows,
+        row_stride: w,
+        pixel_format: PixelFormat::Gray8 as u32,
+        left_offset: 0,
+        right_offset: u64::from(w),
+        ..RequestHeader::default()
+    };
+    let len = 2 * w as usize;
+    let range =
+        |h: &RequestHeader| validate_request(h, len, &wide).map(|f| f.options.disparity_range);
+    assert_eq!(range(&h), Ok(DisparityRange { min: 0, max: 4096 }));
+    h.min_disparity = -100;
+    h.max_disparity = 3996;
+    assert_eq!(
+        range(&h),
+        Ok(DisparityRange {
+            min: -100,
+            max: 3996
+        })
+    );
+    h.max_disparity = 3997;
+    assert!(range(&h).is_err());
+    h.max_disparity = 0;
+    assert_eq!(
+        range(&h),
+        Ok(DisparityRange {
+            min: -100,
+            max: 3996
+        })
+    );
+}
+
+#[test]
+fn default_max_disparity_formula() {
+    // A quarter of the width rounded up to 16, at least min + 16, at most
+    // the width and min + 4096.
+    assert_eq!(default_max_disparity(2964, 0), 752);
+    assert_eq!(default_max_disparity(640, 0), 160);
+    assert_eq!(default_max_disparity(641, 0), 176);
+    assert_eq!(default_max_disparity(8, 0), 8);
+    assert_eq!(default_max_disparity(64, 0), 16);
+    assert_eq!(default_max_disparity(64, 10), 26);
+    assert_eq!(default_max_disparity(64, 60), 64);
+    assert_eq!(default_max_disparity(100_000, 0), 4096);
+    assert_eq!(default_max_disparity(100_000, -50), 4046);
+    assert_eq!(default_max_disparity(u32::MAX, i32::MAX), i32::MAX);
+    assert_eq!(default_max_disparity(1, i32::MIN), i32::MIN + 4096);
 }
 
 #[test]
@@ -231,6 +463,7 @@ fn frame_too_large() {
         max_height: 4,
         max_payload_bytes: 1 << 20,
         max_memory_budget: None,
+        network: true,
     };
     let (h, len) = valid();
     let e = validate_request(&h, len, &small).unwrap_err();
@@ -253,6 +486,7 @@ fn frame_too_large() {
         max_height: 4,
         max_payload_bytes: len - 1,
         max_memory_budget: None,
+        network: true,
     };
     let e = validate_request(&h, len, &tiny_payload).unwrap_err();
     assert_eq!(e, RequestError::PayloadTooLarge { len, max: len - 1 });
@@ -262,6 +496,7 @@ fn frame_too_large() {
         max_height: 4,
         max_payload_bytes: len,
         max_memory_budget: None,
+        network: true,
     };
     assert!(validate_request(&h, len, &exact).is_ok());
 }
@@ -331,6 +566,7 @@ fn extent_overflow_is_payload_too_short() {
         max_height: u32::MAX,
         max_payload_bytes: usize::MAX,
         max_memory_budget: None,
+        network: true,
     };
     let (mut h, _) = valid();
     h.row_stride = u32::MAX;
@@ -385,7 +621,7 @@ fn interleaved_rows_that_do_not_share_bytes_are_accepted() {
 #[test]
 fn bad_options() {
     type Case = (fn(&mut RequestHeader), RequestError);
-    let cases: [Case; 12] = [
+    let cases: [Case; 13] = [
         (|h| h.outputs = 0, RequestError::NoOutputs),
         (
             |h| h.outputs = 8,
@@ -403,6 +639,13 @@ fn bad_options() {
             RequestError::BadFlag {
                 field: "allow_negative_disparity",
                 value: 255,
+            },
+        ),
+        (
+            |h| h.fallback = 2,
+            RequestError::BadFlag {
+                field: "fallback",
+                value: 2,
             },
         ),
         (
@@ -434,11 +677,11 @@ fn bad_options() {
             RequestError::BadPreviewScale { value: 255 },
         ),
         (
-            |h| h.reserved = [0, 0, 1],
+            |h| as_v3(h, 0, [0, 0, 1]),
             RequestError::ReservedNotZero { bytes: [0, 0, 1] },
         ),
         (
-            |h| h.reserved = [0x80, 0, 0],
+            |h| as_v3(h, 0, [0x80, 0, 0]),
             RequestError::ReservedNotZero {
                 bytes: [0x80, 0, 0],
             },
@@ -488,12 +731,19 @@ fn every_reason_has_a_case() {
         },
         len,
     );
+    push(RequestHeader { tiling: 255, ..v }, len);
+    push(RequestHeader { engine: 3, ..v }, len);
     push(
         RequestHeader {
-            tiling: u32::MAX,
+            min_disparity: 100,
             ..v
         },
         len,
+    );
+    seen.push(
+        validate_request(&RequestHeader { engine: 1, ..v }, len, &CLASSICAL_ONLY)
+            .unwrap_err()
+            .reason(),
     );
     seen.push(
         validate_request(
@@ -522,6 +772,7 @@ fn limits_for_max_frame() {
     assert_eq!((l.max_width, l.max_height), (2448, 2048));
     assert_eq!(l.max_payload_bytes, 2 * 2448 * 2048 * 4);
     assert_eq!(l.max_memory_budget, None);
+    assert!(l.network);
     let big = Limits::for_max_frame(u32::MAX, u32::MAX);
     assert!(big.max_payload_bytes > 0);
 }
@@ -563,9 +814,25 @@ fn preview_scale_byte() -> impl Strategy<Value = u8> {
     ]
 }
 
-/// `reserved` bytes, mostly zero.
+/// `reserved` bytes of a version-3 request, mostly zero.
 fn reserved_bytes() -> impl Strategy<Value = [u8; 3]> {
-    prop_oneof![9 => Just([0u8; 3]), 1 => any::<[u8; 3]>()]
+    prop_oneof![3 => Just([0u8; 3]), 1 => any::<[u8; 3]>()]
+}
+
+/// `engine` bytes, mostly known codes.
+fn engine_byte() -> impl Strategy<Value = u8> {
+    prop_oneof![6 => 0u8..=2, 1 => any::<u8>()]
+}
+
+/// `(min_disparity, max_disparity)`, mostly the default, else near the
+/// small widths of [`plausible`].
+fn disparity_fields() -> impl Strategy<Value = (i16, i16)> {
+    prop_oneof![
+        5 => Just((0i16, 0i16)),
+        3 => (-3i16..=3, 1i16..=12),
+        1 => (-14i16..=14, -2i16..=16),
+        1 => (any::<i16>(), any::<i16>()),
+    ]
 }
 
 /// `memory_budget_mib` values around [`BUDGETED`]'s 1024 MiB.
@@ -579,7 +846,7 @@ fn budget_mib() -> impl Strategy<Value = u32> {
 }
 
 /// Headers near the valid region, so that both outcomes are common; to be
-/// checked against [`BUDGETED`].
+/// checked against [`BUDGETED`]. One in five is a version-3 request.
 fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
     (
         (1u32..=12, 1u32..=10, 1u32..=3, 0u32..=40),
@@ -589,9 +856,15 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
             0u8..=2,
             0u8..=2,
             prop_oneof![0u8..=4, Just(255u8)],
-            0u32..=66,
+            0u8..=66,
         ),
         (budget_mib(), preview_scale_byte(), reserved_bytes()),
+        (
+            engine_byte(),
+            prop_oneof![4 => 0u8..=1, 1 => 2u8..=3],
+            disparity_fields(),
+            prop_oneof![4 => Just(false), 1 => Just(true)],
+        ),
     )
         .prop_map(
             |(
@@ -599,9 +872,10 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
                 (lo, ro, len),
                 (outputs, pv, neg, it, tiling),
                 (mib, scale, reserved),
+                (engine, fallback, (min, max), v3),
             )| {
                 let bpp = PixelFormat::try_from(fmt).map_or(1, |f| f.bytes_per_pixel());
-                let header = RequestHeader {
+                let mut header = RequestHeader {
                     width: w,
                     height: h,
                     // Sometimes one byte too small.
@@ -614,11 +888,17 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
                     allow_negative_disparity: neg,
                     refinement_iterations: it,
                     tiling,
+                    fallback,
+                    min_disparity: min,
                     memory_budget_mib: mib,
                     preview_scale: scale,
-                    reserved,
+                    engine,
+                    max_disparity: max,
                     ..RequestHeader::default()
                 };
+                if v3 {
+                    as_v3(&mut header, u32::from(tiling), reserved);
+                }
                 (header, len)
             },
         )
@@ -634,18 +914,29 @@ fn arbitrary_header() -> impl Strategy<Value = RequestHeader> {
             any::<u64>(),
         ),
         (any::<u32>(), any::<u32>(), any::<u32>(), any::<u32>()),
-        (any::<u64>(), any::<u64>(), any::<u32>()),
+        (
+            any::<u64>(),
+            any::<u64>(),
+            any::<u8>(),
+            any::<u8>(),
+            any::<i16>(),
+        ),
         (any::<u8>(), any::<u8>(), any::<u8>(), any::<u8>()),
         (
             prop_oneof![Just(0u32), any::<u32>()],
             prop_oneof![preview_scale_byte(), any::<u8>()],
-            prop_oneof![Just([0u8; 3]), any::<[u8; 3]>()],
+            prop_oneof![engine_byte(), any::<u8>()],
+            prop_oneof![Just(0i16), any::<i16>()],
         ),
-        any::<bool>(),
+        (any::<bool>(), any::<bool>()),
     )
-        .prop_map(|(a, b, c, d, e, keep_magic)| RequestHeader {
+        .prop_map(|(a, b, c, d, e, (keep_magic, v3))| RequestHeader {
             magic: if keep_magic { PROTOCOL_MAGIC } else { a.0 },
-            version: if keep_magic { PROTOCOL_VERSION } else { a.1 },
+            version: match (keep_magic, v3) {
+                (true, true) => MIN_PROTOCOL_VERSION,
+                (true, false) => PROTOCOL_VERSION,
+                (false, _) => a.1,
+            },
             request_id: a.2,
             capture_timestamp_ns: a.3,
             deadline_ns: a.4,
@@ -656,67 +947,132 @@ fn arbitrary_header() -> impl Strategy<Value = RequestHeader> {
             left_offset: c.0,
             right_offset: c.1,
             tiling: c.2,
+            fallback: c.3,
+            min_disparity: c.4,
             outputs: d.0,
             preview: d.1,
             allow_negative_disparity: d.2,
             refinement_iterations: d.3,
             memory_budget_mib: e.0,
             preview_scale: e.1,
-            reserved: e.2,
+            engine: e.2,
+            max_disparity: e.3,
         })
 }
 
 /// Writes validated options back into header fields (the inverse of
-/// decoding, up to `preview_scale` 0 becoming 4).
+/// decoding, up to `preview_scale` 0 becoming 4), in the request's version.
 fn encode_options(o: &RequestOptions, h: &mut RequestHeader) {
     h.outputs = o.outputs.bits();
     h.preview = u8::from(o.preview);
     h.allow_negative_disparity = u8::from(o.allow_negative_disparity);
     h.refinement_iterations = o.refinement_iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
-    h.tiling = o.tiling_strips.unwrap_or(TILING_AUTO);
     h.memory_budget_mib = o
         .memory_budget
         .map_or(0, |b| u32::try_from(b >> 20).unwrap());
     h.preview_scale = u8::try_from(o.preview_scale).unwrap();
-    h.reserved = [0; 3];
+    let tiling = o.tiling_strips.unwrap_or(u32::from(TILING_AUTO));
+    if h.version == MIN_PROTOCOL_VERSION {
+        as_v3(h, tiling, [0; 3]);
+    } else {
+        h.tiling = u8::try_from(tiling).unwrap();
+        h.fallback = u8::from(o.fallback);
+        h.engine = o.engine.map_or(ENGINE_DAEMON_DEFAULT, |e| e as u8);
+        h.min_disparity = i16::try_from(o.min_disparity).unwrap();
+        h.max_disparity = o
+            .max_disparity
+            .map_or(MAX_DISPARITY_DEFAULT, |m| i16::try_from(m).unwrap());
+    }
 }
 
-/// What validation must answer for `h`, given its answer for the same header
-/// with the protocol-3 fields cleared (they are checked after everything else).
-fn expected_with_v3_fields(
+/// The checks that come after every other one: the preview scale, a
+/// version-3 request's reserved bytes, the budget, the engine and its
+/// availability, the disparity range. `without` is the verdict on the same
+/// header with those fields cleared ([`without_late_fields`]); this says
+/// what the verdict on `h` must be, computed independently.
+fn expected_with_late_fields(
     h: &RequestHeader,
     without: Result<FrameLayout, RequestError>,
     limits: &Limits,
 ) -> Result<FrameLayout, RequestError> {
     let mut f = without?;
+    let v3 = h.version == MIN_PROTOCOL_VERSION;
     f.options.preview_scale = match h.preview_scale {
         0 => 4,
         2 => 2,
         4 => 4,
         value => return Err(RequestError::BadPreviewScale { value }),
     };
-    if h.reserved.iter().any(|&b| b != 0) {
-        return Err(RequestError::ReservedNotZero { bytes: h.reserved });
+    let bytes = bytemuck::bytes_of(h);
+    let reserved = [bytes[77], bytes[78], bytes[79]];
+    if v3 && reserved != [0; 3] {
+        return Err(RequestError::ReservedNotZero { bytes: reserved });
     }
-    let bytes = u64::from(h.memory_budget_mib) * 1024 * 1024;
-    f.options.memory_budget = (h.memory_budget_mib != 0).then_some(bytes);
-    match limits.max_memory_budget {
-        Some(max) if h.memory_budget_mib != 0 && bytes > max => {
-            Err(RequestError::BudgetAboveLimit {
-                mib: h.memory_budget_mib,
-                bytes,
-                max,
-            })
-        }
-        _ => Ok(f),
+    let budget = u64::from(h.memory_budget_mib) * 1024 * 1024;
+    f.options.memory_budget = (h.memory_budget_mib != 0).then_some(budget);
+    if let Some(max) = limits.max_memory_budget
+        && h.memory_budget_mib != 0
+        && budget > max
+    {
+        return Err(RequestError::BudgetAboveLimit {
+            mib: h.memory_budget_mib,
+            bytes: budget,
+            max,
+        });
     }
+    if v3 {
+        return Ok(f);
+    }
+    f.options.engine = match h.engine {
+        0 => None,
+        1 => Some(Engine::S2m2),
+        2 => Some(Engine::Classical),
+        value => return Err(RequestError::UnknownEngine { value }),
+    };
+    if f.options.engine == Some(Engine::S2m2) && !limits.network {
+        return Err(RequestError::EngineUnavailable {
+            engine: Engine::S2m2,
+        });
+    }
+    // The range, in wide arithmetic.
+    let w = i128::from(h.width);
+    let min = i128::from(h.min_disparity);
+    let max = if h.max_disparity == 0 {
+        let quarter = ((w + 3) / 4 + 15) / 16 * 16;
+        quarter.max(16).max(min + 16).min(w).min(min + 4096)
+    } else {
+        i128::from(h.max_disparity)
+    };
+    let max32 = i32::try_from(max).unwrap();
+    if !(min < max && max - min <= 4096 && max <= w && min > -w) {
+        return Err(RequestError::BadDisparityRange {
+            min: i32::from(h.min_disparity),
+            max: max32,
+            width: h.width,
+        });
+    }
+    f.options.min_disparity = i32::from(h.min_disparity);
+    f.options.max_disparity = (h.max_disparity != 0).then_some(i32::from(h.max_disparity));
+    f.options.disparity_range = DisparityRange {
+        min: i32::from(h.min_disparity),
+        max: max32,
+    };
+    Ok(f)
 }
 
-fn without_v3_fields(h: &RequestHeader) -> RequestHeader {
+/// `h` with the fields of [`expected_with_late_fields`] cleared (in a
+/// version-3 request `min_disparity` is part of its `tiling` and stays).
+fn without_late_fields(h: &RequestHeader) -> RequestHeader {
     RequestHeader {
         memory_budget_mib: 0,
         preview_scale: 0,
-        reserved: [0; 3],
+        engine: 0,
+        max_disparity: 0,
+        min_disparity: if h.version == MIN_PROTOCOL_VERSION {
+            h.min_disparity
+        } else {
+            0
+        },
         ..*h
     }
 }
@@ -734,20 +1090,22 @@ proptest! {
         max_h in 0u32..=64,
         max_payload in any::<usize>(),
         max_budget in prop_oneof![Just(None), any::<u64>().prop_map(Some), (0u64..=1 << 34).prop_map(Some)],
+        network in any::<bool>(),
     ) {
         let limits = Limits {
             max_width: max_w,
             max_height: max_h,
             max_payload_bytes: max_payload,
             max_memory_budget: max_budget,
+            network,
         };
         let result = validate_request(&h, len, &limits);
         // The bytes of any header read back as the same header, with the same verdict.
         let back: RequestHeader = bytemuck::pod_read_unaligned(bytemuck::bytes_of(&h));
         prop_assert_eq!(back, h);
         prop_assert_eq!(validate_request(&back, len, &limits), result);
-        let without = validate_request(&without_v3_fields(&h), len, &limits);
-        prop_assert_eq!(&result, &expected_with_v3_fields(&h, without, &limits));
+        let without = validate_request(&without_late_fields(&h), len, &limits);
+        prop_assert_eq!(&result, &expected_with_late_fields(&h, without, &limits));
         if let Ok(f) = result {
             // Valid options round trip through the header fields.
             let mut again = h;
@@ -776,14 +1134,15 @@ proptest! {
     /// Near-valid headers: success means every pixel byte of both images is in
     /// the payload and owned by one image only; an overlap verdict is exact.
     #[test]
-    fn success_means_inside_and_disjoint((h, len) in plausible()) {
-        let result = validate_request(&h, len, &BUDGETED);
-        let without = validate_request(&without_v3_fields(&h), len, &BUDGETED);
-        prop_assert_eq!(&result, &expected_with_v3_fields(&h, without, &BUDGETED));
+    fn success_means_inside_and_disjoint((h, len) in plausible(), network in any::<bool>()) {
+        let limits = Limits { network, ..BUDGETED };
+        let result = validate_request(&h, len, &limits);
+        let without = validate_request(&without_late_fields(&h), len, &limits);
+        prop_assert_eq!(&result, &expected_with_late_fields(&h, without, &limits));
         if let Ok(f) = &result {
             let mut again = h;
             encode_options(&f.options, &mut again);
-            prop_assert_eq!(validate_request(&again, len, &BUDGETED), Ok(*f));
+            prop_assert_eq!(validate_request(&again, len, &limits), Ok(*f));
         }
         match result {
             Ok(f) => {
@@ -828,6 +1187,7 @@ fn plausible_strategy_reaches_every_outcome() {
     let strategy = plausible();
     let (mut ok, mut overlap, mut short) = (0, 0, 0);
     let (mut scale, mut reserved, mut budget, mut budgeted_ok) = (0, 0, 0, 0);
+    let (mut engine, mut range, mut v3_ok, mut classical_ok) = (0, 0, 0, 0);
     for _ in 0..2000 {
         let (h, len) = strategy.new_tree(&mut runner).unwrap().current();
         match validate_request(&h, len, &BUDGETED) {
@@ -836,7 +1196,16 @@ fn plausible_strategy_reaches_every_outcome() {
                 if f.options.memory_budget.is_some() {
                     budgeted_ok += 1;
                 }
+                if f.version == MIN_PROTOCOL_VERSION {
+                    v3_ok += 1;
+                }
+                if f.options.engine == Some(Engine::Classical) && f.options.max_disparity.is_some()
+                {
+                    classical_ok += 1;
+                }
             }
+            Err(RequestError::UnknownEngine { .. }) => engine += 1,
+            Err(RequestError::BadDisparityRange { .. }) => range += 1,
             Err(RequestError::ImagesOverlap { .. }) => overlap += 1,
             Err(RequestError::PayloadTooShort { .. }) => short += 1,
             Err(RequestError::BadPreviewScale { .. }) => scale += 1,
@@ -853,5 +1222,10 @@ fn plausible_strategy_reaches_every_outcome() {
         scale >= 5 && reserved >= 5 && budget >= 5 && budgeted_ok >= 10,
         "bad preview scale {scale}, reserved {reserved}, above budget {budget}, \
          ok with a budget {budgeted_ok}"
+    );
+    assert!(
+        engine >= 5 && range >= 5 && v3_ok >= 10 && classical_ok >= 5,
+        "unknown engine {engine}, bad range {range}, version 3 ok {v3_ok}, \
+         classical with a range ok {classical_ok}"
     );
 }
