@@ -1,7 +1,8 @@
 //! The daemon's configuration: a TOML file, optionally overridden from the
 //! command line.
 //!
-//! Every key except `checkpoint` has a default; unknown keys are errors. A
+//! Every key has a default (`checkpoint`: none, the classical engine
+//! only); unknown keys are errors. A
 //! [`DaemonConfig`] obtained from [`DaemonConfig::from_toml_str`],
 //! [`DaemonConfig::from_file`] or [`DaemonConfig::apply_overrides`] has passed
 //! [`DaemonConfig::validate`]. `daemon/s2m2d.example.toml` lists every key.
@@ -125,8 +126,8 @@ pub enum ConfigError {
         /// The I/O error.
         source: std::io::Error,
     },
-    /// Not valid TOML, a key of the wrong type, a missing `checkpoint`, or an
-    /// unknown key (the message names the key and its line).
+    /// Not valid TOML, a key of the wrong type, or an unknown key (the
+    /// message names the key and its line).
     #[error("invalid config {origin}: {source}")]
     Parse {
         /// The file name, or `<string>`.
@@ -202,8 +203,11 @@ pub struct DaemonConfig {
     /// Base of all service names (`"{service_name}/depth"`, ...).
     #[serde(default = "default_service_name")]
     pub service_name: String,
-    /// The model checkpoint (`.pth` or `.safetensors`). Required.
-    pub checkpoint: PathBuf,
+    /// The model checkpoint (`.pth` or `.safetensors`); `None` (the key
+    /// left out): no network, every request is answered by the classical
+    /// engine.
+    #[serde(default)]
+    pub checkpoint: Option<PathBuf>,
     /// Compute backend.
     #[serde(default = "default_backend")]
     pub backend: Backend,
@@ -267,7 +271,7 @@ pub struct DaemonConfig {
 pub struct Overrides {
     /// Replaces `service_name`.
     pub service_name: Option<String>,
-    /// Replaces `checkpoint` (taken as given, relative to the working directory).
+    /// Sets `checkpoint` (taken as given, relative to the working directory).
     pub checkpoint: Option<PathBuf>,
     /// Replaces `backend`.
     pub backend: Option<Backend>,
@@ -302,12 +306,20 @@ pub struct Overrides {
 }
 
 impl DaemonConfig {
-    /// The defaults, with the one required value. Not validated (the
-    /// checkpoint might be empty); see [`DaemonConfig::validate`].
+    /// The defaults with a checkpoint. Not validated (the checkpoint might
+    /// be empty); see [`DaemonConfig::validate`].
     pub fn new(checkpoint: impl Into<PathBuf>) -> Self {
         DaemonConfig {
+            checkpoint: Some(checkpoint.into()),
+            ..Self::classical()
+        }
+    }
+
+    /// The defaults without a checkpoint: the classical engine only.
+    pub fn classical() -> Self {
+        DaemonConfig {
             service_name: default_service_name(),
-            checkpoint: checkpoint.into(),
+            checkpoint: None,
             backend: default_backend(),
             adapter: String::new(),
             f16: false,
@@ -343,10 +355,11 @@ impl DaemonConfig {
             source,
         })?;
         let mut config = Self::parse(&text, &path.display().to_string())?;
-        if config.checkpoint.is_relative()
+        if let Some(ckpt) = &mut config.checkpoint
+            && ckpt.is_relative()
             && let Some(dir) = path.parent()
         {
-            config.checkpoint = dir.join(&config.checkpoint);
+            *ckpt = dir.join(&*ckpt);
         }
         Ok(config)
     }
@@ -368,7 +381,7 @@ impl DaemonConfig {
             c.service_name.clone_from(v);
         }
         if let Some(v) = &o.checkpoint {
-            c.checkpoint.clone_from(v);
+            c.checkpoint = Some(v.clone());
         }
         if let Some(v) = o.backend {
             c.backend = v;
@@ -429,11 +442,15 @@ impl DaemonConfig {
     /// Checks every value against its range; the first bad key is reported.
     pub fn validate(&self) -> Result<(), ConfigError> {
         check_service_name(&self.service_name)?;
-        if self.checkpoint.as_os_str().is_empty() {
+        if self
+            .checkpoint
+            .as_ref()
+            .is_some_and(|c| c.as_os_str().is_empty())
+        {
             return Err(invalid(
                 "checkpoint",
                 "\"\"",
-                "a path to a .pth or .safetensors file",
+                "a path to a .pth or .safetensors file (leave the key out for the classical engine only)",
             ));
         }
         if self.adapter.len() > 256 || self.adapter.chars().any(char::is_control) {
@@ -528,10 +545,12 @@ impl DaemonConfig {
         }
     }
 
-    /// The request limits the server checks frames against.
+    /// The request limits the server checks frames against (the network is
+    /// served when there is a checkpoint).
     pub fn limits(&self) -> Limits {
         Limits {
             max_memory_budget: self.memory_budget_bytes(),
+            network: self.checkpoint.is_some(),
             ..Limits::for_max_frame(self.max_frame_width, self.max_frame_height)
         }
     }

@@ -1,6 +1,8 @@
-//! The engine: it owns the model and computes requests unit by unit,
-//! reading each request's pixels in place from shared memory and writing the
-//! planes straight into the loaned responses.
+//! The engine: it owns the model (when the daemon has a checkpoint) and
+//! computes requests unit by unit — with the S²M² network or the classical
+//! engine (`s2m2_core::sgm`, always on the CPU) — reading each request's
+//! pixels in place from shared memory and writing the planes straight into
+//! the loaned responses.
 //!
 //! The IPC thread keeps every iceoryx2 object (ports are `!Send`) and hands
 //! the engine only [`Job`]s: raw views of the shared-memory payloads, which
@@ -20,6 +22,7 @@ use iceoryx2::prelude::*;
 use s2m2_core::backend::{Backend, BackendError};
 use s2m2_core::input::downscale;
 use s2m2_core::network::band::UnitGate;
+use s2m2_core::sgm::{self, SgmParams, SgmPlan};
 use s2m2_core::{ImageView, InferOptions, Model, OutputPlanes, PixelOrder};
 use s2m2_schemas::{FrameLayout, PixelFormat, Plane, ResponseLayout, STAGE_COUNT, Stage};
 
@@ -83,11 +86,44 @@ pub struct PassJob {
     pub output: SharedOutput,
     /// Where the planes go in the response payload.
     pub layout: ResponseLayout,
-    /// Executor settings (the plan's) and iterations.
-    pub options: InferOptions,
-    /// Predicted GFLOP of each of the pass's work units (the plan's).
-    pub unit_gflop: Vec<f64>,
+    /// Which engine computes it, with its settings.
+    pub engine: PassEngine,
 }
+
+/// The engine of one pass and its plan.
+#[derive(Debug, Clone)]
+pub enum PassEngine {
+    /// The S²M² network.
+    Network {
+        /// Executor settings (the plan's) and iterations.
+        options: InferOptions,
+        /// Predicted GFLOP of each of the pass's work units (the plan's).
+        unit_gflop: Vec<f64>,
+    },
+    /// The classical engine, with its parameters and its strip plan.
+    Classical { params: SgmParams, plan: SgmPlan },
+}
+
+impl PassEngine {
+    /// The predicted cost of each work unit, GFLOP of the network planner's
+    /// count: 0 for the classical engine, whose units therefore neither feed
+    /// the measured speed of the network nor count in deadline predictions.
+    pub fn unit_gflop(&self) -> Vec<f64> {
+        match self {
+            PassEngine::Network { unit_gflop, .. } => unit_gflop.clone(),
+            PassEngine::Classical { plan, .. } => vec![0.0; plan.units()],
+        }
+    }
+}
+
+/// The response's `Stage` slot of each classical stage: the census in
+/// `features`, the aggregation (with the selection and the left-right
+/// check) in `global_matching`, the post-processing in `global_refinement`.
+pub const CLASSICAL_STAGE_SLOTS: [(&str, Stage); 3] = [
+    ("census", Stage::Features),
+    ("aggregate", Stage::GlobalMatching),
+    ("refine", Stage::GlobalRefinement),
+];
 
 /// One request for the engine: the full pass, and optionally a preview pass
 /// on the pair downscaled by `preview.0`, answered first.
@@ -97,7 +133,8 @@ pub struct Job {
     pub token: u64,
     /// The client's lane (fair share is per lane).
     pub lane: u64,
-    /// `CLOCK_MONOTONIC` deadline, 0 = none.
+    /// `CLOCK_MONOTONIC` deadline the unit scheduler cuts the job by, 0 =
+    /// none (classical jobs: they are judged only before they start).
     pub deadline_ns: u64,
     pub input: SharedInput,
     /// The validated geometry of the request.
@@ -193,12 +230,14 @@ pub enum EngineStartError {
 }
 
 impl EngineWorker {
-    /// Starts the engine with `model`. It wakes the IPC thread by notifying
-    /// `wake_service` (the request event service) under `ipc_config`.
-    /// With `transport_only`, jobs skip the network and answer zero planes
-    /// (for measuring the shared-memory transport on its own).
+    /// Starts the engine with `model` (`None`: no checkpoint, classical
+    /// jobs only; a network job then fails). It wakes the IPC thread by
+    /// notifying `wake_service` (the request event service) under
+    /// `ipc_config`. With `transport_only`, jobs skip both engines and
+    /// answer zero planes (for measuring the shared-memory transport on its
+    /// own).
     pub fn start<B: Backend + Send + Sync + 'static>(
-        model: Model<B>,
+        model: Option<Model<B>>,
         transport_only: bool,
         scheduler: Arc<UnitScheduler>,
         ipc_config: iceoryx2::config::Config,
@@ -274,7 +313,7 @@ impl Drop for EngineWorker {
 
 #[allow(clippy::too_many_arguments)]
 fn dispatcher<B: Backend + Send + Sync + 'static>(
-    model: Arc<Model<B>>,
+    model: Arc<Option<Model<B>>>,
     transport_only: bool,
     scheduler: Arc<UnitScheduler>,
     ipc_config: iceoryx2::config::Config,
@@ -312,7 +351,7 @@ fn dispatcher<B: Backend + Send + Sync + 'static>(
                         .spawn(move || {
                             // A panic must still hand the engine on and answer.
                             let run = std::panic::AssertUnwindSafe(|| {
-                                run_job(&m, &s, job, transport_only, &tx)
+                                run_job(m.as_ref().as_ref(), &s, job, transport_only, &tx)
                             });
                             if std::panic::catch_unwind(run).is_err() {
                                 s.release(token);
@@ -415,11 +454,15 @@ impl JobGate<'_> {
     }
 }
 
+/// The timing slot of a unit of `name`: a network stage by its own name, a
+/// classical one by [`CLASSICAL_STAGE_SLOTS`].
 fn stage_slot(name: &str) -> Option<usize> {
-    Stage::ALL
+    CLASSICAL_STAGE_SLOTS
         .iter()
-        .find(|s| s.name() == name)
-        .map(|s| s.index())
+        .find(|(n, _)| *n == name)
+        .map(|(_, s)| *s)
+        .or_else(|| Stage::ALL.iter().copied().find(|s| s.name() == name))
+        .map(Stage::index)
 }
 
 impl UnitGate for JobGate<'_> {
@@ -461,7 +504,7 @@ fn ns(d: Duration) -> u64 {
 /// One job on its own thread: waits for the engine, runs the preview pass
 /// (answered at once) and the full pass, unit by unit.
 fn run_job<B: Backend>(
-    model: &Model<B>,
+    model: Option<&Model<B>>,
     scheduler: &UnitScheduler,
     job: Job,
     transport_only: bool,
@@ -472,9 +515,9 @@ fn run_job<B: Backend>(
     let mut units: Vec<f64> = job
         .preview
         .as_ref()
-        .map(|(_, p)| p.unit_gflop.clone())
+        .map(|(_, p)| p.engine.unit_gflop())
         .unwrap_or_default();
-    units.extend(job.full.unit_gflop.iter().copied());
+    units.extend(job.full.engine.unit_gflop());
     scheduler.register(token, job.lane, job.deadline_ns, units);
     let gate = JobGate {
         scheduler,
@@ -529,7 +572,7 @@ fn pixel_order(format: PixelFormat) -> PixelOrder {
 /// One pass into its output: the full frame, or (with `preview`) the pair
 /// downscaled by that factor.
 fn run_pass<B: Backend>(
-    model: &Model<B>,
+    model: Option<&Model<B>>,
     job: &Job,
     preview: Option<usize>,
     pass: &PassJob,
@@ -579,12 +622,22 @@ fn run_pass<B: Backend>(
             (ImageView::from(&small.0), ImageView::from(&small.1))
         }
     };
-    let stage_times = model
-        .infer_into_gated(left, right, &pass.options, planes, gate)
-        .map_err(|e| match gate.lock().cut {
-            Some(cut) => EngineFailure::Cut(cut),
-            None => EngineFailure::Failed(e.to_string()),
-        })?;
+    let failure = |e: String| match gate.lock().cut {
+        Some(cut) => EngineFailure::Cut(cut),
+        None => EngineFailure::Failed(e),
+    };
+    let stage_times = match &pass.engine {
+        PassEngine::Network { options, .. } => {
+            let model = model.ok_or_else(|| fail("no network is loaded (no checkpoint)"))?;
+            model
+                .infer_into_gated(left, right, options, planes, gate)
+                .map_err(|e| failure(e.to_string()))?
+        }
+        PassEngine::Classical { params, plan } => {
+            sgm::match_into(left, right, params, plan, planes, Some(gate))
+                .map_err(|e| failure(e.to_string()))?
+        }
+    };
     let clock = gate.lock();
     let mut times = EngineTimes {
         stages_ns: clock.stages_ns,
@@ -601,8 +654,9 @@ fn run_pass<B: Backend>(
             _ => {}
         }
     }
-    // The first unit's time includes the padding (it runs before the first
-    // boundary); it is reported as the upload.
+    // The network's first unit's time includes the padding (it runs before
+    // the first boundary); it is reported as the upload. (The classical
+    // engine reports no padding: 0.)
     if let Some(i) = stage_slot("features") {
         times.stages_ns[i] = times.stages_ns[i].saturating_sub(times.upload_ns);
     }
@@ -692,6 +746,27 @@ mod tests {
         assert_eq!(at(64 + 60), 0.0); // padding after the 60-byte plane
         assert_eq!(at(128), 2.0);
         assert_eq!(at(128 + 56), 2.0);
+    }
+
+    #[test]
+    fn classical_stages_have_their_timing_slots() {
+        assert_eq!(stage_slot("census"), Some(Stage::Features.index()));
+        assert_eq!(stage_slot("aggregate"), Some(Stage::GlobalMatching.index()));
+        assert_eq!(stage_slot("refine"), Some(Stage::GlobalRefinement.index()));
+        // The network's stages keep their own slots; the rest have none.
+        assert_eq!(stage_slot("features"), Some(0));
+        assert_eq!(stage_slot("upsampling"), Some(Stage::Upsampling.index()));
+        assert_eq!(stage_slot("padding"), None);
+    }
+
+    #[test]
+    fn classical_units_cost_nothing_in_gflop() {
+        let params = SgmParams::default();
+        let plan = sgm::plan(64, 40, &params, None).unwrap();
+        let pass = PassEngine::Classical { params, plan };
+        let units = pass.unit_gflop();
+        assert_eq!(units.len(), plan.units());
+        assert!(units.iter().all(|&g| g == 0.0));
     }
 
     #[test]

@@ -1,9 +1,10 @@
 //! `s2m2d`: the depth-service daemon.
 //!
-//! Loads the configured checkpoint once, then serves depth requests over
-//! iceoryx2 shared memory until SIGINT or SIGTERM. Exit status: 0 after a
-//! clean shutdown, 2 when it cannot start (bad configuration, unloadable
-//! checkpoint, services that cannot be opened).
+//! Loads the configured checkpoint once (without one it serves the
+//! classical engine only), then serves depth requests over iceoryx2 shared
+//! memory until SIGINT or SIGTERM. Exit status: 0 after a clean shutdown, 2
+//! when it cannot start (bad configuration, unloadable checkpoint, services
+//! that cannot be opened).
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -11,10 +12,11 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Parser;
+use s2m2_core::backend::Backend as _;
 use s2m2_core::backend::gpu::quiet_gpu_logs;
-use s2m2_core::{AnyModel, BackendChoice, BackendRequest};
+use s2m2_core::{AnyModel, BackendChoice, BackendRequest, CpuBackend, Model};
 use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
 use s2m2_daemon::engine::EngineWorker;
 use s2m2_daemon::server::{Daemon, ModelInfo};
@@ -28,10 +30,11 @@ use tracing_subscriber::EnvFilter;
 #[command(name = "s2m2d", version)]
 struct Args {
     /// Configuration file (TOML; see daemon/s2m2d.example.toml). Without it,
-    /// the defaults apply and --checkpoint is required.
+    /// the defaults apply.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Model checkpoint (.pth or .safetensors); overrides `checkpoint`.
+    /// Without any, the daemon serves the classical engine only.
     #[arg(long, value_name = "CKPT")]
     checkpoint: Option<PathBuf>,
     /// Base of the service names; overrides `service_name`.
@@ -138,7 +141,7 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
     let mut config = match (&args.config, &args.checkpoint) {
         (Some(path), _) => DaemonConfig::from_file(path)?,
         (None, Some(ckpt)) => DaemonConfig::new(ckpt.clone()),
-        (None, None) => bail!("give --config FILE or --checkpoint CKPT"),
+        (None, None) => DaemonConfig::classical(),
     };
     let overrides = Overrides {
         service_name: args.service_name.clone(),
@@ -175,54 +178,26 @@ fn run(args: Args) -> anyhow::Result<()> {
     // iceoryx2's own log: warnings and worse.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
 
-    let choice = match config.backend {
-        Backend::Cpu => BackendChoice::Cpu,
-        Backend::Wgpu => BackendChoice::Wgpu,
-        Backend::Auto => BackendChoice::Auto,
+    let classical_device = CpuBackend.describe();
+    let (model, info) = match config.checkpoint.clone() {
+        Some(checkpoint) => {
+            let (model, info) = load_network(&config, &checkpoint, classical_device)?;
+            (Some(model), info)
+        }
+        None => {
+            tracing::info!(
+                device = %classical_device,
+                "no checkpoint: the classical engine (census + semi-global matching) answers \
+                 every request"
+            );
+            if config.backend != Backend::Auto || !config.adapter.is_empty() || config.f16 {
+                tracing::info!(
+                    "backend, adapter and f16 choose the network's device: unused without a checkpoint"
+                );
+            }
+            (None, ModelInfo::classical_only(classical_device))
+        }
     };
-    let request = BackendRequest {
-        choice,
-        adapter: (!config.adapter.is_empty()).then(|| config.adapter.clone()),
-        f16: config.f16,
-    };
-    let started = Instant::now();
-    let (model, note) =
-        AnyModel::load(&config.checkpoint, &request, &mut |_| {}).with_context(|| {
-            format!(
-                "cannot load the checkpoint {} on backend {}",
-                config.checkpoint.display(),
-                config.backend
-            )
-        })?;
-    if let Some(note) = note {
-        tracing::info!("backend auto: {note}");
-    }
-    let net = model.config();
-    let info = ModelInfo {
-        status: ModelStatus {
-            channels: net.channels as u32,
-            blocks: net.blocks as u32,
-            parameters: net.parameter_count() as u64,
-            size_name: net.size_name().map(str::to_owned),
-            checkpoint: config.checkpoint.display().to_string(),
-        },
-        backend: match &model {
-            AnyModel::Cpu(_) => BackendKind::Cpu,
-            AnyModel::Gpu(_) => BackendKind::Wgpu,
-        },
-        device: model.describe(),
-        gpu: match &model {
-            AnyModel::Cpu(_) => None,
-            AnyModel::Gpu(m) => Some(m.backend().context_handle()),
-        },
-    };
-    tracing::info!(
-        channels = net.channels,
-        blocks = net.blocks,
-        parameters = net.parameter_count(),
-        "model loaded in {:.2} s",
-        started.elapsed().as_secs_f64()
-    );
 
     if info.backend == BackendKind::Wgpu && config.preemption {
         // The device's stage timestamps and command recording are per frame:
@@ -231,16 +206,26 @@ fn run(args: Args) -> anyhow::Result<()> {
         config.preemption = false;
     }
     let daemon = Daemon::open(config.clone(), info.clone())?;
-    eprintln!(
-        "s2m2d: model {} (C {}, N {}, {} parameters) on {}; service {:?}, ipc prefix {:?}",
-        info.status.size_name.as_deref().unwrap_or("custom"),
-        info.status.channels,
-        info.status.blocks,
-        info.status.parameters,
-        info.device,
-        s2m2_schemas::request_service_name(&config.service_name),
-        config.ipc_prefix,
-    );
+    let service = s2m2_schemas::request_service_name(&config.service_name);
+    if info.network {
+        eprintln!(
+            "s2m2d: model {} (C {}, N {}, {} parameters) on {}, and the classical engine on \
+             request; service {:?}, ipc prefix {:?}",
+            info.status.size_name.as_deref().unwrap_or("custom"),
+            info.status.channels,
+            info.status.blocks,
+            info.status.parameters,
+            info.device,
+            service,
+            config.ipc_prefix,
+        );
+    } else {
+        eprintln!(
+            "s2m2d: no checkpoint: the classical engine on {} for every request; service {:?}, \
+             ipc prefix {:?}",
+            info.classical_device, service, config.ipc_prefix,
+        );
+    }
     eprintln!("s2m2d: shared memory: {}", daemon.budget());
     let (done_tx, done_rx) = crossbeam::channel::unbounded();
     if args.transport_only {
@@ -249,8 +234,20 @@ fn run(args: Args) -> anyhow::Result<()> {
     let (ipc, wake) = (daemon.ipc_config().clone(), daemon.wake_service());
     let units = Arc::new(UnitScheduler::new(config.preemption));
     let engine = match model {
-        AnyModel::Cpu(m) => EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?,
-        AnyModel::Gpu(m) => EngineWorker::start(m, args.transport_only, units, ipc, wake, done_tx)?,
+        Some(AnyModel::Cpu(m)) => {
+            EngineWorker::start(Some(m), args.transport_only, units, ipc, wake, done_tx)?
+        }
+        Some(AnyModel::Gpu(m)) => {
+            EngineWorker::start(Some(m), args.transport_only, units, ipc, wake, done_tx)?
+        }
+        None => EngineWorker::start(
+            None::<Model<CpuBackend>>,
+            args.transport_only,
+            units,
+            ipc,
+            wake,
+            done_tx,
+        )?,
     };
     let totals = daemon.serve(engine, done_rx)?;
     eprintln!(
@@ -267,4 +264,62 @@ fn run(args: Args) -> anyhow::Result<()> {
         totals.shutting_down
     );
     Ok(())
+}
+
+/// Loads the network on the configured backend.
+fn load_network(
+    config: &DaemonConfig,
+    checkpoint: &std::path::Path,
+    classical_device: String,
+) -> anyhow::Result<(AnyModel, ModelInfo)> {
+    let choice = match config.backend {
+        Backend::Cpu => BackendChoice::Cpu,
+        Backend::Wgpu => BackendChoice::Wgpu,
+        Backend::Auto => BackendChoice::Auto,
+    };
+    let request = BackendRequest {
+        choice,
+        adapter: (!config.adapter.is_empty()).then(|| config.adapter.clone()),
+        f16: config.f16,
+    };
+    let started = Instant::now();
+    let (model, note) = AnyModel::load(checkpoint, &request, &mut |_| {}).with_context(|| {
+        format!(
+            "cannot load the checkpoint {} on backend {}",
+            checkpoint.display(),
+            config.backend
+        )
+    })?;
+    if let Some(note) = note {
+        tracing::info!("backend auto: {note}");
+    }
+    let net = model.config();
+    let info = ModelInfo {
+        status: ModelStatus {
+            channels: net.channels as u32,
+            blocks: net.blocks as u32,
+            parameters: net.parameter_count() as u64,
+            size_name: net.size_name().map(str::to_owned),
+            checkpoint: checkpoint.display().to_string(),
+        },
+        backend: match &model {
+            AnyModel::Cpu(_) => BackendKind::Cpu,
+            AnyModel::Gpu(_) => BackendKind::Wgpu,
+        },
+        device: model.describe(),
+        gpu: match &model {
+            AnyModel::Cpu(_) => None,
+            AnyModel::Gpu(m) => Some(m.backend().context_handle()),
+        },
+        network: true,
+        classical_device,
+    };
+    tracing::info!(
+        channels = net.channels,
+        blocks = net.blocks,
+        parameters = net.parameter_count(),
+        "model loaded in {:.2} s; the classical engine is served to requests that ask for it",
+        started.elapsed().as_secs_f64()
+    );
+    Ok((model, info))
 }

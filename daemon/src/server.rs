@@ -5,7 +5,7 @@
 //! engine worker gets raw views of the shared-memory payloads (see
 //! [`crate::engine`]) and reports back over a channel plus a wake-up event.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -24,18 +24,19 @@ use iceoryx2::waitset::WaitSetRunResult;
 use s2m2_core::InferOptions;
 use s2m2_core::NetworkConfig;
 use s2m2_core::backend::gpu::GpuContext;
-use s2m2_core::plan::{self, Plan, PlanBackend, PlanError, PlanRequest};
+use s2m2_core::plan::{self, PassPlan, Plan, PlanBackend, PlanError, PlanRequest};
+use s2m2_core::sgm::{self, SgmError, SgmParams, SgmPlan};
 use s2m2_schemas::{
-    AdapterStatus, BackendKind, ClientStatus, Counters, FrameLayout, InProgressStatus,
-    LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION, RequestHeader, ResponseHeader,
-    ResponseLayout, SchedulingStatus, Stage, Status, StatusReport, Timings, monotonic_now_ns,
-    response_layout,
+    AdapterStatus, BackendKind, ClientStatus, Counters, DisparityRange, Engine, EnginesStatus,
+    FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION,
+    Reason, RequestHeader, ResponseHeader, ResponseLayout, SchedulingStatus, Stage, Status,
+    StatusReport, Timings, monotonic_now_ns, response_layout,
 };
 
 use crate::config::DaemonConfig;
 use crate::engine::{
-    Done, EngineEvent, EngineFailure, EngineTimes, EngineWorker, Job, PassJob, SharedInput,
-    SharedOutput,
+    Done, EngineEvent, EngineFailure, EngineTimes, EngineWorker, Job, PassEngine, PassJob,
+    SharedInput, SharedOutput,
 };
 use crate::scheduler::{Admission, Scheduler};
 use crate::shm::{ServiceNames, ShmBudget};
@@ -57,11 +58,56 @@ const STATUS_INITIAL_BYTES: usize = 16 * 1024;
 /// What the model is, for headers and the status report.
 #[derive(Debug, Clone)]
 pub struct ModelInfo {
+    /// The network; all zeros and an empty checkpoint without one.
     pub status: ModelStatus,
+    /// The network's backend (the CPU without a checkpoint).
     pub backend: BackendKind,
     pub device: String,
     /// The GPU context on the wgpu backend: adapter and live memory counters.
     pub gpu: Option<Arc<GpuContext>>,
+    /// Whether a network is loaded (the daemon has a checkpoint); without
+    /// one every request is answered by the classical engine.
+    pub network: bool,
+    /// The device the classical engine runs on: `cpu (N threads)`.
+    pub classical_device: String,
+}
+
+impl ModelInfo {
+    /// No checkpoint: the classical engine only, on `classical_device`.
+    pub fn classical_only(classical_device: String) -> ModelInfo {
+        ModelInfo {
+            status: ModelStatus {
+                channels: 0,
+                blocks: 0,
+                parameters: 0,
+                size_name: None,
+                checkpoint: String::new(),
+            },
+            backend: BackendKind::Cpu,
+            device: classical_device.clone(),
+            gpu: None,
+            network: false,
+            classical_device,
+        }
+    }
+
+    /// The engine of requests that ask for the daemon's default.
+    pub fn default_engine(&self) -> Engine {
+        if self.network {
+            Engine::S2m2
+        } else {
+            Engine::Classical
+        }
+    }
+
+    /// The engines requests may ask for.
+    pub fn served(&self) -> Vec<Engine> {
+        if self.network {
+            vec![Engine::S2m2, Engine::Classical]
+        } else {
+            vec![Engine::Classical]
+        }
+    }
 }
 
 /// Errors that stop the daemon.
@@ -90,6 +136,96 @@ struct Queued {
     header: RequestHeader,
     frame: FrameLayout,
     received: Instant,
+    /// The network was cut in progress because it could not meet the
+    /// deadline, and the request allows a fallback: it goes to the
+    /// classical engine (without a preview), whatever its deadline.
+    cut_for_fallback: bool,
+}
+
+/// How a request will run: the network's plan, or the classical engine's.
+#[derive(Debug)]
+enum JobPlan {
+    Network(Plan),
+    Classical(ClassicalPlan),
+}
+
+/// The classical engine's plan of a request.
+#[derive(Debug)]
+struct ClassicalPlan {
+    params: SgmParams,
+    plan: SgmPlan,
+    /// The preview pass: its scale, parameters (the range scaled) and plan.
+    preview: Option<(u32, SgmParams, SgmPlan)>,
+    /// It answers in place of the network, which cannot meet the deadline.
+    fallback: bool,
+}
+
+impl JobPlan {
+    /// The predicted peak working memory (the passes run one after the other).
+    fn peak_bytes(&self) -> u64 {
+        match self {
+            JobPlan::Network(p) => p.peak_bytes(),
+            JobPlan::Classical(c) => {
+                let preview = c.preview.as_ref().map_or(0, |(_, _, p)| p.peak_bytes);
+                c.plan.peak_bytes.max(preview)
+            }
+        }
+    }
+
+    /// Work units of both passes.
+    fn unit_count(&self) -> usize {
+        match self {
+            JobPlan::Network(p) => p.unit_count(),
+            JobPlan::Classical(c) => {
+                c.plan.units() + c.preview.as_ref().map_or(0, |(_, _, p)| p.units())
+            }
+        }
+    }
+}
+
+/// The classical engine's range for the preview, in the preview's pixels
+/// (`scale` times fewer): the full range divided by the scale, rounded
+/// outwards, and kept inside the preview's width; `None` when nothing is
+/// left of it.
+fn preview_range(range: DisparityRange, scale: u32, preview_width: u32) -> Option<DisparityRange> {
+    let s = i64::from(scale.max(1));
+    let w = i64::from(preview_width);
+    let min = i64::from(range.min).div_euclid(s).max(1 - w);
+    let max = (i64::from(range.max) + s - 1).div_euclid(s).min(w);
+    (max > min).then(|| DisparityRange {
+        min: i32::try_from(min).unwrap_or(0),
+        max: i32::try_from(max).unwrap_or(1),
+    })
+}
+
+/// The classical engine's parameters for a range: the defaults otherwise.
+fn sgm_params(range: DisparityRange) -> SgmParams {
+    SgmParams {
+        min_disparity: range.min,
+        max_disparity: Some(range.max),
+        ..SgmParams::default()
+    }
+}
+
+/// What [`Daemon::launch`] needs of a plan: each pass's engine, the
+/// preview's scale, size and peak, and how the job is answered.
+struct LaunchSpec {
+    full: PassEngine,
+    full_peak: u64,
+    /// Scale, width, height, predicted peak and engine of the preview pass.
+    preview: Option<(u32, u32, u32, u64, PassEngine)>,
+    engine: Engine,
+    fallback: bool,
+    /// The deadline the unit scheduler cuts the job by (0 = none).
+    deadline_ns: u64,
+}
+
+/// Answers each engine gave since the start.
+#[derive(Debug, Clone, Copy, Default)]
+struct EngineAnswers {
+    network: u64,
+    classical: u64,
+    fallback: u64,
 }
 
 /// A request in progress: its loans stay here, untouched, until the
@@ -103,8 +239,12 @@ struct InFlight {
     preview: Option<(Option<ResponseLoan>, ResponseLayout, u32)>,
     header: RequestHeader,
     layout: ResponseLayout,
+    frame: FrameLayout,
     received: Instant,
     queue_wait: Duration,
+    /// The engine computing it, and whether as a fallback.
+    engine: Engine,
+    fallback: bool,
     /// The plan's predicted peak (reserved from the memory budget), and of
     /// the full pass and the preview.
     reserved_bytes: u64,
@@ -128,7 +268,7 @@ struct ProgressSnapshot {
 struct Parked {
     client: UniqueClientId,
     queued: Queued,
-    plan: Plan,
+    plan: JobPlan,
 }
 
 /// What the daemon knows of one client port.
@@ -165,6 +305,10 @@ pub struct Daemon {
     in_flight: HashMap<u64, InFlight>,
     /// The next request, waiting until the memory budget has room for it.
     parked: Option<Parked>,
+    /// Requests whose network run was cut for its deadline, waiting to be
+    /// answered by the classical engine (before any lane).
+    fallbacks: VecDeque<(UniqueClientId, Queued)>,
+    answers: EngineAnswers,
     /// The unit scheduler's view of the requests in progress, as of the
     /// last event or tick.
     progress: ProgressSnapshot,
@@ -204,13 +348,31 @@ fn process_alive(pid: u32) -> bool {
     r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH)
 }
 
-/// A response header naming the model, backend and device.
-fn header_for(model: &ModelInfo, request_id: u64, status: Status) -> ResponseHeader {
+/// A response header with planes, naming the engine that computed them:
+/// the network's model, backend and device, or the classical engine on the
+/// CPU (no model), and whether it answered as a fallback.
+fn header_for(
+    model: &ModelInfo,
+    request_id: u64,
+    status: Status,
+    engine: Engine,
+    fallback: bool,
+) -> ResponseHeader {
     let mut h = ResponseHeader::new(request_id, status);
-    h.model_channels = model.status.channels;
-    h.model_blocks = model.status.blocks;
-    h.backend = model.backend as u32;
-    h.set_device(&model.device);
+    match engine {
+        Engine::S2m2 => {
+            h.model_channels = model.status.channels;
+            h.model_blocks = model.status.blocks;
+            h.backend = model.backend as u32;
+            h.set_device(&model.device);
+        }
+        Engine::Classical => {
+            h.backend = BackendKind::Cpu as u32;
+            h.set_device(&model.classical_device);
+        }
+    }
+    h.engine = engine as u8;
+    h.fallback = u8::from(fallback);
     h
 }
 
@@ -373,6 +535,8 @@ impl Daemon {
             retired: Counters::default(),
             in_flight: HashMap::new(),
             parked: None,
+            fallbacks: VecDeque::new(),
+            answers: EngineAnswers::default(),
             progress: ProgressSnapshot::default(),
             cleanup_pending: false,
             next_token: 1,
@@ -516,6 +680,7 @@ impl Daemon {
             && self.scheduler.is_empty()
             && self.in_flight.is_empty()
             && self.parked.is_none()
+            && self.fallbacks.is_empty()
             && self.clients.is_empty();
         if idle {
             // Nobody to look after: skip the scan of the node registry, so
@@ -542,6 +707,9 @@ impl Daemon {
             }
             if let Some(p) = self.parked.take_if(|p| dead.contains(&p.client)) {
                 self.settle(p.client, |c| c.abandoned += 1);
+            }
+            for (client, _) in self.take_fallbacks(|c, _| dead.contains(c)) {
+                self.settle(client, |c| c.abandoned += 1);
             }
             for (token, f) in &self.in_flight {
                 if dead.contains(&f.client) {
@@ -582,6 +750,12 @@ impl Daemon {
             self.settle(p.client, |c| c.abandoned += 1);
             tracing::debug!("abandoned: parked, client gone");
         }
+        for (client, _) in
+            self.take_fallbacks(|c, q| !connected.contains(c) || !q.active.is_connected())
+        {
+            self.settle(client, |c| c.abandoned += 1);
+            tracing::debug!("abandoned: waiting for its fallback, client gone");
+        }
         // A request in progress whose client left stops at its next unit.
         for (token, f) in &self.in_flight {
             if !connected.contains(&f.client) || !f.active.is_connected() {
@@ -600,6 +774,7 @@ impl Daemon {
             .values()
             .map(|f| f.client)
             .chain(self.parked.as_ref().map(|p| p.client))
+            .chain(self.fallbacks.iter().map(|(c, _)| *c))
             .collect();
         let scheduler = &self.scheduler;
         let retired = &mut self.retired;
@@ -611,6 +786,18 @@ impl Daemon {
             keep
         });
         self.status_dirty |= changed;
+    }
+
+    /// Removes the waiting fallbacks that `pred` selects.
+    fn take_fallbacks(
+        &mut self,
+        mut pred: impl FnMut(&UniqueClientId, &Queued) -> bool,
+    ) -> Vec<(UniqueClientId, Queued)> {
+        let (taken, kept): (VecDeque<_>, VecDeque<_>) = std::mem::take(&mut self.fallbacks)
+            .into_iter()
+            .partition(|(c, q)| pred(c, q));
+        self.fallbacks = kept;
+        taken.into_iter().collect()
     }
 
     fn receive_all(&mut self) {
@@ -684,6 +871,7 @@ impl Daemon {
                 header,
                 frame,
                 received,
+                cut_for_fallback: false,
             },
         ) {
             Admission::Queued => {}
@@ -709,6 +897,7 @@ impl Daemon {
     /// Starts waiting requests while there is room: at most
     /// `max_in_progress` at once (1 without preemption), one per client, and
     /// their plans' predicted peaks within the memory budget together.
+    /// Requests going to the classical engine after a cut come first.
     fn start_next(&mut self, engine: &EngineWorker) {
         while self.in_flight.len() < self.config.in_progress_limit() {
             let (client, q, plan) = match self.parked.take() {
@@ -716,7 +905,11 @@ impl Daemon {
                 None => {
                     let busy: Vec<UniqueClientId> =
                         self.in_flight.values().map(|f| f.client).collect();
-                    let Some((client, q)) = self.scheduler.pop_where(|k| !busy.contains(k)) else {
+                    let next = match self.fallbacks.iter().position(|(c, _)| !busy.contains(c)) {
+                        Some(i) => self.fallbacks.remove(i),
+                        None => self.scheduler.pop_where(|k| !busy.contains(k)),
+                    };
+                    let Some((client, q)) = next else {
                         return;
                     };
                     if !q.active.is_connected() {
@@ -724,49 +917,10 @@ impl Daemon {
                         tracing::debug!("abandoned: not connected at its turn");
                         continue;
                     }
-                    let now = monotonic_now_ns();
-                    if q.header.deadline_ns != 0 && now > q.header.deadline_ns {
-                        self.expire(client, &q);
-                        continue;
+                    match self.plan_request(client, &q, engine) {
+                        Some(plan) => (client, q, plan),
+                        None => continue,
                     }
-                    let plan = match self.plan_for(&q.frame, engine) {
-                        Ok(p) => p,
-                        Err(PlanError::BudgetTooSmall { minimum, .. }) => {
-                            self.settle(client, |c| c.invalid += 1);
-                            self.answer(
-                                &q.active,
-                                client,
-                                ResponseHeader::budget_too_small(q.header.request_id, minimum),
-                            );
-                            continue;
-                        }
-                        Err(e) => {
-                            tracing::error!(request = q.header.request_id, "no plan: {e}");
-                            self.settle(client, |c| c.errors += 1);
-                            self.answer(
-                                &q.active,
-                                client,
-                                ResponseHeader::new(q.header.request_id, Status::EngineError),
-                            );
-                            continue;
-                        }
-                    };
-                    // Admission by prediction, once this device's speed is
-                    // measured: the plan's work at the current share of the
-                    // engine must end before the deadline.
-                    if q.header.deadline_ns != 0
-                        && let Some(rate) = engine.scheduler().ms_per_gflop()
-                    {
-                        let share = engine.scheduler().active_lanes() + 1;
-                        let gflop = plan.full.gflop()
-                            + plan.preview.as_ref().map_or(0.0, |(_, p)| p.gflop());
-                        let ms = gflop * rate * share as f64;
-                        if now.saturating_add((ms * 1e6) as u64) > q.header.deadline_ns {
-                            self.expire(client, &q);
-                            continue;
-                        }
-                    }
-                    (client, q, plan)
                 }
             };
             if let Some(budget) = self.config.memory_budget_bytes() {
@@ -787,6 +941,145 @@ impl Daemon {
         }
     }
 
+    /// Chooses the engine of a request whose turn has come and plans it, or
+    /// answers it (`None`): expired, budget too small, no plan.
+    ///
+    /// The engine is the one the request asks for, else the daemon's
+    /// default. A deadline already past is `expired`; for the network, so is
+    /// one its plan would miss at the measured speed and the current share
+    /// of the engine — unless the request allows a fallback, which then goes
+    /// to the classical engine instead (and is computed to the end, whatever
+    /// the deadline).
+    fn plan_request(
+        &mut self,
+        client: UniqueClientId,
+        q: &Queued,
+        engine: &EngineWorker,
+    ) -> Option<JobPlan> {
+        if q.cut_for_fallback {
+            return self.classical_or_answer(client, q, true);
+        }
+        let opts = q.frame.options;
+        let now = monotonic_now_ns();
+        let deadline = q.header.deadline_ns;
+        let past = deadline != 0 && now > deadline;
+        let wanted = opts.engine.unwrap_or(self.model.default_engine());
+        if wanted == Engine::Classical || !self.model.network {
+            if past {
+                self.expire(client, q);
+                return None;
+            }
+            return self.classical_or_answer(client, q, false);
+        }
+        if past {
+            if opts.fallback {
+                tracing::debug!(
+                    request = q.header.request_id,
+                    "deadline passed while waiting: the classical engine answers"
+                );
+                return self.classical_or_answer(client, q, true);
+            }
+            self.expire(client, q);
+            return None;
+        }
+        let plan = match self.plan_for(&q.frame, engine) {
+            Ok(p) => p,
+            Err(PlanError::BudgetTooSmall { minimum, .. }) => {
+                self.settle(client, |c| c.invalid += 1);
+                self.answer(
+                    &q.active,
+                    client,
+                    ResponseHeader::budget_too_small(q.header.request_id, minimum),
+                );
+                return None;
+            }
+            Err(e) => {
+                tracing::error!(request = q.header.request_id, "no plan: {e}");
+                self.settle(client, |c| c.errors += 1);
+                self.answer(
+                    &q.active,
+                    client,
+                    ResponseHeader::new(q.header.request_id, Status::EngineError),
+                );
+                return None;
+            }
+        };
+        // Admission by prediction, once this device's speed is measured:
+        // the plan's work at the current share of the engine must end
+        // before the deadline.
+        if deadline != 0
+            && let Some(rate) = engine.scheduler().ms_per_gflop()
+        {
+            let share = engine.scheduler().active_lanes() + 1;
+            let gflop = plan.full.gflop() + plan.preview.as_ref().map_or(0.0, |(_, p)| p.gflop());
+            let ms = gflop * rate * share as f64;
+            if now.saturating_add((ms * 1e6) as u64) > deadline {
+                if opts.fallback {
+                    tracing::debug!(
+                        request = q.header.request_id,
+                        predicted_ms = ms,
+                        "the network cannot meet the deadline: the classical engine answers"
+                    );
+                    return self.classical_or_answer(client, q, true);
+                }
+                self.expire(client, q);
+                return None;
+            }
+        }
+        Some(JobPlan::Network(plan))
+    }
+
+    /// The classical engine's plan of a request, or its answer (`None`): a
+    /// budget below the frame's minimum is `budget-too-small` (for a
+    /// fallback: `expired`, the answer it would have had without one).
+    fn classical_or_answer(
+        &mut self,
+        client: UniqueClientId,
+        q: &Queued,
+        fallback: bool,
+    ) -> Option<JobPlan> {
+        // A request cut in progress already had its preview (or lost it).
+        let preview = !q.cut_for_fallback;
+        let id = q.header.request_id;
+        match self.classical_plan(&q.frame, fallback, preview) {
+            Ok(plan) => Some(plan),
+            Err(e) if fallback => {
+                tracing::debug!(request = id, "no classical fallback ({e}): expired");
+                self.expire(client, q);
+                None
+            }
+            Err(SgmError::BudgetTooSmall { minimum, .. }) => {
+                self.settle(client, |c| c.invalid += 1);
+                self.answer(
+                    &q.active,
+                    client,
+                    ResponseHeader::budget_too_small(id, minimum),
+                );
+                None
+            }
+            Err(SgmError::Range { .. }) => {
+                // Validation checks the same rule; kept for safety.
+                self.settle(client, |c| c.invalid += 1);
+                self.answer(
+                    &q.active,
+                    client,
+                    ResponseHeader::rejected(id, Reason::BadDisparityRange),
+                );
+                None
+            }
+            Err(e) => {
+                tracing::error!(request = id, "no classical plan: {e}");
+                self.settle(client, |c| c.errors += 1);
+                self.answer(
+                    &q.active,
+                    client,
+                    ResponseHeader::new(id, Status::EngineError),
+                );
+                None
+            }
+        }
+    }
+
     fn expire(&mut self, client: UniqueClientId, q: &Queued) {
         self.settle(client, |c| c.expired += 1);
         self.answer(
@@ -796,17 +1089,61 @@ impl Daemon {
         );
     }
 
-    /// The plan of a validated request under its budget (the smaller of
-    /// the request's and the daemon's).
+    /// The working-memory budget of a request: the smaller of its own and
+    /// the daemon's.
+    fn budget_of(&self, frame: &FrameLayout) -> Option<u64> {
+        match (
+            frame.options.memory_budget,
+            self.config.memory_budget_bytes(),
+        ) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// The classical engine's plan of a validated request under its budget,
+    /// with a preview pass on the frame downscaled by its `preview_scale`
+    /// when it asks for one (and `preview` allows it; none when the range
+    /// leaves nothing at that scale, or its plan fails).
+    fn classical_plan(
+        &self,
+        frame: &FrameLayout,
+        fallback: bool,
+        preview: bool,
+    ) -> Result<JobPlan, SgmError> {
+        let opts = frame.options;
+        let budget = self.budget_of(frame);
+        let (w, h) = (frame.width as usize, frame.height as usize);
+        let params = sgm_params(opts.disparity_range);
+        let plan = sgm::plan(w, h, &params, budget)?;
+        let preview = if opts.preview && preview {
+            let s = opts.preview_scale;
+            let (pw, ph) = (frame.width.div_ceil(s), frame.height.div_ceil(s));
+            preview_range(opts.disparity_range, s, pw).and_then(|range| {
+                let p = sgm_params(range);
+                sgm::plan(pw as usize, ph as usize, &p, budget)
+                    .ok()
+                    .map(|plan| (s, p, plan))
+            })
+        } else {
+            None
+        };
+        Ok(JobPlan::Classical(ClassicalPlan {
+            params,
+            plan,
+            preview,
+            fallback,
+        }))
+    }
+
+    /// The network's plan of a validated request under its budget (the
+    /// smaller of the request's and the daemon's).
     fn plan_for(&self, frame: &FrameLayout, engine: &EngineWorker) -> Result<Plan, PlanError> {
         let opts = frame.options;
         let iterations = opts
             .refinement_iterations
             .unwrap_or(self.config.refinement_iterations);
-        let budget = match (opts.memory_budget, self.config.memory_budget_bytes()) {
-            (Some(a), Some(b)) => Some(a.min(b)),
-            (a, b) => a.or(b),
-        };
+        let budget = self.budget_of(frame);
         let backend = match self.model.backend {
             BackendKind::Wgpu => PlanBackend::Wgpu,
             BackendKind::Cpu => PlanBackend::Cpu,
@@ -843,7 +1180,7 @@ impl Daemon {
         engine: &EngineWorker,
         client: UniqueClientId,
         q: Queued,
-        plan: Plan,
+        plan: JobPlan,
     ) -> Result<(), String> {
         let opts = q.frame.options;
         let engine_error = |this: &mut Self, q: &Queued| {
@@ -854,6 +1191,65 @@ impl Daemon {
                 ResponseHeader::new(q.header.request_id, Status::EngineError),
             );
         };
+        let iterations = opts
+            .refinement_iterations
+            .unwrap_or(self.config.refinement_iterations);
+        let base = InferOptions {
+            iterations: usize::from(iterations),
+            allow_negative: opts.allow_negative_disparity,
+            ..InferOptions::default()
+        };
+        let network_pass = |pass: &PassPlan| {
+            let mut options = base;
+            pass.settings.apply(&mut options);
+            PassEngine::Network {
+                options,
+                unit_gflop: pass.units.iter().map(|u| u.gflop).collect(),
+            }
+        };
+        // Each pass's engine; the preview's scale and size.
+        let spec = match &plan {
+            JobPlan::Network(p) => LaunchSpec {
+                full: network_pass(&p.full),
+                full_peak: p.full.peak_bytes,
+                preview: p.preview.as_ref().map(|(s, pv)| {
+                    (
+                        *s as u32,
+                        pv.width as u32,
+                        pv.height as u32,
+                        pv.peak_bytes,
+                        network_pass(pv),
+                    )
+                }),
+                engine: Engine::S2m2,
+                fallback: false,
+                // The network is cut when it falls behind its deadline.
+                deadline_ns: q.header.deadline_ns,
+            },
+            JobPlan::Classical(c) => LaunchSpec {
+                full: PassEngine::Classical {
+                    params: c.params.clone(),
+                    plan: c.plan,
+                },
+                full_peak: c.plan.peak_bytes,
+                preview: c.preview.as_ref().map(|(s, params, pl)| {
+                    (
+                        *s,
+                        pl.width as u32,
+                        pl.height as u32,
+                        pl.peak_bytes,
+                        PassEngine::Classical {
+                            params: params.clone(),
+                            plan: *pl,
+                        },
+                    )
+                }),
+                engine: Engine::Classical,
+                fallback: c.fallback,
+                // Judged before it starts only: no speed to predict with.
+                deadline_ns: 0,
+            },
+        };
         let layout = match response_layout(q.frame.width, q.frame.height, opts.outputs) {
             Ok(l) => l,
             Err(e) => {
@@ -861,17 +1257,15 @@ impl Daemon {
                 return Err(e.to_string());
             }
         };
-        let preview_layout = match &plan.preview {
+        let preview_layout = match &spec.preview {
             None => None,
-            Some((scale, pv)) => {
-                match response_layout(pv.width as u32, pv.height as u32, opts.outputs) {
-                    Ok(l) => Some((l, *scale as u32)),
-                    Err(e) => {
-                        engine_error(self, &q);
-                        return Err(e.to_string());
-                    }
+            Some((scale, pw, ph, _, _)) => match response_layout(*pw, *ph, opts.outputs) {
+                Ok(l) => Some((l, *scale)),
+                Err(e) => {
+                    engine_error(self, &q);
+                    return Err(e.to_string());
                 }
-            }
+            },
         };
         let mut response = match q.active.loan_slice_uninit(layout.total_len) {
             Ok(r) => r,
@@ -909,36 +1303,36 @@ impl Daemon {
         };
         tracing::debug!(
             request = q.header.request_id,
+            engine = spec.engine.name(),
+            fallback = spec.fallback,
             request_payload = format_args!("{:#x}+{}", input.addr(), q.active.payload().len()),
             response_payload = format_args!("{:#x}+{}", output.addr(), layout.total_len),
             units = plan.unit_count(),
             peak = plan.peak_bytes(),
             "engine start"
         );
-        let iterations = opts
-            .refinement_iterations
-            .unwrap_or(self.config.refinement_iterations);
-        let base = InferOptions {
-            iterations: usize::from(iterations),
-            allow_negative: opts.allow_negative_disparity,
-            ..InferOptions::default()
-        };
-        let pass_job =
-            |output: SharedOutput, layout: ResponseLayout, pass: &s2m2_core::plan::PassPlan| {
-                let mut options = base;
-                pass.settings.apply(&mut options);
-                PassJob {
-                    output,
-                    layout,
-                    options,
-                    unit_gflop: pass.units.iter().map(|u| u.gflop).collect(),
-                }
-            };
-        let preview = match (&plan.preview, preview_loan.as_mut(), &preview_layout) {
-            (Some((scale, pv)), Some(loan), Some((l, _))) => {
+        let LaunchSpec {
+            full,
+            full_peak,
+            preview: preview_spec,
+            engine: kind,
+            fallback,
+            deadline_ns,
+        } = spec;
+        let mut preview_peak = 0;
+        let preview = match (preview_spec, preview_loan.as_mut(), &preview_layout) {
+            (Some((scale, _, _, peak, pass)), Some(loan), Some((l, _))) => {
+                preview_peak = peak;
                 // SAFETY: as above.
                 let out = unsafe { SharedOutput::new(loan.payload_mut()) };
-                Some((*scale, pass_job(out, *l, pv)))
+                Some((
+                    scale as usize,
+                    PassJob {
+                        output: out,
+                        layout: *l,
+                        engine: pass,
+                    },
+                ))
             }
             _ => None,
         };
@@ -951,11 +1345,15 @@ impl Daemon {
         let job = Job {
             token,
             lane,
-            deadline_ns: q.header.deadline_ns,
+            deadline_ns,
             input,
             frame: q.frame,
             preview,
-            full: pass_job(output, layout, &plan.full),
+            full: PassJob {
+                output,
+                layout,
+                engine: full,
+            },
         };
         let queue_wait = q.received.elapsed();
         if engine.submit(job).is_err() {
@@ -964,7 +1362,6 @@ impl Daemon {
             engine_error(self, &q);
             return Err("the engine worker has stopped".into());
         }
-        let preview_peak = plan.preview.as_ref().map_or(0, |(_, p)| p.peak_bytes);
         self.in_flight.insert(
             token,
             InFlight {
@@ -974,10 +1371,13 @@ impl Daemon {
                 preview: preview_layout.map(|(l, scale)| (preview_loan, l, scale)),
                 header: q.header,
                 layout,
+                frame: q.frame,
                 received: q.received,
                 queue_wait,
+                engine: kind,
+                fallback,
                 reserved_bytes: plan.peak_bytes(),
-                full_peak_bytes: plan.full.peak_bytes,
+                full_peak_bytes: full_peak,
                 preview_peak_bytes: preview_peak,
                 width: q.frame.width,
                 height: q.frame.height,
@@ -1004,13 +1404,19 @@ impl Daemon {
             return;
         };
         let (client, request_id) = (f.client, f.header.request_id);
-        let mut h = header_for(&self.model, request_id, Status::Preview);
+        let mut h = header_for(
+            &self.model,
+            request_id,
+            Status::Preview,
+            f.engine,
+            f.fallback,
+        );
         layout.write_to(&mut h);
         h.scale = *scale;
         h.memory_bytes = f.preview_peak_bytes;
         h.units = times.units;
         h.timings = timings_of(&times, f.queue_wait, f.received);
-        *loan.user_header_mut() = h;
+        *loan.user_header_mut() = h.for_request_version(f.header.version);
         if !f.active.is_connected() {
             return;
         }
@@ -1037,23 +1443,28 @@ impl Daemon {
             client,
             active,
             mut response,
+            preview,
             header,
             layout,
+            frame,
             received,
             queue_wait,
             full_peak_bytes,
+            engine,
+            fallback,
             ..
         } = f;
         match done.result {
             Ok(times) => {
-                let mut h = self.header_for(header.request_id, Status::Ok);
+                let mut h =
+                    header_for(&self.model, header.request_id, Status::Ok, engine, fallback);
                 layout.write_to(&mut h);
                 h.scale = 1;
                 h.memory_bytes = full_peak_bytes;
                 h.units = times.units;
                 h.timings = timings_of(&times, queue_wait, received);
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
-                *response.user_header_mut() = h;
+                *response.user_header_mut() = h.for_request_version(header.version);
                 if !active.is_connected() {
                     self.settle(client, |c| c.abandoned += 1);
                     tracing::debug!("abandoned: finished, client gone");
@@ -1065,6 +1476,13 @@ impl Daemon {
                 match response.send() {
                     Ok(_) => {
                         self.settle(client, |c| c.answered += 1);
+                        match (engine, fallback) {
+                            (Engine::S2m2, _) => self.answers.network += 1,
+                            (Engine::Classical, f) => {
+                                self.answers.classical += 1;
+                                self.answers.fallback += u64::from(f);
+                            }
+                        }
                         self.notify(client);
                     }
                     Err(e) => {
@@ -1073,6 +1491,28 @@ impl Daemon {
                         tracing::debug!("abandoned: send failed");
                     }
                 }
+            }
+            Err(EngineFailure::Cut(Cut::Expired))
+                if engine == Engine::S2m2 && frame.options.fallback =>
+            {
+                // The network fell behind its deadline: the classical
+                // engine answers instead, as soon as it can start.
+                drop(response);
+                drop(preview);
+                tracing::debug!(
+                    request = header.request_id,
+                    "cut for its deadline: the classical engine answers"
+                );
+                self.fallbacks.push_back((
+                    client,
+                    Queued {
+                        active,
+                        header,
+                        frame,
+                        received,
+                        cut_for_fallback: true,
+                    },
+                ));
             }
             Err(EngineFailure::Cut(cut)) => {
                 drop(response);
@@ -1110,12 +1550,9 @@ impl Daemon {
         }
     }
 
-    fn header_for(&self, request_id: u64, status: Status) -> ResponseHeader {
-        header_for(&self.model, request_id, status)
-    }
-
-    /// Sends a response without planes.
+    /// Sends a response without planes (in the request's protocol version).
     fn answer(&mut self, active: &Active, client: UniqueClientId, header: ResponseHeader) {
+        let header = header.for_request_version(active.user_header().version);
         let sent = active
             .loan_slice_uninit(0)
             .map_err(|e| format!("{e:?}"))
@@ -1207,6 +1644,18 @@ impl Daemon {
                 ms_per_gflop: self.progress.ms_per_gflop,
             },
             in_progress: self.in_progress_report(),
+            engines: EnginesStatus {
+                served: self
+                    .model
+                    .served()
+                    .iter()
+                    .map(|e| e.name().to_owned())
+                    .collect(),
+                default: self.model.default_engine().name().to_owned(),
+                network_answers: self.answers.network,
+                classical_answers: self.answers.classical,
+                fallback_answers: self.answers.fallback,
+            },
         }
     }
 
@@ -1230,6 +1679,7 @@ impl Daemon {
                     reserved_bytes: f.reserved_bytes,
                     preview: f.preview.is_some(),
                     running: p.running,
+                    engine: f.engine.name().to_owned(),
                 })
             })
             .collect();
@@ -1286,6 +1736,15 @@ impl Daemon {
                     break;
                 }
             }
+        }
+        // Cut for their deadlines while stopping: not computed again.
+        for (client, q) in std::mem::take(&mut self.fallbacks) {
+            self.settle(client, |c| c.shutting_down += 1);
+            self.answer(
+                &q.active,
+                client,
+                ResponseHeader::new(q.header.request_id, Status::ShuttingDown),
+            );
         }
         // Whatever arrived meanwhile is answered, not computed.
         while let Ok(Some(active)) = self.server.receive() {

@@ -18,7 +18,7 @@ fn defaults() {
     let c = with("").unwrap();
     assert_eq!(c, DaemonConfig::new("model.pth"));
     assert_eq!(c.service_name, "s2m2");
-    assert_eq!(c.checkpoint, PathBuf::from("model.pth"));
+    assert_eq!(c.checkpoint, Some(PathBuf::from("model.pth")));
     assert_eq!(c.backend, Backend::Auto);
     assert_eq!(c.max_clients, 8);
     assert_eq!(c.in_flight_per_client, 2);
@@ -33,6 +33,7 @@ fn defaults() {
     let l = c.limits();
     assert_eq!((l.max_width, l.max_height), (2448, 2048));
     assert_eq!(l.max_payload_bytes, 2 * 2448 * 2048 * 4);
+    assert!(l.network, "a checkpoint serves the network");
 }
 
 #[test]
@@ -58,10 +59,10 @@ fn from_file_resolves_a_relative_checkpoint_next_to_the_file() {
     let c = DaemonConfig::from_file(dir.join("s2m2d.example.toml")).unwrap();
     assert_eq!(
         c.checkpoint,
-        dir.join("../core/tests/fixtures/tiny/weights.pth")
+        Some(dir.join("../core/tests/fixtures/tiny/weights.pth"))
     );
     assert!(
-        c.checkpoint.is_file(),
+        c.checkpoint.as_ref().is_some_and(|p| p.is_file()),
         "the example points at the bundled checkpoint"
     );
 
@@ -70,7 +71,11 @@ fn from_file_resolves_a_relative_checkpoint_next_to_the_file() {
     let file = tmp.join("abs.toml");
     std::fs::write(&file, "checkpoint = \"/models/m.safetensors\"\n").unwrap();
     let c = DaemonConfig::from_file(&file).unwrap();
-    assert_eq!(c.checkpoint, PathBuf::from("/models/m.safetensors"));
+    assert_eq!(c.checkpoint, Some(PathBuf::from("/models/m.safetensors")));
+    // Without the key: no checkpoint, nothing to resolve.
+    let none = tmp.join("none.toml");
+    std::fs::write(&none, "backend = \"cpu\"\n").unwrap();
+    assert_eq!(DaemonConfig::from_file(&none).unwrap().checkpoint, None);
     std::fs::remove_dir_all(&tmp).unwrap();
 }
 
@@ -82,12 +87,33 @@ fn missing_file_names_the_path() {
 }
 
 #[test]
-fn checkpoint_is_required() {
-    let e = DaemonConfig::from_toml_str("backend = \"cpu\"\n").unwrap_err();
-    assert!(matches!(e, ConfigError::Parse { .. }), "{e:?}");
-    assert!(e.to_string().contains("checkpoint"), "{e}");
+fn checkpoint_is_optional() {
+    // Without one the daemon serves the classical engine only.
+    let c = DaemonConfig::from_toml_str("backend = \"cpu\"\n").unwrap();
+    assert_eq!(c.checkpoint, None);
+    assert_eq!(
+        c,
+        DaemonConfig {
+            backend: Backend::Cpu,
+            ..DaemonConfig::classical()
+        }
+    );
+    assert!(!c.limits().network);
+    let c = DaemonConfig::from_toml_str("").unwrap();
+    assert_eq!(c, DaemonConfig::classical());
+    // An empty path is a mistake, not "none".
     let e = DaemonConfig::from_toml_str("checkpoint = \"\"\n").unwrap_err();
     assert_eq!(invalid_key(&e), Some("checkpoint"));
+    assert!(e.to_string().contains("leave the key out"), "{e}");
+    // --checkpoint on a configuration without one sets it.
+    let mut c = DaemonConfig::classical();
+    c.apply_overrides(&Overrides {
+        checkpoint: Some("m.pth".into()),
+        ..Overrides::default()
+    })
+    .unwrap();
+    assert_eq!(c.checkpoint, Some(PathBuf::from("m.pth")));
+    assert!(c.limits().network);
 }
 
 #[test]
@@ -239,7 +265,7 @@ fn overrides_win() {
         c,
         DaemonConfig {
             service_name: "test/x".into(),
-            checkpoint: "other.safetensors".into(),
+            checkpoint: Some("other.safetensors".into()),
             backend: Backend::Wgpu,
             adapter: "llvmpipe".into(),
             f16: true,
@@ -287,10 +313,11 @@ fn empty_overrides_change_nothing_and_bad_ones_are_rejected() {
 }
 
 #[test]
-fn new_is_not_valid_without_a_checkpoint() {
+fn new_is_not_valid_with_an_empty_checkpoint() {
     let e = DaemonConfig::new("").validate().unwrap_err();
     assert_eq!(invalid_key(&e), Some("checkpoint"));
     assert!(DaemonConfig::new("m.pth").validate().is_ok());
+    assert!(DaemonConfig::classical().validate().is_ok());
 }
 
 #[test]
