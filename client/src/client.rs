@@ -13,10 +13,11 @@ use iceoryx2::prelude::*;
 use iceoryx2::request_mut::RequestMut;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use s2m2_schemas::{
-    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ITERATIONS_SERVER_DEFAULT, MEMORY_BUDGET_DAEMON,
-    Outputs, PAYLOAD_ALIGNMENT, PREVIEW_SCALE_AUTO, PixelFormat, RequestHeader, ResponseHeader,
-    Status, TILING_AUTO, iceoryx2_config, monotonic_now_ns, request_event_service_name,
-    request_service_name, response_event_service_name,
+    DEFAULT_IPC_PREFIX, DEFAULT_SERVICE_BASE, ENGINE_DAEMON_DEFAULT, Engine,
+    ITERATIONS_SERVER_DEFAULT, MEMORY_BUDGET_DAEMON, Outputs, PAYLOAD_ALIGNMENT,
+    PREVIEW_SCALE_AUTO, PixelFormat, RequestHeader, ResponseHeader, Status, TILING_AUTO,
+    iceoryx2_config, monotonic_now_ns, request_event_service_name, request_service_name,
+    response_event_service_name,
 };
 
 use crate::error::{ConnectError, SubmitError, WaitError};
@@ -55,6 +56,74 @@ impl Default for ClientOptions {
     }
 }
 
+/// Which engine a request asks for ([`SubmitOptions::engine`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum EngineChoice {
+    /// The daemon's default: the S²M² network when it has a checkpoint,
+    /// else the classical engine.
+    #[default]
+    Default,
+    /// The S²M² network; refused (`engine-unavailable`) by a daemon without
+    /// a checkpoint.
+    S2m2,
+    /// The classical engine (census + semi-global matching, on the CPU).
+    Classical,
+}
+
+impl EngineChoice {
+    /// The request header's `engine` byte.
+    pub fn wire(self) -> u8 {
+        match self {
+            EngineChoice::Default => ENGINE_DAEMON_DEFAULT,
+            EngineChoice::S2m2 => Engine::S2m2 as u8,
+            EngineChoice::Classical => Engine::Classical as u8,
+        }
+    }
+
+    /// `"default"`, `"s2m2"` or `"classical"`.
+    pub fn name(self) -> &'static str {
+        match self {
+            EngineChoice::Default => "default",
+            EngineChoice::S2m2 => Engine::S2m2.name(),
+            EngineChoice::Classical => Engine::Classical.name(),
+        }
+    }
+}
+
+impl From<Engine> for EngineChoice {
+    fn from(e: Engine) -> Self {
+        match e {
+            Engine::S2m2 => EngineChoice::S2m2,
+            Engine::Classical => EngineChoice::Classical,
+        }
+    }
+}
+
+impl std::fmt::Display for EngineChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An engine name that is not one of `default`, `s2m2` (or `network`),
+/// `classical` (or `sgm`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown engine {0:?}: expected default, s2m2 or classical")]
+pub struct UnknownEngineName(pub String);
+
+impl std::str::FromStr for EngineChoice {
+    type Err = UnknownEngineName;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "default" | "auto" => Ok(EngineChoice::Default),
+            "s2m2" | "network" => Ok(EngineChoice::S2m2),
+            "classical" | "sgm" => Ok(EngineChoice::Classical),
+            _ => Err(UnknownEngineName(s.to_owned())),
+        }
+    }
+}
+
 /// Per-request options.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SubmitOptions {
@@ -77,8 +146,21 @@ pub struct SubmitOptions {
     /// 2 or 4 (`Some(0)`: the daemon's default, 4); `None` = no preview. See
     /// [`Pending::next`].
     pub preview: Option<u8>,
-    /// Force this many bands (0 = the planner decides).
+    /// Force this many bands (0 = the planner decides; at most 64).
     pub tiling: u32,
+    /// The engine to compute with (default: the daemon's default).
+    pub engine: EngineChoice,
+    /// With a [`deadline`](Self::deadline): when the network cannot meet
+    /// it, answer with the classical engine instead of `expired`
+    /// ([`DepthResult::is_fallback`](crate::DepthResult::is_fallback)).
+    pub fallback: bool,
+    /// The classical engine's smallest disparity, pixels (may be negative).
+    pub min_disparity: i32,
+    /// The classical engine searches `min_disparity ≤ d < max_disparity`;
+    /// 0 = the default (a quarter of the width rounded up to 16, at least
+    /// `min_disparity + 16`, at most the width). Both must fit in 16 bits;
+    /// a range that does not fit the frame is `bad-disparity-range`.
+    pub max_disparity: i32,
 }
 
 impl Default for SubmitOptions {
@@ -91,9 +173,24 @@ impl Default for SubmitOptions {
             capture_timestamp_ns: 0,
             memory_budget: None,
             preview: None,
-            tiling: TILING_AUTO,
+            tiling: u32::from(TILING_AUTO),
+            engine: EngineChoice::Default,
+            fallback: false,
+            min_disparity: 0,
+            max_disparity: 0,
         }
     }
+}
+
+/// A header field that is narrower on the wire than in [`SubmitOptions`].
+fn narrow<T: TryFrom<i64>>(option: &'static str, value: i64) -> Result<T, SubmitError> {
+    T::try_from(value).map_err(|_| SubmitError::InvalidOption {
+        option,
+        detail: format!(
+            "{value} does not fit the request header's {}-bit field",
+            8 * std::mem::size_of::<T>()
+        ),
+    })
 }
 
 /// `memory_budget_mib` for a budget of `bytes`: whole MiB, rounded up.
@@ -446,12 +543,19 @@ impl<'c> Frame<'c> {
     /// Applies `options` and sends the frame, then wakes the daemon.
     pub fn submit(mut self, options: &SubmitOptions) -> Result<Pending<'c>, SubmitError> {
         let memory_budget_mib = budget_mib(options.memory_budget)?;
+        let tiling: u8 = narrow("tiling", i64::from(options.tiling))?;
+        let min_disparity: i16 = narrow("min_disparity", i64::from(options.min_disparity))?;
+        let max_disparity: i16 = narrow("max_disparity", i64::from(options.max_disparity))?;
         {
             let h = self.request.user_header_mut();
             h.memory_budget_mib = memory_budget_mib;
             h.preview = u8::from(options.preview.is_some());
             h.preview_scale = options.preview.unwrap_or(PREVIEW_SCALE_AUTO);
-            h.tiling = options.tiling;
+            h.tiling = tiling;
+            h.engine = options.engine.wire();
+            h.fallback = u8::from(options.fallback);
+            h.min_disparity = min_disparity;
+            h.max_disparity = max_disparity;
             h.outputs = options.outputs.bits();
             h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
             h.allow_negative_disparity = u8::from(options.allow_negative);
@@ -658,9 +762,50 @@ mod tests {
     #[test]
     fn default_options_ask_for_nothing_new() {
         let o = SubmitOptions::default();
+        assert_eq!((o.memory_budget, o.preview, o.tiling), (None, None, 0));
         assert_eq!(
-            (o.memory_budget, o.preview, o.tiling),
-            (None, None, TILING_AUTO)
+            (o.engine, o.fallback, o.min_disparity, o.max_disparity),
+            (EngineChoice::Default, false, 0, 0)
         );
+        assert_eq!(o.engine.wire(), 0);
+    }
+
+    #[test]
+    fn engine_names_and_codes() {
+        for (name, e, wire) in [
+            ("default", EngineChoice::Default, 0),
+            ("s2m2", EngineChoice::S2m2, 1),
+            ("classical", EngineChoice::Classical, 2),
+        ] {
+            assert_eq!(name.parse::<EngineChoice>(), Ok(e));
+            assert_eq!(e.to_string(), name);
+            assert_eq!(e.wire(), wire);
+        }
+        assert_eq!("SGM".parse::<EngineChoice>(), Ok(EngineChoice::Classical));
+        assert_eq!("network".parse::<EngineChoice>(), Ok(EngineChoice::S2m2));
+        assert!("census".parse::<EngineChoice>().is_err());
+        assert_eq!(
+            EngineChoice::from(Engine::Classical),
+            EngineChoice::Classical
+        );
+    }
+
+    #[test]
+    fn narrow_fields_refuse_what_does_not_fit() {
+        assert_eq!(narrow::<i16>("min_disparity", -32768).unwrap(), i16::MIN);
+        assert_eq!(narrow::<u8>("tiling", 64).unwrap(), 64);
+        let e = narrow::<i16>("max_disparity", 40_000).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                SubmitError::InvalidOption {
+                    option: "max_disparity",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("40000"), "{e}");
+        assert!(narrow::<u8>("tiling", 256).is_err());
     }
 }

@@ -32,7 +32,11 @@ mod error;
 mod result;
 mod status;
 
-pub use client::{Client, ClientOptions, Frame, Pending, SubmitOptions};
+pub use client::{
+    Client, ClientOptions, EngineChoice, Frame, Pending, SubmitOptions, UnknownEngineName,
+};
 pub use error::{ConnectError, SubmitError, WaitError};
 pub use result::{Answer, DepthResult};
+/// The engine that answered ([`DepthResult::engine`]).
+pub use s2m2_schemas::Engine;
 pub use status::{StatusError, read_status};

@@ -6,8 +6,8 @@ use iceoryx2::prelude::ipc;
 use iceoryx2::response::Response;
 use ndarray::ArrayView2;
 use s2m2_schemas::{
-    Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, Reason, ResponseHeader, Status, Timings,
-    response_layout,
+    Engine, MIN_PROTOCOL_VERSION, Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, Reason,
+    ResponseHeader, Status, Timings, response_layout,
 };
 
 use crate::error::WaitError;
@@ -161,6 +161,18 @@ impl DepthResult {
         self.header.memory_bytes
     }
 
+    /// The engine that computed these planes: the S²M² network or the
+    /// classical engine (`None` from a protocol-3 daemon, which does not say).
+    pub fn engine(&self) -> Option<Engine> {
+        self.header.engine().ok().flatten()
+    }
+
+    /// Whether the classical engine answered in place of the network because
+    /// the network could not meet the deadline ([`SubmitOptions::fallback`](crate::SubmitOptions::fallback)).
+    pub fn is_fallback(&self) -> bool {
+        self.header.is_fallback()
+    }
+
     /// A plane as a slice into shared memory, `None` if it was not requested.
     pub fn plane(&self, plane: Plane) -> Option<&[f32]> {
         let offset = match plane {
@@ -208,11 +220,13 @@ impl DepthResult {
 }
 
 /// The checks of [`DepthResult::new`] that need only the header: magic and
-/// version, a status with planes (other final statuses are errors), and the
+/// version (3 or 4: a protocol-3 daemon answers a version-4 request's
+/// `bad-version` in version 3), a status with planes (other final statuses are errors), and the
 /// plane size and `scale` against the request's `request_size`.
 pub(crate) fn check_header(h: &ResponseHeader, request_size: (u32, u32)) -> Result<(), WaitError> {
     let bad = |what: String| Err(WaitError::ProtocolMismatch(what));
-    if h.magic != PROTOCOL_MAGIC || h.version != PROTOCOL_VERSION {
+    if h.magic != PROTOCOL_MAGIC || !(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&h.version)
+    {
         return bad(format!("magic {:#x} version {}", h.magic, h.version));
     }
     let status = h

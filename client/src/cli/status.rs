@@ -6,7 +6,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use anyhow::Context;
 use clap::Args;
 use s2m2_core::plan::fmt_bytes;
-use s2m2_schemas::{Counters, InProgressStatus, SchedulingStatus, StatusReport};
+use s2m2_schemas::{Counters, EnginesStatus, InProgressStatus, SchedulingStatus, StatusReport};
 
 use super::{DaemonArgs, Outcome, emit, parse_timeout};
 
@@ -85,22 +85,55 @@ fn scheduling(out: &mut String, s: &SchedulingStatus, in_progress: &[InProgressS
     let _ = writeln!(out, "in progress {} request(s)", in_progress.len());
     let _ = writeln!(
         out,
-        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} state",
-        "request", "client", "size", "units", "reserved", "preview"
+        "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {:<9} state",
+        "request", "client", "size", "units", "reserved", "preview", "engine"
     );
     for p in in_progress {
         let _ = writeln!(
             out,
-            "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {}",
+            "  {:<10} {:<16} {:>11} {:>13} {:>11} {:>7} {:<9} {}",
             p.request_id,
             p.client,
             format!("{}x{}", p.width, p.height),
             format!("{}/{}", p.units_done, p.units_total),
             fmt_bytes(p.reserved_bytes),
             if p.preview { "yes" } else { "no" },
+            if p.engine.is_empty() {
+                "s2m2"
+            } else {
+                &p.engine
+            },
             if p.running { "running" } else { "waiting" }
         );
     }
+}
+
+/// The engines line: which are served, the default, the answers of each.
+fn engines(out: &mut String, e: &EnginesStatus) {
+    if e.served.is_empty() {
+        // A protocol-3 daemon: the network only.
+        let _ = writeln!(out, "engines     s2m2 (the daemon does not say more)");
+        return;
+    }
+    let served: Vec<String> = e
+        .served
+        .iter()
+        .map(|name| {
+            if *name == e.default {
+                format!("{name} (default)")
+            } else {
+                name.clone()
+            }
+        })
+        .collect();
+    let _ = writeln!(
+        out,
+        "engines     {}; answers: {} by the network, {} classical ({} as deadline fallbacks)",
+        served.join(", "),
+        e.network_answers,
+        e.classical_answers,
+        e.fallback_answers
+    );
 }
 
 fn render(r: &StatusReport) -> String {
@@ -117,15 +150,24 @@ fn render(r: &StatusReport) -> String {
         uptime.as_secs_f64(),
         r.protocol_version
     );
-    let _ = writeln!(
-        out,
-        "model       {} (C {}, N {}, {} parameters) from {}",
-        m.size_name.as_deref().unwrap_or("custom"),
-        m.channels,
-        m.blocks,
-        m.parameters,
-        m.checkpoint
-    );
+    let network = r.engines.served.is_empty() || r.engines.served.iter().any(|e| e == "s2m2");
+    if network {
+        let _ = writeln!(
+            out,
+            "model       {} (C {}, N {}, {} parameters) from {}",
+            m.size_name.as_deref().unwrap_or("custom"),
+            m.channels,
+            m.blocks,
+            m.parameters,
+            m.checkpoint
+        );
+    } else {
+        let _ = writeln!(
+            out,
+            "model       none (no checkpoint): every request gets the classical engine"
+        );
+    }
+    engines(&mut out, &r.engines);
     let _ = writeln!(
         out,
         "backend     {} on {}{}",
@@ -223,6 +265,7 @@ mod tests {
             reserved_bytes: 3 << 30,
             preview: true,
             running: true,
+            engine: "classical".into(),
         }];
         let mut out = String::new();
         scheduling(&mut out, &s, &p);
@@ -239,8 +282,43 @@ mod tests {
             "in progress 1 request(s)",
             "17 run",
             "2.50 ms per GFLOP",
+            "classical",
         ] {
             assert!(out.contains(needle), "{needle:?} not in\n{out}");
         }
+    }
+
+    #[test]
+    fn the_engines_line_names_the_default_and_the_answers() {
+        let mut out = String::new();
+        engines(
+            &mut out,
+            &EnginesStatus {
+                served: vec!["s2m2".into(), "classical".into()],
+                default: "s2m2".into(),
+                network_answers: 4,
+                classical_answers: 3,
+                fallback_answers: 1,
+            },
+        );
+        assert!(
+            out.contains("s2m2 (default), classical")
+                && out.contains("4 by the network")
+                && out.contains("3 classical (1 as deadline fallbacks)"),
+            "{out}"
+        );
+        let mut out = String::new();
+        engines(
+            &mut out,
+            &EnginesStatus {
+                served: vec!["classical".into()],
+                default: "classical".into(),
+                ..EnginesStatus::default()
+            },
+        );
+        assert!(out.contains("engines     classical (default);"), "{out}");
+        let mut out = String::new();
+        engines(&mut out, &EnginesStatus::default());
+        assert!(out.contains("s2m2"), "{out}");
     }
 }
