@@ -83,20 +83,41 @@ impl Daemon {
     /// # Panics
     /// When it does not start within 60 s.
     pub fn start(prefix: &str, extra: &[&str]) -> Daemon {
+        Self::start_with(prefix, Some(&tiny_checkpoint()), extra)
+    }
+
+    /// Starts `s2m2d` without a checkpoint (the classical engine only),
+    /// otherwise as [`Daemon::start`].
+    ///
+    /// # Panics
+    /// When it does not start within 60 s.
+    pub fn start_classical(prefix: &str, extra: &[&str]) -> Daemon {
+        Self::start_with(prefix, None, extra)
+    }
+
+    /// Starts `s2m2d` with `checkpoint` (or none), otherwise as [`Daemon::start`].
+    ///
+    /// # Panics
+    /// When it does not start within 60 s.
+    pub fn start_with(prefix: &str, checkpoint: Option<&Path>, extra: &[&str]) -> Daemon {
         let log = std::env::temp_dir().join(format!("{prefix}daemon.log"));
-        let mut args: Vec<String> = [
-            "--checkpoint",
-            &tiny_checkpoint().to_string_lossy(),
-            "--ipc-prefix",
-            prefix,
-            "--housekeeping-ms",
-            "50",
-            "--log",
-            "debug",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+        let mut args: Vec<String> = Vec::new();
+        if let Some(ckpt) = checkpoint {
+            args.push("--checkpoint".into());
+            args.push(ckpt.to_string_lossy().into_owned());
+        }
+        args.extend(
+            [
+                "--ipc-prefix",
+                prefix,
+                "--housekeeping-ms",
+                "50",
+                "--log",
+                "debug",
+            ]
+            .iter()
+            .map(|s| s.to_string()),
+        );
         args.extend(extra.iter().map(|s| s.to_string()));
         let mut d = Daemon {
             child: None,
@@ -119,7 +140,7 @@ impl Daemon {
             .expect("s2m2d starts");
         self.child = Some(child);
         let started = Instant::now();
-        while !self.log_text().contains("serving") {
+        while !self.log_text().contains("server: serving") {
             if let Some(status) = self
                 .child
                 .as_mut()
