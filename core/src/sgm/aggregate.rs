@@ -177,56 +177,62 @@ impl PathRows {
     }
 }
 
-/// One path step at one pixel: `L(p, d) = C(p, d) + min(L(p−r, d),
-/// L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to `out`
-/// (framed like `prev`) and stored or added into `sum`. Returns `min L(p)`.
-/// Written in lanes of 16 so that it vectorises whatever the range.
+/// The four path steps at one pixel: for each path, `L(p, d) = C(p, d) +
+/// min(L(p−r, d), L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to
+/// its `out` (framed like `prev`); their sum is stored in `sum`. Returns each
+/// path's `min L(p)`. One pass over `d` for all four, in lanes of 16, so the
+/// cost and the sum are read and written once and the loop vectorises.
 #[inline(always)]
-fn step<const SET: bool>(
+fn step4(
     cost: &[u8],
-    prev: &[u16],
-    prev_min: u16,
+    prev: [&[u16]; 4],
+    prev_min: [u16; 4],
     p1: u16,
-    p2: u16,
-    out: &mut [u16],
+    p2: [u16; 4],
+    out: [&mut [u16]; 4],
     sum: &mut [u16],
-) -> u16 {
+) -> [u16; 4] {
     const LANES: usize = 16;
     let d = cost.len();
-    let jump = prev_min.saturating_add(p2);
+    let jump = [0, 1, 2, 3].map(|k| prev_min[k].saturating_add(p2[k]));
     // best ≥ prev_min, and best − prev_min ≤ P2: no overflow anywhere.
-    let one = |c: u8, centre: u16, lower: u16, upper: u16| {
+    let one = |k: usize, c: u8, centre: u16, lower: u16, upper: u16| {
         let best = centre
             .min(lower.saturating_add(p1))
             .min(upper.saturating_add(p1))
-            .min(jump);
-        u16::from(c).wrapping_add(best.wrapping_sub(prev_min))
+            .min(jump[k]);
+        u16::from(c).wrapping_add(best.wrapping_sub(prev_min[k]))
     };
+    let [o0, o1, o2, o3] = out;
+    let (o0, o1, o2, o3) = (&mut o0[1..=d], &mut o1[1..=d], &mut o2[1..=d], &mut o3[1..=d]);
+    let sum = &mut sum[..d];
     let full = d / LANES * LANES;
-    let mut mins = [u16::MAX; LANES];
-    for (((((c, ce), lo), up), o), s) in cost[..full]
-        .chunks_exact(LANES)
-        .zip(prev[1..=full].chunks_exact(LANES))
-        .zip(prev[..full].chunks_exact(LANES))
-        .zip(prev[2..full + 2].chunks_exact(LANES))
-        .zip(out[1..=full].chunks_exact_mut(LANES))
-        .zip(sum[..full].chunks_exact_mut(LANES))
-    {
-        for k in 0..LANES {
-            let v = one(c[k], ce[k], lo[k], up[k]);
-            o[k] = v;
-            s[k] = if SET { v } else { s[k].wrapping_add(v) };
-            mins[k] = mins[k].min(v);
+    for i in (0..full).step_by(LANES) {
+        let c = &cost[i..i + LANES];
+        let mut acc = [0u16; LANES];
+        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3].into_iter().enumerate() {
+            let pv = &prev[k][i..i + LANES + 2];
+            let o = &mut o[i..i + LANES];
+            for l in 0..LANES {
+                let v = one(k, c[l], pv[l + 1], pv[l], pv[l + 2]);
+                o[l] = v;
+                acc[l] = acc[l].wrapping_add(v);
+            }
         }
+        sum[i..i + LANES].copy_from_slice(&acc);
     }
-    let mut m = mins.into_iter().fold(u16::MAX, u16::min);
     for i in full..d {
-        let v = one(cost[i], prev[i + 1], prev[i], prev[i + 2]);
-        out[i + 1] = v;
-        sum[i] = if SET { v } else { sum[i].wrapping_add(v) };
-        m = m.min(v);
+        let mut acc = 0u16;
+        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3].into_iter().enumerate() {
+            let v = one(k, cost[i], prev[k][i + 1], prev[k][i], prev[k][i + 2]);
+            o[i] = v;
+            acc = acc.wrapping_add(v);
+        }
+        sum[i] = acc;
     }
-    m
+    // Separate reductions keep their accumulators in registers.
+    let min = |o: &[u16]| o.iter().copied().fold(u16::MAX, u16::min);
+    [min(o0), min(o1), min(o2), min(o3)]
 }
 
 /// The path start: `L = C` (an all-zero previous pixel gives exactly that).
@@ -323,63 +329,27 @@ multiversion! {
 
 #[inline(always)]
 fn paths_down_body(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: &mut [u16]) {
-    let (w, d) = (f.w, f.d);
-    let zero = zero_pixel(d);
-    let mut horiz = [zero.clone(), zero.clone()];
-    let n = cost.len() / (w * d);
-    for r in 0..n {
-        let y = y0 + r;
-        let [down, diag, anti] = rows;
-        let mut hmin = 0u16;
-        for x in 0..w {
-            let i = y * w + x;
-            let c = &cost[(r * w + x) * d..][..d];
-            let s = &mut sum[(r * w + x) * d..][..d];
-            let slot = x * (d + 2)..(x + 1) * (d + 2);
-            // ↓ from (x, y − 1)
-            let (p, pm, p2) = if y > 0 {
-                (&down.prev[slot.clone()], down.prev_min[x], f.p2_between(i, i - w))
-            } else {
-                (&zero[..], 0, f.p2[0])
-            };
-            down.cur_min[x] = step::<true>(c, p, pm, f.p1, p2, &mut down.cur[slot.clone()], s);
-            // ↘ from (x − 1, y − 1)
-            let (p, pm, p2) = if y > 0 && x > 0 {
-                let ps = (x - 1) * (d + 2)..x * (d + 2);
-                (&diag.prev[ps], diag.prev_min[x - 1], f.p2_between(i, i - w - 1))
-            } else {
-                (&zero[..], 0, f.p2[0])
-            };
-            diag.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut diag.cur[slot.clone()], s);
-            // ↙ from (x + 1, y − 1)
-            let (p, pm, p2) = if y > 0 && x + 1 < w {
-                let ps = (x + 1) * (d + 2)..(x + 2) * (d + 2);
-                (&anti.prev[ps], anti.prev_min[x + 1], f.p2_between(i, i - w + 1))
-            } else {
-                (&zero[..], 0, f.p2[0])
-            };
-            anti.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut anti.cur[slot], s);
-            // → from (x − 1, y)
-            let [hp, hc] = &mut horiz;
-            let (p, pm, p2) = if x > 0 {
-                (&hp[..], hmin, f.p2_between(i, i - 1))
-            } else {
-                (&zero[..], 0, f.p2[0])
-            };
-            hmin = step::<false>(c, p, pm, f.p1, p2, hc, s);
-            horiz.swap(0, 1);
-        }
-        for pr in rows.iter_mut() {
-            pr.swap();
-        }
-    }
+    paths_body::<false>(f, y0, cost, rows, Some(sum));
 }
 
-/// The paths from below (and, with `sum`, from the right) over one strip,
-/// bottom row first. Without `sum` only the paths from below run (the
-/// first pass), summing into a scratch pixel.
 #[inline(always)]
 fn paths_up_body(
+    f: &Frame<'_>,
+    y0: usize,
+    cost: &[u8],
+    rows: &mut [PathRows; 3],
+    sum: Option<&mut [u16]>,
+) {
+    paths_body::<true>(f, y0, cost, rows, sum);
+}
+
+/// Four paths over one strip. Down (`UP = false`): rows top to bottom,
+/// columns left to right, paths ↓ ↘ ↙ from the row above and → from the
+/// left. Up: rows bottom to top, columns right to left, paths ↑ ↖ ↗ from the
+/// row below and ← from the right. Without `sum` (the first pass) the sums
+/// go to a scratch pixel and only the rows kept for the next strip matter.
+#[inline(always)]
+fn paths_body<const UP: bool>(
     f: &Frame<'_>,
     y0: usize,
     cost: &[u8],
@@ -390,54 +360,74 @@ fn paths_up_body(
     let zero = zero_pixel(d);
     let mut horiz = [zero.clone(), zero.clone()];
     let mut scratch = vec![0u16; d];
-    let horizontal = sum.is_some();
     let n = cost.len() / (w * d);
-    for r in (0..n).rev() {
+    let slot = |x: usize| x * (d + 2)..(x + 1) * (d + 2);
+    // A path's previous pixel `(column, P2)` in the previous row's
+    // buffers, or the path's start.
+    #[inline(always)]
+    fn pick<'a>(
+        prev: &'a [u16],
+        mins: &[u16],
+        at: Option<(usize, u16)>,
+        zero: &'a [u16],
+        p2_flat: u16,
+    ) -> (&'a [u16], u16, u16) {
+        let d2 = zero.len();
+        match at {
+            Some((cx, p2)) => (&prev[cx * d2..(cx + 1) * d2], mins[cx], p2),
+            None => (zero, 0, p2_flat),
+        }
+    }
+    for r in 0..n {
+        let r = if UP { n - 1 - r } else { r };
         let y = y0 + r;
-        let [up, diag, anti] = rows;
+        // The row the vertical and diagonal paths come from, if inside.
+        let from = if UP { (y + 1 < h).then_some(y + 1) } else { y.checked_sub(1) };
+        let [vert, diag, anti] = rows;
         let mut hmin = 0u16;
-        for x in (0..w).rev() {
+        for step in 0..w {
+            let x = if UP { w - 1 - step } else { step };
             let i = y * w + x;
+            // Columns "behind" (where the horizontal path comes from) and
+            // "ahead" along the row.
+            let behind = if UP { (x + 1 < w).then_some(x + 1) } else { x.checked_sub(1) };
+            let ahead = if UP { x.checked_sub(1) } else { (x + 1 < w).then_some(x + 1) };
             let c = &cost[(r * w + x) * d..][..d];
             let s = match sum.as_deref_mut() {
                 Some(v) => &mut v[(r * w + x) * d..][..d],
                 None => &mut scratch[..],
             };
-            let slot = x * (d + 2)..(x + 1) * (d + 2);
-            // ↑ from (x, y + 1)
-            let (p, pm, p2) = if y + 1 < h {
-                (&up.prev[slot.clone()], up.prev_min[x], f.p2_between(i, i + w))
-            } else {
-                (&zero[..], 0, f.p2[0])
+            let at = |col: Option<usize>| match (from, col) {
+                (Some(fy), Some(cx)) => Some((cx, f.p2_between(i, fy * w + cx))),
+                _ => None,
             };
-            up.cur_min[x] = step::<true>(c, p, pm, f.p1, p2, &mut up.cur[slot.clone()], s);
-            // ↖ from (x + 1, y + 1)
-            let (p, pm, p2) = if y + 1 < h && x + 1 < w {
-                let ps = (x + 1) * (d + 2)..(x + 2) * (d + 2);
-                (&diag.prev[ps], diag.prev_min[x + 1], f.p2_between(i, i + w + 1))
-            } else {
-                (&zero[..], 0, f.p2[0])
+            let (pv, mv, qv) = pick(&vert.prev, &vert.prev_min, at(Some(x)), &zero, f.p2[0]);
+            let (pd, md, qd) = pick(&diag.prev, &diag.prev_min, at(behind), &zero, f.p2[0]);
+            let (pa, ma, qa) = pick(&anti.prev, &anti.prev_min, at(ahead), &zero, f.p2[0]);
+            let [hp, hc] = &mut horiz;
+            let (ph, mh, qh) = match behind {
+                Some(bx) => (&hp[..], hmin, f.p2_between(i, y * w + bx)),
+                None => (&zero[..], 0, f.p2[0]),
             };
-            diag.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut diag.cur[slot.clone()], s);
-            // ↗ from (x − 1, y + 1)
-            let (p, pm, p2) = if y + 1 < h && x > 0 {
-                let ps = (x - 1) * (d + 2)..x * (d + 2);
-                (&anti.prev[ps], anti.prev_min[x - 1], f.p2_between(i, i + w - 1))
-            } else {
-                (&zero[..], 0, f.p2[0])
-            };
-            anti.cur_min[x] = step::<false>(c, p, pm, f.p1, p2, &mut anti.cur[slot], s);
-            if horizontal {
-                // ← from (x + 1, y)
-                let [hp, hc] = &mut horiz;
-                let (p, pm, p2) = if x + 1 < w {
-                    (&hp[..], hmin, f.p2_between(i, i + 1))
-                } else {
-                    (&zero[..], 0, f.p2[0])
-                };
-                hmin = step::<false>(c, p, pm, f.p1, p2, hc, s);
-                horiz.swap(0, 1);
-            }
+            let (cv, cd, ca) = (
+                &mut vert.cur[slot(x)],
+                &mut diag.cur[slot(x)],
+                &mut anti.cur[slot(x)],
+            );
+            let m = step4(
+                c,
+                [pv, pd, pa, ph],
+                [mv, md, ma, mh],
+                f.p1,
+                [qv, qd, qa, qh],
+                [cv, cd, ca, hc],
+                s,
+            );
+            vert.cur_min[x] = m[0];
+            diag.cur_min[x] = m[1];
+            anti.cur_min[x] = m[2];
+            hmin = m[3];
+            horiz.swap(0, 1);
         }
         for pr in rows.iter_mut() {
             pr.swap();

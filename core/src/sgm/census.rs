@@ -2,6 +2,7 @@
 
 use rayon::prelude::*;
 
+use super::simd::{Level, multiversion};
 use crate::input::ImageView;
 
 /// Half window: 9 columns (±4) × 7 rows (±3), the centre left out: 62 bits.
@@ -38,23 +39,34 @@ pub(super) fn census(gray: &[u8], w: usize, h: usize) -> Census {
         row[HALF_W + w..].fill(src[w - 1]);
     });
     let mut out = vec![0u64; w * h];
+    let level = Level::detect();
     out.par_chunks_mut(w).enumerate().for_each(|(y, bits)| {
-        let centre = &gray[y * w..(y + 1) * w];
-        for dy in -(HALF_H as isize)..=HALF_H as isize {
-            let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-            let src = &padded[sy * pw..(sy + 1) * pw];
-            for dx in 0..=2 * HALF_W {
-                if dy == 0 && dx == HALF_W {
-                    continue;
-                }
-                let n = &src[dx..dx + w];
-                for ((b, &c), &v) in bits.iter_mut().zip(centre).zip(n) {
-                    *b = (*b << 1) | u64::from(v < c);
-                }
-            }
-        }
+        census_row(level, &gray[y * w..(y + 1) * w], &padded, y, h, bits);
     });
     out
+}
+
+multiversion! {
+    fn census_row(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut [u64]) = census_row_body;
+}
+
+#[inline(always)]
+fn census_row_body(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut [u64]) {
+    let w = centre.len();
+    let pw = w + 2 * HALF_W;
+    for dy in -(HALF_H as isize)..=HALF_H as isize {
+        let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+        let src = &padded[sy * pw..(sy + 1) * pw];
+        for dx in 0..=2 * HALF_W {
+            if dy == 0 && dx == HALF_W {
+                continue;
+            }
+            let n = &src[dx..dx + w];
+            for ((b, &c), &v) in bits.iter_mut().zip(centre).zip(n) {
+                *b = (*b << 1) | u64::from(v < c);
+            }
+        }
+    }
 }
 
 /// The left and right census and the left luminance (for the adaptive P2).

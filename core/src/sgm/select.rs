@@ -78,15 +78,16 @@ pub(super) fn strip(
 }
 
 /// Aggregated-cost margin (`1 − best / second best`, the second best more
-/// than one disparity away) that counts as fully confident.
-pub const FULL_MARGIN: f32 = 0.25;
+/// than one disparity away) that counts as half confident.
+pub const HALF_MARGIN: f32 = 0.05;
 
 /// Census distance of an unrelated match (half of the 62 bits).
 pub const RANDOM_COST: f32 = 31.0;
 
 /// A pixel's confidence in [0, 1] from its cost curve: the winner's margin
-/// over the runner-up, `min(1, margin / FULL_MARGIN)`, times how much better
-/// than chance its own census distance is, `max(0, 1 − cost / RANDOM_COST)`.
+/// over the runner-up, `margin / (margin + HALF_MARGIN)` (it never saturates,
+/// so it ranks even the best pixels), times how much better than chance its
+/// own census distance is, `max(0, 1 − cost / RANDOM_COST)`.
 /// The margin alone trusts a pixel whose costs are all poor but smoothed
 /// into agreement by its neighbours; the raw cost says it matched nothing.
 #[inline(always)]
@@ -97,7 +98,7 @@ pub(super) fn confidence(best: u16, second: u16, raw_cost: u8) -> f32 {
         1.0 - f32::from(best) / f32::from(second)
     };
     let matched = (1.0 - f32::from(raw_cost) / RANDOM_COST).max(0.0);
-    (margin / FULL_MARGIN).clamp(0.0, 1.0) * matched
+    margin / (margin + HALF_MARGIN) * matched
 }
 
 #[derive(Clone, Copy)]
