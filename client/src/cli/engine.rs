@@ -38,6 +38,12 @@ pub struct SgmArgs {
 }
 
 impl SgmArgs {
+    /// Whether a parameter other than the disparity range was changed.
+    pub fn is_tuned(&self) -> bool {
+        let d = SgmParams::default();
+        (self.p1, self.p2, self.uniqueness, self.no_fill) != (d.p1, d.p2, d.uniqueness, false)
+    }
+
     pub fn params(&self) -> SgmParams {
         SgmParams {
             min_disparity: self.min_disparity,

@@ -364,8 +364,21 @@ fn infer_daemon(
         memory_budget: args.memory_budget,
         preview: args.preview.as_ref().map(|_| args.preview_scale as u8),
         tiling: args.bands.unwrap_or(0),
+        engine: match args.engine {
+            None => s2m2_client::EngineChoice::Default,
+            Some(EngineChoice::Sgm) => s2m2_client::EngineChoice::Classical,
+            Some(EngineChoice::S2m2) => s2m2_client::EngineChoice::S2m2,
+        },
+        min_disparity: args.sgm.min_disparity,
+        max_disparity: args.sgm.max_disparity.unwrap_or(0),
         ..SubmitOptions::default()
     };
+    if args.sgm.is_tuned() {
+        bail!(
+            "--p1, --p2, --uniqueness and --no-fill apply to --local runs; the daemon uses its own \
+             classical parameters (only the disparity range travels with the request)"
+        );
+    }
     let pending = client
         .submit_copy(&left.data, &right.data, w, h, PixelFormat::Rgb8, &submit)
         .context("cannot submit the pair")?;
@@ -407,13 +420,22 @@ fn infer_daemon(
         }
     }
     let t = result.timings();
+    let engine = match result.engine() {
+        Some(s2m2_schemas::Engine::Classical) if result.is_fallback() => {
+            "the classical engine (fallback: the network would have missed the deadline)".to_owned()
+        }
+        Some(s2m2_schemas::Engine::Classical) => "the classical engine".to_owned(),
+        _ => format!(
+            "{} iteration(s), model C {} N {}",
+            opts.iterations,
+            result.header().model_channels,
+            result.header().model_blocks
+        ),
+    };
     eprintln!(
-        "{}x{}, {} iteration(s), model C {} N {} on {}",
+        "{}x{}, {engine} on {}",
         result.width(),
         result.height(),
-        opts.iterations,
-        result.header().model_channels,
-        result.header().model_blocks,
         match result.header().device() {
             "" => result
                 .header()
