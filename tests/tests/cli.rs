@@ -290,6 +290,8 @@ fn infer_errors() {
     let out = s2m2([
         "infer",
         "--local",
+        "--engine",
+        "s2m2",
         "--left",
         path_str(&left),
         "--right",
@@ -297,9 +299,118 @@ fn infer_errors() {
         "--out-disparity",
         path_str(&disp),
     ]);
-    assert_fails_with(&out, &["--local needs --model"]);
+    assert_fails_with(&out, &["--engine s2m2 with --local needs --model"]);
+
+    // The classical engine: a range wider than the frame, a bad penalty.
+    let classical = |extra: &[&str]| {
+        let mut args = vec![
+            "infer",
+            "--local",
+            "--left",
+            path_str(&left),
+            "--right",
+            path_str(&right),
+            "--out-disparity",
+            path_str(&disp),
+        ];
+        args.extend_from_slice(extra);
+        s2m2(args)
+    };
+    let out = classical(&["--max-disparity", "64"]);
+    assert_fails_with(&out, &["disparity range 0..64", "40 pixels wide"]);
+    let out = classical(&["--p1", "20", "--p2", "10"]);
+    assert_fails_with(&out, &["p2", "p1 < p2"]);
+    let out = classical(&["--engine", "sgm", "--bands", "2"]);
+    assert_fails_with(&out, &["--bands"]);
 
     assert!(!disp.exists(), "no output on failure");
+}
+
+/// The README's first command: the classical engine on the Middlebury pair,
+/// without a checkpoint, scored against the ground truth.
+#[test]
+fn infer_without_a_model_gives_real_depth_with_the_classical_engine() {
+    let (Some(left), Some(right), Some(gt)) = (
+        data_file("motorcycle_left.png"),
+        data_file("motorcycle_right.png"),
+        data_file("motorcycle_disp0GT.pfm"),
+    ) else {
+        return;
+    };
+    let dir = scratch("infer-classical");
+    let (disp, conf, occ, color) = (
+        dir.join("disp.pfm"),
+        dir.join("conf.pfm"),
+        dir.join("occ.pfm"),
+        dir.join("color.png"),
+    );
+    let out = s2m2([
+        "infer",
+        "--local",
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--max-disparity",
+        "80",
+        "--out-disparity",
+        path_str(&disp),
+        "--out-confidence",
+        path_str(&conf),
+        "--out-occlusion",
+        path_str(&occ),
+        "--color",
+        path_str(&color),
+    ]);
+    assert_ok(&out);
+    let said = stderr(&out);
+    assert!(said.contains("classical engine"), "stderr: {said}");
+    let report = eval_json(&disp, &gt);
+    let bad2 = report["bad_2"].as_f64().expect("bad_2");
+    // BENCHMARKS.md measures about 8 %; a broken engine gives > 60 %.
+    assert!(bad2 < 20.0, "bad-2 {bad2} %");
+    assert_eq!(report["missing_pixels"].as_u64(), Some(0), "dense output");
+    // Confidence ranks the pixels: the confident half is far better.
+    let d = image_io::read_pfm(&disp).expect("disparity");
+    let c = image_io::read_pfm(&conf).expect("confidence");
+    let g = image_io::read_pfm(&gt).expect("ground truth");
+    let mut scored: Vec<(f32, bool)> = (0..g.data.len())
+        .filter(|&i| g.data[i].is_finite() && g.data[i] > 0.0)
+        .map(|i| (c.data[i], (d.data[i] - g.data[i]).abs() > 2.0))
+        .collect();
+    assert!(scored.iter().all(|(c, _)| (0.0..=1.0).contains(c)));
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let half = &scored[..scored.len() / 2];
+    let bad_half = 100.0 * half.iter().filter(|s| s.1).count() as f64 / half.len() as f64;
+    assert!(bad_half < bad2 / 2.0, "bad-2 of the confident half {bad_half} % vs {bad2} %");
+    // Without filling, the occluded and unreliable pixels are holes.
+    let holes = dir.join("holes.pfm");
+    let out = s2m2([
+        "infer",
+        "--local",
+        "--engine",
+        "sgm",
+        "--no-fill",
+        "--max-disparity",
+        "80",
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--out-disparity",
+        path_str(&holes),
+    ]);
+    assert_ok(&out);
+    let h = image_io::read_pfm(&holes).expect("holes");
+    let nan = h.data.iter().filter(|v| v.is_nan()).count();
+    assert!(nan > h.data.len() / 100, "{nan} holes");
+    let same = h
+        .data
+        .iter()
+        .zip(&d.data)
+        .filter(|(a, _)| a.is_finite())
+        .all(|(a, b)| a == b);
+    assert!(same, "valid pixels are the same with and without filling");
 }
 
 fn eval_json(disp: &Path, gt: &Path) -> serde_json::Value {
