@@ -1793,3 +1793,44 @@ fn lookup_client(
     });
     entry
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_preview_range_is_the_range_scaled_outwards_inside_the_preview() {
+        let r = |min, max| DisparityRange { min, max };
+        // 0..192 at 741 pixels, by 4: 0..48 of 186.
+        assert_eq!(preview_range(r(0, 192), 4, 186), Some(r(0, 48)));
+        // Rounded outwards.
+        assert_eq!(preview_range(r(-7, 9), 4, 100), Some(r(-2, 3)));
+        assert_eq!(preview_range(r(5, 6), 2, 100), Some(r(2, 3)));
+        // Kept inside the preview: max ≤ width, min > −width.
+        assert_eq!(preview_range(r(-60, 8), 4, 2), Some(r(-1, 2)));
+        assert_eq!(preview_range(r(0, 8), 4, 2), Some(r(0, 2)));
+        // Nothing left: the range lies beyond the preview's width.
+        assert_eq!(preview_range(r(7, 8), 4, 1), None);
+    }
+
+    #[test]
+    fn classical_plans_reserve_the_larger_pass() {
+        let params = sgm_params(r(0, 64));
+        let plan = sgm::plan(256, 128, &params, None).unwrap();
+        let small_params = sgm_params(r(0, 16));
+        let small = sgm::plan(64, 32, &small_params, None).unwrap();
+        let job = JobPlan::Classical(ClassicalPlan {
+            params,
+            plan,
+            preview: Some((4, small_params, small)),
+            fallback: false,
+        });
+        assert_eq!(job.peak_bytes(), plan.peak_bytes.max(small.peak_bytes));
+        assert_eq!(job.unit_count(), plan.units() + small.units());
+
+        fn r(min: i32, max: i32) -> DisparityRange {
+            DisparityRange { min, max }
+        }
+    }
+}
