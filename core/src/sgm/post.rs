@@ -142,6 +142,7 @@ fn remove_speckles(sel: &mut Selected, w: usize, h: usize, size: usize, range: f
 /// The nearest valid value along each direction comes from sweeps that keep
 /// one row of state, so the cost is eight passes whatever the holes' size;
 /// candidates are kept to 1/8 pixel (`u16`, 0 = none).
+#[allow(clippy::needless_range_loop)] // several arrays indexed by column
 fn fill(sel: &Selected, w: usize, h: usize, floor: f32, out: &mut [f32]) {
     let valid = |i: usize| sel.class[i] == class::VALID;
     let enc = |i: usize| -> u16 { (((sel.disp[i] - floor + 1.0) * 8.0).round()).clamp(1.0, 65535.0) as u16 };

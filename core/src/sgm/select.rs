@@ -131,6 +131,7 @@ multiversion! {
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_arguments, clippy::needless_range_loop)]
 fn select_row_body(
     row: &mut Row,
     cost: &[u8],

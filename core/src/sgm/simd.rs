@@ -44,11 +44,10 @@ impl Level {
     /// Whether this CPU can run the level's kernels.
     #[cfg(test)]
     pub fn available(self) -> bool {
-        match (self, Self::best()) {
-            (Level::Generic, _) | (_, Level::Avx512) => true,
-            (Level::Avx2, Level::Avx2) => true,
-            _ => false,
-        }
+        matches!(
+            (self, Self::best()),
+            (Level::Generic, _) | (_, Level::Avx512) | (Level::Avx2, Level::Avx2)
+        )
     }
 }
 
