@@ -382,7 +382,10 @@ fn infer_without_a_model_gives_real_depth_with_the_classical_engine() {
     scored.sort_by(|a, b| b.0.total_cmp(&a.0));
     let half = &scored[..scored.len() / 2];
     let bad_half = 100.0 * half.iter().filter(|s| s.1).count() as f64 / half.len() as f64;
-    assert!(bad_half < bad2 / 2.0, "bad-2 of the confident half {bad_half} % vs {bad2} %");
+    assert!(
+        bad_half < bad2 / 2.0,
+        "bad-2 of the confident half {bad_half} % vs {bad2} %"
+    );
     // Without filling, the occluded and unreliable pixels are holes.
     let holes = dir.join("holes.pfm");
     let out = s2m2([

@@ -20,7 +20,12 @@ pub struct SgmArgs {
     #[arg(long, value_name = "D", allow_negative_numbers = true)]
     pub max_disparity: Option<i32>,
     /// Smallest disparity searched (classical engine).
-    #[arg(long, value_name = "D", default_value_t = 0, allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_name = "D",
+        default_value_t = 0,
+        allow_negative_numbers = true
+    )]
     pub min_disparity: i32,
     /// Penalty of a one-pixel disparity step (classical engine, census units).
     #[arg(long, value_name = "P", default_value_t = SgmParams::default().p1)]

@@ -10,7 +10,7 @@ use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
 use s2m2_core::plan::{PlanRequest, fmt_bytes};
 use s2m2_core::sgm::{self, SgmParams};
-use s2m2_core::{DepthMaps, InferOptions, OutputPlanes};
+use s2m2_core::{DepthMaps, InferOptions};
 
 use s2m2_client::{Answer, SubmitOptions, WaitError};
 use s2m2_schemas::{PixelFormat, Stage};
@@ -259,7 +259,9 @@ fn infer_classical(
     right: &RgbImage,
 ) -> anyhow::Result<DepthMaps> {
     if args.bands.is_some() {
-        bail!("--bands applies to the network; the classical engine cuts strips by --memory-budget");
+        bail!(
+            "--bands applies to the network; the classical engine cuts strips by --memory-budget"
+        );
     }
     let params = args.sgm.params();
     let started = Instant::now();
@@ -279,8 +281,10 @@ fn infer_classical(
     );
     if let Some(path) = &args.preview {
         let (small_left, small_right) = (
-            downscale(left.into(), args.preview_scale).context("cannot downscale the left image")?,
-            downscale(right.into(), args.preview_scale).context("cannot downscale the right image")?,
+            downscale(left.into(), args.preview_scale)
+                .context("cannot downscale the left image")?,
+            downscale(right.into(), args.preview_scale)
+                .context("cannot downscale the right image")?,
         );
         let small = SgmParams {
             min_disparity: params.min_disparity / args.preview_scale as i32,
@@ -300,35 +304,20 @@ fn infer_classical(
             ms(started.elapsed())
         );
     }
-    let n = left.width * left.height;
-    let (mut disparity, mut confidence, mut occlusion) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-    let stage_times = sgm::match_into(
-        left.into(),
-        right.into(),
-        &params,
-        &plan,
-        OutputPlanes {
-            disparity: Some(&mut disparity),
-            confidence: Some(&mut confidence),
-            occlusion: Some(&mut occlusion),
-        },
-        None,
-    )
-    .context("the classical engine failed")?;
+    let maps = sgm::match_planned(left.into(), right.into(), &params, &plan)
+        .context("the classical engine failed")?;
     let total = started.elapsed();
-    eprintln!("{}x{} on the CPU ({} thread(s))", left.width, left.height, rayon::current_num_threads());
-    for (stage, time) in &stage_times {
+    eprintln!(
+        "{}x{} on the CPU ({} thread(s))",
+        left.width,
+        left.height,
+        rayon::current_num_threads()
+    );
+    for (stage, time) in &maps.stage_times {
         eprintln!("  {stage:<18} {:>9.1} ms", ms(*time));
     }
     eprintln!("  {:<18} {:>9.1} ms", "total", ms(total));
-    Ok(DepthMaps {
-        width: left.width,
-        height: left.height,
-        disparity,
-        confidence,
-        occlusion,
-        stage_times,
-    })
+    Ok(maps)
 }
 
 /// Writes a preview's disparity (in its own pixels) like the main output.

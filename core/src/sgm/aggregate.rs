@@ -12,8 +12,8 @@
 use rayon::prelude::*;
 
 use super::census::Census;
-use super::simd::{Level, multiversion};
 use super::select::{self, Selected};
+use super::simd::{Level, multiversion};
 use super::{MIN_STRIP_ROWS, SgmError, SgmParams, SgmPlan, default_max_disparity, unit_done};
 use crate::network::band::UnitGate;
 
@@ -43,13 +43,12 @@ const FRAME_BYTES: u64 = 8 + 8 + 1 + 4 + 4 + 1;
 /// labels, fill candidates).
 const POST_BYTES: u64 = 4 + 4 + 16;
 
-fn check(
-    width: usize,
-    height: usize,
-    params: &SgmParams,
-) -> Result<(i32, usize), SgmError> {
+fn check(width: usize, height: usize, params: &SgmParams) -> Result<(i32, usize), SgmError> {
     if width == 0 || height == 0 {
-        return Err(SgmError::View(crate::input::ViewError::Empty { width, height }));
+        return Err(SgmError::View(crate::input::ViewError::Empty {
+            width,
+            height,
+        }));
     }
     let min = params.min_disparity;
     let width_i32 = i32::try_from(width).unwrap_or(i32::MAX);
@@ -204,13 +203,21 @@ fn step4(
         u16::from(c).wrapping_add(best.wrapping_sub(prev_min[k]))
     };
     let [o0, o1, o2, o3] = out;
-    let (o0, o1, o2, o3) = (&mut o0[1..=d], &mut o1[1..=d], &mut o2[1..=d], &mut o3[1..=d]);
+    let (o0, o1, o2, o3) = (
+        &mut o0[1..=d],
+        &mut o1[1..=d],
+        &mut o2[1..=d],
+        &mut o3[1..=d],
+    );
     let sum = &mut sum[..d];
     let full = d / LANES * LANES;
     for i in (0..full).step_by(LANES) {
         let c = &cost[i..i + LANES];
         let mut acc = [0u16; LANES];
-        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3].into_iter().enumerate() {
+        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3]
+            .into_iter()
+            .enumerate()
+        {
             let pv = &prev[k][i..i + LANES + 2];
             let o = &mut o[i..i + LANES];
             for l in 0..LANES {
@@ -223,7 +230,10 @@ fn step4(
     }
     for i in full..d {
         let mut acc = 0u16;
-        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3].into_iter().enumerate() {
+        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3]
+            .into_iter()
+            .enumerate()
+        {
             let v = one(k, cost[i], prev[k][i + 1], prev[k][i], prev[k][i + 2]);
             o[i] = v;
             acc = acc.wrapping_add(v);
@@ -288,7 +298,14 @@ fn costs(
 ) {
     out.par_chunks_mut(w * d).enumerate().for_each(|(r, row)| {
         let y = y0 + r;
-        cost_row(level, &lc[y * w..(y + 1) * w], &rc[y * w..(y + 1) * w], d, min, row);
+        cost_row(
+            level,
+            &lc[y * w..(y + 1) * w],
+            &rc[y * w..(y + 1) * w],
+            d,
+            min,
+            row,
+        );
     });
 }
 
@@ -328,7 +345,13 @@ multiversion! {
 }
 
 #[inline(always)]
-fn paths_down_body(f: &Frame<'_>, y0: usize, cost: &[u8], rows: &mut [PathRows; 3], sum: &mut [u16]) {
+fn paths_down_body(
+    f: &Frame<'_>,
+    y0: usize,
+    cost: &[u8],
+    rows: &mut [PathRows; 3],
+    sum: &mut [u16],
+) {
     paths_body::<false>(f, y0, cost, rows, Some(sum));
 }
 
@@ -382,7 +405,11 @@ fn paths_body<const UP: bool>(
         let r = if UP { n - 1 - r } else { r };
         let y = y0 + r;
         // The row the vertical and diagonal paths come from, if inside.
-        let from = if UP { (y + 1 < h).then_some(y + 1) } else { y.checked_sub(1) };
+        let from = if UP {
+            (y + 1 < h).then_some(y + 1)
+        } else {
+            y.checked_sub(1)
+        };
         let [vert, diag, anti] = rows;
         let mut hmin = 0u16;
         for step in 0..w {
@@ -390,8 +417,16 @@ fn paths_body<const UP: bool>(
             let i = y * w + x;
             // Columns "behind" (where the horizontal path comes from) and
             // "ahead" along the row.
-            let behind = if UP { (x + 1 < w).then_some(x + 1) } else { x.checked_sub(1) };
-            let ahead = if UP { x.checked_sub(1) } else { (x + 1 < w).then_some(x + 1) };
+            let behind = if UP {
+                (x + 1 < w).then_some(x + 1)
+            } else {
+                x.checked_sub(1)
+            };
+            let ahead = if UP {
+                x.checked_sub(1)
+            } else {
+                (x + 1 < w).then_some(x + 1)
+            };
             let c = &cost[(r * w + x) * d..][..d];
             let s = match sum.as_deref_mut() {
                 Some(v) => &mut v[(r * w + x) * d..][..d],
@@ -436,7 +471,11 @@ fn paths_body<const UP: bool>(
 }
 
 fn path_rows(w: usize, d: usize) -> [PathRows; 3] {
-    [PathRows::new(w, d), PathRows::new(w, d), PathRows::new(w, d)]
+    [
+        PathRows::new(w, d),
+        PathRows::new(w, d),
+        PathRows::new(w, d),
+    ]
 }
 
 /// Aggregates every strip of `plan` and selects each row's disparities.

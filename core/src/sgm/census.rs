@@ -16,13 +16,15 @@ pub(super) type Census = Vec<u64>;
 pub(super) fn luminance(view: ImageView<'_>) -> Vec<u8> {
     let (w, h) = (view.width, view.height);
     let mut out = vec![0u8; w * h];
-    out.par_chunks_mut(w.max(1)).enumerate().for_each(|(y, row)| {
-        for (x, v) in row.iter_mut().enumerate() {
-            let [r, g, b] = view.pixel(x, y);
-            let l = (77 * u32::from(r) + 150 * u32::from(g) + 29 * u32::from(b) + 128) >> 8;
-            *v = l.min(255) as u8;
-        }
-    });
+    out.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, v) in row.iter_mut().enumerate() {
+                let [r, g, b] = view.pixel(x, y);
+                let l = (77 * u32::from(r) + 150 * u32::from(g) + 29 * u32::from(b) + 128) >> 8;
+                *v = l.min(255) as u8;
+            }
+        });
     out
 }
 

@@ -207,8 +207,12 @@ pub fn match_into(
     }
     let (width, height) = (left.width, left.height);
     let checked = aggregate::plan(width, height, params, None)?;
-    if (plan.width, plan.height, plan.min_disparity, plan.disparities)
-        != (width, height, checked.min_disparity, checked.disparities)
+    if (
+        plan.width,
+        plan.height,
+        plan.min_disparity,
+        plan.disparities,
+    ) != (width, height, checked.min_disparity, checked.disparities)
     {
         return Err(SgmError::Param {
             name: "plan",
@@ -245,21 +249,30 @@ pub fn match_into(
     Ok(times)
 }
 
-/// [`plan`] without a budget and [`match_into`] into new planes.
+/// [`plan`] without a budget and [`match_planned`].
 pub fn match_pair(
     left: ImageView<'_>,
     right: ImageView<'_>,
     params: &SgmParams,
 ) -> Result<DepthMaps, SgmError> {
     let plan = plan(left.width, left.height, params, None)?;
+    match_planned(left, right, params, &plan)
+}
+
+/// [`match_into`] into new planes, without a gate.
+pub fn match_planned(
+    left: ImageView<'_>,
+    right: ImageView<'_>,
+    params: &SgmParams,
+    plan: &SgmPlan,
+) -> Result<DepthMaps, SgmError> {
     let n = left.width * left.height;
-    let (mut disparity, mut confidence, mut occlusion) =
-        (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+    let (mut disparity, mut confidence, mut occlusion) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
     let stage_times = match_into(
         left,
         right,
         params,
-        &plan,
+        plan,
         OutputPlanes {
             disparity: Some(&mut disparity),
             confidence: Some(&mut confidence),

@@ -25,11 +25,7 @@ pub(super) fn finish(
             .zip(&sel.margin)
             .zip(&sel.class)
             .for_each(|((c, &m), &k)| {
-                *c = if k == class::VALID {
-                    m
-                } else {
-                    0.0
-                };
+                *c = if k == class::VALID { m } else { 0.0 };
             });
     }
     if let Some(occ) = planes.occlusion {
@@ -145,7 +141,9 @@ fn remove_speckles(sel: &mut Selected, w: usize, h: usize, size: usize, range: f
 #[allow(clippy::needless_range_loop)] // several arrays indexed by column
 fn fill(sel: &Selected, w: usize, h: usize, floor: f32, out: &mut [f32]) {
     let valid = |i: usize| sel.class[i] == class::VALID;
-    let enc = |i: usize| -> u16 { (((sel.disp[i] - floor + 1.0) * 8.0).round()).clamp(1.0, 65535.0) as u16 };
+    let enc = |i: usize| -> u16 {
+        (((sel.disp[i] - floor + 1.0) * 8.0).round()).clamp(1.0, 65535.0) as u16
+    };
     let mut cand = vec![[0u16; 8]; w * h];
     // Along the row, both ways.
     cand.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -168,7 +166,11 @@ fn fill(sel: &Selected, w: usize, h: usize, floor: f32, out: &mut [f32]) {
     for (slot, rows) in [(2usize, false), (5, true)] {
         let mut state = [vec![0u16; w], vec![0u16; w], vec![0u16; w]];
         let mut next = state.clone();
-        let order: Vec<usize> = if rows { (0..h).rev().collect() } else { (0..h).collect() };
+        let order: Vec<usize> = if rows {
+            (0..h).rev().collect()
+        } else {
+            (0..h).collect()
+        };
         let mut prev_row: Option<usize> = None;
         for &y in &order {
             if let Some(py) = prev_row {

@@ -187,7 +187,11 @@ fn select_row_body(
         margin[x] = confidence(bs, second, cost[x * d + bi]);
         // Unique: every cost away from the winner beats it by the margin.
         let unique = u32::from(second) * (100 - checks.uniqueness) >= u32::from(bs) * 100;
-        class[x] = if unique { class::VALID } else { class::MISMATCH };
+        class[x] = if unique {
+            class::VALID
+        } else {
+            class::MISMATCH
+        };
     }
     // Left-right check of the unique winners.
     for x in 0..w {

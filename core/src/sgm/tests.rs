@@ -60,7 +60,13 @@ fn layered_pair() -> (Vec<f32>, RgbImage, RgbImage) {
         }
     });
     let truth = (0..W * H)
-        .map(|i| if in_fg(i % W, i / W) { FG as f32 } else { BG as f32 })
+        .map(|i| {
+            if in_fg(i % W, i / W) {
+                FG as f32
+            } else {
+                BG as f32
+            }
+        })
         .collect();
     (truth, left, right)
 }
@@ -99,7 +105,10 @@ fn recovers_integer_disparities_of_visible_pixels() {
         }
     }
     let share = exact as f64 / total as f64;
-    assert!(share >= 0.99, "{exact} of {total} visible pixels exact ({share:.4})");
+    assert!(
+        share >= 0.99,
+        "{exact} of {total} visible pixels exact ({share:.4})"
+    );
 }
 
 #[test]
@@ -153,7 +162,10 @@ fn fill_takes_the_background_and_no_fill_leaves_holes() {
         }
     }
     assert!(nan as f64 >= 0.8 * band as f64, "{nan} of {band} holes");
-    assert!(background as f64 >= 0.9 * band as f64, "{background} of {band} from the background");
+    assert!(
+        background as f64 >= 0.9 * band as f64,
+        "{background} of {band} from the background"
+    );
     assert!(filled.disparity.iter().all(|d| d.is_finite()));
     // Holes have no confidence; valid pixels keep theirs.
     for (d, c) in open.disparity.iter().zip(&open.confidence) {
@@ -196,8 +208,14 @@ fn left_right_check_rejects_a_region_without_a_match() {
     // pixels of i.i.d. noise are the brightest or darkest of their window,
     // whose all-ones or all-zeros census matches such a pixel anywhere: a
     // chance match that looks real (about 1 in 20 here).
-    assert!(rejected as f64 >= 0.6 * n as f64, "{rejected} of {n} rejected");
-    assert!(confident as f64 <= 0.1 * n as f64, "{confident} of {n} confident");
+    assert!(
+        rejected as f64 >= 0.6 * n as f64,
+        "{rejected} of {n} rejected"
+    );
+    assert!(
+        confident as f64 <= 0.1 * n as f64,
+        "{confident} of {n} confident"
+    );
 }
 
 #[test]
@@ -334,12 +352,26 @@ fn bad_input_is_an_error_not_a_panic() {
         ..OutputPlanes::default()
     };
     assert!(matches!(
-        match_into((&left).into(), (&right).into(), &params(), &whole, planes, None),
+        match_into(
+            (&left).into(),
+            (&right).into(),
+            &params(),
+            &whole,
+            planes,
+            None
+        ),
         Err(SgmError::OutputSize { .. })
     ));
     let other = plan(W, H / 2, &params(), None).unwrap();
     assert!(matches!(
-        match_into((&left).into(), (&right).into(), &params(), &other, OutputPlanes::default(), None),
+        match_into(
+            (&left).into(),
+            (&right).into(),
+            &params(),
+            &other,
+            OutputPlanes::default(),
+            None
+        ),
         Err(SgmError::Param { name: "plan", .. })
     ));
 }
@@ -368,10 +400,25 @@ fn a_gate_error_stops_the_pass_and_units_are_counted() {
     };
     let all = Count(AtomicUsize::new(0), usize::MAX);
     let planes = OutputPlanes::default();
-    match_into((&left).into(), (&right).into(), &p, &cut, planes, Some(&all)).unwrap();
+    match_into(
+        (&left).into(),
+        (&right).into(),
+        &p,
+        &cut,
+        planes,
+        Some(&all),
+    )
+    .unwrap();
     assert_eq!(all.0.load(Ordering::SeqCst), cut.units());
     let stop = Count(AtomicUsize::new(0), 3);
-    let r = match_into((&left).into(), (&right).into(), &p, &cut, OutputPlanes::default(), Some(&stop));
+    let r = match_into(
+        (&left).into(),
+        (&right).into(),
+        &p,
+        &cut,
+        OutputPlanes::default(),
+        Some(&stop),
+    );
     assert!(matches!(r, Err(SgmError::Stopped(_))), "{r:?}");
     assert_eq!(stop.0.load(Ordering::SeqCst), 3);
 }
@@ -400,4 +447,3 @@ fn every_instruction_set_gives_the_same_bits() {
         assert_eq!(maps, reference, "{level:?}");
     }
 }
-
