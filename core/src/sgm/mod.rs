@@ -172,9 +172,10 @@ impl SgmPlan {
 /// The shortest strip the planner makes.
 pub const MIN_STRIP_ROWS: usize = 8;
 
-/// Checks the frame and parameters and cuts the frame into strips that fit
-/// `memory_budget` (`None`: one strip). `threads` is the worker count (each
-/// has its own row buffers).
+/// Checks the frame and parameters and cuts the frame into the fewest strips
+/// whose predicted peak fits `memory_budget` (`None`: about 1 GiB, or the
+/// frame's minimum if that is larger). A budget below the minimum is
+/// [`SgmError::BudgetTooSmall`], naming it.
 pub fn plan(
     width: usize,
     height: usize,
