@@ -161,11 +161,12 @@ impl SgmPlan {
         self.strips + (self.strips - 1) + 2
     }
 
-    /// Cost relative to a one-strip pass (the first pass recomputes the
-    /// three paths from above on all strips but the last).
+    /// Cost relative to a one-strip pass: the first pass runs one worker's
+    /// four paths (those from below and the one from the right, whose sums
+    /// it discards) on all strips but the first.
     pub fn work_ratio(&self) -> f64 {
         let extra = self.strips.saturating_sub(1) as f64 / self.strips as f64;
-        1.0 + 3.0 / 8.0 * extra
+        1.0 + 4.0 / 8.0 * extra
     }
 }
 

@@ -22,7 +22,7 @@ pub(super) fn finish(
     let floor = plan.min_disparity as f32;
     if let Some(conf) = planes.confidence {
         conf.par_iter_mut()
-            .zip(&sel.margin)
+            .zip(&sel.confidence)
             .zip(&sel.class)
             .for_each(|((c, &m), &k)| {
                 *c = if k == class::VALID { m } else { 0.0 };

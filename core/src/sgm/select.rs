@@ -25,7 +25,7 @@ pub(super) mod class {
 /// every pixel.
 pub(super) struct Selected {
     pub disp: Vec<f32>,
-    pub margin: Vec<f32>,
+    pub confidence: Vec<f32>,
     pub class: Vec<u8>,
 }
 
@@ -33,7 +33,7 @@ impl Selected {
     pub fn new(w: usize, h: usize) -> Self {
         Self {
             disp: vec![0.0; w * h],
-            margin: vec![0.0; w * h],
+            confidence: vec![0.0; w * h],
             class: vec![class::MISMATCH; w * h],
         }
     }
@@ -56,7 +56,7 @@ pub(super) fn strip(
     let n = down.len() / (w * d);
     let range = y0 * w..(y0 + n) * w;
     let disp = &mut out.disp[range.clone()];
-    let margin = &mut out.margin[range.clone()];
+    let margin = &mut out.confidence[range.clone()];
     let class = &mut out.class[range];
     let checks = Checks {
         uniqueness: u32::from(params.uniqueness),
