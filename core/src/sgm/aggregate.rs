@@ -176,11 +176,15 @@ impl PathRows {
     }
 }
 
+/// Lanes of `d` handled at once: one 256-bit register of `u16`.
+const LANES: usize = 16;
+
 /// The four path steps at one pixel: for each path, `L(p, d) = C(p, d) +
 /// min(L(p−r, d), L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to
 /// its `out` (framed like `prev`); their sum is stored in `sum`. Returns each
 /// path's `min L(p)`. One pass over `d` for all four, in lanes of 16, so the
-/// cost and the sum are read and written once and the loop vectorises.
+/// cost and the sum are read and written once, and the accumulators (sum
+/// and each path's running minimum) stay in registers.
 #[inline(always)]
 fn step4(
     cost: &[u8],
@@ -191,58 +195,102 @@ fn step4(
     out: [&mut [u16]; 4],
     sum: &mut [u16],
 ) -> [u16; 4] {
-    const LANES: usize = 16;
     let d = cost.len();
     let jump = [0, 1, 2, 3].map(|k| prev_min[k].saturating_add(p2[k]));
-    // best ≥ prev_min, and best − prev_min ≤ P2: no overflow anywhere.
-    let one = |k: usize, c: u8, centre: u16, lower: u16, upper: u16| {
-        let best = centre
-            .min(lower.saturating_add(p1))
-            .min(upper.saturating_add(p1))
-            .min(jump[k]);
-        u16::from(c).wrapping_add(best.wrapping_sub(prev_min[k]))
-    };
     let [o0, o1, o2, o3] = out;
-    let (o0, o1, o2, o3) = (
-        &mut o0[1..=d],
-        &mut o1[1..=d],
-        &mut o2[1..=d],
-        &mut o3[1..=d],
-    );
-    let sum = &mut sum[..d];
     let full = d / LANES * LANES;
+    let mut mins = [[u16::MAX; LANES]; 4];
     for i in (0..full).step_by(LANES) {
-        let c = &cost[i..i + LANES];
-        let mut acc = [0u16; LANES];
-        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3]
-            .into_iter()
-            .enumerate()
-        {
-            let pv = &prev[k][i..i + LANES + 2];
-            let o = &mut o[i..i + LANES];
-            for l in 0..LANES {
-                let v = one(k, c[l], pv[l + 1], pv[l], pv[l + 2]);
-                o[l] = v;
-                acc[l] = acc[l].wrapping_add(v);
-            }
+        let cs = &cost[i..i + LANES];
+        let mut c = [0u16; LANES];
+        for l in 0..LANES {
+            c[l] = u16::from(cs[l]);
         }
-        sum[i..i + LANES].copy_from_slice(&acc);
+        let v0 = path_lanes(&c, &prev[0][i..], p1, jump[0], prev_min[0]);
+        let v1 = path_lanes(&c, &prev[1][i..], p1, jump[1], prev_min[1]);
+        let v2 = path_lanes(&c, &prev[2][i..], p1, jump[2], prev_min[2]);
+        let v3 = path_lanes(&c, &prev[3][i..], p1, jump[3], prev_min[3]);
+        o0[i + 1..i + 1 + LANES].copy_from_slice(&v0);
+        o1[i + 1..i + 1 + LANES].copy_from_slice(&v1);
+        o2[i + 1..i + 1 + LANES].copy_from_slice(&v2);
+        o3[i + 1..i + 1 + LANES].copy_from_slice(&v3);
+        sum[i..i + LANES].copy_from_slice(&add_lanes(add_lanes(v0, v1), add_lanes(v2, v3)));
+        mins = [
+            min_lanes(mins[0], v0),
+            min_lanes(mins[1], v1),
+            min_lanes(mins[2], v2),
+            min_lanes(mins[3], v3),
+        ];
     }
+    let mut result = mins.map(|m| m.into_iter().fold(u16::MAX, u16::min));
     for i in full..d {
+        let c = u16::from(cost[i]);
         let mut acc = 0u16;
         for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3]
             .into_iter()
             .enumerate()
         {
-            let v = one(k, cost[i], prev[k][i + 1], prev[k][i], prev[k][i + 2]);
-            o[i] = v;
+            let pv = &prev[k][i..i + 3];
+            let v = path_value(c, pv[1], pv[0], pv[2], p1, jump[k], prev_min[k]);
+            o[i + 1] = v;
             acc = acc.wrapping_add(v);
+            result[k] = result[k].min(v);
         }
         sum[i] = acc;
     }
-    // Separate reductions keep their accumulators in registers.
-    let min = |o: &[u16]| o.iter().copied().fold(u16::MAX, u16::min);
-    [min(o0), min(o1), min(o2), min(o3)]
+    result
+}
+
+/// One path's value at one disparity from the previous pixel's `d`, `d − 1`
+/// and `d + 1`; `best ≥ prev_min` and `best − prev_min ≤ P2`, so nothing
+/// overflows.
+#[inline(always)]
+fn path_value(
+    c: u16,
+    centre: u16,
+    lower: u16,
+    upper: u16,
+    p1: u16,
+    jump: u16,
+    prev_min: u16,
+) -> u16 {
+    let best = centre
+        .min(lower.saturating_add(p1))
+        .min(upper.saturating_add(p1))
+        .min(jump);
+    c.wrapping_add(best.wrapping_sub(prev_min))
+}
+
+/// [`path_value`] for [`LANES`] disparities from `prev`, which starts at the
+/// disparity below the first (the sentinel for the first chunk). Computed
+/// into a value, not in place, so nothing can alias and it stays in a
+/// register.
+#[inline(always)]
+fn path_lanes(c: &[u16; LANES], prev: &[u16], p1: u16, jump: u16, prev_min: u16) -> [u16; LANES] {
+    let prev = &prev[..LANES + 2];
+    let mut v = [0u16; LANES];
+    for l in 0..LANES {
+        v[l] = path_value(c[l], prev[l + 1], prev[l], prev[l + 2], p1, jump, prev_min);
+    }
+    v
+}
+
+#[inline(always)]
+fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
+    let mut r = [0u16; LANES];
+    for l in 0..LANES {
+        r[l] = a[l].wrapping_add(b[l]);
+    }
+    r
+}
+
+#[inline(always)]
+fn min_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
+    let mut r = [0u16; LANES];
+    for l in 0..LANES {
+        r[l] = a[l].min(b[l]);
+    }
+    r
 }
 
 /// The path start: `L = C` (an all-zero previous pixel gives exactly that).

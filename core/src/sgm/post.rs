@@ -73,12 +73,58 @@ fn median3(sel: &mut Selected, w: usize, h: usize) {
                     }
                 }
             }
-            let win = &mut window[..n];
-            win.sort_unstable_by(f32::total_cmp);
-            *o = win[n / 2];
+            *o = if n == 9 {
+                median9(&window)
+            } else {
+                let win = &mut window[..n];
+                win.sort_unstable_by(f32::total_cmp);
+                win[n / 2]
+            };
         }
     });
     sel.disp = out;
+}
+
+/// The median of nine values in `f32::total_cmp` order, by a 19-exchange
+/// network on order-preserving integer keys (branch-free, unlike a sort).
+pub(super) fn median9(v: &[f32; 9]) -> f32 {
+    // Flipping the magnitude bits of negatives makes the signed integer
+    // order the total order of the floats.
+    let key = |x: f32| {
+        let b = x.to_bits() as i32;
+        b ^ (((b >> 31) as u32) >> 1) as i32
+    };
+    let mut k = v.map(key);
+    let mut sort2 = |a: usize, b: usize| {
+        let (x, y) = (k[a], k[b]);
+        k[a] = x.min(y);
+        k[b] = x.max(y);
+    };
+    for (a, b) in [
+        (1, 2),
+        (4, 5),
+        (7, 8),
+        (0, 1),
+        (3, 4),
+        (6, 7),
+        (1, 2),
+        (4, 5),
+        (7, 8),
+        (0, 3),
+        (5, 8),
+        (4, 7),
+        (3, 6),
+        (1, 4),
+        (2, 5),
+        (4, 7),
+        (4, 2),
+        (6, 4),
+        (4, 2),
+    ] {
+        sort2(a, b);
+    }
+    let m = k[4];
+    f32::from_bits((m ^ (((m >> 31) as u32) >> 1) as i32) as u32)
 }
 
 /// Marks 4-connected regions of valid pixels (neighbours within `range`)
@@ -140,10 +186,18 @@ fn remove_speckles(sel: &mut Selected, w: usize, h: usize, size: usize, range: f
 /// candidates are kept to 1/8 pixel (`u16`, 0 = none).
 #[allow(clippy::needless_range_loop)] // several arrays indexed by column
 fn fill(sel: &Selected, w: usize, h: usize, floor: f32, out: &mut [f32]) {
-    let valid = |i: usize| sel.class[i] == class::VALID;
-    let enc = |i: usize| -> u16 {
-        (((sel.disp[i] - floor + 1.0) * 8.0).round()).clamp(1.0, 65535.0) as u16
-    };
+    // Each valid pixel's candidate code once (0 where it is not valid).
+    let mut code = vec![0u16; w * h];
+    code.par_iter_mut()
+        .zip(&sel.disp)
+        .zip(&sel.class)
+        .for_each(|((c, &v), &k)| {
+            if k == class::VALID {
+                *c = (((v - floor + 1.0) * 8.0).round()).clamp(1.0, 65535.0) as u16;
+            }
+        });
+    let valid = |i: usize| code[i] != 0;
+    let enc = |i: usize| code[i];
     let mut cand = vec![[0u16; 8]; w * h];
     // Along the row, both ways.
     cand.par_chunks_mut(w).enumerate().for_each(|(y, row)| {

@@ -126,6 +126,24 @@ impl Row {
     }
 }
 
+/// The first position of `value` in `v` (which holds it), sixteen at a
+/// time so the comparison vectorises.
+#[inline(always)]
+fn first_index_of(v: &[u16], value: u16) -> usize {
+    let mut chunks = v.chunks_exact(16);
+    let mut base = 0;
+    for c in &mut chunks {
+        if c.iter().fold(false, |any, &x| any | (x == value)) {
+            break;
+        }
+        base += 16;
+    }
+    v[base..]
+        .iter()
+        .position(|&x| x == value)
+        .map_or(0, |i| base + i)
+}
+
 multiversion! {
     fn select_row(row: &mut Row, cost: &[u8], down: &[u16], up: &[u16], checks: Checks, disp: &mut [f32], margin: &mut [f32], class: &mut [u8]) = select_row_body;
 }
@@ -149,16 +167,14 @@ fn select_row_body(
     for x in 0..w {
         let (a, b) = (&down[x * d..(x + 1) * d], &up[x * d..(x + 1) * d]);
         let s = &mut row.sum[..d];
+        let mut bs = u16::MAX;
         for ((v, &p), &q) in s.iter_mut().zip(a).zip(b) {
-            *v = p.wrapping_add(q);
+            let t = p.wrapping_add(q);
+            *v = t;
+            bs = bs.min(t);
         }
-        // The winner: the smallest (sum, d) key.
-        let key = s
-            .iter()
-            .zip(0u32..)
-            .map(|(&v, i)| (u32::from(v) << 16) | i)
-            .fold(u32::MAX, u32::min);
-        let (bi, bs) = ((key & 0xffff) as usize, (key >> 16) as u16);
+        // The winner: the smallest sum, the smallest d among equal sums.
+        let bi = first_index_of(s, bs);
         // The right view's best match for each of its columns: disparity
         // index i of column x is column x − min − i there.
         let first = x as i64 - i64::from(min);
@@ -180,8 +196,8 @@ fn select_row_body(
             }
         }
         // Second best away from the winner's neighbours.
-        s[bi.saturating_sub(1)..(bi + 2).min(d)].fill(u16::MAX);
-        let second = s.iter().copied().fold(u16::MAX, u16::min);
+        let smallest = |v: &[u16]| v.iter().copied().fold(u16::MAX, u16::min);
+        let second = smallest(&s[..bi.saturating_sub(1)]).min(smallest(&s[(bi + 2).min(d)..]));
         row.best[x] = bi as u16;
         disp[x] = min as f32 + sub;
         margin[x] = confidence(bs, second, cost[x * d + bi]);

@@ -447,3 +447,24 @@ fn every_instruction_set_gives_the_same_bits() {
         assert_eq!(maps, reference, "{level:?}");
     }
 }
+
+#[test]
+fn median_network_agrees_with_sorting() {
+    let special = [0.0f32, -0.0, 1.5, -1.5, 1e-30, -1e-30, 255.75, -3.0, 7.0];
+    for t in 0..20_000u64 {
+        let mut v = [0.0f32; 9];
+        for (i, x) in v.iter_mut().enumerate() {
+            let r = noise(i as i64, t as usize, 7);
+            // Few distinct values (ties) half the time, special ones often.
+            *x = match r % 4 {
+                0 => special[usize::from(r) % special.len()],
+                1 => f32::from(r % 3),
+                _ => (f32::from(r) - 128.0) / 4.0,
+            };
+        }
+        let mut sorted = v;
+        sorted.sort_unstable_by(f32::total_cmp);
+        let got = post::median9(&v);
+        assert_eq!(got.to_bits(), sorted[4].to_bits(), "{v:?}");
+    }
+}
