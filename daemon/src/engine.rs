@@ -13,6 +13,7 @@
 //! with a wake-up through the request event service.
 
 use std::fmt;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -210,6 +211,44 @@ pub struct Done {
 #[error("the engine worker has stopped")]
 pub struct EngineStopped;
 
+/// How the engine runs its jobs, beyond the model.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct EngineOptions {
+    /// Skip both engines and answer zero planes (for measuring the
+    /// shared-memory transport on its own, `s2m2 bench`).
+    pub transport_only: bool,
+    /// Testing aid (`s2m2d --test-hold-dir`): a job that has the engine
+    /// waits, before it computes anything, while the file
+    /// [`HOLD_FILE_NAME`] exists in this folder. Tests use it to keep the
+    /// engine busy for exactly as long as they need, instead of relying on
+    /// a frame taking long enough. A request cut while it waits (its client
+    /// gone) stops waiting and is answered as cut.
+    pub test_hold_dir: Option<PathBuf>,
+}
+
+/// The file in [`EngineOptions::test_hold_dir`] whose presence holds the engine.
+pub const HOLD_FILE_NAME: &str = "hold";
+
+/// How often a held job looks for the hold file and for a cut.
+const HOLD_POLL: Duration = Duration::from_millis(2);
+
+/// Waits while `dir`'s hold file exists; `Err` when `token` is cut meanwhile.
+fn wait_for_hold(dir: &Path, scheduler: &UnitScheduler, token: u64) -> Result<(), Cut> {
+    let file = dir.join(HOLD_FILE_NAME);
+    let mut said = false;
+    while file.exists() {
+        if let Some(cut) = scheduler.cut_of(token) {
+            return Err(cut);
+        }
+        if !said {
+            tracing::debug!(token, file = %file.display(), "test hold: waiting for the file to go");
+            said = true;
+        }
+        std::thread::sleep(HOLD_POLL);
+    }
+    Ok(())
+}
+
 /// The engine's dispatcher thread: it starts a thread per job, whose units
 /// the [`UnitScheduler`] interleaves, and relays their events to the IPC
 /// thread (waking it through the request event service).
@@ -233,12 +272,10 @@ impl EngineWorker {
     /// Starts the engine with `model` (`None`: no checkpoint, classical
     /// jobs only; a network job then fails). It wakes the IPC thread by
     /// notifying `wake_service` (the request event service) under
-    /// `ipc_config`. With `transport_only`, jobs skip both engines and
-    /// answer zero planes (for measuring the shared-memory transport on its
-    /// own).
+    /// `ipc_config`. `options` says how jobs run (see [`EngineOptions`]).
     pub fn start<B: Backend + Send + Sync + 'static>(
         model: Option<Model<B>>,
-        transport_only: bool,
+        options: EngineOptions,
         scheduler: Arc<UnitScheduler>,
         ipc_config: iceoryx2::config::Config,
         wake_service: ServiceName,
@@ -256,7 +293,7 @@ impl EngineWorker {
             .spawn(move || {
                 dispatcher(
                     model,
-                    transport_only,
+                    options,
                     sched,
                     ipc_config,
                     wake_service,
@@ -314,7 +351,7 @@ impl Drop for EngineWorker {
 #[allow(clippy::too_many_arguments)]
 fn dispatcher<B: Backend + Send + Sync + 'static>(
     model: Arc<Option<Model<B>>>,
-    transport_only: bool,
+    options: EngineOptions,
     scheduler: Arc<UnitScheduler>,
     ipc_config: iceoryx2::config::Config,
     wake_service: ServiceName,
@@ -333,6 +370,7 @@ fn dispatcher<B: Backend + Send + Sync + 'static>(
     };
     let _ = ready.send(Ok(()));
     let (_node, notifier) = notifier;
+    let options = Arc::new(options);
     let (relay_tx, relay_rx) = crossbeam::channel::unbounded::<EngineEvent>();
     let mut threads: Vec<JoinHandle<()>> = Vec::new();
     // Jobs started whose `Done` has not been relayed yet.
@@ -345,13 +383,14 @@ fn dispatcher<B: Backend + Send + Sync + 'static>(
             recv(jobs) -> job => match job {
                 Ok(job) => {
                     let (m, s, tx) = (Arc::clone(&model), Arc::clone(&scheduler), relay_tx.clone());
+                    let o = Arc::clone(&options);
                     let token = job.token;
                     let spawned = std::thread::Builder::new()
                         .name(format!("s2m2d-job-{token}"))
                         .spawn(move || {
                             // A panic must still hand the engine on and answer.
                             let run = std::panic::AssertUnwindSafe(|| {
-                                run_job(m.as_ref().as_ref(), &s, job, transport_only, &tx)
+                                run_job(m.as_ref().as_ref(), &s, job, &o, &tx)
                             });
                             if std::panic::catch_unwind(run).is_err() {
                                 s.release(token);
@@ -507,9 +546,10 @@ fn run_job<B: Backend>(
     model: Option<&Model<B>>,
     scheduler: &UnitScheduler,
     job: Job,
-    transport_only: bool,
+    options: &EngineOptions,
     events: &Sender<EngineEvent>,
 ) {
+    let transport_only = options.transport_only;
     let token = job.token;
     let started = Instant::now();
     let mut units: Vec<f64> = job
@@ -524,7 +564,11 @@ fn run_job<B: Backend>(
         token,
         clock: Mutex::new(GateClock::new()),
     };
-    let result = match scheduler.acquire(token) {
+    let held = |()| match &options.test_hold_dir {
+        Some(dir) => wait_for_hold(dir, scheduler, token),
+        None => Ok(()),
+    };
+    let result = match scheduler.acquire(token).and_then(held) {
         Err(cut) => Err(EngineFailure::Cut(cut)),
         Ok(()) => {
             let waited = started.elapsed();

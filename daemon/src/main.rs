@@ -18,7 +18,7 @@ use s2m2_core::backend::Backend as _;
 use s2m2_core::backend::gpu::quiet_gpu_logs;
 use s2m2_core::{AnyModel, BackendChoice, BackendRequest, CpuBackend, Model};
 use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
-use s2m2_daemon::engine::EngineWorker;
+use s2m2_daemon::engine::{EngineOptions, EngineWorker, HOLD_FILE_NAME};
 use s2m2_daemon::server::{Daemon, ModelInfo};
 use s2m2_daemon::units::UnitScheduler;
 use s2m2_schemas::{BackendKind, ModelStatus};
@@ -92,6 +92,12 @@ struct Args {
     /// running the network, to measure the transport alone (`s2m2 bench`).
     #[arg(long)]
     transport_only: bool,
+    /// Testing aid, not for production: while the file `hold` exists in
+    /// DIR, a request that has the engine waits before computing anything
+    /// (a request whose client leaves meanwhile stops waiting). Lets tests
+    /// keep the engine busy deterministically.
+    #[arg(long, value_name = "DIR")]
+    test_hold_dir: Option<PathBuf>,
 }
 
 fn parse_on_off(s: &str) -> Result<bool, String> {
@@ -170,6 +176,11 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
 
 fn run(args: Args) -> anyhow::Result<()> {
     let mut config = config_from(&args)?;
+    if let Some(dir) = &args.test_hold_dir
+        && !dir.is_dir()
+    {
+        anyhow::bail!("--test-hold-dir {}: not a directory", dir.display());
+    }
     tracing_subscriber::fmt()
         .with_env_filter(EnvFilter::try_new(quiet_gpu_logs(&config.log_filter))?)
         .with_writer(std::io::stderr)
@@ -231,18 +242,24 @@ fn run(args: Args) -> anyhow::Result<()> {
     if args.transport_only {
         eprintln!("s2m2d: TRANSPORT-ONLY mode: the network does not run, planes are zero");
     }
+    if let Some(dir) = &args.test_hold_dir {
+        eprintln!(
+            "s2m2d: TEST HOLD: requests wait before computing while {} exists",
+            dir.join(HOLD_FILE_NAME).display()
+        );
+    }
+    let options = EngineOptions {
+        transport_only: args.transport_only,
+        test_hold_dir: args.test_hold_dir.clone(),
+    };
     let (ipc, wake) = (daemon.ipc_config().clone(), daemon.wake_service());
     let units = Arc::new(UnitScheduler::new(config.preemption));
     let engine = match model {
-        Some(AnyModel::Cpu(m)) => {
-            EngineWorker::start(Some(m), args.transport_only, units, ipc, wake, done_tx)?
-        }
-        Some(AnyModel::Gpu(m)) => {
-            EngineWorker::start(Some(m), args.transport_only, units, ipc, wake, done_tx)?
-        }
+        Some(AnyModel::Cpu(m)) => EngineWorker::start(Some(m), options, units, ipc, wake, done_tx)?,
+        Some(AnyModel::Gpu(m)) => EngineWorker::start(Some(m), options, units, ipc, wake, done_tx)?,
         None => EngineWorker::start(
             None::<Model<CpuBackend>>,
-            args.transport_only,
+            options,
             units,
             ipc,
             wake,

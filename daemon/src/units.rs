@@ -235,6 +235,11 @@ impl UnitScheduler {
         self.turn.notify_all();
     }
 
+    /// Why `token` was cut, if it was (and is still registered).
+    pub fn cut_of(&self, token: u64) -> Option<Cut> {
+        entry(&self.lock(), token).and_then(|e| e.cut)
+    }
+
     /// Requests in progress, in arrival order.
     pub fn progress(&self) -> Vec<Progress> {
         let s = self.lock();
