@@ -12,36 +12,50 @@ pub fn workspace_root() -> PathBuf {
     here.parent().unwrap_or(here).to_path_buf()
 }
 
-/// The `s2m2` binary of the `s2m2-client` package, built once per test
-/// process (`cargo build -p s2m2-client --bin s2m2`, with the profile of the
-/// running test) and taken from the folder the test binary was built in:
-/// `<target>/<profile>/`, where `<target>` is `CARGO_TARGET_DIR` or the
-/// workspace's `target`.
+/// The `s2m2` binary of the `s2m2-client` package (see [`s2m2d_bin`]).
 ///
 /// # Panics
 /// When the build fails or the binary is not where cargo puts it.
 pub fn s2m2_bin() -> PathBuf {
-    static BIN: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    match BIN.get_or_init(|| build_bin("s2m2-client", "s2m2")) {
-        Ok(path) => path.clone(),
+    match built_bins() {
+        Ok(bins) => bins.s2m2.clone(),
         Err(e) => panic!("{e}"),
     }
 }
 
-/// The `s2m2d` binary of the `s2m2-daemon` package, built like [`s2m2_bin`].
+/// The `s2m2d` binary of the `s2m2-daemon` package.
+///
+/// Both binaries come from one `cargo build` per test process, with the
+/// profile of the running test, into the folder the test binary was built
+/// in (`<target>/<profile>/`, where `<target>` is `CARGO_TARGET_DIR` or the
+/// workspace's `target`). That build selects this package too, so that its
+/// features are resolved as for this package's tests and the libraries the
+/// test build compiled are reused (see `Cargo.toml`): only the two binaries
+/// themselves are compiled, once, and after that the build is a no-op.
 ///
 /// # Panics
-/// When the build fails.
+/// When the build fails or the binary is not where cargo puts it.
 pub fn s2m2d_bin() -> PathBuf {
-    static BIN: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    match BIN.get_or_init(|| build_bin("s2m2-daemon", "s2m2d")) {
-        Ok(path) => path.clone(),
+    match built_bins() {
+        Ok(bins) => bins.s2m2d.clone(),
         Err(e) => panic!("{e}"),
     }
 }
 
-/// Builds `bin` of `package` and returns its path.
-fn build_bin(package: &str, bin: &str) -> Result<PathBuf, String> {
+/// The binaries the process tests run.
+#[derive(Debug)]
+struct Bins {
+    s2m2: PathBuf,
+    s2m2d: PathBuf,
+}
+
+fn built_bins() -> &'static Result<Bins, String> {
+    static BINS: OnceLock<Result<Bins, String>> = OnceLock::new();
+    BINS.get_or_init(build_bins)
+}
+
+/// Builds `s2m2d` and `s2m2` in one cargo run and returns their paths.
+fn build_bins() -> Result<Bins, String> {
     let (profile, out_dir) = build_profile();
     // Same environment and configuration as the cargo running this test, so
     // the same target folder.
@@ -51,28 +65,35 @@ fn build_bin(package: &str, bin: &str) -> Result<PathBuf, String> {
             "build",
             "--quiet",
             "-p",
-            package,
-            "--bin",
-            bin,
+            env!("CARGO_PKG_NAME"),
+            "-p",
+            "s2m2-daemon",
+            "-p",
+            "s2m2-client",
+            "--bins",
             "--profile",
             &profile,
         ])
         .status()
-        .map_err(|e| format!("cannot run cargo to build {bin}: {e}"))?;
+        .map_err(|e| format!("cannot run cargo to build s2m2d and s2m2: {e}"))?;
     if !status.success() {
-        return Err(format!(
-            "cargo build -p {package} --bin {bin} failed: {status}"
-        ));
+        return Err(format!("cargo build of s2m2d and s2m2 failed: {status}"));
     }
-    let path = out_dir.join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
-    if path.is_file() {
-        Ok(path)
-    } else {
-        Err(format!(
-            "built {bin}, but {} does not exist",
-            path.display()
-        ))
-    }
+    let path = |bin: &str| {
+        let path = out_dir.join(format!("{bin}{}", std::env::consts::EXE_SUFFIX));
+        if path.is_file() {
+            Ok(path)
+        } else {
+            Err(format!(
+                "built {bin}, but {} does not exist",
+                path.display()
+            ))
+        }
+    };
+    Ok(Bins {
+        s2m2: path("s2m2")?,
+        s2m2d: path("s2m2d")?,
+    })
 }
 
 /// The cargo profile of the running test and the folder of its outputs.
