@@ -186,8 +186,32 @@ impl Daemon {
     /// # Panics
     /// When it does not exit in time.
     pub fn terminate(&mut self, timeout: Duration) -> ExitStatus {
+        self.send_signal(libc::SIGTERM);
+        self.wait_exit(timeout)
+    }
+
+    /// Sends `sig` to the running daemon.
+    ///
+    /// # Panics
+    /// When the daemon is not running.
+    pub fn send_signal(&self, sig: i32) {
+        let c = self.child.as_ref().expect("daemon running");
+        signal(c.id(), sig);
+    }
+
+    /// Whether the daemon process is still running (not exited).
+    pub fn running(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| matches!(c.try_wait(), Ok(None)))
+    }
+
+    /// Waits up to `timeout` for the daemon to exit and reaps it.
+    ///
+    /// # Panics
+    /// When it does not exit in time (it is then killed).
+    pub fn wait_exit(&mut self, timeout: Duration) -> ExitStatus {
         let mut c = self.child.take().expect("daemon running");
-        signal(c.id(), libc::SIGTERM);
         let started = Instant::now();
         loop {
             if let Ok(Some(status)) = c.try_wait() {
@@ -195,13 +219,70 @@ impl Daemon {
             }
             if started.elapsed() > timeout {
                 let _ = c.kill();
+                let _ = c.wait();
                 panic!(
-                    "s2m2d did not exit within {timeout:?} of SIGTERM:\n{}",
+                    "s2m2d did not exit within {timeout:?}:\n{}",
                     self.log_text()
                 );
             }
             std::thread::sleep(Duration::from_millis(20));
         }
+    }
+}
+
+/// A folder for `s2m2d --test-hold-dir` and its hold file: while the file
+/// exists, every request that gets the engine waits before computing. Drop
+/// releases the engine and removes the folder.
+#[derive(Debug)]
+pub struct EngineHold {
+    dir: PathBuf,
+}
+
+impl EngineHold {
+    /// A fresh folder for the daemon under `prefix`, with the engine
+    /// released (no hold file yet).
+    ///
+    /// # Panics
+    /// When the folder cannot be made.
+    pub fn new(prefix: &str) -> EngineHold {
+        let dir = std::env::temp_dir().join(format!("{prefix}hold"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("hold folder");
+        EngineHold { dir }
+    }
+
+    /// The daemon's arguments that make it obey this hold.
+    pub fn args(&self) -> [String; 2] {
+        [
+            "--test-hold-dir".to_owned(),
+            self.dir.to_string_lossy().into_owned(),
+        ]
+    }
+
+    /// From now on, a request that gets the engine waits before computing.
+    ///
+    /// # Panics
+    /// When the file cannot be written.
+    pub fn hold(&self) {
+        std::fs::write(self.dir.join("hold"), b"").expect("hold file");
+    }
+
+    /// Lets every waiting request (and every later one) compute.
+    ///
+    /// # Panics
+    /// When the file exists and cannot be removed.
+    pub fn release(&self) {
+        match std::fs::remove_file(self.dir.join("hold")) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => panic!("cannot remove the hold file: {e}"),
+        }
+    }
+}
+
+impl Drop for EngineHold {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
 
@@ -230,6 +311,35 @@ pub fn wait_until(timeout: Duration, mut cond: impl FnMut() -> bool) -> bool {
         std::thread::sleep(Duration::from_millis(20));
     }
     cond()
+}
+
+/// Polls the daemon's status under `prefix` until `cond` holds, for at most
+/// `timeout`, and returns the report that satisfied it.
+///
+/// # Panics
+/// When it does not hold in time (with the last report and `what`).
+pub fn wait_for_status(
+    prefix: &str,
+    timeout: Duration,
+    what: &str,
+    mut cond: impl FnMut(&StatusReport) -> bool,
+) -> StatusReport {
+    let started = Instant::now();
+    loop {
+        let report = status(prefix);
+        if cond(&report) {
+            return report;
+        }
+        assert!(
+            started.elapsed() < timeout,
+            "{what}: not so within {timeout:?}; last status: totals {:?}, engine busy {}, in \
+             progress {:?}",
+            report.totals,
+            report.engine_busy,
+            report.in_progress
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// A client of the daemon under `prefix`.

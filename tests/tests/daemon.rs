@@ -14,8 +14,8 @@ use s2m2_schemas::{
     StatusReport,
 };
 use s2m2_tests::daemon::{
-    Daemon, client, leftover_shm_files, status, textured, tiny_checkpoint, unique_prefix,
-    wait_until,
+    Daemon, EngineHold, client, leftover_shm_files, status, textured, tiny_checkpoint,
+    unique_prefix, wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
 
@@ -370,12 +370,22 @@ fn pair(w: u32, h: u32) -> (Vec<u8>, Vec<u8>) {
     )
 }
 
-/// Client `a` occupies the engine with a large frame; client `b` then sends
-/// two small ones into its one-deep lane.
+/// Starts a daemon under `prefix` that obeys a fresh [`EngineHold`], with
+/// `extra` arguments.
+fn held_daemon(prefix: &str, extra: &[&str]) -> (Daemon, EngineHold) {
+    let hold = EngineHold::new(prefix);
+    let hold_args = hold.args();
+    let mut args: Vec<&str> = hold_args.iter().map(String::as_str).collect();
+    args.extend_from_slice(extra);
+    (Daemon::start(prefix, &args), hold)
+}
+
+/// Client `a` occupies the engine (held); client `b` then sends two small
+/// frames into its one-deep lane; then the engine is released.
 fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
     let prefix = unique_prefix(&format!("overload_{policy}"));
     // Whole frames one at a time, so that b's frames wait in its lane.
-    let _daemon = Daemon::start(
+    let (_daemon, hold) = held_daemon(
         &prefix,
         &[
             "--lane-depth",
@@ -387,32 +397,23 @@ fn overload(policy: &str) -> (Vec<Result<Status, WaitError>>, StatusReport) {
         ],
     );
     let (a, b) = (client(&prefix), client(&prefix));
-    let results = overload_with(&prefix, &a, &b);
-    assert!(wait_until(Duration::from_secs(5), || status(&prefix)
-        .totals
-        .pending
-        == 0));
+    let results = overload_with(&prefix, &hold, &a, &b);
+    wait_for_status(&prefix, WAIT, "nothing pending", |s| s.totals.pending == 0);
     (results, status(&prefix))
 }
 
-/// Submits a 448x320 frame from `a` (about half a second of work for the tiny
-/// model here) and waits until the engine is busy with it.
-fn occupy_engine<'c>(prefix: &str, a: &'c Client) -> s2m2_client::Pending<'c> {
-    let (l, r) = pair(448, 320);
-    let busy = a
-        .submit_copy(
-            &l,
-            &r,
-            448,
-            320,
-            PixelFormat::Rgb8,
-            &SubmitOptions::default(),
-        )
-        .expect("submit");
-    assert!(
-        wait_until(Duration::from_secs(10), || status(prefix).engine_busy),
-        "engine never got busy"
-    );
+/// Holds the engine, submits a frame from `a` and waits until that request
+/// has the engine (it then waits for [`EngineHold::release`]).
+fn occupy_engine<'c>(prefix: &str, hold: &EngineHold, a: &'c Client) -> s2m2_client::Pending<'c> {
+    hold.hold();
+    let busy = submit_small(a, &SubmitOptions::default());
+    let id = busy.request_id();
+    wait_for_status(prefix, WAIT, "the first request holds the engine", |s| {
+        s.engine_busy
+            && s.in_progress
+                .iter()
+                .any(|p| p.request_id == id && p.running && p.units_done == 0)
+    });
     busy
 }
 
@@ -423,10 +424,24 @@ fn submit_small<'c>(c: &'c Client, options: &SubmitOptions) -> s2m2_client::Pend
         .expect("submit")
 }
 
-fn overload_with(prefix: &str, a: &Client, b: &Client) -> Vec<Result<Status, WaitError>> {
-    let busy = occupy_engine(prefix, a);
+fn overload_with(
+    prefix: &str,
+    hold: &EngineHold,
+    a: &Client,
+    b: &Client,
+) -> Vec<Result<Status, WaitError>> {
+    let busy = occupy_engine(prefix, hold, a);
     let first = submit_small(b, &SubmitOptions::default());
     let second = submit_small(b, &SubmitOptions::default());
+    // Both of b's frames met the full lane while a's request held the
+    // engine: one is settled by the policy, one waits, a's computes.
+    let s = wait_for_status(prefix, WAIT, "b's two frames received", |s| {
+        s.totals.received == 3
+    });
+    assert_eq!(s.totals.pending, 2, "{:?}", s.totals);
+    assert_eq!(s.totals.dropped + s.totals.rejected, 1, "{:?}", s.totals);
+    assert_eq!(s.in_progress.len(), 1, "{:?}", s.in_progress);
+    hold.release();
     let outcome = |p: s2m2_client::Pending<'_>| match p.wait(WAIT) {
         Ok(r) => Ok(r.header().status().expect("status")),
         Err(WaitError::Rejected { status, .. }) => Ok(status),
@@ -476,23 +491,21 @@ fn overload_reject_refuses_the_new_frame() {
     assert_eq!(s.totals.received, s.totals.accounted());
 }
 
-#[test]
-fn sigterm_answers_every_queued_request_and_exits_zero() {
-    let prefix = unique_prefix("sigterm");
-    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
+/// With one request computing (held) and two queued, `sig` makes the daemon
+/// answer the queued ones `shutting-down` while the first still computes,
+/// then finish that one and exit 0.
+fn a_stop_signal_answers_every_queued_request_and_exits_zero(name: &str, sig: i32) {
+    let prefix = unique_prefix(name);
+    let (mut daemon, hold) = held_daemon(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
     let (a, b) = (client(&prefix), client(&prefix));
-    let busy = occupy_engine(&prefix, &a);
+    let busy = occupy_engine(&prefix, &hold, &a);
     let queued: Vec<_> = (0..2)
         .map(|_| submit_small(&b, &SubmitOptions::default()))
         .collect();
-    std::thread::sleep(Duration::from_millis(200));
-    let exit = daemon.terminate(Duration::from_secs(60));
-    assert!(exit.success(), "exit {exit}:\n{}", daemon.log_text());
-    // The running request was finished, the queued ones answered.
-    assert_eq!(
-        busy.wait(WAIT).expect("finished").header().status(),
-        Ok(Status::Ok)
-    );
+    let s = wait_for_status(&prefix, WAIT, "both queued", |s| s.totals.received == 3);
+    assert_eq!(s.totals.pending, 3, "{:?}", s.totals);
+    daemon.send_signal(sig);
+    // The queued ones are answered while the running one is still held.
     for p in queued {
         match p.wait(WAIT) {
             Err(WaitError::Rejected { status, .. }) => assert_eq!(status, Status::ShuttingDown),
@@ -500,10 +513,32 @@ fn sigterm_answers_every_queued_request_and_exits_zero() {
         }
     }
     assert!(
-        daemon.log_text().contains("2 shutting down"),
-        "{}",
+        daemon.running(),
+        "the daemon exited before its running request finished:\n{}",
         daemon.log_text()
     );
+    hold.release();
+    assert_eq!(
+        busy.wait(WAIT).expect("finished").header().status(),
+        Ok(Status::Ok)
+    );
+    let exit = daemon.wait_exit(WAIT);
+    assert!(exit.success(), "exit {exit}:\n{}", daemon.log_text());
+    let log = daemon.log_text();
+    assert!(
+        log.contains("stopped after 3 requests (1 answered") && log.contains("2 shutting down"),
+        "{log}"
+    );
+}
+
+#[test]
+fn sigterm_answers_every_queued_request_and_exits_zero() {
+    a_stop_signal_answers_every_queued_request_and_exits_zero("sigterm", libc::SIGTERM);
+}
+
+#[test]
+fn sigint_answers_every_queued_request_and_exits_zero() {
+    a_stop_signal_answers_every_queued_request_and_exits_zero("sigint", libc::SIGINT);
 }
 
 /// Lines a child prints, collected by a thread.
@@ -522,7 +557,10 @@ fn collect_lines(child: &mut std::process::Child) -> Arc<Mutex<Vec<String>>> {
 #[test]
 fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_files() {
     let prefix = unique_prefix("killclient");
-    let mut daemon = Daemon::start(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
+    let (mut daemon, hold) = held_daemon(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
+    // The peer's first request holds the engine, its second waits in its
+    // lane: both are in flight when it dies.
+    hold.hold();
     let mut peer = Command::new(PEER)
         .args(["hold", &prefix, "2"])
         .stdout(Stdio::piped())
@@ -538,24 +576,25 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
         "{:?}",
         lines.lock()
     );
-    // Submitted is not yet received: under load the daemon may not have
-    // taken the two requests off the channel when READY is printed.
-    assert!(
-        wait_until(WAIT, || status(&prefix).totals.received >= 2),
-        "the daemon never received the held requests: {:?}",
-        status(&prefix).totals
-    );
+    // Submitted is not yet received: the daemon may not have taken the two
+    // requests off the channel when READY is printed.
+    let s = wait_for_status(&prefix, WAIT, "the peer's requests in flight", |s| {
+        s.totals.received == 2 && s.in_progress.len() == 1
+    });
+    assert_eq!(s.totals.pending, 2, "{:?}", s.totals);
     peer.kill().expect("kill -9");
     peer.wait().expect("reaped");
     // The daemon lets go of the dead client's requests before another client
     // connects: iceoryx2 hands a cleaned-up client's connection to the next
     // one, and a request still held on it would read as the newcomer's (a
-    // known limit, see daemon/README.md).
-    assert!(
-        wait_until(WAIT, || status(&prefix).totals.pending == 0),
-        "the dead client's requests were never settled: {:?}",
-        status(&prefix).totals
-    );
+    // known limit, see daemon/README.md). The one holding the engine stops
+    // waiting when it is cut.
+    let s = wait_for_status(&prefix, WAIT, "the dead client's requests settled", |s| {
+        s.totals.pending == 0
+    });
+    assert_eq!(s.totals.abandoned, 2, "{:?}", s.totals);
+    assert!(s.in_progress.is_empty(), "{:?}", s.in_progress);
+    hold.release();
 
     let c = client(&prefix);
     for _ in 0..3 {
@@ -565,19 +604,14 @@ fn kill9_of_a_client_with_requests_in_flight_leaves_the_others_served_and_no_fil
             .unwrap_or_else(|e| panic!("served: {e}\n{}", daemon.log_text()));
         assert_eq!(answer.header().status(), Ok(Status::Ok));
     }
-    assert!(
-        wait_until(Duration::from_secs(10), || status(&prefix)
-            .clients
-            .iter()
-            .all(|c| c.connected)),
-        "the dead client is still listed: {:?}",
-        status(&prefix).clients
-    );
-    let s = status(&prefix);
+    let s = wait_for_status(&prefix, WAIT, "the dead client no longer listed", |s| {
+        s.clients.iter().all(|c| c.connected)
+    });
     assert_eq!(s.totals.received, 5);
+    assert_eq!((s.totals.answered, s.totals.abandoned), (3, 2));
     assert_eq!(s.totals.received, s.totals.accounted(), "{:?}", s.totals);
     drop(c);
-    let exit = daemon.terminate(Duration::from_secs(30));
+    let exit = daemon.terminate(WAIT);
     assert!(exit.success());
     assert_eq!(
         leftover_shm_files(&prefix),
@@ -605,8 +639,19 @@ fn a_running_client_carries_on_after_the_daemon_is_killed_and_restarted() {
             .count()
     };
     assert!(wait_until(WAIT, || oks(&lines) >= 2), "{:?}", lines.lock());
+    // Killed and reaped: nothing answers the peer any more.
     daemon.kill9();
-    std::thread::sleep(Duration::from_millis(500));
+    // The peer noticed: its latest line is a failed request (with no daemon
+    // it only prints failures, so this stays so until the restart).
+    assert!(
+        wait_until(WAIT, || lines
+            .lock()
+            .expect("lines")
+            .last()
+            .is_some_and(|l| l.starts_with("err"))),
+        "the client never noticed the daemon was gone: {:?}",
+        lines.lock()
+    );
     let before = oks(&lines);
     daemon.restart();
     let recovered = wait_until(WAIT, || oks(&lines) >= before + 3);
@@ -807,14 +852,23 @@ fn cli_without_a_daemon_says_so() {
 #[test]
 fn a_request_past_its_deadline_is_answered_expired_without_computing() {
     let prefix = unique_prefix("deadline");
-    let _daemon = Daemon::start(&prefix, &["--preemption", "off"]);
+    let (_daemon, hold) = held_daemon(&prefix, &["--preemption", "off"]);
     let (a, b) = (client(&prefix), client(&prefix));
-    let busy = occupy_engine(&prefix, &a);
+    let busy = occupy_engine(&prefix, &hold, &a);
+    let deadline = Duration::from_millis(1);
     let hurried = SubmitOptions {
-        deadline: Some(Duration::from_millis(1)),
+        deadline: Some(deadline),
         ..SubmitOptions::default()
     };
+    let submitted = std::time::Instant::now();
     let late = submit_small(&b, &hurried);
+    let s = wait_for_status(&prefix, WAIT, "the hurried request queued", |s| {
+        s.totals.received == 2
+    });
+    assert_eq!(s.totals.pending, 2, "{:?}", s.totals);
+    // Its deadline passes while it waits for the held engine.
+    assert!(wait_until(WAIT, || submitted.elapsed() > 2 * deadline));
+    hold.release();
     match late.wait(WAIT) {
         Err(WaitError::Rejected { status, .. }) => assert_eq!(status, Status::Expired),
         other => panic!("expected expired, got {other:?}"),
@@ -855,6 +909,9 @@ fn the_daemon_serves_on_the_wgpu_backend() {
     let adapter = report.adapter.expect("status names the adapter");
     assert!(!adapter.name.is_empty() && !adapter.backend.is_empty());
 
+    // The response's device string may cut a long adapter name: its first
+    // characters (however short the name is) must be there.
+    let adapter_head: String = adapter.name.chars().take(8).collect();
     let c = client(&prefix);
     let (w, h) = (64usize, 32usize);
     let (l, r) = pair(w as u32, h as u32);
@@ -882,7 +939,7 @@ fn the_daemon_serves_on_the_wgpu_backend() {
         let header = result.header();
         assert_eq!(header.backend, s2m2_schemas::BackendKind::Wgpu as u32);
         assert!(
-            header.device().starts_with("wgpu (") && header.device().contains(&adapter.name[..8]),
+            header.device().starts_with("wgpu (") && header.device().contains(&adapter_head),
             "device {:?}",
             header.device()
         );
@@ -915,4 +972,409 @@ fn the_daemon_serves_on_the_wgpu_backend() {
             && adapter.memory_held_bytes <= adapter.memory_high_water_bytes,
         "device memory is counted: {adapter:?}"
     );
+}
+
+/// Runs `cmd` to its end, for at most `timeout` (then kills it and fails):
+/// its exit status and what it wrote to stderr.
+fn run_to_end(
+    mut cmd: Command,
+    name: &str,
+    timeout: Duration,
+) -> (std::process::ExitStatus, String) {
+    let err = tmp(name).join("stderr");
+    let file = std::fs::File::create(&err).expect("stderr file");
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(file)
+        .spawn()
+        .expect("starts");
+    let mut exit = None;
+    let ended = wait_until(timeout, || {
+        exit = child.try_wait().expect("child state");
+        exit.is_some()
+    });
+    if !ended {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    let text = std::fs::read_to_string(&err).unwrap_or_default();
+    match exit {
+        Some(status) => (status, text),
+        None => panic!("{name} did not end within {timeout:?}:\n{text}"),
+    }
+}
+
+#[test]
+fn the_daemon_prints_the_shared_memory_budget_its_limits_imply() {
+    let prefix = unique_prefix("budget");
+    let daemon = Daemon::start(
+        &prefix,
+        &[
+            "--max-clients",
+            "3",
+            "--in-flight-per-client",
+            "2",
+            "--max-frame",
+            "512x256",
+        ],
+    );
+    // daemon/README.md's rules, worked out here: a response is the 64-byte
+    // header and three f32 planes, a request two images of at most 4 bytes
+    // a pixel; the daemon's segment holds clients x 2 x in flight x 6
+    // responses, of which 2 x clients + 1 can be in use; a client's segment
+    // 2 x in flight + 1 requests.
+    let (clients, in_flight, pixels) = (3usize, 2usize, 512usize * 256);
+    let response = 64 + 3 * pixels * 4;
+    let request = 2 * pixels * 4;
+    let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
+    let chunks = clients * 2 * in_flight * 6;
+    let want = format!(
+        "s2m2d: shared memory: responses up to {:.1} MiB: daemon segment {chunks} chunks = {:.0} \
+         MiB reserved (sparse), at most {:.0} MiB in use; requests up to {:.1} MiB: {} chunks per \
+         client segment",
+        mib(response),
+        mib(chunks * response),
+        mib((2 * clients + 1) * response),
+        mib(request),
+        2 * in_flight + 1,
+    );
+    assert_eq!(chunks, 72);
+    let log = daemon.log_text();
+    assert!(
+        log.lines().any(|l| l == want),
+        "expected the line\n{want}\nin\n{log}"
+    );
+    let s = status(&prefix);
+    assert_eq!(
+        (s.limits.max_response_bytes, s.limits.max_request_bytes),
+        (response as u64, request as u64)
+    );
+}
+
+#[test]
+fn a_second_daemon_on_the_same_service_is_refused_and_the_first_keeps_serving() {
+    let prefix = unique_prefix("second");
+    let daemon = Daemon::start(&prefix, &[]);
+    let mut second = Command::new(s2m2_tests::s2m2d_bin());
+    second
+        .arg("--checkpoint")
+        .arg(tiny_checkpoint())
+        .args(["--ipc-prefix", &prefix]);
+    let (exit, err) = run_to_end(second, "second", WAIT);
+    assert_eq!(exit.code(), Some(2), "{err}");
+    assert!(err.contains("another s2m2d already serves"), "{err}");
+    // The first one is untouched: it answers, and the status is its own.
+    let c = client(&prefix);
+    let answer = submit_small(&c, &SubmitOptions::default())
+        .wait(WAIT)
+        .unwrap_or_else(|e| panic!("{e}\n{}", daemon.log_text()));
+    assert_eq!(answer.header().status(), Ok(Status::Ok));
+    let s = status(&prefix);
+    assert_eq!(s.daemon_pid, daemon.pid());
+    assert_eq!(s.totals.received, 1);
+}
+
+#[test]
+fn a_client_beyond_max_clients_is_refused_and_the_others_are_served() {
+    let prefix = unique_prefix("maxclients");
+    let _daemon = Daemon::start(&prefix, &["--max-clients", "2"]);
+    let (a, b) = (client(&prefix), client(&prefix));
+    let options = s2m2_client::ClientOptions {
+        ipc_prefix: prefix.clone(),
+        ..s2m2_client::ClientOptions::default()
+    };
+    match Client::connect(&options) {
+        Err(e @ s2m2_client::ConnectError::TooManyClients { .. }) => {
+            assert!(e.to_string().contains("admits no more clients"), "{e}");
+        }
+        other => panic!("a third client connected: {other:?}"),
+    }
+    for c in [&a, &b] {
+        let answer = submit_small(c, &SubmitOptions::default())
+            .wait(WAIT)
+            .expect("served");
+        assert_eq!(answer.header().status(), Ok(Status::Ok));
+    }
+    // A client that leaves frees its place.
+    drop(b);
+    let c = Client::connect(&options).expect("a place is free again");
+    let answer = submit_small(&c, &SubmitOptions::default())
+        .wait(WAIT)
+        .expect("served");
+    assert_eq!(answer.header().status(), Ok(Status::Ok));
+    let s = status(&prefix);
+    assert_eq!((s.totals.received, s.totals.answered), (3, 3));
+}
+
+#[test]
+fn a_request_beyond_the_in_flight_limit_is_refused_until_one_is_answered() {
+    let prefix = unique_prefix("inflight");
+    let (_daemon, hold) = held_daemon(
+        &prefix,
+        &["--in-flight-per-client", "1", "--preemption", "off"],
+    );
+    let a = client(&prefix);
+    let busy = occupy_engine(&prefix, &hold, &a);
+    let (l, r) = pair(64, 32);
+    match a.submit_copy(&l, &r, 64, 32, PixelFormat::Rgb8, &SubmitOptions::default()) {
+        Err(e @ s2m2_client::SubmitError::TooManyInFlight) => {
+            assert!(e.to_string().contains("too many requests in flight"), "{e}");
+        }
+        other => panic!("a second request went out: {other:?}"),
+    }
+    // Another client has its own allowance.
+    let b = client(&prefix);
+    let other = submit_small(&b, &SubmitOptions::default());
+    wait_for_status(&prefix, WAIT, "b's request received", |s| {
+        s.totals.received == 2
+    });
+    hold.release();
+    assert_eq!(
+        busy.wait(WAIT).expect("answered").header().status(),
+        Ok(Status::Ok)
+    );
+    assert_eq!(
+        other.wait(WAIT).expect("answered").header().status(),
+        Ok(Status::Ok)
+    );
+    // Answered and let go of: a's allowance is back.
+    drop(busy);
+    let again = submit_small(&a, &SubmitOptions::default())
+        .wait(WAIT)
+        .expect("served");
+    assert_eq!(again.header().status(), Ok(Status::Ok));
+    let s = status(&prefix);
+    // The refused request never reached the daemon.
+    assert_eq!((s.totals.received, s.totals.answered), (3, 3));
+}
+
+fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// The three planes of `result` equal `want`'s bit for bit.
+fn assert_planes(what: &str, result: &s2m2_client::DepthResult, want: &s2m2_core::DepthMaps) {
+    for (name, got, want) in [
+        ("disparity", result.disparity(), &want.disparity),
+        ("confidence", result.confidence(), &want.confidence),
+        ("occlusion", result.occlusion(), &want.occlusion),
+    ] {
+        let got = got.unwrap_or_else(|| panic!("{what}: no {name} plane"));
+        assert!(
+            same_bits(got, want),
+            "{what}: {name} differs from the in-process run"
+        );
+    }
+}
+
+/// A packed `w` x `h` image in `format`.
+fn view(
+    w: usize,
+    h: usize,
+    data: &[u8],
+    format: s2m2_core::PixelOrder,
+) -> s2m2_core::ImageView<'_> {
+    let bytes = match format {
+        s2m2_core::PixelOrder::Gray => 1,
+        _ => 3,
+    };
+    s2m2_core::ImageView {
+        width: w,
+        height: h,
+        row_stride: w * bytes,
+        format,
+        data,
+    }
+}
+
+#[test]
+fn gray_bgr_and_strided_frames_through_shared_memory_match_in_process_runs() {
+    use s2m2_core::{ImageView, InferOptions, PixelOrder};
+    let prefix = unique_prefix("formats");
+    let daemon = Daemon::start(&prefix, &[]);
+    let c = client(&prefix);
+    let (w, h) = (72usize, 40usize);
+    let (l, r) = pair(w as u32, h as u32);
+    let model = s2m2_core::Model::load(&tiny_checkpoint()).expect("tiny loads");
+
+    let local = |left: ImageView<'_>, right: ImageView<'_>| {
+        model
+            .infer(left, right, &InferOptions::default())
+            .expect("in-process run")
+    };
+    let served = |what: &str, p: Result<s2m2_client::Pending<'_>, s2m2_client::SubmitError>| {
+        let result = p
+            .unwrap_or_else(|e| panic!("{what}: submit: {e}"))
+            .wait(WAIT)
+            .unwrap_or_else(|e| panic!("{what}: {e}\n{}", daemon.log_text()));
+        assert_eq!(result.header().status(), Ok(Status::Ok), "{what}");
+        assert_eq!((result.width(), result.height()), (w, h), "{what}");
+        result
+    };
+    let (wu, hu) = (w as u32, h as u32);
+    let opts = SubmitOptions::default();
+
+    let rgb_want = local(
+        view(w, h, &l, PixelOrder::Rgb),
+        view(w, h, &r, PixelOrder::Rgb),
+    );
+    let rgb = served(
+        "rgb",
+        c.submit_copy(&l, &r, wu, hu, PixelFormat::Rgb8, &opts),
+    );
+    assert_planes("rgb", &rgb, &rgb_want);
+
+    // BGR: the same pixels with the channels in the other order give the
+    // same maps.
+    let swap = |v: &[u8]| -> Vec<u8> { v.chunks(3).flat_map(|p| [p[2], p[1], p[0]]).collect() };
+    let (lb, rb) = (swap(&l), swap(&r));
+    let bgr = served(
+        "bgr",
+        c.submit_copy(&lb, &rb, wu, hu, PixelFormat::Bgr8, &opts),
+    );
+    assert_planes("bgr", &bgr, &rgb_want);
+    assert_planes(
+        "bgr in process",
+        &bgr,
+        &local(
+            view(w, h, &lb, PixelOrder::Bgr),
+            view(w, h, &rb, PixelOrder::Bgr),
+        ),
+    );
+
+    // Gray: one byte a pixel.
+    let grey = |v: &[u8]| -> Vec<u8> {
+        v.chunks(3)
+            .map(|p| ((u32::from(p[0]) * 2 + u32::from(p[1]) * 5 + u32::from(p[2])) / 8) as u8)
+            .collect()
+    };
+    let (lg, rg) = (grey(&l), grey(&r));
+    let gray_want = local(
+        view(w, h, &lg, PixelOrder::Gray),
+        view(w, h, &rg, PixelOrder::Gray),
+    );
+    let gray = served(
+        "gray",
+        c.submit_copy(&lg, &rg, wu, hu, PixelFormat::Gray8, &opts),
+    );
+    assert_planes("gray", &gray, &gray_want);
+    assert!(
+        !same_bits(gray.disparity().expect("plane"), &rgb_want.disparity),
+        "gray and colour inputs gave the same disparity: the format was not used"
+    );
+
+    // Padded rows (garbage in the padding), the right image first and at
+    // an odd offset: the same maps as the packed frames.
+    for (what, format, bpp, left, right, want) in [
+        ("strided rgb", PixelFormat::Rgb8, 3, &l, &r, &rgb_want),
+        ("strided gray", PixelFormat::Gray8, 1, &lg, &rg, &gray_want),
+    ] {
+        let stride = w * bpp + 13;
+        let image = stride * h;
+        let (right_at, left_at) = (0usize, image + 5);
+        let mut frame = c.loan_custom(left_at + image).expect("loan");
+        let id = frame.request_id();
+        *frame.header_mut() = RequestHeader {
+            request_id: id,
+            width: wu,
+            height: hu,
+            row_stride: stride as u32,
+            pixel_format: format as u32,
+            left_offset: left_at as u64,
+            right_offset: right_at as u64,
+            ..RequestHeader::default()
+        };
+        let payload = frame.payload_mut();
+        payload.fill(0xA5);
+        for y in 0..h {
+            let row = y * w * bpp..(y + 1) * w * bpp;
+            payload[left_at + y * stride..][..w * bpp].copy_from_slice(&left[row.clone()]);
+            payload[right_at + y * stride..][..w * bpp].copy_from_slice(&right[row]);
+        }
+        let result = served(what, frame.submit(&opts));
+        assert_planes(what, &result, want);
+    }
+    let s = status(&prefix);
+    assert_eq!((s.totals.received, s.totals.answered), (5, 5));
+}
+
+/// `f16 = true` in the daemon: on an adapter with `SHADER_F16` its answers
+/// are the in-process f16 run's (and not the float32 one's); on one
+/// without, the daemon refuses to start naming the reason. Without an
+/// adapter: skipped (see `gpu_adapter_present_or_allowed`).
+#[test]
+fn the_daemon_computes_in_half_precision_with_f16() {
+    let adapters = s2m2_core::backend::gpu::list_adapters();
+    let Some(first) = adapters.first() else {
+        assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI");
+        eprintln!("skipped: no GPU adapter");
+        return;
+    };
+    let prefix = unique_prefix("f16");
+    if !first.shader_f16 {
+        let mut cmd = Command::new(s2m2_tests::s2m2d_bin());
+        cmd.arg("--checkpoint").arg(tiny_checkpoint()).args([
+            "--ipc-prefix",
+            &prefix,
+            "--backend",
+            "wgpu",
+            "--f16",
+        ]);
+        let (exit, err) = run_to_end(cmd, "f16", WAIT);
+        assert_eq!(exit.code(), Some(2), "{err}");
+        assert!(err.contains("SHADER_F16"), "{err}");
+        s2m2_tests::daemon::remove_prefix_files(&prefix);
+        return;
+    }
+    let adapter = first.name.clone();
+    let daemon = Daemon::start(
+        &prefix,
+        &["--backend", "wgpu", "--adapter", &adapter, "--f16"],
+    );
+    let (w, h) = (64usize, 32usize);
+    let (l, r) = pair(w as u32, h as u32);
+    let opts = s2m2_core::InferOptions {
+        iterations: 1,
+        ..s2m2_core::InferOptions::default()
+    };
+    let on_gpu = |f16: bool| {
+        let request = s2m2_core::BackendRequest {
+            choice: s2m2_core::BackendChoice::Wgpu,
+            adapter: Some(adapter.clone()),
+            f16,
+        };
+        let (model, _) = s2m2_core::AnyModel::load(&tiny_checkpoint(), &request, &mut |_| {})
+            .expect("loads on the GPU");
+        model
+            .infer(
+                s2m2_core::ImageView::rgb(w, h, &l),
+                s2m2_core::ImageView::rgb(w, h, &r),
+                &opts,
+            )
+            .expect("in-process run")
+    };
+    let (half, single) = (on_gpu(true), on_gpu(false));
+    assert!(
+        !same_bits(&half.disparity, &single.disparity),
+        "f16 and f32 runs agree bit for bit: half precision had no effect"
+    );
+    let c = client(&prefix);
+    let result = c
+        .submit_copy(
+            &l,
+            &r,
+            w as u32,
+            h as u32,
+            PixelFormat::Rgb8,
+            &SubmitOptions {
+                iterations: Some(1),
+                ..SubmitOptions::default()
+            },
+        )
+        .expect("submit")
+        .wait(WAIT)
+        .unwrap_or_else(|e| panic!("{e}\n{}", daemon.log_text()));
+    assert_eq!(result.header().status(), Ok(Status::Ok));
+    assert_planes("f16 daemon", &result, &half);
 }
