@@ -4,7 +4,9 @@
 //! freeing of buffers no frame uses any more.
 //!
 //! Without an adapter the tests print that they skipped; with `CI` set they
-//! fail instead (CI installs Mesa's Vulkan driver).
+//! fail instead (CI installs Mesa's Vulkan driver). So that a skip shows in
+//! the summary, `gpu_adapter_present_or_allowed` fails without an adapter
+//! unless `S2M2_ALLOW_NO_GPU=1` says that is expected.
 
 use s2m2_core::backend::gpu::{AdapterChoice, GpuContext, GpuError, list_adapters};
 
@@ -20,6 +22,24 @@ fn opened<T>(result: Result<T, GpuError>) -> Option<T> {
             println!("skipped: {e}");
             None
         }
+    }
+}
+
+/// Fails when no GPU adapter opens, unless `S2M2_ALLOW_NO_GPU=1`: without
+/// one, every wgpu test of the workspace passes without running anything,
+/// and this is the one that says so in the test summary.
+#[test]
+fn gpu_adapter_present_or_allowed() {
+    if let Err(e) = GpuContext::with_binding_limit(&AdapterChoice::Any, None) {
+        let allowed = std::env::var_os("S2M2_ALLOW_NO_GPU").is_some_and(|v| v == "1");
+        assert!(
+            allowed,
+            "no GPU adapter opens ({e}), so the wgpu tests (the wgpu suites of ops.rs, gpu.rs, \
+             gpu_split.rs, the wgpu golden tests, the CLI and the daemon on wgpu) skipped \
+             without running. Install a Vulkan driver (Debian: apt-get install \
+             mesa-vulkan-drivers libvulkan1), or set S2M2_ALLOW_NO_GPU=1 to accept the skip"
+        );
+        println!("skipped (S2M2_ALLOW_NO_GPU=1): no GPU adapter: {e}");
     }
 }
 

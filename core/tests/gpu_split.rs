@@ -4,10 +4,14 @@
 //! backend gives without the limit, and agree with the CPU backend.
 //!
 //! Each case also checks that a split happened (the backend counts them),
-//! so a case cannot pass by not exercising the split path. Without a GPU
-//! adapter the tests say they skipped, except with `CI` set.
+//! so a case cannot pass by not exercising the split path. The count is the
+//! backend's, shared by the tests that run in parallel: each case runs its
+//! split operations alone (under [`SPLIT_CASE`]), so the splits it counts
+//! are its own. Without a GPU adapter the tests say they skipped, except
+//! with `CI` set (`gpu.rs`'s `gpu_adapter_present_or_allowed` fails then,
+//! unless `S2M2_ALLOW_NO_GPU=1`).
 
-use std::sync::OnceLock;
+use std::sync::{Mutex, OnceLock};
 
 use s2m2_core::CpuBackend;
 use s2m2_core::HostTensor;
@@ -16,6 +20,10 @@ use s2m2_core::backend::{Activation, AttentionLayout, AttentionWeights, Backend}
 
 /// The forced binding limit.
 const LIMIT: u64 = 16 << 10;
+
+/// Held while a case runs on the limited backend, so that the change of its
+/// split count is that case's alone.
+static SPLIT_CASE: Mutex<()> = Mutex::new(());
 
 struct Backends {
     whole: GpuBackend,
@@ -79,9 +87,13 @@ fn run(
     );
     let cpu = op(&On(&CpuBackend, inputs));
     let whole = op(&On(&b.whole, inputs));
-    let before = b.split.splits();
-    let split = op(&On(&b.split, inputs));
-    assert!(b.split.splits() > before, "{name}: nothing was split");
+    let split = {
+        let _alone = SPLIT_CASE.lock().unwrap_or_else(|p| p.into_inner());
+        let before = b.split.splits();
+        let split = op(&On(&b.split, inputs));
+        assert!(b.split.splits() > before, "{name}: nothing was split");
+        split
+    };
     for (i, ((c, w), s)) in cpu.iter().zip(&whole).zip(&split).enumerate() {
         assert_eq!(w.shape, s.shape, "{name}[{i}] shape");
         assert!(

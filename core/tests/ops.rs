@@ -2447,7 +2447,11 @@ fn attention_weight_shapes<B: Backend>(be: &B) {
 /// may be absent).
 macro_rules! backend_suite {
     ($name:ident, $get:expr) => {
-        backend_suite!(@tests $name, $get, [
+        backend_suite!(@tests $name, $get, @bodies);
+    };
+    // Every test body of the suite, passed on as a list to `@$then`.
+    (@$then:ident $name:ident, $get:expr, @bodies) => {
+        backend_suite!(@$then $name, $get, [
             conv2d_kernels,
             conv2d_activations,
             conv2d_batch,
@@ -2483,6 +2487,29 @@ macro_rules! backend_suite {
             shape_errors,
             attention_weight_shapes,
         ]);
+    };
+    // One test that runs every body on the backend `$get` opens (a fresh
+    // one, whose split count no other test touches) and requires that the
+    // suite split operations at all.
+    (@splits $name:ident, $get:expr, [$($test:ident),* $(,)?]) => {
+        #[test]
+        fn $name() {
+            let Some(be) = $get else { return };
+            let mut split = Vec::new();
+            $(
+                let before = be.splits();
+                $test(&be);
+                let n = be.splits() - before;
+                if n > 0 {
+                    split.push(format!("{} {n}", stringify!($test)));
+                }
+            )*
+            println!("operations split, per test body: {}", split.join(", "));
+            assert!(
+                !split.is_empty(),
+                "no operation of the suite was split under the binding limit"
+            );
+        }
     };
     (@tests $name:ident, $get:expr, [$($test:ident),* $(,)?]) => {
         mod $name {
@@ -2551,3 +2578,24 @@ fn wgpu_small_bindings() -> Option<&'static s2m2_core::backend::gpu::GpuBackend>
 }
 
 backend_suite!(wgpu_small_bindings, super::wgpu_small_bindings());
+
+/// A small-binding backend of its own for [`wgpu_small_bindings_splits`].
+fn fresh_small_bindings() -> Option<s2m2_core::backend::gpu::GpuBackend> {
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    match GpuBackend::with_binding_limit(&AdapterChoice::Any, Some(SMALL_BINDING)) {
+        Ok(be) => Some(be),
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "no GPU adapter in CI: {e}"
+            );
+            eprintln!("skipped: no GPU adapter");
+            None
+        }
+    }
+}
+
+// The `wgpu_small_bindings` suite's tests share one backend and run in
+// parallel, so none of them can tell whether it split; this one runs the
+// same bodies on a backend of its own and requires splits.
+backend_suite!(@splits wgpu_small_bindings_splits, fresh_small_bindings(), @bodies);

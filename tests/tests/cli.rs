@@ -641,6 +641,23 @@ fn devices_lists_the_adapters_as_json() {
     }
 }
 
+/// Fails when wgpu finds no adapter, unless `S2M2_ALLOW_NO_GPU=1`: without
+/// one, the process tests on wgpu (here and in `daemon.rs`) pass without
+/// running, and this test is the one that says so in the summary.
+#[test]
+fn gpu_adapter_present_or_allowed() {
+    if s2m2_core::backend::gpu::list_adapters().is_empty() {
+        let allowed = std::env::var_os("S2M2_ALLOW_NO_GPU").is_some_and(|v| v == "1");
+        assert!(
+            allowed,
+            "no GPU adapter, so the process tests on wgpu skipped without running. Install a \
+             Vulkan driver (Debian: apt-get install mesa-vulkan-drivers libvulkan1), or set \
+             S2M2_ALLOW_NO_GPU=1 to accept the skip"
+        );
+        println!("skipped (S2M2_ALLOW_NO_GPU=1): no GPU adapter");
+    }
+}
+
 /// Whether wgpu finds an adapter; outside CI the GPU tests skip without one.
 fn gpu_available() -> bool {
     let any = !s2m2_core::backend::gpu::list_adapters().is_empty();
