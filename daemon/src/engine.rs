@@ -456,6 +456,10 @@ struct JobGate<'a> {
     scheduler: &'a UnitScheduler,
     token: u64,
     clock: Mutex<GateClock>,
+    /// Waits for the device at each unit's end (with preemption): the
+    /// unit's time is then the device's, and a request switched to starts
+    /// on an idle device instead of behind queued work of this one.
+    device: &'a (dyn Fn() -> Result<(), BackendError> + Sync),
 }
 
 #[derive(Debug)]
@@ -506,6 +510,9 @@ fn stage_slot(name: &str) -> Option<usize> {
 
 impl UnitGate for JobGate<'_> {
     fn unit_done(&self, stage: &'static str) -> Result<(), BackendError> {
+        if self.scheduler.preemption() {
+            (self.device)()?;
+        }
         let spent = {
             let mut c = self.lock();
             let now = Instant::now();
@@ -559,10 +566,12 @@ fn run_job<B: Backend>(
         .unwrap_or_default();
     units.extend(job.full.engine.unit_gflop());
     scheduler.register(token, job.lane, job.deadline_ns, units);
+    let device = || model.map_or(Ok(()), |m| m.backend().synchronize());
     let gate = JobGate {
         scheduler,
         token,
         clock: Mutex::new(GateClock::new()),
+        device: &device,
     };
     let held = |()| match &options.test_hold_dir {
         Some(dir) => wait_for_hold(dir, scheduler, token),

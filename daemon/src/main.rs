@@ -175,7 +175,7 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let mut config = config_from(&args)?;
+    let config = config_from(&args)?;
     if let Some(dir) = &args.test_hold_dir
         && !dir.is_dir()
     {
@@ -210,12 +210,6 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
     };
 
-    if info.backend == BackendKind::Wgpu && config.preemption {
-        // The device's stage timestamps and command recording are per frame:
-        // interleaving two frames' units on one device is not supported yet.
-        tracing::info!("preemption is not available on wgpu yet: frames run whole, one at a time");
-        config.preemption = false;
-    }
     let daemon = Daemon::open(config.clone(), info.clone())?;
     let service = s2m2_schemas::request_service_name(&config.service_name);
     if info.network {

@@ -96,6 +96,75 @@ fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() 
     assert_eq!(s.scheduling.memory_reserved_bytes, 0);
 }
 
+/// The same on the wgpu backend (lavapipe in CI): the daemon switches
+/// between requests at work units there too, waiting for the device at
+/// each unit's end. Both answers agree with in-process CPU runs (float32
+/// on both, summed in another order). Without an adapter the test says it
+/// skipped, except with `CI` set, where it fails.
+#[test]
+fn on_wgpu_a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() {
+    if s2m2_core::backend::gpu::list_adapters().is_empty() {
+        assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI");
+        eprintln!("skipped: no GPU adapter");
+        return;
+    }
+    let prefix = unique_prefix("tiling_hol_wgpu");
+    let daemon = Daemon::start(&prefix, &["--backend", "wgpu"]);
+    let (big_client, small_client) = (client(&prefix), client(&prefix));
+    // Lavapipe is slow: a smaller large frame, cut into many units by
+    // forcing the bands.
+    let (bw, bh) = (128, 96);
+    let big = submit(
+        &big_client,
+        bw,
+        bh,
+        &SubmitOptions {
+            tiling: 8,
+            ..SubmitOptions::default()
+        },
+    );
+    assert!(
+        wait_until(WAIT, || status(&prefix)
+            .in_progress
+            .iter()
+            .any(|p| p.width == bw as u32 && p.units_done > 0)),
+        "the large frame never started:\n{}",
+        daemon.log_text()
+    );
+    let (sw, sh) = (64, 32);
+    let small = submit(&small_client, sw, sh, &SubmitOptions::default())
+        .wait(WAIT)
+        .expect("small frame answered");
+    assert!(
+        big.try_receive().expect("no error").is_none(),
+        "the large frame finished first"
+    );
+    let s = status(&prefix);
+    assert_eq!(s.backend, "wgpu");
+    assert!(s.scheduling.preemption, "preemption is on on wgpu");
+    let p = s
+        .in_progress
+        .iter()
+        .find(|p| p.width == bw as u32)
+        .expect("the large frame is in progress");
+    assert!(p.units_done < p.units_total, "{p:?}");
+    let close = |got: &[f32], want: &[f32]| {
+        got.len() == want.len() && got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-2)
+    };
+    assert!(close(
+        small.disparity().expect("disparity"),
+        &local(sw, sh).disparity
+    ));
+    let big = big.wait(WAIT).expect("large frame answered");
+    assert!(close(
+        big.disparity().expect("disparity"),
+        &local(bw, bh).disparity
+    ));
+    let s = status(&prefix);
+    assert_eq!(s.totals.answered, 2);
+    assert!(s.in_progress.is_empty());
+}
+
 #[test]
 fn a_preview_comes_first_and_equals_the_downscaled_run() {
     let prefix = unique_prefix("tiling_preview");

@@ -159,6 +159,15 @@ pub trait Backend: Send + Sync {
     /// A frame starts: device-side stage timing (where there is any)
     /// begins here.
     fn begin_frame(&self) {}
+    /// The frame begun on this thread is over (finished or stopped).
+    fn end_frame(&self) {}
+    /// Waits until the device has finished all the work issued so far (a
+    /// no-op where the backend computes as it is called). At a work-unit
+    /// boundary it makes the unit's time the device's, and leaves the
+    /// device idle for whichever request computes next.
+    fn synchronize(&self) -> Result<(), BackendError> {
+        Ok(())
+    }
     /// The stage `name` ends after the work issued so far.
     fn stage_boundary(&self, _name: &'static str) {}
     /// Device time of each stage since [`Backend::begin_frame`], measured on

@@ -385,6 +385,16 @@ impl<W> Network<W> {
     }
 }
 
+/// Ends the backend's frame however the forward pass leaves (an error or a
+/// cut between units included).
+struct FrameEnd<'a, B: Backend>(&'a B);
+
+impl<B: Backend> Drop for FrameEnd<'_, B> {
+    fn drop(&mut self) {
+        self.0.end_frame();
+    }
+}
+
 /// Times stages, forwards taps and marks unit boundaries.
 struct Recorder<'a, 'g, T> {
     tap: Tap<'a, T>,
@@ -445,6 +455,7 @@ impl<W: Send + Sync> Network<W> {
             started: Instant::now(),
         };
         be.begin_frame();
+        let _frame = FrameEnd(be);
         let clamp = !opts.allow_negative;
 
         // §1 CNN stem. On large frames the left image's 1/2-scale features

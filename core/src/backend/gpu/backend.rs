@@ -3,6 +3,7 @@
 //! timestamps. The operations themselves are in `ops.rs`.
 
 use std::sync::{Arc, Mutex};
+use std::thread::ThreadId;
 use std::time::Duration;
 
 use super::device::{AdapterChoice, GpuContext, GpuError};
@@ -99,12 +100,23 @@ struct Recorder {
 }
 
 /// Stage timestamps of the current frame.
+///
+/// Frames may overlap when the daemon switches between requests at work
+/// units, each on its own thread. The device's clock then cannot tell whose
+/// work ran between two marks, so only a frame that ran alone from its
+/// start to its end reports device times; the others get none (and their
+/// host times stand).
 #[derive(Debug)]
 struct Timestamps {
     set: wgpu::QuerySet,
     resolve: wgpu::Buffer,
     read: wgpu::Buffer,
     names: Vec<&'static str>,
+    /// The frame whose marks are being recorded.
+    recording: Option<ThreadId>,
+    /// Frames begun and not ended, and whether another frame overlapped
+    /// each.
+    open: Vec<(ThreadId, bool)>,
 }
 
 /// The wgpu backend on one adapter.
@@ -177,6 +189,8 @@ impl GpuBackend {
                     mapped_at_creation: false,
                 }),
                 names: Vec::new(),
+                recording: None,
+                open: Vec::new(),
             })
         });
         Ok(GpuBackend {
@@ -570,10 +584,29 @@ impl GpuBackend {
         if let Ok(mut pool) = self.ctx.pool.lock() {
             pool.next_frame();
         }
+        let me = std::thread::current().id();
         if let Some(Ok(mut ts)) = self.timestamps.as_ref().map(Mutex::lock) {
+            ts.open.retain(|(t, _)| *t != me);
+            let alone = ts.open.is_empty();
+            for (_, overlapped) in &mut ts.open {
+                *overlapped = true;
+            }
+            ts.open.push((me, !alone));
             ts.names.clear();
+            ts.recording = alone.then_some(me);
         }
         self.mark("start");
+    }
+
+    /// Ends the frame begun on this thread.
+    pub(crate) fn end_frame(&self) {
+        let me = std::thread::current().id();
+        if let Some(Ok(mut ts)) = self.timestamps.as_ref().map(Mutex::lock) {
+            ts.open.retain(|(t, _)| *t != me);
+            if ts.recording == Some(me) {
+                ts.recording = None;
+            }
+        }
     }
 
     /// Records a timestamp after everything recorded so far, named for the
@@ -582,6 +615,9 @@ impl GpuBackend {
         let Some(Ok(mut ts)) = self.timestamps.as_ref().map(Mutex::lock) else {
             return;
         };
+        if ts.recording != Some(std::thread::current().id()) {
+            return;
+        }
         let index = ts.names.len() as u32;
         if index >= TIMESTAMP_SLOTS {
             return;
@@ -606,6 +642,11 @@ impl GpuBackend {
         let Some(Ok(ts)) = self.timestamps.as_ref().map(Mutex::lock) else {
             return Ok(Vec::new());
         };
+        let me = std::thread::current().id();
+        let overlapped = ts.open.iter().any(|&(t, o)| t == me && o);
+        if ts.recording != Some(me) || overlapped {
+            return Ok(Vec::new());
+        }
         let count = ts.names.len() as u32;
         if count < 2 {
             return Ok(Vec::new());
@@ -638,5 +679,54 @@ impl GpuBackend {
         });
         ts.read.unmap();
         result
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Device stage times are reported only for a frame that ran alone:
+    /// one that overlapped another frame (another thread, as the daemon's
+    /// requests in progress are) gets none, and so does the other.
+    #[test]
+    fn a_frame_that_overlapped_another_reports_no_device_times() {
+        let Ok(be) = GpuBackend::new(&AdapterChoice::Any) else {
+            eprintln!("skipped: no GPU adapter");
+            return;
+        };
+        if !be.ctx.timestamps {
+            eprintln!("skipped: the adapter has no timestamp queries");
+            return;
+        }
+        let names =
+            |t: Vec<(&'static str, Duration)>| t.into_iter().map(|(n, _)| n).collect::<Vec<_>>();
+        be.begin_frame();
+        be.mark("a");
+        be.mark("b");
+        assert_eq!(names(be.stage_times().expect("times")), ["a", "b"]);
+        be.end_frame();
+
+        be.begin_frame();
+        be.mark("a");
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                be.begin_frame();
+                be.mark("x");
+                assert!(be.stage_times().expect("times").is_empty());
+                be.end_frame();
+            })
+            .join()
+            .expect("other frame");
+        });
+        be.mark("b");
+        assert!(be.stage_times().expect("times").is_empty());
+        be.end_frame();
+
+        // Both ended: the next frame runs alone again.
+        be.begin_frame();
+        be.mark("a");
+        assert_eq!(names(be.stage_times().expect("times")), ["a"]);
+        be.end_frame();
     }
 }

@@ -627,6 +627,14 @@ impl Backend for GpuBackend {
         GpuBackend::begin_frame(self);
     }
 
+    fn end_frame(&self) {
+        GpuBackend::end_frame(self);
+    }
+
+    fn synchronize(&self) -> Result<(), BackendError> {
+        Ok(self.sync()?)
+    }
+
     fn stage_boundary(&self, name: &'static str) {
         self.mark(name);
     }
