@@ -231,7 +231,10 @@ fn tiny_on_wgpu_with_small_bindings() {
 /// Half precision (`GpuOptions::f16`) on the golden cases: it does not meet
 /// the float32 tolerances, so this measures instead: the report is printed
 /// (the numbers in the README come from it) and the output disparity must
-/// stay within 0.05 px of the reference everywhere.
+/// stay within 0.05 px of the reference everywhere. The README quotes the
+/// measured errors (9.0e-3 px for tiny, 8.6e-3 px for small_S on lavapipe)
+/// as measurements and this bound as what is asserted: f16 rounding differs
+/// between adapters, and a bound at the measurement would fail on them.
 #[test]
 fn half_precision_error_on_wgpu() {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend, GpuOptions, list_adapters};

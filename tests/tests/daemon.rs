@@ -955,7 +955,9 @@ fn the_daemon_serves_on_the_wgpu_backend() {
                 .zip(want)
                 .map(|(a, b)| (a - b).abs())
                 .fold(0.0f32, f32::max);
-            // Float32 on both; the GPU sums in another order (golden-level agreement).
+            // Float32 on both; the GPU sums in another order. This checks
+            // agreement within 1e-2 only: the per-stage golden tolerances
+            // are the golden tests' (`core/tests/golden.rs`).
             assert!(worst < 1e-2, "round {round}: {name} differs by {worst}");
         }
         let t = result.timings();
