@@ -16,8 +16,23 @@ pub fn tiny_checkpoint() -> PathBuf {
 }
 
 /// A prefix no other test (or test run) uses: `t<pid>_<name>_`.
+///
+/// # Panics
+/// When another test of this process took a prefix that starts with this
+/// one or that this one starts with: the [`Daemon`] fixture's cleanup of
+/// one would remove the other's iceoryx2 files while its daemon runs.
 pub fn unique_prefix(name: &str) -> String {
-    format!("t{}_{name}_", std::process::id())
+    static TAKEN: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    let prefix = format!("t{}_{name}_", std::process::id());
+    let mut taken = TAKEN.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(other) = taken
+        .iter()
+        .find(|t| t.starts_with(&prefix) || prefix.starts_with(t.as_str()))
+    {
+        panic!("test prefix {prefix:?} overlaps {other:?}: choose another name");
+    }
+    taken.push(prefix.clone());
+    prefix
 }
 
 /// Files in /dev/shm that start with `prefix`.

@@ -670,11 +670,12 @@ fn a_running_client_carries_on_after_the_daemon_is_killed_and_restarted() {
 #[test]
 fn the_daemon_refuses_to_start_without_a_loadable_checkpoint() {
     let dir = tmp("nockpt");
+    let prefix = unique_prefix("nockpt");
     let missing = dir.join("missing.pth");
     let out = Command::new(s2m2_tests::s2m2d_bin())
         .arg("--checkpoint")
         .arg(&missing)
-        .args(["--ipc-prefix", &unique_prefix("nockpt")])
+        .args(["--ipc-prefix", &prefix])
         .output()
         .expect("s2m2d runs");
     assert_eq!(out.status.code(), Some(2));
@@ -685,7 +686,7 @@ fn the_daemon_refuses_to_start_without_a_loadable_checkpoint() {
     let out = Command::new(s2m2_tests::s2m2d_bin())
         .arg("--checkpoint")
         .arg(&garbage)
-        .args(["--ipc-prefix", &unique_prefix("nockpt")])
+        .args(["--ipc-prefix", &prefix])
         .output()
         .expect("s2m2d runs");
     assert_eq!(out.status.code(), Some(2));

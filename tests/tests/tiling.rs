@@ -45,23 +45,30 @@ fn same(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
-#[test]
-fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() {
-    let prefix = unique_prefix("tiling_hol");
-    let daemon = Daemon::start(&prefix, &[]);
-    let (big_client, small_client) = (client(&prefix), client(&prefix));
-    let (bw, bh) = (960, 640);
-    let big = submit(&big_client, bw, bh, &SubmitOptions::default());
+/// A large frame from one client, then — once it has started — a small one
+/// from another: the small one is answered while the large one still has
+/// units to go, and both answers `agree` with their in-process CPU runs;
+/// the daemon computes on `backend`.
+fn small_frame_overtakes_a_large_one(
+    prefix: &str,
+    (backend, daemon_args): (&str, &[&str]),
+    (bw, bh): (usize, usize),
+    big_options: &SubmitOptions,
+    (sw, sh): (usize, usize),
+    agree: fn(&[f32], &[f32]) -> bool,
+) {
+    let daemon = Daemon::start(prefix, daemon_args);
+    let (big_client, small_client) = (client(prefix), client(prefix));
+    let big = submit(&big_client, bw, bh, big_options);
     // The large frame has started: it is in progress with units to go.
     assert!(
-        wait_until(WAIT, || status(&prefix)
+        wait_until(WAIT, || status(prefix)
             .in_progress
             .iter()
             .any(|p| p.width == bw as u32 && p.units_done > 0)),
         "the large frame never started:\n{}",
         daemon.log_text()
     );
-    let (sw, sh) = (96, 64);
     let small = submit(&small_client, sw, sh, &SubmitOptions::default())
         .wait(WAIT)
         .expect("small frame answered");
@@ -70,7 +77,8 @@ fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() 
         big.try_receive().expect("no error").is_none(),
         "the large frame finished first"
     );
-    let s = status(&prefix);
+    let s = status(prefix);
+    assert_eq!(s.backend, backend);
     let p = s
         .in_progress
         .iter()
@@ -79,28 +87,40 @@ fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() 
     assert!(p.units_done < p.units_total, "{p:?}");
     assert!(s.scheduling.preemption);
     assert!(s.scheduling.longest_unit_ms > 0.0);
-    // Both answers equal their in-process runs.
-    assert!(same(
+    assert!(agree(
         small.disparity().expect("disparity"),
         &local(sw, sh).disparity
     ));
     let big = big.wait(WAIT).expect("large frame answered");
     assert!(big.units() as usize > p.units_done as usize);
-    assert!(same(
+    assert!(agree(
         big.disparity().expect("disparity"),
         &local(bw, bh).disparity
     ));
-    let s = status(&prefix);
+    let s = status(prefix);
     assert_eq!(s.totals.answered, 2);
     assert!(s.in_progress.is_empty());
     assert_eq!(s.scheduling.memory_reserved_bytes, 0);
 }
 
+#[test]
+fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() {
+    small_frame_overtakes_a_large_one(
+        &unique_prefix("tiling_hol"),
+        ("cpu", &[]),
+        (960, 640),
+        &SubmitOptions::default(),
+        (96, 64),
+        same,
+    );
+}
+
 /// The same on the wgpu backend (lavapipe in CI): the daemon switches
 /// between requests at work units there too, waiting for the device at
-/// each unit's end. Both answers agree with in-process CPU runs (float32
-/// on both, summed in another order). Without an adapter the test says it
-/// skipped, except with `CI` set, where it fails.
+/// each unit's end. Lavapipe is slow, so the large frame is smaller and cut
+/// into many units by forcing its bands. The maps agree with the CPU's
+/// within 1e-2 px (float32 on both, summed in another order). Without an
+/// adapter the test says it skipped, except with `CI` set, where it fails.
 #[test]
 fn on_wgpu_a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() {
     if s2m2_core::backend::gpu::list_adapters().is_empty() {
@@ -108,61 +128,19 @@ fn on_wgpu_a_small_frame_is_answered_while_another_clients_large_frame_is_in_pro
         eprintln!("skipped: no GPU adapter");
         return;
     }
-    let prefix = unique_prefix("tiling_hol_wgpu");
-    let daemon = Daemon::start(&prefix, &["--backend", "wgpu"]);
-    let (big_client, small_client) = (client(&prefix), client(&prefix));
-    // Lavapipe is slow: a smaller large frame, cut into many units by
-    // forcing the bands.
-    let (bw, bh) = (128, 96);
-    let big = submit(
-        &big_client,
-        bw,
-        bh,
+    small_frame_overtakes_a_large_one(
+        &unique_prefix("tiling_wgpu_hol"),
+        ("wgpu", &["--backend", "wgpu"]),
+        (128, 96),
         &SubmitOptions {
             tiling: 8,
             ..SubmitOptions::default()
         },
+        (64, 32),
+        |got, want| {
+            got.len() == want.len() && got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-2)
+        },
     );
-    assert!(
-        wait_until(WAIT, || status(&prefix)
-            .in_progress
-            .iter()
-            .any(|p| p.width == bw as u32 && p.units_done > 0)),
-        "the large frame never started:\n{}",
-        daemon.log_text()
-    );
-    let (sw, sh) = (64, 32);
-    let small = submit(&small_client, sw, sh, &SubmitOptions::default())
-        .wait(WAIT)
-        .expect("small frame answered");
-    assert!(
-        big.try_receive().expect("no error").is_none(),
-        "the large frame finished first"
-    );
-    let s = status(&prefix);
-    assert_eq!(s.backend, "wgpu");
-    assert!(s.scheduling.preemption, "preemption is on on wgpu");
-    let p = s
-        .in_progress
-        .iter()
-        .find(|p| p.width == bw as u32)
-        .expect("the large frame is in progress");
-    assert!(p.units_done < p.units_total, "{p:?}");
-    let close = |got: &[f32], want: &[f32]| {
-        got.len() == want.len() && got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-2)
-    };
-    assert!(close(
-        small.disparity().expect("disparity"),
-        &local(sw, sh).disparity
-    ));
-    let big = big.wait(WAIT).expect("large frame answered");
-    assert!(close(
-        big.disparity().expect("disparity"),
-        &local(bw, bh).disparity
-    ));
-    let s = status(&prefix);
-    assert_eq!(s.totals.answered, 2);
-    assert!(s.in_progress.is_empty());
 }
 
 #[test]

@@ -92,8 +92,23 @@ fn params() -> SgmParams {
 
 #[test]
 fn recovers_integer_disparities_of_visible_pixels() {
+    assert_recovers_visible_pixels(&params());
+}
+
+/// 41 disparities (−20..21): two blocks of 16 lanes and a tail of 9, with
+/// the foreground's disparity (index 40) in the tail.
+#[test]
+fn a_range_that_is_not_a_multiple_of_16_is_handled_whole() {
+    assert_recovers_visible_pixels(&SgmParams {
+        min_disparity: -20,
+        max_disparity: Some(21),
+        ..SgmParams::default()
+    });
+}
+
+fn assert_recovers_visible_pixels(params: &SgmParams) {
     let (truth, left, right) = layered_pair();
-    let maps = match_pair((&left).into(), (&right).into(), &params()).unwrap();
+    let maps = match_pair((&left).into(), (&right).into(), params).unwrap();
     let (mut total, mut exact) = (0, 0);
     for y in 0..H {
         for x in 0..W {
