@@ -48,7 +48,8 @@ fn same(a: &[f32], b: &[f32]) -> bool {
 /// A large frame from one client, then — once it has started — a small one
 /// from another: the small one is answered while the large one still has
 /// units to go, and both answers `agree` with their in-process CPU runs;
-/// the daemon computes on `backend`.
+/// the daemon computes on `backend`. `wait` bounds each wait (it is a
+/// limit, not a synchronisation).
 fn small_frame_overtakes_a_large_one(
     prefix: &str,
     (backend, daemon_args): (&str, &[&str]),
@@ -56,13 +57,14 @@ fn small_frame_overtakes_a_large_one(
     big_options: &SubmitOptions,
     (sw, sh): (usize, usize),
     agree: fn(&[f32], &[f32]) -> bool,
+    wait: Duration,
 ) {
     let daemon = Daemon::start(prefix, daemon_args);
     let (big_client, small_client) = (client(prefix), client(prefix));
     let big = submit(&big_client, bw, bh, big_options);
     // The large frame has started: it is in progress with units to go.
     assert!(
-        wait_until(WAIT, || status(prefix)
+        wait_until(wait, || status(prefix)
             .in_progress
             .iter()
             .any(|p| p.width == bw as u32 && p.units_done > 0)),
@@ -70,7 +72,7 @@ fn small_frame_overtakes_a_large_one(
         daemon.log_text()
     );
     let small = submit(&small_client, sw, sh, &SubmitOptions::default())
-        .wait(WAIT)
+        .wait(wait)
         .expect("small frame answered");
     // The large frame is still in progress: not answered, units left.
     assert!(
@@ -91,7 +93,7 @@ fn small_frame_overtakes_a_large_one(
         small.disparity().expect("disparity"),
         &local(sw, sh).disparity
     ));
-    let big = big.wait(WAIT).expect("large frame answered");
+    let big = big.wait(wait).expect("large frame answered");
     assert!(big.units() as usize > p.units_done as usize);
     assert!(agree(
         big.disparity().expect("disparity"),
@@ -112,6 +114,7 @@ fn a_small_frame_is_answered_while_another_clients_large_frame_is_in_progress() 
         &SubmitOptions::default(),
         (96, 64),
         same,
+        WAIT,
     );
 }
 
@@ -140,6 +143,8 @@ fn on_wgpu_a_small_frame_is_answered_while_another_clients_large_frame_is_in_pro
         |got, want| {
             got.len() == want.len() && got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-2)
         },
+        // Lavapipe on a busy machine: its frames take minutes, not seconds.
+        Duration::from_secs(600),
     );
 }
 
