@@ -2558,23 +2558,9 @@ const SMALL_BINDING: u64 = 128 << 10;
 
 /// The wgpu backend again, never binding more than [`SMALL_BINDING`] bytes.
 fn wgpu_small_bindings() -> Option<&'static s2m2_core::backend::gpu::GpuBackend> {
-    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    use s2m2_core::backend::gpu::GpuBackend;
     static BACKEND: std::sync::OnceLock<Option<GpuBackend>> = std::sync::OnceLock::new();
-    BACKEND
-        .get_or_init(|| {
-            match GpuBackend::with_binding_limit(&AdapterChoice::Any, Some(SMALL_BINDING)) {
-                Ok(be) => Some(be),
-                Err(e) => {
-                    assert!(
-                        std::env::var_os("CI").is_none(),
-                        "no GPU adapter in CI: {e}"
-                    );
-                    eprintln!("skipped: no GPU adapter");
-                    None
-                }
-            }
-        })
-        .as_ref()
+    BACKEND.get_or_init(fresh_small_bindings).as_ref()
 }
 
 backend_suite!(wgpu_small_bindings, super::wgpu_small_bindings());

@@ -339,22 +339,21 @@ pub fn wait_for_status(
     what: &str,
     mut cond: impl FnMut(&StatusReport) -> bool,
 ) -> StatusReport {
-    let started = Instant::now();
-    loop {
+    let mut last = None;
+    let held = wait_until(timeout, || {
         let report = status(prefix);
-        if cond(&report) {
-            return report;
-        }
-        assert!(
-            started.elapsed() < timeout,
-            "{what}: not so within {timeout:?}; last status: totals {:?}, engine busy {}, in \
-             progress {:?}",
-            report.totals,
-            report.engine_busy,
-            report.in_progress
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+        let ok = cond(&report);
+        last = Some(report);
+        ok
+    });
+    let report = last.unwrap_or_else(|| status(prefix));
+    assert!(
+        held,
+        "{what}: not so within {timeout:?}; last status: totals {:?}, engine busy {}, in \
+         progress {:?}",
+        report.totals, report.engine_busy, report.in_progress
+    );
+    report
 }
 
 /// A client of the daemon under `prefix`.
