@@ -18,7 +18,7 @@ use image::{DynamicImage, ExtendedColorType, ImageEncoder, ImageError};
 
 pub use color::{colorize, write_color};
 pub use pfm::{parse_pfm, read_pfm, write_pfm};
-pub use png16::{Png16Kind, read_png16, write_png16};
+pub use png16::{Png16Kind, parse_png16, read_png16, write_png16};
 
 /// Errors of image and map I/O. Every variant names the file involved, except
 /// [`ImageIoError::SizeMismatch`], which is about in-memory data.
@@ -132,7 +132,16 @@ impl FloatMap {
 /// content. Alpha is dropped, gray is replicated to three channels and 16-bit
 /// samples are rounded to 8 bits.
 pub fn read_rgb(path: &Path) -> Result<RgbImage, ImageIoError> {
-    let rgb = decode(path)?.into_rgb8();
+    into_rgb(decode(path)?)
+}
+
+/// [`read_rgb`] on bytes in memory; errors name the path `<memory>`.
+pub fn parse_rgb(bytes: &[u8]) -> Result<RgbImage, ImageIoError> {
+    into_rgb(decode_bytes(bytes)?)
+}
+
+fn into_rgb(img: DynamicImage) -> Result<RgbImage, ImageIoError> {
+    let rgb = img.into_rgb8();
     let (w, h) = rgb.dimensions();
     RgbImage::new(w as usize, h as usize, rgb.into_raw())
 }
@@ -222,7 +231,22 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ImageIoError + '_ {
 fn decode(path: &Path) -> Result<DynamicImage, ImageIoError> {
     let reader = image::ImageReader::open(path).map_err(io_err(path))?;
     let reader = reader.with_guessed_format().map_err(io_err(path))?;
-    reader.decode().map_err(|e| match e {
+    reader.decode().map_err(decode_err(path))
+}
+
+/// [`decode`] on bytes in memory.
+fn decode_bytes(bytes: &[u8]) -> Result<DynamicImage, ImageIoError> {
+    let path = Path::new(MEMORY);
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes));
+    let reader = reader.with_guessed_format().map_err(io_err(path))?;
+    reader.decode().map_err(decode_err(path))
+}
+
+/// The path that errors of the in-memory readers name.
+const MEMORY: &str = "<memory>";
+
+fn decode_err(path: &Path) -> impl FnOnce(ImageError) -> ImageIoError + '_ {
+    move |e| match e {
         ImageError::IoError(source) => ImageIoError::Io {
             path: path.to_path_buf(),
             source,
@@ -231,7 +255,7 @@ fn decode(path: &Path) -> Result<DynamicImage, ImageIoError> {
             path: path.to_path_buf(),
             reason: e.to_string(),
         },
-    })
+    }
 }
 
 /// Writes `bytes` (native-endian for 16-bit colour types) as a PNG.
@@ -317,6 +341,15 @@ mod tests {
         let right = read_rgb(&data_file("motorcycle_right.png")).unwrap();
         assert_eq!((right.width, right.height), (741, 500));
         assert_eq!(right.pixel(0, 0), [102, 48, 24]);
+    }
+
+    #[test]
+    fn parse_rgb_reads_bytes_like_read_rgb_a_file() {
+        let path = data_file("motorcycle_left.png");
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(parse_rgb(&bytes).unwrap(), read_rgb(&path).unwrap());
+        let err = parse_rgb(b"not an image").unwrap_err();
+        assert!(err.to_string().contains("<memory>"), "{err}");
     }
 
     #[test]

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use image::{DynamicImage, ExtendedColorType};
 
-use super::{FloatMap, ImageIoError, check_len, decode, write_png};
+use super::{FloatMap, ImageIoError, MEMORY, check_len, decode, decode_bytes, write_png};
 
 /// How a float map is quantised to 16 bits.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -54,7 +54,16 @@ pub fn write_png16(path: &Path, map: &FloatMap, kind: Png16Kind) -> Result<(), I
 /// Other colour types are refused rather than rescaled, since an 8-bit image
 /// has no meaningful KITTI decoding.
 pub fn read_png16(path: &Path, kind: Png16Kind) -> Result<FloatMap, ImageIoError> {
-    let img = match decode(path)? {
+    to_map(decode(path)?, path, kind)
+}
+
+/// [`read_png16`] on bytes in memory; errors name the path `<memory>`.
+pub fn parse_png16(bytes: &[u8], kind: Png16Kind) -> Result<FloatMap, ImageIoError> {
+    to_map(decode_bytes(bytes)?, Path::new(MEMORY), kind)
+}
+
+fn to_map(img: DynamicImage, path: &Path, kind: Png16Kind) -> Result<FloatMap, ImageIoError> {
+    let img = match img {
         DynamicImage::ImageLuma16(img) => img,
         other => {
             return Err(ImageIoError::Decode {
@@ -116,6 +125,21 @@ mod tests {
         let raw = raw_values(&path);
         assert_eq!(raw[1], (1.247f32 * 256.0).round() as u16);
         assert_eq!(&raw[valid.len()..], &[0, 0, 0, 0, 0, 1, 65535]);
+    }
+
+    #[test]
+    fn parse_png16_reads_bytes_like_read_png16_a_file() {
+        let dir = scratch_dir("png16-bytes");
+        let path = dir.join("p.png");
+        let map = FloatMap::new(3, 2, vec![0.0, 0.25, 0.5, 0.75, 1.0, f32::NAN]).unwrap();
+        write_png16(&path, &map, Png16Kind::Probability).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(
+            parse_png16(&bytes, Png16Kind::Probability).unwrap(),
+            read_png16(&path, Png16Kind::Probability).unwrap()
+        );
+        let err = parse_png16(&bytes[..40], Png16Kind::Disparity).unwrap_err();
+        assert!(err.to_string().contains("<memory>"), "{err}");
     }
 
     #[test]
