@@ -6,7 +6,7 @@
 //! from the file into its own `Vec<f32>` with no copy in between.
 
 use std::collections::HashMap;
-use std::io::Cursor;
+use std::io::{self, Read, Seek, SeekFrom};
 
 use zip::result::ZipError;
 use zip::{CompressionMethod, ZipArchive};
@@ -17,7 +17,7 @@ use super::progress::Progress;
 use super::{CheckpointError, TensorMap};
 use crate::tensor::HostTensor;
 
-type Zip<'a> = ZipArchive<Cursor<&'a [u8]>>;
+type Zip<'a> = ZipArchive<OneEnd<'a>>;
 
 pub(super) fn load(
     bytes: &[u8],
@@ -160,7 +160,8 @@ fn view_extent(spec: &TensorSpec) -> Option<Option<(usize, usize)>> {
 }
 
 fn open(bytes: &[u8]) -> Result<Zip<'_>, CheckpointError> {
-    ZipArchive::new(Cursor::new(bytes)).map_err(|e| {
+    let reader = OneEnd::new(bytes)?;
+    ZipArchive::new(reader).map_err(|e| {
         if !has_end_record(bytes) || is_eof(&e) {
             CheckpointError::Truncated {
                 what: format!(
@@ -174,6 +175,143 @@ fn open(bytes: &[u8]) -> Result<Zip<'_>, CheckpointError> {
             }
         }
     })
+}
+
+/// The smallest central-directory entry (its fixed fields, an empty name).
+const MIN_DIRECTORY_ENTRY: u64 = 46;
+
+/// Refuses an end-of-central-directory record whose entry count cannot fit
+/// in the directory it describes, before the zip crate sees it: the crate
+/// reserves memory for every declared entry (about 2 KB each) before reading
+/// any, so a file of a few KiB could make it reserve megabytes, and a large
+/// one gigabytes.
+///
+/// Checked: the last end record in the file (`PK\x05\x06`), the one the
+/// crate is shown (see [`OneEnd`]), and the zip64 end record its locator
+/// names, if any. Every directory entry takes at least 46 bytes, so a real
+/// archive always passes.
+fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], CheckpointError> {
+    let u16_at = |at: usize| -> Option<u64> {
+        Some(u16::from_le_bytes(bytes.get(at..at + 2)?.try_into().ok()?).into())
+    };
+    let u32_at = |at: usize| -> Option<u64> {
+        Some(u32::from_le_bytes(bytes.get(at..at + 4)?.try_into().ok()?).into())
+    };
+    let u64_at = |at: usize| -> Option<u64> {
+        Some(u64::from_le_bytes(bytes.get(at..at + 8)?.try_into().ok()?))
+    };
+    let too_many = |what: &str, at: usize, count: u64, size: u64| CheckpointError::NotACheckpoint {
+        reason: format!(
+            "the zip {what} at byte {at} declares {count} entries in a {size}-byte central \
+             directory (each entry takes at least {MIN_DIRECTORY_ENTRY} bytes)"
+        ),
+    };
+    let Some(eocd) = memchr::memmem::rfind(bytes, b"PK\x05\x06") else {
+        return Ok([None, None]); // the zip crate's own error follows
+    };
+    let (Some(on_disk), Some(count), Some(size)) =
+        (u16_at(eocd + 8), u16_at(eocd + 10), u32_at(eocd + 12))
+    else {
+        return Ok([Some(eocd), None]);
+    };
+    let count = count.max(on_disk);
+    let zip64 = count == 0xffff || size == 0xffff_ffff || u32_at(eocd + 16) == Some(0xffff_ffff);
+    if !zip64 && count.saturating_mul(MIN_DIRECTORY_ENTRY) > size {
+        return Err(too_many("end record", eocd, count, size));
+    }
+    // A zip64 locator right before the end record names the zip64 record.
+    let locator = eocd
+        .checked_sub(20)
+        .filter(|&at| bytes[at..].starts_with(b"PK\x06\x07"));
+    let record = locator
+        .and_then(|at| u64_at(at + 8))
+        .and_then(|at| usize::try_from(at).ok())
+        .filter(|&at| {
+            bytes
+                .get(at..)
+                .is_some_and(|r| r.starts_with(b"PK\x06\x06"))
+        });
+    if let Some(record) = record {
+        let (Some(on_disk), Some(count), Some(size)) = (
+            u64_at(record + 24),
+            u64_at(record + 32),
+            u64_at(record + 40),
+        ) else {
+            return Ok([Some(eocd), Some(record)]);
+        };
+        let count = count.max(on_disk);
+        if count.saturating_mul(MIN_DIRECTORY_ENTRY) > size {
+            return Err(too_many("zip64 end record", record, count, size));
+        }
+    }
+    Ok([Some(eocd), record])
+}
+
+/// The archive's bytes as the zip crate reads them, with one end record.
+///
+/// The crate looks for end-of-central-directory records from the end of the
+/// file backwards and, when one fails, tries the one before — each try
+/// reserving memory for the entries it declares. This reader shows it only
+/// the last end record (and only the zip64 end record that record's locator
+/// names): every other occurrence of their signatures reads with its first
+/// byte zeroed, so the record [`check_directory_counts`] checked is the only
+/// one the crate can use. A real archive has no other occurrence (barring
+/// the signature's 4 bytes appearing inside a storage, where zeroing them is
+/// harmless: payloads are sliced from the original bytes, not read here).
+struct OneEnd<'a> {
+    bytes: &'a [u8],
+    pos: u64,
+    /// Sorted offsets of the signatures to hide.
+    hidden: Vec<usize>,
+}
+
+impl<'a> OneEnd<'a> {
+    fn new(bytes: &'a [u8]) -> Result<Self, CheckpointError> {
+        let kept = check_directory_counts(bytes)?;
+        let mut hidden: Vec<usize> = memchr::memmem::find_iter(bytes, b"PK\x05\x06")
+            .chain(memchr::memmem::find_iter(bytes, b"PK\x06\x06"))
+            .filter(|at| !kept.contains(&Some(*at)))
+            .collect();
+        hidden.sort_unstable();
+        Ok(OneEnd {
+            bytes,
+            pos: 0,
+            hidden,
+        })
+    }
+}
+
+impl Read for OneEnd<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        let start = usize::try_from(self.pos)
+            .unwrap_or(usize::MAX)
+            .min(self.bytes.len());
+        let n = buf.len().min(self.bytes.len() - start);
+        buf[..n].copy_from_slice(&self.bytes[start..start + n]);
+        let first = self.hidden.partition_point(|&at| at < start);
+        for &at in self.hidden[first..]
+            .iter()
+            .take_while(|&&at| at < start + n)
+        {
+            buf[at - start] = 0;
+        }
+        self.pos += n as u64;
+        Ok(n)
+    }
+}
+
+impl Seek for OneEnd<'_> {
+    fn seek(&mut self, to: SeekFrom) -> io::Result<u64> {
+        let (base, delta) = match to {
+            SeekFrom::Start(n) => (0, i128::from(n)),
+            SeekFrom::End(d) => (self.bytes.len() as u64, i128::from(d)),
+            SeekFrom::Current(d) => (self.pos, i128::from(d)),
+        };
+        let pos = u64::try_from(i128::from(base) + delta)
+            .map_err(|_| io::Error::new(io::ErrorKind::InvalidInput, "seek before the start"))?;
+        self.pos = pos;
+        Ok(pos)
+    }
 }
 
 /// Whether the end-of-central-directory signature is where a zip keeps it
