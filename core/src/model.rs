@@ -94,6 +94,9 @@ pub struct InferOptions {
     /// Floats per intermediate of the row-banded stages (stem, upsampling):
     /// smaller saves memory on large frames at the cost of recomputed halos.
     pub band_floats: usize,
+    /// Floats per intermediate of the upsampling's bands (taller bands
+    /// recompute fewer halo rows of the left 1/2-scale features).
+    pub upsample_band_floats: usize,
     /// Largest left 1/2-scale feature map (C·H/2·W/2 floats) kept from the
     /// stem to the upsampling; a larger one is computed again there, which
     /// lowers the peak memory of large frames for a few percent more time.
@@ -112,6 +115,7 @@ impl Default for InferOptions {
             iterations: MAX_ITERATIONS,
             allow_negative: false,
             band_floats: BAND_FLOATS,
+            upsample_band_floats: BAND_FLOATS,
             hold_left_2x_floats: HOLD_LEFT_2X_FLOATS,
             stem_two_pass: false,
             match_band_rows: 0,
@@ -343,6 +347,7 @@ impl<B: Backend> Model<B> {
                 allow_negative: opts.allow_negative,
                 pinned_matches,
                 band_floats: opts.band_floats,
+                upsample_band_floats: opts.upsample_band_floats,
                 hold_left_2x_floats: opts.hold_left_2x_floats,
                 match_band_rows: opts.match_band_rows,
                 stem_two_pass: opts.stem_two_pass,

@@ -35,6 +35,7 @@ fn small_bands_match_one_band() {
         let opts = InferOptions {
             iterations: 1,
             band_floats,
+            upsample_band_floats: band_floats,
             ..InferOptions::default()
         };
         model.infer(lv, rv, &opts).expect("inference runs")
@@ -61,7 +62,9 @@ fn small_bands_match_one_band() {
 }
 
 /// Large frames compute the left 1/2-scale features again for the upsampling
-/// instead of holding them; both ways give the same maps, bit for bit.
+/// instead of holding them, from the stem's GroupNorm statistics (kept from
+/// the whole pre-norm map, or gathered band by band by the two-pass stem);
+/// every way gives the same maps, bit for bit.
 #[test]
 fn recomputed_half_scale_features_match_held_ones() {
     let model =
@@ -69,11 +72,13 @@ fn recomputed_half_scale_features_match_held_ones() {
             .expect("tiny fixture loads");
     let (w, h) = (150, 90);
     let (left, right) = (textured(w, h, 5), textured(w, h, 0));
-    let run = |hold_left_2x_floats| {
+    let run = |hold_left_2x_floats, stem_two_pass| {
         let opts = InferOptions {
             iterations: 1,
             band_floats: 5000,
+            upsample_band_floats: 5000,
             hold_left_2x_floats,
+            stem_two_pass,
             ..InferOptions::default()
         };
         model
@@ -84,10 +89,15 @@ fn recomputed_half_scale_features_match_held_ones() {
             )
             .expect("inference runs")
     };
-    let held = run(usize::MAX);
-    let recomputed = run(0);
-    assert_eq!(held.disparity, recomputed.disparity);
-    assert_eq!(held.confidence, recomputed.confidence);
-    assert_eq!(held.occlusion, recomputed.occlusion);
+    let held = run(usize::MAX, false);
     assert!(held.disparity.iter().any(|&d| d != 0.0));
+    for (what, other) in [
+        ("recomputed", run(0, false)),
+        ("recomputed, two-pass stem", run(0, true)),
+        ("held, two-pass stem", run(usize::MAX, true)),
+    ] {
+        assert_eq!(held.disparity, other.disparity, "{what}: disparity");
+        assert_eq!(held.confidence, other.confidence, "{what}: confidence");
+        assert_eq!(held.occlusion, other.occlusion, "{what}: occlusion");
+    }
 }

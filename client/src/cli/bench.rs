@@ -11,7 +11,7 @@ use s2m2_core::plan::{PlanRequest, fmt_bytes};
 use s2m2_core::{AnyModel, InferOptions};
 use serde_json::json;
 
-use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget};
+use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget, parse_positive};
 use super::{
     BackendArgs, Outcome, configure_threads, emit, load_model, ms, parse_threads, size_name,
 };
@@ -46,6 +46,14 @@ pub struct BenchArgs {
     /// report compares its predicted peak with the measured working memory.
     #[arg(long, value_name = "SIZE", value_parser = parse_budget)]
     memory_budget: Option<u64>,
+    /// Cut the plan's units down to about this many ms each, as the daemon
+    /// does with preemption on (`unit_target_ms`); to measure what that costs.
+    #[arg(long, value_name = "MS", value_parser = parse_positive)]
+    unit_target_ms: Option<f64>,
+    /// Device speed the plan assumes, GFLOP/s (sizes the units for
+    /// `--unit-target-ms`; default 40 on the CPU, 5000 on wgpu).
+    #[arg(long, value_name = "G", value_parser = parse_positive)]
+    gflops: Option<f64>,
     /// One JSON object on stdout instead of text.
     #[arg(long)]
     json: bool,
@@ -90,7 +98,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<Outcome> {
         backend,
         threads,
         memory_budget: args.memory_budget,
-        gflops: default_gflops(backend),
+        unit_target_ms: args.unit_target_ms,
+        gflops: args.gflops.unwrap_or_else(|| default_gflops(backend)),
         ..PlanRequest::new(model.config(), width, height)
     })?;
     let mut opts = InferOptions {

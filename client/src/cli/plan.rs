@@ -42,18 +42,26 @@ pub struct PlanArgs {
     #[arg(long, value_name = "SCALE", value_parser = parse_preview_scale)]
     preview: Option<usize>,
     /// How long one work unit should take, ms (bands are cut down to it).
-    #[arg(long, value_name = "MS")]
+    #[arg(long, value_name = "MS", value_parser = parse_positive)]
     unit_target_ms: Option<f64>,
     /// CPU worker threads the plan is for (per-thread scratch; default: one per core).
     #[arg(long, value_name = "N", value_parser = parse_threads)]
     threads: Option<usize>,
     /// Device speed for the time predictions, GFLOP/s (default 40 on the
     /// CPU, 5000 on wgpu).
-    #[arg(long, value_name = "G")]
+    #[arg(long, value_name = "G", value_parser = parse_positive)]
     gflops: Option<f64>,
     /// The plan as one JSON object on stdout.
     #[arg(long)]
     json: bool,
+}
+
+/// Parses a positive finite number (`--unit-target-ms`, `--gflops`).
+pub(crate) fn parse_positive(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a positive number")),
+    }
 }
 
 /// Parses a `--memory-budget`: a positive size such as `768MiB`.
@@ -109,16 +117,6 @@ pub(crate) fn checkpoint_config(path: &Path) -> anyhow::Result<NetworkConfig> {
 }
 
 pub fn run(args: PlanArgs) -> anyhow::Result<Outcome> {
-    if let Some(t) = args.unit_target_ms
-        && !(t.is_finite() && t > 0.0)
-    {
-        anyhow::bail!("--unit-target-ms must be a positive number of milliseconds, not {t}");
-    }
-    if let Some(g) = args.gflops
-        && !(g.is_finite() && g > 0.0)
-    {
-        anyhow::bail!("--gflops must be a positive number, not {g}");
-    }
     let config = checkpoint_config(&args.model)?;
     let (width, height) = args.size;
     let req = PlanRequest {
@@ -209,6 +207,7 @@ fn pass_json(p: &PassPlan) -> serde_json::Value {
         "padded_height": p.padded_height,
         "settings": {
             "band_floats": s.band_floats,
+            "upsample_band_floats": s.upsample_band_floats,
             "hold_left_2x": s.hold_left_2x,
             "stem_two_pass": s.stem_two_pass,
             "match_band_rows": s.match_band_rows,

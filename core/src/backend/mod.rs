@@ -244,6 +244,13 @@ pub trait Backend: Send + Sync {
         w: &Self::Weight,
         b: &Self::Weight,
     ) -> Result<Self::Tensor, BackendError>;
+    /// Whether [`Backend::add_row_moments`] and [`Backend::group_norm_with`]
+    /// give exactly what [`Backend::group_norm`] computes (so GroupNorm
+    /// statistics may be gathered band by band, or kept to normalise rows
+    /// again later).
+    fn gathers_row_moments(&self) -> bool {
+        false
+    }
     /// Adds the rows of batch-1 `x` to `into` as rows `row0..` (GroupNorm
     /// statistics gathered band by band).
     fn add_row_moments(

@@ -102,6 +102,9 @@ pub struct ForwardOptions<'a> {
     pub pinned_matches: &'a [(usize, usize)],
     /// Floats per band intermediate of the banded stages (memory vs. halo work).
     pub band_floats: usize,
+    /// Floats per band intermediate of the upsampling (its bands recompute
+    /// the widest halos, so they are best taller than the others).
+    pub upsample_band_floats: usize,
     /// Largest left 1/2-scale feature map held from the stem to the upsampling.
     pub hold_left_2x_floats: usize,
     /// Rows of 1/4 scale per unit of the global matching (0: one unit).
@@ -122,6 +125,7 @@ impl std::fmt::Debug for ForwardOptions<'_> {
             .field("allow_negative", &self.allow_negative)
             .field("pinned_matches", &self.pinned_matches.len())
             .field("band_floats", &self.band_floats)
+            .field("upsample_band_floats", &self.upsample_band_floats)
             .field("hold_left_2x_floats", &self.hold_left_2x_floats)
             .field("match_band_rows", &self.match_band_rows)
             .field("stem_two_pass", &self.stem_two_pass)
@@ -141,10 +145,14 @@ struct StemSinks<'a, T> {
     x4: Option<(&'a mut T, usize)>,
     left_2x: Option<&'a mut T>,
     both_2x: Option<(&'a mut T, usize)>,
+    /// Hand on the image's GroupNorm statistics also when they were not
+    /// gathered by bands (the upsampling normalises its rows again).
+    moments: bool,
 }
 
 /// What the stem hands on: `x4`, the left `x2` if held, and the left
-/// image's GroupNorm statistics if gathered (two-pass).
+/// image's GroupNorm statistics if gathered (two-pass, or the left `x2`
+/// not held on a backend that keeps row moments).
 type StemOutput<T> = (T, Option<T>, Option<RowMoments>);
 
 /// The left image's 1/2-scale features for the upsampling: held whole, or
@@ -400,6 +408,7 @@ struct Recorder<'a, 'g, T> {
     tap: Tap<'a, T>,
     gate: Option<&'g dyn UnitGate>,
     band_floats: usize,
+    upsample_band_floats: usize,
     times: Vec<(&'static str, Duration)>,
     started: Instant,
 }
@@ -451,6 +460,7 @@ impl<W: Send + Sync> Network<W> {
             tap,
             gate: opts.gate,
             band_floats: opts.band_floats.max(1),
+            upsample_band_floats: opts.upsample_band_floats.max(1),
             times: Vec::new(),
             started: Instant::now(),
         };
@@ -688,6 +698,7 @@ impl<W: Send + Sync> Network<W> {
                 x4: Some((&mut x4, image)),
                 left_2x: if image == 0 { left_2x.as_mut() } else { None },
                 both_2x: both_2x.as_mut().map(|t| (t, image)),
+                moments: image == 0 && !keep_left_2x && be.gathers_row_moments(),
             };
             let moments =
                 self.stem_image(be, images, image, rec, two_pass, "features", &mut sinks)?;
@@ -717,6 +728,7 @@ impl<W: Send + Sync> Network<W> {
             x4: None,
             left_2x: Some(&mut left_2x),
             both_2x: None,
+            moments: false,
         };
         self.stem_image(be, images, 0, rec, false, "upsampling", &mut sinks)?;
         Ok(left_2x)
@@ -769,8 +781,17 @@ impl<W: Send + Sync> Network<W> {
                 1,
                 &pre_chain,
             )?;
-            // GroupNorm needs whole-image statistics.
-            Ok(be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?)
+            // GroupNorm needs whole-image statistics; kept for the upsampling
+            // when it computes this image's rows again (the same reduction
+            // `group_norm` makes, so the same values).
+            let kept = if sinks.moments {
+                let mut moments = RowMoments::new(c, h2, w2);
+                be.add_row_moments(&pre, 0, &mut moments)?;
+                Some(moments)
+            } else {
+                None
+            };
+            Ok((be.group_norm(pre, 8, &s.norm_w, &s.norm_b)?, kept))
         };
         // conv2 (residual) and conv2_down in bands of 1/4-scale rows (halo 2).
         let band = band::band_rows(2 * c, 2 * w2, 1, h4, budget, single);
@@ -779,7 +800,7 @@ impl<W: Send + Sync> Network<W> {
             let b = (a + band).min(h4);
             let (lo, hi) = (a.saturating_sub(2), (b + 2).min(h4));
             let xs = match &held {
-                Ok(x2) => be.slice_rows(x2, 2 * lo, 2 * hi)?,
+                Ok((x2, _)) => be.slice_rows(x2, 2 * lo, 2 * hi)?,
                 Err(moments) => {
                     be.group_norm_with(pre_rows(2 * lo, 2 * hi)?, 8, moments, &s.norm_w, &s.norm_b)?
                 }
@@ -805,7 +826,10 @@ impl<W: Send + Sync> Network<W> {
                 unit_done(gate, stage)?;
             }
         }
-        Ok(held.err())
+        Ok(match held {
+            Ok((_, kept)) => kept,
+            Err(moments) => Some(moments),
+        })
     }
 
     /// Pre-norm x2 of 1/2-scale rows `lo..hi` of one image `[1, 3, H, W]`
@@ -925,7 +949,11 @@ impl<W: Send + Sync> Network<W> {
     }
 
     /// §7: convex ×4 upsampling, then the edge-guided full-resolution filter,
-    /// both in row bands. `maps` are disparity, occlusion and confidence at 1/4.
+    /// fused in one pass of full-resolution row bands: each band computes
+    /// the left 1/2-scale features it needs once, the ×4 mask and the
+    /// upsampled maps of its rows (with their halos), then the filter. No
+    /// full-resolution mask or upsampled map is ever whole. `maps` are
+    /// disparity, occlusion and confidence at 1/4.
     fn upsample<B: Backend<Weight = W>>(
         &self,
         be: &B,
@@ -938,7 +966,7 @@ impl<W: Send + Sync> Network<W> {
         const STAGE: &str = "upsampling";
         let u = &self.upsample;
         let [_, _, h, w] = be.shape(images);
-        let (h2, w2) = (h / 2, w / 2);
+        let (h2, h4) = (h / 2, h / 4);
         let left_image = be.batch_item(images, 0)?;
         let left_rows = |a: usize, b: usize| -> Result<B::Tensor> {
             match &left_2x {
@@ -947,43 +975,11 @@ impl<W: Send + Sync> Network<W> {
             }
         };
         let single = rec.recording();
-        let budget = rec.band_floats;
-        // m4 from 1/2-scale bands (conv_y and conv_concat.0 reach 2 rows).
-        let band = band::band_rows(2 * 128, w2, 2, h2, budget, single);
-        let m4 = band::banded(
-            be,
-            rec.gate,
-            STAGE,
-            [1, 9, h, w],
-            h2,
-            band,
-            2,
-            2,
-            2,
-            |lo, hi| {
-                let hs = be.slice_rows(hidden, lo / 2, hi / 2)?;
-                let a = u.x4.transposed(be, &hs, 2, 0, Activation::None)?;
-                let ls = left_rows(lo, hi)?;
-                let b = u.y4.same(be, &ls, Activation::None)?;
-                let ab = be.concat(&[&a, &b])?;
-                drop((a, b));
-                let m = u.cat4_0.same(be, &ab, Activation::Relu)?;
-                u.cat4_2.transposed(be, &m, 2, 0, Activation::None)
-            },
-        )?;
-        rec.tap("up4x.mask", &m4);
-        let up = be.convex_combine(&maps, &[4.0, 1.0, 1.0], &m4, 4)?;
-        drop(m4);
-        let [disp_up, occ_up, conf_up]: [B::Tensor; 3] = up
-            .try_into()
-            .map_err(|_| BackendError::Shape("convex combine result count".into()))?;
-        rec.tap("up4x.disp", &disp_up);
-        rec.tap("up4x.occ", &occ_up);
-        rec.tap("up4x.conf", &conf_up);
-        // The full-resolution filter in bands (ConvT 3x3, conv 3x3, combine: 3 rows, aligned to 2).
-        let band = band::band_rows(2 * 48, w, 2, h, budget, single);
-        let mut filter_tap: Option<B::Tensor> = None;
-        unit_done(rec.gate, STAGE)?;
+        // Rows per band, a multiple of 4 (whole 1/4-scale rows); the filter's
+        // widest intermediate has 2·48 channels at full resolution.
+        let band = band::band_rows(2 * 48, w, 4, h, rec.upsample_band_floats, single);
+        // Recording (one band): the whole intermediates for the taps.
+        let mut taps: Option<[B::Tensor; 5]> = None;
         let out = band::banded(
             be,
             rec.gate,
@@ -991,13 +987,42 @@ impl<W: Send + Sync> Network<W> {
             [1, 3, h, w],
             h,
             band,
+            // The filter (ConvT 3x3, conv 3x3, combine) reaches 3 rows.
             4,
-            2,
+            4,
             1,
             |lo, hi| {
-                let d = be.slice_rows(&disp_up, lo, hi)?;
-                let o = be.slice_rows(&occ_up, lo, hi)?;
-                let c = be.slice_rows(&conf_up, lo, hi)?;
+                // 1/4-scale rows the convex combination of rows lo..hi reads
+                // (it pads by replication, so only the frame's edges clip).
+                let (q0, q1) = ((lo / 4).saturating_sub(1), (hi / 4 + 1).min(h4));
+                // 1/2-scale rows of the mask chain for those, with its halo
+                // (conv_y and conv_concat.0 reach 2 rows); all even.
+                let (p0, p1) = (2 * q0, 2 * q1);
+                let (m0, m1) = (p0.saturating_sub(2), (p1 + 2).min(h2));
+                let ls = left_rows(m0, m1)?;
+                let hs = be.slice_rows(hidden, m0 / 2, m1 / 2)?;
+                let a = u.x4.transposed(be, &hs, 2, 0, Activation::None)?;
+                drop(hs);
+                let b = u.y4.same(be, &ls, Activation::None)?;
+                let ab = be.concat(&[&a, &b])?;
+                drop((a, b));
+                let m = u.cat4_0.same(be, &ab, Activation::Relu)?;
+                drop(ab);
+                let m4 = u.cat4_2.transposed(be, &m, 2, 0, Activation::None)?;
+                drop(m);
+                // Full-resolution rows 4·q0..4·q1 of the mask.
+                let m4 = be.slice_rows(&m4, 2 * (p0 - m0), 2 * (p1 - m0))?;
+                let values = maps
+                    .iter()
+                    .map(|t| be.slice_rows(t, q0, q1))
+                    .collect::<Result<Vec<_>>>()?;
+                let refs: Vec<&B::Tensor> = values.iter().collect();
+                let up = be.convex_combine(&refs, &[4.0, 1.0, 1.0], &m4, 4)?;
+                drop(values);
+                let (o0, o1) = (lo - 4 * q0, hi - 4 * q0);
+                let d = be.slice_rows(&up[0], o0, o1)?;
+                let o = be.slice_rows(&up[1], o0, o1)?;
+                let c = be.slice_rows(&up[2], o0, o1)?;
                 let a = u.disp1.transposed(be, &d, 1, 1, Activation::Relu)?;
                 let b = u.rgb1.transposed(
                     be,
@@ -1006,25 +1031,34 @@ impl<W: Send + Sync> Network<W> {
                     1,
                     Activation::Relu,
                 )?;
-                let cx =
-                    u.ctx1
-                        .transposed(be, &left_rows(lo / 2, hi / 2)?, 2, 0, Activation::None)?;
+                let cx = be.slice_rows(&ls, lo / 2 - m0, hi / 2 - m0)?;
+                drop(ls);
+                let cx = u.ctx1.transposed(be, &cx, 2, 0, Activation::None)?;
                 let abc = be.concat(&[&a, &b, &cx])?;
                 drop((a, b, cx));
                 let m = u.cat1_0.same(be, &abc, Activation::Relu)?;
                 drop(abc);
                 let m1 = u.cat1_2.transposed(be, &m, 1, 0, Activation::None)?;
+                drop(m);
                 let out = be.convex_combine(&[&d, &o, &c], &[1.0; 3], &m1, 1)?;
                 if single {
-                    filter_tap = Some(m1);
+                    let [ud, uo, uc]: [B::Tensor; 3] = up
+                        .try_into()
+                        .map_err(|_| BackendError::Shape("convex combine result count".into()))?;
+                    taps = Some([m4, ud, uo, uc, m1]);
                 }
                 let refs: Vec<&B::Tensor> = out.iter().collect();
                 be.concat(&refs)
             },
         )?;
-        if let Some(m1) = &filter_tap {
+        if let Some([m4, ud, uo, uc, m1]) = &taps {
+            rec.tap("up4x.mask", m4);
+            rec.tap("up4x.disp", ud);
+            rec.tap("up4x.occ", uo);
+            rec.tap("up4x.conf", uc);
             rec.tap("up1x.filter_weights", m1);
         }
+        drop(taps);
         let disparity = be.slice_channels(&out, 0, 1)?;
         let occlusion = be.slice_channels(&out, 1, 1)?;
         let confidence = be.slice_channels(&out, 2, 1)?;

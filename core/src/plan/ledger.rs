@@ -64,6 +64,8 @@ pub struct LedgerReport {
 pub struct LedgerBackend {
     state: Arc<Mutex<State>>,
     threads: usize,
+    /// Stands for a backend that gathers GroupNorm statistics by rows.
+    row_moments: bool,
 }
 
 /// A tensor of the ledger: a shape, and its bytes while it lives.
@@ -95,10 +97,13 @@ fn floats_bytes(floats: usize) -> u64 {
 }
 
 impl LedgerBackend {
-    pub fn new(threads: usize) -> Self {
+    /// A ledger for a backend with `threads` workers; `row_moments` as
+    /// [`Backend::gathers_row_moments`] of the backend planned for.
+    pub fn new(threads: usize, row_moments: bool) -> Self {
         Self {
             state: Arc::new(Mutex::new(State::default())),
             threads: threads.max(1),
+            row_moments,
         }
     }
 
@@ -352,6 +357,9 @@ impl Backend for LedgerBackend {
     ) -> Result<LedgerTensor, BackendError> {
         let s = x.shape;
         Ok(self.reuse(x, s, 4.0 * numel(s)))
+    }
+    fn gathers_row_moments(&self) -> bool {
+        self.row_moments
     }
     fn add_row_moments(
         &self,

@@ -44,6 +44,9 @@ const THREAD_OVERHEAD: u64 = 6 * MIB;
 /// at 1216x1024: 64 Ki-float bands held 300 MiB against 354 MiB at 4 Mi
 /// floats, but took 4.2x as long).
 const MIN_BAND_FLOATS: usize = 1 << 20;
+/// Largest upsampling band the planner grows to (256 MiB per intermediate):
+/// beyond it the halos cost less than 5 % even at 2448×2048.
+const MAX_UPSAMPLE_BAND_FLOATS: usize = 64 << 20;
 
 /// Default device speed for cost predictions, GFLOP/s, until the daemon has
 /// measured its own (two CPU cores; a GPU is far faster).
@@ -120,6 +123,9 @@ impl PlanRequest {
 pub struct PlanSettings {
     /// Floats per band intermediate ([`InferOptions::band_floats`]).
     pub band_floats: usize,
+    /// Floats per band intermediate of the upsampling
+    /// ([`InferOptions::upsample_band_floats`]).
+    pub upsample_band_floats: usize,
     /// The left 1/2-scale features are held from the stem to the upsampling.
     pub hold_left_2x: bool,
     /// The stem gathers GroupNorm statistics band by band.
@@ -132,6 +138,7 @@ impl PlanSettings {
     /// These settings applied to `opts` (iterations and sign stay).
     pub fn apply(&self, opts: &mut InferOptions) {
         opts.band_floats = self.band_floats;
+        opts.upsample_band_floats = self.upsample_band_floats;
         opts.hold_left_2x_floats = if self.hold_left_2x { usize::MAX } else { 0 };
         opts.stem_two_pass = self.stem_two_pass;
         opts.match_band_rows = self.match_band_rows;
@@ -306,7 +313,7 @@ fn trial(
     layout: &PaddedLayout,
     settings: PlanSettings,
 ) -> Result<Trial, PlanError> {
-    let be = LedgerBackend::new(req.threads);
+    let be = LedgerBackend::new(req.threads, req.backend == PlanBackend::Cpu);
     // The three output planes the caller receives.
     be.hold(3 * 4 * (layout.width * layout.height) as u64);
     let shape = [2, 3, layout.padded_height, layout.padded_width];
@@ -322,6 +329,7 @@ fn trial(
         allow_negative: false,
         pinned_matches: &[],
         band_floats: opts.band_floats,
+        upsample_band_floats: opts.upsample_band_floats,
         hold_left_2x_floats: opts.hold_left_2x_floats,
         match_band_rows: opts.match_band_rows,
         stem_two_pass: opts.stem_two_pass,
@@ -346,6 +354,7 @@ fn candidates(req: &PlanRequest, band_floats: Option<usize>) -> Vec<PlanSettings
     let two_pass_ok = req.backend == PlanBackend::Cpu;
     let base = PlanSettings {
         band_floats: band_floats.unwrap_or(BAND_FLOATS),
+        upsample_band_floats: band_floats.unwrap_or(BAND_FLOATS),
         hold_left_2x: true,
         stem_two_pass: false,
         match_band_rows: 0,
@@ -369,6 +378,7 @@ fn candidates(req: &PlanRequest, band_floats: Option<usize>) -> Vec<PlanSettings
         while f >= MIN_BAND_FLOATS {
             out.push(PlanSettings {
                 band_floats: f,
+                upsample_band_floats: f,
                 hold_left_2x: false,
                 stem_two_pass: two_pass_ok,
                 match_band_rows: 0,
@@ -404,6 +414,11 @@ fn plan_pass(
     let mut minimum = u64::MAX;
     for settings in candidates(req, forced) {
         let t = trial(net, req, &layout, settings)?;
+        tracing::debug!(
+            "plan {width}x{height}: {settings:?} peaks at {} in {} units",
+            fmt_bytes(t.peak_bytes),
+            t.units.len()
+        );
         minimum = minimum.min(t.peak_bytes);
         let fits = req.memory_budget.is_none_or(|b| t.peak_bytes <= b);
         if fits && chosen.is_none() {
@@ -443,6 +458,7 @@ fn plan_pass(
         {
             let mut s = t.settings;
             s.band_floats /= 2;
+            s.upsample_band_floats = s.band_floats;
             let next = trial(net, req, &layout, s)?;
             if next.units.len() == t.units.len() || total(&next) > budget_flops {
                 break;
@@ -450,6 +466,27 @@ fn plan_pass(
             t = next;
         }
         chosen = t;
+    }
+    // Taller upsampling bands recompute fewer halo rows (of the left
+    // 1/2-scale features, when they are not held): grow them while that
+    // raises neither the peak nor a unit past the target.
+    while forced.is_none() && chosen.settings.upsample_band_floats < MAX_UPSAMPLE_BAND_FLOATS {
+        let mut s = chosen.settings;
+        s.upsample_band_floats *= 2;
+        let next = trial(net, req, &layout, s)?;
+        let too_long = req
+            .unit_target_ms
+            .filter(|t| *t > 0.0)
+            .is_some_and(|target| {
+                next.units
+                    .iter()
+                    .any(|u| u.stage == "upsampling" && ms(u.flops) > target)
+            });
+        if next.peak_bytes > chosen.peak_bytes || next.units.len() == chosen.units.len() || too_long
+        {
+            break;
+        }
+        chosen = next;
     }
     let minimum = minimum.min(chosen.peak_bytes);
     Ok(PassPlan {
@@ -539,8 +576,9 @@ fn write_pass(f: &mut fmt::Formatter<'_>, name: &str, p: &PassPlan) -> fmt::Resu
     )?;
     writeln!(
         f,
-        "  band intermediates {} floats, left 1/2-scale features {}, stem {}, matching {}",
+        "  band intermediates {} floats ({} in the upsampling), left 1/2-scale features {}, stem {}, matching {}",
         s.band_floats,
+        s.upsample_band_floats,
         if s.hold_left_2x { "held" } else { "recomputed" },
         if s.stem_two_pass {
             "two-pass (statistics first)"

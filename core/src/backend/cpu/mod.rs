@@ -241,6 +241,11 @@ impl Backend for CpuBackend {
         ops::group_norm(x, groups, w, b, 1e-5)
     }
 
+    fn gathers_row_moments(&self) -> bool {
+        // `group_norm` reduces the same row moments in the same order.
+        true
+    }
+
     fn add_row_moments(
         &self,
         x: &CpuTensor,
