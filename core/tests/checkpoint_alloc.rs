@@ -290,6 +290,19 @@ fn a_zip_directory_declaring_65535_entries_is_refused_within_its_size() {
     refused_within_bound(&bytes);
 }
 
+/// The count fits a directory that the record claims to be 4 GiB long, in a
+/// file of a few hundred bytes.
+#[test]
+fn a_zip_directory_longer_than_the_file_is_refused_within_its_size() {
+    let _one = one_at_a_time();
+    let mut bytes = pth(&pickle(&[tensor("w", "0", 4, &[4])]), &[("0", &[0; 16])]);
+    let eocd = bytes.len() - 22;
+    bytes[eocd + 8..eocd + 12].copy_from_slice(&[0xfe, 0xff, 0xfe, 0xff]);
+    bytes[eocd + 12..eocd + 16].copy_from_slice(&0xffff_fff0u32.to_le_bytes());
+    let e = refused_within_bound(&bytes);
+    assert!(e.to_string().contains("entries"), "{e}");
+}
+
 /// A zip64 end record declaring 2^40 entries (with a directory offset past
 /// them) after a valid archive.
 #[test]
@@ -313,16 +326,19 @@ fn a_zip64_directory_declaring_2_pow_40_entries_is_refused_without_allocating() 
     refused_within_bound(&bytes);
 }
 
-/// Inputs the fuzz targets found (`tests/fuzz`): archives of about 1 KiB
-/// whose end record declares thousands of entries; the zip crate reserved
-/// about 2 KB per declared entry before reading one (2.6 and 3.3 MB here),
-/// trying one earlier end record after another when the last one failed.
+/// Inputs the fuzz targets found (`tests/fuzz`): archives of 1-2 KiB whose
+/// end records declare thousands of entries; the zip crate reserved 216
+/// bytes per declared entry before reading one (2.6, 3.3 and 3.6 MB here),
+/// trying one earlier end record after another when the last one failed
+/// (the first two), or trusting a directory longer than the file (the
+/// third).
 #[test]
 fn fuzz_finding_zip_directory_counts_are_refused_within_their_size() {
     let _one = one_at_a_time();
     for name in [
         "pth-zip-directory-count.pth",
         "safetensors-target-zip-directory-count.pth",
+        "pth-zip-directory-longer-than-file.pth",
     ] {
         let path = format!("{}/tests/fixtures/fuzz/{name}", env!("CARGO_MANIFEST_DIR"));
         refused_within_bound(&std::fs::read(&path).unwrap());

@@ -182,14 +182,15 @@ const MIN_DIRECTORY_ENTRY: u64 = 46;
 
 /// Refuses an end-of-central-directory record whose entry count cannot fit
 /// in the directory it describes, before the zip crate sees it: the crate
-/// reserves memory for every declared entry (about 2 KB each) before reading
-/// any, so a file of a few KiB could make it reserve megabytes, and a large
-/// one gigabytes.
+/// reserves memory for every declared entry (216 bytes each) before reading
+/// any, so a file of a few KiB could make it reserve megabytes. With the
+/// checks, what it reserves is at most 216 / 46 ≈ 4.7 bytes per byte of the
+/// file.
 ///
 /// Checked: the last end record in the file (`PK\x05\x06`), the one the
 /// crate is shown (see [`OneEnd`]), and the zip64 end record its locator
-/// names, if any. Every directory entry takes at least 46 bytes, so a real
-/// archive always passes.
+/// names, if any: its entries must fit in its directory (46 bytes at least
+/// each), and its directory before it. A real archive always passes.
 fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], CheckpointError> {
     let u16_at = |at: usize| -> Option<u64> {
         Some(u16::from_le_bytes(bytes.get(at..at + 2)?.try_into().ok()?).into())
@@ -203,7 +204,8 @@ fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], Checkpoint
     let too_many = |what: &str, at: usize, count: u64, size: u64| CheckpointError::NotACheckpoint {
         reason: format!(
             "the zip {what} at byte {at} declares {count} entries in a {size}-byte central \
-             directory (each entry takes at least {MIN_DIRECTORY_ENTRY} bytes)"
+             directory (each entry takes at least {MIN_DIRECTORY_ENTRY} bytes, and the \
+             directory lies before the record)"
         ),
     };
     let Some(eocd) = memchr::memmem::rfind(bytes, b"PK\x05\x06") else {
@@ -216,7 +218,8 @@ fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], Checkpoint
     };
     let count = count.max(on_disk);
     let zip64 = count == 0xffff || size == 0xffff_ffff || u32_at(eocd + 16) == Some(0xffff_ffff);
-    if !zip64 && count.saturating_mul(MIN_DIRECTORY_ENTRY) > size {
+    // The directory lies before its end record.
+    if !zip64 && (count.saturating_mul(MIN_DIRECTORY_ENTRY) > size || size > eocd as u64) {
         return Err(too_many("end record", eocd, count, size));
     }
     // A zip64 locator right before the end record names the zip64 record.
@@ -240,7 +243,7 @@ fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], Checkpoint
             return Ok([Some(eocd), Some(record)]);
         };
         let count = count.max(on_disk);
-        if count.saturating_mul(MIN_DIRECTORY_ENTRY) > size {
+        if count.saturating_mul(MIN_DIRECTORY_ENTRY) > size || size > record as u64 {
             return Err(too_many("zip64 end record", record, count, size));
         }
     }
