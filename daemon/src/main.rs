@@ -232,6 +232,12 @@ fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     eprintln!("s2m2d: shared memory: {}", daemon.budget());
+    eprintln!("s2m2d: shared memory: {}", daemon.budget().apparent_sizes());
+    if let Some(w) =
+        s2m2_daemon::shm::dev_shm_bytes().and_then(|b| daemon.budget().capacity_warning(b))
+    {
+        eprintln!("s2m2d: shared memory: {w}");
+    }
     let (done_tx, done_rx) = crossbeam::channel::unbounded();
     if args.transport_only {
         eprintln!("s2m2d: TRANSPORT-ONLY mode: the network does not run, planes are zero");

@@ -2,8 +2,9 @@
 
 use iceoryx2::prelude::ServiceName;
 use s2m2_schemas::{
-    Outputs, request_event_service_name, request_service_name, response_event_service_name,
-    response_layout, status_service_name,
+    Outputs, PAYLOAD_ALIGNMENT, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE,
+    request_event_service_name, request_service_name, response_event_service_name, response_layout,
+    status_service_name,
 };
 
 use crate::config::DaemonConfig;
@@ -49,6 +50,37 @@ pub struct ShmBudget {
     /// Responses that can be in use at once: the one being computed plus one
     /// borrowed by each client. This is what the daemon's segment can commit.
     pub server_touched_bytes: usize,
+    /// Apparent size (`st_size`) of the daemon's response segment file, by
+    /// iceoryx2 0.10's chunk rule: [`PAYLOAD_ALIGNMENT`] bytes of segment
+    /// per payload byte, see [`segment_chunk_bytes`]. Only the first
+    /// [`PAYLOAD_ALIGNMENT`]-th of each chunk is ever written.
+    pub server_apparent_bytes: usize,
+    /// Apparent size of a client's request segment once it has grown for
+    /// the largest request the daemon accepts: `s2m2-client` lets its
+    /// segment grow by powers of two (iceoryx2's `PowerOfTwo` strategy
+    /// rounds the chunk up), from 5 chunks of its `initial_request_bytes`.
+    pub request_apparent_bytes_per_client: usize,
+}
+
+/// Bytes iceoryx2 0.10 reserves per chunk of a `[u8]` slice of `len` bytes
+/// whose payload alignment is raised to `payload_alignment` (as the
+/// depth service does, see `schemas/README.md`): its own header of
+/// `port_header` bytes (alignment 8), the user header, and then
+/// `align(1, payload_alignment) = payload_alignment` bytes per slice element —
+/// iceoryx2 counts an element of a slice with a raised alignment as a whole
+/// alignment unit, although the slice it hands out has `len` contiguous bytes.
+pub fn segment_chunk_bytes(
+    port_header: usize,
+    user_header: usize,
+    payload_alignment: usize,
+    len: usize,
+) -> usize {
+    let align = |v: usize, a: usize| v.div_ceil(a).saturating_mul(a);
+    let headers = align(align(port_header, 8) + user_header, payload_alignment);
+    align(
+        headers.saturating_add(payload_alignment.saturating_mul(len)),
+        payload_alignment,
+    )
 }
 
 impl ShmBudget {
@@ -65,7 +97,32 @@ impl ShmBudget {
         let response_chunks = clients * 2 * in_flight * 6;
         // max_servers × 2 × active requests + loaned requests.
         let request_chunks_per_client = 2 * in_flight + 1;
+        let response_chunk = segment_chunk_bytes(
+            size_of::<iceoryx2::service::header::request_response::ResponseHeader>(),
+            RESPONSE_HEADER_SIZE,
+            PAYLOAD_ALIGNMENT,
+            max_response_bytes,
+        );
+        let request_chunk = segment_chunk_bytes(
+            size_of::<iceoryx2::service::header::request_response::RequestHeader>(),
+            REQUEST_HEADER_SIZE,
+            PAYLOAD_ALIGNMENT,
+            max_request_bytes,
+        );
+        // A segment is its chunks plus room to align the first one.
+        let segment = |chunk: usize, chunks: usize| {
+            chunk
+                .saturating_mul(chunks)
+                .saturating_add(PAYLOAD_ALIGNMENT - 1)
+        };
         ShmBudget {
+            server_apparent_bytes: segment(response_chunk, response_chunks),
+            request_apparent_bytes_per_client: segment(
+                request_chunk
+                    .checked_next_power_of_two()
+                    .unwrap_or(usize::MAX),
+                request_chunks_per_client,
+            ),
             max_request_bytes,
             max_response_bytes,
             response_chunks,
@@ -94,6 +151,54 @@ impl std::fmt::Display for ShmBudget {
     }
 }
 
+impl ShmBudget {
+    /// The line the daemon prints after the budget: the apparent sizes of
+    /// the segment files, and why they are larger than the budget.
+    pub fn apparent_sizes(&self) -> String {
+        let gib = |b: usize| b as f64 / (1024.0 * 1024.0 * 1024.0);
+        format!(
+            "segment files have {PAYLOAD_ALIGNMENT} times that apparent size (iceoryx2 reserves \
+             {PAYLOAD_ALIGNMENT} bytes per byte of a {PAYLOAD_ALIGNMENT}-byte aligned slice and \
+             writes only the first part of each chunk): daemon segment {:.1} GiB, a client's \
+             request segment up to {:.1} GiB, never written beyond the budget",
+            gib(self.server_apparent_bytes),
+            gib(self.request_apparent_bytes_per_client),
+        )
+    }
+
+    /// A warning when the responses that can be in use at once do not fit
+    /// the `/dev/shm` file system of `shm_bytes` bytes (writing past it
+    /// would end in SIGBUS), else `None`.
+    pub fn capacity_warning(&self, shm_bytes: u64) -> Option<String> {
+        let mib = |b: u64| b as f64 / (1024.0 * 1024.0);
+        let in_use = self.server_touched_bytes as u64;
+        (in_use > shm_bytes).then(|| {
+            format!(
+                "warning: up to {:.0} MiB of responses can be in use at once, more than the \
+                 {:.0} MiB of /dev/shm: a write beyond it ends the writer with SIGBUS; lower \
+                 max_clients or the largest frame, or enlarge /dev/shm",
+                mib(in_use),
+                mib(shm_bytes),
+            )
+        })
+    }
+}
+
+/// Size in bytes of the file system holding `/dev/shm`, if it can be read.
+pub fn dev_shm_bytes() -> Option<u64> {
+    let path = c"/dev/shm";
+    let mut st = std::mem::MaybeUninit::<libc::statvfs>::uninit();
+    // SAFETY: `path` is NUL-terminated and `st` is a writable statvfs buffer
+    // that statvfs(3) fills when it returns 0.
+    let rc = unsafe { libc::statvfs(path.as_ptr(), st.as_mut_ptr()) };
+    if rc != 0 {
+        return None;
+    }
+    // SAFETY: statvfs returned 0, so it initialised `st`.
+    let st = unsafe { st.assume_init() };
+    (st.f_blocks as u64).checked_mul(st.f_frsize as u64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -108,5 +213,36 @@ mod tests {
         assert_eq!(b.request_chunks_per_client, 5);
         assert_eq!(b.server_touched_bytes, 17 * b.max_response_bytes);
         assert!(b.to_string().contains("192 chunks"));
+    }
+
+    #[test]
+    fn the_apparent_size_is_the_alignment_times_the_payload_plus_headers() {
+        let b = ShmBudget::for_config(&DaemonConfig::new("m.pth"));
+        // Measured on a running s2m2d with the defaults: 739 272 094 670
+        // bytes, that is these chunks plus 911 bytes of iceoryx2's own.
+        assert_eq!(
+            segment_chunk_bytes(48, 256, 64, b.max_response_bytes),
+            320 + 64 * b.max_response_bytes
+        );
+        assert!(b.server_apparent_bytes >= 64 * b.server_reserved_bytes);
+        assert!(b.server_apparent_bytes <= 64 * b.server_reserved_bytes + 192 * 512);
+        assert!(b.request_apparent_bytes_per_client >= 5 * 64 * b.max_request_bytes);
+        assert!(
+            b.apparent_sizes().contains("daemon segment 688.5 GiB"),
+            "{}",
+            b.apparent_sizes()
+        );
+        assert_eq!(segment_chunk_bytes(48, 256, 64, 0), 320);
+    }
+
+    #[test]
+    fn the_capacity_warning_names_both_sizes() {
+        let b = ShmBudget::for_config(&DaemonConfig::new("m.pth"));
+        assert_eq!(b.capacity_warning(24 << 30), None);
+        let w = b.capacity_warning(512 << 20).unwrap_or_default();
+        assert!(
+            w.contains("975 MiB") && w.contains("512 MiB of /dev/shm"),
+            "{w}"
+        );
     }
 }
