@@ -12,7 +12,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crossbeam::channel::Receiver;
 use iceoryx2::active_request::ActiveRequest;
-use iceoryx2::identifiers::UniqueClientId;
+use iceoryx2::identifiers::{UniqueClientId, UniqueNodeId};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -275,6 +275,10 @@ struct Parked {
 #[derive(Debug, Clone)]
 struct ClientEntry {
     name: String,
+    /// The node the client port was created under: its listener is the
+    /// one of that node with the port's name (another process may name a
+    /// listener alike).
+    node: Option<UniqueNodeId>,
     pid: Option<u32>,
     connected: bool,
     counters: Counters,
@@ -1569,14 +1573,19 @@ impl Daemon {
         }
     }
 
-    /// Wakes the client's listener (named like its client port).
+    /// Wakes the client's listener: the one named like its client port in
+    /// the client's own node. A listener of another node under the same
+    /// name (a client impersonating another) is not woken, and does not
+    /// keep the client's own from being woken.
     fn notify(&mut self, client: UniqueClientId) {
-        let name = self.client_entry(client).name.clone();
+        let entry = self.client_entry(client);
+        let (name, node) = (entry.name.clone(), entry.node);
         self.response_notifier
             .for_each_listener(|monofier, details| {
-                if details.listener_name.as_str() == name {
+                if details.listener_name.as_str() == name
+                    && node.is_none_or(|n| n == details.node_id)
+                {
                     let _ = monofier.notify();
-                    return CallbackProgression::Stop;
                 }
                 CallbackProgression::Continue
             });
@@ -1775,6 +1784,7 @@ fn lookup_client(
 ) -> ClientEntry {
     let mut entry = ClientEntry {
         name: format!("client-{id}"),
+        node: None,
         pid: None,
         connected: true,
         counters: Counters::default(),
@@ -1782,6 +1792,7 @@ fn lookup_client(
     service.dynamic_config().list_clients(|c| {
         if c.client_id == id {
             entry.name = c.client_name.as_str().to_owned();
+            entry.node = Some(c.node_id);
             entry.pid = c
                 .node_id
                 .pid::<Svc>()
