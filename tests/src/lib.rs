@@ -5,6 +5,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 pub mod daemon;
+pub mod security;
 
 /// The workspace root (the folder above this crate).
 pub fn workspace_root() -> PathBuf {
