@@ -328,10 +328,11 @@ fn a_zip64_directory_declaring_2_pow_40_entries_is_refused_without_allocating() 
 
 /// Inputs the fuzz targets found (`tests/fuzz`): archives of 1-2 KiB whose
 /// end records declare thousands of entries; the zip crate reserved 216
-/// bytes per declared entry before reading one (2.6, 3.3 and 3.6 MB here),
+/// bytes per declared entry before reading one (2.6, 3.3, 3.6 and 14 MB here),
 /// trying one earlier end record after another when the last one failed
-/// (the first two), or trusting a directory longer than the file (the
-/// third).
+/// (the first two), trusting a directory longer than the file (the third),
+/// or 65 535 entries of an end record marked zip64 without a zip64 record
+/// (the fourth, 272 bytes: 14 MB).
 #[test]
 fn fuzz_finding_zip_directory_counts_are_refused_within_their_size() {
     let _one = one_at_a_time();
@@ -339,6 +340,7 @@ fn fuzz_finding_zip_directory_counts_are_refused_within_their_size() {
         "pth-zip-directory-count.pth",
         "safetensors-target-zip-directory-count.pth",
         "pth-zip-directory-longer-than-file.pth",
+        "safetensors-target-zip-counts-without-zip64.pth",
     ] {
         let path = format!("{}/tests/fixtures/fuzz/{name}", env!("CARGO_MANIFEST_DIR"));
         refused_within_bound(&std::fs::read(&path).unwrap());

@@ -217,16 +217,15 @@ fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], Checkpoint
         return Ok([Some(eocd), None]);
     };
     let count = count.max(on_disk);
-    let zip64 = count == 0xffff || size == 0xffff_ffff || u32_at(eocd + 16) == Some(0xffff_ffff);
-    // The directory lies before its end record.
-    if !zip64 && (count.saturating_mul(MIN_DIRECTORY_ENTRY) > size || size > eocd as u64) {
-        return Err(too_many("end record", eocd, count, size));
-    }
-    // A zip64 locator right before the end record names the zip64 record.
+    // The zip crate takes the zip64 record when the end record may point to
+    // one and a locator right before it names one; otherwise these values.
+    let may_be_zip64 =
+        count == 0xffff || size == 0xffff_ffff || u32_at(eocd + 16) == Some(0xffff_ffff);
     let locator = eocd
         .checked_sub(20)
         .filter(|&at| bytes[at..].starts_with(b"PK\x06\x07"));
     let record = locator
+        .filter(|_| may_be_zip64)
         .and_then(|at| u64_at(at + 8))
         .and_then(|at| usize::try_from(at).ok())
         .filter(|&at| {
@@ -234,20 +233,25 @@ fn check_directory_counts(bytes: &[u8]) -> Result<[Option<usize>; 2], Checkpoint
                 .get(at..)
                 .is_some_and(|r| r.starts_with(b"PK\x06\x06"))
         });
-    if let Some(record) = record {
-        let (Some(on_disk), Some(count), Some(size)) = (
-            u64_at(record + 24),
-            u64_at(record + 32),
-            u64_at(record + 40),
-        ) else {
-            return Ok([Some(eocd), Some(record)]);
-        };
-        let count = count.max(on_disk);
-        if count.saturating_mul(MIN_DIRECTORY_ENTRY) > size || size > record as u64 {
-            return Err(too_many("zip64 end record", record, count, size));
+    let Some(record) = record else {
+        // The directory lies before its end record.
+        if count.saturating_mul(MIN_DIRECTORY_ENTRY) > size || size > eocd as u64 {
+            return Err(too_many("end record", eocd, count, size));
         }
+        return Ok([Some(eocd), None]);
+    };
+    let (Some(on_disk), Some(count), Some(size)) = (
+        u64_at(record + 24),
+        u64_at(record + 32),
+        u64_at(record + 40),
+    ) else {
+        return Ok([Some(eocd), Some(record)]);
+    };
+    let count = count.max(on_disk);
+    if count.saturating_mul(MIN_DIRECTORY_ENTRY) > size || size > record as u64 {
+        return Err(too_many("zip64 end record", record, count, size));
     }
-    Ok([Some(eocd), record])
+    Ok([Some(eocd), Some(record)])
 }
 
 /// The archive's bytes as the zip crate reads them, with one end record.
