@@ -458,7 +458,6 @@ fn plan_pass(
         {
             let mut s = t.settings;
             s.band_floats /= 2;
-            s.upsample_band_floats = s.band_floats;
             let next = trial(net, req, &layout, s)?;
             if next.units.len() == t.units.len() || total(&next) > budget_flops {
                 break;
@@ -467,9 +466,12 @@ fn plan_pass(
         }
         chosen = t;
     }
-    // Taller upsampling bands recompute fewer halo rows (of the left
-    // 1/2-scale features, when they are not held): grow them while that
-    // raises neither the peak nor a unit past the target.
+    // Taller upsampling bands recompute fewer halo rows (of the mask chain,
+    // and of the left 1/2-scale features when they are not held): grow them
+    // while that raises neither the peak nor, under a unit target, the
+    // longest unit beyond both the target and the longest unit already there
+    // (so the head-of-line bound stays).
+    let longest = |t: &Trial| t.units.iter().map(|u| ms(u.flops)).fold(0.0, f64::max);
     while forced.is_none() && chosen.settings.upsample_band_floats < MAX_UPSAMPLE_BAND_FLOATS {
         let mut s = chosen.settings;
         s.upsample_band_floats *= 2;
@@ -477,11 +479,7 @@ fn plan_pass(
         let too_long = req
             .unit_target_ms
             .filter(|t| *t > 0.0)
-            .is_some_and(|target| {
-                next.units
-                    .iter()
-                    .any(|u| u.stage == "upsampling" && ms(u.flops) > target)
-            });
+            .is_some_and(|target| longest(&next) > target.max(longest(&chosen)));
         if next.peak_bytes > chosen.peak_bytes || next.units.len() == chosen.units.len() || too_long
         {
             break;
