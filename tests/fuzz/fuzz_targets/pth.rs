@@ -4,18 +4,5 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use s2m2_fuzz::{Budget, check_tensors};
 
-const BUDGET: Budget = Budget {
-    per_byte: 8,
-    fixed: 1 << 20,
-};
-
-fuzz_target!(|data: &[u8]| {
-    let loaded = BUDGET.check(data.len(), || {
-        s2m2_core::checkpoint::load_tensors_from_bytes(data)
-    });
-    if let Ok(map) = loaded {
-        check_tensors(&map);
-    }
-});
+fuzz_target!(|data: &[u8]| s2m2_fuzz::fuzz_checkpoint(data));

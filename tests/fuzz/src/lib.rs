@@ -153,6 +153,23 @@ pub fn zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
     w.finish().expect("zip directory").into_inner()
 }
 
+/// The checkpoint targets (`pth`, `safetensors`; one loader, which tells
+/// the format by content, and two corpora): an error or a consistent tensor
+/// map, never a panic, and never more live heap than 8 bytes per input
+/// byte plus 1 MiB.
+pub fn fuzz_checkpoint(data: &[u8]) {
+    const BUDGET: Budget = Budget {
+        per_byte: 8,
+        fixed: 1 << 20,
+    };
+    let loaded = BUDGET.check(data.len(), || {
+        s2m2_core::checkpoint::load_tensors_from_bytes(data)
+    });
+    if let Ok(map) = loaded {
+        check_tensors(&map);
+    }
+}
+
 /// Every loaded tensor holds as many values as its shape says.
 pub fn check_tensors(map: &s2m2_core::checkpoint::TensorMap) {
     for (name, t) in map {
