@@ -1,8 +1,10 @@
 //! Running `s2m2d` as a real process in a private iceoryx2 prefix, and
 //! cleaning up after it.
 
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use s2m2_client::{Client, ClientOptions};
@@ -389,4 +391,17 @@ pub fn textured(w: usize, h: usize, shift: usize) -> Vec<u8> {
         }
     }
     v
+}
+
+/// Lines a child prints on its (piped) stdout, collected by a thread.
+pub fn collect_lines(child: &mut Child) -> Arc<Mutex<Vec<String>>> {
+    let lines = Arc::new(Mutex::new(Vec::new()));
+    let stdout = child.stdout.take().expect("piped stdout");
+    let sink = Arc::clone(&lines);
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            sink.lock().expect("lines").push(line);
+        }
+    });
+    lines
 }

@@ -2,7 +2,6 @@
 //! process, `s2m2 infer`, and the `s2m2-test-peer` helper), each test in its
 //! own iceoryx2 prefix, cleaned up afterwards.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
@@ -14,8 +13,8 @@ use s2m2_schemas::{
     StatusReport,
 };
 use s2m2_tests::daemon::{
-    Daemon, EngineHold, client, leftover_shm_files, status, textured, tiny_checkpoint,
-    unique_prefix, wait_for_status, wait_until,
+    Daemon, EngineHold, client, collect_lines, leftover_shm_files, status, textured,
+    tiny_checkpoint, unique_prefix, wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
 
@@ -539,19 +538,6 @@ fn sigterm_answers_every_queued_request_and_exits_zero() {
 #[test]
 fn sigint_answers_every_queued_request_and_exits_zero() {
     a_stop_signal_answers_every_queued_request_and_exits_zero("sigint", libc::SIGINT);
-}
-
-/// Lines a child prints, collected by a thread.
-fn collect_lines(child: &mut std::process::Child) -> Arc<Mutex<Vec<String>>> {
-    let lines = Arc::new(Mutex::new(Vec::new()));
-    let stdout = child.stdout.take().expect("piped stdout");
-    let sink = Arc::clone(&lines);
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            sink.lock().expect("lines").push(line);
-        }
-    });
-    lines
 }
 
 #[test]

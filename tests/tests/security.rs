@@ -6,17 +6,17 @@
 //! what they loan, forge ids or die mid-request — each may only hurt its
 //! own lane. Last, the apparent size of the shared-memory segments.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use s2m2_client::{Answer, Client, SubmitOptions};
 use s2m2_schemas::{ClientStatus, PixelFormat, Status, StatusReport};
 use s2m2_tests::daemon::{
-    Daemon, EngineHold, client, status, textured, tiny_checkpoint, unique_prefix, wait_for_status,
-    wait_until,
+    Daemon, EngineHold, client, collect_lines, status, textured, tiny_checkpoint, unique_prefix,
+    wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
 use s2m2_tests::security::{
@@ -51,19 +51,6 @@ fn held_daemon(prefix: &str, extra: &[&str]) -> (Daemon, EngineHold) {
     let mut args: Vec<&str> = hold_args.iter().map(String::as_str).collect();
     args.extend_from_slice(extra);
     (Daemon::start(prefix, &args), hold)
-}
-
-/// Lines a child prints, collected by a thread.
-fn collect_lines(child: &mut Child) -> Arc<Mutex<Vec<String>>> {
-    let lines = Arc::new(Mutex::new(Vec::new()));
-    let stdout = child.stdout.take().expect("piped stdout");
-    let sink = Arc::clone(&lines);
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            sink.lock().expect("lines").push(line);
-        }
-    });
-    lines
 }
 
 /// Waits until the child printed a line for which `pred` holds; returns it.
