@@ -405,3 +405,13 @@ pub fn collect_lines(child: &mut Child) -> Arc<Mutex<Vec<String>>> {
     });
     lines
 }
+
+/// A daemon started with an engine hold (`--test-hold-dir`) and `extra`
+/// arguments, and the hold that controls it.
+pub fn held_daemon(prefix: &str, extra: &[&str]) -> (Daemon, EngineHold) {
+    let hold = EngineHold::new(prefix);
+    let hold_args = hold.args();
+    let mut args: Vec<&str> = hold_args.iter().map(String::as_str).collect();
+    args.extend_from_slice(extra);
+    (Daemon::start(prefix, &args), hold)
+}

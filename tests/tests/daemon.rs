@@ -13,7 +13,7 @@ use s2m2_schemas::{
     StatusReport,
 };
 use s2m2_tests::daemon::{
-    Daemon, EngineHold, client, collect_lines, leftover_shm_files, status, textured,
+    Daemon, EngineHold, client, collect_lines, held_daemon, leftover_shm_files, status, textured,
     tiny_checkpoint, unique_prefix, wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
@@ -367,16 +367,6 @@ fn pair(w: u32, h: u32) -> (Vec<u8>, Vec<u8>) {
         textured(w as usize, h as usize, 4),
         textured(w as usize, h as usize, 0),
     )
-}
-
-/// Starts a daemon under `prefix` that obeys a fresh [`EngineHold`], with
-/// `extra` arguments.
-fn held_daemon(prefix: &str, extra: &[&str]) -> (Daemon, EngineHold) {
-    let hold = EngineHold::new(prefix);
-    let hold_args = hold.args();
-    let mut args: Vec<&str> = hold_args.iter().map(String::as_str).collect();
-    args.extend_from_slice(extra);
-    (Daemon::start(prefix, &args), hold)
 }
 
 /// Client `a` occupies the engine (held); client `b` then sends two small

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use s2m2_client::{Answer, Client, SubmitOptions};
 use s2m2_schemas::{ClientStatus, PixelFormat, Status, StatusReport};
 use s2m2_tests::daemon::{
-    Daemon, EngineHold, client, collect_lines, status, textured, tiny_checkpoint, unique_prefix,
+    Daemon, client, collect_lines, held_daemon, status, textured, tiny_checkpoint, unique_prefix,
     wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
@@ -43,14 +43,6 @@ fn submit<'c>(c: &'c Client, w: u32, h: u32, options: &SubmitOptions) -> s2m2_cl
     let (l, r) = pair(w, h);
     c.submit_copy(&l, &r, w, h, PixelFormat::Rgb8, options)
         .expect("submit")
-}
-
-fn held_daemon(prefix: &str, extra: &[&str]) -> (Daemon, EngineHold) {
-    let hold = EngineHold::new(prefix);
-    let hold_args = hold.args();
-    let mut args: Vec<&str> = hold_args.iter().map(String::as_str).collect();
-    args.extend_from_slice(extra);
-    (Daemon::start(prefix, &args), hold)
 }
 
 /// Waits until the child printed a line for which `pred` holds; returns it.
