@@ -505,12 +505,15 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done(be, "transformer")?;
 
         // §4 global matching on layer-normed features.
-        let normed = be.layer_norm(&t4, Some((&self.match_norm.0, &self.match_norm.1)))?;
+        // Split before normalising (the norm is per pixel), so that no
+        // second two-image map exists beside `t4`.
+        let norm = Some((&self.match_norm.0, &self.match_norm.1));
         let t4_left = be.batch_item(&t4, 0)?;
+        let t4_right = be.batch_item(&t4, 1)?;
         drop(t4);
-        let feat_l = be.batch_item(&normed, 0)?;
-        let feat_r = be.batch_item(&normed, 1)?;
-        drop(normed);
+        let feat_r = be.layer_norm(&t4_right, norm)?;
+        drop(t4_right);
+        let feat_l = be.layer_norm(&t4_left, norm)?;
         rec.tap("disp_init.left_features", &feat_l);
         rec.tap("disp_init.right_features", &feat_r);
         let (m, prob) = self.match_rows(be, &feat_l, &feat_r, &opts, &rec)?;
@@ -555,9 +558,13 @@ impl<W: Send + Sync> Network<W> {
         let fu = self.fusion.forward(be, &t4_left, &f4_left, bands)?;
         drop((t4_left, f4_left));
         rec.tap("fusion.feature0_fusion_4x", &fu);
-        let ctx = self.ctx[0].same(be, &fu, Activation::Gelu)?;
-        drop(fu);
-        let ctx = self.ctx[1].same(be, &ctx, Activation::None)?;
+        // A block, so that the first convolution's output is dropped here
+        // (a shadowed binding would live through the whole refinement).
+        let ctx = {
+            let ctx0 = self.ctx[0].same(be, &fu, Activation::Gelu)?;
+            drop(fu);
+            self.ctx[1].same(be, &ctx0, Activation::None)?
+        };
         rec.tap("ctx.ctx0", &ctx);
         let mut hidden = be.scale(&ctx, 1.0)?;
         hidden = self.tanh(be, hidden)?;

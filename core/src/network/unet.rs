@@ -1,6 +1,6 @@
 //! The U-Net of NETWORK.md §2 and the multi-resolution transformer of §3.
 
-use super::band::Bands;
+use super::band::{Bands, unit_done};
 use super::layers::{Conv, ConvBlock, FeatureFusion, GridBlock, RowBlock};
 use super::params::{LoadResult, ParamSource, Prefix, try_array};
 use crate::backend::{Activation, Backend, BackendError};
@@ -136,8 +136,10 @@ impl<W> UNet<W> {
         let z1 = self.enc[1].forward_owned(be, self.resample.down(be, 0, &z0)?, bands)?;
         let z2 = self.enc[2].forward_owned(be, self.resample.down(be, 1, &z1)?, bands)?;
         let mut z3 = self.resample.down(be, 2, &z2)?;
+        // Each whole-frame attention block is a work unit of its own.
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
+            unit_done(bands.gate, bands.stage)?;
         }
         // The upsampled coarse level is made band by band inside the fusion,
         // so it never exists whole beside the skip tensor.
@@ -223,8 +225,10 @@ impl<W> Mrt<W> {
         let z1 = self.enc[1].forward(be, down(0, z1, &z0)?, bands)?;
         let z2 = self.enc[2].forward(be, down(1, z2, &z1)?, bands)?;
         let mut z3 = down(2, z3, &z2)?;
+        // Each whole-frame attention block is a work unit of its own.
         for block in self.enc3s.iter().chain(&self.dec3s) {
             z3 = block.forward(be, z3)?;
+            unit_done(bands.gate, bands.stage)?;
         }
         let z2 = up(2, z2, &z3)?;
         let z1 = up(1, z1, &z2)?;
