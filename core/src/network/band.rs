@@ -111,7 +111,9 @@ impl<'g> Bands<'g> {
         let [n, _, h, w] = be.shape(&z);
         let band = self.rows(channels * n, w, 1, h).max(halo.max(1));
         if band >= h {
-            return f(&z, 0, h);
+            let out = f(&z, 0, h)?;
+            unit_done(self.gate, self.stage)?;
+            return Ok(out);
         }
         // The finished band not yet written back, and its first row.
         let mut pending: Option<(B::Tensor, usize)> = None;
@@ -138,6 +140,7 @@ impl<'g> Bands<'g> {
         if let Some((done, row)) = pending {
             be.write_rows(&mut z, &done, 0, row)?;
         }
+        unit_done(self.gate, self.stage)?;
         Ok(z)
     }
 
@@ -154,7 +157,9 @@ impl<'g> Bands<'g> {
         let [n, _, h, w] = be.shape(&z);
         let band = self.rows(channels * n, w, 1, h);
         if band >= h {
-            return f(0, h, z);
+            let out = f(0, h, z)?;
+            unit_done(self.gate, self.stage)?;
+            return Ok(out);
         }
         let mut a = 0;
         while a < h {
@@ -163,9 +168,7 @@ impl<'g> Bands<'g> {
             be.write_rows(&mut z, &out, 0, a)?;
             drop(out);
             a = b;
-            if a < h {
-                unit_done(self.gate, self.stage)?;
-            }
+            unit_done(self.gate, self.stage)?;
         }
         Ok(z)
     }
@@ -176,7 +179,8 @@ impl<'g> Bands<'g> {
 /// `f(lo, hi)` computes the chain for unit rows `lo..hi` and returns a tensor
 /// of `(hi − lo)·up` rows (and the batch of `out_shape`); `lo` and `hi` are multiples of `align`
 /// (or `total`). `out_shape` is the shape of the assembled result. `gate`
-/// hears of every band but the last (the caller's next boundary ends that one).
+/// hears of every band, the last too: the ops between two chains then form a
+/// unit of their own instead of lengthening a band's.
 #[allow(clippy::too_many_arguments)]
 pub fn banded<B: Backend>(
     be: &B,
@@ -192,7 +196,9 @@ pub fn banded<B: Backend>(
 ) -> Result<B::Tensor, BackendError> {
     let band = band.max(1);
     if band >= total {
-        return f(0, total);
+        let out = f(0, total)?;
+        unit_done(gate, stage)?;
+        return Ok(out);
     }
     let mut out = be.zeros(out_shape)?;
     let mut a = 0;
@@ -206,9 +212,7 @@ pub fn banded<B: Backend>(
         be.write_rows(&mut out, &crop, 0, a * up)?;
         drop(crop);
         a = b;
-        if a < total {
-            unit_done(gate, stage)?;
-        }
+        unit_done(gate, stage)?;
     }
     Ok(out)
 }

@@ -48,6 +48,10 @@ const MIN_BAND_FLOATS: usize = 1 << 20;
 /// beyond it the halos cost less than 5 % even at 2448×2048.
 const MAX_UPSAMPLE_BAND_FLOATS: usize = 64 << 20;
 
+/// Under a unit target, the most extra work (halo rows computed again) that
+/// smaller bands may add to a pass: preemption's throughput cost.
+const UNIT_TARGET_EXTRA_WORK: f64 = 0.03;
+
 /// Default device speed for cost predictions, GFLOP/s, until the daemon has
 /// measured its own (two CPU cores; a GPU is far faster).
 pub const DEFAULT_GFLOPS_CPU: f64 = 40.0;
@@ -447,22 +451,47 @@ fn plan_pass(
         settings.match_band_rows = if rows >= h4 { 0 } else { rows };
         let mut t = trial(net, req, &layout, settings)?;
         let total = |t: &Trial| t.units.iter().map(|u| u.flops).sum::<f64>();
-        let budget_flops = total(&t) * 1.1;
-        // Smaller bands while some banded unit is too long, as long as the
-        // halos they recompute cost at most 10 % more in all.
-        while forced.is_none()
-            && t.settings.band_floats / 2 >= MIN_BAND_FLOATS
-            && t.units
+        let budget_flops = total(&t) * (1.0 + UNIT_TARGET_EXTRA_WORK);
+        let longest_banded = |t: &Trial| {
+            t.units
                 .iter()
-                .any(|u| u.stage != "global_matching" && ms(u.flops) > target)
-        {
-            let mut s = t.settings;
-            s.band_floats /= 2;
-            let next = trial(net, req, &layout, s)?;
-            if next.units.len() == t.units.len() || total(&next) > budget_flops {
-                break;
+                .filter(|u| u.stage != "global_matching")
+                .map(|u| ms(u.flops))
+                .fold(0.0, f64::max)
+        };
+        // Smaller bands while some banded unit is too long: each step halves
+        // whichever band setting (the 1/4-scale chains' or the upsampling's)
+        // shortens the longest unit more, as long as the halos they
+        // recompute keep the whole pass within the allowance.
+        while forced.is_none() && longest_banded(&t) > target {
+            let mut steps = Vec::new();
+            if t.settings.band_floats / 2 >= MIN_BAND_FLOATS {
+                let mut s = t.settings;
+                s.band_floats /= 2;
+                steps.push(s);
             }
-            t = next;
+            if t.settings.upsample_band_floats / 2 >= MIN_BAND_FLOATS {
+                let mut s = t.settings;
+                s.upsample_band_floats /= 2;
+                steps.push(s);
+            }
+            let mut best: Option<Trial> = None;
+            for s in steps {
+                let next = trial(net, req, &layout, s)?;
+                if total(&next) > budget_flops || longest_banded(&next) >= longest_banded(&t) {
+                    continue;
+                }
+                if best
+                    .as_ref()
+                    .is_none_or(|b| longest_banded(&next) < longest_banded(b))
+                {
+                    best = Some(next);
+                }
+            }
+            match best {
+                Some(next) => t = next,
+                None => break,
+            }
         }
         chosen = t;
     }
@@ -606,9 +635,18 @@ fn write_pass(f: &mut fmt::Formatter<'_>, name: &str, p: &PassPlan) -> fmt::Resu
                 .filter(|x| x.stage == stage)
                 .map(|x| x.gflop)
                 .sum();
+            // Where the pass's peak lies: the stage to band further.
+            let peak = p
+                .units
+                .iter()
+                .filter(|x| x.stage == stage)
+                .map(|x| x.peak_bytes)
+                .max()
+                .unwrap_or(0);
             writeln!(
                 f,
-                "  {stage:<18} {n:>4} units  {gflop:>8.2} GFLOP  longest {longest:>8.1} ms"
+                "  {stage:<18} {n:>4} units  {gflop:>8.2} GFLOP  longest {longest:>8.1} ms  peak {}",
+                fmt_bytes(peak)
             )?;
         }
     }

@@ -175,8 +175,15 @@ fn a_unit_target_cuts_long_units() {
     let m = matching(&cut);
     assert!(m.len() >= 4, "{m:?}");
     assert!(m.iter().all(|&ms| ms <= target * 1.1), "{m:?} vs {target}");
-    // Cutting costs little: the halos of smaller bands stay within 10 %.
-    assert!(cut.full.gflop() <= open.full.gflop() * 1.1);
+    // Cutting costs little: the halos of smaller bands stay within 3 %,
+    // and no unit gets longer.
+    assert!(
+        cut.full.gflop() <= open.full.gflop() * 1.03,
+        "{} vs {} GFLOP",
+        cut.full.gflop(),
+        open.full.gflop()
+    );
+    assert!(cut.full.longest_unit_ms() <= open.full.longest_unit_ms());
 }
 
 #[test]
