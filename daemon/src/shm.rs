@@ -47,8 +47,10 @@ pub struct ShmBudget {
     pub server_reserved_bytes: usize,
     /// Request chunks one client's segment holds.
     pub request_chunks_per_client: usize,
-    /// Responses that can be in use at once: the one being computed plus one
-    /// borrowed by each client. This is what the daemon's segment can commit.
+    /// Responses that can be in use at once: the final answer and the
+    /// preview (at most scale 2) of every request in flight, whether the
+    /// daemon is still writing them or the client holds them. This is what
+    /// the daemon's segment can commit.
     pub server_touched_bytes: usize,
     /// Apparent size (`st_size`) of the daemon's response segment file, by
     /// iceoryx2 0.10's chunk rule: [`PAYLOAD_ALIGNMENT`] bytes of segment
@@ -90,6 +92,15 @@ impl ShmBudget {
         let max_response_bytes =
             response_layout(c.max_frame_width, c.max_frame_height, Outputs::ALL)
                 .map_or(usize::MAX, |l| l.total_len);
+        // The largest preview is at scale 2.
+        let (pw, ph) = s2m2_core::plan::preview_size(
+            c.max_frame_width as usize,
+            c.max_frame_height as usize,
+            2,
+        );
+        let dim = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+        let max_preview_bytes =
+            response_layout(dim(pw), dim(ph), Outputs::ALL).map_or(usize::MAX, |l| l.total_len);
         let clients = c.max_clients as usize;
         let in_flight = c.in_flight_per_client as usize;
         // max_clients × 2 × active requests × (response buffer + borrowed +
@@ -128,8 +139,11 @@ impl ShmBudget {
             response_chunks,
             server_reserved_bytes: response_chunks.saturating_mul(max_response_bytes),
             request_chunks_per_client,
-            // Each client's request in progress holds its final and preview loans.
-            server_touched_bytes: (2 * clients + 1).saturating_mul(max_response_bytes),
+            // Every chunk in use belongs to a request in flight (the
+            // daemon's loans too): its final answer and its preview.
+            server_touched_bytes: clients
+                .saturating_mul(in_flight)
+                .saturating_mul(max_response_bytes.saturating_add(max_preview_bytes)),
         }
     }
 }
@@ -211,7 +225,12 @@ mod tests {
         assert_eq!(b.response_chunks, 8 * 2 * 2 * 6);
         assert_eq!(b.server_reserved_bytes, 192 * b.max_response_bytes);
         assert_eq!(b.request_chunks_per_client, 5);
-        assert_eq!(b.server_touched_bytes, 17 * b.max_response_bytes);
+        // 8 clients × 2 in flight × (a final answer + a 1224×1024 preview).
+        let preview = 64 + 3 * 1224 * 1024 * 4;
+        assert_eq!(
+            b.server_touched_bytes,
+            8 * 2 * (b.max_response_bytes + preview)
+        );
         assert!(b.to_string().contains("192 chunks"));
     }
 
@@ -241,7 +260,7 @@ mod tests {
         assert_eq!(b.capacity_warning(24 << 30), None);
         let w = b.capacity_warning(512 << 20).unwrap_or_default();
         assert!(
-            w.contains("975 MiB") && w.contains("512 MiB of /dev/shm"),
+            w.contains("1148 MiB") && w.contains("512 MiB of /dev/shm"),
             "{w}"
         );
     }

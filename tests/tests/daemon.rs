@@ -1001,10 +1001,12 @@ fn the_daemon_prints_the_shared_memory_budget_its_limits_imply() {
     // daemon/README.md's rules, worked out here: a response is the 64-byte
     // header and three f32 planes, a request two images of at most 4 bytes
     // a pixel; the daemon's segment holds clients x 2 x in flight x 6
-    // responses, of which 2 x clients + 1 can be in use; a client's segment
+    // responses, of which the final answer and the preview (scale 2,
+    // 256x128) of every request in flight can be in use; a client's segment
     // 2 x in flight + 1 requests.
     let (clients, in_flight, pixels) = (3usize, 2usize, 512usize * 256);
     let response = 64 + 3 * pixels * 4;
+    let preview = 64 + 3 * (pixels / 4) * 4;
     let request = 2 * pixels * 4;
     let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
     let chunks = clients * 2 * in_flight * 6;
@@ -1014,7 +1016,7 @@ fn the_daemon_prints_the_shared_memory_budget_its_limits_imply() {
          client segment",
         mib(response),
         mib(chunks * response),
-        mib((2 * clients + 1) * response),
+        mib(clients * in_flight * (response + preview)),
         mib(request),
         2 * in_flight + 1,
     );
