@@ -250,7 +250,32 @@ pub(crate) fn client_node(prefix: &str) -> Result<Node<Svc>, (&'static str, Stri
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
-        .map_err(|e| ("creating the node", dbg(e)))
+        .map_err(|e| {
+            let detail = match foreign_owner_hint() {
+                Some(hint) => format!("{} ({hint})", dbg(e)),
+                None => dbg(e),
+            };
+            ("creating the node", detail)
+        })
+}
+
+/// Why creating a node may have failed, where it can be seen: the host's
+/// iceoryx2 folders (iceoryx2's default root, which the services keep)
+/// belong to another user — whose daemon made them owner-only.
+fn foreign_owner_hint() -> Option<String> {
+    use std::os::unix::fs::MetadataExt;
+    let me = std::fs::metadata("/proc/self").ok()?.uid();
+    ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2"]
+        .iter()
+        .find_map(|dir| {
+            let owner = std::fs::metadata(dir).ok()?.uid();
+            (owner != me).then(|| {
+                format!(
+                    "{dir} belongs to uid {owner}, this process runs as uid {me}: the daemon \
+                     runs as another user, and only that user's processes can connect"
+                )
+            })
+        })
 }
 
 impl Client {

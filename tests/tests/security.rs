@@ -236,6 +236,7 @@ fn another_user_can_neither_connect_nor_open_a_segment() {
     println!("uid {OTHER_UID}: {connect}");
     assert!(connect.starts_with("connect err: "), "{connect}");
     assert!(connect.contains("creating the node"), "{connect}");
+    assert!(connect.contains("runs as another user"), "{connect}");
 
     // The CLI as that user: a clear error, not a hang, and no output file.
     let s2m2 = world_runnable_copy(&s2m2_bin(), &format!("{prefix}cli_"));
@@ -246,7 +247,9 @@ fn another_user_can_neither_connect_nor_open_a_segment() {
     println!("uid {OTHER_UID}: s2m2 status: {}", err.trim());
     assert!(!out.status.success(), "{err}");
     assert!(
-        err.contains("cannot read the daemon's status") && err.contains("creating the node"),
+        err.contains("cannot read the daemon's status")
+            && err.contains("creating the node")
+            && err.contains("runs as another user"),
         "{err}"
     );
     let dir = s2m2.parent().expect("the copy's folder").to_path_buf();
