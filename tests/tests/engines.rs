@@ -5,18 +5,24 @@
 //! by the classical engine when the request allows a fallback, `expired`
 //! otherwise; the new request fields are validated.
 //!
-//! Every test synchronises on answers and status counters, never on time.
+//! Every test synchronises on answers and status counters, never on how
+//! long a computation takes (the one clock condition is a deadline passing,
+//! which is what that test is about).
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
-use s2m2_client::{Answer, Client, Engine, EngineChoice, Pending, SubmitOptions, WaitError};
+use s2m2_client::{
+    Answer, Client, DepthResult, Engine, EngineChoice, Pending, SubmitOptions, WaitError,
+};
 use s2m2_core::ImageView;
 use s2m2_core::eval::evaluate;
 use s2m2_core::image_io::{FloatMap, RgbImage, read_pfm, read_rgb};
 use s2m2_core::input::downscale;
 use s2m2_core::sgm::{SgmParams, match_pair};
 use s2m2_schemas::{BackendKind, PixelFormat, Reason, RequestHeader, Stage, Status, StatusReport};
-use s2m2_tests::daemon::{Daemon, client, status, textured, unique_prefix, wait_until};
+use s2m2_tests::daemon::{
+    Daemon, client, held_daemon, status, textured, unique_prefix, wait_until,
+};
 use s2m2_tests::data_file;
 
 const WAIT: Duration = Duration::from_secs(300);
@@ -33,6 +39,23 @@ fn submit<'c>(c: &'c Client, w: usize, h: usize, opts: &SubmitOptions) -> Pendin
 
 fn same(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// `r` is an `ok` fallback answer of the classical engine for the `w × h`
+/// test pair, equal to the in-process classical run.
+fn assert_classical_fallback(r: &DepthResult, w: usize, h: usize) {
+    assert_eq!(r.header().status(), Ok(Status::Ok));
+    assert_eq!(r.engine(), Some(Engine::Classical));
+    assert!(r.is_fallback());
+    assert_eq!((r.width(), r.height()), (w, h));
+    let (l, rt) = pair(w, h);
+    let local = match_pair(
+        ImageView::rgb(w, h, &l),
+        ImageView::rgb(w, h, &rt),
+        &SgmParams::default(),
+    )
+    .expect("in-process classical run");
+    assert!(same(r.disparity().expect("disparity"), &local.disparity));
 }
 
 /// Waits until the daemon's status satisfies `cond`; returns that report.
@@ -215,19 +238,8 @@ fn a_deadline_the_network_cannot_meet_falls_back_to_the_classical_engine_when_al
     let r = submit(&c, w, h, &hurried)
         .wait(WAIT)
         .expect("answered by the classical engine");
-    assert_eq!(r.header().status(), Ok(Status::Ok));
-    assert_eq!(r.engine(), Some(Engine::Classical));
-    assert!(r.is_fallback());
-    assert_eq!((r.width(), r.height()), (w, h));
+    assert_classical_fallback(&r, w, h);
     assert_eq!(r.header().model_channels, 0);
-    let (l, rt) = pair(w, h);
-    let local = match_pair(
-        ImageView::rgb(w, h, &l),
-        ImageView::rgb(w, h, &rt),
-        &SgmParams::default(),
-    )
-    .expect("in-process classical run");
-    assert!(same(r.disparity().expect("disparity"), &local.disparity));
     drop(r);
 
     // The same request without the flag expires.
@@ -265,6 +277,70 @@ fn a_deadline_the_network_cannot_meet_falls_back_to_the_classical_engine_when_al
             s.engines.fallback_answers
         ),
         (1, 2, 1)
+    );
+}
+
+#[test]
+fn a_request_that_falls_behind_its_deadline_in_progress_is_cut_and_answered_by_the_classical_engine()
+ {
+    let prefix = unique_prefix("cut_fallback");
+    let (_daemon, hold) = held_daemon(&prefix, &[]);
+    let c = client(&prefix);
+    // One frame first: the cut needs the network's measured speed.
+    drop(
+        submit(&c, 320, 240, &SubmitOptions::default())
+            .wait(WAIT)
+            .expect("warm-up"),
+    );
+    status_when(&prefix, |s| s.scheduling.ms_per_gflop.is_some());
+
+    // Admitted to the network, which then holds the engine without
+    // computing until the deadline has passed.
+    hold.hold();
+    let (w, h) = (320, 200);
+    let deadline = Duration::from_secs(5);
+    let submitted = Instant::now();
+    let pending = submit(
+        &c,
+        w,
+        h,
+        &SubmitOptions {
+            deadline: Some(deadline),
+            fallback: true,
+            ..SubmitOptions::default()
+        },
+    );
+    let id = pending.request_id();
+    status_when(&prefix, |s| {
+        s.in_progress
+            .iter()
+            .any(|p| p.request_id == id && p.running && p.units_done == 0)
+    });
+    assert!(
+        submitted.elapsed() < deadline,
+        "admission took longer than the deadline: this run cannot tell a cut from an \
+         admission fallback"
+    );
+    assert!(wait_until(2 * deadline, || submitted.elapsed()
+        > deadline + Duration::from_millis(200)));
+    hold.release();
+
+    let r = pending
+        .wait(WAIT)
+        .expect("answered by the classical engine after the cut");
+    assert_classical_fallback(&r, w, h);
+    drop(r);
+    let s = status_when(&prefix, |s| {
+        s.totals.answered == 2 && s.in_progress.is_empty()
+    });
+    assert_eq!(
+        (
+            s.engines.network_answers,
+            s.engines.classical_answers,
+            s.engines.fallback_answers,
+            s.totals.expired
+        ),
+        (1, 1, 1, 0)
     );
 }
 
