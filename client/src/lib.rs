@@ -29,6 +29,7 @@
 
 mod client;
 mod error;
+mod resources;
 mod result;
 mod status;
 
@@ -36,6 +37,7 @@ pub use client::{
     Client, ClientOptions, EngineChoice, Frame, Pending, SubmitOptions, UnknownEngineName,
 };
 pub use error::{ConnectError, SubmitError, WaitError};
+pub use resources::{ProcessResources, ResourcesError};
 pub use result::{Answer, DepthResult};
 /// The engine that answered ([`DepthResult::engine`]).
 pub use s2m2_schemas::Engine;

@@ -211,6 +211,22 @@ impl DepthResult {
         ArrayView2::from_shape((self.height(), self.width()), self.plane(plane)?).ok()
     }
 
+    /// A 64-bit FNV-1a hash of every plane's bits, disparity first: equal
+    /// for answers with bit-identical planes (a quick check that two answers
+    /// to one input agree; not a cryptographic digest).
+    pub fn fingerprint(&self) -> u64 {
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        for plane in [self.disparity(), self.confidence(), self.occlusion()]
+            .into_iter()
+            .flatten()
+        {
+            for b in plane.iter().flat_map(|v| v.to_bits().to_le_bytes()) {
+                h = (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3);
+            }
+        }
+        h
+    }
+
     /// Start address and length of the response payload (for checks that
     /// it lies in shared memory).
     pub fn payload_span(&self) -> (usize, usize) {
