@@ -20,6 +20,7 @@ mod infer;
 mod inspect;
 mod plan;
 mod service_bench;
+mod soak;
 mod status;
 mod stream;
 
@@ -79,6 +80,9 @@ pub enum Command {
     Stream(stream::StreamArgs),
     /// Drives the daemon from K client processes; latency per stage.
     Bench(service_bench::ServiceBenchArgs),
+    /// Many requests from several clients, each counted to its one answer;
+    /// the daemon's fds, shared memory and RSS before and after.
+    Soak(soak::SoakArgs),
     /// Lists the GPU adapters wgpu finds, with their limits and features.
     Devices(devices::DevicesArgs),
 }
@@ -111,6 +115,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Status(args) => status::run(args),
         Command::Stream(args) => stream::run(args),
         Command::Bench(args) => service_bench::run(args),
+        Command::Soak(args) => soak::run(args),
         Command::Devices(args) => devices::run(args),
     }
 }
