@@ -1,10 +1,14 @@
 //! A client process for the daemon tests.
 //!
 //! * `s2m2-test-peer hold PREFIX N` — submits N requests, prints `READY`, then
-//!   sleeps (to be killed with requests in flight).
-//! * `s2m2-test-peer loop PREFIX COUNT TIMEOUT_MS` — one request after another
-//!   on one connection, printing `ok ID` or `err WHAT` per request, until COUNT
-//!   requests succeeded. Connects once: it must survive daemon restarts.
+//!   waits to be killed with requests in flight.
+//! * `s2m2-test-peer idle PREFIX` — connects, prints `READY`, and waits to be
+//!   killed without sending anything.
+//! * `s2m2-test-peer loop PREFIX COUNT TIMEOUT_MS [stdin]` — one request after
+//!   another on one connection, printing `ok ID HASH` (a hash of the answer's
+//!   planes) or `err WHAT` per request, until COUNT requests succeeded (or,
+//!   with `stdin`, until its stdin closes; it then prints `done`). Connects
+//!   once: it must survive daemon restarts.
 //!
 //! Misbehaving clients, for the security tests (`tests/security.rs`):
 //!
@@ -52,8 +56,9 @@ fn main() {
         (Some(m), Some(p)) => (m.as_str(), p.clone()),
         _ => {
             eprintln!(
-                "usage: s2m2-test-peer hold PREFIX N | loop PREFIX COUNT TIMEOUT_MS | flood \
-                 PREFIX | hog PREFIX N | listen PREFIX NAME | snoop PREFIX PATH..."
+                "usage: s2m2-test-peer idle PREFIX | hold PREFIX N | loop PREFIX COUNT \
+                 TIMEOUT_MS [stdin] | flood PREFIX | hog PREFIX N | listen PREFIX NAME | snoop \
+                 PREFIX PATH..."
             );
             std::process::exit(2);
         }
@@ -103,13 +108,25 @@ fn main() {
                 }
             }
             say("READY");
-            std::thread::sleep(Duration::from_secs(600));
+            wait_to_be_killed();
             drop(pending);
+        }
+        "idle" => {
+            say("READY");
+            wait_to_be_killed();
         }
         "loop" => {
             let (count, timeout) = (num(3), Duration::from_millis(num(4)));
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            if args.get(5).is_some_and(|a| a == "stdin") {
+                let stop = std::sync::Arc::clone(&stop);
+                std::thread::spawn(move || {
+                    let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+                    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                });
+            }
             let mut ok = 0;
-            while ok < count {
+            while ok < count && !stop.load(std::sync::atomic::Ordering::SeqCst) {
                 match client.submit_copy(
                     &left,
                     &right,
@@ -121,7 +138,11 @@ fn main() {
                     Ok(p) => match p.wait(timeout) {
                         Ok(r) => {
                             ok += 1;
-                            say(&format!("ok {}", r.header().request_id));
+                            say(&format!(
+                                "ok {} {:016x}",
+                                r.header().request_id,
+                                r.fingerprint()
+                            ));
                         }
                         Err(e) => say(&format!("err wait {e}")),
                     },
@@ -131,6 +152,7 @@ fn main() {
                     }
                 }
             }
+            say("done");
         }
         "flood" => {
             let mut pending = VecDeque::new();
@@ -199,13 +221,20 @@ fn main() {
                 say(&format!("err loan {e}"));
             }
             say(&format!("READY {}", held.len()));
-            std::thread::sleep(Duration::from_secs(600));
+            wait_to_be_killed();
             drop((unsent, held, pending));
         }
         other => {
             eprintln!("unknown mode {other}");
             std::process::exit(2);
         }
+    }
+}
+
+/// Parks until the test kills this process.
+fn wait_to_be_killed() {
+    loop {
+        std::thread::park();
     }
 }
 
