@@ -3,7 +3,11 @@
 //!
 //! Every recorded stage is compared with the float64 reference (`f64.*`).
 //! Allowed error: max(10 × the official float32 run's error at that stage
-//! (`f32.*`), 1e-6 · max|ref|); cases without `f32.*` copies use 1e-4 · max|ref|.
+//! (`f32.*`), 1e-6 · max|ref|); cases without `f32.*` copies use 1e-4 · max|ref|,
+//! After the global matching, when the official run flipped an argmax there
+//! (its errors then measure the flip, not rounding), a stage is allowed
+//! max(1e-4, 10 × the official run's relative error on the matching
+//! probabilities) · max|ref| instead.
 //!
 //! The two discontinuities of the network — the argmax of the global
 //! matching and the `conf > 0.2` test of the global refiner — may flip in a
@@ -17,7 +21,11 @@
 //! probabilities where that is larger: in `tiny_sharp` (volume values near
 //! 8192) float32 rounding alone moves probabilities by 3.5e-4, so gaps below
 //! that are ties at float32 precision. Pixels whose
-//! reference confidence is within 1e-4 of 0.2 are left out of `global.mask`.
+//! reference confidence is within 1e-4 of 0.2 have their §5 mask pinned to
+//! the reference's decision and are left out of `global.mask`; pixels whose
+//! reference disparity after a local iteration is within 1e-4 · max(1,
+//! max|disp|) of their column have the §6 in-image test pinned the same way
+//! and are left out of that iteration's `occ`.
 //! Everything else is compared in full, and `out.disp` must be within 1e-3 px
 //! on at least 97 % of the pixels.
 
@@ -30,6 +38,7 @@ use safetensors::{Dtype, SafeTensors};
 use crate::backend::Backend;
 use crate::backend::cpu::CpuBackend;
 use crate::model::{ImageView, InferError, InferOptions, LoadError, Model};
+use crate::network::Pins;
 use crate::network::position::PositionTables;
 
 /// Distance to a discontinuity below which a flip is legitimate (at least).
@@ -266,13 +275,18 @@ pub fn check_case_on<B: Backend>(
             failed_download.get_or_insert(e);
         }
     };
-    let pinned = near_ties(&golden);
+    let matches = near_ties(&golden);
+    let (mask, visible) = (mask_pins(&golden), visibility_pins(&golden));
     let maps = model.infer_recorded(
         ImageView::rgb(w, h, &left),
         ImageView::rgb(wr, hr, &right),
         &InferOptions::default(),
         Some(&mut record),
-        &pinned,
+        &Pins {
+            matches: &matches,
+            mask: &mask,
+            visible: &visible,
+        },
     )?;
     if let Some(e) = failed_download {
         return Err(GoldenError::Infer(e.into()));
@@ -349,6 +363,42 @@ fn near_ties(golden: &BTreeMap<String, Golden>) -> Vec<(usize, usize)> {
     }
 }
 
+/// `(pixel, conf > 0.2)` of the reference where its confidence lies within
+/// [`FLIP_MARGIN`] of the §5 threshold: the decisions a float32 run may take
+/// the other way, pinned to the reference's.
+fn mask_pins(golden: &BTreeMap<String, Golden>) -> Vec<(usize, bool)> {
+    golden.get("f64.disp_init.conf").map_or_else(Vec::new, |g| {
+        g.data
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| (**v - 0.2).abs() < FLIP_MARGIN)
+            .map(|(i, &v)| (i, v > 0.2))
+            .collect()
+    })
+}
+
+/// `(iteration, pixel, column − disp ≥ 0)` of the reference where its
+/// disparity after an iteration lies within `FLIP_MARGIN · max(1, max|disp|)`
+/// of the pixel's column: the §6 in-image decisions a float32 run may take
+/// the other way, pinned to the reference's.
+fn visibility_pins(golden: &BTreeMap<String, Golden>) -> Vec<(usize, usize, bool)> {
+    let mut pins = Vec::new();
+    for iter in 0.. {
+        let Some(g) = golden.get(&format!("f64.local.iter{iter}.disp")) else {
+            break;
+        };
+        let Some(&w) = g.shape.last() else { break };
+        let margin = FLIP_MARGIN * max_abs(&g.data).max(1.0);
+        for (i, &d) in g.data.iter().enumerate() {
+            let from_edge = (i % w.max(1)) as f64 - d;
+            if from_edge.abs() < margin {
+                pins.push((iter, i, from_edge >= 0.0));
+            }
+        }
+    }
+    pins
+}
+
 /// Stages the network does not keep, computed from what it taps: the raw
 /// volume from the matching features, and argmax / top-2 gap from the
 /// probabilities.
@@ -400,8 +450,41 @@ fn derive_matching_stages(
     }
 }
 
+/// Whether the official float32 run chose another match than the float64
+/// reference at some pixel (its later stages then carry that flip).
+fn official_run_flipped(golden: &BTreeMap<String, Golden>) -> bool {
+    match (
+        golden.get("f32.disp_init.argmax"),
+        golden.get("f64.disp_init.argmax"),
+    ) {
+        (Some(a), Some(b)) => a.data.iter().zip(&b.data).any(|(x, y)| x != y),
+        _ => false,
+    }
+}
+
+/// Stages computed from the global matching's choice (NETWORK.md §4 on):
+/// an argmax flip reaches each of them.
+fn after_matching(stage: &str) -> bool {
+    matches!(
+        stage,
+        "disp_init.argmax" | "disp_init.disp" | "disp_init.conf" | "disp_init.occ"
+    ) || ["global.", "local.", "up4x.", "up1x.", "out."]
+        .iter()
+        .any(|p| stage.starts_with(p))
+}
+
 fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>) -> Vec<StageRow> {
     let has_f32 = golden.keys().any(|k| k.starts_with("f32."));
+    let official_flipped = official_run_flipped(golden);
+    let post_flip_relative = match (
+        golden.get("f32.disp_init.prob"),
+        golden.get("f64.disp_init.prob"),
+    ) {
+        (Some(a), Some(b)) => {
+            (10.0 * max_diff(&a.data, &b.data, |_| true).0 / max_abs(&b.data).max(1e-30)).max(1e-4)
+        }
+        _ => 1e-4,
+    };
     let margin = argmax_margin(golden);
     let near_argmax: Option<Vec<bool>> = golden
         .get("f64.disp_init.argmax_gap")
@@ -412,6 +495,22 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
             .map(|&v| (v - 0.2).abs() < FLIP_MARGIN)
             .collect()
     });
+    let pinned_visible = visibility_pins(golden);
+    let near_edge = |stage: &str| -> Option<Vec<bool>> {
+        let iter: usize = stage
+            .strip_prefix("local.iter")?
+            .strip_suffix(".occ")?
+            .parse()
+            .ok()?;
+        let n = golden.get(&format!("f64.{stage}"))?.data.len();
+        let mut flags = vec![false; n];
+        for &(_, i, _) in pinned_visible.iter().filter(|p| p.0 == iter) {
+            if let Some(f) = flags.get_mut(i) {
+                *f = true;
+            }
+        }
+        Some(flags)
+    };
     let mut rows = Vec::new();
     for (key, reference) in golden {
         let Some(stage) = key.strip_prefix("f64.") else {
@@ -449,10 +548,18 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
             });
             continue;
         }
+        // After an argmax the official float32 run flipped, its errors come
+        // from the flip, not from rounding (in `tiny_sharp` they exceed the
+        // values themselves). Those stages are allowed 10 × the official
+        // run's relative error on the matching probabilities (the last stage
+        // before the flip: rounding only, and large in `tiny_sharp`, whose
+        // volume values reach 8192), at least 1e-4, times their own max|ref|.
+        let after_flip = official_flipped && after_matching(stage);
         let official = golden
             .get(&format!("f32.{stage}"))
             .map(|f| max_diff(&f.data, &reference.data, |_| true).0);
         let mut allowed = match (has_f32, official) {
+            _ if after_flip => post_flip_relative * max_ref,
             (true, Some(e)) => (10.0 * e).max(1e-6 * max_ref),
             (true, None) => 1e-6 * max_ref,
             (false, _) => 1e-4 * max_ref,
@@ -462,10 +569,11 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
             allowed = allowed.max(1e-6);
         }
         // Per-pixel exclusions near the discontinuities (1/4-scale pixel index).
+        let edge = near_edge(stage);
         let flagged: Option<&Vec<bool>> = match stage {
             "disp_init.argmax" => near_argmax.as_ref(),
             "global.mask" => near_mask.as_ref(),
-            _ => None,
+            _ => edge.as_ref(),
         };
         let (err, excluded) = match flagged {
             Some(f) => max_diff(ours, &reference.data, |i| {

@@ -11,7 +11,7 @@ pub use crate::input::{ImageView, PixelOrder, ViewError};
 use crate::network::band::BAND_FLOATS;
 use crate::network::band::UnitGate;
 use crate::network::params::{MissingParam, ParamSource};
-use crate::network::{ForwardOptions, HOLD_LEFT_2X_FLOATS, Network, NetworkConfig, Tap};
+use crate::network::{ForwardOptions, HOLD_LEFT_2X_FLOATS, Network, NetworkConfig, Pins, Tap};
 use crate::padding::{PaddedLayout, pad_image};
 
 /// Refinement iterations the released models are trained with.
@@ -222,7 +222,7 @@ impl<B: Backend> Model<B> {
         right: impl Into<ImageView<'a>>,
         opts: &InferOptions,
     ) -> Result<DepthMaps, InferError> {
-        self.infer_recorded(left.into(), right.into(), opts, None, &[])
+        self.infer_recorded(left.into(), right.into(), opts, None, &Pins::default())
     }
 
     /// As [`Model::infer`], writing the planes into the caller's slices (for
@@ -235,7 +235,7 @@ impl<B: Backend> Model<B> {
         opts: &InferOptions,
         planes: OutputPlanes<'_>,
     ) -> Result<Vec<(&'static str, Duration)>, InferError> {
-        self.run(left, right, opts, None, &[], planes, None)
+        self.run(left, right, opts, None, &Pins::default(), planes, None)
     }
 
     /// As [`Model::infer_into`], telling `gate` of every work unit's end:
@@ -249,19 +249,26 @@ impl<B: Backend> Model<B> {
         planes: OutputPlanes<'_>,
         gate: &dyn UnitGate,
     ) -> Result<Vec<(&'static str, Duration)>, InferError> {
-        self.run(left, right, opts, None, &[], planes, Some(gate))
+        self.run(
+            left,
+            right,
+            opts,
+            None,
+            &Pins::default(),
+            planes,
+            Some(gate),
+        )
     }
 
     /// As [`Model::infer`], handing every named intermediate to `tap` and
-    /// taking the listed `(pixel, column)` matches of the global matching as
-    /// given (the golden check).
+    /// taking the decisions in `pins` as given (the golden check).
     pub fn infer_recorded(
         &self,
         left: ImageView<'_>,
         right: ImageView<'_>,
         opts: &InferOptions,
         tap: Tap<'_, B::Tensor>,
-        pinned_matches: &[(usize, usize)],
+        pins: &Pins<'_>,
     ) -> Result<DepthMaps, InferError> {
         let n = left.width * left.height;
         let (mut disparity, mut confidence, mut occlusion) =
@@ -271,7 +278,7 @@ impl<B: Backend> Model<B> {
             confidence: Some(&mut confidence),
             occlusion: Some(&mut occlusion),
         };
-        let stage_times = self.run(left, right, opts, tap, pinned_matches, planes, None)?;
+        let stage_times = self.run(left, right, opts, tap, pins, planes, None)?;
         Ok(DepthMaps {
             width: left.width,
             height: left.height,
@@ -289,7 +296,7 @@ impl<B: Backend> Model<B> {
         right: ImageView<'_>,
         opts: &InferOptions,
         tap: Tap<'_, B::Tensor>,
-        pinned_matches: &[(usize, usize)],
+        pins: &Pins<'_>,
         planes: OutputPlanes<'_>,
         gate: Option<&dyn UnitGate>,
     ) -> Result<Vec<(&'static str, Duration)>, InferError> {
@@ -345,7 +352,9 @@ impl<B: Backend> Model<B> {
             ForwardOptions {
                 iterations: opts.iterations,
                 allow_negative: opts.allow_negative,
-                pinned_matches,
+                pinned_matches: pins.matches,
+                pinned_mask: pins.mask,
+                pinned_visible: pins.visible,
                 band_floats: opts.band_floats,
                 upsample_band_floats: opts.upsample_band_floats,
                 hold_left_2x_floats: opts.hold_left_2x_floats,

@@ -105,6 +105,29 @@ fn tiny_sharp_with_an_argmax_near_tie() {
         argmax.excluded >= 1,
         "the near-tie pixels are pinned and excluded"
     );
+    // The official float32 run flipped an argmax, so its errors after the
+    // matching measure the flip (18 px on `global.disp`, max|ref| 9.5):
+    // those stages are allowed rounding-level errors instead, far below
+    // the values themselves, so that they can fail.
+    for row in report.rows.iter().filter(|r| {
+        [
+            "disp_init.disp",
+            "disp_init.conf",
+            "global.",
+            "local.",
+            "out.",
+        ]
+        .iter()
+        .any(|p| r.stage.starts_with(p))
+    }) {
+        assert!(
+            row.allowed <= 0.01 * row.max_abs_reference,
+            "{}: allowed {} against max|ref| {}",
+            row.stage,
+            row.allowed,
+            row.max_abs_reference
+        );
+    }
 }
 
 #[test]

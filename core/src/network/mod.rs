@@ -13,7 +13,7 @@ use layers::{Conv, FeatureFusion};
 use params::{LoadResult, ParamSource, Prefix, ShapeRecorder};
 use unet::{Levels, Mrt, UNet};
 
-use crate::backend::{Activation, Backend, BackendError, MatchResult, RowMoments};
+use crate::backend::{Activation, Backend, BackendError, LocalStep, MatchResult, RowMoments};
 
 type Result<T> = std::result::Result<T, BackendError>;
 
@@ -92,6 +92,20 @@ pub const STAGES: [&str; 7] = [
     "upsampling",
 ];
 
+/// Decisions of the network's discontinuities taken as given instead of
+/// computed (the golden check pins the reference's where it lies within
+/// float32 rounding of them): argmax matches (§4), the `conf > 0.2` mask
+/// (§5) and the in-image test (§6). Empty normally.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Pins<'a> {
+    /// `(pixel, column)` of the global matching.
+    pub matches: &'a [(usize, usize)],
+    /// `(pixel, conf > 0.2)` of the global refiner.
+    pub mask: &'a [(usize, bool)],
+    /// `(iteration, pixel, column − disp ≥ 0)` of the local refinement.
+    pub visible: &'a [(usize, usize, bool)],
+}
+
 /// What one forward pass is asked to do.
 #[derive(Clone, Copy, Default)]
 pub struct ForwardOptions<'a> {
@@ -100,6 +114,13 @@ pub struct ForwardOptions<'a> {
     /// `(pixel, column)` argmax decisions of the global matching taken as
     /// given (the golden check pins near-ties to the reference); empty normally.
     pub pinned_matches: &'a [(usize, usize)],
+    /// `(pixel, conf > 0.2)` decisions of the global refiner's mask (§5)
+    /// taken as given (the golden check pins the reference's where it lies
+    /// next to the threshold); empty normally.
+    pub pinned_mask: &'a [(usize, bool)],
+    /// `(iteration, pixel, column − disp ≥ 0)` decisions of the local
+    /// refinement's in-image test (§6) taken as given; empty normally.
+    pub pinned_visible: &'a [(usize, usize, bool)],
     /// Floats per band intermediate of the banded stages (memory vs. halo work).
     pub band_floats: usize,
     /// Floats per band intermediate of the upsampling (its bands recompute
@@ -124,6 +145,8 @@ impl std::fmt::Debug for ForwardOptions<'_> {
             .field("iterations", &self.iterations)
             .field("allow_negative", &self.allow_negative)
             .field("pinned_matches", &self.pinned_matches.len())
+            .field("pinned_mask", &self.pinned_mask.len())
+            .field("pinned_visible", &self.pinned_visible.len())
             .field("band_floats", &self.band_floats)
             .field("upsample_band_floats", &self.upsample_band_floats)
             .field("hold_left_2x_floats", &self.hold_left_2x_floats)
@@ -528,7 +551,11 @@ impl<W: Send + Sync> Network<W> {
         // §5 global refinement.
         let bands = bands.in_stage("global_refinement");
         let g = &self.global;
-        let (prefix, mask) = be.global_refine_input(&m.disparity, &m.confidence)?;
+        // Pinned mask decisions act through the confidence the mask is taken
+        // from (only here; §6 gets the confidence unchanged).
+        let pinned_conf = pin_mask(be, &m.confidence, opts.pinned_mask)?;
+        let mask_conf = pinned_conf.as_ref().unwrap_or(&m.confidence);
+        let (prefix, mask) = be.global_refine_input(&m.disparity, mask_conf)?;
         rec.tap("global.mask", &mask);
         let [_, c, h4, w4] = be.shape(&t4_left);
         let feat = bands.run(be, [1, c, h4, w4], 3 * c, 1, |lo, hi| {
@@ -546,8 +573,8 @@ impl<W: Send + Sync> Network<W> {
         })?;
         drop(r);
         let update = be.scale(&update, 100.0)?;
-        let (raw, mut disp) =
-            be.global_refine_merge(&m.disparity, &m.confidence, &update, clamp)?;
+        let (raw, mut disp) = be.global_refine_merge(&m.disparity, mask_conf, &update, clamp)?;
+        drop(pinned_conf);
         rec.tap("global.disp_raw", &raw);
         rec.tap("global.disp", &disp);
         let (mut conf, mut occ) = (m.confidence, m.occlusion);
@@ -627,7 +654,8 @@ impl<W: Send + Sync> Network<W> {
             let delta = be.slice_channels(&updates, 0, 1)?;
             let dcdo = be.slice_channels(&updates, 1, 2)?;
             drop(updates);
-            let step = be.local_update(&disp, &delta, &dcdo, &logits, clamp)?;
+            let mut step = be.local_update(&disp, &delta, &dcdo, &logits, clamp)?;
+            pin_visible(be, &mut step, iter, opts.pinned_visible)?;
             rec.tap(&name("disp_raw"), &step.disparity_raw);
             rec.tap(&name("conf"), &step.confidence);
             rec.tap(&name("occ_raw"), &step.occlusion_raw);
@@ -1078,4 +1106,54 @@ impl<W: Send + Sync> Network<W> {
     fn tanh<B: Backend<Weight = W>>(&self, be: &B, x: B::Tensor) -> Result<B::Tensor> {
         be.activation(x, Activation::Tanh)
     }
+}
+
+/// The confidence with the pinned `conf > 0.2` decisions of §5 forced: a
+/// pixel pinned above the threshold gets at least the next float above 0.2,
+/// one pinned below at most 0.2. `None` when nothing is pinned.
+fn pin_mask<B: Backend>(
+    be: &B,
+    confidence: &B::Tensor,
+    pins: &[(usize, bool)],
+) -> Result<Option<B::Tensor>> {
+    if pins.is_empty() {
+        return Ok(None);
+    }
+    let mut host = be.download(confidence)?;
+    const THRESHOLD: f32 = 0.2;
+    for &(i, above) in pins {
+        if let Some(v) = host.data.get_mut(i) {
+            if above && *v <= THRESHOLD {
+                *v = THRESHOLD.next_up();
+            } else if !above && *v > THRESHOLD {
+                *v = THRESHOLD;
+            }
+        }
+    }
+    let shape = be.shape(confidence);
+    Ok(Some(be.upload(shape, host.data)?))
+}
+
+/// Forces the pinned in-image decisions of §6 for iteration `iter`: a pixel
+/// pinned visible keeps its occlusion before the test, one pinned outside
+/// gets 0.
+fn pin_visible<B: Backend>(
+    be: &B,
+    step: &mut LocalStep<B::Tensor>,
+    iter: usize,
+    pins: &[(usize, usize, bool)],
+) -> Result<()> {
+    if !pins.iter().any(|p| p.0 == iter) {
+        return Ok(());
+    }
+    let raw = be.download(&step.occlusion_raw)?;
+    let mut occ = be.download(&step.occlusion)?;
+    for &(_, i, visible) in pins.iter().filter(|p| p.0 == iter) {
+        if let (Some(o), Some(&r)) = (occ.data.get_mut(i), raw.data.get(i)) {
+            *o = if visible { r } else { 0.0 };
+        }
+    }
+    let shape = be.shape(&step.occlusion);
+    step.occlusion = be.upload(shape, occ.data)?;
+    Ok(())
 }

@@ -332,6 +332,8 @@ fn trial(
         iterations: opts.iterations,
         allow_negative: false,
         pinned_matches: &[],
+        pinned_mask: &[],
+        pinned_visible: &[],
         band_floats: opts.band_floats,
         upsample_band_floats: opts.upsample_band_floats,
         hold_left_2x_floats: opts.hold_left_2x_floats,
