@@ -157,6 +157,7 @@ struct Tally {
     /// answer to the same input from the same engine.
     mismatched: u64,
     submit_errors: u64,
+    #[serde(skip)]
     ok_latencies_us: Vec<u64>,
     /// The first few problems, for the report.
     problems: Vec<String>,
@@ -379,13 +380,8 @@ struct Report {
     clients: u32,
     frames_per_client: u32,
     seconds: f64,
-    sent: u64,
-    cancelled: u64,
-    finals: HashMap<String, u64>,
-    fallbacks: u64,
-    lost: u64,
-    mismatched: u64,
-    submit_errors: u64,
+    #[serde(flatten)]
+    tally: Tally,
     distinct_inputs: usize,
     ok_p50_us: u64,
     ok_p99_us: u64,
@@ -393,7 +389,6 @@ struct Report {
     before: Resources,
     after: Resources,
     failures: Vec<String>,
-    problems: Vec<String>,
 }
 
 fn percentile(sorted: &[u64], p: f64) -> u64 {
@@ -562,13 +557,6 @@ pub fn run(args: SoakArgs) -> anyhow::Result<Outcome> {
         clients: args.clients,
         frames_per_client: args.frames,
         seconds,
-        sent: tally.sent,
-        cancelled: tally.cancelled,
-        finals: tally.finals.clone(),
-        fallbacks: tally.fallbacks,
-        lost: tally.lost,
-        mismatched: tally.mismatched,
-        submit_errors: tally.submit_errors,
         distinct_inputs: reference.lock().map(|r| r.len()).unwrap_or(0),
         ok_p50_us: percentile(&lat, 0.5),
         ok_p99_us: percentile(&lat, 0.99),
@@ -576,7 +564,7 @@ pub fn run(args: SoakArgs) -> anyhow::Result<Outcome> {
         before,
         after,
         failures,
-        problems: tally.problems.clone(),
+        tally,
     };
     if args.json {
         emit(&(serde_json::to_string(&report).context("encoding the report")? + "\n"))?;
@@ -592,7 +580,7 @@ pub fn run(args: SoakArgs) -> anyhow::Result<Outcome> {
 
 fn text_report(r: &Report) -> String {
     let mut s = String::new();
-    let mut finals: Vec<_> = r.finals.iter().collect();
+    let mut finals: Vec<_> = r.tally.finals.iter().collect();
     finals.sort();
     let finals: Vec<String> = finals.iter().map(|(k, v)| format!("{k} {v}")).collect();
     s += &format!(
@@ -600,16 +588,16 @@ fn text_report(r: &Report) -> String {
         r.clients,
         r.frames_per_client,
         r.seconds,
-        r.sent as f64 / r.seconds.max(1e-9)
+        r.tally.sent as f64 / r.seconds.max(1e-9)
     );
     s += &format!(
         "  sent {}, cancelled {}, final answers: {} (fallbacks {}), lost {}, mismatched {}\n",
-        r.sent,
-        r.cancelled,
+        r.tally.sent,
+        r.tally.cancelled,
         finals.join(", "),
-        r.fallbacks,
-        r.lost,
-        r.mismatched
+        r.tally.fallbacks,
+        r.tally.lost,
+        r.tally.mismatched
     );
     s += &format!(
         "  daemon: received {}, answered {}, expired {}, abandoned {}, other {}\n",
@@ -641,7 +629,7 @@ fn text_report(r: &Report) -> String {
         b.rss_kib as f64 / 1024.0,
         a.rss_kib as f64 / 1024.0
     );
-    for p in &r.problems {
+    for p in &r.tally.problems {
         s += &format!("  problem: {p}\n");
     }
     if r.failures.is_empty() {
