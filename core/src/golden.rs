@@ -275,18 +275,22 @@ pub fn check_case_on<B: Backend>(
             failed_download.get_or_insert(e);
         }
     };
-    let matches = near_ties(&golden);
-    let (mask, visible) = (mask_pins(&golden), visibility_pins(&golden));
+    let (matches, mask, visible) = (
+        near_ties(&golden),
+        mask_pins(&golden),
+        visibility_pins(&golden),
+    );
+    let pins = Pins {
+        matches: &matches,
+        mask: &mask,
+        visible: &visible,
+    };
     let maps = model.infer_recorded(
         ImageView::rgb(w, h, &left),
         ImageView::rgb(wr, hr, &right),
         &InferOptions::default(),
         Some(&mut record),
-        &Pins {
-            matches: &matches,
-            mask: &mask,
-            visible: &visible,
-        },
+        &pins,
     )?;
     if let Some(e) = failed_download {
         return Err(GoldenError::Infer(e.into()));
@@ -314,7 +318,7 @@ pub fn check_case_on<B: Backend>(
             taps.insert("pyramid.pe".into(), v);
         }
     }
-    let rows = compare(&golden, &taps);
+    let rows = compare(&golden, &taps, &pins);
     let output_errors: Vec<f64> = match (golden.get("f64.out.disp"), taps.get("out.disp")) {
         (Some(r), Some(o)) if r.data.len() == o.len() => {
             r.data.iter().zip(o).map(|(a, b)| (a - b).abs()).collect()
@@ -473,7 +477,11 @@ fn after_matching(stage: &str) -> bool {
         .any(|p| stage.starts_with(p))
 }
 
-fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>) -> Vec<StageRow> {
+fn compare(
+    golden: &BTreeMap<String, Golden>,
+    taps: &BTreeMap<String, Vec<f64>>,
+    pins: &Pins<'_>,
+) -> Vec<StageRow> {
     let has_f32 = golden.keys().any(|k| k.starts_with("f32."));
     let official_flipped = official_run_flipped(golden);
     let post_flip_relative = match (
@@ -485,32 +493,25 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
         }
         _ => 1e-4,
     };
-    let margin = argmax_margin(golden);
-    let near_argmax: Option<Vec<bool>> = golden
-        .get("f64.disp_init.argmax_gap")
-        .map(|g| g.data.iter().map(|&v| v < margin).collect());
-    let near_mask: Option<Vec<bool>> = golden.get("f64.disp_init.conf").map(|g| {
-        g.data
-            .iter()
-            .map(|&v| (v - 0.2).abs() < FLIP_MARGIN)
-            .collect()
-    });
-    let pinned_visible = visibility_pins(golden);
-    let near_edge = |stage: &str| -> Option<Vec<bool>> {
-        let iter: usize = stage
-            .strip_prefix("local.iter")?
-            .strip_suffix(".occ")?
-            .parse()
-            .ok()?;
-        let n = golden.get(&format!("f64.{stage}"))?.data.len();
-        let mut flags = vec![false; n];
-        for &(_, i, _) in pinned_visible.iter().filter(|p| p.0 == iter) {
-            if let Some(f) = flags.get_mut(i) {
-                *f = true;
+    // The pinned pixels, left out of their stage's comparison.
+    let flags = |stage: &str, pixels: &mut dyn Iterator<Item = usize>| -> Option<Vec<bool>> {
+        let mut f = vec![false; golden.get(&format!("f64.{stage}"))?.data.len()];
+        for i in pixels {
+            if let Some(x) = f.get_mut(i) {
+                *x = true;
             }
         }
-        Some(flags)
+        Some(f)
     };
+    let near_argmax = flags("disp_init.argmax", &mut pins.matches.iter().map(|p| p.0));
+    let near_mask = flags("global.mask", &mut pins.mask.iter().map(|p| p.0));
+    let near_edge: BTreeMap<String, Vec<bool>> = (0..)
+        .map_while(|iter| {
+            let stage = format!("local.iter{iter}.occ");
+            let pixels = &mut pins.visible.iter().filter(|p| p.0 == iter).map(|p| p.1);
+            flags(&stage, pixels).map(|f| (stage, f))
+        })
+        .collect();
     let mut rows = Vec::new();
     for (key, reference) in golden {
         let Some(stage) = key.strip_prefix("f64.") else {
@@ -569,11 +570,10 @@ fn compare(golden: &BTreeMap<String, Golden>, taps: &BTreeMap<String, Vec<f64>>)
             allowed = allowed.max(1e-6);
         }
         // Per-pixel exclusions near the discontinuities (1/4-scale pixel index).
-        let edge = near_edge(stage);
         let flagged: Option<&Vec<bool>> = match stage {
             "disp_init.argmax" => near_argmax.as_ref(),
             "global.mask" => near_mask.as_ref(),
-            _ => edge.as_ref(),
+            _ => near_edge.get(stage),
         };
         let (err, excluded) = match flagged {
             Some(f) => max_diff(ours, &reference.data, |i| {
