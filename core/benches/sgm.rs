@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use s2m2_core::image_io::{self, RgbImage};
 use s2m2_core::model::OutputPlanes;
-use s2m2_core::sgm::{self, SgmParams};
+use s2m2_core::sgm::{self, SgmParams, SgmPaths};
 
 fn median(mut v: Vec<Duration>) -> f64 {
     v.sort();
@@ -16,8 +16,30 @@ fn median(mut v: Vec<Duration>) -> f64 {
 }
 
 fn run(name: &str, left: &RgbImage, right: &RgbImage, max_disparity: i32, runs: usize) {
+    // S2M2_BENCH_PATHS=5: that path count only.
+    let only: Option<SgmPaths> = std::env::var("S2M2_BENCH_PATHS")
+        .ok()
+        .and_then(|s| s.parse().ok());
+    for paths in [SgmPaths::Eight, SgmPaths::Five, SgmPaths::Three] {
+        if only.is_some_and(|o| o != paths) {
+            continue;
+        }
+        let name = format!("{name} ({paths} paths)");
+        run_paths(&name, left, right, max_disparity, paths, runs);
+    }
+}
+
+fn run_paths(
+    name: &str,
+    left: &RgbImage,
+    right: &RgbImage,
+    max_disparity: i32,
+    paths: SgmPaths,
+    runs: usize,
+) {
     let params = SgmParams {
         max_disparity: Some(max_disparity),
+        paths,
         ..SgmParams::default()
     };
     let plan = match sgm::plan(left.width, left.height, &params, None) {
@@ -63,7 +85,7 @@ fn run(name: &str, left: &RgbImage, right: &RgbImage, max_disparity: i32, runs: 
         })
         .collect();
     println!(
-        "{name:<28} {}x{} D {max_disparity:<4} strips {:<2} peak {:>7.1} MiB  median {:>8.1} ms  ({} ms)",
+        "{name:<36} {}x{} D {max_disparity:<4} strips {:<2} peak {:>7.1} MiB  median {:>8.1} ms  ({} ms)",
         left.width,
         left.height,
         plan.strips,

@@ -1,7 +1,7 @@
 //! Choosing the engine (`--engine`) and the classical engine's parameters.
 
 use clap::{Args, ValueEnum};
-use s2m2_core::sgm::SgmParams;
+use s2m2_core::sgm::{SgmParams, SgmPaths};
 
 /// Which engine computes the maps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -40,13 +40,19 @@ pub struct SgmArgs {
     /// .pfm, 0 in .png) instead of filling them from the background side.
     #[arg(long)]
     pub no_fill: bool,
+    /// Aggregation paths (classical engine): 8 (all, the best maps), 5
+    /// (→ ← ↓ ↘ ↙, streamed row by row: far less memory) or 3 (→ ← ↓, the
+    /// fastest).
+    #[arg(long, value_name = "N", default_value_t = SgmParams::default().paths)]
+    pub paths: SgmPaths,
 }
 
 impl SgmArgs {
     /// Whether a parameter other than the disparity range was changed.
     pub fn is_tuned(&self) -> bool {
         let d = SgmParams::default();
-        (self.p1, self.p2, self.uniqueness, self.no_fill) != (d.p1, d.p2, d.uniqueness, false)
+        (self.p1, self.p2, self.uniqueness, self.no_fill, self.paths)
+            != (d.p1, d.p2, d.uniqueness, false, d.paths)
     }
 
     pub fn params(&self) -> SgmParams {
@@ -57,6 +63,7 @@ impl SgmArgs {
             p2: self.p2,
             uniqueness: self.uniqueness,
             fill: !self.no_fill,
+            paths: self.paths,
             ..SgmParams::default()
         }
     }

@@ -364,7 +364,7 @@ fn infer_daemon(
     };
     if args.sgm.is_tuned() {
         bail!(
-            "--p1, --p2, --uniqueness and --no-fill apply to --local runs; the daemon uses its own \
+            "--p1, --p2, --uniqueness, --no-fill and --paths apply to --local runs; the daemon uses its own \
              classical parameters (only the disparity range travels with the request)"
         );
     }

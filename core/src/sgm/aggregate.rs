@@ -20,7 +20,7 @@ use crate::network::band::UnitGate;
 /// Cost of a disparity whose match lies outside the right image: about the
 /// cost of a poor match, so the smoothness terms carry the surface's
 /// disparity into the left border instead of the cost choosing one.
-const OUTSIDE_COST: u8 = 24;
+pub(super) const OUTSIDE_COST: u8 = 24;
 
 /// Guard value beside each pixel's disparities in the path buffers: larger
 /// than any aggregated cost, so `d ± 1` never reaches past the range.
@@ -39,9 +39,10 @@ pub const DEFAULT_BUDGET: u64 = 1 << 30;
 /// luminance, and the selected disparity, margin and class.
 const FRAME_BYTES: u64 = 8 + 8 + 1 + 4 + 4 + 1;
 
-/// Bytes per pixel of the post-processing scratch (median output, speckle
-/// labels, fill candidates).
-const POST_BYTES: u64 = 4 + 4 + 16;
+/// Bytes per pixel of the post-processing scratch, its largest step: hole
+/// filling's candidate codes (2), eight candidates (16) and the two column
+/// sweeps' three each (12), rounded up (the median needs 8, speckle labels 4).
+const POST_BYTES: u64 = 32;
 
 fn check(width: usize, height: usize, params: &SgmParams) -> Result<(i32, usize), SgmError> {
     if width == 0 || height == 0 {
@@ -106,6 +107,32 @@ pub(super) fn plan(
     memory_budget: Option<u64>,
 ) -> Result<SgmPlan, SgmError> {
     let (min_disparity, disparities) = check(width, height, params)?;
+    if let Some(v) = params.paths.from_above_streamed() {
+        // Streamed: one pass whatever the budget; only its floor can fail.
+        let (w, h) = (width as u64, height as u64);
+        let peak = h * w * FRAME_BYTES
+            + super::stream::buffer_bytes(width, disparities, v).max(h * w * POST_BYTES);
+        if memory_budget.is_some_and(|b| b < peak) {
+            return Err(SgmError::BudgetTooSmall {
+                width,
+                height,
+                disparities,
+                budget: memory_budget.unwrap_or(0),
+                minimum: peak,
+            });
+        }
+        return Ok(SgmPlan {
+            width,
+            height,
+            min_disparity,
+            disparities,
+            strip_rows: height,
+            strips: 1,
+            peak_bytes: peak,
+            minimum_bytes: peak,
+            paths: params.paths,
+        });
+    }
     let most = height.div_ceil(MIN_STRIP_ROWS).max(1);
     let (mut minimum, mut best_k) = (u64::MAX, 1);
     for k in 1..=most {
@@ -137,21 +164,22 @@ pub(super) fn plan(
         strips: height.div_ceil(strip_rows),
         peak_bytes: peak(width, height, disparities, strips),
         minimum_bytes: minimum,
+        paths: params.paths,
     })
 }
 
 /// One path direction's rows: the previous row's aggregated costs and the
 /// row being written, each pixel's `d` values framed by two sentinels, and
 /// each pixel's minimum.
-struct PathRows {
-    prev: Vec<u16>,
-    prev_min: Vec<u16>,
-    cur: Vec<u16>,
-    cur_min: Vec<u16>,
+pub(super) struct PathRows {
+    pub prev: Vec<u16>,
+    pub prev_min: Vec<u16>,
+    pub cur: Vec<u16>,
+    pub cur_min: Vec<u16>,
 }
 
 impl PathRows {
-    fn new(w: usize, d: usize) -> Self {
+    pub fn new(w: usize, d: usize) -> Self {
         let mut row = vec![0u16; w * (d + 2)];
         for px in row.chunks_exact_mut(d + 2) {
             px[0] = SENTINEL;
@@ -165,7 +193,7 @@ impl PathRows {
         }
     }
 
-    fn swap(&mut self) {
+    pub fn swap(&mut self) {
         std::mem::swap(&mut self.prev, &mut self.cur);
         std::mem::swap(&mut self.prev_min, &mut self.cur_min);
     }
@@ -177,7 +205,7 @@ impl PathRows {
 }
 
 /// Lanes of `d` handled at once: one 256-bit register of `u16`.
-const LANES: usize = 16;
+pub(super) const LANES: usize = 16;
 
 /// The four path steps at one pixel: for each path, `L(p, d) = C(p, d) +
 /// min(L(p−r, d), L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to
@@ -245,7 +273,7 @@ fn step4(
 /// and `d + 1`; `best ≥ prev_min` and `best − prev_min ≤ P2`, so nothing
 /// overflows.
 #[inline(always)]
-fn path_value(
+pub(super) fn path_value(
     c: u16,
     centre: u16,
     lower: u16,
@@ -266,7 +294,13 @@ fn path_value(
 /// into a value, not in place, so nothing can alias and it stays in a
 /// register.
 #[inline(always)]
-fn path_lanes(c: &[u16; LANES], prev: &[u16], p1: u16, jump: u16, prev_min: u16) -> [u16; LANES] {
+pub(super) fn path_lanes(
+    c: &[u16; LANES],
+    prev: &[u16],
+    p1: u16,
+    jump: u16,
+    prev_min: u16,
+) -> [u16; LANES] {
     let prev = &prev[..LANES + 2];
     let mut v = [0u16; LANES];
     for l in 0..LANES {
@@ -276,7 +310,7 @@ fn path_lanes(c: &[u16; LANES], prev: &[u16], p1: u16, jump: u16, prev_min: u16)
 }
 
 #[inline(always)]
-fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
+pub(super) fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
     let mut r = [0u16; LANES];
     for l in 0..LANES {
         r[l] = a[l].wrapping_add(b[l]);
@@ -285,7 +319,7 @@ fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
 }
 
 #[inline(always)]
-fn min_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
+pub(super) fn min_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
     let mut r = [0u16; LANES];
     for l in 0..LANES {
         r[l] = a[l].min(b[l]);
@@ -294,7 +328,7 @@ fn min_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
 }
 
 /// The path start: `L = C` (an all-zero previous pixel gives exactly that).
-fn zero_pixel(d: usize) -> Vec<u16> {
+pub(super) fn zero_pixel(d: usize) -> Vec<u16> {
     let mut z = vec![0u16; d + 2];
     z[0] = SENTINEL;
     z[d + 1] = SENTINEL;
@@ -302,24 +336,38 @@ fn zero_pixel(d: usize) -> Vec<u16> {
 }
 
 /// Everything a strip's workers read.
-struct Frame<'a> {
-    w: usize,
-    h: usize,
-    d: usize,
-    p1: u16,
+pub(super) struct Frame<'a> {
+    pub w: usize,
+    pub h: usize,
+    pub d: usize,
+    pub p1: u16,
     /// P2 after the intensity adaptation, by the intensity step.
-    p2: [u16; 256],
-    gray: &'a [u8],
+    pub p2: [u16; 256],
+    pub gray: &'a [u8],
+    /// Whether the AVX2 path step may run (the pass's level has AVX2).
+    pub fast: bool,
 }
 
-impl Frame<'_> {
+impl<'a> Frame<'a> {
+    pub fn new(w: usize, h: usize, d: usize, params: &SgmParams, gray: &'a [u8]) -> Self {
+        Self {
+            w,
+            h,
+            d,
+            p1: params.p1,
+            p2: p2_table(params),
+            gray,
+            fast: Level::detect() != Level::Generic,
+        }
+    }
+
     #[inline]
-    fn p2_between(&self, a: usize, b: usize) -> u16 {
+    pub fn p2_between(&self, a: usize, b: usize) -> u16 {
         self.p2[usize::from(self.gray[a].abs_diff(self.gray[b]))]
     }
 }
 
-fn p2_table(params: &SgmParams) -> [u16; 256] {
+pub(super) fn p2_table(params: &SgmParams) -> [u16; 256] {
     let mut t = [params.p2; 256];
     if params.p2_gamma > 0 {
         let g = u32::from(params.p2_gamma);
@@ -358,12 +406,15 @@ fn costs(
 }
 
 multiversion! {
-    fn cost_row(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
+    pub(super) fn cost_row(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
 }
 
 #[inline(always)]
 fn cost_row_body(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) {
     let w = lrow.len() as i64;
+    // The right row reversed: disparity index i of column x is then entry
+    // w − 1 − x + min + i, so each pixel's costs are one forward run.
+    let reversed: Vec<u64> = rrow.iter().rev().copied().collect();
     for (x, px) in out.chunks_exact_mut(d).enumerate() {
         let l = lrow[x];
         // Disparity index i matches column x − min − i: inside for lo..hi.
@@ -373,9 +424,9 @@ fn cost_row_body(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8])
         px[..lo].fill(OUTSIDE_COST);
         px[hi..].fill(OUTSIDE_COST);
         if hi > lo {
-            // Columns first − (hi − 1) ..= first − lo, read backwards.
-            let src = &rrow[(first - hi as i64 + 1) as usize..=(first - lo as i64) as usize];
-            for (c, &r) in px[lo..hi].iter_mut().zip(src.iter().rev()) {
+            let start = (w - 1 - first + lo as i64) as usize;
+            let src = &reversed[start..start + (hi - lo)];
+            for (c, &r) in px[lo..hi].iter_mut().zip(src) {
                 *c = (l ^ r).count_ones() as u8;
             }
         }
@@ -547,6 +598,7 @@ pub(super) fn run(
         p1: params.p1,
         p2: p2_table(params),
         gray,
+        fast: false,
     };
     let strip_rows = plan.strip_rows.max(1);
     let strips: Vec<(usize, usize)> = (0..h)

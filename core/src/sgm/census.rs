@@ -56,6 +56,12 @@ multiversion! {
 fn census_row_body(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut [u64]) {
     let w = centre.len();
     let pw = w + 2 * HALF_W;
+    // The 62 comparisons go to eight byte planes (eight bits each, the last
+    // six), so the loops run 32 pixels to a 256-bit register instead of four;
+    // the planes are packed into each pixel's word at the end. Which bit holds
+    // which neighbour does not matter: both views use the same order.
+    let mut planes = vec![0u8; 8 * w];
+    let mut k = 0usize;
     for dy in -(HALF_H as isize)..=HALF_H as isize {
         let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
         let src = &padded[sy * pw..(sy + 1) * pw];
@@ -64,10 +70,19 @@ fn census_row_body(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut 
                 continue;
             }
             let n = &src[dx..dx + w];
-            for ((b, &c), &v) in bits.iter_mut().zip(centre).zip(n) {
-                *b = (*b << 1) | u64::from(v < c);
+            let plane = &mut planes[(k / 8) * w..(k / 8 + 1) * w];
+            for ((b, &c), &v) in plane.iter_mut().zip(centre).zip(n) {
+                *b = (*b << 1) | u8::from(v < c);
             }
+            k += 1;
         }
+    }
+    for (x, out) in bits.iter_mut().enumerate() {
+        let mut word = 0u64;
+        for j in 0..8 {
+            word |= u64::from(planes[j * w + x]) << (8 * j);
+        }
+        *out = word;
     }
 }
 

@@ -17,9 +17,11 @@
 
 mod aggregate;
 mod census;
+mod kernel;
 mod post;
 mod select;
 mod simd;
+mod stream;
 #[cfg(test)]
 mod tests;
 
@@ -64,6 +66,62 @@ pub struct SgmParams {
     /// Fill occluded and invalid pixels (occluded ones from the background
     /// side); `false` leaves them NaN. Either way their confidence is 0.
     pub fill: bool,
+    /// The aggregation paths.
+    pub paths: SgmPaths,
+}
+
+/// Which paths the costs are aggregated along.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum SgmPaths {
+    /// All eight (→ ← ↓ ↑ and the four diagonals): the best maps. The paths
+    /// from below need the frame's cost sums held until they arrive, so
+    /// large frames run as strips of rows.
+    #[default]
+    Eight,
+    /// → ← ↓ ↘ ↙, as OpenCV's `MODE_SGBM`: none comes from below, so the
+    /// frame streams row by row through a few rows of buffers.
+    Five,
+    /// → ← ↓, as OpenCV's `MODE_SGBM_3WAY`: the fastest, streamed.
+    Three,
+}
+
+impl SgmPaths {
+    /// Paths aggregated.
+    pub fn count(self) -> usize {
+        match self {
+            SgmPaths::Eight => 8,
+            SgmPaths::Five => 5,
+            SgmPaths::Three => 3,
+        }
+    }
+
+    /// The paths from the row above in a streamed pass (`None`: eight paths,
+    /// not streamed).
+    pub(super) fn from_above_streamed(self) -> Option<usize> {
+        match self {
+            SgmPaths::Eight => None,
+            SgmPaths::Five => Some(3),
+            SgmPaths::Three => Some(1),
+        }
+    }
+}
+
+impl std::str::FromStr for SgmPaths {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "8" => Ok(SgmPaths::Eight),
+            "5" => Ok(SgmPaths::Five),
+            "3" => Ok(SgmPaths::Three),
+            _ => Err(format!("{s:?}: the paths are 8, 5 or 3")),
+        }
+    }
+}
+
+impl std::fmt::Display for SgmPaths {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.count())
+    }
 }
 
 impl Default for SgmParams {
@@ -79,6 +137,7 @@ impl Default for SgmParams {
             speckle_size: 100,
             speckle_range: 2.0,
             fill: true,
+            paths: SgmPaths::default(),
         }
     }
 }
@@ -151,6 +210,8 @@ pub struct SgmPlan {
     /// The smallest peak any plan for this frame has (strips of
     /// [`MIN_STRIP_ROWS`] rows).
     pub minimum_bytes: u64,
+    /// The aggregation paths (five and three stream: one strip).
+    pub paths: SgmPaths,
 }
 
 impl SgmPlan {
@@ -158,6 +219,9 @@ impl SgmPlan {
     /// first in the first pass, and the whole-frame census and
     /// post-processing.
     pub fn units(&self) -> usize {
+        if self.paths.from_above_streamed().is_some() {
+            return self.height.div_ceil(stream::UNIT_ROWS) + 2;
+        }
         self.strips + (self.strips - 1) + 2
     }
 
@@ -165,6 +229,9 @@ impl SgmPlan {
     /// four paths (those from below and the one from the right, whose sums
     /// it discards) on all strips but the first.
     pub fn work_ratio(&self) -> f64 {
+        if self.paths.from_above_streamed().is_some() {
+            return 1.0;
+        }
         let extra = self.strips.saturating_sub(1) as f64 / self.strips as f64;
         1.0 + 4.0 / 8.0 * extra
     }
@@ -214,8 +281,14 @@ pub fn match_into(
         plan.height,
         plan.min_disparity,
         plan.disparities,
-    ) != (width, height, checked.min_disparity, checked.disparities)
-    {
+        plan.paths,
+    ) != (
+        width,
+        height,
+        checked.min_disparity,
+        checked.disparities,
+        checked.paths,
+    ) {
         return Err(SgmError::Param {
             name: "plan",
             value: format!("{}x{}", plan.width, plan.height),
@@ -241,7 +314,10 @@ pub fn match_into(
     unit_done(gate, "census")?;
 
     let started = Instant::now();
-    let raw = aggregate::run(&lc, &rc, &lg, width, height, params, plan, gate)?;
+    let raw = match plan.paths.from_above_streamed() {
+        None => aggregate::run(&lc, &rc, &lg, width, height, params, plan, gate)?,
+        Some(v) => stream::run(&lc, &rc, &lg, params, plan, v, gate, None)?,
+    };
     times.push(("aggregate", started.elapsed()));
 
     let started = Instant::now();

@@ -77,6 +77,46 @@ pub(super) fn strip(
         );
 }
 
+/// Selects one row at a time from two partial sums of its paths (the
+/// streaming pass), with its own scratch.
+pub(super) struct RowSelector {
+    level: Level,
+    row: Row,
+    checks: Checks,
+    w: usize,
+}
+
+impl RowSelector {
+    pub fn new(level: Level, w: usize, d: usize, min: i32, params: &SgmParams) -> Self {
+        Self {
+            level,
+            row: Row::new(w, d),
+            checks: Checks {
+                uniqueness: u32::from(params.uniqueness),
+                lr_tolerance: i32::from(params.lr_tolerance),
+                min,
+            },
+            w,
+        }
+    }
+
+    /// Row `y` from its costs and the two sums (`w × d` each).
+    pub fn select(&mut self, y: usize, cost: &[u8], a: &[u16], b: &[u16], out: &mut Selected) {
+        let row = y * self.w..(y + 1) * self.w;
+        select_row(
+            self.level,
+            &mut self.row,
+            cost,
+            a,
+            b,
+            self.checks,
+            &mut out.disp[row.clone()],
+            &mut out.confidence[row.clone()],
+            &mut out.class[row],
+        );
+    }
+}
+
 /// Aggregated-cost margin (`1 − best / second best`, the second best more
 /// than one disparity away) that counts as half confident.
 pub const HALF_MARGIN: f32 = 0.05;
@@ -112,7 +152,8 @@ struct Checks {
 struct Row {
     sum: Vec<u16>,
     best: Vec<u16>,
-    /// Per right-image column: `(sum << 16) | d` of its best match.
+    /// Per right-image column, reversed (column `xr` at `w − 1 − xr`):
+    /// `(sum << 16) | d` of its best match.
     right: Vec<u32>,
 }
 
@@ -180,10 +221,13 @@ fn select_row_body(
         let first = x as i64 - i64::from(min);
         let hi = (first + 1).clamp(0, d as i64) as usize;
         let lo = ((first - w as i64 + 1).clamp(0, d as i64) as usize).min(hi);
+        // `right` is kept reversed (column xr at w − 1 − xr), so these are
+        // one forward run.
         if hi > lo {
-            let cols = (first - hi as i64 + 1) as usize..=(first - lo as i64) as usize;
-            for (r, i) in row.right[cols].iter_mut().rev().zip(lo as u32..) {
-                *r = (*r).min((u32::from(s[i as usize]) << 16) | i);
+            let start = (w as i64 - 1 - first + lo as i64) as usize;
+            let run = &mut row.right[start..start + (hi - lo)];
+            for ((r, &v), i) in run.iter_mut().zip(&s[lo..hi]).zip(lo as u32..) {
+                *r = (*r).min((u32::from(v) << 16) | i);
             }
         }
         // Parabola through the winner and its neighbours.
@@ -220,7 +264,7 @@ fn select_row_body(
             class[x] = class::OUTSIDE;
             continue;
         }
-        let dr = (row.right[xr as usize] & 0xffff) as i32;
+        let dr = (row.right[w - 1 - xr as usize] & 0xffff) as i32;
         if (dr - bi as i32).abs() > checks.lr_tolerance {
             class[x] = class::MISMATCH;
         }
@@ -236,7 +280,7 @@ fn select_row_body(
                 if let Some(bg) = background {
                     let xr = x as i64 - i64::from(min) - bg;
                     if (0..w as i64).contains(&xr) {
-                        let dr = i64::from(row.right[xr as usize] & 0xffff);
+                        let dr = i64::from(row.right[w - 1 - xr as usize] & 0xffff);
                         if dr > bg + i64::from(checks.lr_tolerance) {
                             class[x] = class::OCCLUDED;
                         }

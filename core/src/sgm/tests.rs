@@ -90,20 +90,252 @@ fn params() -> SgmParams {
     }
 }
 
+const ALL_PATHS: [SgmPaths; 3] = [SgmPaths::Eight, SgmPaths::Five, SgmPaths::Three];
+
 #[test]
 fn recovers_integer_disparities_of_visible_pixels() {
-    assert_recovers_visible_pixels(&params());
+    for paths in ALL_PATHS {
+        assert_recovers_visible_pixels(&SgmParams { paths, ..params() });
+    }
 }
 
 /// 41 disparities (−20..21): two blocks of 16 lanes and a tail of 9, with
 /// the foreground's disparity (index 40) in the tail.
-#[test]
-fn a_range_that_is_not_a_multiple_of_16_is_handled_whole() {
-    assert_recovers_visible_pixels(&SgmParams {
+fn odd_range() -> SgmParams {
+    SgmParams {
         min_disparity: -20,
         max_disparity: Some(21),
         ..SgmParams::default()
-    });
+    }
+}
+
+#[test]
+fn a_range_that_is_not_a_multiple_of_16_is_handled_whole() {
+    for paths in ALL_PATHS {
+        assert_recovers_visible_pixels(&SgmParams {
+            paths,
+            ..odd_range()
+        });
+    }
+}
+
+#[test]
+fn occlusion_and_fill_work_with_every_path_set() {
+    let (_, left, right) = layered_pair();
+    for paths in [SgmPaths::Five, SgmPaths::Three] {
+        let maps = match_pair(
+            (&left).into(),
+            (&right).into(),
+            &SgmParams { paths, ..params() },
+        )
+        .unwrap();
+        let (mut band, mut marked, mut background) = (0, 0, 0);
+        for y in FG_Y {
+            for x in 0..W {
+                if occluded(x, y) {
+                    let i = y * W + x;
+                    band += 1;
+                    marked += usize::from(maps.occlusion[i] < 0.5);
+                    background += usize::from((maps.disparity[i] - BG as f32).abs() < 1.0);
+                }
+            }
+        }
+        assert!(
+            marked as f64 >= 0.8 * band as f64,
+            "{paths}: {marked} of {band} marked"
+        );
+        assert!(
+            background as f64 >= 0.9 * band as f64,
+            "{paths}: {background} of {band} filled"
+        );
+    }
+}
+
+/// The aggregated sums by the recurrence itself, one direction at a time
+/// over the whole cost volume in `u32`: `L(p, d) = C(p, d) + min(L(q, d),
+/// L(q, d ± 1) + P1, min L(q) + P2(p, q)) − min L(q)` with `q` the pixel
+/// before `p` along the direction (`L = C` where there is none).
+fn recurrence_sums(
+    cost: &[u8],
+    gray: &[u8],
+    w: usize,
+    h: usize,
+    d: usize,
+    p: &SgmParams,
+    from: &[(isize, isize)],
+) -> Vec<u32> {
+    let table = aggregate::p2_table(p);
+    let mut total = vec![0u32; w * h * d];
+    for &(dy, dx) in from {
+        let mut l = vec![0u32; w * h * d];
+        // Rows top down (the paths from above need the row before); along a
+        // row, in the direction the path runs.
+        let xs: Vec<usize> = if dx < 0 {
+            (0..w).rev().collect()
+        } else {
+            (0..w).collect()
+        };
+        for y in 0..h {
+            for &x in &xs {
+                let i = y * w + x;
+                let (qy, qx) = (y as isize - dy, x as isize - dx);
+                let inside = qy >= 0 && qx >= 0 && (qx as usize) < w && (qy as usize) < h;
+                for k in 0..d {
+                    let c = u32::from(cost[i * d + k]);
+                    l[i * d + k] = if inside {
+                        let q = qy as usize * w + qx as usize;
+                        let prev = &l[q * d..(q + 1) * d];
+                        let m = *prev.iter().min().unwrap();
+                        let p2 = u32::from(table[usize::from(gray[i].abs_diff(gray[q]))]);
+                        let mut best = (prev[k]).min(m + p2);
+                        if k > 0 {
+                            best = best.min(prev[k - 1] + u32::from(p.p1));
+                        }
+                        if k + 1 < d {
+                            best = best.min(prev[k + 1] + u32::from(p.p1));
+                        }
+                        c + best - m
+                    } else {
+                        c
+                    };
+                }
+            }
+        }
+        for (t, v) in total.iter_mut().zip(&l) {
+            *t += v;
+        }
+    }
+    total
+}
+
+#[test]
+fn streamed_sums_follow_the_recurrence() {
+    use super::simd::Level;
+    let (_, left, right) = layered_pair();
+    // A smaller crop keeps the direct recurrence quick.
+    let (w, h) = (96, 40);
+    let crop = |img: &RgbImage| gray_image(w, h, |x, y| img.pixel(x + 80, y + 20)[0]);
+    let (left, right) = (crop(&left), crop(&right));
+    for base in [params(), odd_range()] {
+        for (paths, from) in [
+            (
+                SgmPaths::Five,
+                &[(0, 1), (0, -1), (1, 0), (1, 1), (1, -1)][..],
+            ),
+            (SgmPaths::Three, &[(0, 1), (0, -1), (1, 0)][..]),
+        ] {
+            let p = SgmParams {
+                paths,
+                ..base.clone()
+            };
+            let pl = plan(w, h, &p, None).unwrap();
+            let d = pl.disparities;
+            let (lc, rc, gray) = census::census_pair((&left).into(), (&right).into());
+            let mut cost = vec![0u8; w * h * d];
+            for y in 0..h {
+                aggregate::cost_row(
+                    Level::Generic,
+                    &lc[y * w..(y + 1) * w],
+                    &rc[y * w..(y + 1) * w],
+                    d,
+                    pl.min_disparity,
+                    &mut cost[y * w * d..(y + 1) * w * d],
+                );
+            }
+            let want = recurrence_sums(&cost, &gray, w, h, d, &p, from);
+            for level in [Level::Generic, Level::Avx2, Level::Avx512] {
+                if !level.available() {
+                    continue;
+                }
+                let mut got = vec![u32::MAX; w * h * d];
+                let mut rows = 0;
+                let mut keep = |y: usize, a: &[u16], b: &[u16]| {
+                    rows += 1;
+                    for (k, (x, z)) in a.iter().zip(b).enumerate() {
+                        got[y * w * d + k] = u32::from(*x) + u32::from(*z);
+                    }
+                };
+                simd::with_level(level, || {
+                    stream::run(
+                        &lc,
+                        &rc,
+                        &gray,
+                        &p,
+                        &pl,
+                        paths.from_above_streamed().unwrap(),
+                        None,
+                        Some(&mut keep),
+                    )
+                    .unwrap()
+                });
+                assert_eq!(rows, h, "{paths} {level:?}");
+                let bad = got.iter().zip(&want).filter(|(g, w)| g != w).count();
+                assert_eq!(
+                    bad, 0,
+                    "{paths} paths, {level:?}, min {}: {bad} sums differ",
+                    base.min_disparity
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn a_streamed_plan_holds_no_volume_and_counts_its_units() {
+    use crate::backend::BackendError;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let big = SgmParams {
+        max_disparity: Some(256),
+        paths: SgmPaths::Five,
+        ..SgmParams::default()
+    };
+    let (w, h) = (2448, 2048);
+    let streamed = plan(w, h, &big, None).unwrap();
+    let eight = plan(
+        w,
+        h,
+        &SgmParams {
+            paths: SgmPaths::Eight,
+            ..big.clone()
+        },
+        None,
+    )
+    .unwrap();
+    assert_eq!(streamed.strips, 1);
+    // Frame-sized buffers (about 58 B a pixel at most) and a few rows.
+    assert!(streamed.peak_bytes < 300 << 20, "{streamed:?}");
+    assert!(
+        streamed.peak_bytes < eight.minimum_bytes && streamed.peak_bytes * 3 < eight.peak_bytes,
+        "{streamed:?} against {eight:?}"
+    );
+    match plan(w, h, &big, Some(streamed.peak_bytes - 1)) {
+        Err(SgmError::BudgetTooSmall { minimum, .. }) => assert_eq!(minimum, streamed.peak_bytes),
+        other => panic!("expected BudgetTooSmall, got {other:?}"),
+    }
+    struct Count(AtomicUsize);
+    impl UnitGate for Count {
+        fn unit_done(&self, _: &'static str) -> Result<(), BackendError> {
+            self.0.fetch_add(1, Ordering::SeqCst);
+            Ok(())
+        }
+    }
+    let (_, left, right) = layered_pair();
+    for paths in [SgmPaths::Five, SgmPaths::Three] {
+        let p = SgmParams { paths, ..params() };
+        let pl = plan(W, H, &p, None).unwrap();
+        let count = Count(AtomicUsize::new(0));
+        match_into(
+            (&left).into(),
+            (&right).into(),
+            &p,
+            &pl,
+            OutputPlanes::default(),
+            Some(&count),
+        )
+        .unwrap();
+        assert_eq!(count.0.load(Ordering::SeqCst), pl.units(), "{paths}");
+        assert_eq!(pl.units(), H.div_ceil(stream::UNIT_ROWS) + 2);
+    }
 }
 
 fn assert_recovers_visible_pixels(params: &SgmParams) {
@@ -451,15 +683,23 @@ fn default_range_is_a_quarter_of_the_width_in_sixteens() {
 fn every_instruction_set_gives_the_same_bits() {
     use super::simd::Level;
     let (_, left, right) = layered_pair();
-    let p = params();
-    let whole = plan(W, H, &p, None).unwrap();
-    let reference = run_planned(&left, &right, &p, &whole);
-    for level in [Level::Generic, Level::Avx2, Level::Avx512] {
-        if !level.available() {
-            continue;
+    for base in [params(), odd_range()] {
+        for paths in ALL_PATHS {
+            let p = SgmParams {
+                paths,
+                ..base.clone()
+            };
+            let whole = plan(W, H, &p, None).unwrap();
+            let reference =
+                simd::with_level(Level::Generic, || run_planned(&left, &right, &p, &whole));
+            for level in [Level::Avx2, Level::Avx512] {
+                if !level.available() {
+                    continue;
+                }
+                let maps = simd::with_level(level, || run_planned(&left, &right, &p, &whole));
+                assert_eq!(maps, reference, "{paths} paths, {level:?}");
+            }
         }
-        let maps = simd::with_level(level, || run_planned(&left, &right, &p, &whole));
-        assert_eq!(maps, reference, "{level:?}");
     }
 }
 
