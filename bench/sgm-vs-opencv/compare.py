@@ -147,11 +147,12 @@ def ours_supports_engine(binary):
     return r.returncode == 0 and "--engine" in r.stdout
 
 
-def bench_ours(args, runs, left, right, ndisp, threads, work):
-    d, c = work / f"ours_{threads}_{ndisp}_disp.pfm", work / f"ours_{threads}_{ndisp}_conf.pfm"
+def bench_ours(args, runs, left, right, ndisp, threads, paths, work):
+    d = work / f"ours_{threads}_{ndisp}_{paths}_disp.pfm"
+    c = work / f"ours_{threads}_{ndisp}_{paths}_conf.pfm"
     cmd = [args.bin, "infer", "--local", "--engine", "sgm", "--max-disparity", str(ndisp),
            "--left", str(left), "--right", str(right), "--out-disparity", str(d),
-           "--out-confidence", str(c), "--threads", str(threads)]
+           "--out-confidence", str(c), "--threads", str(threads), "--paths", str(paths)]
     run_child(cmd)  # warm-up (page cache)
     walls, rsss = [], []
     for _ in range(runs):
@@ -185,6 +186,8 @@ def main():
     ap.add_argument("--large-modes", default="SGBM,SGBM_3WAY", help="OpenCV modes at the two large sizes")
     ap.add_argument("--no-large", action="store_true", help="only the Motorcycle size")
     ap.add_argument("--opencv-only", action="store_true", help="skip our engine")
+    ap.add_argument("--paths", default="8,5,3", help="our engine's path sets (--paths); the "
+                    "sparsification curve is drawn for 5 (the default) when it is among them")
     ap.add_argument("--ours-maps", nargs=2, metavar=("DISP.pfm", "CONF.pfm"),
                     help="score these maps as ours instead of running the binary (untimed; for testing)")
     args = ap.parse_args()
@@ -202,6 +205,7 @@ def main():
            "accuracy": [], "speed": [], "notes": []}
 
     gt = read_pfm(args.data / "motorcycle_disp0GT.pfm")
+    ours_maps = None
     for name, w, h, ndisp in SIZES if not args.no_large else SIZES[:1]:
         if w is None:
             left, right = args.data / "motorcycle_left.png", args.data / "motorcycle_right.png"
@@ -225,18 +229,19 @@ def main():
                 res["speed"].append(row)
                 if w is None:
                     res["accuracy"].append({**row, **metrics(disp, gt)})
-        if ours:
+        for paths in [int(p) for p in args.paths.split(",")] if ours else []:
             for t in threads:
-                print(f"[{size}] s2m2 sgm, {t} thread(s)", file=sys.stderr, flush=True)
-                walls, rss, disp, conf = bench_ours(args, runs, left, right, ndisp, t, work)
-                row = {"size": size, "ndisp": ndisp, "method": "s2m2 sgm", "threads": t,
+                print(f"[{size}] s2m2 sgm, {paths} paths, {t} thread(s)", file=sys.stderr, flush=True)
+                walls, rss, disp, conf = bench_ours(args, runs, left, right, ndisp, t, paths, work)
+                row = {"size": size, "ndisp": ndisp, "method": f"s2m2 sgm ({paths} paths)", "threads": t,
                        "time_ms": statistics.median(walls), "times_ms": walls,
                        "timed": "whole process", "peak_rss_mib": rss,
                        "loadavg_1min_after": os.getloadavg()[0]}
                 res["speed"].append(row)
                 if w is None:
                     res["accuracy"].append({**row, **metrics(disp, gt)})
-                    ours_maps = (disp, conf)
+                    if paths == 5 or ours_maps is None:
+                        ours_maps = (disp, conf)
     if args.ours_maps:
         ours_maps = tuple(read_pfm(p) for p in args.ours_maps)
         res["accuracy"].append({"method": "ours (given maps)", "threads": None, "time_ms": None,

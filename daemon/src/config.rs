@@ -41,6 +41,7 @@ pub const KEYS: &[&str] = &[
     "unit_target_ms",
     "preemption",
     "max_in_progress",
+    "classical_paths",
 ];
 
 /// Accepted range of `unit_target_ms`.
@@ -190,6 +191,9 @@ fn default_max_in_progress() -> u32 {
 fn default_lane_depth() -> u32 {
     1
 }
+fn default_classical_paths() -> u8 {
+    s2m2_core::sgm::SgmPaths::default().count() as u8
+}
 
 /// iceoryx2's own default prefix.
 fn default_ipc_prefix() -> String {
@@ -264,6 +268,9 @@ pub struct DaemonConfig {
     /// Requests (of different clients) in progress at once.
     #[serde(default = "default_max_in_progress")]
     pub max_in_progress: u32,
+    /// The classical engine's aggregation paths: 8, 5 or 3.
+    #[serde(default = "default_classical_paths")]
+    pub classical_paths: u8,
 }
 
 /// Values given on the command line; each `Some` replaces the file's value.
@@ -337,6 +344,7 @@ impl DaemonConfig {
             unit_target_ms: default_unit_target_ms(),
             preemption: default_preemption(),
             max_in_progress: default_max_in_progress(),
+            classical_paths: default_classical_paths(),
         }
     }
 
@@ -523,7 +531,19 @@ impl DaemonConfig {
             self.max_in_progress,
             MAX_IN_PROGRESS_RANGE,
         )?;
+        if self.classical_paths_set().is_none() {
+            return Err(invalid(
+                "classical_paths",
+                self.classical_paths,
+                "8, 5 or 3 (the classical engine's aggregation paths)",
+            ));
+        }
         Ok(())
+    }
+
+    /// `classical_paths` as the engine's setting (`None` when not 8, 5 or 3).
+    pub fn classical_paths_set(&self) -> Option<s2m2_core::sgm::SgmPaths> {
+        self.classical_paths.to_string().parse().ok()
     }
 
     /// `memory_budget` in bytes (`None`: no limit). Validated values parse.

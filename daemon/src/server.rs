@@ -25,7 +25,7 @@ use s2m2_core::InferOptions;
 use s2m2_core::NetworkConfig;
 use s2m2_core::backend::gpu::GpuContext;
 use s2m2_core::plan::{self, PassPlan, Plan, PlanBackend, PlanError, PlanRequest};
-use s2m2_core::sgm::{self, SgmError, SgmParams, SgmPlan};
+use s2m2_core::sgm::{self, SgmError, SgmParams, SgmPaths, SgmPlan};
 use s2m2_schemas::{
     AdapterStatus, BackendKind, ClientStatus, Counters, DisparityRange, Engine, EnginesStatus,
     FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION,
@@ -198,11 +198,13 @@ fn preview_range(range: DisparityRange, scale: u32, preview_width: u32) -> Optio
     })
 }
 
-/// The classical engine's parameters for a range: the defaults otherwise.
-fn sgm_params(range: DisparityRange) -> SgmParams {
+/// The classical engine's parameters for a range and path set: the
+/// defaults otherwise.
+fn sgm_params(range: DisparityRange, paths: SgmPaths) -> SgmParams {
     SgmParams {
         min_disparity: range.min,
         max_disparity: Some(range.max),
+        paths,
         ..SgmParams::default()
     }
 }
@@ -1118,13 +1120,14 @@ impl Daemon {
         let opts = frame.options;
         let budget = self.budget_of(frame);
         let (w, h) = (frame.width as usize, frame.height as usize);
-        let params = sgm_params(opts.disparity_range);
+        let paths = self.config.classical_paths_set().unwrap_or_default();
+        let params = sgm_params(opts.disparity_range, paths);
         let plan = sgm::plan(w, h, &params, budget)?;
         let preview = if opts.preview && preview {
             let s = opts.preview_scale;
             let (pw, ph) = (frame.width.div_ceil(s), frame.height.div_ceil(s));
             preview_range(opts.disparity_range, s, pw).and_then(|range| {
-                let p = sgm_params(range);
+                let p = sgm_params(range, paths);
                 sgm::plan(pw as usize, ph as usize, &p, budget)
                     .ok()
                     .map(|plan| (s, p, plan))
@@ -1827,9 +1830,9 @@ mod tests {
 
     #[test]
     fn classical_plans_reserve_the_larger_pass() {
-        let params = sgm_params(r(0, 64));
+        let params = sgm_params(r(0, 64), SgmPaths::default());
         let plan = sgm::plan(256, 128, &params, None).unwrap();
-        let small_params = sgm_params(r(0, 16));
+        let small_params = sgm_params(r(0, 16), SgmPaths::default());
         let small = sgm::plan(64, 32, &small_params, None).unwrap();
         let job = JobPlan::Classical(ClassicalPlan {
             params,

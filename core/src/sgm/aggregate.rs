@@ -214,6 +214,7 @@ pub(super) const LANES: usize = 16;
 /// cost and the sum are read and written once, and the accumulators (sum
 /// and each path's running minimum) stay in registers.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn step4(
     cost: &[u8],
     prev: [&[u16]; 4],
@@ -222,7 +223,20 @@ fn step4(
     p2: [u16; 4],
     out: [&mut [u16]; 4],
     sum: &mut [u16],
+    fast: bool,
 ) -> [u16; 4] {
+    let mut out = out;
+    #[cfg(target_arch = "x86_64")]
+    if fast {
+        // SAFETY: `fast` is set only where the CPU has AVX2 (`Frame::new`).
+        let r = unsafe {
+            super::kernel::step_avx2::<4, false>(cost, prev, prev_min, p1, p2, &mut out, sum)
+        };
+        if let Some(r) = r {
+            return r;
+        }
+    }
+    let _ = fast;
     let d = cost.len();
     let jump = [0, 1, 2, 3].map(|k| prev_min[k].saturating_add(p2[k]));
     let [o0, o1, o2, o3] = out;
@@ -556,6 +570,7 @@ fn paths_body<const UP: bool>(
                 [qv, qd, qa, qh],
                 [cv, cd, ca, hc],
                 s,
+                f.fast,
             );
             vert.cur_min[x] = m[0];
             diag.cur_min[x] = m[1];
@@ -598,7 +613,7 @@ pub(super) fn run(
         p1: params.p1,
         p2: p2_table(params),
         gray,
-        fast: false,
+        fast: Level::detect() != Level::Generic,
     };
     let strip_rows = plan.strip_rows.max(1);
     let strips: Vec<(usize, usize)> = (0..h)

@@ -76,10 +76,12 @@ pub enum SgmPaths {
     /// All eight (→ ← ↓ ↑ and the four diagonals): the best maps. The paths
     /// from below need the frame's cost sums held until they arrive, so
     /// large frames run as strips of rows.
-    #[default]
     Eight,
     /// → ← ↓ ↘ ↙, as OpenCV's `MODE_SGBM`: none comes from below, so the
-    /// frame streams row by row through a few rows of buffers.
+    /// frame streams row by row through a few rows of buffers. The default:
+    /// nearly the maps of eight paths (BENCHMARKS.md) in a fraction of the
+    /// memory and time.
+    #[default]
     Five,
     /// → ← ↓, as OpenCV's `MODE_SGBM_3WAY`: the fastest, streamed.
     Three,

@@ -62,6 +62,7 @@ pub(super) fn strip(
         uniqueness: u32::from(params.uniqueness),
         lr_tolerance: i32::from(params.lr_tolerance),
         min,
+        fast: level != Level::Generic,
     };
     disp.par_chunks_mut(w)
         .zip(margin.par_chunks_mut(w))
@@ -95,6 +96,7 @@ impl RowSelector {
                 uniqueness: u32::from(params.uniqueness),
                 lr_tolerance: i32::from(params.lr_tolerance),
                 min,
+                fast: level != Level::Generic,
             },
             w,
         }
@@ -146,6 +148,8 @@ struct Checks {
     uniqueness: u32,
     lr_tolerance: i32,
     min: i32,
+    /// The AVX2 kernels may run (the pass's level has AVX2).
+    fast: bool,
 }
 
 /// Per-thread scratch of one row.
@@ -185,6 +189,48 @@ fn first_index_of(v: &[u16], value: u16) -> usize {
         .map_or(0, |i| base + i)
 }
 
+/// `s = a + b`, the smallest sum, its first index (the smallest `d` among
+/// equal sums) and the second best away from the winner's neighbours.
+#[inline(always)]
+fn winner(a: &[u16], b: &[u16], s: &mut [u16], fast: bool) -> (u16, usize, u16) {
+    #[cfg(target_arch = "x86_64")]
+    if fast {
+        // SAFETY: `fast` is set only where the CPU has AVX2.
+        if let Some(r) = unsafe { super::kernel::winner_avx2(a, b, s) } {
+            return r;
+        }
+    }
+    let _ = fast;
+    let d = s.len();
+    let mut bs = u16::MAX;
+    for ((v, &p), &q) in s.iter_mut().zip(a).zip(b) {
+        let t = p.wrapping_add(q);
+        *v = t;
+        bs = bs.min(t);
+    }
+    let bi = first_index_of(s, bs);
+    let smallest = |v: &[u16]| v.iter().copied().fold(u16::MAX, u16::min);
+    let second = smallest(&s[..bi.saturating_sub(1)]).min(smallest(&s[(bi + 2).min(d)..]));
+    (bs, bi, second)
+}
+
+/// The right view's running best per column: `run[k] = min(run[k], (s[k] <<
+/// 16) | (first + k))`.
+#[inline(always)]
+fn right_min(run: &mut [u32], s: &[u16], first: u32, fast: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if fast {
+        // SAFETY: `fast` is set only where the CPU has AVX2.
+        if unsafe { super::kernel::right_min_avx2(run, s, first) }.is_some() {
+            return;
+        }
+    }
+    let _ = fast;
+    for ((r, &v), i) in run.iter_mut().zip(s).zip(first..) {
+        *r = (*r).min((u32::from(v) << 16) | i);
+    }
+}
+
 multiversion! {
     fn select_row(row: &mut Row, cost: &[u8], down: &[u16], up: &[u16], checks: Checks, disp: &mut [f32], margin: &mut [f32], class: &mut [u8]) = select_row_body;
 }
@@ -208,14 +254,7 @@ fn select_row_body(
     for x in 0..w {
         let (a, b) = (&down[x * d..(x + 1) * d], &up[x * d..(x + 1) * d]);
         let s = &mut row.sum[..d];
-        let mut bs = u16::MAX;
-        for ((v, &p), &q) in s.iter_mut().zip(a).zip(b) {
-            let t = p.wrapping_add(q);
-            *v = t;
-            bs = bs.min(t);
-        }
-        // The winner: the smallest sum, the smallest d among equal sums.
-        let bi = first_index_of(s, bs);
+        let (bs, bi, second) = winner(a, b, s, checks.fast);
         // The right view's best match for each of its columns: disparity
         // index i of column x is column x − min − i there.
         let first = x as i64 - i64::from(min);
@@ -225,10 +264,12 @@ fn select_row_body(
         // one forward run.
         if hi > lo {
             let start = (w as i64 - 1 - first + lo as i64) as usize;
-            let run = &mut row.right[start..start + (hi - lo)];
-            for ((r, &v), i) in run.iter_mut().zip(&s[lo..hi]).zip(lo as u32..) {
-                *r = (*r).min((u32::from(v) << 16) | i);
-            }
+            right_min(
+                &mut row.right[start..start + (hi - lo)],
+                &s[lo..hi],
+                lo as u32,
+                checks.fast,
+            );
         }
         // Parabola through the winner and its neighbours.
         let mut sub = bi as f32;
@@ -239,9 +280,6 @@ fn select_row_body(
                 sub += ((l - r) / (2.0 * denom)).clamp(-0.5, 0.5);
             }
         }
-        // Second best away from the winner's neighbours.
-        let smallest = |v: &[u16]| v.iter().copied().fold(u16::MAX, u16::min);
-        let second = smallest(&s[..bi.saturating_sub(1)]).min(smallest(&s[(bi + 2).min(d)..]));
         row.best[x] = bi as u16;
         disp[x] = min as f32 + sub;
         margin[x] = confidence(bs, second, cost[x * d + bi]);

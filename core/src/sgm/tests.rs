@@ -404,7 +404,12 @@ fn fill_takes_the_background_and_no_fill_leaves_holes() {
                 nan += usize::from(open.disparity[i].is_nan());
                 // Filled from the background side, not the rectangle.
                 background += usize::from((filled.disparity[i] - BG as f32).abs() < 1.0);
-                assert_eq!(filled.confidence[i] == 0.0, open.disparity[i].is_nan());
+                // A hole has no confidence (a kept pixel may have none
+                // too: one whose own census distance is no better than
+                // chance).
+                if open.disparity[i].is_nan() {
+                    assert_eq!(filled.confidence[i], 0.0);
+                }
             }
         }
     }
@@ -504,10 +509,18 @@ fn run_planned(left: &RgbImage, right: &RgbImage, p: &SgmParams, plan: &SgmPlan)
     [d, c, o]
 }
 
+/// Eight paths, the one path set that runs as strips.
+fn eight() -> SgmParams {
+    SgmParams {
+        paths: SgmPaths::Eight,
+        ..params()
+    }
+}
+
 #[test]
 fn strips_give_the_same_bits_as_one_pass() {
     let (_, left, right) = layered_pair();
-    let p = params();
+    let p = eight();
     let whole = plan(W, H, &p, None).unwrap();
     assert_eq!(whole.strips, 1);
     let reference = run_planned(&left, &right, &p, &whole);
@@ -530,6 +543,7 @@ fn strips_give_the_same_bits_as_one_pass() {
 fn the_budget_chooses_strips_and_its_floor_is_refused() {
     let p = SgmParams {
         max_disparity: Some(256),
+        paths: SgmPaths::Eight,
         ..SgmParams::default()
     };
     let (w, h) = (2448, 2048);
@@ -638,7 +652,7 @@ fn a_gate_error_stops_the_pass_and_units_are_counted() {
         }
     }
     let (_, left, right) = layered_pair();
-    let p = params();
+    let p = eight();
     let whole = plan(W, H, &p, None).unwrap();
     let cut = SgmPlan {
         strip_rows: 32,

@@ -283,8 +283,24 @@ fn overrides_win() {
             unit_target_ms: 50,
             preemption: false,
             max_in_progress: 2,
+            classical_paths: 5,
         }
     );
+}
+
+#[test]
+fn classical_paths_are_eight_five_or_three() {
+    for (text, paths) in [
+        ("8", s2m2_core::sgm::SgmPaths::Eight),
+        ("3", s2m2_core::sgm::SgmPaths::Three),
+    ] {
+        let c = with(&format!("classical_paths = {text}")).unwrap();
+        assert_eq!(c.classical_paths_set(), Some(paths));
+    }
+    for bad in ["0", "4", "7"] {
+        let e = with(&format!("classical_paths = {bad}")).unwrap_err();
+        assert_eq!(invalid_key(&e), Some("classical_paths"), "{bad}");
+    }
 }
 
 #[test]
