@@ -115,8 +115,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         );
     }
 
-    let left = image_io::read_rgb(&args.left).context("cannot read the left image")?;
-    let right = image_io::read_rgb(&args.right).context("cannot read the right image")?;
+    // Both decoded at once: PNG decoding is a good part of a small frame's run.
+    let (left, right) = rayon::join(
+        || image_io::read_rgb(&args.left),
+        || image_io::read_rgb(&args.right),
+    );
+    let left = left.context("cannot read the left image")?;
+    let right = right.context("cannot read the right image")?;
     if (left.width, left.height) != (right.width, right.height) {
         bail!(
             "image sizes differ: left {} is {}x{}, right {} is {}x{}",

@@ -90,7 +90,6 @@ fn median3(sel: &mut Selected, w: usize, h: usize) {
                     exchange(k, a, b);
                 }
             }
-            let mut window = [0.0f32; 9];
             for (x, o) in row.iter_mut().enumerate() {
                 let i = y * w + x;
                 if cls[i] != class::VALID {
@@ -101,19 +100,18 @@ fn median3(sel: &mut Selected, w: usize, h: usize) {
                     *o = from_order_key(k[4][x - 1]);
                     continue;
                 }
+                let mut window = [0i32; 9];
                 let mut n = 0;
                 for yy in y.saturating_sub(1)..(y + 2).min(h) {
                     for xx in x.saturating_sub(1)..(x + 2).min(w) {
                         let j = yy * w + xx;
                         if cls[j] == class::VALID {
-                            window[n] = src[j];
+                            window[n] = keys[j];
                             n += 1;
                         }
                     }
                 }
-                let win = &mut window[..n];
-                win.sort_unstable_by(f32::total_cmp);
-                *o = win[n / 2];
+                *o = from_order_key(median_of_first(window, n));
             }
         },
     );
@@ -180,7 +178,19 @@ pub(super) fn median9(v: &[f32; 9]) -> f32 {
     from_order_key(median9_keys(v.map(order_key)))
 }
 
-#[cfg(test)]
+/// Element `n / 2` in order of the first `n` (1..=9) keys: padded below
+/// and above all of them so that the network's middle is that element.
+#[inline(always)]
+pub(super) fn median_of_first(mut k: [i32; 9], n: usize) -> i32 {
+    let n = n.clamp(1, 9);
+    let below = 4 - n / 2;
+    k.copy_within(0..n, below);
+    k[..below].fill(i32::MIN);
+    k[below + n..].fill(i32::MAX);
+    median9_keys(k)
+}
+
+#[inline(always)]
 fn median9_keys(mut k: [i32; 9]) -> i32 {
     for (a, b) in MEDIAN9_NETWORK {
         let (x, y) = (k[a], k[b]);

@@ -735,5 +735,16 @@ fn median_network_agrees_with_sorting() {
         sorted.sort_unstable_by(f32::total_cmp);
         let got = post::median9(&v);
         assert_eq!(got.to_bits(), sorted[4].to_bits(), "{v:?}");
+        // The first n of them (a window with invalid pixels): element n / 2.
+        let n = 1 + (t as usize % 9);
+        let mut first = v[..n].to_vec();
+        first.sort_unstable_by(f32::total_cmp);
+        let keys = v.map(|x| {
+            let b = x.to_bits() as i32;
+            b ^ (((b >> 31) as u32) >> 1) as i32
+        });
+        let k = post::median_of_first(keys, n);
+        let back = f32::from_bits((k ^ (((k >> 31) as u32) >> 1) as i32) as u32);
+        assert_eq!(back.to_bits(), first[n / 2].to_bits(), "{n} of {v:?}");
     }
 }
