@@ -9,7 +9,7 @@ use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
 use s2m2_core::plan::{PlanRequest, fmt_bytes};
-use s2m2_core::sgm::{self, SgmParams};
+use s2m2_core::sgm::{self, SgmParams, SgmPaths};
 use s2m2_core::{DepthMaps, InferOptions};
 
 use s2m2_client::{Answer, SubmitOptions, WaitError};
@@ -272,14 +272,17 @@ fn infer_classical(
     let started = Instant::now();
     let plan = sgm::plan(left.width, left.height, &params, args.memory_budget)
         .context("cannot run the classical engine")?;
+    let cut = match plan.paths {
+        SgmPaths::Eight => format!("{} strip(s) of {} rows", plan.strips, plan.strip_rows),
+        _ => "streamed row by row".to_owned(),
+    };
     eprintln!(
-        "classical engine: disparities {}..{}, P1 {} P2 {}, {} strip(s) of {} rows, predicted peak {}{}",
+        "classical engine: disparities {}..{}, P1 {} P2 {}, {} paths, {cut}, predicted peak {}{}",
         plan.min_disparity,
         plan.min_disparity + plan.disparities as i32,
         params.p1,
         params.p2,
-        plan.strips,
-        plan.strip_rows,
+        plan.paths,
         fmt_bytes(plan.peak_bytes),
         args.memory_budget
             .map_or(String::new(), |b| format!(", budget {}", fmt_bytes(b)))

@@ -207,74 +207,63 @@ impl PathRows {
 /// Lanes of `d` handled at once: one 256-bit register of `u16`.
 pub(super) const LANES: usize = 16;
 
-/// The four path steps at one pixel: for each path, `L(p, d) = C(p, d) +
-/// min(L(p−r, d), L(p−r, d±1) + P1, min L(p−r) + P2) − min L(p−r)`, written to
-/// its `out` (framed like `prev`); their sum is stored in `sum`. Returns each
-/// path's `min L(p)`. One pass over `d` for all four, in lanes of 16, so the
-/// cost and the sum are read and written once, and the accumulators (sum
-/// and each path's running minimum) stay in registers.
+/// `N` path steps at one pixel into `out` (framed like `prev`), their sum
+/// stored in `sum` (or added to it with `ADD`); returns each path's minimum.
+/// One pass over `d` in lanes of 16, so the cost and the sum are read and
+/// written once and the accumulators stay in registers; the AVX2 kernel
+/// where `fast`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn step4(
+pub(super) fn path_step<const N: usize, const ADD: bool>(
     cost: &[u8],
-    prev: [&[u16]; 4],
-    prev_min: [u16; 4],
+    prev: [&[u16]; N],
+    prev_min: [u16; N],
     p1: u16,
-    p2: [u16; 4],
-    out: [&mut [u16]; 4],
+    p2: [u16; N],
+    out: &mut [&mut [u16]; N],
     sum: &mut [u16],
     fast: bool,
-) -> [u16; 4] {
-    let mut out = out;
+) -> [u16; N] {
     #[cfg(target_arch = "x86_64")]
     if fast {
         // SAFETY: `fast` is set only where the CPU has AVX2 (`Frame::new`).
-        let r = unsafe {
-            super::kernel::step_avx2::<4, false>(cost, prev, prev_min, p1, p2, &mut out, sum)
-        };
+        let r =
+            unsafe { super::kernel::step_avx2::<N, ADD>(cost, prev, prev_min, p1, p2, out, sum) };
         if let Some(r) = r {
             return r;
         }
     }
     let _ = fast;
     let d = cost.len();
-    let jump = [0, 1, 2, 3].map(|k| prev_min[k].saturating_add(p2[k]));
-    let [o0, o1, o2, o3] = out;
+    let jump: [u16; N] = std::array::from_fn(|k| prev_min[k].saturating_add(p2[k]));
     let full = d / LANES * LANES;
-    let mut mins = [[u16::MAX; LANES]; 4];
+    let mut mins = [[u16::MAX; LANES]; N];
     for i in (0..full).step_by(LANES) {
         let cs = &cost[i..i + LANES];
         let mut c = [0u16; LANES];
         for l in 0..LANES {
             c[l] = u16::from(cs[l]);
         }
-        let v0 = path_lanes(&c, &prev[0][i..], p1, jump[0], prev_min[0]);
-        let v1 = path_lanes(&c, &prev[1][i..], p1, jump[1], prev_min[1]);
-        let v2 = path_lanes(&c, &prev[2][i..], p1, jump[2], prev_min[2]);
-        let v3 = path_lanes(&c, &prev[3][i..], p1, jump[3], prev_min[3]);
-        o0[i + 1..i + 1 + LANES].copy_from_slice(&v0);
-        o1[i + 1..i + 1 + LANES].copy_from_slice(&v1);
-        o2[i + 1..i + 1 + LANES].copy_from_slice(&v2);
-        o3[i + 1..i + 1 + LANES].copy_from_slice(&v3);
-        sum[i..i + LANES].copy_from_slice(&add_lanes(add_lanes(v0, v1), add_lanes(v2, v3)));
-        mins = [
-            min_lanes(mins[0], v0),
-            min_lanes(mins[1], v1),
-            min_lanes(mins[2], v2),
-            min_lanes(mins[3], v3),
-        ];
+        let mut acc = [0u16; LANES];
+        if ADD {
+            acc.copy_from_slice(&sum[i..i + LANES]);
+        }
+        for k in 0..N {
+            let v = path_lanes(&c, &prev[k][i..], p1, jump[k], prev_min[k]);
+            out[k][i + 1..i + 1 + LANES].copy_from_slice(&v);
+            acc = add_lanes(acc, v);
+            mins[k] = min_lanes(mins[k], v);
+        }
+        sum[i..i + LANES].copy_from_slice(&acc);
     }
     let mut result = mins.map(|m| m.into_iter().fold(u16::MAX, u16::min));
     for i in full..d {
         let c = u16::from(cost[i]);
-        let mut acc = 0u16;
-        for (k, o) in [&mut *o0, &mut *o1, &mut *o2, &mut *o3]
-            .into_iter()
-            .enumerate()
-        {
+        let mut acc = if ADD { sum[i] } else { 0 };
+        for k in 0..N {
             let pv = &prev[k][i..i + 3];
             let v = path_value(c, pv[1], pv[0], pv[2], p1, jump[k], prev_min[k]);
-            o[i + 1] = v;
+            out[k][i + 1] = v;
             acc = acc.wrapping_add(v);
             result[k] = result[k].min(v);
         }
@@ -562,13 +551,13 @@ fn paths_body<const UP: bool>(
                 &mut diag.cur[slot(x)],
                 &mut anti.cur[slot(x)],
             );
-            let m = step4(
+            let m = path_step::<4, false>(
                 c,
                 [pv, pd, pa, ph],
                 [mv, md, ma, mh],
                 f.p1,
                 [qv, qd, qa, qh],
-                [cv, cd, ca, hc],
+                &mut [cv, cd, ca, hc],
                 s,
                 f.fast,
             );

@@ -1,10 +1,11 @@
 //! The path step written out in AVX2 intrinsics: the compiler's own
 //! vectorisation of the portable step spends about twice the instructions
 //! per lane block (bounds checks, accumulators spilled to the stack). The
-//! portable step in [`super::stream`] defines the result; the tests check
-//! that both give the same bits.
+//! portable `aggregate::path_step` defines the result; the tests check
+//! that both give the same bits. The selection's winner scan and the right
+//! view's running minimum are here for the same reason.
 
-/// `N` path steps at one pixel, as [`super::stream`]'s portable step: `out[k]`
+/// `N` path steps at one pixel, as the portable `aggregate::path_step`: `out[k]`
 /// and `prev[k]` framed (`d + 2` values, sentinels at both ends), `sum` the
 /// `d` sums (stored, or added to with `ADD`); returns each path's minimum.
 /// `None` when a slice is too short for `d = cost.len()` (nothing written).

@@ -9,8 +9,7 @@
 //! over row `y − 1` and selects its disparities. With one thread they run one
 //! after the other; the bits are the same either way.
 
-use super::aggregate::{Frame, LANES, PathRows, add_lanes, cost_row, min_lanes, path_lanes};
-use super::aggregate::{path_value, zero_pixel};
+use super::aggregate::{Frame, PathRows, cost_row, path_step, zero_pixel};
 use super::census::Census;
 use super::select::{RowSelector, Selected};
 use super::simd::{Level, multiversion};
@@ -130,69 +129,6 @@ pub(super) fn run(
     Ok(selected)
 }
 
-/// `N` path steps at one pixel into `out` (framed like `prev`), their sum
-/// stored in `sum` (or added to it with `ADD`); returns each path's minimum.
-/// As [`super::aggregate`]'s four-path step: one pass over `d` in lanes.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn step<const N: usize, const ADD: bool>(
-    cost: &[u8],
-    prev: [&[u16]; N],
-    prev_min: [u16; N],
-    p1: u16,
-    p2: [u16; N],
-    out: &mut [&mut [u16]; N],
-    sum: &mut [u16],
-    fast: bool,
-) -> [u16; N] {
-    #[cfg(target_arch = "x86_64")]
-    if fast {
-        // SAFETY: `fast` is set only where the CPU has AVX2 (`Frame::new`).
-        let r =
-            unsafe { super::kernel::step_avx2::<N, ADD>(cost, prev, prev_min, p1, p2, out, sum) };
-        if let Some(r) = r {
-            return r;
-        }
-    }
-    let _ = fast;
-    let d = cost.len();
-    let jump: [u16; N] = std::array::from_fn(|k| prev_min[k].saturating_add(p2[k]));
-    let full = d / LANES * LANES;
-    let mut mins = [[u16::MAX; LANES]; N];
-    for i in (0..full).step_by(LANES) {
-        let cs = &cost[i..i + LANES];
-        let mut c = [0u16; LANES];
-        for l in 0..LANES {
-            c[l] = u16::from(cs[l]);
-        }
-        let mut acc = [0u16; LANES];
-        if ADD {
-            acc.copy_from_slice(&sum[i..i + LANES]);
-        }
-        for k in 0..N {
-            let v = path_lanes(&c, &prev[k][i..], p1, jump[k], prev_min[k]);
-            out[k][i + 1..i + 1 + LANES].copy_from_slice(&v);
-            acc = add_lanes(acc, v);
-            mins[k] = min_lanes(mins[k], v);
-        }
-        sum[i..i + LANES].copy_from_slice(&acc);
-    }
-    let mut result = mins.map(|m| m.into_iter().fold(u16::MAX, u16::min));
-    for i in full..d {
-        let c = u16::from(cost[i]);
-        let mut acc = if ADD { sum[i] } else { 0 };
-        for k in 0..N {
-            let pv = &prev[k][i..i + 3];
-            let v = path_value(c, pv[1], pv[0], pv[2], p1, jump[k], prev_min[k]);
-            out[k][i + 1] = v;
-            acc = acc.wrapping_add(v);
-            result[k] = result[k].min(v);
-        }
-        sum[i] = acc;
-    }
-    result
-}
-
 multiversion! {
     fn horizontal(f: &Frame<'_>, y: usize, cost: &[u8], sum: &mut [u16]) = horizontal_body;
 }
@@ -220,9 +156,9 @@ fn horizontal_body(f: &Frame<'_>, y: usize, cost: &[u8], sum: &mut [u16]) {
             let c = &cost[x * d..(x + 1) * d];
             let s = &mut sum[x * d..(x + 1) * d];
             let m = if pass == 0 {
-                step::<1, false>(c, [pv], [mv], f.p1, [q], &mut [&mut cur[..]], s, f.fast)
+                path_step::<1, false>(c, [pv], [mv], f.p1, [q], &mut [&mut cur[..]], s, f.fast)
             } else {
-                step::<1, true>(c, [pv], [mv], f.p1, [q], &mut [&mut cur[..]], s, f.fast)
+                path_step::<1, true>(c, [pv], [mv], f.p1, [q], &mut [&mut cur[..]], s, f.fast)
             };
             last_min = m[0];
             px.swap(0, 1);
@@ -246,7 +182,7 @@ fn from_above_body(f: &Frame<'_>, y: usize, cost: &[u8], rows: &mut [PathRows], 
                 let c = &cost[x * f.d..(x + 1) * f.d];
                 let s = &mut sum[x * f.d..(x + 1) * f.d];
                 let slot = x * (f.d + 2)..(x + 1) * (f.d + 2);
-                let m = step::<1, false>(
+                let m = path_step::<1, false>(
                     c,
                     [pv],
                     [mv],
@@ -278,7 +214,7 @@ fn from_above_body(f: &Frame<'_>, y: usize, cost: &[u8], rows: &mut [PathRows], 
                 let c = &cost[x * f.d..(x + 1) * f.d];
                 let s = &mut sum[x * f.d..(x + 1) * f.d];
                 let slot = x * (f.d + 2)..(x + 1) * (f.d + 2);
-                let m = step::<3, false>(
+                let m = path_step::<3, false>(
                     c,
                     [pv, pd, pa],
                     [mv, md, ma],
