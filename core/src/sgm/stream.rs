@@ -4,10 +4,11 @@
 //! once its row is reached, so the frame streams row by row through buffers
 //! of a few rows: no cost or sum volume, no strips, whatever the frame size.
 //!
-//! Two stages run as a pipeline, one row apart: the first computes row `y`'s
-//! costs and its horizontal paths while the second runs the paths from above
-//! over row `y − 1` and selects its disparities. With one thread they run one
-//! after the other; the bits are the same either way.
+//! Two stages run as a pipeline, one block of [`BLOCK_ROWS`] rows apart: the
+//! first computes a block's costs and horizontal paths (its rows in
+//! parallel) while the second runs the paths from above over the block
+//! before and selects its disparities. With one thread they run one after
+//! the other; the bits are the same either way.
 
 use super::aggregate::{Frame, PathRows, cost_row, path_step, zero_pixel};
 use super::census::Census;
