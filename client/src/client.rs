@@ -263,19 +263,26 @@ pub(crate) fn client_node(prefix: &str) -> Result<Node<Svc>, (&'static str, Stri
 /// iceoryx2 folders (iceoryx2's default root, which the services keep)
 /// belong to another user — whose daemon made them owner-only.
 fn foreign_owner_hint() -> Option<String> {
+    use iceoryx2::prelude::SemanticString;
     use std::os::unix::fs::MetadataExt;
     let me = std::fs::metadata("/proc/self").ok()?.uid();
-    ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2"]
-        .iter()
-        .find_map(|dir| {
-            let owner = std::fs::metadata(dir).ok()?.uid();
-            (owner != me).then(|| {
-                format!(
-                    "{dir} belongs to uid {owner}, this process runs as uid {me}: the daemon \
+    // iceoryx2's own directories, where its configuration puts them.
+    let global = iceoryx2::config::Config::default().global;
+    let text = |p: &[u8]| String::from_utf8_lossy(p).into_owned();
+    [
+        text(global.node_dir().as_bytes()),
+        text(global.root_path().as_bytes()),
+    ]
+    .iter()
+    .find_map(|dir| {
+        let owner = std::fs::metadata(dir).ok()?.uid();
+        (owner != me).then(|| {
+            format!(
+                "{dir} belongs to uid {owner}, this process runs as uid {me}: the daemon \
                      runs as another user, and only that user's processes can connect"
-                )
-            })
+            )
         })
+    })
 }
 
 impl Client {

@@ -83,7 +83,7 @@ pub enum SgmPaths {
     /// memory and time.
     #[default]
     Five,
-    /// → ← ↓, as OpenCV's `MODE_SGBM_3WAY`: the fastest, streamed.
+    /// → ← ↓: the fastest, streamed.
     Three,
 }
 
