@@ -6,6 +6,8 @@
 //! `S2M2_GOLDEN_DIR` (default: `../shared/golden` beside the checkout). When
 //! `CI` is set a missing case fails; elsewhere it is reported as skipped.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use s2m2_core::golden::{GoldenReport, check_case, check_case_with_weights};
@@ -159,17 +161,7 @@ mod wgpu {
 
     /// Any adapter, or `None` (skip) outside CI when there is none.
     fn backend() -> Option<GpuBackend> {
-        match GpuBackend::new(&AdapterChoice::Any) {
-            Ok(be) => Some(be),
-            Err(e) => {
-                assert!(
-                    std::env::var_os("CI").is_none(),
-                    "no GPU adapter in CI: {e}"
-                );
-                eprintln!("skipped: {e}");
-                None
-            }
-        }
+        crate::common::opened_or_skip(GpuBackend::new(&AdapterChoice::Any))
     }
 
     fn run(name: &str) -> Option<s2m2_core::golden::GoldenReport> {
@@ -229,16 +221,11 @@ mod wgpu {
 fn tiny_on_wgpu_with_small_bindings() {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
     let Some(dir) = case("tiny") else { return };
-    let be = match GpuBackend::with_binding_limit(&AdapterChoice::Any, Some(1 << 20)) {
-        Ok(be) => be,
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            eprintln!("skipped: {e}");
-            return;
-        }
+    let Some(be) = common::opened_or_skip(GpuBackend::with_binding_limit(
+        &AdapterChoice::Any,
+        Some(1 << 20),
+    )) else {
+        return;
     };
     let ctx = be.context_handle();
     let report = s2m2_core::golden::check_case_on(be, &dir, &dir.join("weights.pth"))

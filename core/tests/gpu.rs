@@ -8,21 +8,13 @@
 //! the summary, `gpu_adapter_present_or_allowed` fails without an adapter
 //! unless `S2M2_ALLOW_NO_GPU=1` says that is expected.
 
+mod common;
+
 use s2m2_core::backend::gpu::{AdapterChoice, GpuContext, GpuError, list_adapters};
 
 /// What was opened, or `None` (skip) without an adapter outside CI.
 fn opened<T>(result: Result<T, GpuError>) -> Option<T> {
-    match result {
-        Ok(t) => Some(t),
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            println!("skipped: {e}");
-            None
-        }
-    }
+    common::opened_or_skip(result)
 }
 
 /// Fails when no GPU adapter opens, unless `S2M2_ALLOW_NO_GPU=1`: without

@@ -11,6 +11,8 @@
 //! with `CI` set (`gpu.rs`'s `gpu_adapter_present_or_allowed` fails then,
 //! unless `S2M2_ALLOW_NO_GPU=1`).
 
+mod common;
+
 use std::sync::{Mutex, OnceLock};
 
 use s2m2_core::CpuBackend;
@@ -33,18 +35,13 @@ struct Backends {
 fn backends() -> Option<&'static Backends> {
     static B: OnceLock<Option<Backends>> = OnceLock::new();
     B.get_or_init(|| {
-        let open = |limit| GpuBackend::with_binding_limit(&AdapterChoice::Any, limit);
-        match (open(None), open(Some(LIMIT))) {
-            (Ok(whole), Ok(split)) => Some(Backends { whole, split }),
-            (Err(e), _) | (_, Err(e)) => {
-                assert!(
-                    std::env::var_os("CI").is_none(),
-                    "no GPU adapter in CI: {e}"
-                );
-                eprintln!("skipped: {e}");
-                None
-            }
-        }
+        let open = |limit| {
+            common::opened_or_skip(GpuBackend::with_binding_limit(&AdapterChoice::Any, limit))
+        };
+        Some(Backends {
+            whole: open(None)?,
+            split: open(Some(LIMIT))?,
+        })
     })
     .as_ref()
 }

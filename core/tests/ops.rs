@@ -22,6 +22,8 @@
 //! disparity/confidence of pixels whose top-2 probabilities are within 1e-3
 //! relative (a legitimate argmax flip, NETWORK.md §8), at most 5% of them.
 
+mod common;
+
 use s2m2_core::HostTensor;
 use s2m2_core::backend::{Activation, AttentionLayout, AttentionWeights, Backend};
 use s2m2_core::network::position::PositionTables;
@@ -2533,20 +2535,9 @@ backend_suite!(cpu, Some(&s2m2_core::CpuBackend));
 fn wgpu_backend() -> Option<&'static s2m2_core::backend::gpu::GpuBackend> {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
     static BACKEND: std::sync::OnceLock<Option<GpuBackend>> = std::sync::OnceLock::new();
-    let be = BACKEND.get_or_init(|| match GpuBackend::new(&AdapterChoice::Any) {
-        Ok(be) => Some(be),
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            None
-        }
-    });
-    if be.is_none() {
-        eprintln!("skipped: no GPU adapter");
-    }
-    be.as_ref()
+    BACKEND
+        .get_or_init(|| common::opened_or_skip(GpuBackend::new(&AdapterChoice::Any)))
+        .as_ref()
 }
 
 backend_suite!(wgpu, super::wgpu_backend());
@@ -2568,17 +2559,10 @@ backend_suite!(wgpu_small_bindings, super::wgpu_small_bindings());
 /// A small-binding backend of its own for [`wgpu_small_bindings_splits`].
 fn fresh_small_bindings() -> Option<s2m2_core::backend::gpu::GpuBackend> {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
-    match GpuBackend::with_binding_limit(&AdapterChoice::Any, Some(SMALL_BINDING)) {
-        Ok(be) => Some(be),
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            eprintln!("skipped: no GPU adapter");
-            None
-        }
-    }
+    common::opened_or_skip(GpuBackend::with_binding_limit(
+        &AdapterChoice::Any,
+        Some(SMALL_BINDING),
+    ))
 }
 
 // The `wgpu_small_bindings` suite's tests share one backend and run in

@@ -3,6 +3,8 @@
 //! §5 `conf > 0.2` mask and the §6 in-image test), and nothing else changes
 //! before the pinned stage. On the CPU backend and on wgpu (lavapipe in CI).
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -91,14 +93,7 @@ fn pinned_threshold_decisions_are_taken_on_the_cpu() {
 #[test]
 fn pinned_threshold_decisions_are_taken_on_wgpu() {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
-    match GpuBackend::new(&AdapterChoice::Any) {
-        Ok(be) => check_pins(be),
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            eprintln!("skipped: {e}");
-        }
+    if let Some(be) = common::opened_or_skip(GpuBackend::new(&AdapterChoice::Any)) {
+        check_pins(be);
     }
 }

@@ -2,6 +2,8 @@
 //! the forward pass runs, every plan gives the unbudgeted maps bit for bit
 //! on the CPU, and a gate can stop a pass between units.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -301,16 +303,8 @@ fn the_preview_input_is_the_downscaled_pair() {
 fn on_wgpu_every_plan_stays_within_tolerance_of_the_unbudgeted_run() {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
     use s2m2_core::plan::PlanBackend;
-    let backend = match GpuBackend::new(&AdapterChoice::Any) {
-        Ok(b) => b,
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            eprintln!("skipped: {e}");
-            return;
-        }
+    let Some(backend) = common::opened_or_skip(GpuBackend::new(&AdapterChoice::Any)) else {
+        return;
     };
     let model = Model::load_with(backend, &fixture("tiny/weights.pth"), &mut |_| {})
         .expect("loads on wgpu");

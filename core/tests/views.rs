@@ -1,6 +1,8 @@
 //! Image views read pixels in place whatever their order and stride, and
 //! `infer_into` writes exactly what `infer` returns into the caller's planes.
 
+mod common;
+
 use std::path::Path;
 
 use s2m2_core::{ImageView, InferError, InferOptions, Model, OutputPlanes, PixelOrder};
@@ -158,16 +160,8 @@ fn the_gpu_builds_the_same_network_input_as_the_host() {
     use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
     use s2m2_core::padding::PaddedLayout;
 
-    let gpu = match GpuBackend::new(&AdapterChoice::Any) {
-        Ok(be) => be,
-        Err(e) => {
-            assert!(
-                std::env::var_os("CI").is_none(),
-                "no GPU adapter in CI: {e}"
-            );
-            eprintln!("skipped: {e}");
-            return;
-        }
+    let Some(gpu) = common::opened_or_skip(GpuBackend::new(&AdapterChoice::Any)) else {
+        return;
     };
     for (w, h) in [(64, 32), (77, 45), (33, 70), (5, 3)] {
         let (l, r) = (textured(w, h, 3), textured(w, h, 0));
