@@ -24,6 +24,7 @@ pub(super) const UNIT_ROWS: usize = 64;
 /// Rows the first stage computes while the second drains the previous ones:
 /// enough work per hand-over that the two threads seldom wait for each other.
 const BLOCK_ROWS: usize = 8;
+const _: () = assert!(UNIT_ROWS % BLOCK_ROWS == 0);
 
 /// One row's costs and the sum of its horizontal paths.
 struct HorizontalRow {
