@@ -198,6 +198,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         None => {
             tracing::info!(
                 device = %classical_device,
+                paths = config.classical_paths,
                 "no checkpoint: the classical engine (census + semi-global matching) answers \
                  every request"
             );
@@ -214,21 +215,22 @@ fn run(args: Args) -> anyhow::Result<()> {
     let service = s2m2_schemas::request_service_name(&config.service_name);
     if info.network {
         eprintln!(
-            "s2m2d: model {} (C {}, N {}, {} parameters) on {}, and the classical engine on \
-             request; service {:?}, ipc prefix {:?}",
+            "s2m2d: model {} (C {}, N {}, {} parameters) on {}, and the classical engine ({} \
+             paths) on request; service {:?}, ipc prefix {:?}",
             info.status.size_name.as_deref().unwrap_or("custom"),
             info.status.channels,
             info.status.blocks,
             info.status.parameters,
             info.device,
+            config.classical_paths,
             service,
             config.ipc_prefix,
         );
     } else {
         eprintln!(
-            "s2m2d: no checkpoint: the classical engine on {} for every request; service {:?}, \
-             ipc prefix {:?}",
-            info.classical_device, service, config.ipc_prefix,
+            "s2m2d: no checkpoint: the classical engine ({} paths) on {} for every request; \
+             service {:?}, ipc prefix {:?}",
+            config.classical_paths, info.classical_device, service, config.ipc_prefix,
         );
     }
     eprintln!("s2m2d: shared memory: {}", daemon.budget());
