@@ -543,7 +543,7 @@ impl DaemonConfig {
 
     /// `classical_paths` as the engine's setting (`None` when not 8, 5 or 3).
     pub fn classical_paths_set(&self) -> Option<s2m2_core::sgm::SgmPaths> {
-        self.classical_paths.to_string().parse().ok()
+        s2m2_core::sgm::SgmPaths::from_count(self.classical_paths.into())
     }
 
     /// `memory_budget` in bytes (`None`: no limit). Validated values parse.

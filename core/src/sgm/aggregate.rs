@@ -20,7 +20,7 @@ use crate::network::band::UnitGate;
 /// Cost of a disparity whose match lies outside the right image: about the
 /// cost of a poor match, so the smoothness terms carry the surface's
 /// disparity into the left border instead of the cost choosing one.
-pub(super) const OUTSIDE_COST: u8 = 24;
+const OUTSIDE_COST: u8 = 24;
 
 /// Guard value beside each pixel's disparities in the path buffers: larger
 /// than any aggregated cost, so `d ± 1` never reaches past the range.
@@ -112,12 +112,12 @@ pub(super) fn plan(
         let (w, h) = (width as u64, height as u64);
         let peak = h * w * FRAME_BYTES
             + super::stream::buffer_bytes(width, disparities, v).max(h * w * POST_BYTES);
-        if memory_budget.is_some_and(|b| b < peak) {
+        if let Some(budget) = memory_budget.filter(|&b| b < peak) {
             return Err(SgmError::BudgetTooSmall {
                 width,
                 height,
                 disparities,
-                budget: memory_budget.unwrap_or(0),
+                budget,
                 minimum: peak,
             });
         }
@@ -205,7 +205,7 @@ impl PathRows {
 }
 
 /// Lanes of `d` handled at once: one 256-bit register of `u16`.
-pub(super) const LANES: usize = 16;
+const LANES: usize = 16;
 
 /// `N` path steps at one pixel into `out` (framed like `prev`), their sum
 /// stored in `sum` (or added to it with `ADD`); returns each path's minimum.
@@ -297,13 +297,7 @@ pub(super) fn path_value(
 /// into a value, not in place, so nothing can alias and it stays in a
 /// register.
 #[inline(always)]
-pub(super) fn path_lanes(
-    c: &[u16; LANES],
-    prev: &[u16],
-    p1: u16,
-    jump: u16,
-    prev_min: u16,
-) -> [u16; LANES] {
+fn path_lanes(c: &[u16; LANES], prev: &[u16], p1: u16, jump: u16, prev_min: u16) -> [u16; LANES] {
     let prev = &prev[..LANES + 2];
     let mut v = [0u16; LANES];
     for l in 0..LANES {
@@ -313,7 +307,7 @@ pub(super) fn path_lanes(
 }
 
 #[inline(always)]
-pub(super) fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
+fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
     let mut r = [0u16; LANES];
     for l in 0..LANES {
         r[l] = a[l].wrapping_add(b[l]);
@@ -322,7 +316,7 @@ pub(super) fn add_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
 }
 
 #[inline(always)]
-pub(super) fn min_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
+fn min_lanes(a: [u16; LANES], b: [u16; LANES]) -> [u16; LANES] {
     let mut r = [0u16; LANES];
     for l in 0..LANES {
         r[l] = a[l].min(b[l]);
@@ -383,7 +377,8 @@ pub(super) fn p2_table(params: &SgmParams) -> [u16; 256] {
 }
 
 /// Matching costs of rows `y0..y0 + rows`: `C(y, x, d) = popcount(L(y, x) ^
-/// R(y, x − min − d))`, [`OUTSIDE_COST`] where that column is outside.
+/// R(y, x − min − d))` (`rc` holds the right rows reversed), [`OUTSIDE_COST`]
+/// where that column is outside.
 #[allow(clippy::too_many_arguments)]
 fn costs(
     level: Level,
@@ -409,15 +404,15 @@ fn costs(
 }
 
 multiversion! {
-    pub(super) fn cost_row(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
+    pub(super) fn cost_row(lrow: &[u64], reversed: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
 }
 
 #[inline(always)]
-fn cost_row_body(lrow: &[u64], rrow: &[u64], d: usize, min: i32, out: &mut [u8]) {
+fn cost_row_body(lrow: &[u64], reversed: &[u64], d: usize, min: i32, out: &mut [u8]) {
     let w = lrow.len() as i64;
-    // The right row reversed: disparity index i of column x is then entry
-    // w − 1 − x + min + i, so each pixel's costs are one forward run.
-    let reversed: Vec<u64> = rrow.iter().rev().copied().collect();
+    // `reversed` is the right row reversed (`census_pair`): disparity index
+    // i of column x is entry w − 1 − x + min + i there, so each pixel's
+    // costs are one forward run.
     for (x, px) in out.chunks_exact_mut(d).enumerate() {
         let l = lrow[x];
         // Disparity index i matches column x − min − i: inside for lo..hi.
@@ -595,15 +590,7 @@ pub(super) fn run(
 ) -> Result<Selected, SgmError> {
     let d = plan.disparities;
     let min = plan.min_disparity;
-    let f = Frame {
-        w,
-        h,
-        d,
-        p1: params.p1,
-        p2: p2_table(params),
-        gray,
-        fast: Level::detect() != Level::Generic,
-    };
+    let f = Frame::new(w, h, d, params, gray);
     let strip_rows = plan.strip_rows.max(1);
     let strips: Vec<(usize, usize)> = (0..h)
         .step_by(strip_rows)

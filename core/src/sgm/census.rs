@@ -42,25 +42,43 @@ pub(super) fn census(gray: &[u8], w: usize, h: usize) -> Census {
     });
     let mut out = vec![0u64; w * h];
     let level = Level::detect();
-    out.par_chunks_mut(w).enumerate().for_each(|(y, bits)| {
-        census_row(level, &gray[y * w..(y + 1) * w], &padded, y, h, bits);
-    });
+    out.par_chunks_mut(w).enumerate().for_each_init(
+        || vec![0u8; 8 * w],
+        |planes, (y, bits)| {
+            census_row(
+                level,
+                &gray[y * w..(y + 1) * w],
+                &padded,
+                y,
+                h,
+                planes,
+                bits,
+            );
+        },
+    );
     out
 }
 
 multiversion! {
-    fn census_row(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut [u64]) = census_row_body;
+    fn census_row(centre: &[u8], padded: &[u8], y: usize, h: usize, planes: &mut [u8], bits: &mut [u64]) = census_row_body;
 }
 
 #[inline(always)]
-fn census_row_body(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut [u64]) {
+fn census_row_body(
+    centre: &[u8],
+    padded: &[u8],
+    y: usize,
+    h: usize,
+    planes: &mut [u8],
+    bits: &mut [u64],
+) {
     let w = centre.len();
     let pw = w + 2 * HALF_W;
     // The 62 comparisons go to eight byte planes (eight bits each, the last
     // six), so the loops run 32 pixels to a 256-bit register instead of four;
     // the planes are packed into each pixel's word at the end. Which bit holds
     // which neighbour does not matter: both views use the same order.
-    let mut planes = vec![0u8; 8 * w];
+    planes.fill(0);
     let mut k = 0usize;
     for dy in -(HALF_H as isize)..=HALF_H as isize {
         let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
@@ -86,7 +104,9 @@ fn census_row_body(centre: &[u8], padded: &[u8], y: usize, h: usize, bits: &mut 
     }
 }
 
-/// The left and right census and the left luminance (for the adaptive P2).
+/// The left census, the right census with each row reversed (column `x` at
+/// `w − 1 − x`, the order the costs read it in), and the left luminance
+/// (for the adaptive P2).
 pub(super) fn census_pair(left: ImageView<'_>, right: ImageView<'_>) -> (Census, Census, Vec<u8>) {
     let (w, h) = (left.width, left.height);
     let ((lg, lc), rc) = rayon::join(
@@ -95,7 +115,11 @@ pub(super) fn census_pair(left: ImageView<'_>, right: ImageView<'_>) -> (Census,
             let c = census(&g, w, h);
             (g, c)
         },
-        || census(&luminance(right), w, h),
+        || {
+            let mut c = census(&luminance(right), w, h);
+            c.par_chunks_mut(w).for_each(<[u64]>::reverse);
+            c
+        },
     );
     (lc, rc, lg)
 }

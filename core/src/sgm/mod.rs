@@ -88,6 +88,16 @@ pub enum SgmPaths {
 }
 
 impl SgmPaths {
+    /// The path set of `count` paths (8, 5 or 3).
+    pub fn from_count(count: usize) -> Option<Self> {
+        match count {
+            8 => Some(SgmPaths::Eight),
+            5 => Some(SgmPaths::Five),
+            3 => Some(SgmPaths::Three),
+            _ => None,
+        }
+    }
+
     /// Paths aggregated.
     pub fn count(self) -> usize {
         match self {
@@ -111,12 +121,10 @@ impl SgmPaths {
 impl std::str::FromStr for SgmPaths {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "8" => Ok(SgmPaths::Eight),
-            "5" => Ok(SgmPaths::Five),
-            "3" => Ok(SgmPaths::Three),
-            _ => Err(format!("{s:?}: the paths are 8, 5 or 3")),
-        }
+        s.parse()
+            .ok()
+            .and_then(Self::from_count)
+            .ok_or_else(|| format!("{s:?}: the paths are 8, 5 or 3"))
     }
 }
 

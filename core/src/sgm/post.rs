@@ -52,7 +52,8 @@ pub(super) fn finish(
 /// 3×3 median of the valid disparities around each valid pixel (the valid
 /// pixel itself always counts). Where all nine are valid (most pixels) the
 /// median comes from a sorting network run over whole rows at once; the
-/// others sort the valid ones.
+/// others run the same network on their valid values, padded
+/// ([`median_of_first`]).
 fn median3(sel: &mut Selected, w: usize, h: usize) {
     let src = &sel.disp;
     let cls = &sel.class;
