@@ -40,9 +40,10 @@ pub const DEFAULT_BUDGET: u64 = 1 << 30;
 const FRAME_BYTES: u64 = 8 + 8 + 1 + 4 + 4 + 1;
 
 /// Bytes per pixel of the post-processing scratch, its largest step: hole
-/// filling's candidate codes (2), eight candidates (16) and the two column
-/// sweeps' three each (12), rounded up (the median needs 8, speckle labels 4).
-const POST_BYTES: u64 = 32;
+/// filling's candidate codes (2) and its eight planes of the nearest valid
+/// code per direction (16). The median holds 9 (keys, validity, output),
+/// the speckle labels 8.
+const POST_BYTES: u64 = 2 + 16;
 
 fn check(width: usize, height: usize, params: &SgmParams) -> Result<(i32, usize), SgmError> {
     if width == 0 || height == 0 {
