@@ -405,7 +405,32 @@ fn costs(
 }
 
 multiversion! {
-    pub(super) fn cost_row(lrow: &[u64], reversed: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
+    fn cost_row_vector(lrow: &[u64], reversed: &[u64], d: usize, min: i32, out: &mut [u8]) = cost_row_body;
+}
+
+/// One row's costs (see [`costs`]). With AVX2 but not AVX-512 the scalar
+/// `popcnt` is used: the compiler's byte-table version spends two vector
+/// instructions per cost and more to pack the counts into bytes, and AMD's
+/// Zen 1 splits each 256-bit instruction in two (measured: about 10 % less
+/// time for this stage there, bit for bit the same costs).
+pub(super) fn cost_row(
+    level: Level,
+    lrow: &[u64],
+    reversed: &[u64],
+    d: usize,
+    min: i32,
+    out: &mut [u8],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if level == Level::Avx2 {
+        #[target_feature(enable = "popcnt")]
+        fn scalar(lrow: &[u64], reversed: &[u64], d: usize, min: i32, out: &mut [u8]) {
+            cost_row_body(lrow, reversed, d, min, out);
+        }
+        // SAFETY: `Level::Avx2` is detected only where the CPU has popcnt.
+        return unsafe { scalar(lrow, reversed, d, min, out) };
+    }
+    cost_row_vector(level, lrow, reversed, d, min, out);
 }
 
 #[inline(always)]

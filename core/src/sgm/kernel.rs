@@ -91,24 +91,21 @@ pub(super) unsafe fn step_avx2<const N: usize, const ADD: bool>(
     Some(result)
 }
 
-/// One pixel's selection scan: `s = a + b` (wrapping, as the portable
-/// scan), the smallest sum, its first index, and the smallest sum more
-/// than one index away from it (`u16::MAX` if none). `None` when the
-/// slices are not all `s.len()` long or `s` is empty.
+/// `s = a + b` (wrapping, as the portable sum). `None` when the slices
+/// are not all `s.len()` long.
 ///
 /// # Safety
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
-pub(super) unsafe fn winner_avx2(a: &[u16], b: &[u16], s: &mut [u16]) -> Option<(u16, usize, u16)> {
+pub(super) unsafe fn add_avx2(a: &[u16], b: &[u16], s: &mut [u16]) -> Option<()> {
     use std::arch::x86_64::*;
     let d = s.len();
-    if a.len() != d || b.len() != d || d == 0 {
+    if a.len() != d || b.len() != d {
         return None;
     }
     let full = d / 16 * 16;
-    let mut minv = _mm256_set1_epi16(-1);
     let mut i = 0;
     while i < full {
         // SAFETY: i + 16 ≤ d for all three slices (checked above).
@@ -118,92 +115,121 @@ pub(super) unsafe fn winner_avx2(a: &[u16], b: &[u16], s: &mut [u16]) -> Option<
                 _mm256_loadu_si256(b.as_ptr().add(i) as *const __m256i),
             );
             _mm256_storeu_si256(s.as_mut_ptr().add(i) as *mut __m256i, v);
-            minv = _mm256_min_epu16(minv, v);
         }
         i += 16;
     }
-    let mut best = hmin(minv);
     for k in full..d {
         s[k] = a[k].wrapping_add(b[k]);
-        best = best.min(s[k]);
     }
-    // The first index holding it.
-    let bv = _mm256_set1_epi16(best as i16);
-    let mut at = None;
-    let mut i = 0;
-    while i < full {
-        // SAFETY: as above.
-        let eq = unsafe {
-            _mm256_cmpeq_epi16(_mm256_loadu_si256(s.as_ptr().add(i) as *const __m256i), bv)
-        };
-        let mask = _mm256_movemask_epi8(eq) as u32;
-        if mask != 0 {
-            at = Some(i + mask.trailing_zeros() as usize / 2);
-            break;
-        }
-        i += 16;
-    }
-    let bi = at
-        .or_else(|| (full..d).find(|&k| s[k] == best))
-        .unwrap_or(0);
-    // The runner-up: the winner and its neighbours masked out.
-    let (lo, hi) = (bi.saturating_sub(1), (bi + 1).min(d - 1));
-    let lov = _mm256_set1_epi16(lo as i16);
-    let hiv = _mm256_set1_epi16(hi as i16);
-    let step = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    let mut secv = _mm256_set1_epi16(-1);
-    let mut i = 0;
-    while i < full {
-        // Lane indices stay below 4096 + 16, so signed compares are exact.
-        let idx = _mm256_add_epi16(_mm256_set1_epi16(i as i16), step);
-        let inside = _mm256_andnot_si256(
-            _mm256_cmpgt_epi16(lov, idx),
-            _mm256_andnot_si256(_mm256_cmpgt_epi16(idx, hiv), _mm256_set1_epi16(-1)),
-        );
-        // SAFETY: as above.
-        let v = unsafe { _mm256_loadu_si256(s.as_ptr().add(i) as *const __m256i) };
-        secv = _mm256_min_epu16(secv, _mm256_or_si256(v, inside));
-        i += 16;
-    }
-    let mut second = hmin(secv);
-    for k in full..d {
-        if k < lo || k > hi {
-            second = second.min(s[k]);
-        }
-    }
-    Some((best, bi, second))
+    Some(())
 }
 
-/// `run[k] = min(run[k], (s[k] << 16) | (first + k))` for every `k`.
-/// `None` when `s` is shorter than `run`.
+/// One pixel's selection scan over its sums `s`: the smallest, its first
+/// index, and the smallest more than one index away from it (`u16::MAX`
+/// if none). `None` when `s` holds fewer than 16 sums.
+///
+/// Branch-free over whole registers (the last one overlapping the one
+/// before where `s.len()` is not a multiple of 16): where the winner lies
+/// differs from pixel to pixel, so an early exit mispredicts.
 ///
 /// # Safety
 /// The CPU must have AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
-pub(super) unsafe fn right_min_avx2(run: &mut [u32], s: &[u16], first: u32) -> Option<()> {
+pub(super) unsafe fn winner_avx2(s: &[u16]) -> Option<(u16, usize, u16)> {
     use std::arch::x86_64::*;
-    let n = run.len();
-    if s.len() < n {
+    let d = s.len();
+    if d < 16 {
         return None;
     }
-    let full = n / 8 * 8;
-    let step = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let p = s.as_ptr();
+    let last = d - 16;
+    // SAFETY: every load reads 16 values at an offset ≤ d − 16.
+    let load = |at: usize| unsafe { _mm256_loadu_si256(p.add(at.min(last)) as *const __m256i) };
+    let chunks = d.div_ceil(16);
+    let mut m = load(last);
+    for c in 0..chunks {
+        m = _mm256_min_epu16(m, load(16 * c));
+    }
+    let best = hmin(m);
+    // The first index holding it: the chunks from the last to the first,
+    // each one that holds it overwriting the answer.
+    let bv = _mm256_set1_epi16(best as i16);
+    let mut bi = 0;
+    for c in (0..chunks).rev() {
+        let at = (16 * c).min(last);
+        let mask = _mm256_movemask_epi8(_mm256_cmpeq_epi16(load(at), bv)) as u32;
+        let here = at + mask.trailing_zeros() as usize / 2;
+        bi = if mask != 0 { here } else { bi };
+    }
+    // The runner-up: the winner and its neighbours masked out. Indices stay
+    // below 4096 + 16, so signed compares are exact.
+    let (lo, hi) = (bi.saturating_sub(1), (bi + 1).min(d - 1));
+    let lov = _mm256_set1_epi16(lo as i16);
+    let hiv = _mm256_set1_epi16(hi as i16);
+    let step = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let mut secv = _mm256_set1_epi16(-1);
+    for c in 0..chunks {
+        let at = (16 * c).min(last);
+        let idx = _mm256_add_epi16(_mm256_set1_epi16(at as i16), step);
+        let outside = _mm256_or_si256(_mm256_cmpgt_epi16(lov, idx), _mm256_cmpgt_epi16(idx, hiv));
+        // Lanes inside lo..=hi become u16::MAX.
+        let v = _mm256_or_si256(
+            load(at),
+            _mm256_andnot_si256(outside, _mm256_set1_epi16(-1)),
+        );
+        secv = _mm256_min_epu16(secv, v);
+    }
+    Some((best, bi, hmin(secv)))
+}
+
+/// The right view's running best per column, as the portable
+/// `select::right_min`: where `s[k] < best[k]`, `best[k] = s[k]` and
+/// `index[k] = first + k`. `None` when a slice is shorter than `best`.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+pub(super) unsafe fn right_min_avx2(
+    best: &mut [u16],
+    index: &mut [u16],
+    s: &[u16],
+    first: u16,
+) -> Option<()> {
+    use std::arch::x86_64::*;
+    let n = best.len();
+    if s.len() < n || index.len() < n {
+        return None;
+    }
+    let full = n / 16 * 16;
+    let step = _mm256_setr_epi16(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     let mut i = 0;
     while i < full {
-        // SAFETY: i + 8 ≤ n ≤ s.len() (checked above).
+        // SAFETY: i + 16 ≤ n ≤ every slice's length (checked above).
         unsafe {
-            let idx = _mm256_add_epi32(_mm256_set1_epi32((first + i as u32) as i32), step);
-            let v = _mm256_cvtepu16_epi32(_mm_loadu_si128(s.as_ptr().add(i) as *const __m128i));
-            let key = _mm256_or_si256(_mm256_slli_epi32::<16>(v), idx);
-            let p = run.as_mut_ptr().add(i) as *mut __m256i;
-            _mm256_storeu_si256(p, _mm256_min_epu32(_mm256_loadu_si256(p), key));
+            let v = _mm256_loadu_si256(s.as_ptr().add(i) as *const __m256i);
+            let bp = best.as_mut_ptr().add(i) as *mut __m256i;
+            let ip = index.as_mut_ptr().add(i) as *mut __m256i;
+            let old = _mm256_loadu_si256(bp);
+            let m = _mm256_min_epu16(v, old);
+            // Equal to the old best: it stays (ties keep the smaller index,
+            // which came first).
+            let keep = _mm256_cmpeq_epi16(m, old);
+            let idx =
+                _mm256_add_epi16(_mm256_set1_epi16(first.wrapping_add(i as u16) as i16), step);
+            _mm256_storeu_si256(bp, m);
+            _mm256_storeu_si256(ip, _mm256_blendv_epi8(idx, _mm256_loadu_si256(ip), keep));
         }
-        i += 8;
+        i += 16;
     }
     for k in full..n {
-        run[k] = run[k].min((u32::from(s[k]) << 16) | (first + k as u32));
+        if s[k] < best[k] {
+            best[k] = s[k];
+            index[k] = first.wrapping_add(k as u16);
+        }
     }
     Some(())
 }

@@ -73,13 +73,22 @@ pub(super) fn strip(
             |scratch, (r, ((disp, margin), class))| {
                 let vol = r * w * d..(r + 1) * w * d;
                 let (c, a, b) = (&cost[vol.clone()], &down[vol.clone()], &up[vol]);
-                select_row(level, scratch, c, a, b, checks, disp, margin, class);
+                select_row(
+                    level,
+                    scratch,
+                    c,
+                    Sums::Two(a, b),
+                    checks,
+                    disp,
+                    margin,
+                    class,
+                );
             },
         );
 }
 
-/// Selects one row at a time from two partial sums of its paths (the
-/// streaming pass), with its own scratch.
+/// Selects one row at a time from the sums of its paths (the streaming
+/// pass), with its own scratch.
 pub(super) struct RowSelector {
     level: Level,
     row: Row,
@@ -102,15 +111,14 @@ impl RowSelector {
         }
     }
 
-    /// Row `y` from its costs and the two sums (`w × d` each).
-    pub fn select(&mut self, y: usize, cost: &[u8], a: &[u16], b: &[u16], out: &mut Selected) {
+    /// Row `y` from its costs and sums (`w × d` each).
+    pub fn select(&mut self, y: usize, cost: &[u8], sum: &[u16], out: &mut Selected) {
         let row = y * self.w..(y + 1) * self.w;
         select_row(
             self.level,
             &mut self.row,
             cost,
-            a,
-            b,
+            Sums::One(sum),
             self.checks,
             &mut out.disp[row.clone()],
             &mut out.confidence[row.clone()],
@@ -152,13 +160,24 @@ struct Checks {
     fast: bool,
 }
 
+/// A row's path sums: whole, or in two parts (the eight-path pass keeps
+/// the paths from above and from below apart).
+#[derive(Clone, Copy)]
+enum Sums<'a> {
+    One(&'a [u16]),
+    Two(&'a [u16], &'a [u16]),
+}
+
 /// Per-thread scratch of one row.
 struct Row {
+    /// One pixel's sums where they come in two parts.
     sum: Vec<u16>,
     best: Vec<u16>,
-    /// Per right-image column, reversed (column `xr` at `w − 1 − xr`):
-    /// `(sum << 16) | d` of its best match.
-    right: Vec<u32>,
+    /// Per right-image column, reversed (column `xr` at `w − 1 − xr`): the
+    /// smallest sum matching it and that match's disparity index (the
+    /// smaller index among equal sums; `u16::MAX` for none).
+    right: Vec<u16>,
+    right_index: Vec<u16>,
 }
 
 impl Row {
@@ -166,73 +185,76 @@ impl Row {
         Self {
             sum: vec![0; d],
             best: vec![0; w],
-            right: vec![u32::MAX; w],
+            right: vec![u16::MAX; w],
+            right_index: vec![u16::MAX; w],
         }
     }
 }
 
-/// The first position of `value` in `v` (which holds it), sixteen at a
-/// time so the comparison vectorises.
+/// The smallest of `v` (`u16::MAX` when empty).
 #[inline(always)]
-fn first_index_of(v: &[u16], value: u16) -> usize {
-    let mut chunks = v.chunks_exact(16);
-    let mut base = 0;
-    for c in &mut chunks {
-        if c.iter().fold(false, |any, &x| any | (x == value)) {
-            break;
-        }
-        base += 16;
-    }
-    v[base..]
-        .iter()
-        .position(|&x| x == value)
-        .map_or(0, |i| base + i)
+fn smallest(v: &[u16]) -> u16 {
+    v.iter().copied().fold(u16::MAX, u16::min)
 }
 
-/// `s = a + b`, the smallest sum, its first index (the smallest `d` among
-/// equal sums) and the second best away from the winner's neighbours.
+/// The smallest sum, its first index (the smallest `d` among equal sums)
+/// and the smallest sum more than one index away from it.
 #[inline(always)]
-fn winner(a: &[u16], b: &[u16], s: &mut [u16], fast: bool) -> (u16, usize, u16) {
+fn winner(s: &[u16], fast: bool) -> (u16, usize, u16) {
     #[cfg(target_arch = "x86_64")]
     if fast {
         // SAFETY: `fast` is set only where the CPU has AVX2.
-        if let Some(r) = unsafe { super::kernel::winner_avx2(a, b, s) } {
+        if let Some(r) = unsafe { super::kernel::winner_avx2(s) } {
             return r;
         }
     }
     let _ = fast;
     let d = s.len();
-    let mut bs = u16::MAX;
-    for ((v, &p), &q) in s.iter_mut().zip(a).zip(b) {
-        let t = p.wrapping_add(q);
-        *v = t;
-        bs = bs.min(t);
-    }
-    let bi = first_index_of(s, bs);
-    let smallest = |v: &[u16]| v.iter().copied().fold(u16::MAX, u16::min);
+    let bs = smallest(s);
+    let bi = s.iter().position(|&v| v == bs).unwrap_or(0);
     let second = smallest(&s[..bi.saturating_sub(1)]).min(smallest(&s[(bi + 2).min(d)..]));
     (bs, bi, second)
 }
 
-/// The right view's running best per column: `run[k] = min(run[k], (s[k] <<
-/// 16) | (first + k))`.
+/// `s = a + b`, wrapping (the sums never reach `u16::MAX`).
 #[inline(always)]
-fn right_min(run: &mut [u32], s: &[u16], first: u32, fast: bool) {
+fn add(a: &[u16], b: &[u16], s: &mut [u16], fast: bool) {
     #[cfg(target_arch = "x86_64")]
     if fast {
         // SAFETY: `fast` is set only where the CPU has AVX2.
-        if unsafe { super::kernel::right_min_avx2(run, s, first) }.is_some() {
+        if unsafe { super::kernel::add_avx2(a, b, s) }.is_some() {
             return;
         }
     }
     let _ = fast;
-    for ((r, &v), i) in run.iter_mut().zip(s).zip(first..) {
-        *r = (*r).min((u32::from(v) << 16) | i);
+    for ((v, &p), &q) in s.iter_mut().zip(a).zip(b) {
+        *v = p.wrapping_add(q);
+    }
+}
+
+/// The right view's running best per column: where `s[k] < best[k]`, the
+/// sum and its index `first + k` replace it. A column's candidates come in
+/// increasing index, so keeping the old one on a tie keeps the smallest.
+#[inline(always)]
+fn right_min(best: &mut [u16], index: &mut [u16], s: &[u16], first: u16, fast: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if fast {
+        // SAFETY: `fast` is set only where the CPU has AVX2.
+        if unsafe { super::kernel::right_min_avx2(best, index, s, first) }.is_some() {
+            return;
+        }
+    }
+    let _ = fast;
+    for (((b, i), &v), k) in best.iter_mut().zip(index.iter_mut()).zip(s).zip(first..) {
+        if v < *b {
+            *b = v;
+            *i = k;
+        }
     }
 }
 
 multiversion! {
-    fn select_row(row: &mut Row, cost: &[u8], down: &[u16], up: &[u16], checks: Checks, disp: &mut [f32], margin: &mut [f32], class: &mut [u8]) = select_row_body;
+    fn select_row(row: &mut Row, cost: &[u8], sums: Sums<'_>, checks: Checks, disp: &mut [f32], margin: &mut [f32], class: &mut [u8]) = select_row_body;
 }
 
 #[inline(always)]
@@ -240,8 +262,7 @@ multiversion! {
 fn select_row_body(
     row: &mut Row,
     cost: &[u8],
-    down: &[u16],
-    up: &[u16],
+    sums: Sums<'_>,
     checks: Checks,
     disp: &mut [f32],
     margin: &mut [f32],
@@ -250,11 +271,18 @@ fn select_row_body(
     let w = disp.len();
     let d = row.sum.len();
     let min = checks.min;
-    row.right.fill(u32::MAX);
+    row.right.fill(u16::MAX);
+    row.right_index.fill(u16::MAX);
     for x in 0..w {
-        let (a, b) = (&down[x * d..(x + 1) * d], &up[x * d..(x + 1) * d]);
-        let s = &mut row.sum[..d];
-        let (bs, bi, second) = winner(a, b, s, checks.fast);
+        let px = x * d..(x + 1) * d;
+        let s: &[u16] = match sums {
+            Sums::One(v) => &v[px],
+            Sums::Two(a, b) => {
+                add(&a[px.clone()], &b[px], &mut row.sum, checks.fast);
+                &row.sum
+            }
+        };
+        let (bs, bi, second) = winner(s, checks.fast);
         // The right view's best match for each of its columns: disparity
         // index i of column x is column x − min − i there.
         let first = x as i64 - i64::from(min);
@@ -266,8 +294,9 @@ fn select_row_body(
             let start = (w as i64 - 1 - first + lo as i64) as usize;
             right_min(
                 &mut row.right[start..start + (hi - lo)],
+                &mut row.right_index[start..start + (hi - lo)],
                 &s[lo..hi],
-                lo as u32,
+                lo as u16,
                 checks.fast,
             );
         }
@@ -302,7 +331,7 @@ fn select_row_body(
             class[x] = class::OUTSIDE;
             continue;
         }
-        let dr = (row.right[w - 1 - xr as usize] & 0xffff) as i32;
+        let dr = i32::from(row.right_index[w - 1 - xr as usize]);
         if (dr - bi as i32).abs() > checks.lr_tolerance {
             class[x] = class::MISMATCH;
         }
@@ -318,7 +347,7 @@ fn select_row_body(
                 if let Some(bg) = background {
                     let xr = x as i64 - i64::from(min) - bg;
                     if (0..w as i64).contains(&xr) {
-                        let dr = i64::from(row.right[w - 1 - xr as usize] & 0xffff);
+                        let dr = i64::from(row.right_index[w - 1 - xr as usize]);
                         if dr > bg + i64::from(checks.lr_tolerance) {
                             class[x] = class::OCCLUDED;
                         }
@@ -327,5 +356,54 @@ fn select_row_body(
             }
             _ => {}
         }
+    }
+}
+
+#[cfg(test)]
+mod kernel_tests {
+    use super::*;
+
+    /// Sums with many ties (values from a small set), `d` from 1 to 100.
+    fn sums(seed: u64, d: usize) -> Vec<u16> {
+        let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        (0..d)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                100 + (x % 6) as u16
+            })
+            .collect()
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_and_portable_scans_agree() {
+        // Every machine this is built for has AVX2; say so rather than skip.
+        assert!(
+            std::arch::is_x86_feature_detected!("avx2"),
+            "this test compares the AVX2 scans and needs an AVX2 CPU"
+        );
+        for d in 1..=100 {
+            for seed in 0..20 {
+                let s = sums(seed * 131 + d as u64, d);
+                assert_eq!(winner(&s, true), winner(&s, false), "d {d} seed {seed}");
+                let (mut b1, mut i1) = (sums(seed + 7, d), vec![9u16; d]);
+                let (mut b2, mut i2) = (b1.clone(), i1.clone());
+                right_min(&mut b1, &mut i1, &s, 3, true);
+                right_min(&mut b2, &mut i2, &s, 3, false);
+                assert_eq!((b1, i1), (b2, i2), "d {d} seed {seed}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_winner_is_the_first_smallest_and_the_runner_up_skips_its_neighbours() {
+        let s = [5u16, 3, 1, 2, 1, 9, 4];
+        // First of the two 1s; 3, 1 (index 1..=3) are its neighbours.
+        assert_eq!(winner(&s, false), (1, 2, 1));
+        let s = [7u16, 1, 2, 8, 9];
+        assert_eq!(winner(&s, false), (1, 1, 8));
+        assert_eq!(winner(&[4u16], false), (4, 0, u16::MAX));
     }
 }

@@ -41,20 +41,13 @@ impl HorizontalRow {
     }
 }
 
-/// What the second stage keeps from row to row: the paths from above (their
-/// previous row) and the sum of the current row's.
-struct VerticalState {
-    rows: Vec<PathRows>,
-    sum: Vec<u16>,
-}
-
 /// Bytes the streaming pass holds besides the frame-sized buffers, for `v`
 /// paths from above.
 pub(super) fn buffer_bytes(w: usize, d: usize, v: usize) -> u64 {
     let (w, d, v) = (w as u64, d as u64, v as u64);
-    // Two blocks of horizontal rows in flight (costs u8 + sums u16), the
-    // vertical sums, and each path's two rows of framed u16 values and minima.
-    2 * BLOCK_ROWS as u64 * (w * d * 3) + w * d * 2 + v * 2 * (w * (d + 2) * 2 + w * 2)
+    // Two blocks of rows in flight (costs u8 + sums u16) and each path from
+    // above's two rows of framed u16 values and minima.
+    2 * BLOCK_ROWS as u64 * (w * d * 3) + v * 2 * (w * (d + 2) * 2 + w * 2)
 }
 
 /// The pass: `v` (1 or 3) paths from above. Returns the whole frame's
@@ -68,7 +61,7 @@ pub(super) fn run(
     plan: &SgmPlan,
     v: usize,
     gate: Option<&dyn UnitGate>,
-    mut each_row: Option<&mut (dyn FnMut(usize, &[u16], &[u16]) + Send)>,
+    mut each_row: Option<&mut (dyn FnMut(usize, &[u16]) + Send)>,
 ) -> Result<Selected, SgmError> {
     let (w, h, d) = (plan.width, plan.height, plan.disparities);
     let f = Frame::new(w, h, d, params, gray);
@@ -78,21 +71,15 @@ pub(super) fn run(
     let mut bufs: Vec<HorizontalRow> = (0..2 * BLOCK_ROWS)
         .map(|_| HorizontalRow::new(w, d))
         .collect();
-    let mut vert = VerticalState {
-        rows: (0..v).map(|_| PathRows::new(w, d)).collect(),
-        sum: vec![0; w * d],
-    };
+    // The paths from above: each one's previous row and the one it writes.
+    let mut vert: Vec<PathRows> = (0..v).map(|_| PathRows::new(w, d)).collect();
     let mut selector = RowSelector::new(level, w, d, plan.min_disparity, params);
     let mut selected = Selected::new(w, h);
     let blocks = h.div_ceil(BLOCK_ROWS);
     let mut rows_done = 0;
     for t in 0..=blocks {
         let (even, odd) = bufs.split_at_mut(BLOCK_ROWS);
-        let (fill, done) = if t % 2 == 0 {
-            (even, &*odd)
-        } else {
-            (odd, &*even)
-        };
+        let (fill, done) = if t % 2 == 0 { (even, odd) } else { (odd, even) };
         let (vert, selector, selected) = (&mut vert, &mut selector, &mut selected);
         let each_row = &mut each_row;
         let f = &f;
@@ -110,13 +97,13 @@ pub(super) fn run(
             || {
                 let Some(b) = t.checked_sub(1) else { return };
                 let y0 = b * BLOCK_ROWS;
-                for (r, buf) in done.iter().enumerate().take(BLOCK_ROWS.min(h - y0)) {
+                for (r, buf) in done.iter_mut().enumerate().take(BLOCK_ROWS.min(h - y0)) {
                     let y = y0 + r;
-                    from_above(level, f, y, &buf.cost, &mut vert.rows, &mut vert.sum);
+                    from_above(level, f, y, &buf.cost, vert, &mut buf.sum);
                     if let Some(cb) = each_row.as_deref_mut() {
-                        cb(y, &vert.sum, &buf.sum);
+                        cb(y, &buf.sum);
                     }
-                    selector.select(y, &buf.cost, &vert.sum, &buf.sum, selected);
+                    selector.select(y, &buf.cost, &buf.sum, selected);
                 }
             },
         );
@@ -173,7 +160,7 @@ multiversion! {
 }
 
 /// The paths from the row above over row `y`: ↓ alone, or ↓ ↘ ↙ (as many as
-/// `rows`), their sum stored in `sum`.
+/// `rows`), added to the horizontal paths' `sum`.
 #[inline(always)]
 fn from_above_body(f: &Frame<'_>, y: usize, cost: &[u8], rows: &mut [PathRows], sum: &mut [u16]) {
     match rows {
@@ -184,7 +171,7 @@ fn from_above_body(f: &Frame<'_>, y: usize, cost: &[u8], rows: &mut [PathRows], 
                 let c = &cost[x * f.d..(x + 1) * f.d];
                 let s = &mut sum[x * f.d..(x + 1) * f.d];
                 let slot = x * (f.d + 2)..(x + 1) * (f.d + 2);
-                let m = path_step::<1, false>(
+                let m = path_step::<1, true>(
                     c,
                     [pv],
                     [mv],
@@ -216,7 +203,7 @@ fn from_above_body(f: &Frame<'_>, y: usize, cost: &[u8], rows: &mut [PathRows], 
                 let c = &cost[x * f.d..(x + 1) * f.d];
                 let s = &mut sum[x * f.d..(x + 1) * f.d];
                 let slot = x * (f.d + 2)..(x + 1) * (f.d + 2);
-                let m = path_step::<3, false>(
+                let m = path_step::<3, true>(
                     c,
                     [pv, pd, pa],
                     [mv, md, ma],

@@ -249,10 +249,10 @@ fn streamed_sums_follow_the_recurrence() {
                 }
                 let mut got = vec![u32::MAX; w * h * d];
                 let mut rows = 0;
-                let mut keep = |y: usize, a: &[u16], b: &[u16]| {
+                let mut keep = |y: usize, sum: &[u16]| {
                     rows += 1;
-                    for (k, (x, z)) in a.iter().zip(b).enumerate() {
-                        got[y * w * d + k] = u32::from(*x) + u32::from(*z);
+                    for (k, x) in sum.iter().enumerate() {
+                        got[y * w * d + k] = u32::from(*x);
                     }
                 };
                 simd::with_level(level, || {
