@@ -238,7 +238,7 @@ impl std::fmt::Debug for Client {
     }
 }
 
-fn dbg(e: impl std::fmt::Debug) -> String {
+pub(crate) fn dbg(e: impl std::fmt::Debug) -> String {
     format!("{e:?}")
 }
 
@@ -474,26 +474,9 @@ impl Client {
         height: u32,
         format: PixelFormat,
     ) -> Result<Frame<'_>, SubmitError> {
-        let invalid = || SubmitError::InvalidFrame(format!("{width}x{height} {format}"));
-        if width == 0 || height == 0 {
-            return Err(invalid());
-        }
-        let stride = (width as usize)
-            .checked_mul(format.bytes_per_pixel() as usize)
-            .ok_or_else(invalid)?;
-        let image = stride.checked_mul(height as usize).ok_or_else(invalid)?;
-        let right = image
-            .checked_next_multiple_of(PAYLOAD_ALIGNMENT)
-            .ok_or_else(invalid)?;
-        let total = right.checked_add(image).ok_or_else(invalid)?;
+        let (stride, image, right, total) = packed_layout(width, height, format)?;
         let mut frame = self.loan_custom(total)?;
-        let h = frame.header_mut();
-        h.width = width;
-        h.height = height;
-        h.row_stride = u32::try_from(stride).map_err(|_| invalid())?;
-        h.pixel_format = format as u32;
-        h.left_offset = 0;
-        h.right_offset = right as u64;
+        set_geometry(frame.header_mut(), width, height, format, stride, right);
         frame.left = 0..image;
         frame.right = right..total;
         Ok(frame)
@@ -574,28 +557,7 @@ impl<'c> Frame<'c> {
 
     /// Applies `options` and sends the frame, then wakes the daemon.
     pub fn submit(mut self, options: &SubmitOptions) -> Result<Pending<'c>, SubmitError> {
-        let memory_budget_mib = budget_mib(options.memory_budget)?;
-        let tiling: u8 = narrow("tiling", i64::from(options.tiling))?;
-        let min_disparity: i16 = narrow("min_disparity", i64::from(options.min_disparity))?;
-        let max_disparity: i16 = narrow("max_disparity", i64::from(options.max_disparity))?;
-        {
-            let h = self.request.user_header_mut();
-            h.memory_budget_mib = memory_budget_mib;
-            h.preview = u8::from(options.preview.is_some());
-            h.preview_scale = options.preview.unwrap_or(PREVIEW_SCALE_AUTO);
-            h.tiling = tiling;
-            h.engine = options.engine.wire();
-            h.fallback = u8::from(options.fallback);
-            h.min_disparity = min_disparity;
-            h.max_disparity = max_disparity;
-            h.outputs = options.outputs.bits();
-            h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
-            h.allow_negative_disparity = u8::from(options.allow_negative);
-            h.capture_timestamp_ns = options.capture_timestamp_ns;
-            h.deadline_ns = options.deadline.map_or(0, |d| {
-                monotonic_now_ns().saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
-            });
-        }
+        apply_options(self.request.user_header_mut(), options)?;
         self.send()
     }
 
@@ -626,6 +588,75 @@ impl<'c> Frame<'c> {
             finished: Cell::new(false),
         })
     }
+}
+
+/// Writes `options` into a request header (a frame's geometry is left as
+/// it is).
+pub(crate) fn apply_options(
+    h: &mut RequestHeader,
+    options: &SubmitOptions,
+) -> Result<(), SubmitError> {
+    let memory_budget_mib = budget_mib(options.memory_budget)?;
+    let tiling: u8 = narrow("tiling", i64::from(options.tiling))?;
+    let min_disparity: i16 = narrow("min_disparity", i64::from(options.min_disparity))?;
+    let max_disparity: i16 = narrow("max_disparity", i64::from(options.max_disparity))?;
+    h.memory_budget_mib = memory_budget_mib;
+    h.preview = u8::from(options.preview.is_some());
+    h.preview_scale = options.preview.unwrap_or(PREVIEW_SCALE_AUTO);
+    h.tiling = tiling;
+    h.engine = options.engine.wire();
+    h.fallback = u8::from(options.fallback);
+    h.min_disparity = min_disparity;
+    h.max_disparity = max_disparity;
+    h.outputs = options.outputs.bits();
+    h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
+    h.allow_negative_disparity = u8::from(options.allow_negative);
+    h.capture_timestamp_ns = options.capture_timestamp_ns;
+    h.deadline_ns = options.deadline.map_or(0, |d| {
+        monotonic_now_ns().saturating_add(u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+    });
+    Ok(())
+}
+
+/// The packed layout of two `width` × `height` images in `format`: the
+/// row stride, each image's bytes, where the right image starts (the next
+/// 64-byte boundary) and the payload's length.
+pub(crate) fn packed_layout(
+    width: u32,
+    height: u32,
+    format: PixelFormat,
+) -> Result<(u32, usize, usize, usize), SubmitError> {
+    let invalid = || SubmitError::InvalidFrame(format!("{width}x{height} {format}"));
+    if width == 0 || height == 0 {
+        return Err(invalid());
+    }
+    let stride = (width as usize)
+        .checked_mul(format.bytes_per_pixel() as usize)
+        .ok_or_else(invalid)?;
+    let image = stride.checked_mul(height as usize).ok_or_else(invalid)?;
+    let right = image
+        .checked_next_multiple_of(PAYLOAD_ALIGNMENT)
+        .ok_or_else(invalid)?;
+    let total = right.checked_add(image).ok_or_else(invalid)?;
+    let stride = u32::try_from(stride).map_err(|_| invalid())?;
+    Ok((stride, image, right, total))
+}
+
+/// Sets a header's geometry for [`packed_layout`].
+pub(crate) fn set_geometry(
+    h: &mut RequestHeader,
+    width: u32,
+    height: u32,
+    format: PixelFormat,
+    stride: u32,
+    right: usize,
+) {
+    h.width = width;
+    h.height = height;
+    h.row_stride = stride;
+    h.pixel_format = format as u32;
+    h.left_offset = 0;
+    h.right_offset = right as u64;
 }
 
 /// A submitted request. Dropping it abandons the request (the daemon skips

@@ -32,6 +32,7 @@ mod error;
 mod resources;
 mod result;
 mod status;
+mod stream;
 
 pub use client::{
     Client, ClientOptions, EngineChoice, Frame, Pending, SubmitOptions, UnknownEngineName,
@@ -42,3 +43,4 @@ pub use result::{Answer, DepthResult};
 /// The engine that answered ([`DepthResult::engine`]).
 pub use s2m2_schemas::Engine;
 pub use status::{StatusError, read_status};
+pub use stream::{DepthSubscriber, StreamError, StreamFrame, StreamPublisher};

@@ -13,6 +13,31 @@ use s2m2_schemas::{
 use crate::error::WaitError;
 
 pub(crate) type RawResponse = Response<ipc::Service, [u8], ResponseHeader>;
+pub(crate) type RawDepthSample = iceoryx2::sample::Sample<ipc::Service, [u8], ResponseHeader>;
+
+/// What a result's planes are read from: a response to this client, or a
+/// sample of a stream's depth service shared by its subscribers.
+#[derive(Debug)]
+enum Held {
+    Response(RawResponse),
+    Sample(RawDepthSample),
+}
+
+impl Held {
+    fn payload(&self) -> &[u8] {
+        match self {
+            Held::Response(r) => r.payload(),
+            Held::Sample(s) => s.payload(),
+        }
+    }
+
+    fn user_header(&self) -> &ResponseHeader {
+        match self {
+            Held::Response(r) => r.user_header(),
+            Held::Sample(s) => s.user_header(),
+        }
+    }
+}
 
 /// One answer of [`Pending::next`](crate::Pending::next), in the order the
 /// daemon sends them: at most one preview, then the final answer.
@@ -50,7 +75,7 @@ impl Answer {
 /// memory. Dropping it hands the chunk back to the daemon.
 #[derive(Debug)]
 pub struct DepthResult {
-    response: RawResponse,
+    response: Held,
     header: ResponseHeader,
     round_trip: Duration,
 }
@@ -62,6 +87,26 @@ impl DepthResult {
     /// inside the payload, be 4-byte aligned, and hold width·height values.
     pub(crate) fn new(
         response: RawResponse,
+        round_trip: Duration,
+        request_size: (u32, u32),
+    ) -> Result<DepthResult, WaitError> {
+        Self::checked(Held::Response(response), round_trip, request_size)
+    }
+
+    /// A stream's result: checked as the final answer of a frame of the
+    /// size its header gives. `round_trip` is the time since the frame's
+    /// capture, as far as the subscriber knows it.
+    pub(crate) fn from_sample(
+        sample: RawDepthSample,
+        round_trip: Duration,
+    ) -> Result<DepthResult, WaitError> {
+        let h = sample.user_header();
+        let size = (h.width, h.height);
+        Self::checked(Held::Sample(sample), round_trip, size)
+    }
+
+    fn checked(
+        response: Held,
         round_trip: Duration,
         request_size: (u32, u32),
     ) -> Result<DepthResult, WaitError> {

@@ -271,7 +271,30 @@ pub struct DaemonConfig {
     /// The classical engine's aggregation paths: 8, 5 or 3.
     #[serde(default = "default_classical_paths")]
     pub classical_paths: u8,
+    /// Camera streams the daemon subscribes to (`[[stream]]` tables).
+    #[serde(default, rename = "stream")]
+    pub streams: Vec<StreamConfig>,
 }
+
+/// One `[[stream]]` table: a camera stream the daemon serves.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamConfig {
+    /// The stream's name (its services are `{service_name}/stream/{name}/…`).
+    pub name: String,
+    /// Depth subscribers that may read the stream at once.
+    #[serde(default = "default_stream_subscribers")]
+    pub max_subscribers: u32,
+}
+
+fn default_stream_subscribers() -> u32 {
+    4
+}
+
+/// Accepted range of a stream's `max_subscribers`.
+pub const STREAM_SUBSCRIBERS_RANGE: (u32, u32) = (1, 32);
+/// Streams one daemon may serve.
+pub const MAX_STREAMS: usize = 16;
 
 /// Values given on the command line; each `Some` replaces the file's value.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -345,6 +368,7 @@ impl DaemonConfig {
             preemption: default_preemption(),
             max_in_progress: default_max_in_progress(),
             classical_paths: default_classical_paths(),
+            streams: Vec::new(),
         }
     }
 
@@ -537,6 +561,34 @@ impl DaemonConfig {
                 self.classical_paths,
                 "8, 5 or 3 (the classical engine's aggregation paths)",
             ));
+        }
+        if self.streams.len() > MAX_STREAMS {
+            return Err(invalid(
+                "stream",
+                format!("{} tables", self.streams.len()),
+                format!("at most {MAX_STREAMS} streams"),
+            ));
+        }
+        for (i, st) in self.streams.iter().enumerate() {
+            if !s2m2_schemas::valid_stream_name(&st.name) {
+                return Err(invalid(
+                    "stream.name",
+                    format!("{:?}", st.name),
+                    "1 to 64 of A-Z a-z 0-9 _ - .",
+                ));
+            }
+            if self.streams[..i].iter().any(|o| o.name == st.name) {
+                return Err(invalid(
+                    "stream.name",
+                    format!("{:?}", st.name),
+                    "a name no other [[stream]] has",
+                ));
+            }
+            check_range(
+                "stream.max_subscribers",
+                st.max_subscribers,
+                STREAM_SUBSCRIBERS_RANGE,
+            )?;
         }
         Ok(())
     }

@@ -13,6 +13,7 @@ pub mod engine;
 pub mod scheduler;
 pub mod server;
 pub mod shm;
+mod source;
 pub mod units;
 
 pub use config::{Backend, ConfigError, DaemonConfig, Overrides, QueuePolicy};

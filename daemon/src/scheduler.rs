@@ -50,8 +50,19 @@ impl<K: PartialEq + Copy, T> Scheduler<K, T> {
 
     /// Queues `item` in `key`'s lane, applying the policy when it is full.
     pub fn push(&mut self, key: K, item: T) -> Admission<T> {
-        let depth = self.depth;
-        let policy = self.policy;
+        self.push_with(key, item, self.depth, self.policy)
+    }
+
+    /// As [`Scheduler::push`] with this lane's own depth (≥ 1) and policy
+    /// (a camera stream's: one frame, the newest).
+    pub fn push_with(
+        &mut self,
+        key: K,
+        item: T,
+        depth: usize,
+        policy: QueuePolicy,
+    ) -> Admission<T> {
+        let depth = depth.max(1);
         let lane = match self.lanes.iter_mut().position(|l| l.key == key) {
             Some(i) => &mut self.lanes[i],
             None => {

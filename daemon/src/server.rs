@@ -6,19 +6,16 @@
 //! [`crate::engine`]) and reports back over a channel plus a wake-up event.
 
 use std::collections::{HashMap, VecDeque};
-use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crossbeam::channel::Receiver;
-use iceoryx2::active_request::ActiveRequest;
 use iceoryx2::identifiers::{UniqueClientId, UniqueNodeId};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server;
 use iceoryx2::prelude::*;
-use iceoryx2::response_mut_uninit::ResponseMutUninit;
 use iceoryx2::service::port_factory::request_response::PortFactory as RequestResponseFactory;
 use iceoryx2::waitset::WaitSetRunResult;
 use s2m2_core::InferOptions;
@@ -34,17 +31,17 @@ use s2m2_schemas::{
 };
 
 use crate::config::DaemonConfig;
+use crate::config::QueuePolicy;
 use crate::engine::{
     Done, EngineEvent, EngineFailure, EngineTimes, EngineWorker, Job, PassEngine, PassJob,
     SharedInput, SharedOutput,
 };
 use crate::scheduler::{Admission, Scheduler};
 use crate::shm::{ServiceNames, ShmBudget};
+use crate::source::{Active, LaneId, Loan, Source, StreamPorts, loan_for};
 use crate::units::Cut;
 
 type Svc = ipc::Service;
-type Active = ActiveRequest<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
-type ResponseLoan = ResponseMutUninit<Svc, [MaybeUninit<u8>], ResponseHeader>;
 
 /// Event id of the lifecycle event "a notifier died", on both event services.
 pub const NOTIFIER_DEAD_EVENT_ID: usize = 1003;
@@ -132,7 +129,7 @@ fn ipc_err(what: &'static str) -> impl FnOnce(String) -> ServeError {
 /// A request waiting in its client's lane.
 #[derive(Debug)]
 struct Queued {
-    active: Active,
+    source: Source,
     header: RequestHeader,
     frame: FrameLayout,
     received: Instant,
@@ -234,11 +231,11 @@ struct EngineAnswers {
 /// engine's `Done` for its token.
 #[derive(Debug)]
 struct InFlight {
-    client: UniqueClientId,
-    active: Active,
-    response: ResponseLoan,
+    lane: LaneId,
+    source: Source,
+    response: Loan,
     /// The preview's loan until it is sent, its layout and scale.
-    preview: Option<(Option<ResponseLoan>, ResponseLayout, u32)>,
+    preview: Option<(Option<Loan>, ResponseLayout, u32)>,
     header: RequestHeader,
     layout: ResponseLayout,
     frame: FrameLayout,
@@ -268,7 +265,7 @@ struct ProgressSnapshot {
 /// A request taken from its lane that waits for memory to be free.
 #[derive(Debug)]
 struct Parked {
-    client: UniqueClientId,
+    lane: LaneId,
     queued: Queued,
     plan: JobPlan,
 }
@@ -303,7 +300,9 @@ pub struct Daemon {
     status_subscribers: Vec<iceoryx2::identifiers::UniqueSubscriberId>,
     names: ServiceNames,
     budget: ShmBudget,
-    scheduler: Scheduler<UniqueClientId, Queued>,
+    scheduler: Scheduler<LaneId, Queued>,
+    /// The configured camera streams, each one a lane.
+    streams: Vec<StreamPorts>,
     clients: HashMap<UniqueClientId, ClientEntry>,
     /// Counters of clients that left, so the totals stay complete.
     retired: Counters,
@@ -313,7 +312,7 @@ pub struct Daemon {
     parked: Option<Parked>,
     /// Requests whose network run was cut for its deadline, waiting to be
     /// answered by the classical engine (before any lane).
-    fallbacks: VecDeque<(UniqueClientId, Queued)>,
+    fallbacks: VecDeque<(LaneId, Queued)>,
     answers: EngineAnswers,
     /// The unit scheduler's view of the requests in progress, as of the
     /// last event or tick.
@@ -520,6 +519,21 @@ impl Daemon {
             .map_err(|e| format!("{e:?}"))
             .map_err(ipc_err("creating the status publisher"))?;
 
+        let mut streams = Vec::with_capacity(config.streams.len());
+        for st in &config.streams {
+            let ports = StreamPorts::open(
+                &node,
+                &config.service_name,
+                &st.name,
+                st.max_subscribers as usize,
+            )
+            .map_err(|e| ServeError::Ipc {
+                what: "opening a camera stream",
+                detail: e.to_string(),
+            })?;
+            streams.push(ports);
+        }
+
         let depth = config.lane_depth as usize;
         let policy = config.queue_policy;
         Ok(Daemon {
@@ -537,6 +551,7 @@ impl Daemon {
             names,
             budget,
             scheduler: Scheduler::new(depth, policy),
+            streams,
             clients: HashMap::new(),
             retired: Counters::default(),
             in_flight: HashMap::new(),
@@ -631,6 +646,7 @@ impl Daemon {
             self.on_engine_event(ev);
         }
         self.receive_all();
+        self.receive_streams();
         if client_died || self.cleanup_pending {
             self.cleanup(engine);
         }
@@ -663,6 +679,7 @@ impl Daemon {
         // A request may have arrived without a wake-up (a client that died
         // between send and notify).
         self.receive_all();
+        self.receive_streams();
         self.start_next(engine);
         // A new subscriber gets a fresh report (history delivery alone
         // proved unreliable for subscribers that connect between publishes).
@@ -701,29 +718,29 @@ impl Daemon {
         // newcomer's own request seen as disconnected). So the waiting ones
         // are dropped now, the ones in progress are stopped, and the cleanup
         // waits until those have finished and been dropped.
-        let dead: Vec<UniqueClientId> = self
+        let dead: Vec<LaneId> = self
             .clients
             .iter()
             .filter(|(_, e)| e.pid.is_some_and(|p| !process_alive(p)))
-            .map(|(id, _)| *id)
+            .map(|(id, _)| LaneId::Client(*id))
             .collect();
         if !dead.is_empty() {
             for (client, _) in self.scheduler.take_where(|k, _| dead.contains(k)) {
                 self.settle(client, |c| c.abandoned += 1);
             }
-            if let Some(p) = self.parked.take_if(|p| dead.contains(&p.client)) {
-                self.settle(p.client, |c| c.abandoned += 1);
+            if let Some(p) = self.parked.take_if(|p| dead.contains(&p.lane)) {
+                self.settle(p.lane, |c| c.abandoned += 1);
             }
             for (client, _) in self.take_fallbacks(|c, _| dead.contains(c)) {
                 self.settle(client, |c| c.abandoned += 1);
             }
             for (token, f) in &self.in_flight {
-                if dead.contains(&f.client) {
+                if dead.contains(&f.lane) {
                     engine.scheduler().cut(*token, Cut::Abandoned);
                 }
             }
         }
-        let holding_dead = self.in_flight.values().any(|f| dead.contains(&f.client));
+        let holding_dead = self.in_flight.values().any(|f| dead.contains(&f.lane));
         if holding_dead {
             // Cleaned up once their requests in progress are dropped.
             self.cleanup_pending = true;
@@ -737,55 +754,57 @@ impl Daemon {
                 );
             }
         }
-        let mut connected = Vec::new();
+        // The lanes still wanted: connected clients' and every stream's.
+        let mut connected: Vec<LaneId> = (0..self.streams.len()).map(LaneId::Stream).collect();
         self.service.dynamic_config().list_clients(|c| {
-            connected.push(c.client_id);
+            connected.push(LaneId::Client(c.client_id));
             CallbackProgression::Continue
         });
         let gone = self
             .scheduler
-            .take_where(|k, q| !connected.contains(k) || !q.active.is_connected());
+            .take_where(|k, q| !connected.contains(k) || !q.source.is_connected());
         for (client, _) in gone {
             self.settle(client, |c| c.abandoned += 1);
             tracing::debug!("abandoned: gone from its lane");
         }
         if let Some(p) = self
             .parked
-            .take_if(|p| !connected.contains(&p.client) || !p.queued.active.is_connected())
+            .take_if(|p| !connected.contains(&p.lane) || !p.queued.source.is_connected())
         {
-            self.settle(p.client, |c| c.abandoned += 1);
+            self.settle(p.lane, |c| c.abandoned += 1);
             tracing::debug!("abandoned: parked, client gone");
         }
         for (client, _) in
-            self.take_fallbacks(|c, q| !connected.contains(c) || !q.active.is_connected())
+            self.take_fallbacks(|c, q| !connected.contains(c) || !q.source.is_connected())
         {
             self.settle(client, |c| c.abandoned += 1);
             tracing::debug!("abandoned: waiting for its fallback, client gone");
         }
         // A request in progress whose client left stops at its next unit.
         for (token, f) in &self.in_flight {
-            if !connected.contains(&f.client) || !f.active.is_connected() {
+            if !connected.contains(&f.lane) || !f.source.is_connected() {
                 engine.scheduler().cut(*token, Cut::Abandoned);
             }
         }
         self.scheduler.prune_lanes(|k| connected.contains(k));
         let mut changed = false;
         for (id, entry) in self.clients.iter_mut() {
-            let now = connected.contains(id);
+            let now = connected.contains(&LaneId::Client(*id));
             changed |= entry.connected != now;
             entry.connected = now;
         }
-        let busy: Vec<UniqueClientId> = self
+        let busy: Vec<LaneId> = self
             .in_flight
             .values()
-            .map(|f| f.client)
-            .chain(self.parked.as_ref().map(|p| p.client))
+            .map(|f| f.lane)
+            .chain(self.parked.as_ref().map(|p| p.lane))
             .chain(self.fallbacks.iter().map(|(c, _)| *c))
             .collect();
         let scheduler = &self.scheduler;
         let retired = &mut self.retired;
         self.clients.retain(|id, e| {
-            let keep = e.connected || scheduler.queued(id) > 0 || busy.contains(id);
+            let lane = LaneId::Client(*id);
+            let keep = e.connected || scheduler.queued(&lane) > 0 || busy.contains(&lane);
             if !keep {
                 retired.add(&e.counters);
             }
@@ -797,8 +816,8 @@ impl Daemon {
     /// Removes the waiting fallbacks that `pred` selects.
     fn take_fallbacks(
         &mut self,
-        mut pred: impl FnMut(&UniqueClientId, &Queued) -> bool,
-    ) -> Vec<(UniqueClientId, Queued)> {
+        mut pred: impl FnMut(&LaneId, &Queued) -> bool,
+    ) -> Vec<(LaneId, Queued)> {
         let (taken, kept): (VecDeque<_>, VecDeque<_>) = std::mem::take(&mut self.fallbacks)
             .into_iter()
             .partition(|(c, q)| pred(c, q));
@@ -821,6 +840,18 @@ impl Daemon {
         }
     }
 
+    /// Takes each stream's newest frame into its lane.
+    fn receive_streams(&mut self) {
+        for i in 0..self.streams.len() {
+            let before = self.streams[i].counters;
+            let newest = self.streams[i].newest();
+            self.status_dirty |= self.streams[i].counters != before;
+            if let Some(sample) = newest {
+                self.admit_stream(i, sample);
+            }
+        }
+    }
+
     fn client_entry(&mut self, id: UniqueClientId) -> &mut ClientEntry {
         match self.clients.entry(id) {
             std::collections::hash_map::Entry::Occupied(o) => o.into_mut(),
@@ -832,68 +863,115 @@ impl Daemon {
         }
     }
 
-    /// A pending request of `client` reached its final outcome `f`.
-    fn settle(&mut self, client: UniqueClientId, f: impl FnOnce(&mut Counters)) {
-        self.count(client, |c| {
+    /// A pending request of `lane` reached its final outcome `f`.
+    fn settle(&mut self, lane: LaneId, f: impl FnOnce(&mut Counters)) {
+        self.count(lane, |c| {
             c.pending -= 1;
             f(c);
         });
     }
 
-    fn count(&mut self, client: UniqueClientId, f: impl FnOnce(&mut Counters)) {
-        let entry = self.client_entry(client);
-        f(&mut entry.counters);
+    fn count(&mut self, lane: LaneId, f: impl FnOnce(&mut Counters)) {
+        match lane {
+            LaneId::Client(id) => f(&mut self.client_entry(id).counters),
+            LaneId::Stream(i) => {
+                if let Some(s) = self.streams.get_mut(i) {
+                    f(&mut s.counters);
+                }
+            }
+        }
         self.status_dirty = true;
+    }
+
+    /// The name of a lane, for logs and the status.
+    fn lane_name(&self, lane: LaneId) -> String {
+        match lane {
+            LaneId::Client(id) => self
+                .clients
+                .get(&id)
+                .map_or_else(String::new, |e| e.name.clone()),
+            LaneId::Stream(i) => self
+                .streams
+                .get(i)
+                .map_or_else(String::new, |s| format!("stream/{}", s.name)),
+        }
     }
 
     /// Validates a new request and queues it, or answers it at once.
     fn admit(&mut self, active: Active) {
+        let lane = LaneId::Client(active.origin());
+        self.admit_source(lane, Source::Request(active));
+    }
+
+    /// Validates a stream's newest frame and queues it in the stream's
+    /// lane: one frame waits at most, a newer one takes its place.
+    fn admit_stream(
+        &mut self,
+        index: usize,
+        sample: iceoryx2::sample::Sample<Svc, [u8], RequestHeader>,
+    ) {
+        self.admit_source(LaneId::Stream(index), Source::Stream(sample));
+    }
+
+    fn admit_source(&mut self, lane: LaneId, source: Source) {
         let received = Instant::now();
-        let client = active.origin();
-        let header = *active.user_header();
-        self.count(client, |c| c.received += 1);
-        let frame = match s2m2_schemas::validate_request(
+        let header = *source.header();
+        self.count(lane, |c| c.received += 1);
+        let mut frame = match s2m2_schemas::validate_request(
             &header,
-            active.payload().len(),
+            source.payload().len(),
             &self.config.limits(),
         ) {
             Ok(frame) => frame,
             Err(e) => {
-                tracing::debug!(client = %self.client_entry(client).name, "invalid request: {e}");
-                self.count(client, |c| c.invalid += 1);
+                tracing::debug!(lane = %self.lane_name(lane), "invalid request: {e}");
+                self.count(lane, |c| c.invalid += 1);
                 self.answer(
-                    &active,
-                    client,
+                    &source,
+                    lane,
                     ResponseHeader::rejected(header.request_id, e.reason()),
                 );
                 return;
             }
         };
-        self.count(client, |c| c.pending += 1);
-        match self.scheduler.push(
-            client,
-            Queued {
-                active,
-                header,
-                frame,
-                received,
-                cut_for_fallback: false,
-            },
-        ) {
+        let stream = matches!(lane, LaneId::Stream(_));
+        if stream {
+            // Streams publish final results only (no preview service yet).
+            frame.options.preview = false;
+        }
+        self.count(lane, |c| c.pending += 1);
+        let queued = Queued {
+            source,
+            header,
+            frame,
+            received,
+            cut_for_fallback: false,
+        };
+        let admission = if stream {
+            self.scheduler
+                .push_with(lane, queued, 1, QueuePolicy::Latest)
+        } else {
+            self.scheduler.push(lane, queued)
+        };
+        match admission {
             Admission::Queued => {}
             Admission::Superseded(old) => {
-                self.settle(client, |c| c.dropped += 1);
-                self.answer(
-                    &old.active,
-                    client,
-                    ResponseHeader::new(old.header.request_id, Status::Dropped),
-                );
+                self.settle(lane, |c| c.dropped += 1);
+                // A stream's superseded frame is only counted: its
+                // subscribers want results, not notices.
+                if !stream {
+                    self.answer(
+                        &old.source,
+                        lane,
+                        ResponseHeader::new(old.header.request_id, Status::Dropped),
+                    );
+                }
             }
             Admission::Rejected(new) => {
-                self.settle(client, |c| c.rejected += 1);
+                self.settle(lane, |c| c.rejected += 1);
                 self.answer(
-                    &new.active,
-                    client,
+                    &new.source,
+                    lane,
                     ResponseHeader::new(new.header.request_id, Status::Overloaded),
                 );
             }
@@ -906,25 +984,24 @@ impl Daemon {
     /// Requests going to the classical engine after a cut come first.
     fn start_next(&mut self, engine: &EngineWorker) {
         while self.in_flight.len() < self.config.in_progress_limit() {
-            let (client, q, plan) = match self.parked.take() {
-                Some(p) => (p.client, p.queued, p.plan),
+            let (lane, q, plan) = match self.parked.take() {
+                Some(p) => (p.lane, p.queued, p.plan),
                 None => {
-                    let busy: Vec<UniqueClientId> =
-                        self.in_flight.values().map(|f| f.client).collect();
+                    let busy: Vec<LaneId> = self.in_flight.values().map(|f| f.lane).collect();
                     let next = match self.fallbacks.iter().position(|(c, _)| !busy.contains(c)) {
                         Some(i) => self.fallbacks.remove(i),
                         None => self.scheduler.pop_where(|k| !busy.contains(k)),
                     };
-                    let Some((client, q)) = next else {
+                    let Some((lane, q)) = next else {
                         return;
                     };
-                    if !q.active.is_connected() {
-                        self.settle(client, |c| c.abandoned += 1);
+                    if !q.source.is_connected() {
+                        self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: not connected at its turn");
                         continue;
                     }
-                    match self.plan_request(client, &q, engine) {
-                        Some(plan) => (client, q, plan),
+                    match self.plan_request(lane, &q, engine) {
+                        Some(plan) => (lane, q, plan),
                         None => continue,
                     }
                 }
@@ -934,14 +1011,14 @@ impl Daemon {
                 if reserved + plan.peak_bytes() > budget && !self.in_flight.is_empty() {
                     // Waits for the memory the requests in progress hold.
                     self.parked = Some(Parked {
-                        client,
+                        lane,
                         queued: q,
                         plan,
                     });
                     return;
                 }
             }
-            if let Err(reason) = self.launch(engine, client, q, plan) {
+            if let Err(reason) = self.launch(engine, lane, q, plan) {
                 tracing::error!("cannot start a request: {reason}");
             }
         }
@@ -956,14 +1033,9 @@ impl Daemon {
     /// of the engine — unless the request allows a fallback, which then goes
     /// to the classical engine instead (and is computed to the end, whatever
     /// the deadline).
-    fn plan_request(
-        &mut self,
-        client: UniqueClientId,
-        q: &Queued,
-        engine: &EngineWorker,
-    ) -> Option<JobPlan> {
+    fn plan_request(&mut self, lane: LaneId, q: &Queued, engine: &EngineWorker) -> Option<JobPlan> {
         if q.cut_for_fallback {
-            return self.classical_or_answer(client, q, true);
+            return self.classical_or_answer(lane, q, true);
         }
         let opts = q.frame.options;
         let now = monotonic_now_ns();
@@ -972,10 +1044,10 @@ impl Daemon {
         let wanted = opts.engine.unwrap_or(self.model.default_engine());
         if wanted == Engine::Classical || !self.model.network {
             if past {
-                self.expire(client, q);
+                self.expire(lane, q);
                 return None;
             }
-            return self.classical_or_answer(client, q, false);
+            return self.classical_or_answer(lane, q, false);
         }
         if past {
             if opts.fallback {
@@ -983,28 +1055,28 @@ impl Daemon {
                     request = q.header.request_id,
                     "deadline passed while waiting: the classical engine answers"
                 );
-                return self.classical_or_answer(client, q, true);
+                return self.classical_or_answer(lane, q, true);
             }
-            self.expire(client, q);
+            self.expire(lane, q);
             return None;
         }
         let plan = match self.plan_for(&q.frame, engine) {
             Ok(p) => p,
             Err(PlanError::BudgetTooSmall { minimum, .. }) => {
-                self.settle(client, |c| c.invalid += 1);
+                self.settle(lane, |c| c.invalid += 1);
                 self.answer(
-                    &q.active,
-                    client,
+                    &q.source,
+                    lane,
                     ResponseHeader::budget_too_small(q.header.request_id, minimum),
                 );
                 return None;
             }
             Err(e) => {
                 tracing::error!(request = q.header.request_id, "no plan: {e}");
-                self.settle(client, |c| c.errors += 1);
+                self.settle(lane, |c| c.errors += 1);
                 self.answer(
-                    &q.active,
-                    client,
+                    &q.source,
+                    lane,
                     ResponseHeader::new(q.header.request_id, Status::EngineError),
                 );
                 return None;
@@ -1026,9 +1098,9 @@ impl Daemon {
                         predicted_ms = ms,
                         "the network cannot meet the deadline: the classical engine answers"
                     );
-                    return self.classical_or_answer(client, q, true);
+                    return self.classical_or_answer(lane, q, true);
                 }
-                self.expire(client, q);
+                self.expire(lane, q);
                 return None;
             }
         }
@@ -1038,12 +1110,7 @@ impl Daemon {
     /// The classical engine's plan of a request, or its answer (`None`): a
     /// budget below the frame's minimum is `budget-too-small` (for a
     /// fallback: `expired`, the answer it would have had without one).
-    fn classical_or_answer(
-        &mut self,
-        client: UniqueClientId,
-        q: &Queued,
-        fallback: bool,
-    ) -> Option<JobPlan> {
+    fn classical_or_answer(&mut self, lane: LaneId, q: &Queued, fallback: bool) -> Option<JobPlan> {
         // A request cut in progress already had its preview (or lost it).
         let preview = !q.cut_for_fallback;
         let id = q.header.request_id;
@@ -1051,34 +1118,34 @@ impl Daemon {
             Ok(plan) => Some(plan),
             Err(e) if fallback => {
                 tracing::debug!(request = id, "no classical fallback ({e}): expired");
-                self.expire(client, q);
+                self.expire(lane, q);
                 None
             }
             Err(SgmError::BudgetTooSmall { minimum, .. }) => {
-                self.settle(client, |c| c.invalid += 1);
+                self.settle(lane, |c| c.invalid += 1);
                 self.answer(
-                    &q.active,
-                    client,
+                    &q.source,
+                    lane,
                     ResponseHeader::budget_too_small(id, minimum),
                 );
                 None
             }
             Err(SgmError::Range { .. }) => {
                 // Validation checks the same rule; kept for safety.
-                self.settle(client, |c| c.invalid += 1);
+                self.settle(lane, |c| c.invalid += 1);
                 self.answer(
-                    &q.active,
-                    client,
+                    &q.source,
+                    lane,
                     ResponseHeader::rejected(id, Reason::BadDisparityRange),
                 );
                 None
             }
             Err(e) => {
                 tracing::error!(request = id, "no classical plan: {e}");
-                self.settle(client, |c| c.errors += 1);
+                self.settle(lane, |c| c.errors += 1);
                 self.answer(
-                    &q.active,
-                    client,
+                    &q.source,
+                    lane,
                     ResponseHeader::new(id, Status::EngineError),
                 );
                 None
@@ -1086,11 +1153,11 @@ impl Daemon {
         }
     }
 
-    fn expire(&mut self, client: UniqueClientId, q: &Queued) {
-        self.settle(client, |c| c.expired += 1);
+    fn expire(&mut self, lane: LaneId, q: &Queued) {
+        self.settle(lane, |c| c.expired += 1);
         self.answer(
-            &q.active,
-            client,
+            &q.source,
+            lane,
             ResponseHeader::new(q.header.request_id, Status::Expired),
         );
     }
@@ -1185,16 +1252,16 @@ impl Daemon {
     fn launch(
         &mut self,
         engine: &EngineWorker,
-        client: UniqueClientId,
+        lane: LaneId,
         q: Queued,
         plan: JobPlan,
     ) -> Result<(), String> {
         let opts = q.frame.options;
         let engine_error = |this: &mut Self, q: &Queued| {
-            this.settle(client, |c| c.errors += 1);
+            this.settle(lane, |c| c.errors += 1);
             this.answer(
-                &q.active,
-                client,
+                &q.source,
+                lane,
                 ResponseHeader::new(q.header.request_id, Status::EngineError),
             );
         };
@@ -1274,7 +1341,7 @@ impl Daemon {
                 }
             },
         };
-        let mut response = match q.active.loan_slice_uninit(layout.total_len) {
+        let mut response = match loan_for(&q.source, &self.streams, lane, layout.total_len) {
             Ok(r) => r,
             Err(e) => {
                 engine_error(self, &q);
@@ -1286,7 +1353,7 @@ impl Daemon {
         };
         let mut preview_loan = match &preview_layout {
             None => None,
-            Some((l, _)) => match q.active.loan_slice_uninit(l.total_len) {
+            Some((l, _)) => match loan_for(&q.source, &self.streams, lane, l.total_len) {
                 Ok(r) => Some(r),
                 Err(e) => {
                     drop(response);
@@ -1297,14 +1364,14 @@ impl Daemon {
         };
         let token = self.next_token;
         self.next_token += 1;
-        // SAFETY: `q.active` (the request) and the loans move into
+        // SAFETY: `q.source` (the request or frame) and the loans move into
         // `self.in_flight` below and stay there, untouched, until `finish`
         // receives this token's `Done` (a preview's loan is sent only after
         // its `Preview` event, when the engine no longer writes it);
         // shutdown waits for every `Done` too.
         let (input, output) = unsafe {
             (
-                SharedInput::new(q.active.payload()),
+                SharedInput::new(q.source.payload()),
                 SharedOutput::new(response.payload_mut()),
             )
         };
@@ -1312,7 +1379,7 @@ impl Daemon {
             request = q.header.request_id,
             engine = spec.engine.name(),
             fallback = spec.fallback,
-            request_payload = format_args!("{:#x}+{}", input.addr(), q.active.payload().len()),
+            request_payload = format_args!("{:#x}+{}", input.addr(), q.source.payload().len()),
             response_payload = format_args!("{:#x}+{}", output.addr(), layout.total_len),
             units = plan.unit_count(),
             peak = plan.peak_bytes(),
@@ -1343,15 +1410,15 @@ impl Daemon {
             }
             _ => None,
         };
-        let lane = {
+        let lane_hash = {
             use std::hash::{Hash, Hasher};
             let mut h = std::collections::hash_map::DefaultHasher::new();
-            client.hash(&mut h);
+            lane.hash(&mut h);
             h.finish()
         };
         let job = Job {
             token,
-            lane,
+            lane: lane_hash,
             deadline_ns,
             input,
             frame: q.frame,
@@ -1372,8 +1439,8 @@ impl Daemon {
         self.in_flight.insert(
             token,
             InFlight {
-                client,
-                active: q.active,
+                lane,
+                source: q.source,
                 response,
                 preview: preview_layout.map(|(l, scale)| (preview_loan, l, scale)),
                 header: q.header,
@@ -1410,7 +1477,7 @@ impl Daemon {
             // The final answer reports the failure.
             return;
         };
-        let (client, request_id) = (f.client, f.header.request_id);
+        let (lane, request_id) = (f.lane, f.header.request_id);
         let mut h = header_for(
             &self.model,
             request_id,
@@ -1424,14 +1491,13 @@ impl Daemon {
         h.units = times.units;
         h.timings = timings_of(&times, f.queue_wait, f.received);
         *loan.user_header_mut() = h.for_request_version(f.header.version);
-        if !f.active.is_connected() {
+        if !f.source.is_connected() {
             return;
         }
         // SAFETY: the engine initialised every byte of the preview payload
         // (it zeroes the loan before writing the planes) before its event.
-        let loan = unsafe { loan.assume_init() };
-        match loan.send() {
-            Ok(_) => self.notify(client),
+        match unsafe { loan.send() } {
+            Ok(_) => self.notify(lane),
             Err(e) => tracing::warn!("sending a preview failed: {e:?}"),
         }
     }
@@ -1447,8 +1513,8 @@ impl Daemon {
         };
         self.status_dirty = true;
         let InFlight {
-            client,
-            active,
+            lane,
+            source,
             mut response,
             preview,
             header,
@@ -1472,17 +1538,16 @@ impl Daemon {
                 h.timings = timings_of(&times, queue_wait, received);
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h.for_request_version(header.version);
-                if !active.is_connected() {
-                    self.settle(client, |c| c.abandoned += 1);
+                if !source.is_connected() {
+                    self.settle(lane, |c| c.abandoned += 1);
                     tracing::debug!("abandoned: finished, client gone");
                     return;
                 }
                 // SAFETY: the engine initialised every byte of the payload
                 // (it zeroes the whole loan before writing the planes).
-                let response = unsafe { response.assume_init() };
-                match response.send() {
+                match unsafe { response.send() } {
                     Ok(_) => {
-                        self.settle(client, |c| c.answered += 1);
+                        self.settle(lane, |c| c.answered += 1);
                         match (engine, fallback) {
                             (Engine::S2m2, _) => self.answers.network += 1,
                             (Engine::Classical, f) => {
@@ -1490,11 +1555,11 @@ impl Daemon {
                                 self.answers.fallback += u64::from(f);
                             }
                         }
-                        self.notify(client);
+                        self.notify(lane);
                     }
                     Err(e) => {
                         tracing::warn!("sending a response failed: {e:?}");
-                        self.settle(client, |c| c.abandoned += 1);
+                        self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: send failed");
                     }
                 }
@@ -1511,9 +1576,9 @@ impl Daemon {
                     "cut for its deadline: the classical engine answers"
                 );
                 self.fallbacks.push_back((
-                    client,
+                    lane,
                     Queued {
-                        active,
+                        source,
                         header,
                         frame,
                         received,
@@ -1525,32 +1590,32 @@ impl Daemon {
                 drop(response);
                 let status = match cut {
                     Cut::Abandoned => {
-                        self.settle(client, |c| c.abandoned += 1);
+                        self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: cut: client gone");
                         return;
                     }
                     Cut::Expired => {
-                        self.settle(client, |c| c.expired += 1);
+                        self.settle(lane, |c| c.expired += 1);
                         Status::Expired
                     }
                     Cut::ShuttingDown => {
-                        self.settle(client, |c| c.shutting_down += 1);
+                        self.settle(lane, |c| c.shutting_down += 1);
                         Status::ShuttingDown
                     }
                 };
                 self.answer(
-                    &active,
-                    client,
+                    &source,
+                    lane,
                     ResponseHeader::new(header.request_id, status),
                 );
             }
             Err(EngineFailure::Failed(e)) => {
                 tracing::error!(request = header.request_id, "engine error: {e}");
                 drop(response);
-                self.settle(client, |c| c.errors += 1);
+                self.settle(lane, |c| c.errors += 1);
                 self.answer(
-                    &active,
-                    client,
+                    &source,
+                    lane,
                     ResponseHeader::new(header.request_id, Status::EngineError),
                 );
             }
@@ -1558,29 +1623,36 @@ impl Daemon {
     }
 
     /// Sends a response without planes (in the request's protocol version).
-    fn answer(&mut self, active: &Active, client: UniqueClientId, header: ResponseHeader) {
-        let header = header.for_request_version(active.user_header().version);
-        let sent = active
-            .loan_slice_uninit(0)
-            .map_err(|e| format!("{e:?}"))
-            .and_then(|mut r| {
-                *r.user_header_mut() = header;
-                // SAFETY: a zero-length payload has no bytes to initialise.
-                unsafe { r.assume_init() }
-                    .send()
-                    .map_err(|e| format!("{e:?}"))
-            });
+    /// A stream's answer without planes is published like its results, so
+    /// its subscribers see why a frame has none.
+    fn answer(&mut self, source: &Source, lane: LaneId, header: ResponseHeader) {
+        let header = header.for_request_version(source.header().version);
+        let sent = loan_for(source, &self.streams, lane, 0).and_then(|mut r| {
+            *r.user_header_mut() = header;
+            // SAFETY: a zero-length payload has no bytes to initialise.
+            unsafe { r.send() }
+        });
         match sent {
-            Ok(()) => self.notify(client),
+            Ok(()) => self.notify(lane),
             Err(e) => tracing::warn!(request = header.request_id, "cannot answer: {e}"),
         }
     }
 
-    /// Wakes the client's listener: the one named like its client port in
-    /// the client's own node. A listener of another node under the same
-    /// name (a client impersonating another) is not woken, and does not
+    /// Wakes whoever waits for the lane's answers: a stream's depth
+    /// subscribers, or the client's listener, the one named like its client
+    /// port in the client's own node. A listener of another node under the
+    /// same name (a client impersonating another) is not woken, and does not
     /// keep the client's own from being woken.
-    fn notify(&mut self, client: UniqueClientId) {
+    fn notify(&mut self, lane: LaneId) {
+        let client = match lane {
+            LaneId::Client(id) => id,
+            LaneId::Stream(i) => {
+                if let Some(s) = self.streams.get(i) {
+                    s.notify();
+                }
+                return;
+            }
+        };
         let entry = self.client_entry(client);
         let (name, node) = (entry.name.clone(), entry.node);
         self.response_notifier
@@ -1605,11 +1677,22 @@ impl Daemon {
                     name: e.name.clone(),
                     pid: e.pid,
                     connected: e.connected,
-                    queued: self.scheduler.queued(id) as u32,
+                    queued: self.scheduler.queued(&LaneId::Client(*id)) as u32,
                     counters: e.counters,
                 }
             })
             .collect();
+        // Each stream is listed as a client named `stream/{name}`.
+        for (i, st) in self.streams.iter().enumerate() {
+            totals.add(&st.counters);
+            clients.push(ClientStatus {
+                name: format!("stream/{}", st.name),
+                pid: None,
+                connected: true,
+                queued: self.scheduler.queued(&LaneId::Stream(i)) as u32,
+                counters: st.counters,
+            });
+        }
         clients.sort_by(|a, b| a.name.cmp(&b.name));
         StatusReport {
             protocol_version: PROTOCOL_VERSION,
@@ -1680,10 +1763,7 @@ impl Daemon {
                 let f = self.in_flight.get(&p.token)?;
                 Some(InProgressStatus {
                     request_id: f.header.request_id,
-                    client: self
-                        .clients
-                        .get(&f.client)
-                        .map_or_else(String::new, |e| e.name.clone()),
+                    client: self.lane_name(f.lane),
                     width: f.width,
                     height: f.height,
                     units_total: p.units_total,
@@ -1718,19 +1798,19 @@ impl Daemon {
 
     /// Stops accepting, answers what waits, finishes the running request.
     fn shutdown(mut self, engine: EngineWorker, done: &Receiver<EngineEvent>) -> Counters {
-        for (client, q) in self.scheduler.drain() {
-            self.settle(client, |c| c.shutting_down += 1);
+        for (lane, q) in self.scheduler.drain() {
+            self.settle(lane, |c| c.shutting_down += 1);
             self.answer(
-                &q.active,
-                client,
+                &q.source,
+                lane,
                 ResponseHeader::new(q.header.request_id, Status::ShuttingDown),
             );
         }
         if let Some(p) = self.parked.take() {
-            self.settle(p.client, |c| c.shutting_down += 1);
+            self.settle(p.lane, |c| c.shutting_down += 1);
             self.answer(
-                &p.queued.active,
-                p.client,
+                &p.queued.source,
+                p.lane,
                 ResponseHeader::new(p.queued.header.request_id, Status::ShuttingDown),
             );
         }
@@ -1750,25 +1830,25 @@ impl Daemon {
             }
         }
         // Cut for their deadlines while stopping: not computed again.
-        for (client, q) in std::mem::take(&mut self.fallbacks) {
-            self.settle(client, |c| c.shutting_down += 1);
+        for (lane, q) in std::mem::take(&mut self.fallbacks) {
+            self.settle(lane, |c| c.shutting_down += 1);
             self.answer(
-                &q.active,
-                client,
+                &q.source,
+                lane,
                 ResponseHeader::new(q.header.request_id, Status::ShuttingDown),
             );
         }
         // Whatever arrived meanwhile is answered, not computed.
         while let Ok(Some(active)) = self.server.receive() {
-            let client = active.origin();
-            self.count(client, |c| {
+            let lane = LaneId::Client(active.origin());
+            self.count(lane, |c| {
                 c.received += 1;
                 c.shutting_down += 1;
             });
             let id = active.user_header().request_id;
             self.answer(
-                &active,
-                client,
+                &Source::Request(active),
+                lane,
                 ResponseHeader::new(id, Status::ShuttingDown),
             );
         }

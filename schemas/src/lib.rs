@@ -20,6 +20,7 @@ mod header;
 mod response;
 mod service;
 mod status;
+mod stream;
 mod validate;
 
 pub use codes::{
@@ -42,6 +43,12 @@ pub use service::{
 pub use status::{
     AdapterStatus, ClientStatus, Counters, EnginesStatus, InProgressStatus, LimitsStatus,
     ModelStatus, SchedulingStatus, StatusReport,
+};
+pub use stream::{
+    DEPTH_BORROWED, DepthEventService, DepthService, FRAMES_BORROWED, FramesService, MAX_CAMERAS,
+    MAX_STREAM_NAME, StreamServiceError, create_depth_services, open_depth_services,
+    open_frames_service, stream_depth_event_service_name, stream_depth_service_name,
+    stream_frames_service_name, valid_stream_name,
 };
 pub use validate::{
     DisparityRange, Eye, FrameLayout, Limits, MAX_DISPARITY_SPAN, RequestError, RequestOptions,

@@ -24,7 +24,7 @@ pub(super) const UNIT_ROWS: usize = 64;
 /// Rows the first stage computes while the second drains the previous ones:
 /// enough work per hand-over that the two threads seldom wait for each other.
 const BLOCK_ROWS: usize = 8;
-const _: () = assert!(UNIT_ROWS % BLOCK_ROWS == 0);
+const _: () = assert!(UNIT_ROWS.is_multiple_of(BLOCK_ROWS));
 
 /// One row's costs and the sum of its horizontal paths.
 struct HorizontalRow {
@@ -50,6 +50,9 @@ pub(super) fn buffer_bytes(w: usize, d: usize, v: usize) -> u64 {
     2 * BLOCK_ROWS as u64 * (w * d * 3) + v * 2 * (w * (d + 2) * 2 + w * 2)
 }
 
+/// Told each row's path sums as soon as they are complete (the tests).
+pub(super) type RowSums<'a> = &'a mut (dyn FnMut(usize, &[u16]) + Send);
+
 /// The pass: `v` (1 or 3) paths from above. Returns the whole frame's
 /// selection.
 #[allow(clippy::too_many_arguments)]
@@ -61,7 +64,7 @@ pub(super) fn run(
     plan: &SgmPlan,
     v: usize,
     gate: Option<&dyn UnitGate>,
-    mut each_row: Option<&mut (dyn FnMut(usize, &[u16]) + Send)>,
+    mut each_row: Option<RowSums<'_>>,
 ) -> Result<Selected, SgmError> {
     let (w, h, d) = (plan.width, plan.height, plan.disparities);
     let f = Frame::new(w, h, d, params, gray);

@@ -284,6 +284,7 @@ fn overrides_win() {
             preemption: false,
             max_in_progress: 2,
             classical_paths: 5,
+            streams: Vec::new(),
         }
     );
 }
@@ -363,4 +364,52 @@ fn scheduling_keys_parse_and_are_checked() {
             "{bad} accepted"
         );
     }
+}
+
+#[test]
+fn stream_tables_parse_and_are_checked() {
+    let c = DaemonConfig::from_toml_str(
+        "[[stream]]\nname = \"front\"\n\n[[stream]]\nname = \"rear.cam-2\"\nmax_subscribers = 9\n",
+    )
+    .unwrap();
+    assert_eq!(c.streams.len(), 2);
+    assert_eq!(
+        (c.streams[0].name.as_str(), c.streams[0].max_subscribers),
+        ("front", 4)
+    );
+    assert_eq!(
+        (c.streams[1].name.as_str(), c.streams[1].max_subscribers),
+        ("rear.cam-2", 9)
+    );
+    assert!(
+        DaemonConfig::classical().streams.is_empty(),
+        "no stream unless configured"
+    );
+
+    let bad = |toml: &str, key: &str| match DaemonConfig::from_toml_str(toml) {
+        Err(ConfigError::Invalid { key: k, .. }) => assert_eq!(k, key, "{toml}"),
+        other => panic!("{toml}: {other:?}"),
+    };
+    bad("[[stream]]\nname = \"a/b\"\n", "stream.name");
+    bad("[[stream]]\nname = \"\"\n", "stream.name");
+    bad(
+        "[[stream]]\nname = \"x\"\n[[stream]]\nname = \"x\"\n",
+        "stream.name",
+    );
+    bad(
+        "[[stream]]\nname = \"x\"\nmax_subscribers = 0\n",
+        "stream.max_subscribers",
+    );
+    bad(
+        "[[stream]]\nname = \"x\"\nmax_subscribers = 33\n",
+        "stream.max_subscribers",
+    );
+    let many: String = (0..17)
+        .map(|i| format!("[[stream]]\nname = \"s{i}\"\n"))
+        .collect();
+    bad(&many, "stream");
+    assert!(
+        DaemonConfig::from_toml_str("[[stream]]\nname = \"x\"\nfps = 3\n").is_err(),
+        "unknown keys in a stream table are refused"
+    );
 }

@@ -1,0 +1,194 @@
+//! Camera streams through the daemon, as real processes: a camera publishes
+//! frames on a configured stream, several subscribers read the same depth
+//! results (a stalled one slows nobody), and a stream keeps no backlog —
+//! while the engine is busy only the newest frame waits, the others count
+//! as dropped.
+//!
+//! Every test synchronises on results, the engine hold and status counters,
+//! never on how long a computation takes.
+
+use std::time::Duration;
+
+use s2m2_client::{ClientOptions, DepthResult, DepthSubscriber, StreamPublisher, SubmitOptions};
+use s2m2_core::ImageView;
+use s2m2_core::sgm::{SgmParams, match_pair};
+use s2m2_schemas::{ClientStatus, Engine, PixelFormat, Status, StatusReport};
+use s2m2_tests::daemon::{Daemon, EngineHold, status, textured, unique_prefix, wait_until};
+
+const WAIT: Duration = Duration::from_secs(300);
+const W: usize = 96;
+const H: usize = 64;
+
+fn options(prefix: &str) -> ClientOptions {
+    ClientOptions {
+        ipc_prefix: prefix.to_owned(),
+        ..ClientOptions::default()
+    }
+}
+
+/// A config file serving stream `cam` (and `rear`).
+fn stream_config(prefix: &str) -> String {
+    let path = std::env::temp_dir().join(format!("{prefix}streams.toml"));
+    std::fs::write(
+        &path,
+        "[[stream]]\nname = \"cam\"\nmax_subscribers = 4\n\n[[stream]]\nname = \"rear\"\n",
+    )
+    .expect("config file");
+    path.to_string_lossy().into_owned()
+}
+
+/// Frame `k`'s pair: the textured pattern shifted by `k` more pixels.
+fn pair(k: usize) -> (Vec<u8>, Vec<u8>) {
+    (textured(W, H, 6 + k), textured(W, H, k))
+}
+
+fn publish(cam: &mut StreamPublisher, k: usize) -> u64 {
+    let (l, r) = pair(k);
+    let mut frame = cam
+        .loan_frame(W as u32, H as u32, PixelFormat::Rgb8)
+        .expect("loan a frame");
+    let (a, b) = frame.images_mut();
+    a.copy_from_slice(&l);
+    b.copy_from_slice(&r);
+    frame.publish(&SubmitOptions::default()).expect("publish")
+}
+
+fn same(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// `r` is frame `k`'s classical answer, equal bit for bit to an in-process run.
+fn assert_frame(r: &DepthResult, k: usize) {
+    assert_eq!(r.header().status(), Ok(Status::Ok));
+    assert_eq!(r.engine(), Some(Engine::Classical));
+    assert_eq!((r.width(), r.height()), (W, H));
+    let (l, rt) = pair(k);
+    let local = match_pair(
+        ImageView::rgb(W, H, &l),
+        ImageView::rgb(W, H, &rt),
+        &SgmParams::default(),
+    )
+    .expect("in-process classical run");
+    assert!(same(r.disparity().expect("disparity"), &local.disparity));
+    assert!(same(r.confidence().expect("confidence"), &local.confidence));
+}
+
+fn stream_status(report: &StatusReport, name: &str) -> ClientStatus {
+    report
+        .clients
+        .iter()
+        .find(|c| c.name == format!("stream/{name}"))
+        .cloned()
+        .unwrap_or_else(|| panic!("no stream/{name} in {:#?}", report.clients))
+}
+
+/// Waits until the daemon's status satisfies `cond`; returns that report.
+fn status_when(prefix: &str, cond: impl Fn(&StatusReport) -> bool) -> StatusReport {
+    let mut last = None;
+    let ok = wait_until(WAIT, || {
+        let s = status(prefix);
+        let hit = cond(&s);
+        last = Some(s);
+        hit
+    });
+    let last = last.expect("a status report");
+    assert!(ok, "the status never got there: {last:#?}");
+    last
+}
+
+#[test]
+fn every_subscriber_reads_each_result_and_a_stalled_one_slows_nobody() {
+    let prefix = unique_prefix("streams_subs");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let opts = options(&prefix);
+    let a = DepthSubscriber::open(&opts, "cam").expect("subscriber a");
+    let b = DepthSubscriber::open(&opts, "cam").expect("subscriber b");
+    // Subscribed and never read: its one-result buffer stays full.
+    let _stalled = DepthSubscriber::open(&opts, "cam").expect("stalled subscriber");
+    let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
+    assert!(
+        wait_until(WAIT, || cam.daemon_present()),
+        "the daemon subscribes to the stream"
+    );
+    for k in 1..=4 {
+        // One frame at a time, so none is superseded.
+        let seq = publish(&mut cam, k);
+        for sub in [&a, &b] {
+            let r = sub.next(WAIT).expect("a depth result");
+            assert_eq!(r.header().request_id, seq, "the result of frame {seq}");
+            assert_frame(&r, k);
+        }
+    }
+    let report = status_when(&prefix, |s| stream_status(s, "cam").counters.answered == 4);
+    let cam_status = stream_status(&report, "cam");
+    assert_eq!(cam_status.counters.received, 4);
+    assert_eq!(cam_status.counters.dropped, 0);
+    let rear = stream_status(&report, "rear");
+    assert_eq!(rear.counters.received, 0, "another stream saw nothing");
+}
+
+#[test]
+fn a_busy_engine_keeps_only_the_newest_frame_of_a_stream() {
+    let prefix = unique_prefix("streams_latest");
+    let config = stream_config(&prefix);
+    let hold = EngineHold::new(&prefix);
+    let hold_args = hold.args();
+    let _daemon = Daemon::start_classical(
+        &prefix,
+        &["--config", &config, &hold_args[0], &hold_args[1]],
+    );
+    let opts = options(&prefix);
+    let sub = DepthSubscriber::open(&opts, "cam").expect("subscriber");
+    let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
+    assert!(wait_until(WAIT, || cam.daemon_present()));
+    hold.hold();
+    publish(&mut cam, 1);
+    // Frame 1 has the engine (and waits on the hold).
+    status_when(&prefix, |s| s.in_progress.iter().any(|p| p.request_id == 1));
+    for k in 2..=5 {
+        publish(&mut cam, k);
+    }
+    // Frames 2–4 are superseded (in the lane, or in the subscriber's
+    // one-frame buffer before the daemon took them); 5 waits.
+    let report = status_when(&prefix, |s| {
+        let c = stream_status(s, "cam").counters;
+        c.received == 5 && c.dropped == 3
+    });
+    assert_eq!(
+        stream_status(&report, "cam").queued,
+        1,
+        "only frame 5 waits"
+    );
+    hold.release();
+    let mut last = 0;
+    while last != 5 {
+        let r = sub.next(WAIT).expect("a depth result");
+        let seq = r.header().request_id;
+        assert!(
+            seq == 1 || seq == 5,
+            "frame {seq} was superseded and must not be computed"
+        );
+        assert_frame(&r, seq as usize);
+        last = seq;
+    }
+    let report = status_when(&prefix, |s| stream_status(s, "cam").counters.answered == 2);
+    let c = stream_status(&report, "cam").counters;
+    assert_eq!((c.received, c.dropped, c.answered), (5, 3, 2));
+}
+
+#[test]
+fn stream_ports_refuse_bad_names_and_unserved_streams() {
+    let prefix = unique_prefix("streams_names");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let opts = options(&prefix);
+    for bad in ["", "a/b", "sp ace"] {
+        let e = DepthSubscriber::open(&opts, bad).expect_err("a bad name is refused");
+        assert!(e.to_string().contains("not valid"), "{e}");
+        let e = StreamPublisher::open(&opts, bad).expect_err("a bad name is refused");
+        assert!(e.to_string().contains("not valid"), "{e}");
+    }
+    let e = DepthSubscriber::open(&opts, "nobody").expect_err("an unserved stream");
+    assert!(e.to_string().contains("no daemon serves stream"), "{e}");
+}
