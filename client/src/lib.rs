@@ -41,6 +41,6 @@ pub use error::{ConnectError, SubmitError, WaitError};
 pub use resources::{ProcessResources, ResourcesError};
 pub use result::{Answer, DepthResult};
 /// The engine that answered ([`DepthResult::engine`]).
-pub use s2m2_schemas::Engine;
+pub use s2m2_schemas::{Engine, StreamStamp};
 pub use status::{StatusError, read_status};
 pub use stream::{DepthSubscriber, StreamError, StreamFrame, StreamPublisher};

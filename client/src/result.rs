@@ -196,6 +196,15 @@ impl DepthResult {
         self.header.scale
     }
 
+    /// For a stream's result: its sequence number, capture and publish
+    /// times and the stream's drops so far (`None` for a response).
+    pub fn stream_stamp(&self) -> Option<s2m2_schemas::StreamStamp> {
+        match &self.response {
+            Held::Sample(s) => s2m2_schemas::StreamStamp::read(s.payload()),
+            Held::Response(_) => None,
+        }
+    }
+
     /// The number of work units the daemon ran this pass as.
     pub fn units(&self) -> u32 {
         self.header.units

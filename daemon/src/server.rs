@@ -26,8 +26,8 @@ use s2m2_core::sgm::{self, SgmError, SgmParams, SgmPaths, SgmPlan};
 use s2m2_schemas::{
     AdapterStatus, BackendKind, ClientStatus, Counters, DisparityRange, Engine, EnginesStatus,
     FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION,
-    Reason, RequestHeader, ResponseHeader, ResponseLayout, SchedulingStatus, Stage, Status,
-    StatusReport, Timings, monotonic_now_ns, response_layout,
+    Reason, RequestHeader, ResponseHeader, ResponseLayout, STREAM_STAMP_MAGIC, SchedulingStatus,
+    Stage, Status, StatusReport, StreamStamp, Timings, monotonic_now_ns, response_layout,
 };
 
 use crate::config::DaemonConfig;
@@ -1538,6 +1538,19 @@ impl Daemon {
                 h.timings = timings_of(&times, queue_wait, received);
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h.for_request_version(header.version);
+                if let LaneId::Stream(i) = lane
+                    && let Some(st) = self.streams.get(i)
+                {
+                    response.write_stamp(&StreamStamp {
+                        magic: STREAM_STAMP_MAGIC,
+                        version: 1,
+                        sequence: header.request_id,
+                        capture_ns: header.capture_timestamp_ns,
+                        published_ns: monotonic_now_ns(),
+                        dropped_total: st.counters.dropped,
+                        reserved: [0; 3],
+                    });
+                }
                 if !source.is_connected() {
                     self.settle(lane, |c| c.abandoned += 1);
                     tracing::debug!("abandoned: finished, client gone");

@@ -18,7 +18,7 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use s2m2_schemas::{
     Counters, DepthEventService, DepthService, FramesService, RequestHeader, ResponseHeader,
-    StreamServiceError,
+    StreamServiceError, StreamStamp,
 };
 
 type Svc = ipc::Service;
@@ -96,6 +96,17 @@ impl Loan {
         match self {
             Loan::Response(r) => r.user_header_mut(),
             Loan::Depth(s) => s.user_header_mut(),
+        }
+    }
+
+    /// Writes a stream's stamp before the planes (a payload shorter than
+    /// the stamp, an answer without planes, gets none).
+    pub fn write_stamp(&mut self, stamp: &StreamStamp) {
+        let bytes = bytemuck::bytes_of(stamp);
+        if let Some(head) = self.payload_mut().get_mut(..bytes.len()) {
+            for (d, &b) in head.iter_mut().zip(bytes) {
+                d.write(b);
+            }
         }
     }
 

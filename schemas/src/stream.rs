@@ -49,6 +49,47 @@ pub const DEPTH_BORROWED: usize = 2;
 /// camera process that restarts before its old port is cleaned up).
 pub const MAX_CAMERAS: usize = 2;
 
+/// First field of a [`StreamStamp`]: the bytes `"STRM"` as a little-endian `u32`.
+pub const STREAM_STAMP_MAGIC: u32 = u32::from_le_bytes(*b"STRM");
+
+/// What a stream's depth sample carries besides the response header, in the
+/// first 64 bytes of its payload (before the planes, which start at
+/// [`PLANES_START`](crate::PLANES_START); responses to requests leave them
+/// zero). Times are `CLOCK_MONOTONIC` nanoseconds, as in the headers.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+#[repr(C)]
+pub struct StreamStamp {
+    /// [`STREAM_STAMP_MAGIC`].
+    pub magic: u32,
+    /// 1.
+    pub version: u32,
+    /// The frame's sequence number (also the header's `request_id`).
+    pub sequence: u64,
+    /// The frame's `capture_timestamp_ns` as the camera set it.
+    pub capture_ns: u64,
+    /// When the daemon published this result.
+    pub published_ns: u64,
+    /// Frames of this stream the daemon dropped so far (superseded or never
+    /// seen), this one's predecessors included.
+    pub dropped_total: u64,
+    /// Reserved, 0.
+    pub reserved: [u64; 3],
+}
+
+/// Bytes of a [`StreamStamp`].
+pub const STREAM_STAMP_SIZE: usize = 64;
+const _: () = assert!(std::mem::size_of::<StreamStamp>() == STREAM_STAMP_SIZE);
+const _: () = assert!(STREAM_STAMP_SIZE <= crate::PLANES_START);
+
+impl StreamStamp {
+    /// The stamp at the start of a depth sample's payload, if it has one.
+    pub fn read(payload: &[u8]) -> Option<StreamStamp> {
+        let bytes = payload.get(..STREAM_STAMP_SIZE)?;
+        let stamp: StreamStamp = bytemuck::pod_read_unaligned(bytes);
+        (stamp.magic == STREAM_STAMP_MAGIC && stamp.version == 1).then_some(stamp)
+    }
+}
+
 /// `"{base}/stream/{name}/frames"`.
 pub fn stream_frames_service_name(base: &str, name: &str) -> String {
     format!("{base}/stream/{name}/frames")
@@ -246,5 +287,23 @@ mod tests {
             assert!(!valid_stream_name(bad), "{bad}");
         }
         assert!(Alignment::new(crate::PAYLOAD_ALIGNMENT).is_some());
+    }
+
+    #[test]
+    fn a_stamp_reads_back_and_zeros_are_no_stamp() {
+        let stamp = StreamStamp {
+            magic: STREAM_STAMP_MAGIC,
+            version: 1,
+            sequence: 7,
+            capture_ns: 11,
+            published_ns: 13,
+            dropped_total: 2,
+            reserved: [0; 3],
+        };
+        let mut payload = vec![0u8; 200];
+        payload[..STREAM_STAMP_SIZE].copy_from_slice(bytemuck::bytes_of(&stamp));
+        assert_eq!(StreamStamp::read(&payload), Some(stamp));
+        assert_eq!(StreamStamp::read(&[0u8; 200]), None, "a response's zeros");
+        assert_eq!(StreamStamp::read(&payload[..10]), None, "too short");
     }
 }

@@ -118,6 +118,12 @@ fn every_subscriber_reads_each_result_and_a_stalled_one_slows_nobody() {
             let r = sub.next(WAIT).expect("a depth result");
             assert_eq!(r.header().request_id, seq, "the result of frame {seq}");
             assert_frame(&r, k);
+            let stamp = r.stream_stamp().expect("a stream result carries its stamp");
+            assert_eq!((stamp.sequence, stamp.dropped_total), (seq, 0));
+            assert!(
+                stamp.capture_ns > 0 && stamp.published_ns >= stamp.capture_ns,
+                "{stamp:?}"
+            );
         }
     }
     let report = status_when(&prefix, |s| stream_status(s, "cam").counters.answered == 4);
@@ -191,4 +197,81 @@ fn stream_ports_refuse_bad_names_and_unserved_streams() {
     }
     let e = DepthSubscriber::open(&opts, "nobody").expect_err("an unserved stream");
     assert!(e.to_string().contains("no daemon serves stream"), "{e}");
+}
+
+#[test]
+fn the_cli_publishes_a_folder_and_watches_the_stream() {
+    use std::io::{BufRead, BufReader};
+    use std::process::{Command, Stdio};
+
+    let prefix = unique_prefix("streams_cli");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let dir = std::env::temp_dir().join(format!("{prefix}cli"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (left_dir, right_dir, out) = (dir.join("left"), dir.join("right"), dir.join("out"));
+    for d in [&left_dir, &right_dir] {
+        std::fs::create_dir_all(d).expect("image folder");
+    }
+    let (l, r) = pair(1);
+    for (d, data) in [(&left_dir, l), (&right_dir, r)] {
+        let img = s2m2_core::image_io::RgbImage::new(W, H, data).expect("image");
+        s2m2_core::image_io::write_rgb_png(&d.join("000.png"), &img).expect("png");
+    }
+    let ipc = ["--ipc-prefix", &prefix];
+    let mut watch = Command::new(s2m2_tests::s2m2_bin())
+        .args(["watch", "cam", "--frames", "1", "--json", "--out"])
+        .arg(&out)
+        .args(ipc)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("s2m2 watch starts");
+    let mut lines = BufReader::new(watch.stdout.take().expect("stdout")).lines();
+    let first = lines.next().expect("a first line").expect("utf-8");
+    assert!(first.contains("\"watching\":\"cam\""), "{first}");
+    // Subscribed: publish the folder's one pair.
+    let published = Command::new(s2m2_tests::s2m2_bin())
+        .args(["stream", "--publish", "cam", "--fps", "100", "--left-dir"])
+        .arg(&left_dir)
+        .arg("--right-dir")
+        .arg(&right_dir)
+        .args(ipc)
+        .output()
+        .expect("s2m2 stream runs");
+    assert!(published.status.success(), "{published:?}");
+    assert!(
+        String::from_utf8_lossy(&published.stdout)
+            .contains("1 frame(s) published on stream \"cam\""),
+        "{published:?}"
+    );
+    let frame: serde_json::Value =
+        serde_json::from_str(&lines.next().expect("a result line").expect("utf-8")).expect("json");
+    assert_eq!(frame["sequence"], 1, "{frame}");
+    assert_eq!(frame["engine"], "classical", "{frame}");
+    assert!(
+        frame["capture_to_received_ms"]
+            .as_f64()
+            .is_some_and(|v| v >= 0.0),
+        "{frame}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&lines.next().expect("a summary").expect("utf-8")).expect("json");
+    assert_eq!(
+        (summary["results"].as_u64(), summary["missed"].as_u64()),
+        (Some(1), Some(0))
+    );
+    assert!(watch.wait().expect("watch exits").success());
+    let map = s2m2_core::image_io::read_pfm(&out.join("00000001_disparity.pfm")).expect("map");
+    let (l, rt) = pair(1);
+    let local = match_pair(
+        ImageView::rgb(W, H, &l),
+        ImageView::rgb(W, H, &rt),
+        &SgmParams::default(),
+    )
+    .expect("in-process classical run");
+    assert!(
+        same(&map.data, &local.disparity),
+        "the written map is the result"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

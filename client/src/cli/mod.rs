@@ -23,6 +23,7 @@ mod service_bench;
 mod soak;
 mod status;
 mod stream;
+mod watch;
 
 use std::io::{IsTerminal, Write};
 use std::path::Path;
@@ -76,8 +77,11 @@ pub enum Command {
     Plan(plan::PlanArgs),
     /// Shows the running daemon's model, limits and per-client counters.
     Status(status::StatusArgs),
-    /// Replays image pairs to the daemon at a fixed frame rate, like a camera.
+    /// Replays image pairs to the daemon at a fixed frame rate, like a camera
+    /// (requests, or published on a camera stream with --publish).
     Stream(stream::StreamArgs),
+    /// Reads a camera stream's depth results: latency per frame, drops.
+    Watch(watch::WatchArgs),
     /// Drives the daemon from K client processes; latency per stage.
     Bench(service_bench::ServiceBenchArgs),
     /// Many requests from several clients, each counted to its one answer;
@@ -114,6 +118,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Plan(args) => plan::run(args),
         Command::Status(args) => status::run(args),
         Command::Stream(args) => stream::run(args),
+        Command::Watch(args) => watch::run(args),
         Command::Bench(args) => service_bench::run(args),
         Command::Soak(args) => soak::run(args),
         Command::Devices(args) => devices::run(args),

@@ -5,13 +5,17 @@
 //! has as many frames in flight as it may (`--in-flight`), the due frame is
 //! skipped (counted as "skipped"); the daemon's queue policy may drop frames
 //! too (counted as "dropped").
+//!
+//! With `--publish NAME` the pairs go to the camera stream `NAME` instead
+//! (publish-subscribe): each due frame is published and nothing is awaited;
+//! `s2m2 watch NAME` reads the results.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use s2m2_client::{Pending, SubmitOptions, WaitError};
+use s2m2_client::{Pending, StreamPublisher, SubmitOptions, WaitError};
 use s2m2_core::image_io::{self, RgbImage};
 use s2m2_schemas::{PixelFormat, Status};
 
@@ -45,6 +49,10 @@ pub struct StreamArgs {
     /// Results as one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Publish the frames on this camera stream (a `[[stream]]` of the
+    /// daemon's config) instead of sending requests.
+    #[arg(long, value_name = "NAME")]
+    publish: Option<String>,
 }
 
 fn images_in(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
@@ -121,12 +129,15 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
         (None, false) => pairs.len() as u64,
     };
 
-    let client = args.daemon.connect()?;
     let options = SubmitOptions {
         iterations: args.iters,
         ..SubmitOptions::default()
     };
     let period = Duration::from_secs_f64(1.0 / args.fps);
+    if let Some(name) = &args.publish {
+        return publish(&args, name, &pairs, total, period, &options);
+    }
+    let client = args.daemon.connect()?;
     let mut in_flight: Vec<Pending<'_>> = Vec::new();
     let (mut sent, mut skipped, mut ok, mut dropped, mut other) = (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut latencies = Vec::new();
@@ -204,6 +215,56 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
              latency ms: p50 {p50:.1}, p90 {p90:.1}, p99 {p99:.1}, max {max:.1}\n",
             args.fps,
             ok as f64 / wall
+        ))?;
+    }
+    Ok(Outcome::Success)
+}
+
+/// `--publish`: every due frame is loaned on the stream, written in place
+/// and published; the camera never waits for results.
+fn publish(
+    args: &StreamArgs,
+    name: &str,
+    pairs: &[(RgbImage, RgbImage)],
+    total: u64,
+    period: Duration,
+    options: &SubmitOptions,
+) -> anyhow::Result<Outcome> {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let mut camera = StreamPublisher::open(&args.daemon.options(), name)
+        .with_context(|| format!("cannot open stream {name:?}"))?;
+    if !camera.daemon_present() {
+        eprintln!("no daemon subscribes to stream {name:?} yet: frames published now are lost");
+    }
+    let started = Instant::now();
+    let mut next_due = started;
+    let mut published = 0u64;
+    while published < total {
+        let wait = next_due.saturating_duration_since(Instant::now());
+        if !wait.is_zero() {
+            std::thread::sleep(wait);
+        }
+        let (l, r) = &pairs[(published % pairs.len() as u64) as usize];
+        let (w, h) = (u32::try_from(l.width)?, u32::try_from(l.height)?);
+        let mut frame = camera.loan_frame(w, h, PixelFormat::Rgb8)?;
+        let (a, b) = frame.images_mut();
+        a.copy_from_slice(&l.data);
+        b.copy_from_slice(&r.data);
+        frame.publish(options)?;
+        published += 1;
+        next_due += period;
+    }
+    let wall = started.elapsed().as_secs_f64();
+    if args.json {
+        let v = serde_json::json!({
+            "stream": name, "requested_fps": args.fps, "published": published,
+            "achieved_fps": published as f64 / wall.max(1e-9), "wall_s": wall,
+        });
+        emit(&format!("{v}\n"))?;
+    } else {
+        emit(&format!(
+            "{published} frame(s) published on stream {name:?} in {wall:.2} s ({:.2} fps)\n",
+            published as f64 / wall.max(1e-9)
         ))?;
     }
     Ok(Outcome::Success)
