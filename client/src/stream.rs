@@ -72,6 +72,8 @@ impl StreamPublisher {
     pub fn open(options: &ClientOptions, name: &str) -> Result<Self, StreamError> {
         let node = client_node(&options.ipc_prefix)
             .map_err(|(what, detail)| StreamError::Ipc { what, detail })?;
+        // A camera that crashed and restarts frees its old publisher slot.
+        let _ = node.try_cleanup_dead_nodes();
         let service = s2m2_schemas::open_frames_service(&node, &options.service, name)?;
         let publisher = service
             .publisher_builder()
@@ -167,6 +169,17 @@ impl StreamFrame<'_> {
         (&mut head[left], &mut tail[..right.len()])
     }
 
+    /// The frame's header (geometry, options), for cameras that lay out the
+    /// payload themselves. Everything in it is checked by the daemon.
+    pub fn header_mut(&mut self) -> &mut RequestHeader {
+        self.sample.user_header_mut()
+    }
+
+    /// The whole payload.
+    pub fn payload_mut(&mut self) -> &mut [u8] {
+        self.sample.payload_mut()
+    }
+
     /// The frame's sequence number (its results carry it as `request_id`).
     pub fn sequence(&self) -> u64 {
         self.sample.user_header().request_id
@@ -219,6 +232,8 @@ impl DepthSubscriber {
     pub fn open(options: &ClientOptions, name: &str) -> Result<Self, StreamError> {
         let node = client_node(&options.ipc_prefix)
             .map_err(|(what, detail)| StreamError::Ipc { what, detail })?;
+        // Subscribers that crashed free their slots.
+        let _ = node.try_cleanup_dead_nodes();
         let (depth, event) = s2m2_schemas::open_depth_services(&node, &options.service, name)?;
         let subscriber = depth
             .subscriber_builder()

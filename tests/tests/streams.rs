@@ -184,6 +184,38 @@ fn a_busy_engine_keeps_only_the_newest_frame_of_a_stream() {
 }
 
 #[test]
+fn a_malformed_frame_is_refused_on_the_depth_service_and_the_stream_goes_on() {
+    let prefix = unique_prefix("streams_bad");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let opts = options(&prefix);
+    let sub = DepthSubscriber::open(&opts, "cam").expect("subscriber");
+    let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
+    assert!(wait_until(WAIT, || cam.daemon_present()));
+    // A right image that would end past the payload.
+    let mut frame = cam
+        .loan_frame(W as u32, H as u32, PixelFormat::Rgb8)
+        .expect("loan a frame");
+    frame.header_mut().right_offset += 4096;
+    let bad = frame.publish(&SubmitOptions::default()).expect("publish");
+    match sub.next(WAIT) {
+        Err(s2m2_client::WaitError::Rejected {
+            request_id, status, ..
+        }) => {
+            assert_eq!((request_id, status), (bad, Status::InvalidRequest));
+        }
+        other => panic!("expected the refusal of frame {bad}, got {other:?}"),
+    }
+    let good = publish(&mut cam, 2);
+    let r = sub.next(WAIT).expect("the next frame's result");
+    assert_eq!(r.header().request_id, good);
+    assert_frame(&r, 2);
+    let report = status_when(&prefix, |s| stream_status(s, "cam").counters.answered == 1);
+    let c = stream_status(&report, "cam").counters;
+    assert_eq!((c.received, c.invalid, c.answered, c.pending), (2, 1, 1, 0));
+}
+
+#[test]
 fn stream_ports_refuse_bad_names_and_unserved_streams() {
     let prefix = unique_prefix("streams_names");
     let config = stream_config(&prefix);

@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use s2m2_client::{Pending, StreamPublisher, SubmitOptions, WaitError};
+use s2m2_client::{DepthSubscriber, Pending, StreamPublisher, SubmitOptions, WaitError};
 use s2m2_core::image_io::{self, RgbImage};
 use s2m2_schemas::{PixelFormat, Status};
 
@@ -53,6 +53,11 @@ pub struct StreamArgs {
     /// daemon's config) instead of sending requests.
     #[arg(long, value_name = "NAME")]
     publish: Option<String>,
+    /// With --publish: after the last frame, wait up to this many seconds
+    /// for the daemon to publish its result before exiting (a publisher
+    /// that exits takes the frames the daemon has not yet taken with it).
+    #[arg(long, value_name = "S", default_value_t = 30.0)]
+    linger: f64,
 }
 
 fn images_in(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
@@ -231,14 +236,23 @@ fn publish(
     options: &SubmitOptions,
 ) -> anyhow::Result<Outcome> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    if !(args.linger.is_finite() && args.linger >= 0.0) {
+        bail!(
+            "--linger must be a number of seconds ≥ 0, not {}",
+            args.linger
+        );
+    }
     let mut camera = StreamPublisher::open(&args.daemon.options(), name)
         .with_context(|| format!("cannot open stream {name:?}"))?;
     if !camera.daemon_present() {
         eprintln!("no daemon subscribes to stream {name:?} yet: frames published now are lost");
     }
+    // To see the last frame's result before leaving (None: not served).
+    let results = DepthSubscriber::open(&args.daemon.options(), name).ok();
     let started = Instant::now();
     let mut next_due = started;
     let mut published = 0u64;
+    let mut last_sequence = 0;
     while published < total {
         let wait = next_due.saturating_duration_since(Instant::now());
         if !wait.is_zero() {
@@ -250,14 +264,37 @@ fn publish(
         let (a, b) = frame.images_mut();
         a.copy_from_slice(&l.data);
         b.copy_from_slice(&r.data);
-        frame.publish(options)?;
+        last_sequence = frame.publish(options)?;
         published += 1;
         next_due += period;
     }
     let wall = started.elapsed().as_secs_f64();
+    let mut last_answered = false;
+    if let Some(sub) = &results {
+        let until = Instant::now() + Duration::from_secs_f64(args.linger);
+        while !last_answered {
+            let left = until.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            last_answered = match sub.next(left) {
+                Ok(r) => r.header().request_id == last_sequence,
+                Err(WaitError::Rejected { request_id, .. }) => request_id == last_sequence,
+                Err(WaitError::Timeout(_)) => false,
+                Err(e) => return Err(e).context("waiting for the last frame's result"),
+            };
+        }
+        if !last_answered {
+            eprintln!(
+                "the daemon published no result for frame {last_sequence} within {} s",
+                args.linger
+            );
+        }
+    }
     if args.json {
         let v = serde_json::json!({
             "stream": name, "requested_fps": args.fps, "published": published,
+            "last_answered": last_answered,
             "achieved_fps": published as f64 / wall.max(1e-9), "wall_s": wall,
         });
         emit(&format!("{v}\n"))?;
