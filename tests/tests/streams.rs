@@ -307,3 +307,54 @@ fn the_cli_publishes_a_folder_and_watches_the_stream() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn bench_stream_measures_each_subscriber_count() {
+    use std::process::Command;
+
+    let prefix = unique_prefix("streams_bench");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config, "--transport-only"]);
+    let out = Command::new(s2m2_tests::s2m2_bin())
+        .args([
+            "bench-stream",
+            "cam",
+            "--subscribers",
+            "1,2",
+            "--frames",
+            "4",
+            "--fps",
+            "100",
+            "--size",
+            "64x48",
+            "--idle-seconds",
+            "0.2",
+            "--json",
+            "--ipc-prefix",
+            &prefix,
+        ])
+        .output()
+        .expect("s2m2 bench-stream runs");
+    assert!(out.status.success(), "{out:?}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let runs = v["runs"].as_array().expect("runs");
+    assert_eq!(runs.len(), 2, "{v}");
+    for (run, k) in runs.iter().zip([1u64, 2]) {
+        assert_eq!(run["subscribers"], k, "{v}");
+        let (results, missed) = (run["results"].as_u64(), run["missed"].as_u64());
+        let (Some(results), Some(missed)) = (results, missed) else {
+            panic!("{v}");
+        };
+        // Every subscriber gets the last frame's result; none more than all.
+        assert!(results >= k && results + missed <= 4 * k, "{v}");
+        assert!(
+            run["published_to_received_ms"]["p50"]
+                .as_f64()
+                .is_some_and(|t| t >= 0.0)
+        );
+    }
+    assert!(
+        v["idle_cpu_percent"].as_f64().is_some_and(|p| p >= 0.0),
+        "{v}"
+    );
+}

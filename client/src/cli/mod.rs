@@ -23,6 +23,7 @@ mod service_bench;
 mod soak;
 mod status;
 mod stream;
+mod stream_bench;
 mod watch;
 
 use std::io::{IsTerminal, Write};
@@ -82,6 +83,9 @@ pub enum Command {
     Stream(stream::StreamArgs),
     /// Reads a camera stream's depth results: latency per frame, drops.
     Watch(watch::WatchArgs),
+    /// Measures a camera stream's transport with 1, 3, 8… subscribers and the
+    /// daemon's idle CPU.
+    BenchStream(stream_bench::StreamBenchArgs),
     /// Drives the daemon from K client processes; latency per stage.
     Bench(service_bench::ServiceBenchArgs),
     /// Many requests from several clients, each counted to its one answer;
@@ -119,6 +123,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Status(args) => status::run(args),
         Command::Stream(args) => stream::run(args),
         Command::Watch(args) => watch::run(args),
+        Command::BenchStream(args) => stream_bench::run(args),
         Command::Bench(args) => service_bench::run(args),
         Command::Soak(args) => soak::run(args),
         Command::Devices(args) => devices::run(args),
