@@ -152,6 +152,9 @@ impl std::fmt::Debug for StreamPorts {
     }
 }
 
+/// Frames taken from a stream per wake-up at most.
+const FRAMES_PER_WAKE: usize = 64;
+
 /// Starting size of a depth loan: the segment grows to the first frame's
 /// planes (and again for a larger frame), so an idle stream holds little.
 const DEPTH_INITIAL_BYTES: usize = 4096;
@@ -213,7 +216,9 @@ impl StreamPorts {
     /// received and dropped.
     pub fn newest(&mut self) -> Option<FrameSample> {
         let mut newest: Option<FrameSample> = None;
-        loop {
+        // Bounded, so a camera publishing faster than this drains cannot keep
+        // the IPC thread here; the rest waits for the next wake-up.
+        for _ in 0..FRAMES_PER_WAKE {
             match self.subscriber.receive() {
                 Ok(Some(sample)) => {
                     let seq = sample.user_header().request_id;
@@ -235,6 +240,7 @@ impl StreamPorts {
                 }
             }
         }
+        newest
     }
 
     /// A depth sample of `len` payload bytes.

@@ -38,9 +38,10 @@ pub type DepthEventService = EventFactory<Svc>;
 pub const MAX_STREAM_NAME: usize = 64;
 
 /// Frames a subscriber of the frames service may hold at once: the daemon
-/// holds one computing, one waiting for its turn, and two while it takes
-/// the newest of those waiting.
-pub const FRAMES_BORROWED: usize = 4;
+/// holds one computing, one waiting for its turn, one waiting for memory or
+/// for its classical fallback, and two while it takes the newest of those
+/// that arrived.
+pub const FRAMES_BORROWED: usize = 5;
 
 /// Results a depth subscriber may hold at once.
 pub const DEPTH_BORROWED: usize = 2;
