@@ -13,7 +13,9 @@ use s2m2_client::{ClientOptions, DepthResult, DepthSubscriber, StreamPublisher, 
 use s2m2_core::ImageView;
 use s2m2_core::sgm::{SgmParams, match_pair};
 use s2m2_schemas::{ClientStatus, Engine, PixelFormat, Status, StatusReport};
-use s2m2_tests::daemon::{Daemon, EngineHold, status, textured, unique_prefix, wait_until};
+use s2m2_tests::daemon::{
+    Daemon, EngineHold, textured, unique_prefix, wait_for_status, wait_until,
+};
 
 const WAIT: Duration = Duration::from_secs(300);
 const W: usize = 96;
@@ -84,16 +86,7 @@ fn stream_status(report: &StatusReport, name: &str) -> ClientStatus {
 
 /// Waits until the daemon's status satisfies `cond`; returns that report.
 fn status_when(prefix: &str, cond: impl Fn(&StatusReport) -> bool) -> StatusReport {
-    let mut last = None;
-    let ok = wait_until(WAIT, || {
-        let s = status(prefix);
-        let hit = cond(&s);
-        last = Some(s);
-        hit
-    });
-    let last = last.expect("a status report");
-    assert!(ok, "the status never got there: {last:#?}");
-    last
+    wait_for_status(prefix, WAIT, "the stream's counters", cond)
 }
 
 #[test]
