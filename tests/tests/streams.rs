@@ -119,9 +119,17 @@ fn every_subscriber_reads_each_result_and_a_stalled_one_slows_nobody() {
             );
         }
     }
-    let report = status_when(&prefix, |s| stream_status(s, "cam").counters.answered == 4);
+    // A second camera on the stream numbers its frames from 1 again: a
+    // sequence going backwards counts as no drop.
+    let mut second = StreamPublisher::open(&opts, "cam").expect("a second camera");
+    let seq = publish(&mut second, 5);
+    assert_eq!(seq, 1);
+    let r = a.next(WAIT).expect("the second camera's result");
+    assert_eq!(r.header().request_id, 1);
+    assert_frame(&r, 5);
+    let report = status_when(&prefix, |s| stream_status(s, "cam").counters.answered == 5);
     let cam_status = stream_status(&report, "cam");
-    assert_eq!(cam_status.counters.received, 4);
+    assert_eq!(cam_status.counters.received, 5);
     assert_eq!(cam_status.counters.dropped, 0);
     let rear = stream_status(&report, "rear");
     assert_eq!(rear.counters.received, 0, "another stream saw nothing");
@@ -222,6 +230,17 @@ fn stream_ports_refuse_bad_names_and_unserved_streams() {
     }
     let e = DepthSubscriber::open(&opts, "nobody").expect_err("an unserved stream");
     assert!(e.to_string().contains("no daemon serves stream"), "{e}");
+    // `rear` allows the default four subscribers at once.
+    let four: Vec<DepthSubscriber> = (0..4)
+        .map(|_| DepthSubscriber::open(&opts, "rear").expect("one of four subscribers"))
+        .collect();
+    let e = DepthSubscriber::open(&opts, "rear").expect_err("a fifth is refused");
+    assert!(
+        e.to_string().contains("as many subscribers as it allows"),
+        "{e}"
+    );
+    drop(four);
+    DepthSubscriber::open(&opts, "rear").expect("a place is free again");
 }
 
 #[test]
