@@ -93,15 +93,22 @@ impl DepthResult {
         Self::checked(Held::Response(response), round_trip, request_size)
     }
 
-    /// A stream's result: checked as the final answer of a frame of the
-    /// size its header gives. `round_trip` is the time since the frame's
-    /// capture, as far as the subscriber knows it.
+    /// A stream's result: checked as an answer (final, or a preview at its
+    /// scale) to a frame of the size its header implies. `round_trip` is
+    /// the time since the frame's capture, as far as the subscriber knows it.
     pub(crate) fn from_sample(
         sample: RawDepthSample,
         round_trip: Duration,
     ) -> Result<DepthResult, WaitError> {
         let h = sample.user_header();
-        let size = (h.width, h.height);
+        // A preview's planes are ⌈size / scale⌉: any frame size that rounds
+        // to them passes the same check, so the largest one stands in.
+        let s = if h.status == Status::Preview as u32 {
+            h.scale
+        } else {
+            1
+        };
+        let size = (h.width.saturating_mul(s), h.height.saturating_mul(s));
         Self::checked(Held::Sample(sample), round_trip, size)
     }
 

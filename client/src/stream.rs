@@ -16,7 +16,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample_mut::SampleMut;
 use s2m2_schemas::{
     DepthEventService, DepthService, FramesService, PixelFormat, RequestHeader, ResponseHeader,
-    StreamServiceError, monotonic_now_ns, request_event_service_name,
+    StreamResults, StreamServiceError, monotonic_now_ns, request_event_service_name,
 };
 
 use crate::client::{ClientOptions, SubmitOptions, apply_options, client_node, dbg};
@@ -227,14 +227,30 @@ impl std::fmt::Debug for DepthSubscriber {
 const MAX_SLEEP: Duration = Duration::from_millis(100);
 
 impl DepthSubscriber {
-    /// Subscribes to stream `name`: [`StreamServiceError::NotServed`] when
-    /// no daemon serves it.
+    /// Subscribes to stream `name`'s final results:
+    /// [`StreamServiceError::NotServed`] when no daemon serves it.
     pub fn open(options: &ClientOptions, name: &str) -> Result<Self, StreamError> {
+        Self::open_results(options, name, StreamResults::Final)
+    }
+
+    /// Subscribes to stream `name`'s previews (status `Preview`, planes
+    /// `scale` times smaller) of the frames that ask for one
+    /// ([`SubmitOptions::preview`]).
+    pub fn open_previews(options: &ClientOptions, name: &str) -> Result<Self, StreamError> {
+        Self::open_results(options, name, StreamResults::Preview)
+    }
+
+    fn open_results(
+        options: &ClientOptions,
+        name: &str,
+        which: StreamResults,
+    ) -> Result<Self, StreamError> {
         let node = client_node(&options.ipc_prefix)
             .map_err(|(what, detail)| StreamError::Ipc { what, detail })?;
         // Subscribers that crashed free their slots.
         let _ = node.try_cleanup_dead_nodes();
-        let (depth, event) = s2m2_schemas::open_depth_services(&node, &options.service, name)?;
+        let (depth, event) =
+            s2m2_schemas::open_depth_services(&node, &options.service, name, which)?;
         let subscriber = depth
             .subscriber_builder()
             .buffer_size(1)
@@ -268,7 +284,8 @@ impl DepthSubscriber {
     }
 
     /// The newest result, if one arrived since the last call. A result
-    /// without planes (the frame was refused, expired, …) is its error.
+    /// without planes (the frame was refused, expired, …) is its error
+    /// (refusals come on the final results only).
     pub fn try_next(&self) -> Result<Option<DepthResult>, WaitError> {
         let sample = self.subscriber.receive().map_err(|e| WaitError::Ipc {
             what: "receiving a depth result",

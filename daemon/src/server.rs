@@ -27,7 +27,8 @@ use s2m2_schemas::{
     AdapterStatus, BackendKind, ClientStatus, Counters, DisparityRange, Engine, EnginesStatus,
     FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION,
     Reason, RequestHeader, ResponseHeader, ResponseLayout, STREAM_STAMP_MAGIC, SchedulingStatus,
-    Stage, Status, StatusReport, StreamStamp, Timings, monotonic_now_ns, response_layout,
+    Stage, Status, StatusReport, StreamResults, StreamStamp, Timings, monotonic_now_ns,
+    response_layout,
 };
 
 use crate::config::DaemonConfig;
@@ -883,6 +884,21 @@ impl Daemon {
         self.status_dirty = true;
     }
 
+    /// A stream result's stamp (`None` for a client's lane).
+    fn stamp_for(&self, lane: LaneId, header: &RequestHeader) -> Option<StreamStamp> {
+        let LaneId::Stream(i) = lane else { return None };
+        let st = self.streams.get(i)?;
+        Some(StreamStamp {
+            magic: STREAM_STAMP_MAGIC,
+            version: 1,
+            sequence: header.request_id,
+            capture_ns: header.capture_timestamp_ns,
+            published_ns: monotonic_now_ns(),
+            dropped_total: st.counters.dropped,
+            reserved: [0; 3],
+        })
+    }
+
     /// The name of a lane, for logs and the status.
     fn lane_name(&self, lane: LaneId) -> String {
         match lane {
@@ -917,7 +933,7 @@ impl Daemon {
         let received = Instant::now();
         let header = *source.header();
         self.count(lane, |c| c.received += 1);
-        let mut frame = match s2m2_schemas::validate_request(
+        let frame = match s2m2_schemas::validate_request(
             &header,
             source.payload().len(),
             &self.config.limits(),
@@ -935,10 +951,6 @@ impl Daemon {
             }
         };
         let stream = matches!(lane, LaneId::Stream(_));
-        if stream {
-            // Streams publish final results only (no preview service yet).
-            frame.options.preview = false;
-        }
         self.count(lane, |c| c.pending += 1);
         let queued = Queued {
             source,
@@ -1341,7 +1353,13 @@ impl Daemon {
                 }
             },
         };
-        let mut response = match loan_for(&q.source, &self.streams, lane, layout.total_len) {
+        let mut response = match loan_for(
+            &q.source,
+            &self.streams,
+            lane,
+            layout.total_len,
+            StreamResults::Final,
+        ) {
             Ok(r) => r,
             Err(e) => {
                 engine_error(self, &q);
@@ -1353,7 +1371,13 @@ impl Daemon {
         };
         let mut preview_loan = match &preview_layout {
             None => None,
-            Some((l, _)) => match loan_for(&q.source, &self.streams, lane, l.total_len) {
+            Some((l, _)) => match loan_for(
+                &q.source,
+                &self.streams,
+                lane,
+                l.total_len,
+                StreamResults::Preview,
+            ) {
                 Ok(r) => Some(r),
                 Err(e) => {
                     drop(response);
@@ -1463,6 +1487,10 @@ impl Daemon {
 
     /// Sends a request's preview as soon as its pass is written.
     fn send_preview(&mut self, token: u64, result: Result<EngineTimes, EngineFailure>) {
+        let stamp = self
+            .in_flight
+            .get(&token)
+            .and_then(|f| self.stamp_for(f.lane, &f.header));
         let Some(f) = self.in_flight.get_mut(&token) else {
             tracing::error!(token, "preview of a job that is not in flight");
             return;
@@ -1493,6 +1521,9 @@ impl Daemon {
         *loan.user_header_mut() = h.for_request_version(f.header.version);
         if !f.source.is_connected() {
             return;
+        }
+        if let Some(stamp) = &stamp {
+            loan.write_stamp(stamp);
         }
         // SAFETY: the engine initialised every byte of the preview payload
         // (it zeroes the loan before writing the planes) before its event.
@@ -1538,18 +1569,8 @@ impl Daemon {
                 h.timings = timings_of(&times, queue_wait, received);
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h.for_request_version(header.version);
-                if let LaneId::Stream(i) = lane
-                    && let Some(st) = self.streams.get(i)
-                {
-                    response.write_stamp(&StreamStamp {
-                        magic: STREAM_STAMP_MAGIC,
-                        version: 1,
-                        sequence: header.request_id,
-                        capture_ns: header.capture_timestamp_ns,
-                        published_ns: monotonic_now_ns(),
-                        dropped_total: st.counters.dropped,
-                        reserved: [0; 3],
-                    });
+                if let Some(stamp) = self.stamp_for(lane, &header) {
+                    response.write_stamp(&stamp);
                 }
                 if !source.is_connected() {
                     self.settle(lane, |c| c.abandoned += 1);
@@ -1640,11 +1661,12 @@ impl Daemon {
     /// its subscribers see why a frame has none.
     fn answer(&mut self, source: &Source, lane: LaneId, header: ResponseHeader) {
         let header = header.for_request_version(source.header().version);
-        let sent = loan_for(source, &self.streams, lane, 0).and_then(|mut r| {
-            *r.user_header_mut() = header;
-            // SAFETY: a zero-length payload has no bytes to initialise.
-            unsafe { r.send() }
-        });
+        let sent =
+            loan_for(source, &self.streams, lane, 0, StreamResults::Final).and_then(|mut r| {
+                *r.user_header_mut() = header;
+                // SAFETY: a zero-length payload has no bytes to initialise.
+                unsafe { r.send() }
+            });
         match sent {
             Ok(()) => self.notify(lane),
             Err(e) => tracing::warn!(request = header.request_id, "cannot answer: {e}"),

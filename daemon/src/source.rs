@@ -18,7 +18,7 @@ use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use s2m2_schemas::{
     Counters, DepthEventService, DepthService, FramesService, RequestHeader, ResponseHeader,
-    StreamServiceError, StreamStamp,
+    StreamResults, StreamServiceError, StreamStamp,
 };
 
 type Svc = ipc::Service;
@@ -135,9 +135,11 @@ pub(crate) struct StreamPorts {
     /// Kept so the services live as long as their ports.
     _frames: FramesService,
     _depth: DepthService,
+    _preview: DepthService,
     _event: DepthEventService,
     subscriber: Subscriber<Svc, [u8], RequestHeader>,
     publisher: Publisher<Svc, [u8], ResponseHeader>,
+    preview_publisher: Publisher<Svc, [u8], ResponseHeader>,
     notifier: Notifier<Svc>,
     pub counters: Counters,
     /// The last frame's sequence number, to count the ones never seen.
@@ -175,7 +177,7 @@ impl StreamPorts {
             }
         };
         let frames = s2m2_schemas::open_frames_service(node, base, name)?;
-        let (depth, event) =
+        let (depth, preview, event) =
             s2m2_schemas::create_depth_services(node, base, name, max_subscribers)?;
         let subscriber = frames
             .subscriber_builder()
@@ -183,15 +185,19 @@ impl StreamPorts {
             .create()
             .map_err(|e| format!("{e:?}"))
             .map_err(ipc("creating the frames subscriber"))?;
-        let publisher = depth
-            .publisher_builder()
-            .initial_max_slice_len(DEPTH_INITIAL_BYTES)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            // A result being written, and an answer without planes meanwhile.
-            .max_loaned_samples(2)
-            .create()
-            .map_err(|e| format!("{e:?}"))
-            .map_err(ipc("creating the depth publisher"))?;
+        let results = |service: &DepthService, what| {
+            service
+                .publisher_builder()
+                .initial_max_slice_len(DEPTH_INITIAL_BYTES)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                // A result being written, and an answer without planes meanwhile.
+                .max_loaned_samples(2)
+                .create()
+                .map_err(|e| format!("{e:?}"))
+                .map_err(ipc(what))
+        };
+        let publisher = results(&depth, "creating the depth publisher")?;
+        let preview_publisher = results(&preview, "creating the preview publisher")?;
         let notifier = event
             .notifier_builder()
             .create()
@@ -201,9 +207,11 @@ impl StreamPorts {
             name: name.to_owned(),
             _frames: frames,
             _depth: depth,
+            _preview: preview,
             _event: event,
             subscriber,
             publisher,
+            preview_publisher,
             notifier,
             counters: Counters::default(),
             last_sequence: None,
@@ -243,9 +251,13 @@ impl StreamPorts {
         newest
     }
 
-    /// A depth sample of `len` payload bytes.
-    pub fn loan(&self, len: usize) -> Result<Loan, String> {
-        self.publisher
+    /// A sample of `len` payload bytes on the final or preview results.
+    pub fn loan(&self, len: usize, which: StreamResults) -> Result<Loan, String> {
+        let publisher = match which {
+            StreamResults::Final => &self.publisher,
+            StreamResults::Preview => &self.preview_publisher,
+        };
+        publisher
             .loan_slice_uninit(len)
             .map(Loan::Depth)
             .map_err(|e| format!("{e:?}"))
@@ -259,13 +271,14 @@ impl StreamPorts {
     }
 }
 
-/// A loan of `len` bytes for `source`'s answer: from the request, or from
-/// the stream's publisher.
+/// A loan of `len` bytes for `source`'s answer (final or preview): from
+/// the request, or from the stream's publisher of that kind.
 pub(crate) fn loan_for(
     source: &Source,
     streams: &[StreamPorts],
     lane: LaneId,
     len: usize,
+    which: StreamResults,
 ) -> Result<Loan, String> {
     match (source, lane) {
         (Source::Request(a), _) => a
@@ -273,7 +286,7 @@ pub(crate) fn loan_for(
             .map(Loan::Response)
             .map_err(|e| format!("{e:?}")),
         (Source::Stream(_), LaneId::Stream(i)) => match streams.get(i) {
-            Some(s) => s.loan(len),
+            Some(s) => s.loan(len, which),
             None => Err(format!("no stream {i}")),
         },
         (Source::Stream(_), LaneId::Client(_)) => Err("a stream frame in a client's lane".into()),

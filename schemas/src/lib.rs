@@ -46,10 +46,10 @@ pub use status::{
 };
 pub use stream::{
     DEPTH_BORROWED, DepthEventService, DepthService, FRAMES_BORROWED, FramesService, MAX_CAMERAS,
-    MAX_STREAM_NAME, STREAM_STAMP_MAGIC, STREAM_STAMP_SIZE, StreamServiceError, StreamStamp,
-    create_depth_services, open_depth_services, open_frames_service,
+    MAX_STREAM_NAME, STREAM_STAMP_MAGIC, STREAM_STAMP_SIZE, StreamResults, StreamServiceError,
+    StreamStamp, create_depth_services, open_depth_services, open_frames_service,
     stream_depth_event_service_name, stream_depth_service_name, stream_frames_service_name,
-    valid_stream_name,
+    stream_preview_service_name, valid_stream_name,
 };
 pub use validate::{
     DisparityRange, Eye, FrameLayout, Limits, MAX_DISPARITY_SPAN, RequestError, RequestOptions,

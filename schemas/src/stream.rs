@@ -2,12 +2,14 @@
 //!
 //! A camera publishes frames on `"{base}/stream/{name}/frames"`: the user
 //! header is a [`RequestHeader`] (its `request_id` is the frame's sequence
-//! number, its `submit_ns` the capture time) and the payload the pair, laid
+//! number, its `capture_timestamp_ns` the capture time) and the payload the pair, laid
 //! out and validated exactly as a request's. The daemon publishes each
 //! result on `"{base}/stream/{name}/depth"`: a [`ResponseHeader`] (the
 //! frame's sequence number as `request_id`, engine, timings) and the planes
 //! as in a response, one shared sample that every subscriber reads in place.
-//! After each result it notifies `"{base}/stream/{name}/depth-event"`.
+//! A frame that asks for a preview gets it first on
+//! `"{base}/stream/{name}/preview"` (same layout, status `Preview`). After
+//! each result it notifies `"{base}/stream/{name}/depth-event"`.
 //!
 //! Both sides open the services with the functions here, so their quality
 //! of service agrees. It is chosen so that nobody waits for anybody:
@@ -101,6 +103,11 @@ pub fn stream_depth_service_name(base: &str, name: &str) -> String {
     format!("{base}/stream/{name}/depth")
 }
 
+/// `"{base}/stream/{name}/preview"`.
+pub fn stream_preview_service_name(base: &str, name: &str) -> String {
+    format!("{base}/stream/{name}/preview")
+}
+
 /// `"{base}/stream/{name}/depth-event"`.
 pub fn stream_depth_event_service_name(base: &str, name: &str) -> String {
     format!("{base}/stream/{name}/depth-event")
@@ -175,16 +182,30 @@ pub fn open_frames_service(
         })
 }
 
-/// Creates (daemon) the depth service of stream `name` for at most
-/// `max_subscribers` subscribers, and its event service.
+/// Which results of a stream a service carries: the final ones
+/// (`…/depth`) or the previews (`…/preview`) of frames that ask for one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StreamResults {
+    Final,
+    Preview,
+}
+
+fn results_service_name(base: &str, name: &str, which: StreamResults) -> String {
+    match which {
+        StreamResults::Final => stream_depth_service_name(base, name),
+        StreamResults::Preview => stream_preview_service_name(base, name),
+    }
+}
+
+/// Creates (daemon) the final and preview results services of stream
+/// `name` for at most `max_subscribers` subscribers each, and the event
+/// service both share.
 pub fn create_depth_services(
     node: &Node<Svc>,
     base: &str,
     name: &str,
     max_subscribers: usize,
-) -> Result<(DepthService, DepthEventService), StreamServiceError> {
-    let depth = service_name(name, stream_depth_service_name(base, name))?;
-    let event = service_name(name, stream_depth_event_service_name(base, name))?;
+) -> Result<(DepthService, DepthService, DepthEventService), StreamServiceError> {
     let ipc = |what| {
         move |e: String| StreamServiceError::Ipc {
             what,
@@ -192,42 +213,50 @@ pub fn create_depth_services(
             detail: e,
         }
     };
-    let depth = node
-        .service_builder(&depth)
-        .publish_subscribe::<[u8]>()
-        .user_header::<ResponseHeader>()
-        .payload_alignment(payload_alignment(name)?)
-        // The daemon, and a spare for a restarting one.
-        .max_publishers(2)
-        .max_subscribers(max_subscribers)
-        .max_nodes(max_subscribers + 3)
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
-        .subscriber_max_borrowed_samples(DEPTH_BORROWED)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| format!("{e:?}"))
-        .map_err(ipc("opening the depth service"))?;
+    let results = |which| -> Result<DepthService, StreamServiceError> {
+        let service = service_name(name, results_service_name(base, name, which))?;
+        node.service_builder(&service)
+            .publish_subscribe::<[u8]>()
+            .user_header::<ResponseHeader>()
+            .payload_alignment(payload_alignment(name)?)
+            // The daemon, and a spare for a restarting one.
+            .max_publishers(2)
+            .max_subscribers(max_subscribers)
+            .max_nodes(max_subscribers + 3)
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(DEPTH_BORROWED)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc("opening a results service"))
+    };
+    let depth = results(StreamResults::Final)?;
+    let preview = results(StreamResults::Preview)?;
+    let event = service_name(name, stream_depth_event_service_name(base, name))?;
     let event = node
         .service_builder(&event)
         .event()
-        .max_listeners(max_subscribers)
+        // Final and preview subscribers each listen.
+        .max_listeners(2 * max_subscribers)
         .max_notifiers(2)
-        .max_nodes(max_subscribers + 3)
+        .max_nodes(2 * max_subscribers + 3)
         .open_or_create()
         .map_err(|e| format!("{e:?}"))
         .map_err(ipc("opening the depth event service"))?;
-    Ok((depth, event))
+    Ok((depth, preview, event))
 }
 
-/// Opens (subscriber) the depth service of stream `name` and its event
-/// service: [`StreamServiceError::NotServed`] when no daemon made them.
+/// Opens (subscriber) the final or preview results service of stream
+/// `name` and the event service: [`StreamServiceError::NotServed`] when no
+/// daemon made them.
 pub fn open_depth_services(
     node: &Node<Svc>,
     base: &str,
     name: &str,
+    which: StreamResults,
 ) -> Result<(DepthService, DepthEventService), StreamServiceError> {
-    let depth = service_name(name, stream_depth_service_name(base, name))?;
+    let depth = service_name(name, results_service_name(base, name, which))?;
     let event = service_name(name, stream_depth_event_service_name(base, name))?;
     let opened = |e: String, what| {
         if e.contains("DoesNotExist") {
@@ -246,7 +275,7 @@ pub fn open_depth_services(
         .user_header::<ResponseHeader>()
         .payload_alignment(payload_alignment(name)?)
         .open()
-        .map_err(|e| opened(format!("{e:?}"), "opening the depth service"))?;
+        .map_err(|e| opened(format!("{e:?}"), "opening a results service"))?;
     let event = node
         .service_builder(&event)
         .event()
@@ -276,6 +305,10 @@ mod tests {
         assert_eq!(
             stream_depth_service_name("s2m2", "front"),
             "s2m2/stream/front/depth"
+        );
+        assert_eq!(
+            stream_preview_service_name("s2m2", "front"),
+            "s2m2/stream/front/preview"
         );
         assert_eq!(
             stream_depth_event_service_name("s2m2", "front"),

@@ -370,3 +370,51 @@ fn bench_stream_measures_each_subscriber_count() {
         "{v}"
     );
 }
+
+#[test]
+fn a_frame_that_asks_for_a_preview_gets_it_on_the_preview_service_first() {
+    let prefix = unique_prefix("streams_preview");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let opts = options(&prefix);
+    let finals = DepthSubscriber::open(&opts, "cam").expect("final subscriber");
+    let previews = DepthSubscriber::open_previews(&opts, "cam").expect("preview subscriber");
+    let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
+    assert!(wait_until(WAIT, || cam.daemon_present()));
+    let (l, r) = pair(3);
+    let mut frame = cam
+        .loan_frame(W as u32, H as u32, PixelFormat::Rgb8)
+        .expect("loan a frame");
+    let (a, b) = frame.images_mut();
+    a.copy_from_slice(&l);
+    b.copy_from_slice(&r);
+    let seq = frame
+        .publish(&SubmitOptions {
+            preview: Some(4),
+            ..SubmitOptions::default()
+        })
+        .expect("publish");
+    let p = previews.next(WAIT).expect("the preview");
+    assert_eq!(p.header().status(), Ok(Status::Preview));
+    assert_eq!(p.header().request_id, seq);
+    assert_eq!(
+        (p.scale(), p.width(), p.height()),
+        (4, W.div_ceil(4), H.div_ceil(4))
+    );
+    assert!(
+        p.disparity()
+            .is_some_and(|d| d.iter().all(|v| v.is_finite()))
+    );
+    let f = finals.next(WAIT).expect("the final result");
+    assert_eq!(f.header().request_id, seq);
+    assert_frame(&f, 3);
+    let (ps, fs) = (
+        p.stream_stamp().expect("the preview's stamp"),
+        f.stream_stamp().expect("the final's stamp"),
+    );
+    assert_eq!((ps.sequence, fs.sequence), (seq, seq));
+    assert!(
+        ps.published_ns <= fs.published_ns,
+        "the preview comes first"
+    );
+}
