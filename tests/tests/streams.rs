@@ -379,6 +379,18 @@ fn a_frame_that_asks_for_a_preview_gets_it_on_the_preview_service_first() {
     let opts = options(&prefix);
     let finals = DepthSubscriber::open(&opts, "cam").expect("final subscriber");
     let previews = DepthSubscriber::open_previews(&opts, "cam").expect("preview subscriber");
+    // And `s2m2 watch --previews` as another process.
+    let mut watch = std::process::Command::new(s2m2_tests::s2m2_bin())
+        .args(["watch", "cam", "--previews", "--frames", "1", "--json"])
+        .args(["--ipc-prefix", &prefix])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("s2m2 watch starts");
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(
+        watch.stdout.take().expect("stdout"),
+    ));
+    let first = lines.next().expect("a first line").expect("utf-8");
+    assert!(first.contains("\"watching\":\"cam\""), "{first}");
     let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
     assert!(wait_until(WAIT, || cam.daemon_present()));
     let (l, r) = pair(3);
@@ -417,4 +429,13 @@ fn a_frame_that_asks_for_a_preview_gets_it_on_the_preview_service_first() {
         ps.published_ns <= fs.published_ns,
         "the preview comes first"
     );
+    let seen: serde_json::Value =
+        serde_json::from_str(&lines.next().expect("a result line").expect("utf-8")).expect("json");
+    assert_eq!(seen["sequence"], seq, "{seen}");
+    assert_eq!(
+        seen["width"],
+        W.div_ceil(4),
+        "watch --previews reads the preview: {seen}"
+    );
+    assert!(watch.wait().expect("watch exits").success());
 }

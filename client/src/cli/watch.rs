@@ -33,6 +33,10 @@ pub struct WatchArgs {
     /// One JSON object per result, and one for the summary, on stdout.
     #[arg(long)]
     json: bool,
+    /// Read the stream's previews (of frames that ask for one) instead of
+    /// its final results.
+    #[arg(long)]
+    previews: bool,
 }
 
 fn ms(ns: u64) -> f64 {
@@ -73,8 +77,13 @@ pub fn run(args: WatchArgs) -> anyhow::Result<Outcome> {
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let sub = DepthSubscriber::open(&args.daemon.options(), &args.name)
-        .with_context(|| format!("cannot watch stream {:?}", args.name))?;
+    let opts = args.daemon.options();
+    let sub = if args.previews {
+        DepthSubscriber::open_previews(&opts, &args.name)
+    } else {
+        DepthSubscriber::open(&opts, &args.name)
+    }
+    .with_context(|| format!("cannot watch stream {:?}", args.name))?;
     if !args.json {
         emit(&format!("watching stream {:?}\n", args.name))?;
     } else {
