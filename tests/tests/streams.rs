@@ -45,6 +45,11 @@ fn pair(k: usize) -> (Vec<u8>, Vec<u8>) {
 }
 
 fn publish(cam: &mut StreamPublisher, k: usize) -> u64 {
+    publish_with(cam, k, &SubmitOptions::default())
+}
+
+/// Publishes frame `k` with `options`; returns its sequence number.
+fn publish_with(cam: &mut StreamPublisher, k: usize, options: &SubmitOptions) -> u64 {
     let (l, r) = pair(k);
     let mut frame = cam
         .loan_frame(W as u32, H as u32, PixelFormat::Rgb8)
@@ -52,7 +57,19 @@ fn publish(cam: &mut StreamPublisher, k: usize) -> u64 {
     let (a, b) = frame.images_mut();
     a.copy_from_slice(&l);
     b.copy_from_slice(&r);
-    frame.publish(&SubmitOptions::default()).expect("publish")
+    frame.publish(options).expect("publish")
+}
+
+/// A classical daemon serving the test streams under a fresh prefix
+/// (`extra` arguments added), the prefix and the client options for it.
+fn serving(name: &str, extra: &[&str]) -> (Daemon, String, ClientOptions) {
+    let prefix = unique_prefix(name);
+    let config = stream_config(&prefix);
+    let mut args = vec!["--config", config.as_str()];
+    args.extend_from_slice(extra);
+    let daemon = Daemon::start_classical(&prefix, &args);
+    let opts = options(&prefix);
+    (daemon, prefix, opts)
 }
 
 fn same(a: &[f32], b: &[f32]) -> bool {
@@ -91,10 +108,7 @@ fn status_when(prefix: &str, cond: impl Fn(&StatusReport) -> bool) -> StatusRepo
 
 #[test]
 fn every_subscriber_reads_each_result_and_a_stalled_one_slows_nobody() {
-    let prefix = unique_prefix("streams_subs");
-    let config = stream_config(&prefix);
-    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
-    let opts = options(&prefix);
+    let (_daemon, prefix, opts) = serving("streams_subs", &[]);
     let a = DepthSubscriber::open(&opts, "cam").expect("subscriber a");
     let b = DepthSubscriber::open(&opts, "cam").expect("subscriber b");
     // Subscribed and never read: its one-result buffer stays full.
@@ -186,10 +200,7 @@ fn a_busy_engine_keeps_only_the_newest_frame_of_a_stream() {
 
 #[test]
 fn a_malformed_frame_is_refused_on_the_depth_service_and_the_stream_goes_on() {
-    let prefix = unique_prefix("streams_bad");
-    let config = stream_config(&prefix);
-    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
-    let opts = options(&prefix);
+    let (_daemon, prefix, opts) = serving("streams_bad", &[]);
     let sub = DepthSubscriber::open(&opts, "cam").expect("subscriber");
     let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
     assert!(wait_until(WAIT, || cam.daemon_present()));
@@ -218,10 +229,7 @@ fn a_malformed_frame_is_refused_on_the_depth_service_and_the_stream_goes_on() {
 
 #[test]
 fn stream_ports_refuse_bad_names_and_unserved_streams() {
-    let prefix = unique_prefix("streams_names");
-    let config = stream_config(&prefix);
-    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
-    let opts = options(&prefix);
+    let (_daemon, _, opts) = serving("streams_names", &[]);
     for bad in ["", "a/b", "sp ace"] {
         let e = DepthSubscriber::open(&opts, bad).expect_err("a bad name is refused");
         assert!(e.to_string().contains("not valid"), "{e}");
@@ -248,9 +256,7 @@ fn the_cli_publishes_a_folder_and_watches_the_stream() {
     use std::io::{BufRead, BufReader};
     use std::process::{Command, Stdio};
 
-    let prefix = unique_prefix("streams_cli");
-    let config = stream_config(&prefix);
-    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let (_daemon, prefix, _) = serving("streams_cli", &[]);
     let dir = std::env::temp_dir().join(format!("{prefix}cli"));
     let _ = std::fs::remove_dir_all(&dir);
     let (left_dir, right_dir, out) = (dir.join("left"), dir.join("right"), dir.join("out"));
@@ -324,9 +330,7 @@ fn the_cli_publishes_a_folder_and_watches_the_stream() {
 fn bench_stream_measures_each_subscriber_count() {
     use std::process::Command;
 
-    let prefix = unique_prefix("streams_bench");
-    let config = stream_config(&prefix);
-    let _daemon = Daemon::start_classical(&prefix, &["--config", &config, "--transport-only"]);
+    let (_daemon, prefix, _) = serving("streams_bench", &["--transport-only"]);
     let out = Command::new(s2m2_tests::s2m2_bin())
         .args([
             "bench-stream",
@@ -373,10 +377,7 @@ fn bench_stream_measures_each_subscriber_count() {
 
 #[test]
 fn a_frame_that_asks_for_a_preview_gets_it_on_the_preview_service_first() {
-    let prefix = unique_prefix("streams_preview");
-    let config = stream_config(&prefix);
-    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
-    let opts = options(&prefix);
+    let (_daemon, prefix, opts) = serving("streams_preview", &[]);
     let finals = DepthSubscriber::open(&opts, "cam").expect("final subscriber");
     let previews = DepthSubscriber::open_previews(&opts, "cam").expect("preview subscriber");
     // And `s2m2 watch --previews` as another process.
@@ -393,19 +394,14 @@ fn a_frame_that_asks_for_a_preview_gets_it_on_the_preview_service_first() {
     assert!(first.contains("\"watching\":\"cam\""), "{first}");
     let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
     assert!(wait_until(WAIT, || cam.daemon_present()));
-    let (l, r) = pair(3);
-    let mut frame = cam
-        .loan_frame(W as u32, H as u32, PixelFormat::Rgb8)
-        .expect("loan a frame");
-    let (a, b) = frame.images_mut();
-    a.copy_from_slice(&l);
-    b.copy_from_slice(&r);
-    let seq = frame
-        .publish(&SubmitOptions {
+    let seq = publish_with(
+        &mut cam,
+        3,
+        &SubmitOptions {
             preview: Some(4),
             ..SubmitOptions::default()
-        })
-        .expect("publish");
+        },
+    );
     let p = previews.next(WAIT).expect("the preview");
     assert_eq!(p.header().status(), Ok(Status::Preview));
     assert_eq!(p.header().request_id, seq);
