@@ -848,7 +848,8 @@ impl Daemon {
             let newest = self.streams[i].newest();
             self.status_dirty |= self.streams[i].counters != before;
             if let Some(sample) = newest {
-                self.admit_stream(i, sample);
+                // One frame waits at most: a newer one takes its place.
+                self.admit_source(LaneId::Stream(i), Source::Stream(sample));
             }
         }
     }
@@ -919,16 +920,8 @@ impl Daemon {
         self.admit_source(lane, Source::Request(active));
     }
 
-    /// Validates a stream's newest frame and queues it in the stream's
-    /// lane: one frame waits at most, a newer one takes its place.
-    fn admit_stream(
-        &mut self,
-        index: usize,
-        sample: iceoryx2::sample::Sample<Svc, [u8], RequestHeader>,
-    ) {
-        self.admit_source(LaneId::Stream(index), Source::Stream(sample));
-    }
-
+    /// Validates a request or a stream frame and queues it in its lane, or
+    /// answers it at once.
     fn admit_source(&mut self, lane: LaneId, source: Source) {
         let received = Instant::now();
         let header = *source.header();

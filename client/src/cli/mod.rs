@@ -322,6 +322,15 @@ pub fn load_tensors(path: &Path) -> anyhow::Result<TensorMap> {
     tensors.with_context(|| format!("cannot load checkpoint {}", path.display()))
 }
 
+/// The nearest-rank `p` quantile (0 < p ≤ 1) of `sorted`; 0 when empty.
+pub fn nearest_rank(sorted: &[u64], p: f64) -> u64 {
+    let n = sorted.len();
+    if n == 0 {
+        return 0;
+    }
+    sorted[((p * n as f64).ceil() as usize).clamp(1, n) - 1]
+}
+
 /// Milliseconds, for display.
 pub fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3

@@ -389,9 +389,8 @@ fn percentiles(values: &mut [u64]) -> [u64; 4] {
         return [0; 4];
     }
     values.sort_unstable();
-    let rank =
-        |p: f64| values[((p * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
-    [rank(0.50), rank(0.90), rank(0.99), values[values.len() - 1]]
+    let rank = |p: f64| super::nearest_rank(values, p);
+    [rank(0.50), rank(0.90), rank(0.99), rank(1.0)]
 }
 
 /// One row of the table: its name and how to read it off a sample.

@@ -19,7 +19,7 @@ use s2m2_client::{DepthSubscriber, Pending, StreamPublisher, SubmitOptions, Wait
 use s2m2_core::image_io::{self, RgbImage};
 use s2m2_schemas::{PixelFormat, Status};
 
-use super::{DaemonArgs, Outcome, emit};
+use super::{DaemonArgs, Outcome, emit, nearest_rank};
 
 #[derive(Debug, Args)]
 pub struct StreamArgs {
@@ -84,14 +84,8 @@ fn summary(latencies: &mut [u64]) -> [f64; 4] {
         return [0.0; 4];
     }
     latencies.sort_unstable();
-    let n = latencies.len();
-    let rank = |p: f64| latencies[((p * n as f64).ceil() as usize).clamp(1, n) - 1] as f64 / 1e6;
-    [
-        rank(0.5),
-        rank(0.9),
-        rank(0.99),
-        latencies[n - 1] as f64 / 1e6,
-    ]
+    let rank = |p: f64| nearest_rank(latencies, p) as f64 / 1e6;
+    [rank(0.5), rank(0.9), rank(0.99), rank(1.0)]
 }
 
 pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {

@@ -13,7 +13,7 @@ use clap::Args;
 use s2m2_client::{DepthSubscriber, StreamPublisher, SubmitOptions, WaitError};
 use s2m2_schemas::{PixelFormat, monotonic_now_ns};
 
-use super::{DaemonArgs, Outcome, emit};
+use super::{DaemonArgs, Outcome, emit, nearest_rank};
 
 #[derive(Debug, Args)]
 pub struct StreamBenchArgs {
@@ -54,12 +54,9 @@ struct Seen {
     missed: u64,
 }
 
+/// The nearest-rank `p` quantile of sorted values, ms.
 fn percentile(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let n = sorted.len();
-    sorted[((p * n as f64).ceil() as usize).clamp(1, n) - 1] as f64 / 1e6
+    nearest_rank(sorted, p) as f64 / 1e6
 }
 
 /// utime + stime of `pid`, in clock ticks.

@@ -12,7 +12,7 @@ use s2m2_client::{DepthResult, DepthSubscriber, WaitError};
 use s2m2_core::image_io::{FloatMap, write_pfm};
 use s2m2_schemas::monotonic_now_ns;
 
-use super::{DaemonArgs, Outcome, emit};
+use super::{DaemonArgs, Outcome, emit, nearest_rank};
 
 #[derive(Debug, Args)]
 pub struct WatchArgs {
@@ -43,13 +43,9 @@ fn ms(ns: u64) -> f64 {
     ns as f64 / 1e6
 }
 
-/// The value at rank `p` of sorted values, ms.
+/// The nearest-rank `p` quantile of sorted values, ms.
 fn rank(sorted: &[u64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let n = sorted.len();
-    ms(sorted[((p * n as f64).ceil() as usize).clamp(1, n) - 1])
+    ms(nearest_rank(sorted, p))
 }
 
 fn write_planes(dir: &std::path::Path, seq: u64, r: &DepthResult) -> anyhow::Result<()> {

@@ -411,8 +411,9 @@ multiversion! {
 /// One row's costs (see [`costs`]). With AVX2 but not AVX-512 the scalar
 /// `popcnt` is used: the compiler's byte-table version spends two vector
 /// instructions per cost and more to pack the counts into bytes, and AMD's
-/// Zen 1 splits each 256-bit instruction in two (measured: about 10 % less
-/// time for this stage there, bit for bit the same costs).
+/// Zen 1 splits each 256-bit instruction in two. The costs are the same
+/// bits; one `perf` profile before and one after (not alternated, on a
+/// loaded Zen 1) gave this stage 26 and 23 ms on the Motorcycle pair.
 pub(super) fn cost_row(
     level: Level,
     lrow: &[u64],
