@@ -21,7 +21,7 @@ use s2m2_schemas::{
 };
 
 use crate::error::{ConnectError, SubmitError, WaitError};
-use crate::result::{Answer, DepthResult};
+use crate::result::{Answer, DepthResult, RawResponse, Relayed};
 
 type Svc = ipc::Service;
 type RawPending = PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
@@ -682,9 +682,15 @@ impl Pending<'_> {
         self.request_id
     }
 
-    /// The next answer if it is there, without waiting: a preview or the
-    /// final answer. After the final answer: [`WaitError::Finished`].
-    pub fn try_next(&self) -> Result<Option<Answer>, WaitError> {
+    /// Whether the daemon still holds the request (false once it stopped,
+    /// crashed or finished with it).
+    pub fn is_connected(&self) -> bool {
+        self.inner.is_connected()
+    }
+
+    /// The next response as it came, marking the request finished on
+    /// anything but a preview.
+    fn receive_raw(&self) -> Result<Option<RawResponse>, WaitError> {
         if self.finished.get() {
             return Err(WaitError::Finished {
                 request_id: self.request_id,
@@ -705,9 +711,19 @@ impl Pending<'_> {
                 });
             }
         };
-        let preview = response.user_header().status == Status::Preview as u32;
         // Anything but a preview ends the request, an error included.
-        self.finished.set(!preview);
+        self.finished
+            .set(response.user_header().status != Status::Preview as u32);
+        Ok(Some(response))
+    }
+
+    /// The next answer if it is there, without waiting: a preview or the
+    /// final answer. After the final answer: [`WaitError::Finished`].
+    pub fn try_next(&self) -> Result<Option<Answer>, WaitError> {
+        let Some(response) = self.receive_raw()? else {
+            return Ok(None);
+        };
+        let preview = response.user_header().status == Status::Preview as u32;
         let request = self.inner.user_header();
         let result = DepthResult::new(
             response,
@@ -721,6 +737,19 @@ impl Pending<'_> {
         }))
     }
 
+    /// The next response exactly as the daemon sent it, whatever its
+    /// status, unchecked: for relays that pass answers on (the bridge
+    /// across hosts), whose receivers check them. After the final
+    /// response: [`WaitError::Finished`].
+    pub fn try_next_relayed(&self) -> Result<Option<Relayed>, WaitError> {
+        Ok(self.receive_raw()?.map(Relayed::response))
+    }
+
+    /// Waits up to `timeout` for [`Pending::try_next_relayed`].
+    pub fn next_relayed(&self, timeout: Duration) -> Result<Relayed, WaitError> {
+        self.wait_for(timeout, || self.try_next_relayed())
+    }
+
     /// Waits up to `timeout` for the next answer: the preview, if one was
     /// asked for and has not been returned yet, else the final answer. Final
     /// answers other than `ok` are errors, as with [`Pending::wait`]; after
@@ -731,15 +760,25 @@ impl Pending<'_> {
     /// final answer is received; a service that lends one makes this fail
     /// with [`WaitError::ResponseHeld`] until the preview is dropped.
     pub fn next(&self, timeout: Duration) -> Result<Answer, WaitError> {
+        self.wait_for(timeout, || self.try_next())
+    }
+
+    /// Polls `poll` until it gives something, sleeping on the client's
+    /// wake-ups in between, for up to `timeout`.
+    fn wait_for<T>(
+        &self,
+        timeout: Duration,
+        mut poll: impl FnMut() -> Result<Option<T>, WaitError>,
+    ) -> Result<T, WaitError> {
         let deadline = Instant::now() + timeout;
         loop {
-            if let Some(a) = self.try_next()? {
+            if let Some(a) = poll()? {
                 return Ok(a);
             }
             if !self.inner.is_connected() {
                 // The daemon let go of the request: a response sent just before
                 // is still in the buffer; otherwise it is gone for good.
-                if let Some(a) = self.try_next()? {
+                if let Some(a) = poll()? {
                     return Ok(a);
                 }
                 let _ = self.client.node.try_cleanup_dead_nodes();

@@ -19,6 +19,17 @@ pub enum ConnectError {
     /// Any other iceoryx2 failure.
     #[error("iceoryx2: {what}: {detail}")]
     Ipc { what: &'static str, detail: String },
+    /// No bridge for the service answered at the remote endpoints.
+    #[error(
+        "no s2m2 bridge for {service:?} answered within {timeout:?}; is s2m2-bridge running and listening there?"
+    )]
+    NoBridge {
+        service: String,
+        timeout: std::time::Duration,
+    },
+    /// The network session to a remote bridge failed.
+    #[error("remote: {detail}")]
+    Remote { detail: String },
 }
 
 /// Why loaning or submitting a frame failed.
@@ -54,6 +65,9 @@ pub enum SubmitError {
     /// Any other iceoryx2 failure.
     #[error("iceoryx2: {what}: {detail}")]
     Ipc { what: &'static str, detail: String },
+    /// The query could not be sent to the remote bridge.
+    #[error("remote: {detail}")]
+    Remote { detail: String },
 }
 
 /// Why waiting for a result failed.
@@ -98,4 +112,8 @@ pub enum WaitError {
     /// Any other iceoryx2 failure.
     #[error("iceoryx2: {what}: {detail}")]
     Ipc { what: &'static str, detail: String },
+    /// The remote bridge answered with an error instead of a response
+    /// (a message it cannot read, no daemon behind it).
+    #[error("the remote bridge refused the request: {detail}")]
+    Remote { detail: String },
 }

@@ -29,6 +29,8 @@
 
 mod client;
 mod error;
+#[cfg(feature = "zenoh")]
+mod remote;
 mod resources;
 mod result;
 mod status;
@@ -38,8 +40,10 @@ pub use client::{
     Client, ClientOptions, EngineChoice, Frame, Pending, SubmitOptions, UnknownEngineName,
 };
 pub use error::{ConnectError, SubmitError, WaitError};
+#[cfg(feature = "zenoh")]
+pub use remote::{RemoteClient, RemoteDepthSubscriber, RemoteOptions, RemotePending};
 pub use resources::{ProcessResources, ResourcesError};
-pub use result::{Answer, DepthResult};
+pub use result::{Answer, DepthResult, Relayed};
 /// The engine that answered ([`DepthResult::engine`]).
 pub use s2m2_schemas::{Engine, StreamStamp};
 pub use status::{StatusError, read_status};

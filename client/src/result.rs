@@ -7,7 +7,7 @@ use iceoryx2::response::Response;
 use ndarray::ArrayView2;
 use s2m2_schemas::{
     Engine, MIN_PROTOCOL_VERSION, Outputs, PROTOCOL_MAGIC, PROTOCOL_VERSION, Plane, Reason,
-    ResponseHeader, Status, Timings, response_layout,
+    RemoteReply, ResponseHeader, Status, StreamStamp, Timings, response_layout,
 };
 
 use crate::error::WaitError;
@@ -15,12 +15,19 @@ use crate::error::WaitError;
 pub(crate) type RawResponse = Response<ipc::Service, [u8], ResponseHeader>;
 pub(crate) type RawDepthSample = iceoryx2::sample::Sample<ipc::Service, [u8], ResponseHeader>;
 
-/// What a result's planes are read from: a response to this client, or a
-/// sample of a stream's depth service shared by its subscribers.
+/// What a result's planes are read from: a response to this client, a
+/// sample of a stream's depth service shared by its subscribers, or (from
+/// another host) a reply copied off the network.
 #[derive(Debug)]
 enum Held {
     Response(RawResponse),
     Sample(RawDepthSample),
+    // Built by the remote client (feature `zenoh`).
+    #[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
+    Remote {
+        reply: RemoteReply,
+        stream: bool,
+    },
 }
 
 impl Held {
@@ -28,6 +35,7 @@ impl Held {
         match self {
             Held::Response(r) => r.payload(),
             Held::Sample(s) => s.payload(),
+            Held::Remote { reply, .. } => reply.payload(),
         }
     }
 
@@ -35,7 +43,50 @@ impl Held {
         match self {
             Held::Response(r) => r.user_header(),
             Held::Sample(s) => s.user_header(),
+            Held::Remote { reply, .. } => &reply.header,
         }
+    }
+
+    /// Whether this came from a stream (and carries a [`StreamStamp`]).
+    fn is_stream(&self) -> bool {
+        match self {
+            Held::Response(_) => false,
+            Held::Sample(_) => true,
+            Held::Remote { stream, .. } => *stream,
+        }
+    }
+}
+
+/// A response or stream sample passed on unchecked, whatever its status:
+/// what a relay forwards ([`Pending::next_relayed`](crate::Pending::next_relayed),
+/// [`DepthSubscriber::next_relayed`](crate::DepthSubscriber::next_relayed)).
+/// Dropping it hands the memory back to the daemon.
+#[derive(Debug)]
+pub struct Relayed(Held);
+
+impl Relayed {
+    pub(crate) fn response(r: RawResponse) -> Relayed {
+        Relayed(Held::Response(r))
+    }
+
+    pub(crate) fn sample(s: RawDepthSample) -> Relayed {
+        Relayed(Held::Sample(s))
+    }
+
+    /// The response header as the daemon wrote it.
+    pub fn header(&self) -> &ResponseHeader {
+        self.0.user_header()
+    }
+
+    /// The payload as the daemon wrote it (for a stream: the stamp, then
+    /// the planes).
+    pub fn payload(&self) -> &[u8] {
+        self.0.payload()
+    }
+
+    /// Whether this ends its request (anything but a preview).
+    pub fn is_final(&self) -> bool {
+        self.header().status != Status::Preview as u32
     }
 }
 
@@ -100,16 +151,37 @@ impl DepthResult {
         sample: RawDepthSample,
         round_trip: Duration,
     ) -> Result<DepthResult, WaitError> {
-        let h = sample.user_header();
-        // A preview's planes are ⌈size / scale⌉: any frame size that rounds
-        // to them passes the same check, so the largest one stands in.
-        let s = if h.status == Status::Preview as u32 {
-            h.scale
-        } else {
-            1
-        };
-        let size = (h.width.saturating_mul(s), h.height.saturating_mul(s));
+        let size = implied_frame_size(sample.user_header());
         Self::checked(Held::Sample(sample), round_trip, size)
+    }
+
+    /// A reply from another host to a `request_size` request, checked as a
+    /// local response is.
+    #[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
+    pub(crate) fn from_remote(
+        reply: RemoteReply,
+        round_trip: Duration,
+        request_size: (u32, u32),
+    ) -> Result<DepthResult, WaitError> {
+        let held = Held::Remote {
+            reply,
+            stream: false,
+        };
+        Self::checked(held, round_trip, request_size)
+    }
+
+    /// A stream's result from another host, checked as a local sample is.
+    #[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
+    pub(crate) fn from_remote_sample(
+        reply: RemoteReply,
+        round_trip: Duration,
+    ) -> Result<DepthResult, WaitError> {
+        let size = implied_frame_size(&reply.header);
+        let held = Held::Remote {
+            reply,
+            stream: true,
+        };
+        Self::checked(held, round_trip, size)
     }
 
     fn checked(
@@ -205,10 +277,11 @@ impl DepthResult {
 
     /// For a stream's result: its sequence number, capture and publish
     /// times and the stream's drops so far (`None` for a response).
-    pub fn stream_stamp(&self) -> Option<s2m2_schemas::StreamStamp> {
-        match &self.response {
-            Held::Sample(s) => s2m2_schemas::StreamStamp::read(s.payload()),
-            Held::Response(_) => None,
+    pub fn stream_stamp(&self) -> Option<StreamStamp> {
+        if self.response.is_stream() {
+            StreamStamp::read(self.response.payload())
+        } else {
+            None
         }
     }
 
@@ -294,6 +367,18 @@ impl DepthResult {
         let p = self.response.payload();
         (p.as_ptr() as usize, p.len())
     }
+}
+
+/// The frame size a stream result implies. A preview's planes are
+/// ⌈size / scale⌉: any frame size that rounds to them passes the same
+/// check, so the largest one stands in.
+fn implied_frame_size(h: &ResponseHeader) -> (u32, u32) {
+    let s = if h.status == Status::Preview as u32 {
+        h.scale
+    } else {
+        1
+    };
+    (h.width.saturating_mul(s), h.height.saturating_mul(s))
 }
 
 /// The checks of [`DepthResult::new`] that need only the header: magic and

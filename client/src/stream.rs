@@ -22,7 +22,7 @@ use s2m2_schemas::{
 use crate::client::{ClientOptions, SubmitOptions, apply_options, client_node, dbg};
 use crate::client::{packed_layout, set_geometry};
 use crate::error::{SubmitError, WaitError};
-use crate::result::DepthResult;
+use crate::result::{DepthResult, Relayed};
 
 type Svc = ipc::Service;
 
@@ -297,11 +297,35 @@ impl DepthSubscriber {
         }
     }
 
+    /// The newest sample as the daemon published it, whatever its status,
+    /// unchecked: for relays (the bridge across hosts), whose receivers
+    /// check it.
+    pub fn try_next_relayed(&self) -> Result<Option<Relayed>, WaitError> {
+        let sample = self.subscriber.receive().map_err(|e| WaitError::Ipc {
+            what: "receiving a depth result",
+            detail: dbg(e),
+        })?;
+        Ok(sample.map(Relayed::sample))
+    }
+
+    /// Waits up to `timeout` for [`DepthSubscriber::try_next_relayed`].
+    pub fn next_relayed(&self, timeout: Duration) -> Result<Relayed, WaitError> {
+        self.wait_for(timeout, || self.try_next_relayed())
+    }
+
     /// Waits up to `timeout` for the next result.
     pub fn next(&self, timeout: Duration) -> Result<DepthResult, WaitError> {
+        self.wait_for(timeout, || self.try_next())
+    }
+
+    fn wait_for<T>(
+        &self,
+        timeout: Duration,
+        mut poll: impl FnMut() -> Result<Option<T>, WaitError>,
+    ) -> Result<T, WaitError> {
         let start = std::time::Instant::now();
         loop {
-            if let Some(r) = self.try_next()? {
+            if let Some(r) = poll()? {
                 return Ok(r);
             }
             let left = timeout.saturating_sub(start.elapsed());

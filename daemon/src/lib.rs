@@ -7,7 +7,10 @@
 //! * [`engine`]: the worker thread that runs the model in place on shared memory.
 //! * [`units`]: which request in progress computes its next work unit.
 //! * [`shm`]: service names and the shared-memory budget.
+//! * `bridge` (feature `zenoh`): the `s2m2-bridge` process across hosts.
 
+#[cfg(feature = "zenoh")]
+pub mod bridge;
 pub mod config;
 pub mod engine;
 pub mod scheduler;

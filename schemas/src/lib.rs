@@ -11,12 +11,15 @@
 //! * [`response_layout`]: where the float32 planes go in a response payload.
 //! * [`request_service_name`] and friends: the service names.
 //! * [`StatusReport`]: the JSON document of the status service.
+//! * [`encode_request`], [`decode_reply`] and friends: the same headers and
+//!   planes as bytes for peers on other hosts (the Zenoh bridge).
 //!
 //! This crate knows nothing of the network or of `s2m2-core`; `README.md` has
 //! the byte layout for producers in other languages.
 
 mod codes;
 mod header;
+mod remote;
 mod response;
 mod service;
 mod status;
@@ -31,6 +34,11 @@ pub use header::{
     MAX_DISPARITY_DEFAULT, MAX_REFINEMENT_ITERATIONS, MAX_TILING_STRIPS, MEMORY_BUDGET_DAEMON,
     PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE,
     RequestHeader, ResponseHeader, TILING_AUTO, TIMINGS_SIZE, Timings,
+};
+pub use remote::{
+    PlaneEncoding, REMOTE_ENVELOPE_SIZE, REMOTE_MAGIC, REMOTE_VERSION, RemoteEnvelope, RemoteError,
+    RemoteReply, decode_reply, decode_request, encode_reply, encode_request, remote_bridge_key,
+    remote_depth_key, remote_infer_key, remote_preview_key,
 };
 pub use response::{
     PLANE_ALIGN, PLANES_START, Plane, ResponseLayout, ResponseLayoutError, response_layout,

@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+pub mod bridge;
 pub mod daemon;
 pub mod security;
 
@@ -43,11 +44,24 @@ pub fn s2m2d_bin() -> PathBuf {
     }
 }
 
+/// The `s2m2-bridge` binary of the `s2m2-daemon` package (built with the
+/// `zenoh` feature this package turns on; see [`s2m2d_bin`]).
+///
+/// # Panics
+/// When the build fails or the binary is not where cargo puts it.
+pub fn bridge_bin() -> PathBuf {
+    match built_bins() {
+        Ok(bins) => bins.bridge.clone(),
+        Err(e) => panic!("{e}"),
+    }
+}
+
 /// The binaries the process tests run.
 #[derive(Debug)]
 struct Bins {
     s2m2: PathBuf,
     s2m2d: PathBuf,
+    bridge: PathBuf,
 }
 
 fn built_bins() -> &'static Result<Bins, String> {
@@ -94,6 +108,7 @@ fn build_bins() -> Result<Bins, String> {
     Ok(Bins {
         s2m2: path("s2m2")?,
         s2m2d: path("s2m2d")?,
+        bridge: path("s2m2-bridge")?,
     })
 }
 

@@ -17,6 +17,7 @@ use s2m2_schemas::{PixelFormat, Stage};
 
 use super::engine::{EngineChoice, SgmArgs};
 use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget, parse_preview_scale};
+use super::remote::{Connection, RemoteArgs};
 use super::{
     BackendArgs, DaemonArgs, Outcome, configure_threads, load_model, ms, parse_threads,
     parse_timeout, size_name,
@@ -88,6 +89,8 @@ pub struct InferArgs {
     backend: BackendArgs,
     #[command(flatten)]
     daemon: DaemonArgs,
+    #[command(flatten)]
+    remote: RemoteArgs,
     /// Seconds to wait for the daemon's answer.
     #[arg(long, value_name = "S", default_value_t = 600.0)]
     timeout: f64,
@@ -104,6 +107,9 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         if let Some(path) = path {
             check_map_extension(path, flag)?;
         }
+    }
+    if args.local && args.remote.remote.is_some() {
+        bail!("--local and --remote exclude each other");
     }
     if args.local {
         configure_threads(args.threads)?;
@@ -353,7 +359,7 @@ fn infer_daemon(
         tracing::info!("--model is ignored without --local: the daemon serves its own model");
     }
     let timeout = parse_timeout(args.timeout)?;
-    let client = args.daemon.connect()?;
+    let connection = Connection::open(&args.daemon, &args.remote)?;
     let (w, h) = (dimension(left.width)?, dimension(left.height)?);
     let submit = SubmitOptions {
         iterations: Some(opts.iterations as u8),
@@ -376,8 +382,8 @@ fn infer_daemon(
              classical parameters (only the disparity range travels with the request)"
         );
     }
-    let pending = client
-        .submit_copy(&left.data, &right.data, w, h, PixelFormat::Rgb8, &submit)
+    let pending = connection
+        .submit_copy(&left.data, &right.data, (w, h), PixelFormat::Rgb8, &submit)
         .context("cannot submit the pair")?;
     let deadline = Instant::now() + timeout;
     let mut previewed = false;

@@ -19,6 +19,7 @@ mod golden;
 mod infer;
 mod inspect;
 mod plan;
+mod remote;
 mod service_bench;
 mod soak;
 mod status;

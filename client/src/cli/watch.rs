@@ -8,16 +8,19 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
-use s2m2_client::{DepthResult, DepthSubscriber, WaitError};
+use s2m2_client::{DepthResult, WaitError};
 use s2m2_core::image_io::{FloatMap, write_pfm};
 use s2m2_schemas::monotonic_now_ns;
 
+use super::remote::{AnySubscriber, RemoteArgs};
 use super::{DaemonArgs, Outcome, emit, nearest_rank};
 
 #[derive(Debug, Args)]
 pub struct WatchArgs {
     #[command(flatten)]
     daemon: DaemonArgs,
+    #[command(flatten)]
+    remote: RemoteArgs,
     /// The stream (a `[[stream]]` of the daemon's config).
     #[arg(value_name = "NAME")]
     name: String,
@@ -73,13 +76,8 @@ pub fn run(args: WatchArgs) -> anyhow::Result<Outcome> {
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    let opts = args.daemon.options();
-    let sub = if args.previews {
-        DepthSubscriber::open_previews(&opts, &args.name)
-    } else {
-        DepthSubscriber::open(&opts, &args.name)
-    }
-    .with_context(|| format!("cannot watch stream {:?}", args.name))?;
+    let sub = AnySubscriber::open(&args.daemon, &args.remote, &args.name, args.previews)
+        .with_context(|| format!("cannot watch stream {:?}", args.name))?;
     if !args.json {
         emit(&format!("watching stream {:?}\n", args.name))?;
     } else {

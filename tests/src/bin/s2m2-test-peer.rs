@@ -27,6 +27,12 @@
 //! * `s2m2-test-peer snoop PREFIX PATH...` — tries to open each PATH for
 //!   reading and writing, then to connect as a client; prints `open PATH`,
 //!   `denied PATH: ERROR` and `connect ok` or `connect err: ERROR`.
+//!
+//! Across hosts (`tests/remote.rs`):
+//!
+//! * `s2m2-test-peer remote-hold PREFIX ENDPOINT` — connects to the bridge
+//!   at ENDPOINT (PREFIX unused), sends one frame, prints `READY ID`, then
+//!   waits to be killed with the request in flight.
 
 use std::collections::VecDeque;
 use std::io::{BufRead, Write};
@@ -74,6 +80,10 @@ fn main() {
         }
         "snoop" => {
             snoop(&prefix, &args[3..]);
+            return;
+        }
+        "remote-hold" => {
+            remote_hold(args.get(3).map_or("", String::as_str));
             return;
         }
         _ => {}
@@ -293,5 +303,35 @@ fn snoop(prefix: &str, paths: &[String]) {
     match Client::connect(&options) {
         Ok(_) => say("connect ok"),
         Err(e) => say(&format!("connect err: {e}")),
+    }
+}
+
+fn remote_hold(endpoint: &str) {
+    let options = s2m2_client::RemoteOptions::new(endpoint);
+    let client = match s2m2_client::RemoteClient::connect(&options) {
+        Ok(c) => c,
+        Err(e) => {
+            say(&format!("err connect {e}"));
+            std::process::exit(1);
+        }
+    };
+    let (left, right) = (image(3), image(0));
+    match client.submit_copy(
+        &left,
+        &right,
+        W,
+        H,
+        PixelFormat::Rgb8,
+        &SubmitOptions::default(),
+    ) {
+        Ok(p) => {
+            say(&format!("READY {}", p.request_id()));
+            wait_to_be_killed();
+            drop(p);
+        }
+        Err(e) => {
+            say(&format!("err submit {e}"));
+            std::process::exit(1);
+        }
     }
 }
