@@ -25,7 +25,7 @@ enum Held {
     // Built by the remote client (feature `zenoh`).
     #[cfg_attr(not(feature = "zenoh"), allow(dead_code))]
     Remote {
-        reply: RemoteReply,
+        reply: Box<RemoteReply>,
         stream: bool,
     },
 }
@@ -164,7 +164,7 @@ impl DepthResult {
         request_size: (u32, u32),
     ) -> Result<DepthResult, WaitError> {
         let held = Held::Remote {
-            reply,
+            reply: Box::new(reply),
             stream: false,
         };
         Self::checked(held, round_trip, request_size)
@@ -178,7 +178,7 @@ impl DepthResult {
     ) -> Result<DepthResult, WaitError> {
         let size = implied_frame_size(&reply.header);
         let held = Held::Remote {
-            reply,
+            reply: Box::new(reply),
             stream: true,
         };
         Self::checked(held, round_trip, size)

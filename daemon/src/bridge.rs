@@ -225,6 +225,16 @@ struct InFlight<'c> {
     encoding: PlaneEncoding,
 }
 
+/// What became of a query offered to the daemon.
+enum Admission<'c> {
+    /// At the daemon.
+    Sent(InFlight<'c>),
+    /// Answered by the bridge itself (refused).
+    Answered,
+    /// The daemon has no room: offer it again later.
+    Full(Query),
+}
+
 struct Queries<'c> {
     client: &'c Client,
     max_in_flight: usize,
@@ -264,9 +274,9 @@ impl<'c> Queries<'c> {
                 return;
             };
             match self.submit(query) {
-                Ok(Some(f)) => self.in_flight.push(f),
-                Ok(None) => {}
-                Err(query) => {
+                Admission::Sent(f) => self.in_flight.push(f),
+                Admission::Answered => {}
+                Admission::Full(query) => {
                     // The daemon has no room for another: try again later.
                     self.waiting.push_front(query);
                     return;
@@ -275,28 +285,27 @@ impl<'c> Queries<'c> {
         }
     }
 
-    /// Sends one query; `Ok(None)` when it was answered at once (refused),
-    /// `Err` when the daemon is full.
-    fn submit(&self, query: Query) -> Result<Option<InFlight<'c>>, Query> {
+    /// Sends one query to the daemon, or answers it at once.
+    fn submit(&self, query: Query) -> Admission<'c> {
         let bytes = query.payload().map(|p| p.to_bytes()).unwrap_or_default();
         let (encoding, header, payload) = match decode_request(&bytes) {
             Ok(parts) => parts,
             Err(e) => {
                 reply_err(&query, &e.to_string());
-                return Ok(None);
+                return Admission::Answered;
             }
         };
         if bytes.len() > self.max_request_bytes {
             let refusal = ResponseHeader::rejected(header.request_id, Reason::FrameTooLarge);
             reply(&query, encoding, refusal, &[], header.request_id);
-            return Ok(None);
+            return Admission::Answered;
         }
         let mut frame = match self.client.loan_custom(payload.len()) {
             Ok(f) => f,
-            Err(SubmitError::TooManyInFlight) => return Err(query),
+            Err(SubmitError::TooManyInFlight) => return Admission::Full(query),
             Err(e) => {
                 reply_err(&query, &e.to_string());
-                return Ok(None);
+                return Admission::Answered;
             }
         };
         frame.payload_mut().copy_from_slice(payload);
@@ -309,16 +318,16 @@ impl<'c> Queries<'c> {
             h.deadline_ns = monotonic_now_ns().saturating_add(header.deadline_ns);
         }
         match frame.send() {
-            Ok(pending) => Ok(Some(InFlight {
+            Ok(pending) => Admission::Sent(InFlight {
                 query,
                 pending,
                 remote_id: header.request_id,
                 encoding,
-            })),
-            Err(SubmitError::TooManyInFlight) => Err(query),
+            }),
+            Err(SubmitError::TooManyInFlight) => Admission::Full(query),
             Err(e) => {
                 reply_err(&query, &e.to_string());
-                Ok(None)
+                Admission::Answered
             }
         }
     }

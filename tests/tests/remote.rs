@@ -446,3 +446,164 @@ fn the_bridge_refuses_to_start_without_an_endpoint() {
     let text = String::from_utf8_lossy(&out.stderr);
     assert!(text.contains("nothing to bridge"), "{text}");
 }
+
+/// A textured pair written as PNG files for the command line.
+fn write_pair_pngs(dir: &std::path::Path) -> (String, String) {
+    use s2m2_core::image_io::{self, RgbImage};
+    std::fs::create_dir_all(dir).expect("scratch folder");
+    let (l, r) = pair(0);
+    let mut paths = Vec::new();
+    for (name, data) in [("left.png", l), ("right.png", r)] {
+        let path = dir.join(name);
+        let img = RgbImage::new(W as usize, H as usize, data).expect("image size");
+        image_io::write_rgb_png(&path, &img).expect("write png");
+        paths.push(path.to_string_lossy().into_owned());
+    }
+    (paths.remove(0), paths.remove(0))
+}
+
+fn s2m2_cli(prefix: &str, args: &[&str]) -> std::process::Output {
+    let out = Command::new(s2m2_tests::s2m2_bin())
+        .args(args)
+        .env("S2M2_IPC_PREFIX", prefix)
+        .output()
+        .expect("s2m2 runs");
+    assert!(
+        out.status.success(),
+        "s2m2 {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+#[test]
+fn s2m2_infer_remote_writes_the_map_the_local_daemon_gives() {
+    let prefix = unique_prefix("rm-cli");
+    let _daemon = Daemon::start_classical(&prefix, &[]);
+    let bridge = Bridge::start(&prefix, &[]);
+    let dir = std::env::temp_dir().join(format!("{prefix}cli"));
+    let (l, r) = write_pair_pngs(&dir);
+    let local_out = dir.join("local.pfm").to_string_lossy().into_owned();
+    let remote_out = dir.join("remote.pfm").to_string_lossy().into_owned();
+    s2m2_cli(
+        &prefix,
+        &[
+            "infer",
+            "--left",
+            &l,
+            "--right",
+            &r,
+            "--out-disparity",
+            &local_out,
+        ],
+    );
+    let out = s2m2_cli(
+        &prefix,
+        &[
+            "infer",
+            "--remote",
+            &bridge.endpoint,
+            "--left",
+            &l,
+            "--right",
+            &r,
+            "--out-disparity",
+            &remote_out,
+        ],
+    );
+    let a = std::fs::read(&local_out).expect("local map");
+    let b = std::fs::read(&remote_out).expect("remote map");
+    assert!(a.len() > (W * H * 4) as usize);
+    assert_eq!(a, b, "the remote map differs from the local one");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("round trip"));
+
+    // --planes needs --remote; --remote and --local exclude each other.
+    let refused = Command::new(s2m2_tests::s2m2_bin())
+        .args([
+            "infer",
+            "--left",
+            &l,
+            "--right",
+            &r,
+            "--out-disparity",
+            &remote_out,
+        ])
+        .args(["--planes", "f16"])
+        .output()
+        .expect("s2m2 runs");
+    assert!(!refused.status.success());
+    let refused = Command::new(s2m2_tests::s2m2_bin())
+        .args([
+            "infer",
+            "--local",
+            "--remote",
+            &bridge.endpoint,
+            "--left",
+            &l,
+            "--right",
+            &r,
+        ])
+        .args(["--out-disparity", &remote_out])
+        .output()
+        .expect("s2m2 runs");
+    assert!(!refused.status.success());
+    let text = String::from_utf8_lossy(&refused.stderr);
+    assert!(text.contains("exclude each other"), "{text}");
+}
+
+#[test]
+fn s2m2_watch_remote_reports_the_streams_results() {
+    let prefix = unique_prefix("rm-watch");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
+    let bridge = Bridge::start(&prefix, &["--stream", "cam", "--stream-encoding", "f16"]);
+    let opts = ClientOptions {
+        ipc_prefix: prefix.clone(),
+        ..ClientOptions::default()
+    };
+    let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
+    let here = DepthSubscriber::open(&opts, "cam").expect("local subscriber");
+    let mut watch = Command::new(s2m2_tests::s2m2_bin())
+        .args([
+            "watch",
+            "cam",
+            "--remote",
+            &bridge.endpoint,
+            "--frames",
+            "3",
+            "--json",
+        ])
+        .env("S2M2_IPC_PREFIX", &prefix)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("s2m2 watch starts");
+    let lines = collect_lines(&mut watch);
+    // Publish in lockstep with the local subscriber until the remote
+    // watcher has its three results and exits.
+    let mut k = 0;
+    let status = loop {
+        if let Some(status) = watch.try_wait().expect("watch status") {
+            break status;
+        }
+        publish(&mut cam, k);
+        here.next(WAIT).expect("local result");
+        k += 1;
+        assert!(k < 100_000, "s2m2 watch got no three results");
+    };
+    assert!(status.success(), "{:?}", lines.lock().expect("lines"));
+    let lines = lines.lock().expect("lines").clone();
+    let results: Vec<serde_json::Value> = lines
+        .iter()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v.get("sequence").is_some())
+        .collect();
+    assert_eq!(results.len(), 3, "{lines:?}");
+    for v in &results {
+        assert_eq!(v["width"], W);
+        assert_eq!(v["engine"], "classical");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(lines.last().expect("summary")).expect("json summary");
+    assert_eq!(summary["results"], 3);
+}
