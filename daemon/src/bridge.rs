@@ -24,7 +24,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::{NodeBuilder, ipc};
 use s2m2_client::{
-    Client, ClientOptions, DepthSubscriber, Pending, Relayed, SubmitError, WaitError,
+    Client, ClientOptions, ConnectError, DepthSubscriber, Pending, Relayed, SubmitError, WaitError,
 };
 use s2m2_schemas::{
     PlaneEncoding, Reason, RequestHeader, ResponseHeader, decode_request, encode_reply,
@@ -143,7 +143,6 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
         .declare_queryable(remote_infer_key(base))
         .wait()
         .map_err(zenoh_err("declaring the depth queryable"))?;
-    let client = Client::connect(&options.daemon)?;
     // A node of its own that handles SIGINT and SIGTERM (the client's
     // nodes leave signals alone).
     let signals = s2m2_schemas::iceoryx2_config(&options.daemon.ipc_prefix)
@@ -154,6 +153,24 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
                 .create::<ipc::Service>()
                 .map_err(|e| BridgeError::Ipc(format!("creating the signal node: {e:?}")))
         })?;
+    // The bridge may start before the daemon: wait for it. Once connected,
+    // the client outlives daemon restarts.
+    let mut told = false;
+    let client = loop {
+        match Client::connect(&options.daemon) {
+            Ok(c) => break c,
+            Err(e @ ConnectError::NoDaemon { .. }) => {
+                if !told {
+                    tracing::warn!("waiting for the daemon: {e}");
+                    told = true;
+                }
+                if signals.wait(IDLE_WAIT).is_err() {
+                    return Ok(());
+                }
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
     let stop = Arc::new(AtomicBool::new(false));
     let mut forwarders = Vec::new();
     for name in &options.streams {

@@ -20,6 +20,7 @@ mod infer;
 mod inspect;
 mod plan;
 mod remote;
+mod remote_bench;
 mod service_bench;
 mod soak;
 mod status;
@@ -87,6 +88,9 @@ pub enum Command {
     /// Measures a camera stream's transport with 1, 3, 8… subscribers and the
     /// daemon's idle CPU.
     BenchStream(stream_bench::StreamBenchArgs),
+    /// Measures the round trip through the Zenoh bridge beyond compute,
+    /// beside local shared memory (--compare-local).
+    BenchRemote(remote_bench::RemoteBenchArgs),
     /// Drives the daemon from K client processes; latency per stage.
     Bench(service_bench::ServiceBenchArgs),
     /// Many requests from several clients, each counted to its one answer;
@@ -125,6 +129,7 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Stream(args) => stream::run(args),
         Command::Watch(args) => watch::run(args),
         Command::BenchStream(args) => stream_bench::run(args),
+        Command::BenchRemote(args) => remote_bench::run(args),
         Command::Bench(args) => service_bench::run(args),
         Command::Soak(args) => soak::run(args),
         Command::Devices(args) => devices::run(args),
