@@ -295,20 +295,26 @@ impl std::fmt::Debug for RemoteDepthSubscriber {
 impl RemoteDepthSubscriber {
     /// Subscribes to stream `name`'s final results through the bridge.
     pub fn open(options: &RemoteOptions, name: &str) -> Result<Self, ConnectError> {
-        Self::subscribe(options, &remote_depth_key(&options.service, name))
+        Self::subscribe(options, name, remote_depth_key)
     }
 
     /// Subscribes to stream `name`'s previews through the bridge.
     pub fn open_previews(options: &RemoteOptions, name: &str) -> Result<Self, ConnectError> {
-        Self::subscribe(options, &remote_preview_key(&options.service, name))
+        Self::subscribe(options, name, remote_preview_key)
     }
 
-    fn subscribe(options: &RemoteOptions, key: &str) -> Result<Self, ConnectError> {
-        if !s2m2_schemas::valid_stream_name(key.rsplit('/').nth(1).unwrap_or_default()) {
+    fn subscribe(
+        options: &RemoteOptions,
+        name: &str,
+        key: fn(&str, &str) -> String,
+    ) -> Result<Self, ConnectError> {
+        if !s2m2_schemas::valid_stream_name(name) {
             return Err(ConnectError::Remote {
-                detail: format!("{key:?} does not name a valid stream"),
+                detail: format!("{name:?} is not a valid stream name"),
             });
         }
+        let key = key(&options.service, name);
+        let key = key.as_str();
         let session = open_session(&options.connect)?;
         wait_for_bridge(&session, &options.service, options.connect_timeout)?;
         let subscriber =

@@ -35,8 +35,9 @@ use zenoh::Wait;
 use zenoh::query::Query;
 
 /// How long the bridge sleeps on the daemon's wake-ups while requests are
-/// in flight before it looks for new queries again.
-const BUSY_POLL: Duration = Duration::from_millis(1);
+/// in flight before it looks for new queries again: answers wake it at
+/// once, a new query waits at most this long for admission.
+const BUSY_POLL: Duration = Duration::from_millis(5);
 /// How long it waits for a query while idle (and how often it checks for
 /// a signal then).
 const IDLE_WAIT: Duration = Duration::from_millis(200);
@@ -52,8 +53,9 @@ pub struct BridgeOptions {
     pub scouting: bool,
     /// The daemon's service base and ipc prefix.
     pub daemon: ClientOptions,
-    /// Streams whose results are republished.
-    pub streams: Vec<String>,
+    /// Streams whose results are republished; `None` = every stream the
+    /// daemon serves when the bridge connects (from its status).
+    pub streams: Option<Vec<String>>,
     /// How the streams' planes travel.
     pub stream_encoding: PlaneEncoding,
     /// Remote requests the bridge keeps in flight at the daemon at once
@@ -121,7 +123,12 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
     if options.listen.is_empty() && options.connect.is_empty() {
         return Err(BridgeError::NoEndpoints);
     }
-    if let Some(bad) = options.streams.iter().find(|n| !valid_stream_name(n)) {
+    if let Some(bad) = options
+        .streams
+        .iter()
+        .flatten()
+        .find(|n| !valid_stream_name(n))
+    {
         return Err(BridgeError::BadStreamName(bad.clone()));
     }
     if options.max_in_flight == 0 || options.max_in_flight > 64 {
@@ -171,9 +178,13 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
             Err(e) => return Err(e.into()),
         }
     };
+    let streams = match &options.streams {
+        Some(names) => names.clone(),
+        None => served_streams(&options.daemon),
+    };
     let stop = Arc::new(AtomicBool::new(false));
     let mut forwarders = Vec::new();
-    for name in &options.streams {
+    for name in &streams {
         for preview in [false, true] {
             let fw = Forwarder {
                 session: session.clone(),
@@ -191,7 +202,7 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
         .declare_token(remote_bridge_key(base))
         .wait()
         .map_err(zenoh_err("declaring the liveliness token"))?;
-    tracing::info!(key = %remote_infer_key(base), listen = ?options.listen, connect = ?options.connect, "bridging");
+    tracing::info!(key = %remote_infer_key(base), listen = ?options.listen, connect = ?options.connect, streams = ?streams, "bridging");
     ready();
 
     let mut queries = Queries {
@@ -232,6 +243,24 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
         let _ = f.join();
     }
     Ok(())
+}
+
+/// The streams the daemon serves: its status lists each as a client
+/// `stream/{name}`. None when the status cannot be read.
+fn served_streams(daemon: &ClientOptions) -> Vec<String> {
+    match s2m2_client::read_status(daemon, Duration::from_secs(5)) {
+        Ok(report) => report
+            .clients
+            .iter()
+            .filter_map(|c| c.name.strip_prefix("stream/"))
+            .filter(|n| valid_stream_name(n))
+            .map(str::to_owned)
+            .collect(),
+        Err(e) => {
+            tracing::warn!("cannot read the daemon's status, no stream bridged: {e}");
+            Vec::new()
+        }
+    }
 }
 
 /// A remote request at the daemon.

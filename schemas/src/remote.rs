@@ -122,6 +122,10 @@ pub enum RemoteError {
     /// The envelope's version is not [`REMOTE_VERSION`].
     #[error("remote message version {0}, this side speaks {REMOTE_VERSION}")]
     BadVersion(u32),
+    /// The envelope's reserved field is not 0 (a newer format this side
+    /// cannot read).
+    #[error("remote message with reserved field {0:#x}: expected 0")]
+    Reserved(u32),
     /// The envelope names no [`PlaneEncoding`].
     #[error("remote message asks for plane encoding {0}, known: 0 (f32), 1 (f16)")]
     UnknownEncoding(u32),
@@ -155,6 +159,9 @@ fn envelope(bytes: &[u8], header_len: usize) -> Result<PlaneEncoding, RemoteErro
     }
     if e.version != REMOTE_VERSION {
         return Err(RemoteError::BadVersion(e.version));
+    }
+    if e.reserved != 0 {
+        return Err(RemoteError::Reserved(e.reserved));
     }
     PlaneEncoding::from_wire(e.encoding).ok_or(RemoteError::UnknownEncoding(e.encoding))
 }

@@ -464,6 +464,38 @@ def request_seeds():
     write("request", "tall_narrow", request(header(1, 600, 1, 2, 0, 600), 1200, max_w=16, max_h=700))
 
 
+REMOTE_MAGIC = struct.unpack("<I", b"S2RZ")[0]
+
+
+def envelope(encoding):
+    return struct.pack("<IIII", REMOTE_MAGIC, 1, encoding, 0)
+
+
+def response_header(width, height, offsets, status=1, scale=1):
+    """The 256-byte ResponseHeader (schemas/src/header.rs): the fields up to
+    `scale`, then zeros (timings, device, memory, units, engine)."""
+    h = struct.pack("<IIQIIIIQQQIIII", MAGIC, 4, 7, status, 0, width, height, *offsets,
+                    0, 0, 1, scale)
+    return h + bytes(256 - len(h))
+
+
+def remote_seeds():
+    w, h = 8, 4
+    rb = 3 * w
+    pair = bytes(range(256))[: 2 * rb * h]
+    write("remote", "request_f32", b"\x00" + envelope(0) + header(w, h, rb, 1, 0, rb * h) + pair)
+    write("remote", "request_f16", b"\x00" + envelope(1) + header(w, h, rb, 1, 0, rb * h) + pair)
+    n = w * h
+    plane = (4 * n + 63) // 64 * 64
+    offsets = (64, 64 + plane, 64 + 2 * plane)
+    f32 = bytes(64) + b"".join(struct.pack(f"<{n}f", *[k + i / 8 for i in range(n)]) + bytes(plane - 4 * n)
+                               for k in range(3))
+    write("remote", "reply_f32", b"\x01" + envelope(0) + response_header(w, h, offsets) + f32)
+    f16 = bytes(64) + b"".join(struct.pack(f"<{n}e", *[k + i / 8 for i in range(n)]) for k in range(3))
+    write("remote", "reply_f16", b"\x01" + envelope(1) + response_header(w, h, offsets) + f16)
+    write("remote", "reply_refused", b"\x01" + envelope(1) + response_header(0, 0, (0, 0, 0), 3, 0))
+
+
 def config_seeds():
     example = ROOT / "daemon" / "s2m2d.example.toml"
     write("config", "example.toml", example.read_bytes())
@@ -485,6 +517,7 @@ def main():
     checkpoint_seeds(args.tiny)
     image_seeds(args.data)
     request_seeds()
+    remote_seeds()
     config_seeds()
     sizes = sorted((p.stat().st_size, p) for p in CORPUS.rglob("*") if p.is_file())
     print(f"{len(sizes)} seeds, largest {sizes[-1][0]} bytes ({sizes[-1][1].relative_to(ROOT)})")

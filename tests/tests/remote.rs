@@ -293,7 +293,8 @@ fn a_remote_subscriber_receives_the_streams_results() {
     let prefix = unique_prefix("rm-sub");
     let config = stream_config(&prefix);
     let _daemon = Daemon::start_classical(&prefix, &["--config", &config]);
-    let bridge = Bridge::start(&prefix, &["--stream", "cam"]);
+    // No --stream: the bridge republishes every stream the daemon serves.
+    let bridge = Bridge::start(&prefix, &[]);
     let opts = ClientOptions {
         ipc_prefix: prefix.clone(),
         ..ClientOptions::default()

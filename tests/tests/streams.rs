@@ -435,3 +435,50 @@ fn a_frame_that_asks_for_a_preview_gets_it_on_the_preview_service_first() {
     );
     assert!(watch.wait().expect("watch exits").success());
 }
+
+#[test]
+fn a_stream_frame_past_its_deadline_expires_or_falls_back_to_the_classical_engine() {
+    // The tiny network serves, so the fallback to the classical engine
+    // has something to fall back from.
+    let prefix = unique_prefix("streams_deadline");
+    let config = stream_config(&prefix);
+    let _daemon = Daemon::start(&prefix, &["--config", &config]);
+    let opts = options(&prefix);
+    let sub = DepthSubscriber::open(&opts, "cam").expect("subscriber");
+    let mut cam = StreamPublisher::open(&opts, "cam").expect("camera");
+    assert!(wait_until(WAIT, || cam.daemon_present()));
+    // On time: the network answers.
+    let seq = publish(&mut cam, 1);
+    let r = sub.next(WAIT).expect("an on-time frame's result");
+    assert_eq!(
+        (r.header().request_id, r.engine()),
+        (seq, Some(Engine::S2m2))
+    );
+    assert!(!r.is_fallback());
+    drop(r);
+    // A deadline 1 ns after publishing has passed before the daemon can
+    // start the frame, whatever the machine's speed.
+    for fallback in [false, true] {
+        let late = SubmitOptions {
+            deadline: Some(Duration::from_nanos(1)),
+            fallback,
+            ..SubmitOptions::default()
+        };
+        let seq = publish_with(&mut cam, 2, &late);
+        match sub.next(WAIT) {
+            Ok(r) if fallback => {
+                assert_eq!(r.header().request_id, seq);
+                assert!(r.is_fallback(), "answered by the fallback");
+                assert_frame(&r, 2);
+            }
+            Err(s2m2_client::WaitError::Rejected {
+                request_id, status, ..
+            }) if !fallback => {
+                assert_eq!((request_id, status), (seq, Status::Expired));
+            }
+            other => panic!("fallback {fallback}: {other:?}"),
+        }
+    }
+    let report = status_when(&prefix, |s| stream_status(s, "cam").counters.expired == 1);
+    assert_eq!(stream_status(&report, "cam").counters.answered, 2);
+}

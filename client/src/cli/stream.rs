@@ -46,6 +46,14 @@ pub struct StreamArgs {
     /// Refinement iterations (default: the daemon's).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(0..=3))]
     iters: Option<u8>,
+    /// Give each frame one frame period (1/fps) as its deadline: a frame
+    /// whose computation has not started by then is answered `expired`.
+    #[arg(long)]
+    frame_deadline: bool,
+    /// With --frame-deadline: when the network cannot meet the deadline,
+    /// answer with the classical engine instead of `expired`.
+    #[arg(long, requires = "frame_deadline")]
+    fallback: bool,
     /// Results as one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -128,11 +136,13 @@ pub fn run(args: StreamArgs) -> anyhow::Result<Outcome> {
         (None, false) => pairs.len() as u64,
     };
 
+    let period = Duration::from_secs_f64(1.0 / args.fps);
     let options = SubmitOptions {
         iterations: args.iters,
+        deadline: args.frame_deadline.then_some(period),
+        fallback: args.fallback,
         ..SubmitOptions::default()
     };
-    let period = Duration::from_secs_f64(1.0 / args.fps);
     if let Some(name) = &args.publish {
         return publish(&args, name, &pairs, total, period, &options);
     }

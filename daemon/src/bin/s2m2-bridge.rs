@@ -28,8 +28,12 @@ struct Args {
     #[arg(long)]
     scouting: bool,
     /// A daemon stream whose results are republished (repeatable).
-    #[arg(long, value_name = "NAME")]
+    /// Default: every stream the daemon serves when the bridge connects.
+    #[arg(long, value_name = "NAME", conflicts_with = "no_streams")]
     stream: Vec<String>,
+    /// Republish no stream (queries only).
+    #[arg(long)]
+    no_streams: bool,
     /// How the streams' planes travel: f32 (exact) or f16 (half the bytes,
     /// relative error ≤ 2^-11). Remote queries choose their own.
     #[arg(long, value_name = "ENC", default_value = "f32")]
@@ -69,7 +73,13 @@ fn main() -> ExitCode {
         connect: args.connect,
         scouting: args.scouting,
         daemon,
-        streams: args.stream,
+        streams: if args.no_streams {
+            Some(Vec::new())
+        } else if args.stream.is_empty() {
+            None
+        } else {
+            Some(args.stream)
+        },
         stream_encoding: args.stream_encoding,
         max_in_flight: args.max_in_flight,
         max_request_bytes: args.max_request_bytes,
