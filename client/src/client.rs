@@ -817,15 +817,24 @@ impl Pending<'_> {
     /// a budget too small). After a timeout the client removes what a crashed
     /// daemon left, so that the next request reaches a restarted one.
     pub fn wait(&self, timeout: Duration) -> Result<DepthResult, WaitError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.next(left) {
-                Ok(Answer::Preview(_)) => continue,
-                Ok(Answer::Final(r)) => return Ok(r),
-                Err(WaitError::Timeout(_)) => return Err(WaitError::Timeout(timeout)),
-                Err(e) => return Err(e),
-            }
+        wait_final(timeout, |left| self.next(left))
+    }
+}
+
+/// The final answer of `next` within `timeout`, previews dropped on the way
+/// (the timeout reported is the whole one).
+pub(crate) fn wait_final(
+    timeout: Duration,
+    mut next: impl FnMut(Duration) -> Result<Answer, WaitError>,
+) -> Result<DepthResult, WaitError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match next(left) {
+            Ok(Answer::Preview(_)) => continue,
+            Ok(Answer::Final(r)) => return Ok(r),
+            Err(WaitError::Timeout(_)) => return Err(WaitError::Timeout(timeout)),
+            Err(e) => return Err(e),
         }
     }
 }

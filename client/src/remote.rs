@@ -20,7 +20,7 @@ use zenoh::pubsub::Subscriber;
 use zenoh::query::{ConsolidationMode, Reply};
 use zenoh::sample::Sample;
 
-use crate::client::{SubmitOptions, apply_options, packed_layout, set_geometry};
+use crate::client::{SubmitOptions, apply_options, packed_layout, set_geometry, wait_final};
 use crate::error::{ConnectError, SubmitError, WaitError};
 use crate::result::{Answer, DepthResult};
 
@@ -265,16 +265,7 @@ impl RemotePending {
     /// Waits up to `timeout` for the final answer, dropping a preview on the
     /// way, as [`Pending::wait`](crate::Pending::wait).
     pub fn wait(&self, timeout: Duration) -> Result<DepthResult, WaitError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.next(left) {
-                Ok(Answer::Preview(_)) => continue,
-                Ok(Answer::Final(r)) => return Ok(r),
-                Err(WaitError::Timeout(_)) => return Err(WaitError::Timeout(timeout)),
-                Err(e) => return Err(e),
-            }
-        }
+        wait_final(timeout, |left| self.next(left))
     }
 }
 

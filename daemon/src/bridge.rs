@@ -235,6 +235,10 @@ pub fn run(options: &BridgeOptions, ready: impl FnOnce()) -> Result<(), BridgeEr
         queries.progress();
         if !queries.in_flight.is_empty() {
             let _ = client.wait_for_event(BUSY_POLL);
+        } else if !queries.waiting.is_empty() {
+            // The daemon refused room with nothing of ours in flight (its
+            // in-flight limit is lower than ours): retry, without spinning.
+            std::thread::sleep(BUSY_POLL);
         }
     }
     tracing::info!("signal received: stopping");
