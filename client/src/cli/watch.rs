@@ -78,6 +78,12 @@ pub fn run(args: WatchArgs) -> anyhow::Result<Outcome> {
     }
     let sub = AnySubscriber::open(&args.daemon, &args.remote, &args.name, args.previews)
         .with_context(|| format!("cannot watch stream {:?}", args.name))?;
+    if args.remote.remote.is_some() {
+        eprintln!(
+            "note: published→received and capture→received compare this host's monotonic clock \
+             with the daemon host's; they mean something only when both are one host"
+        );
+    }
     if !args.json {
         emit(&format!("watching stream {:?}\n", args.name))?;
     } else {
