@@ -493,18 +493,7 @@ impl Client {
         options: &SubmitOptions,
     ) -> Result<Pending<'_>, SubmitError> {
         let expected = width as usize * height as usize * format.bytes_per_pixel() as usize;
-        for (which, img) in [("left", left), ("right", right)] {
-            if img.len() != expected {
-                return Err(SubmitError::ImageSize {
-                    which,
-                    len: img.len(),
-                    width,
-                    height,
-                    format: format.name(),
-                    expected,
-                });
-            }
-        }
+        check_image_sizes(left, right, width, height, format, expected)?;
         let mut frame = self.loan_frame(width, height, format)?;
         let (l, r) = frame.images_mut();
         l.copy_from_slice(left);
@@ -588,6 +577,30 @@ impl<'c> Frame<'c> {
             finished: Cell::new(false),
         })
     }
+}
+
+/// Both packed images of a `submit_copy` must hold `expected` bytes.
+pub(crate) fn check_image_sizes(
+    left: &[u8],
+    right: &[u8],
+    width: u32,
+    height: u32,
+    format: PixelFormat,
+    expected: usize,
+) -> Result<(), SubmitError> {
+    for (which, img) in [("left", left), ("right", right)] {
+        if img.len() != expected {
+            return Err(SubmitError::ImageSize {
+                which,
+                len: img.len(),
+                width,
+                height,
+                format: format.name(),
+                expected,
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Writes `options` into a request header (a frame's geometry is left as

@@ -20,7 +20,9 @@ use zenoh::pubsub::Subscriber;
 use zenoh::query::{ConsolidationMode, Reply};
 use zenoh::sample::Sample;
 
-use crate::client::{SubmitOptions, apply_options, packed_layout, set_geometry, wait_final};
+use crate::client::{
+    SubmitOptions, apply_options, check_image_sizes, packed_layout, set_geometry, wait_final,
+};
 use crate::error::{ConnectError, SubmitError, WaitError};
 use crate::result::{Answer, DepthResult};
 
@@ -151,18 +153,7 @@ impl RemoteClient {
         options: &SubmitOptions,
     ) -> Result<RemotePending, SubmitError> {
         let (stride, image, right_at, total) = packed_layout(width, height, format)?;
-        for (which, img) in [("left", left), ("right", right)] {
-            if img.len() != image {
-                return Err(SubmitError::ImageSize {
-                    which,
-                    len: img.len(),
-                    width,
-                    height,
-                    format: format.name(),
-                    expected: image,
-                });
-            }
-        }
+        check_image_sizes(left, right, width, height, format, image)?;
         let mut header = RequestHeader {
             request_id: self.next_request_id.fetch_add(1, Ordering::Relaxed),
             ..RequestHeader::default()
@@ -173,10 +164,13 @@ impl RemoteClient {
         header.deadline_ns = options.deadline.map_or(0, |d| {
             u64::try_from(d.as_nanos()).unwrap_or(u64::MAX).max(1)
         });
-        let mut payload = vec![0u8; total];
-        payload[..image].copy_from_slice(left);
-        payload[right_at..].copy_from_slice(right);
-        self.send(&header, &payload)
+        // The message is built once, the images copied straight into it.
+        let mut bytes = encode_request(self.encoding, &header, &[]);
+        let start = bytes.len();
+        bytes.resize(start + total, 0);
+        bytes[start..start + image].copy_from_slice(left);
+        bytes[start + right_at..].copy_from_slice(right);
+        self.query(&header, bytes)
     }
 
     /// Sends `header` and `payload` as they are (the bridge and the daemon
@@ -186,7 +180,11 @@ impl RemoteClient {
         header: &RequestHeader,
         payload: &[u8],
     ) -> Result<RemotePending, SubmitError> {
-        let bytes = encode_request(self.encoding, header, payload);
+        self.query(header, encode_request(self.encoding, header, payload))
+    }
+
+    /// Sends the encoded request `bytes` for `header`.
+    fn query(&self, header: &RequestHeader, bytes: Vec<u8>) -> Result<RemotePending, SubmitError> {
         let sent_at = Instant::now();
         let replies = self
             .session
