@@ -1,12 +1,13 @@
 //! The Zenoh bridge as a process, for the tests across hosts (loopback only).
 
+use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
+use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use crate::bridge_bin;
-use crate::daemon::{collect_lines, signal};
+use crate::daemon::signal;
 
 /// A free TCP port on 127.0.0.1 (bound and released: another process could
 /// take it in between, which the bridge would report at start).
@@ -21,9 +22,11 @@ pub struct Bridge {
     child: Option<Child>,
     /// The endpoint it listens on, `tcp/127.0.0.1:PORT`.
     pub endpoint: String,
-    lines: Arc<Mutex<Vec<String>>>,
     log: std::path::PathBuf,
 }
+
+/// How long the bridge may take to start, and to stop after SIGTERM.
+const PATIENCE: Duration = Duration::from_secs(60);
 
 impl Bridge {
     /// Starts the bridge for the daemon under `prefix`, listening on a free
@@ -43,35 +46,35 @@ impl Bridge {
             .stderr(std::fs::File::create(&log).expect("bridge log file"))
             .spawn()
             .expect("s2m2-bridge starts");
-        let lines = collect_lines(&mut child);
-        let mut b = Bridge {
+        // Its stdout, line by line; the channel closes when it exits.
+        let stdout = child.stdout.take().expect("piped stdout");
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        let b = Bridge {
             child: Some(child),
             endpoint,
-            lines,
             log,
         };
-        let started = Instant::now();
-        while !b
-            .lines
-            .lock()
-            .expect("lines")
-            .iter()
-            .any(|l| l == "s2m2-bridge: ready")
-        {
-            if let Some(status) = b.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
-                panic!(
-                    "s2m2-bridge exited with {status} at start:\n{}",
-                    b.log_text()
-                );
+        let deadline = Instant::now() + PATIENCE;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match lines.recv_timeout(left) {
+                Ok(line) if line == "s2m2-bridge: ready" => return b,
+                Ok(_) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    panic!("s2m2-bridge exited at start:\n{}", b.log_text())
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    panic!("s2m2-bridge did not start:\n{}", b.log_text())
+                }
             }
-            assert!(
-                started.elapsed() < Duration::from_secs(60),
-                "s2m2-bridge did not start:\n{}",
-                b.log_text()
-            );
-            std::thread::sleep(Duration::from_millis(20));
         }
-        b
     }
 
     /// Everything the bridge logged so far.
@@ -95,13 +98,17 @@ impl Bridge {
 impl Drop for Bridge {
     fn drop(&mut self) {
         if let Some(mut c) = self.child.take() {
-            signal(c.id(), libc::SIGTERM);
-            let started = Instant::now();
-            while matches!(c.try_wait(), Ok(None)) && started.elapsed() < Duration::from_secs(10) {
-                std::thread::sleep(Duration::from_millis(20));
+            let pid = c.id();
+            signal(pid, libc::SIGTERM);
+            // Wait for the exit itself (on a thread, so that it can time out).
+            let (tx, exited) = mpsc::channel();
+            std::thread::spawn(move || {
+                let _ = tx.send(c.wait());
+            });
+            if exited.recv_timeout(PATIENCE).is_err() {
+                signal(pid, libc::SIGKILL);
+                let _ = exited.recv();
             }
-            let _ = c.kill();
-            let _ = c.wait();
         }
     }
 }

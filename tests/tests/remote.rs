@@ -343,8 +343,9 @@ fn a_remote_subscriber_receives_the_streams_results() {
     }
 
     // A burst: the daemon keeps no backlog (latest-wins) and counts what it
-    // dropped; the remote side sees increasing sequence numbers whose gaps
-    // are exactly the frames it did not get, and the last frame arrives.
+    // dropped; the remote side sees increasing sequence numbers of frames
+    // that were sent, the last frame arrives, and every frame the daemon
+    // dropped is one of the gaps (a dropped frame is never published).
     let before = lockstep_frame(&here, &mut cam, &there, &mut last);
     let mut sent = Vec::new();
     for k in 0..20 {
@@ -357,17 +358,22 @@ fn a_remote_subscriber_receives_the_streams_results() {
         let r = there.next(WAIT).expect("remote burst result");
         let s = r.stream_stamp().expect("stamp");
         assert!(s.sequence > prev, "sequence {} after {prev}", s.sequence);
+        assert!(
+            sent.contains(&s.sequence),
+            "sequence {} was not sent",
+            s.sequence
+        );
         gaps += s.sequence - prev - 1;
         got += 1;
         dropped = s.dropped_total;
         prev = s.sequence;
     }
-    assert_eq!(
-        got + gaps,
-        sent.len() as u64,
-        "every frame is received or a gap"
+    assert!(got >= 1);
+    assert!(
+        dropped - before <= gaps,
+        "the daemon dropped {} of the burst, but only {gaps} are missing",
+        dropped - before
     );
-    assert!(dropped >= before);
 }
 
 /// Publishes one more frame in lockstep and returns the stream's drops so far.
