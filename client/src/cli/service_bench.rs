@@ -13,9 +13,16 @@
 //! the clients of the largest size send `--frames` frames each, the others
 //! loop their size until those are done (the parent closes their stdin), and
 //! the summary gives each size's latency and the large frames' throughput.
+//!
+//! `--report DIR` also writes HDR histograms, a `summary.json` and PNG plots
+//! of the run (see `report` and `plots`).
+
+mod plots;
+mod report;
 
 use std::io::{Read, Write};
 use std::os::unix::net::UnixStream;
+use std::path::PathBuf;
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -24,7 +31,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use s2m2_client::{Answer, SubmitOptions, WaitError};
-use s2m2_schemas::{Outputs, PixelFormat, STAGE_COUNT, Stage, response_layout};
+use s2m2_schemas::{Outputs, PixelFormat, STAGE_COUNT, Stage, monotonic_now_ns, response_layout};
 use serde::{Deserialize, Serialize};
 
 use super::bench::{parse_size, synthetic_pair};
@@ -72,6 +79,10 @@ pub struct ServiceBenchArgs {
     /// Results as one JSON object on stdout.
     #[arg(long)]
     json: bool,
+    /// Also write latency histograms (.hgrm), summary.json and PNG plots
+    /// into DIR (created with its parents).
+    #[arg(long, value_name = "DIR")]
+    report: Option<PathBuf>,
     /// Internal: run as one of the client processes.
     #[arg(long, hide = true)]
     worker: bool,
@@ -158,6 +169,9 @@ struct Sample {
     /// From submitting to receiving the preview, when one came.
     #[serde(default)]
     preview_ns: Option<u64>,
+    /// CLOCK_MONOTONIC at submit: comparable across the worker processes.
+    #[serde(default)]
+    submitted_ns: u64,
 }
 
 /// What one worker reports.
@@ -170,6 +184,11 @@ struct WorkerReport {
     #[serde(default)]
     height: usize,
     samples: Vec<Sample>,
+    /// (submitted, answered) on CLOCK_MONOTONIC of the warm-up frames: not
+    /// measured, but they occupy the daemon (the report's mix plot shades
+    /// them too).
+    #[serde(default)]
+    warmup_ns: Vec<(u64, u64)>,
     /// Requests answered with something other than ok (status name → count).
     failures: Vec<(String, u64)>,
     wall_ns: u64,
@@ -288,7 +307,28 @@ pub fn run(args: ServiceBenchArgs) -> anyhow::Result<Outcome> {
             socket.as_deref(),
         ))?;
     }
+    if let Some(dir) = &args.report {
+        write_report(&args, dir, &reports, (lw, lh))?;
+    }
     Ok(Outcome::Success)
+}
+
+/// Writes `--report DIR` and lists its files after the summary (on stderr
+/// with `--json`, so that stdout stays one JSON document).
+fn write_report(
+    args: &ServiceBenchArgs,
+    dir: &std::path::Path,
+    reports: &[WorkerReport],
+    large: (usize, usize),
+) -> anyhow::Result<()> {
+    let written = report::write(dir, reports, args.mix.is_some().then_some(large))?;
+    let listing = written.listing();
+    if args.json {
+        eprint!("{listing}");
+        Ok(())
+    } else {
+        emit(&listing)
+    }
 }
 
 fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
@@ -315,6 +355,7 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
     }
     let (wu, hu) = (u32::try_from(w)?, u32::try_from(h)?);
     let mut samples = Vec::new();
+    let mut warmup_ns = Vec::new();
     let mut failures: Vec<(String, u64)> = Vec::new();
     let started = Instant::now();
     let mut i = 0;
@@ -335,6 +376,7 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
         l.copy_from_slice(&left.data);
         r.copy_from_slice(&right.data);
         let fill_ns = fill.elapsed().as_nanos() as u64;
+        let submitted_ns = monotonic_now_ns();
         let pending = frame.submit(&options)?;
         let deadline = Instant::now() + timeout;
         let mut preview_ns = None;
@@ -347,12 +389,14 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
         };
         match outcome {
             Ok(result) => {
+                let round_trip_ns = result.round_trip().as_nanos() as u64;
                 if warmup {
+                    warmup_ns.push((submitted_ns, submitted_ns.saturating_add(round_trip_ns)));
                     continue;
                 }
                 let t = result.timings();
                 samples.push(Sample {
-                    round_trip_ns: result.round_trip().as_nanos() as u64,
+                    round_trip_ns,
                     fill_ns,
                     queue_ns: t.queue_wait_ns,
                     upload_ns: t.upload_ns,
@@ -360,6 +404,7 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
                     download_ns: t.download_ns,
                     daemon_total_ns: t.total_ns,
                     preview_ns,
+                    submitted_ns,
                 });
             }
             Err(WaitError::Rejected { status, .. }) => {
@@ -376,6 +421,7 @@ fn worker(args: &ServiceBenchArgs) -> anyhow::Result<Outcome> {
         width: w,
         height: h,
         samples,
+        warmup_ns,
         failures,
         wall_ns: started.elapsed().as_nanos() as u64,
     };
