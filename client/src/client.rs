@@ -1,6 +1,7 @@
 //! Connecting, loaning frames, submitting and waiting.
 
 use std::cell::Cell;
+use std::rc::Rc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
@@ -22,8 +23,9 @@ use s2m2_schemas::{
 
 use crate::error::{ConnectError, SubmitError, WaitError};
 use crate::result::{Answer, DepthResult, RawResponse, Relayed};
+use crate::trace::{ClientTrace, ResultTrace};
 
-type Svc = ipc::Service;
+pub(crate) type Svc = ipc::Service;
 type RawPending = PendingResponse<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
 type RawRequest = RequestMut<Svc, [u8], RequestHeader, [u8], ResponseHeader>;
 
@@ -41,6 +43,10 @@ pub struct ClientOptions {
     /// Size of the first request segment; it grows (by powers of two) for
     /// larger frames.
     pub initial_request_bytes: usize,
+    /// Add this client's slices to the traces `s2m2 trace` records
+    /// (default: `S2M2_TRACE` set to anything but `0`). Costs nothing while
+    /// nobody records.
+    pub trace: bool,
 }
 
 impl Default for ClientOptions {
@@ -52,6 +58,7 @@ impl Default for ClientOptions {
             ipc_prefix: std::env::var("S2M2_IPC_PREFIX")
                 .unwrap_or_else(|_| DEFAULT_IPC_PREFIX.to_owned()),
             initial_request_bytes: 4 << 20,
+            trace: std::env::var_os("S2M2_TRACE").is_some_and(|v| !v.is_empty() && v != "0"),
         }
     }
 }
@@ -227,6 +234,7 @@ pub struct Client {
     name: String,
     service_name: String,
     next_request_id: Cell<u64>,
+    trace: Option<Rc<ClientTrace>>,
 }
 
 impl std::fmt::Debug for Client {
@@ -283,6 +291,15 @@ fn foreign_owner_hint() -> Option<String> {
             )
         })
     })
+}
+
+impl Drop for Client {
+    /// What this client recorded for a trace goes out before it leaves.
+    fn drop(&mut self) {
+        if let Some(t) = &self.trace {
+            t.flush();
+        }
+    }
 }
 
 impl Client {
@@ -386,6 +403,11 @@ impl Client {
             .create()
             .map_err(dbg)
             .map_err(ipc("creating the listener"))?;
+        let trace = if options.trace {
+            ClientTrace::open(&node, &options.service, &name)
+        } else {
+            None
+        };
         Ok(Client {
             node,
             service,
@@ -395,6 +417,7 @@ impl Client {
             name,
             service_name,
             next_request_id: Cell::new(1),
+            trace,
         })
     }
 
@@ -463,6 +486,7 @@ impl Client {
             request,
             left: 0..0,
             right: 0..0,
+            loaned: Instant::now(),
         })
     }
 
@@ -509,6 +533,8 @@ pub struct Frame<'c> {
     request: RawRequest,
     left: std::ops::Range<usize>,
     right: std::ops::Range<usize>,
+    /// For the trace's `fill` slice.
+    loaned: Instant,
 }
 
 impl<'c> Frame<'c> {
@@ -554,6 +580,7 @@ impl<'c> Frame<'c> {
     pub fn send(self) -> Result<Pending<'c>, SubmitError> {
         let client = self.client;
         let request_id = self.request_id();
+        let loaned = self.loaned;
         let sent_at = Instant::now();
         let inner = self.request.send().map_err(|e| {
             let detail = dbg(e);
@@ -569,12 +596,21 @@ impl<'c> Frame<'c> {
         if let Err(e) = client.notifier.notify() {
             tracing::debug!("waking the daemon failed: {e:?}");
         }
+        let trace_flow = match &client.trace {
+            Some(t) if t.active() => {
+                let flow = s2m2_schemas::flow_id(&client.name, request_id);
+                t.sent(flow, request_id, loaned, sent_at, Instant::now());
+                flow
+            }
+            _ => 0,
+        };
         Ok(Pending {
             client,
             inner,
             request_id,
             sent_at,
             finished: Cell::new(false),
+            trace_flow,
         })
     }
 }
@@ -687,6 +723,8 @@ pub struct Pending<'c> {
     sent_at: Instant,
     /// The final answer (or a final error) has been returned.
     finished: Cell<bool>,
+    /// The request's trace flow (0: not traced).
+    trace_flow: u64,
 }
 
 impl Pending<'_> {
@@ -738,11 +776,22 @@ impl Pending<'_> {
         };
         let preview = response.user_header().status == Status::Preview as u32;
         let request = self.inner.user_header();
-        let result = DepthResult::new(
+        let received = Instant::now();
+        let mut result = DepthResult::new(
             response,
             self.sent_at.elapsed(),
             (request.width, request.height),
         )?;
+        if let (Some(out), true) = (&self.client.trace, self.trace_flow != 0) {
+            result.set_trace(ResultTrace {
+                out: Rc::clone(out),
+                flow: self.trace_flow,
+                request_id: self.request_id,
+                preview,
+                sent: self.sent_at,
+                received,
+            });
+        }
         Ok(Some(if preview {
             Answer::Preview(result)
         } else {

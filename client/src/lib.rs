@@ -35,6 +35,7 @@ mod resources;
 mod result;
 mod status;
 mod stream;
+mod trace;
 
 pub use client::{
     Client, ClientOptions, EngineChoice, Frame, Pending, SubmitOptions, UnknownEngineName,
@@ -46,5 +47,5 @@ pub use resources::{ProcessResources, ResourcesError};
 pub use result::{Answer, DepthResult, Relayed};
 /// The engine that answered ([`DepthResult::engine`]).
 pub use s2m2_schemas::{Engine, StreamStamp};
-pub use status::{StatusError, read_status};
+pub use status::{StatusError, StatusWatcher, read_status};
 pub use stream::{DepthSubscriber, StreamError, StreamFrame, StreamPublisher};

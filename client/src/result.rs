@@ -1,6 +1,6 @@
 //! A result read in place from the daemon's response.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::ipc;
 use iceoryx2::response::Response;
@@ -11,6 +11,7 @@ use s2m2_schemas::{
 };
 
 use crate::error::WaitError;
+use crate::trace::ResultTrace;
 
 pub(crate) type RawResponse = Response<ipc::Service, [u8], ResponseHeader>;
 pub(crate) type RawDepthSample = iceoryx2::sample::Sample<ipc::Service, [u8], ResponseHeader>;
@@ -129,6 +130,16 @@ pub struct DepthResult {
     response: Held,
     header: ResponseHeader,
     round_trip: Duration,
+    /// Set for a traced request: dropping the result records its `read`.
+    trace: Option<ResultTrace>,
+}
+
+impl Drop for DepthResult {
+    fn drop(&mut self) {
+        if let Some(t) = &self.trace {
+            t.out.read(t, Instant::now());
+        }
+    }
 }
 
 impl DepthResult {
@@ -234,7 +245,13 @@ impl DepthResult {
             response,
             header,
             round_trip,
+            trace: None,
         })
+    }
+
+    /// Makes dropping this result record its `read` slice.
+    pub(crate) fn set_trace(&mut self, t: ResultTrace) {
+        self.trace = Some(t);
     }
 
     /// The response header (status, size, model, backend, per-stage timings).

@@ -31,61 +31,122 @@ pub fn read_status(
     options: &ClientOptions,
     timeout: Duration,
 ) -> Result<StatusReport, StatusError> {
-    let name = status_service_name(&options.service);
-    let ipc = |what| move |e: String| StatusError::Ipc { what, detail: e };
-    let node = crate::client::client_node(&options.ipc_prefix)
-        .map_err(|(what, detail)| StatusError::Ipc { what, detail })?;
-    let service_name = ServiceName::new(&name)
-        .map_err(|e| format!("{e:?}"))
-        .map_err(ipc("service name"))?;
-    let service = node
-        .service_builder(&service_name)
-        .publish_subscribe::<[u8]>()
-        .open()
-        .map_err(|e| {
-            let detail = format!("{e:?}");
-            if detail.contains("DoesNotExist") {
-                StatusError::NoDaemon {
-                    service: name.clone(),
-                    prefix: options.ipc_prefix.clone(),
+    StatusWatcher::open(options)?.next(timeout)
+}
+
+/// A subscription to the status reports, for views that follow the daemon
+/// (`s2m2 top`). The daemon publishes a report when anything changed, at most
+/// once per housekeeping tick.
+pub struct StatusWatcher {
+    service_name: String,
+    prefix: String,
+    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        crate::client::Svc,
+        [u8],
+        (),
+    >,
+    subscriber: iceoryx2::port::subscriber::Subscriber<crate::client::Svc, [u8], ()>,
+    // Dropped last: the ports above belong to it.
+    _node: Node<crate::client::Svc>,
+}
+
+impl std::fmt::Debug for StatusWatcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("StatusWatcher")
+            .field("service", &self.service_name)
+            .field("prefix", &self.prefix)
+            .finish_non_exhaustive()
+    }
+}
+
+impl StatusWatcher {
+    /// Opens the status service of the daemon `options` name.
+    pub fn open(options: &ClientOptions) -> Result<StatusWatcher, StatusError> {
+        let name = status_service_name(&options.service);
+        let ipc = |what| move |e: String| StatusError::Ipc { what, detail: e };
+        let node = crate::client::client_node(&options.ipc_prefix)
+            .map_err(|(what, detail)| StatusError::Ipc { what, detail })?;
+        let service_name = ServiceName::new(&name)
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc("service name"))?;
+        let service = node
+            .service_builder(&service_name)
+            .publish_subscribe::<[u8]>()
+            .open()
+            .map_err(|e| {
+                let detail = format!("{e:?}");
+                if detail.contains("DoesNotExist") {
+                    StatusError::NoDaemon {
+                        service: name.clone(),
+                        prefix: options.ipc_prefix.clone(),
+                    }
+                } else {
+                    StatusError::Ipc {
+                        what: "opening the status service",
+                        detail,
+                    }
                 }
-            } else {
-                StatusError::Ipc {
-                    what: "opening the status service",
-                    detail,
+            })?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(1)
+            .create()
+            .map_err(|e| format!("{e:?}"))
+            .map_err(ipc("creating the subscriber"))?;
+        Ok(StatusWatcher {
+            service_name: name,
+            prefix: options.ipc_prefix.clone(),
+            service,
+            subscriber,
+            _node: node,
+        })
+    }
+
+    /// The newest report published since the last call, if any.
+    pub fn try_next(&self) -> Result<Option<StatusReport>, StatusError> {
+        let mut newest = None;
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => newest = Some(sample),
+                Ok(None) => break,
+                Err(e) => {
+                    return Err(StatusError::Ipc {
+                        what: "receiving the report",
+                        detail: format!("{e:?}"),
+                    });
                 }
-            }
-        })?;
-    let subscriber = service
-        .subscriber_builder()
-        .buffer_size(1)
-        .create()
-        .map_err(|e| format!("{e:?}"))
-        .map_err(ipc("creating the subscriber"))?;
-    let deadline = Instant::now() + timeout;
-    loop {
-        match subscriber.receive() {
-            Ok(Some(sample)) => {
-                return StatusReport::from_json(sample.payload())
-                    .map_err(|e| StatusError::Malformed(e.to_string()));
-            }
-            Ok(None) => {}
-            Err(e) => {
-                return Err(StatusError::Ipc {
-                    what: "receiving the report",
-                    detail: format!("{e:?}"),
-                });
             }
         }
-        if Instant::now() >= deadline {
-            if service.dynamic_config().number_of_publishers() == 0 {
-                return Err(StatusError::NoDaemon {
-                    service: name,
-                    prefix: options.ipc_prefix.clone(),
-                });
+        newest
+            .map(|sample| {
+                StatusReport::from_json(sample.payload())
+                    .map_err(|e| StatusError::Malformed(e.to_string()))
+            })
+            .transpose()
+    }
+
+    /// Waits up to `timeout` for a report newer than the last one returned.
+    pub fn next(&self, timeout: Duration) -> Result<StatusReport, StatusError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(report) = self.try_next()? {
+                return Ok(report);
             }
-            return Err(StatusError::Timeout(timeout));
+            if Instant::now() >= deadline {
+                if !self.daemon_publishes() {
+                    return Err(StatusError::NoDaemon {
+                        service: self.service_name.clone(),
+                        prefix: self.prefix.clone(),
+                    });
+                }
+                return Err(StatusError::Timeout(timeout));
+            }
+            std::thread::sleep(Duration::from_millis(20));
         }
-        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    /// Whether a daemon still publishes on the service.
+    pub fn daemon_publishes(&self) -> bool {
+        self.service.dynamic_config().number_of_publishers() > 0
     }
 }

@@ -260,6 +260,42 @@ impl<B: Backend> Model<B> {
         )
     }
 
+    /// As [`Model::infer`], telling `gate` of every work unit's end (an
+    /// error from the gate stops the pass).
+    pub fn infer_gated(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        gate: &dyn UnitGate,
+    ) -> Result<DepthMaps, InferError> {
+        let n = left.width * left.height;
+        let (mut disparity, mut confidence, mut occlusion) =
+            (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let planes = OutputPlanes {
+            disparity: Some(&mut disparity),
+            confidence: Some(&mut confidence),
+            occlusion: Some(&mut occlusion),
+        };
+        let stage_times = self.run(
+            left,
+            right,
+            opts,
+            None,
+            &Pins::default(),
+            planes,
+            Some(gate),
+        )?;
+        Ok(DepthMaps {
+            width: left.width,
+            height: left.height,
+            disparity,
+            confidence,
+            occlusion,
+            stage_times,
+        })
+    }
+
     /// As [`Model::infer`], handing every named intermediate to `tap` and
     /// taking the decisions in `pins` as given (the golden check).
     pub fn infer_recorded(

@@ -248,6 +248,20 @@ impl AnyModel {
         }
     }
 
+    /// As [`Model::infer_gated`].
+    pub fn infer_gated(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        gate: &dyn UnitGate,
+    ) -> Result<DepthMaps, InferError> {
+        match self {
+            AnyModel::Cpu(m) => m.infer_gated(left, right, opts, gate),
+            AnyModel::Gpu(m) => m.infer_gated(left, right, opts, gate),
+        }
+    }
+
     /// The planner's backend kind for this model.
     pub fn plan_backend(&self) -> PlanBackend {
         match self {

@@ -25,6 +25,7 @@ use s2m2_core::input::downscale;
 use s2m2_core::network::band::UnitGate;
 use s2m2_core::sgm::{self, SgmParams, SgmPlan};
 use s2m2_core::{ImageView, InferOptions, Model, OutputPlanes, PixelOrder};
+use s2m2_schemas::recorder::{self as trace, FlowPoint};
 use s2m2_schemas::{FrameLayout, PixelFormat, Plane, ResponseLayout, STAGE_COUNT, Stage};
 
 use crate::units::{Cut, UnitScheduler};
@@ -142,6 +143,21 @@ pub struct Job {
     pub frame: FrameLayout,
     pub preview: Option<(usize, PassJob)>,
     pub full: PassJob,
+    /// Set while the daemon records a trace: the job's units become slices.
+    pub trace: Option<JobTrace>,
+}
+
+/// What a traced job's unit slices say about it.
+#[derive(Debug, Clone)]
+pub struct JobTrace {
+    pub request_id: u64,
+    /// The request's flow id ([`s2m2_schemas::flow_id`]).
+    pub flow: u64,
+    /// The client port's name (or `stream/{name}`).
+    pub client: String,
+    pub engine: &'static str,
+    pub backend: &'static str,
+    pub device: String,
 }
 
 // SAFETY: the pointers refer to shared-memory mappings that the IPC thread
@@ -455,6 +471,7 @@ fn forward(
 struct JobGate<'a> {
     scheduler: &'a UnitScheduler,
     token: u64,
+    trace: Option<&'a JobTrace>,
     clock: Mutex<GateClock>,
     /// Waits for the device at each unit's end (with preemption): the
     /// unit's time is then the device's, and a request switched to starts
@@ -469,6 +486,10 @@ struct GateClock {
     stages_ns: [u64; STAGE_COUNT],
     units: u32,
     cut: Option<Cut>,
+    /// Which pass runs (for the trace), and the units of each stage so far
+    /// in it: a unit's index in its stage is its band.
+    pass: &'static str,
+    stage_units: Vec<(&'static str, u32)>,
 }
 
 impl GateClock {
@@ -479,6 +500,8 @@ impl GateClock {
             stages_ns: [0; STAGE_COUNT],
             units: 0,
             cut: None,
+            pass: "full",
+            stage_units: Vec::new(),
         }
     }
 }
@@ -488,9 +511,11 @@ impl JobGate<'_> {
         self.clock.lock().unwrap_or_else(|p| p.into_inner())
     }
     /// Starts a pass: fresh stage times, the clock from now.
-    fn begin_pass(&self) {
+    fn begin_pass(&self, pass: &'static str) {
         let mut c = self.lock();
         c.stages_ns = [0; STAGE_COUNT];
+        c.pass = pass;
+        c.stage_units.clear();
         c.units = 0;
         c.suspended = Duration::ZERO;
         c.unit_started = Instant::now();
@@ -521,6 +546,9 @@ impl UnitGate for JobGate<'_> {
                 c.stages_ns[i] += ns(spent);
             }
             c.units += 1;
+            if let Some(t) = self.trace {
+                trace_unit(t, &mut c, stage, now);
+            }
             spent
         };
         let turn = self.scheduler.unit_done(self.token, spent);
@@ -541,6 +569,33 @@ impl UnitGate for JobGate<'_> {
             }
         }
     }
+}
+
+/// A unit's slice on the engine track, the request's flow through it.
+fn trace_unit(t: &JobTrace, c: &mut GateClock, stage: &'static str, end: Instant) {
+    let band = match c.stage_units.iter_mut().find(|(s, _)| *s == stage) {
+        Some((_, n)) => {
+            *n += 1;
+            *n - 1
+        }
+        None => {
+            c.stage_units.push((stage, 1));
+            0
+        }
+    };
+    let track = trace::track("engine");
+    let start = c.unit_started;
+    trace::slice(track, stage, start, end, |a| {
+        a.insert("request_id".into(), t.request_id.into());
+        a.insert("client".into(), t.client.clone().into());
+        a.insert("pass".into(), c.pass.into());
+        a.insert("unit".into(), (c.units - 1).into());
+        a.insert("band".into(), band.into());
+        a.insert("engine".into(), t.engine.into());
+        a.insert("backend".into(), t.backend.into());
+        a.insert("device".into(), t.device.clone().into());
+    });
+    trace::flow(track, t.flow, FlowPoint::Step, start);
 }
 
 fn ns(d: Duration) -> u64 {
@@ -570,6 +625,7 @@ fn run_job<B: Backend>(
     let gate = JobGate {
         scheduler,
         token,
+        trace: job.trace.as_ref(),
         clock: Mutex::new(GateClock::new()),
         device: &device,
     };
@@ -583,7 +639,7 @@ fn run_job<B: Backend>(
             let waited = started.elapsed();
             let mut result = Ok(EngineTimes::default());
             if let Some((scale, pass)) = &job.preview {
-                gate.begin_pass();
+                gate.begin_pass("preview");
                 let r = run_pass(model, &job, Some(*scale), pass, transport_only, &gate);
                 let failed = r.is_err();
                 let _ = events.send(EngineEvent::Preview {
@@ -595,7 +651,7 @@ fn run_job<B: Backend>(
                 }
             }
             if result.is_ok() {
-                gate.begin_pass();
+                gate.begin_pass("full");
                 result = run_pass(model, &job, None, &job.full, transport_only, &gate);
             }
             result.map(|mut t| {

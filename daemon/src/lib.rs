@@ -5,6 +5,7 @@
 //!   validation, answering, status.
 //! * [`scheduler`]: per-client lanes, round-robin, the queue policies.
 //! * [`engine`]: the worker thread that runs the model in place on shared memory.
+//! * [`recent`]: each lane's answers over the last seconds, for the status.
 //! * [`units`]: which request in progress computes its next work unit.
 //! * [`shm`]: service names and the shared-memory budget.
 //! * `bridge` (feature `zenoh`): the `s2m2-bridge` process across hosts.
@@ -13,6 +14,7 @@
 pub mod bridge;
 pub mod config;
 pub mod engine;
+pub mod recent;
 pub mod scheduler;
 pub mod server;
 pub mod shm;

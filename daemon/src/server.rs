@@ -26,21 +26,24 @@ use s2m2_core::sgm::{self, SgmError, SgmParams, SgmPaths, SgmPlan};
 use s2m2_schemas::{
     AdapterStatus, BackendKind, ClientStatus, Counters, DisparityRange, Engine, EnginesStatus,
     FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION,
-    Reason, RequestHeader, ResponseHeader, ResponseLayout, STREAM_STAMP_MAGIC, SchedulingStatus,
-    Stage, Status, StatusReport, StreamResults, StreamStamp, Timings, monotonic_now_ns,
-    response_layout,
+    Reason, RecentStatus, RequestHeader, ResponseHeader, ResponseLayout, STREAM_STAMP_MAGIC,
+    SchedulingStatus, Stage, Status, StatusReport, StreamResults, StreamStamp, Timings,
+    monotonic_now_ns, response_layout,
 };
 
 use crate::config::DaemonConfig;
 use crate::config::QueuePolicy;
 use crate::engine::{
-    Done, EngineEvent, EngineFailure, EngineTimes, EngineWorker, Job, PassEngine, PassJob,
-    SharedInput, SharedOutput,
+    Done, EngineEvent, EngineFailure, EngineTimes, EngineWorker, Job, JobTrace, PassEngine,
+    PassJob, SharedInput, SharedOutput,
 };
+use crate::recent::{RECENT_WINDOW, RecentAnswers};
 use crate::scheduler::{Admission, Scheduler};
 use crate::shm::{ServiceNames, ShmBudget};
 use crate::source::{Active, LaneId, Loan, Source, StreamPorts, loan_for};
 use crate::units::Cut;
+use s2m2_schemas::recorder::{self as trace, FlowPoint};
+use s2m2_schemas::{TracePublisher, TraceService};
 
 type Svc = ipc::Service;
 
@@ -134,6 +137,8 @@ struct Queued {
     header: RequestHeader,
     frame: FrameLayout,
     received: Instant,
+    /// When it passed validation and went into its lane.
+    validated: Instant,
     /// The network was cut in progress because it could not meet the
     /// deadline, and the request allows a fallback: it goes to the
     /// classical engine (without a preview), whatever its deadline.
@@ -242,6 +247,9 @@ struct InFlight {
     frame: FrameLayout,
     received: Instant,
     queue_wait: Duration,
+    /// When it went to the engine, and its trace flow (0: not traced).
+    launched: Instant,
+    flow: u64,
     /// The engine computing it, and whether as a fallback.
     engine: Engine,
     fallback: bool,
@@ -324,6 +332,11 @@ pub struct Daemon {
     next_token: u64,
     started_unix_ms: u64,
     status_dirty: bool,
+    /// Each lane's answers over the last seconds, for the report.
+    recent: HashMap<LaneId, RecentAnswers>,
+    /// The trace service and the daemon's publisher on it (`None` when it
+    /// could not be opened: the daemon serves without traces).
+    trace: Option<(TraceService, TracePublisher)>,
 }
 
 impl std::fmt::Debug for Daemon {
@@ -393,6 +406,51 @@ fn timings_of(times: &EngineTimes, queue_wait: Duration, received: Instant) -> T
         download_ns: times.download_ns,
         total_ns: ns(received.elapsed()),
     }
+}
+
+/// The trace service, or `None` (with a warning) when iceoryx2 refuses it.
+fn open_trace(node: &Node<Svc>, base: &str) -> Option<(TraceService, TracePublisher)> {
+    let opened = s2m2_schemas::open_trace_service(node, base, true)
+        .and_then(|service| Ok((s2m2_schemas::trace_publisher(&service)?, service)));
+    match opened {
+        Ok((publisher, service)) => {
+            trace::set_process_name("s2m2d");
+            Some((service, publisher))
+        }
+        Err(e) => {
+            tracing::warn!("serving without traces: {e}");
+            None
+        }
+    }
+}
+
+/// The IPC thread's trace track.
+fn ipc_track() -> trace::Track {
+    trace::track("ipc")
+}
+
+/// A request answered `ok`: its `final response` slice on the IPC track,
+/// and its async slices `compute` and `request` (received to answered,
+/// the header's `total_ns`). `at` = received, launched, computed, sending,
+/// sent.
+fn trace_answer(flow: u64, client: String, h: &ResponseHeader, at: [Instant; 5]) {
+    let [received, launched, computed, sending, sent] = at;
+    let track = ipc_track();
+    trace::slice(track, "final response", sending, sent, |a| {
+        a.insert("request_id".into(), h.request_id.into());
+        a.insert("client".into(), client.into());
+    });
+    trace::flow(track, flow, FlowPoint::Step, sending);
+    trace::request_slice(flow, "compute", launched, computed.max(launched), |_| {});
+    trace::request_slice(flow, "request", received, sent, |a| {
+        a.insert("request_id".into(), h.request_id.into());
+        a.insert("total_ms".into(), (h.timings.total_ns as f64 / 1e6).into());
+        a.insert(
+            "queue_wait_ms".into(),
+            (h.timings.queue_wait_ns as f64 / 1e6).into(),
+        );
+        a.insert("units".into(), h.units.into());
+    });
 }
 
 impl Daemon {
@@ -537,6 +595,7 @@ impl Daemon {
 
         let depth = config.lane_depth as usize;
         let policy = config.queue_policy;
+        let trace = open_trace(&node, &config.service_name);
         Ok(Daemon {
             config,
             ipc_config,
@@ -564,6 +623,8 @@ impl Daemon {
             next_token: 1,
             started_unix_ms: unix_ms(),
             status_dirty: true,
+            recent: HashMap::new(),
+            trace,
         })
     }
 
@@ -682,6 +743,13 @@ impl Daemon {
         self.receive_all();
         self.receive_streams();
         self.start_next(engine);
+        self.trace_tick();
+        // Answers leaving the rolling window change the report too.
+        let now = Instant::now();
+        for r in self.recent.values_mut() {
+            self.status_dirty |= r.prune(now);
+        }
+        self.recent.retain(|_, r| !r.is_empty());
         // A new subscriber gets a fresh report (history delivery alone
         // proved unreliable for subscribers that connect between publishes).
         let mut subscribers = Vec::new();
@@ -803,11 +871,13 @@ impl Daemon {
             .collect();
         let scheduler = &self.scheduler;
         let retired = &mut self.retired;
+        let recent = &mut self.recent;
         self.clients.retain(|id, e| {
             let lane = LaneId::Client(*id);
             let keep = e.connected || scheduler.queued(&lane) > 0 || busy.contains(&lane);
             if !keep {
                 retired.add(&e.counters);
+                recent.remove(&lane);
             }
             keep
         });
@@ -945,11 +1015,16 @@ impl Daemon {
         };
         let stream = matches!(lane, LaneId::Stream(_));
         self.count(lane, |c| c.pending += 1);
+        let validated = Instant::now();
+        if trace::is_on() {
+            self.trace_receive(lane, &header, &frame, received, validated);
+        }
         let queued = Queued {
             source,
             header,
             frame,
             received,
+            validated,
             cut_for_fallback: false,
         };
         let admission = if stream {
@@ -981,6 +1056,29 @@ impl Daemon {
                 );
             }
         }
+    }
+
+    /// A request's `receive` slice (with `validate` inside) on the IPC track,
+    /// its flow passing through it.
+    fn trace_receive(
+        &self,
+        lane: LaneId,
+        header: &RequestHeader,
+        frame: &FrameLayout,
+        received: Instant,
+        validated: Instant,
+    ) {
+        let client = self.lane_name(lane);
+        let flow = s2m2_schemas::flow_id(&client, header.request_id);
+        let track = ipc_track();
+        trace::slice(track, "receive", received, Instant::now(), |a| {
+            a.insert("request_id".into(), header.request_id.into());
+            a.insert("client".into(), client.into());
+            a.insert("width".into(), frame.width.into());
+            a.insert("height".into(), frame.height.into());
+        });
+        trace::slice(track, "validate", received, validated, |_| {});
+        trace::flow(track, flow, FlowPoint::Step, received);
     }
 
     /// Starts waiting requests while there is room: at most
@@ -1433,12 +1531,33 @@ impl Daemon {
             lane.hash(&mut h);
             h.finish()
         };
+        let launched = Instant::now();
+        let job_trace = trace::is_on().then(|| {
+            let client = self.lane_name(lane);
+            let request_id = q.header.request_id;
+            let flow = s2m2_schemas::flow_id(&client, request_id);
+            trace::request_slice(flow, "queue wait", q.validated, launched, |_| {});
+            let (backend, device) = match kind {
+                Engine::S2m2 => (self.model.backend.name(), self.model.device.clone()),
+                Engine::Classical => ("cpu", self.model.classical_device.clone()),
+            };
+            JobTrace {
+                request_id,
+                flow,
+                client,
+                engine: kind.name(),
+                backend,
+                device,
+            }
+        });
+        let flow = job_trace.as_ref().map_or(0, |t| t.flow);
         let job = Job {
             token,
             lane: lane_hash,
             deadline_ns,
             input,
             frame: q.frame,
+            trace: job_trace,
             preview,
             full: PassJob {
                 output,
@@ -1465,6 +1584,8 @@ impl Daemon {
                 frame: q.frame,
                 received: q.received,
                 queue_wait,
+                launched,
+                flow,
                 engine: kind,
                 fallback,
                 reserved_bytes: plan.peak_bytes(),
@@ -1520,8 +1641,20 @@ impl Daemon {
         }
         // SAFETY: the engine initialised every byte of the preview payload
         // (it zeroes the loan before writing the planes) before its event.
+        let (flow, sending) = (f.flow, Instant::now());
         match unsafe { loan.send() } {
-            Ok(_) => self.notify(lane),
+            Ok(_) => {
+                if flow != 0 {
+                    let (track, client) = (ipc_track(), self.lane_name(lane));
+                    trace::slice(track, "preview response", sending, Instant::now(), |a| {
+                        a.insert("request_id".into(), request_id.into());
+                        a.insert("client".into(), client.into());
+                        a.insert("scale".into(), h.scale.into());
+                    });
+                    trace::flow(track, flow, FlowPoint::Step, sending);
+                }
+                self.notify(lane);
+            }
             Err(e) => tracing::warn!("sending a preview failed: {e:?}"),
         }
     }
@@ -1549,8 +1682,11 @@ impl Daemon {
             full_peak_bytes,
             engine,
             fallback,
+            launched,
+            flow,
             ..
         } = f;
+        let sending = Instant::now();
         match done.result {
             Ok(times) => {
                 let mut h =
@@ -1575,6 +1711,16 @@ impl Daemon {
                 match unsafe { response.send() } {
                     Ok(_) => {
                         self.settle(lane, |c| c.answered += 1);
+                        let now = Instant::now();
+                        if flow != 0 {
+                            let client = self.lane_name(lane);
+                            let at = [received, launched, done.finished, sending, now];
+                            trace_answer(flow, client, &h, at);
+                        }
+                        self.recent
+                            .entry(lane)
+                            .or_insert_with(|| RecentAnswers::new(received))
+                            .record(now, h.timings.total_ns);
                         match (engine, fallback) {
                             (Engine::S2m2, _) => self.answers.network += 1,
                             (Engine::Classical, f) => {
@@ -1609,6 +1755,7 @@ impl Daemon {
                         header,
                         frame,
                         received,
+                        validated: Instant::now(),
                         cut_for_fallback: true,
                     },
                 ));
@@ -1694,7 +1841,15 @@ impl Daemon {
             });
     }
 
+    fn recent_status(&self, lane: LaneId, now: Instant) -> RecentStatus {
+        self.recent
+            .get(&lane)
+            .map(|r| r.status(now))
+            .unwrap_or_default()
+    }
+
     fn report(&self) -> StatusReport {
+        let now = Instant::now();
         let mut totals = self.retired;
         let mut clients: Vec<ClientStatus> = self
             .clients
@@ -1707,6 +1862,7 @@ impl Daemon {
                     connected: e.connected,
                     queued: self.scheduler.queued(&LaneId::Client(*id)) as u32,
                     counters: e.counters,
+                    recent: self.recent_status(LaneId::Client(*id), now),
                 }
             })
             .collect();
@@ -1719,6 +1875,7 @@ impl Daemon {
                 connected: true,
                 queued: self.scheduler.queued(&LaneId::Stream(i)) as u32,
                 counters: st.counters,
+                recent: self.recent_status(LaneId::Stream(i), now),
             });
         }
         clients.sort_by(|a, b| a.name.cmp(&b.name));
@@ -1779,6 +1936,7 @@ impl Daemon {
                 classical_answers: self.answers.classical,
                 fallback_answers: self.answers.fallback,
             },
+            recent_window_s: RECENT_WINDOW.as_secs_f64(),
         }
     }
 
@@ -1805,6 +1963,22 @@ impl Daemon {
             .collect();
         out.sort_by_key(|s| s.request_id);
         out
+    }
+
+    /// Records while someone does (`s2m2 trace` subscribed), and publishes
+    /// what was recorded since the last tick.
+    fn trace_tick(&self) {
+        let Some((service, publisher)) = &self.trace else {
+            return;
+        };
+        let on = s2m2_schemas::trace_recorders(service) > 0;
+        trace::set_on(on);
+        if on {
+            let (events, dropped) = trace::drain();
+            if let Err(e) = s2m2_schemas::publish_trace(publisher, events, dropped) {
+                tracing::warn!("{e}");
+            }
+        }
     }
 
     fn publish_status(&mut self) {
@@ -1881,6 +2055,7 @@ impl Daemon {
             );
         }
         engine.stop();
+        self.trace_tick();
         self.publish_status();
         let totals = self.report().totals;
         tracing::info!(?totals, "stopped");

@@ -11,6 +11,8 @@
 //! * [`response_layout`]: where the float32 planes go in a response payload.
 //! * [`request_service_name`] and friends: the service names.
 //! * [`StatusReport`]: the JSON document of the status service.
+//! * [`TraceBatch`]: the trace events published while `s2m2 trace` records;
+//!   [`recorder`]: the process's recorder that makes them.
 //! * [`encode_request`], [`decode_reply`] and friends: the same headers and
 //!   planes as bytes for peers on other hosts (the Zenoh bridge).
 //!
@@ -19,11 +21,13 @@
 
 mod codes;
 mod header;
+pub mod recorder;
 mod remote;
 mod response;
 mod service;
 mod status;
 mod stream;
+mod trace;
 mod validate;
 
 pub use codes::{
@@ -50,7 +54,7 @@ pub use service::{
 };
 pub use status::{
     AdapterStatus, ClientStatus, Counters, EnginesStatus, InProgressStatus, LimitsStatus,
-    ModelStatus, SchedulingStatus, StatusReport,
+    ModelStatus, RECENT_LATENCY_SAMPLES, RecentStatus, SchedulingStatus, StatusReport,
 };
 pub use stream::{
     DEPTH_BORROWED, DepthEventService, DepthService, FRAMES_BORROWED, FramesService, MAX_CAMERAS,
@@ -58,6 +62,11 @@ pub use stream::{
     StreamStamp, create_depth_services, open_depth_services, open_frames_service,
     stream_depth_event_service_name, stream_depth_service_name, stream_frames_service_name,
     stream_preview_service_name, valid_stream_name,
+};
+pub use trace::{
+    MAX_BATCH_EVENTS, MAX_TRACE_PUBLISHERS, MAX_TRACE_RECORDERS, TRACE_RECORDER_BUFFER, TraceBatch,
+    TraceEvent, TracePublisher, TraceService, TraceServiceError, flow_id, open_trace_service,
+    publish_trace, trace_publisher, trace_recorders, trace_service_name,
 };
 pub use validate::{
     DisparityRange, Eye, FrameLayout, Limits, MAX_DISPARITY_SPAN, RequestError, RequestOptions,

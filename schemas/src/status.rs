@@ -48,6 +48,10 @@ pub struct StatusReport {
     /// each gave (absent from a protocol-3 daemon's report: empty).
     #[serde(default)]
     pub engines: EnginesStatus,
+    /// The span the clients' [`RecentStatus`] cover, seconds (0 from a
+    /// daemon that does not report them).
+    #[serde(default)]
+    pub recent_window_s: f64,
 }
 
 /// The engines a daemon serves ([`Engine`](crate::Engine) names).
@@ -259,8 +263,41 @@ impl Counters {
     }
 }
 
+/// A client's answers over the last [`StatusReport::recent_window_s`]
+/// seconds, computed by the daemon when it publishes the report.
+///
+/// Latency is the daemon's `total_ns` of each answer (request received to
+/// final response sent). The percentiles are nearest-rank over the answers
+/// of the window, or over its last [`RECENT_LATENCY_SAMPLES`] when it holds
+/// more; `frames_per_s` counts every answer of the window.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct RecentStatus {
+    /// Answers with status `ok` in the window.
+    #[serde(default)]
+    pub answers: u64,
+    /// `answers` per second over the window (or over the time since the
+    /// client's first request, when that is shorter).
+    #[serde(default)]
+    pub frames_per_s: f64,
+    /// The latencies the percentiles are taken from (≤ `answers`).
+    #[serde(default)]
+    pub latency_samples: u64,
+    /// Median latency, ms (`null` without answers).
+    #[serde(default)]
+    pub latency_p50_ms: Option<f64>,
+    /// 99th-percentile latency, ms.
+    #[serde(default)]
+    pub latency_p99_ms: Option<f64>,
+    /// Largest latency, ms.
+    #[serde(default)]
+    pub latency_max_ms: Option<f64>,
+}
+
+/// Most latencies per client the daemon keeps for [`RecentStatus`].
+pub const RECENT_LATENCY_SAMPLES: usize = 4096;
+
 /// One client's entry.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ClientStatus {
     /// The client port's name (`s2m2-client` uses `"c<pid>-<n>"`).
     pub name: String,
@@ -272,6 +309,9 @@ pub struct ClientStatus {
     pub queued: u32,
     /// This client's counters.
     pub counters: Counters,
+    /// Its answers over the last seconds (absent from older daemons: zero).
+    #[serde(default)]
+    pub recent: RecentStatus,
 }
 
 impl StatusReport {
@@ -350,6 +390,14 @@ mod tests {
                 connected: true,
                 queued: 0,
                 counters: Counters::default(),
+                recent: RecentStatus {
+                    answers: 30,
+                    frames_per_s: 3.0,
+                    latency_samples: 30,
+                    latency_p50_ms: Some(41.5),
+                    latency_p99_ms: Some(80.25),
+                    latency_max_ms: Some(90.0),
+                },
             }],
             scheduling: SchedulingStatus {
                 preemption: true,
@@ -380,6 +428,7 @@ mod tests {
                 classical_answers: 2,
                 fallback_answers: 1,
             },
+            recent_window_s: 10.0,
         };
         let bytes = r.to_json();
         assert_eq!(StatusReport::from_json(&bytes).unwrap(), r);

@@ -1,16 +1,20 @@
 //! `s2m2 infer`: one stereo pair in, disparity/confidence/occlusion maps out.
 
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
+use s2m2_core::backend::BackendError;
 use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
+use s2m2_core::network::band::UnitGate;
 use s2m2_core::plan::{PlanRequest, fmt_bytes};
 use s2m2_core::sgm::{self, SgmParams, SgmPaths};
-use s2m2_core::{DepthMaps, InferOptions};
+use s2m2_core::{AnyModel, DepthMaps, ImageView, InferOptions};
+use s2m2_schemas::recorder as trace;
 
 use s2m2_client::{Answer, SubmitOptions, WaitError};
 use s2m2_schemas::{PixelFormat, Stage};
@@ -94,6 +98,11 @@ pub struct InferArgs {
     /// Seconds to wait for the daemon's answer.
     #[arg(long, value_name = "S", default_value_t = 600.0)]
     timeout: f64,
+    /// With --local: write a trace of the run here (Chrome trace JSON, opens
+    /// in ui.perfetto.dev): the steps, each pass, and every work unit
+    /// (stage, band) on the engine's track.
+    #[arg(long, value_name = "FILE.json", requires = "local")]
+    trace: Option<PathBuf>,
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
@@ -108,6 +117,12 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             check_map_extension(path, flag)?;
         }
     }
+    if let Some(path) = &args.trace {
+        check_trace_extension(path)?;
+        trace::set_on(true);
+        trace::set_process_name("s2m2 infer");
+    }
+    let run_started = Instant::now();
     if args.local && args.remote.remote.is_some() {
         bail!("--local and --remote exclude each other");
     }
@@ -128,6 +143,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     );
     let left = left.context("cannot read the left image")?;
     let right = right.context("cannot read the right image")?;
+    trace::slice(
+        main_track(),
+        "read images",
+        run_started,
+        Instant::now(),
+        |_| {},
+    );
     if (left.width, left.height) != (right.width, right.height) {
         bail!(
             "image sizes differ: left {} is {}x{}, right {} is {}x{}",
@@ -165,8 +187,164 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     } else {
         infer_daemon(&args, &left, &right, &opts)?
     };
+    let writing = Instant::now();
     write_outputs(&args, maps)?;
+    if let Some(path) = &args.trace {
+        trace::slice(
+            main_track(),
+            "write outputs",
+            writing,
+            Instant::now(),
+            |_| {},
+        );
+        trace::slice(main_track(), "infer", run_started, Instant::now(), |_| {});
+        write_trace(path)?;
+    }
     Ok(Outcome::Success)
+}
+
+/// The trace's track of the command's steps.
+fn main_track() -> trace::Track {
+    trace::track("main")
+}
+
+/// The track of the work units.
+fn engine_track() -> trace::Track {
+    trace::track("engine")
+}
+
+/// Traces are Chrome trace JSON: say so before running, not after.
+pub(super) fn check_trace_extension(path: &Path) -> anyhow::Result<()> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("json") => Ok(()),
+        _ => bail!(
+            "{}: traces are written as Chrome trace JSON (which ui.perfetto.dev and \
+             chrome://tracing open): name the file .json",
+            path.display()
+        ),
+    }
+}
+
+/// Writes what was recorded to `path`.
+fn write_trace(path: &Path) -> anyhow::Result<()> {
+    let (events, dropped) = trace::drain();
+    std::fs::write(path, trace::chrome_json(&events))
+        .with_context(|| format!("cannot write the trace {}", path.display()))?;
+    eprintln!(
+        "trace: {} events written to {}{}",
+        events.len(),
+        path.display(),
+        if dropped > 0 {
+            format!(" ({dropped} dropped: the buffer was full)")
+        } else {
+            String::new()
+        }
+    );
+    Ok(())
+}
+
+/// The network on one pass, its units recorded while tracing.
+fn network_pass(
+    model: &AnyModel,
+    left: ImageView<'_>,
+    right: ImageView<'_>,
+    opts: &InferOptions,
+    pass: &'static str,
+) -> Result<DepthMaps, s2m2_core::InferError> {
+    let started = Instant::now();
+    let maps = if trace::is_on() {
+        model.infer_gated(left, right, opts, &UnitSlices::new(engine_track(), pass))
+    } else {
+        model.infer(left, right, opts)
+    };
+    trace::slice(
+        main_track(),
+        &format!("{pass} pass"),
+        started,
+        Instant::now(),
+        |a| {
+            a.insert("width".into(), left.width.into());
+            a.insert("height".into(), left.height.into());
+            a.insert("backend".into(), model.backend_name().into());
+            a.insert("device".into(), model.describe().into());
+        },
+    );
+    maps
+}
+
+/// A [`UnitGate`] that records each work unit as a slice on `track`
+/// (stage name; its unit number, band — the unit's index within its stage —
+/// and pass as arguments), for an in-process run.
+#[derive(Debug)]
+struct UnitSlices {
+    track: trace::Track,
+    pass: &'static str,
+    state: Mutex<UnitState>,
+}
+
+#[derive(Debug)]
+struct UnitState {
+    last: Instant,
+    units: u32,
+    stages: Vec<(&'static str, u32)>,
+}
+
+impl UnitSlices {
+    /// Units of the pass `pass` from now on, on `track`.
+    fn new(track: trace::Track, pass: &'static str) -> UnitSlices {
+        UnitSlices {
+            track,
+            pass,
+            state: Mutex::new(UnitState {
+                last: Instant::now(),
+                units: 0,
+                stages: Vec::new(),
+            }),
+        }
+    }
+}
+
+impl UnitGate for UnitSlices {
+    fn unit_done(&self, stage: &'static str) -> Result<(), BackendError> {
+        let now = Instant::now();
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        let band = match s.stages.iter_mut().find(|(n, _)| *n == stage) {
+            Some((_, k)) => {
+                *k += 1;
+                *k - 1
+            }
+            None => {
+                s.stages.push((stage, 1));
+                0
+            }
+        };
+        let (start, unit) = (s.last, s.units);
+        trace::slice(self.track, stage, start, now, |a| {
+            a.insert("unit".into(), unit.into());
+            a.insert("band".into(), band.into());
+            a.insert("pass".into(), self.pass.into());
+        });
+        s.units += 1;
+        s.last = now;
+        Ok(())
+    }
+}
+
+/// A classical pass's stages as consecutive slices from `started` (the
+/// engine reports their durations, not their boundaries).
+fn trace_stages(started: Instant, pass: &'static str, stage_times: &[(&'static str, Duration)]) {
+    if !trace::is_on() {
+        return;
+    }
+    let mut at = started;
+    for (stage, d) in stage_times {
+        trace::slice(engine_track(), stage, at, at + *d, |a| {
+            a.insert("pass".into(), pass.into());
+            a.insert("engine".into(), "classical".into());
+        });
+        at += *d;
+    }
+    trace::slice(main_track(), &format!("{pass} pass"), started, at, |_| {});
 }
 
 fn infer_local(
@@ -176,7 +354,15 @@ fn infer_local(
     right: &RgbImage,
     opts: &InferOptions,
 ) -> anyhow::Result<DepthMaps> {
+    let loading = Instant::now();
     let (model, load_time) = load_model(model_path, &args.backend)?;
+    trace::slice(
+        main_track(),
+        "load checkpoint",
+        loading,
+        Instant::now(),
+        |_| {},
+    );
     let config = model.config();
     eprintln!(
         "model {}: C {} N {} ({}), loaded in {:.2} s on {}",
@@ -223,9 +409,14 @@ fn infer_local(
             downscale(right.into(), *scale).context("cannot downscale the right image")?;
         let mut preview_opts = *opts;
         pass.settings.apply(&mut preview_opts);
-        let maps = model
-            .infer(&small_left, &small_right, &preview_opts)
-            .context("the preview failed")?;
+        let maps = network_pass(
+            &model,
+            (&small_left).into(),
+            (&small_right).into(),
+            &preview_opts,
+            "preview",
+        )
+        .context("the preview failed")?;
         write_preview(path, maps.width, maps.height, maps.disparity)?;
         eprintln!(
             "preview (1/{scale}, {}x{}) after {:.1} s",
@@ -238,8 +429,7 @@ fn infer_local(
     if let Some(p) = &plan {
         p.full.settings.apply(&mut full_opts);
     }
-    let maps = model
-        .infer(left, right, &full_opts)
+    let maps = network_pass(&model, left.into(), right.into(), &full_opts, "full")
         .context("inference failed")?;
     let total = started.elapsed();
     if args.preview.is_some() {
@@ -307,8 +497,10 @@ fn infer_classical(
                 .map(|m| (m + args.preview_scale as i32 - 1) / args.preview_scale as i32),
             ..params.clone()
         };
+        let preview_started = Instant::now();
         let maps = sgm::match_pair((&small_left).into(), (&small_right).into(), &small)
             .context("the preview failed")?;
+        trace_stages(preview_started, "preview", &maps.stage_times);
         write_preview(path, maps.width, maps.height, maps.disparity)?;
         eprintln!(
             "preview (1/{}, {}x{}) after {:.1} ms",
@@ -318,8 +510,10 @@ fn infer_classical(
             ms(started.elapsed())
         );
     }
+    let full_started = Instant::now();
     let maps = sgm::match_planned(left.into(), right.into(), &params, &plan)
         .context("the classical engine failed")?;
+    trace_stages(full_started, "full", &maps.stage_times);
     let total = started.elapsed();
     eprintln!(
         "{}x{} on the CPU ({} thread(s))",

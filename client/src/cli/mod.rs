@@ -26,6 +26,8 @@ mod soak;
 mod status;
 mod stream;
 mod stream_bench;
+mod top;
+mod trace;
 mod watch;
 
 use std::io::{IsTerminal, Write};
@@ -98,6 +100,12 @@ pub enum Command {
     Soak(soak::SoakArgs),
     /// Lists the GPU adapters wgpu finds, with their limits and features.
     Devices(devices::DevicesArgs),
+    /// A live view of the daemon: clients, lanes, requests in progress,
+    /// frames/s and latency percentiles; `--once` for one JSON snapshot.
+    Top(top::TopArgs),
+    /// Records the running daemon and its traced clients (S2M2_TRACE=1) for
+    /// a while into a trace file for ui.perfetto.dev.
+    Trace(trace::TraceArgs),
 }
 
 /// How a subcommand that did not error ended.
@@ -133,6 +141,8 @@ pub fn run(command: Command) -> anyhow::Result<Outcome> {
         Command::Bench(args) => service_bench::run(args),
         Command::Soak(args) => soak::run(args),
         Command::Devices(args) => devices::run(args),
+        Command::Top(args) => top::run(args),
+        Command::Trace(args) => trace::run(args),
     }
 }
 
