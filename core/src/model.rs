@@ -269,31 +269,7 @@ impl<B: Backend> Model<B> {
         opts: &InferOptions,
         gate: &dyn UnitGate,
     ) -> Result<DepthMaps, InferError> {
-        let n = left.width * left.height;
-        let (mut disparity, mut confidence, mut occlusion) =
-            (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        let planes = OutputPlanes {
-            disparity: Some(&mut disparity),
-            confidence: Some(&mut confidence),
-            occlusion: Some(&mut occlusion),
-        };
-        let stage_times = self.run(
-            left,
-            right,
-            opts,
-            None,
-            &Pins::default(),
-            planes,
-            Some(gate),
-        )?;
-        Ok(DepthMaps {
-            width: left.width,
-            height: left.height,
-            disparity,
-            confidence,
-            occlusion,
-            stage_times,
-        })
+        self.run_into_maps(left, right, opts, None, &Pins::default(), Some(gate))
     }
 
     /// As [`Model::infer`], handing every named intermediate to `tap` and
@@ -306,6 +282,19 @@ impl<B: Backend> Model<B> {
         tap: Tap<'_, B::Tensor>,
         pins: &Pins<'_>,
     ) -> Result<DepthMaps, InferError> {
+        self.run_into_maps(left, right, opts, tap, pins, None)
+    }
+
+    /// [`Model::run`] into newly allocated planes.
+    fn run_into_maps(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        opts: &InferOptions,
+        tap: Tap<'_, B::Tensor>,
+        pins: &Pins<'_>,
+        gate: Option<&dyn UnitGate>,
+    ) -> Result<DepthMaps, InferError> {
         let n = left.width * left.height;
         let (mut disparity, mut confidence, mut occlusion) =
             (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
@@ -314,7 +303,7 @@ impl<B: Backend> Model<B> {
             confidence: Some(&mut confidence),
             occlusion: Some(&mut occlusion),
         };
-        let stage_times = self.run(left, right, opts, tap, pins, planes, None)?;
+        let stage_times = self.run(left, right, opts, tap, pins, planes, gate)?;
         Ok(DepthMaps {
             width: left.width,
             height: left.height,
