@@ -1639,9 +1639,9 @@ impl Daemon {
         if let Some(stamp) = &stamp {
             loan.write_stamp(stamp);
         }
+        let (flow, sending) = (f.flow, Instant::now());
         // SAFETY: the engine initialised every byte of the preview payload
         // (it zeroes the loan before writing the planes) before its event.
-        let (flow, sending) = (f.flow, Instant::now());
         match unsafe { loan.send() } {
             Ok(_) => {
                 if flow != 0 {
