@@ -337,6 +337,8 @@ pub struct Daemon {
     /// The trace service and the daemon's publisher on it (`None` when it
     /// could not be opened: the daemon serves without traces).
     trace: Option<(TraceService, TracePublisher)>,
+    /// When the last trace batch went out.
+    trace_heartbeat: Instant,
 }
 
 impl std::fmt::Debug for Daemon {
@@ -423,6 +425,9 @@ fn open_trace(node: &Node<Svc>, base: &str) -> Option<(TraceService, TracePublis
         }
     }
 }
+
+/// Longest time between two trace batches while recording.
+const TRACE_HEARTBEAT: Duration = Duration::from_secs(1);
 
 /// The IPC thread's trace track.
 fn ipc_track() -> trace::Track {
@@ -625,6 +630,7 @@ impl Daemon {
             status_dirty: true,
             recent: HashMap::new(),
             trace,
+            trace_heartbeat: Instant::now(),
         })
     }
 
@@ -1967,17 +1973,29 @@ impl Daemon {
 
     /// Records while someone does (`s2m2 trace` subscribed), and publishes
     /// what was recorded since the last tick.
-    fn trace_tick(&self) {
+    fn trace_tick(&mut self) {
         let Some((service, publisher)) = &self.trace else {
             return;
         };
         let on = s2m2_schemas::trace_recorders(service) > 0;
+        let was_on = trace::is_on();
         trace::set_on(on);
-        if on {
-            let (events, dropped) = trace::drain();
-            if let Err(e) = s2m2_schemas::publish_trace(publisher, events, dropped) {
-                tracing::warn!("{e}");
-            }
+        if !on {
+            return;
+        }
+        // Events go out at once; a batch without any only when recording
+        // starts and then once a second, so that a recorder knows that the
+        // daemon records and that everything before a moment is in, without
+        // filling its buffer with empty batches.
+        let now = Instant::now();
+        let heartbeat = !was_on || now.duration_since(self.trace_heartbeat) >= TRACE_HEARTBEAT;
+        if trace::buffered() == 0 && !heartbeat {
+            return;
+        }
+        self.trace_heartbeat = now;
+        let (events, dropped) = trace::drain();
+        if let Err(e) = s2m2_schemas::publish_trace(publisher, events, dropped) {
+            tracing::warn!("{e}");
         }
     }
 

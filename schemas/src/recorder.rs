@@ -185,6 +185,11 @@ pub fn flow(track: Track, id: u64, point: FlowPoint, at: Instant) {
     push(e);
 }
 
+/// Events recorded and not drained yet.
+pub fn buffered() -> usize {
+    state().events.len()
+}
+
 /// Takes what was recorded, preceded by the process's and tracks' names,
 /// and how many events were dropped since the last drain.
 pub fn drain() -> (Vec<TraceEvent>, u64) {

@@ -29,9 +29,9 @@ pub const MAX_TRACE_PUBLISHERS: usize = 64;
 pub const MAX_TRACE_RECORDERS: usize = 2;
 /// Batches a recorder's buffer holds; a recorder that falls further behind
 /// loses the oldest (the publishers never block).
-pub const TRACE_RECORDER_BUFFER: usize = 16;
+pub const TRACE_RECORDER_BUFFER: usize = 64;
 /// Loan size a publisher starts with (it grows for larger batches).
-const TRACE_INITIAL_BYTES: usize = 128 << 10;
+const TRACE_INITIAL_BYTES: usize = 32 << 10;
 
 /// Why the trace service could not be used.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -126,6 +126,7 @@ pub fn publish_trace(
                 detail,
             })
     };
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let pid = std::process::id();
     let mut dropped = dropped;
     loop {
@@ -135,6 +136,7 @@ pub fn publish_trace(
             pid,
             published_ns: crate::monotonic_now_ns(),
             dropped,
+            seq: SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             events,
         })?;
         dropped = 0;
@@ -197,6 +199,10 @@ pub struct TraceBatch {
     /// last batch.
     #[serde(default)]
     pub dropped: u64,
+    /// The process's batch number (0, 1, 2, … over all its publishers): a
+    /// recorder that fell behind and lost batches sees the gap.
+    #[serde(default)]
+    pub seq: u64,
     pub events: Vec<TraceEvent>,
 }
 
@@ -248,6 +254,7 @@ mod tests {
             pid: 7,
             published_ns: 99,
             dropped: 0,
+            seq: 3,
             events: vec![e],
         };
         let text = String::from_utf8(b.to_json()).unwrap();

@@ -529,6 +529,13 @@ fn a_trace_of_two_clients_links_their_spans_to_the_daemons() {
         "{status}: {:?}",
         lines.lock().expect("lines")
     );
+    let said = lines.lock().expect("lines").clone();
+    assert!(
+        !said
+            .iter()
+            .any(|l| ["lost", "dropped", "missing"].iter().any(|w| l.contains(w))),
+        "the trace is incomplete: {said:?}"
+    );
 
     let events = read_trace(&out);
     let (me, dpid) = (std::process::id(), daemon.pid());

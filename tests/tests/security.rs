@@ -595,6 +595,10 @@ fn segment_files_have_the_printed_apparent_size_and_stay_sparse() {
         "3",
         "--in-flight-per-client",
         "2",
+        // Both frames below may reach the daemon before either starts:
+        // room for both in the lane, so that neither is superseded.
+        "--lane-depth",
+        "2",
         "--max-frame",
         "512x256",
     ];
@@ -602,6 +606,7 @@ fn segment_files_have_the_printed_apparent_size_and_stay_sparse() {
     let mut config = s2m2_daemon::config::DaemonConfig::new(tiny_checkpoint());
     config.max_clients = 3;
     config.in_flight_per_client = 2;
+    config.lane_depth = 2;
     config.max_frame_width = 512;
     config.max_frame_height = 256;
     let budget = s2m2_daemon::shm::ShmBudget::for_config(&config);

@@ -62,17 +62,40 @@ struct Collected {
     events: Vec<TraceEvent>,
     /// Metadata already kept: (pid, tid, name) → once.
     meta: HashSet<(u32, u64, String)>,
-    /// Per process: batches, events, dropped, newest publish time.
-    processes: BTreeMap<u32, (u64, u64, u64, u64)>,
+    /// Per process.
+    processes: BTreeMap<u32, Publisher>,
+}
+
+/// What one process sent.
+#[derive(Debug, Default)]
+struct Publisher {
+    batches: u64,
+    events: u64,
+    /// Events its full buffer dropped.
+    dropped: u64,
+    newest_ns: u64,
+    /// The lowest and highest batch numbers seen: batches in between that
+    /// did not arrive were lost while this command fell behind.
+    seq: Option<(u64, u64)>,
+}
+
+impl Publisher {
+    fn lost_batches(&self) -> u64 {
+        self.seq
+            .map_or(0, |(lo, hi)| (hi - lo + 1).saturating_sub(self.batches))
+    }
 }
 
 impl Collected {
     fn add(&mut self, batch: TraceBatch) {
         let p = self.processes.entry(batch.pid).or_default();
-        p.0 += 1;
-        p.1 += batch.events.len() as u64;
-        p.2 += batch.dropped;
-        p.3 = p.3.max(batch.published_ns);
+        p.batches += 1;
+        p.events += batch.events.len() as u64;
+        p.dropped += batch.dropped;
+        p.newest_ns = p.newest_ns.max(batch.published_ns);
+        p.seq = Some(p.seq.map_or((batch.seq, batch.seq), |(lo, hi)| {
+            (lo.min(batch.seq), hi.max(batch.seq))
+        }));
         for e in batch.events {
             if e.ph == "M" && !self.meta.insert((e.pid, e.tid, e.name.clone())) {
                 continue;
@@ -82,7 +105,7 @@ impl Collected {
     }
 
     fn newest_from(&self, pid: u32) -> u64 {
-        self.processes.get(&pid).map_or(0, |p| p.3)
+        self.processes.get(&pid).map_or(0, |p| p.newest_ns)
     }
 }
 
@@ -177,10 +200,17 @@ fn write(args: &TraceArgs, got: &Collected) -> anyhow::Result<()> {
         flows.len(),
         args.out.display()
     );
-    for (pid, (batches, events, dropped, _)) in &got.processes {
-        if *dropped > 0 {
+    for (pid, p) in &got.processes {
+        if p.dropped > 0 {
             eprintln!(
-                "s2m2 trace: pid {pid} dropped {dropped} event(s) (of {events} in {batches} batches)"
+                "s2m2 trace: pid {pid} dropped {} event(s) (its buffer was full; {} kept)",
+                p.dropped, p.events
+            );
+        }
+        let lost = p.lost_batches();
+        if lost > 0 {
+            eprintln!(
+                "s2m2 trace: {lost} batch(es) of pid {pid} were lost: this command fell behind"
             );
         }
     }
