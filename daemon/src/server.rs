@@ -2001,16 +2001,7 @@ impl Daemon {
 
     fn publish_status(&mut self) {
         let bytes = self.report().to_json();
-        let sent = self
-            .status_publisher
-            .loan_slice_uninit(bytes.len())
-            .map_err(|e| format!("{e:?}"))
-            .and_then(|s| {
-                s.write_from_slice(&bytes)
-                    .send()
-                    .map_err(|e| format!("{e:?}"))
-            });
-        match sent {
+        match s2m2_schemas::publish_bytes(&self.status_publisher, &bytes) {
             Ok(_) => self.status_dirty = false,
             Err(e) => tracing::warn!("publishing the status failed: {e}"),
         }

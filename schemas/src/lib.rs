@@ -66,7 +66,7 @@ pub use stream::{
 pub use trace::{
     MAX_BATCH_EVENTS, MAX_TRACE_PUBLISHERS, MAX_TRACE_RECORDERS, TRACE_RECORDER_BUFFER, TraceBatch,
     TraceEvent, TracePublisher, TraceService, TraceServiceError, flow_id, open_trace_service,
-    publish_trace, trace_publisher, trace_recorders, trace_service_name,
+    publish_bytes, publish_trace, trace_publisher, trace_recorders, trace_service_name,
 };
 pub use validate::{
     DisparityRange, Eye, FrameLayout, Limits, MAX_DISPARITY_SPAN, RequestError, RequestOptions,

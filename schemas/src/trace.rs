@@ -102,6 +102,20 @@ pub fn trace_recorders(service: &TraceService) -> usize {
     service.dynamic_config().number_of_subscribers()
 }
 
+/// Loans a sample of `bytes.len()`, copies `bytes` in and sends it (the
+/// status report and trace batches: small JSON documents).
+pub fn publish_bytes(publisher: &Publisher<Svc, [u8], ()>, bytes: &[u8]) -> Result<(), String> {
+    publisher
+        .loan_slice_uninit(bytes.len())
+        .map_err(|e| format!("{e:?}"))
+        .and_then(|s| {
+            s.write_from_slice(bytes)
+                .send()
+                .map_err(|e| format!("{e:?}"))
+        })
+        .map(|_| ())
+}
+
 /// Publishes `events` in batches of at most [`MAX_BATCH_EVENTS`] (one
 /// batch, empty, when there are none: a recorder that waits for this
 /// process's latest sees it).
@@ -111,20 +125,10 @@ pub fn publish_trace(
     dropped: u64,
 ) -> Result<(), TraceServiceError> {
     let send = |batch: &TraceBatch| {
-        let bytes = batch.to_json();
-        publisher
-            .loan_slice_uninit(bytes.len())
-            .map_err(|e| format!("{e:?}"))
-            .and_then(|s| {
-                s.write_from_slice(&bytes)
-                    .send()
-                    .map_err(|e| format!("{e:?}"))
-            })
-            .map(|_| ())
-            .map_err(|detail| TraceServiceError::Ipc {
-                what: "publishing trace events",
-                detail,
-            })
+        publish_bytes(publisher, &batch.to_json()).map_err(|detail| TraceServiceError::Ipc {
+            what: "publishing trace events",
+            detail,
+        })
     };
     static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let pid = std::process::id();
