@@ -21,6 +21,7 @@
 
 mod codes;
 mod header;
+pub mod perfetto;
 pub mod recorder;
 mod remote;
 mod response;
@@ -39,6 +40,7 @@ pub use header::{
     PREVIEW_SCALE_AUTO, PREVIEW_SCALE_DEFAULT, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE,
     RequestHeader, ResponseHeader, TILING_AUTO, TIMINGS_SIZE, Timings,
 };
+pub use perfetto::perfetto_trace;
 pub use remote::{
     PlaneEncoding, REMOTE_ENVELOPE_SIZE, REMOTE_MAGIC, REMOTE_VERSION, RemoteEnvelope, RemoteError,
     RemoteReply, decode_reply, decode_request, encode_reply, encode_request, remote_bridge_key,
@@ -65,8 +67,9 @@ pub use stream::{
 };
 pub use trace::{
     MAX_BATCH_EVENTS, MAX_TRACE_PUBLISHERS, MAX_TRACE_RECORDERS, TRACE_RECORDER_BUFFER, TraceBatch,
-    TraceEvent, TracePublisher, TraceService, TraceServiceError, flow_id, open_trace_service,
-    publish_bytes, publish_trace, trace_publisher, trace_recorders, trace_service_name,
+    TraceEvent, TraceKey, TracePublisher, TraceService, TraceServiceError, flow_id,
+    open_trace_service, publish_bytes, publish_trace, trace_publisher, trace_recorders,
+    trace_service_name,
 };
 pub use validate::{
     DisparityRange, Eye, FrameLayout, Limits, MAX_DISPARITY_SPAN, RequestError, RequestOptions,

@@ -10,6 +10,8 @@
 //! A request's events in every process carry the same flow id,
 //! [`flow_id`]`(client, request_id)`, which links them across processes.
 
+use std::collections::BTreeMap;
+
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -116,10 +118,28 @@ pub fn publish_bytes(publisher: &Publisher<Svc, [u8], ()>, bytes: &[u8]) -> Resu
         .map(|_| ())
 }
 
-/// Publishes `events` in batches of at most [`MAX_BATCH_EVENTS`] (one
-/// batch, empty, when there are none: a recorder that waits for this
-/// process's latest sees it).
+/// Which daemon's trace service a publisher sends to (the iceoryx2 prefix
+/// and the service base): what [`publish_trace`] numbers batches by.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TraceKey(String);
+
+impl TraceKey {
+    /// The key of the trace service of `base` as `node` (its prefix) sees it.
+    pub fn new(node: &Node<Svc>, base: &str) -> TraceKey {
+        TraceKey(format!("{:?}\u{0}{base}", node.config().global.prefix))
+    }
+}
+
+/// Publishes `events` on the service of `key` through `publisher` in batches of at
+/// most [`MAX_BATCH_EVENTS`] (one batch, empty, when there are none: a
+/// recorder that waits for this process's latest sees it).
+///
+/// Batches are numbered per process and service, so that a recorder sees
+/// a gap only where it lost one, even in a process with clients of
+/// several daemons. (The events are the process's, whichever service
+/// takes them: such a process traces one daemon at a time.)
 pub fn publish_trace(
+    key: &TraceKey,
     publisher: &TracePublisher,
     mut events: Vec<TraceEvent>,
     dropped: u64,
@@ -130,7 +150,15 @@ pub fn publish_trace(
             detail,
         })
     };
-    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    static SEQ: std::sync::Mutex<BTreeMap<String, u64>> = std::sync::Mutex::new(BTreeMap::new());
+    let next_seq = || {
+        let mut seqs = SEQ
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let n = seqs.entry(key.0.clone()).or_insert(0);
+        *n += 1;
+        *n - 1
+    };
     let pid = std::process::id();
     let mut dropped = dropped;
     loop {
@@ -140,7 +168,7 @@ pub fn publish_trace(
             pid,
             published_ns: crate::monotonic_now_ns(),
             dropped,
-            seq: SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            seq: next_seq(),
             events,
         })?;
         dropped = 0;
