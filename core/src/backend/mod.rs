@@ -120,6 +120,18 @@ pub enum BackendError {
     Device(String),
 }
 
+/// One stage as the device ran it, from its GPU timestamps, placed on the
+/// host's clock: the device's clock is not the host's, so the spans are
+/// shifted to end when the host saw the device finish the frame (late by
+/// at most the wake-up); their lengths and gaps are the device's own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DeviceSpan {
+    /// The stage that ended at `end`.
+    pub stage: &'static str,
+    pub start: std::time::Instant,
+    pub end: std::time::Instant,
+}
+
 /// Every operation the S²M² graph needs. Methods that take a tensor by value
 /// may reuse its storage for the result.
 pub trait Backend: Send + Sync {
@@ -170,10 +182,10 @@ pub trait Backend: Send + Sync {
     }
     /// The stage `name` ends after the work issued so far.
     fn stage_boundary(&self, _name: &'static str) {}
-    /// Device time of each stage since [`Backend::begin_frame`], measured on
-    /// the device (GPU timestamp queries); empty where the backend has none,
-    /// and then the host's wall-clock times are the stage times.
-    fn device_stage_times(&self) -> Result<Vec<(&'static str, std::time::Duration)>, BackendError> {
+    /// Each stage since [`Backend::begin_frame`] as the device ran it (GPU
+    /// timestamp queries), in order; empty where the backend has none, and
+    /// then the host's wall-clock times are the stage times.
+    fn device_stage_spans(&self) -> Result<Vec<DeviceSpan>, BackendError> {
         Ok(Vec::new())
     }
 

@@ -6,7 +6,7 @@
 //! therefore wrong and are cropped away. At real image borders the slice edge
 //! is the border, so the chain's own padding is exactly right.
 
-use crate::backend::{Backend, BackendError};
+use crate::backend::{Backend, BackendError, DeviceSpan};
 
 /// Called by the executor after every work unit (one band of a banded
 /// chain, or the rest of a stage): the boundary where a scheduler may run
@@ -15,6 +15,9 @@ use crate::backend::{Backend, BackendError};
 pub trait UnitGate: Sync {
     /// One unit of `stage` is done.
     fn unit_done(&self, stage: &'static str) -> Result<(), BackendError>;
+    /// The pass's stages as the device ran them, once at its end, where
+    /// the backend timed them on the device ([`DeviceSpan`]).
+    fn device_spans(&self, _spans: &[DeviceSpan]) {}
 }
 
 /// Marks a unit boundary on `gate`, if any.

@@ -689,9 +689,12 @@ impl<W: Send + Sync> Network<W> {
         rec.stage_done(be, "upsampling")?;
         // Where the device timed the stages, its times replace the host's
         // (which only measure how long recording the work took).
-        let device_times = be.device_stage_times()?;
-        if device_times.len() == rec.times.len() {
-            rec.times = device_times;
+        let device = be.device_stage_spans()?;
+        if device.len() == rec.times.len() {
+            rec.times = device.iter().map(|s| (s.stage, s.end - s.start)).collect();
+            if let Some(gate) = rec.gate {
+                gate.device_spans(&device);
+            }
         }
         Ok(ForwardOutput {
             disparity,

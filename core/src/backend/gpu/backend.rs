@@ -4,11 +4,11 @@
 
 use std::sync::{Arc, Mutex};
 use std::thread::ThreadId;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use super::device::{AdapterChoice, GpuContext, GpuError};
 use super::kernels::{Bind, F16, Kernel, Kernels, PARAM_WORDS, Params};
-use crate::backend::BackendError;
+use crate::backend::{BackendError, DeviceSpan};
 use crate::tensor::HostTensor;
 
 /// Dispatches recorded before a submission (bounds the work in flight
@@ -636,9 +636,10 @@ impl GpuBackend {
         });
     }
 
-    /// Device time between consecutive marks since [`GpuBackend::begin_frame`],
-    /// named by the later mark; empty without timestamp queries.
-    pub(crate) fn stage_times(&self) -> Result<Vec<(&'static str, Duration)>, GpuError> {
+    /// The device's spans between consecutive marks since
+    /// [`GpuBackend::begin_frame`], named by the later mark and placed on the
+    /// host's clock (see [`DeviceSpan`]); empty without timestamp queries.
+    pub(crate) fn stage_spans(&self) -> Result<Vec<DeviceSpan>, GpuError> {
         let Some(Ok(ts)) = self.timestamps.as_ref().map(Mutex::lock) else {
             return Ok(Vec::new());
         };
@@ -667,13 +668,24 @@ impl GpuBackend {
                 .slice(..bytes)
                 .get_mapped_range()
                 .map_err(|e| GpuError::Operation(format!("reading timestamps: {e}")))?;
+            // The host saw the device finish just now: the last mark is
+            // placed here and the others before it by the device's clock.
+            let seen = Instant::now();
             let ticks: &[u64] = bytemuck::cast_slice(&view);
+            let last = ticks.last().copied().unwrap_or_default();
+            let at = |tick: u64| {
+                let before = last.saturating_sub(tick) as f64 * period;
+                seen.checked_sub(Duration::from_nanos(before as u64))
+                    .unwrap_or(seen)
+            };
             Ok(ticks
                 .windows(2)
                 .zip(&ts.names[1..])
-                .map(|(w, &name)| {
-                    let ns = w[1].saturating_sub(w[0]) as f64 * period;
-                    (name, Duration::from_nanos(ns as u64))
+                .map(|(w, &stage)| DeviceSpan {
+                    stage,
+                    // A later mark never reads earlier than the one before.
+                    start: at(w[0].min(w[1])),
+                    end: at(w[1]),
                 })
                 .collect())
         });
@@ -699,12 +711,18 @@ mod tests {
             eprintln!("skipped: the adapter has no timestamp queries");
             return;
         }
-        let names =
-            |t: Vec<(&'static str, Duration)>| t.into_iter().map(|(n, _)| n).collect::<Vec<_>>();
+        let names = |t: Vec<DeviceSpan>| t.into_iter().map(|s| s.stage).collect::<Vec<_>>();
+        let before = Instant::now();
         be.begin_frame();
         be.mark("a");
         be.mark("b");
-        assert_eq!(names(be.stage_times().expect("times")), ["a", "b"]);
+        let spans = be.stage_spans().expect("times");
+        let after = Instant::now();
+        assert_eq!(names(spans.clone()), ["a", "b"]);
+        // Consecutive, in order, and within the host's view of the frame.
+        assert_eq!(spans[0].end, spans[1].start);
+        assert!(spans.iter().all(|s| s.start <= s.end));
+        assert!(spans[0].start >= before && spans[1].end <= after);
         be.end_frame();
 
         be.begin_frame();
@@ -713,20 +731,20 @@ mod tests {
             s.spawn(|| {
                 be.begin_frame();
                 be.mark("x");
-                assert!(be.stage_times().expect("times").is_empty());
+                assert!(be.stage_spans().expect("times").is_empty());
                 be.end_frame();
             })
             .join()
             .expect("other frame");
         });
         be.mark("b");
-        assert!(be.stage_times().expect("times").is_empty());
+        assert!(be.stage_spans().expect("times").is_empty());
         be.end_frame();
 
         // Both ended: the next frame runs alone again.
         be.begin_frame();
         be.mark("a");
-        assert_eq!(names(be.stage_times().expect("times")), ["a"]);
+        assert_eq!(names(be.stage_spans().expect("times")), ["a"]);
         be.end_frame();
     }
 }

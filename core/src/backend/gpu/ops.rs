@@ -639,8 +639,8 @@ impl Backend for GpuBackend {
         self.mark(name);
     }
 
-    fn device_stage_times(&self) -> Result<Vec<(&'static str, std::time::Duration)>, BackendError> {
-        Ok(self.stage_times()?)
+    fn device_stage_spans(&self) -> Result<Vec<crate::backend::DeviceSpan>, BackendError> {
+        Ok(self.stage_spans()?)
     }
 
     fn conv2d(
