@@ -404,7 +404,7 @@ impl Client {
             .map_err(dbg)
             .map_err(ipc("creating the listener"))?;
         let trace = if options.trace {
-            ClientTrace::open(&node, &options.service, &name)
+            ClientTrace::open(&node, &options.service, &format!("client {name}"))
         } else {
             None
         };
@@ -777,20 +777,32 @@ impl Pending<'_> {
         let preview = response.user_header().status == Status::Preview as u32;
         let request = self.inner.user_header();
         let received = Instant::now();
-        let mut result = DepthResult::new(
+        let traced = self.client.trace.as_ref().filter(|_| self.trace_flow != 0);
+        let trace_of = |out: &Rc<ClientTrace>| ResultTrace {
+            out: Rc::clone(out),
+            flow: self.trace_flow,
+            request_id: self.request_id,
+            preview,
+            sent: Some(self.sent_at),
+            received,
+        };
+        let checked = DepthResult::new(
             response,
             self.sent_at.elapsed(),
             (request.width, request.height),
-        )?;
-        if let (Some(out), true) = (&self.client.trace, self.trace_flow != 0) {
-            result.set_trace(ResultTrace {
-                out: Rc::clone(out),
-                flow: self.trace_flow,
-                request_id: self.request_id,
-                preview,
-                sent: self.sent_at,
-                received,
-            });
+        );
+        let mut result = match (checked, traced) {
+            (Ok(r), _) => r,
+            (Err(e), Some(out)) => {
+                // A refusal (expired, dropped, …) is read at once: the
+                // request's flow ends here all the same.
+                out.read(&trace_of(out), Instant::now());
+                return Err(e);
+            }
+            (Err(e), None) => return Err(e),
+        };
+        if let Some(out) = traced {
+            result.set_trace(trace_of(out));
         }
         Ok(Some(if preview {
             Answer::Preview(result)

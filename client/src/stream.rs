@@ -6,7 +6,8 @@
 //! write the pixels in place, publish. [`DepthSubscriber`] reads each result
 //! in place from the one sample all subscribers share.
 
-use std::time::Duration;
+use std::rc::Rc;
+use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -23,6 +24,7 @@ use crate::client::{ClientOptions, SubmitOptions, apply_options, client_node, db
 use crate::client::{packed_layout, set_geometry};
 use crate::error::{SubmitError, WaitError};
 use crate::result::{DepthResult, Relayed};
+use crate::trace::{ClientTrace, ResultTrace};
 
 type Svc = ipc::Service;
 
@@ -56,6 +58,10 @@ pub struct StreamPublisher {
     /// Wakes the daemon; opened once the daemon's event service exists.
     wake: Option<Notifier<Svc>>,
     next_sequence: u64,
+    /// The daemon's name for this stream's lane (`stream/{name}`), which
+    /// its frames' trace flows are named by.
+    lane: String,
+    trace: Option<Rc<ClientTrace>>,
 }
 
 impl std::fmt::Debug for StreamPublisher {
@@ -83,6 +89,11 @@ impl StreamPublisher {
             .create()
             .map_err(dbg)
             .map_err(ipc("creating the frames publisher"))?;
+        let trace = if options.trace {
+            ClientTrace::open(&node, &options.service, &format!("camera {name}"))
+        } else {
+            None
+        };
         let mut p = StreamPublisher {
             base: options.service.clone(),
             node,
@@ -90,6 +101,8 @@ impl StreamPublisher {
             publisher,
             wake: None,
             next_sequence: 1,
+            lane: format!("stream/{name}"),
+            trace,
         };
         p.open_wake();
         Ok(p)
@@ -122,6 +135,7 @@ impl StreamPublisher {
         height: u32,
         format: PixelFormat,
     ) -> Result<StreamFrame<'_>, StreamError> {
+        let loaned = Instant::now();
         let (stride, image, right, total) = packed_layout(width, height, format)?;
         let mut sample = self
             .publisher
@@ -140,6 +154,7 @@ impl StreamPublisher {
             sample,
             left: 0..image,
             right: right..total,
+            loaned,
         })
     }
 }
@@ -150,6 +165,8 @@ pub struct StreamFrame<'p> {
     sample: SampleMut<Svc, [u8], RequestHeader>,
     left: std::ops::Range<usize>,
     right: std::ops::Range<usize>,
+    /// For the trace's `fill` slice.
+    loaned: Instant,
 }
 
 impl std::fmt::Debug for StreamFrame<'_> {
@@ -195,6 +212,7 @@ impl StreamFrame<'_> {
             h.capture_timestamp_ns = monotonic_now_ns();
         }
         let sequence = h.request_id;
+        let sending = Instant::now();
         self.sample
             .send()
             .map_err(dbg)
@@ -202,6 +220,12 @@ impl StreamFrame<'_> {
         self.publisher.open_wake();
         if let Some(wake) = &self.publisher.wake {
             let _ = wake.notify();
+        }
+        if let Some(t) = self.publisher.trace.as_ref().filter(|t| t.active()) {
+            // A camera reads no answer: its slices go out with each frame.
+            let flow = s2m2_schemas::flow_id(&self.publisher.lane, sequence);
+            t.sent(flow, sequence, self.loaned, sending, Instant::now());
+            t.flush();
         }
         Ok(sequence)
     }
@@ -214,6 +238,9 @@ pub struct DepthSubscriber {
     _event: DepthEventService,
     subscriber: Subscriber<Svc, [u8], ResponseHeader>,
     listener: Listener<Svc>,
+    /// The stream's lane name, which its frames' trace flows are named by.
+    lane: String,
+    trace: Option<Rc<ClientTrace>>,
 }
 
 impl std::fmt::Debug for DepthSubscriber {
@@ -274,12 +301,20 @@ impl DepthSubscriber {
             .create()
             .map_err(dbg)
             .map_err(ipc("creating the depth listener"))?;
+        let trace = if options.trace {
+            let track = format!("depth subscriber {name} (pid {})", std::process::id());
+            ClientTrace::open(&node, &options.service, &track)
+        } else {
+            None
+        };
         Ok(DepthSubscriber {
             _node: node,
             _depth: depth,
             _event: event,
             subscriber,
             listener,
+            lane: format!("stream/{name}"),
+            trace,
         })
     }
 
@@ -291,10 +326,25 @@ impl DepthSubscriber {
             what: "receiving a depth result",
             detail: dbg(e),
         })?;
-        match sample {
-            None => Ok(None),
-            Some(s) => DepthResult::from_sample(s, Duration::ZERO).map(Some),
+        let Some(sample) = sample else {
+            return Ok(None);
+        };
+        let received = Instant::now();
+        let mut result = DepthResult::from_sample(sample, Duration::ZERO)?;
+        if let Some(t) = self.trace.as_ref().filter(|t| t.active()) {
+            let h = result.header();
+            let request_id = h.request_id;
+            let preview = h.status == s2m2_schemas::Status::Preview as u32;
+            result.set_trace(ResultTrace {
+                out: Rc::clone(t),
+                flow: s2m2_schemas::flow_id(&self.lane, request_id),
+                request_id,
+                preview,
+                sent: None,
+                received,
+            });
         }
+        Ok(Some(result))
     }
 
     /// The newest sample as the daemon published it, whatever its status,

@@ -5,18 +5,22 @@
 //!
 //! Slices: `fill` (loan to send: writing the pixels), `submit` (the send
 //! and the daemon's wake-up), `in flight` (async, send to answer received),
-//! `read` / `preview read` (answer received to the result dropped).
+//! `read` / `preview read` (answer received to the result dropped). A
+//! camera's stream publisher records `fill` and `submit` on its `camera`
+//! track, a depth subscriber its `read`s on its own (no `in flight`: the
+//! frame was sent by another process).
 
 use std::rc::Rc;
 use std::time::Instant;
 
 use iceoryx2::prelude::*;
 use s2m2_schemas::recorder::{self as trace, FlowPoint, Track};
-use s2m2_schemas::{TracePublisher, TraceService};
+use s2m2_schemas::{TraceKey, TracePublisher, TraceService};
 
 /// A client's trace ports and track.
 pub(crate) struct ClientTrace {
     service: TraceService,
+    key: TraceKey,
     publisher: TracePublisher,
     track: Track,
 }
@@ -28,12 +32,13 @@ impl std::fmt::Debug for ClientTrace {
 }
 
 impl ClientTrace {
-    /// Opens the trace service for the client port `name`; `None` (with a
-    /// debug log) when it cannot be: tracing is never worth failing for.
+    /// Opens the trace service, recording on the track `track` (`client
+    /// {port}`, `camera {stream}`, …); `None` (with a debug log) when it
+    /// cannot be: tracing is never worth failing for.
     pub(crate) fn open(
         node: &Node<ipc::Service>,
         base: &str,
-        name: &str,
+        track: &str,
     ) -> Option<Rc<ClientTrace>> {
         let opened = s2m2_schemas::open_trace_service(node, base, true)
             .and_then(|service| Ok((s2m2_schemas::trace_publisher(&service)?, service)));
@@ -42,8 +47,9 @@ impl ClientTrace {
                 trace::set_process_name(&process_name());
                 Some(Rc::new(ClientTrace {
                     service,
+                    key: TraceKey::new(node, base),
                     publisher,
-                    track: trace::track(&format!("client {name}")),
+                    track: trace::track(track),
                 }))
             }
             Err(e) => {
@@ -88,7 +94,9 @@ impl ClientTrace {
         let point = if t.preview {
             FlowPoint::Step
         } else {
-            trace::request_slice(t.flow, "in flight", t.sent, t.received, |_| {});
+            if let Some(sent) = t.sent {
+                trace::request_slice(t.flow, "in flight", sent, t.received, |_| {});
+            }
             FlowPoint::End
         };
         trace::flow(self.track, t.flow, point, t.received);
@@ -101,7 +109,7 @@ impl ClientTrace {
             return;
         }
         let (events, dropped) = trace::drain();
-        if let Err(e) = s2m2_schemas::publish_trace(&self.publisher, events, dropped) {
+        if let Err(e) = s2m2_schemas::publish_trace(&self.key, &self.publisher, events, dropped) {
             tracing::debug!("{e}");
         }
     }
@@ -131,6 +139,8 @@ pub(crate) struct ResultTrace {
     pub(crate) flow: u64,
     pub(crate) request_id: u64,
     pub(crate) preview: bool,
-    pub(crate) sent: Instant,
+    /// When this process sent the request (`None`: another one did, as a
+    /// camera does for a depth subscriber).
+    pub(crate) sent: Option<Instant>,
     pub(crate) received: Instant,
 }

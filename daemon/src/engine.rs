@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam::channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
-use s2m2_core::backend::{Backend, BackendError};
+use s2m2_core::backend::{Backend, BackendError, DeviceSpan};
 use s2m2_core::input::downscale;
 use s2m2_core::network::band::UnitGate;
 use s2m2_core::sgm::{self, SgmParams, SgmPlan};
@@ -569,6 +569,13 @@ impl UnitGate for JobGate<'_> {
             }
         }
     }
+
+    fn device_spans(&self, spans: &[DeviceSpan]) {
+        if let Some(t) = self.trace {
+            let pass = self.lock().pass;
+            trace_device(t, pass, spans);
+        }
+    }
 }
 
 /// A unit's slice on the engine track, the request's flow through it.
@@ -596,6 +603,23 @@ fn trace_unit(t: &JobTrace, c: &mut GateClock, stage: &'static str, end: Instant
         a.insert("device".into(), t.device.clone().into());
     });
     trace::flow(track, t.flow, FlowPoint::Step, start);
+}
+
+/// The pass's stages as the device ran them, on the device's own track
+/// (GPU timestamps; only a pass that ran alone on the device has them).
+fn trace_device(t: &JobTrace, pass: &'static str, spans: &[DeviceSpan]) {
+    let track = trace::track(&format!("device: {}", t.device));
+    for s in spans {
+        trace::slice(track, s.stage, s.start, s.end, |a| {
+            a.insert("request_id".into(), t.request_id.into());
+            a.insert("client".into(), t.client.clone().into());
+            a.insert("pass".into(), pass.into());
+            a.insert("clock".into(), "gpu timestamps".into());
+        });
+    }
+    if let Some(first) = spans.first() {
+        trace::flow(track, t.flow, FlowPoint::Step, first.start);
+    }
 }
 
 fn ns(d: Duration) -> u64 {

@@ -336,7 +336,7 @@ pub struct Daemon {
     recent: HashMap<LaneId, RecentAnswers>,
     /// The trace service and the daemon's publisher on it (`None` when it
     /// could not be opened: the daemon serves without traces).
-    trace: Option<(TraceService, TracePublisher)>,
+    trace: Option<(TraceService, TracePublisher, s2m2_schemas::TraceKey)>,
     /// When the last trace batch went out.
     trace_heartbeat: Instant,
 }
@@ -411,13 +411,16 @@ fn timings_of(times: &EngineTimes, queue_wait: Duration, received: Instant) -> T
 }
 
 /// The trace service, or `None` (with a warning) when iceoryx2 refuses it.
-fn open_trace(node: &Node<Svc>, base: &str) -> Option<(TraceService, TracePublisher)> {
+fn open_trace(
+    node: &Node<Svc>,
+    base: &str,
+) -> Option<(TraceService, TracePublisher, s2m2_schemas::TraceKey)> {
     let opened = s2m2_schemas::open_trace_service(node, base, true)
         .and_then(|service| Ok((s2m2_schemas::trace_publisher(&service)?, service)));
     match opened {
         Ok((publisher, service)) => {
             trace::set_process_name("s2m2d");
-            Some((service, publisher))
+            Some((service, publisher, s2m2_schemas::TraceKey::new(node, base)))
         }
         Err(e) => {
             tracing::warn!("serving without traces: {e}");
@@ -449,12 +452,42 @@ fn trace_answer(flow: u64, client: String, h: &ResponseHeader, at: [Instant; 5])
     trace::request_slice(flow, "compute", launched, computed.max(launched), |_| {});
     trace::request_slice(flow, "request", received, sent, |a| {
         a.insert("request_id".into(), h.request_id.into());
+        a.insert("outcome".into(), "ok".into());
         a.insert("total_ms".into(), (h.timings.total_ns as f64 / 1e6).into());
         a.insert(
             "queue_wait_ms".into(),
             (h.timings.queue_wait_ns as f64 / 1e6).into(),
         );
         a.insert("units".into(), h.units.into());
+    });
+}
+
+/// A request launched and not answered `ok`: its `compute` (launched to
+/// the pass's end) and `request` slices, the outcome (`expired`,
+/// `engine error`, `abandoned`, …) as an argument, and where an answer
+/// went out its `error response` slice. `at` = received, launched,
+/// computed; `answer` = sending, sent.
+fn trace_unanswered(
+    flow: u64,
+    request_id: u64,
+    outcome: &str,
+    at: [Instant; 3],
+    answer: Option<(Instant, Instant)>,
+) {
+    let [received, launched, computed] = at;
+    let ended = answer.map_or_else(Instant::now, |(_, sent)| sent);
+    if let Some((sending, sent)) = answer {
+        let track = ipc_track();
+        trace::slice(track, "error response", sending, sent, |a| {
+            a.insert("request_id".into(), request_id.into());
+            a.insert("outcome".into(), outcome.into());
+        });
+        trace::flow(track, flow, FlowPoint::Step, sending);
+    }
+    trace::request_slice(flow, "compute", launched, computed.max(launched), |_| {});
+    trace::request_slice(flow, "request", received, ended.max(received), |a| {
+        a.insert("request_id".into(), request_id.into());
+        a.insert("outcome".into(), outcome.into());
     });
 }
 
@@ -1046,11 +1079,13 @@ impl Daemon {
                 // A stream's superseded frame is only counted: its
                 // subscribers want results, not notices.
                 if !stream {
+                    let sending = Instant::now();
                     self.answer(
                         &old.source,
                         lane,
                         ResponseHeader::new(old.header.request_id, Status::Dropped),
                     );
+                    self.trace_unlaunched(lane, &old, Status::Dropped, sending);
                 }
             }
             Admission::Rejected(new) => {
@@ -1264,11 +1299,41 @@ impl Daemon {
 
     fn expire(&mut self, lane: LaneId, q: &Queued) {
         self.settle(lane, |c| c.expired += 1);
+        let sending = Instant::now();
         self.answer(
             &q.source,
             lane,
             ResponseHeader::new(q.header.request_id, Status::Expired),
         );
+        self.trace_unlaunched(lane, q, Status::Expired, sending);
+    }
+
+    /// A request answered from its lane without computing (expired,
+    /// superseded): its `queue wait`, `error response` and `request`.
+    fn trace_unlaunched(&self, lane: LaneId, q: &Queued, status: Status, sending: Instant) {
+        if !trace::is_on() {
+            return;
+        }
+        let id = q.header.request_id;
+        let flow = s2m2_schemas::flow_id(&self.lane_name(lane), id);
+        let sent = Instant::now();
+        trace::request_slice(
+            flow,
+            "queue wait",
+            q.validated,
+            sending.max(q.validated),
+            |_| {},
+        );
+        let track = ipc_track();
+        trace::slice(track, "error response", sending, sent, |a| {
+            a.insert("request_id".into(), id.into());
+            a.insert("outcome".into(), status.name().into());
+        });
+        trace::flow(track, flow, FlowPoint::Step, sending);
+        trace::request_slice(flow, "request", q.received, sent, |a| {
+            a.insert("request_id".into(), id.into());
+            a.insert("outcome".into(), status.name().into());
+        });
     }
 
     /// The working-memory budget of a request: the smaller of its own and
@@ -1710,6 +1775,10 @@ impl Daemon {
                 if !source.is_connected() {
                     self.settle(lane, |c| c.abandoned += 1);
                     tracing::debug!("abandoned: finished, client gone");
+                    if flow != 0 {
+                        let at = [received, launched, done.finished];
+                        trace_unanswered(flow, header.request_id, "abandoned", at, None);
+                    }
                     return;
                 }
                 // SAFETY: the engine initialised every byte of the payload
@@ -1740,6 +1809,10 @@ impl Daemon {
                         tracing::warn!("sending a response failed: {e:?}");
                         self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: send failed");
+                        if flow != 0 {
+                            let at = [received, launched, done.finished];
+                            trace_unanswered(flow, header.request_id, "send failed", at, None);
+                        }
                     }
                 }
             }
@@ -1768,10 +1841,14 @@ impl Daemon {
             }
             Err(EngineFailure::Cut(cut)) => {
                 drop(response);
+                let at = [received, launched, done.finished];
                 let status = match cut {
                     Cut::Abandoned => {
                         self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: cut: client gone");
+                        if flow != 0 {
+                            trace_unanswered(flow, header.request_id, "abandoned", at, None);
+                        }
                         return;
                     }
                     Cut::Expired => {
@@ -1788,6 +1865,10 @@ impl Daemon {
                     lane,
                     ResponseHeader::new(header.request_id, status),
                 );
+                if flow != 0 {
+                    let answer = Some((sending, Instant::now()));
+                    trace_unanswered(flow, header.request_id, status.name(), at, answer);
+                }
             }
             Err(EngineFailure::Failed(e)) => {
                 tracing::error!(request = header.request_id, "engine error: {e}");
@@ -1798,6 +1879,17 @@ impl Daemon {
                     lane,
                     ResponseHeader::new(header.request_id, Status::EngineError),
                 );
+                if flow != 0 {
+                    let at = [received, launched, done.finished];
+                    let answer = Some((sending, Instant::now()));
+                    trace_unanswered(
+                        flow,
+                        header.request_id,
+                        Status::EngineError.name(),
+                        at,
+                        answer,
+                    );
+                }
             }
         }
     }
@@ -1974,7 +2066,7 @@ impl Daemon {
     /// Records while someone does (`s2m2 trace` subscribed), and publishes
     /// what was recorded since the last tick.
     fn trace_tick(&mut self) {
-        let Some((service, publisher)) = &self.trace else {
+        let Some((service, publisher, key)) = &self.trace else {
             return;
         };
         let on = s2m2_schemas::trace_recorders(service) > 0;
@@ -1994,7 +2086,7 @@ impl Daemon {
         }
         self.trace_heartbeat = now;
         let (events, dropped) = trace::drain();
-        if let Err(e) = s2m2_schemas::publish_trace(publisher, events, dropped) {
+        if let Err(e) = s2m2_schemas::publish_trace(key, publisher, events, dropped) {
             tracing::warn!("{e}");
         }
     }

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use s2m2_core::backend::BackendError;
+use s2m2_core::backend::{BackendError, DeviceSpan};
 use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
@@ -98,10 +98,11 @@ pub struct InferArgs {
     /// Seconds to wait for the daemon's answer.
     #[arg(long, value_name = "S", default_value_t = 600.0)]
     timeout: f64,
-    /// With --local: write a trace of the run here (Chrome trace JSON, opens
-    /// in ui.perfetto.dev): the steps, each pass, and every work unit
-    /// (stage, band) on the engine's track.
-    #[arg(long, value_name = "FILE.json", requires = "local")]
+    /// With --local: write a trace of the run here (`.json`, Chrome trace
+    /// JSON, or `.perfetto-trace`; both open in ui.perfetto.dev): the steps,
+    /// each pass, every work unit (stage, band) on the engine's track, and
+    /// on a GPU with timestamps the device's own stage times on its track.
+    #[arg(long, value_name = "FILE", requires = "local")]
     trace: Option<PathBuf>,
 }
 
@@ -118,7 +119,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         }
     }
     if let Some(path) = &args.trace {
-        check_trace_extension(path)?;
+        trace_format(path)?;
         trace::set_on(true);
         trace::set_process_name("s2m2 infer");
     }
@@ -213,13 +214,34 @@ fn engine_track() -> trace::Track {
     trace::track("engine")
 }
 
-/// Traces are Chrome trace JSON: say so before running, not after.
-pub(super) fn check_trace_extension(path: &Path) -> anyhow::Result<()> {
+/// The two trace file formats, by the file's extension.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum TraceFormat {
+    /// Chrome trace JSON (`.json`): ui.perfetto.dev and chrome://tracing.
+    ChromeJson,
+    /// Perfetto's protobuf (`.perfetto-trace`, `.pftrace`): ui.perfetto.dev
+    /// and Perfetto's trace processor.
+    Perfetto,
+}
+
+impl TraceFormat {
+    /// The events as a whole file of this format.
+    pub(super) fn encode(self, events: &[s2m2_schemas::TraceEvent]) -> Vec<u8> {
+        match self {
+            TraceFormat::ChromeJson => trace::chrome_json(events),
+            TraceFormat::Perfetto => s2m2_schemas::perfetto_trace(events),
+        }
+    }
+}
+
+/// The format `path` names; said before running, not after.
+pub(super) fn trace_format(path: &Path) -> anyhow::Result<TraceFormat> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("json") => Ok(()),
+        Some("json") => Ok(TraceFormat::ChromeJson),
+        Some("perfetto-trace" | "pftrace") => Ok(TraceFormat::Perfetto),
         _ => bail!(
-            "{}: traces are written as Chrome trace JSON (which ui.perfetto.dev and \
-             chrome://tracing open): name the file .json",
+            "{}: name the trace .json (Chrome trace JSON) or .perfetto-trace (Perfetto \
+             protobuf); ui.perfetto.dev opens both",
             path.display()
         ),
     }
@@ -227,8 +249,9 @@ pub(super) fn check_trace_extension(path: &Path) -> anyhow::Result<()> {
 
 /// Writes what was recorded to `path`.
 fn write_trace(path: &Path) -> anyhow::Result<()> {
+    let format = trace_format(path)?;
     let (events, dropped) = trace::drain();
-    std::fs::write(path, trace::chrome_json(&events))
+    std::fs::write(path, format.encode(&events))
         .with_context(|| format!("cannot write the trace {}", path.display()))?;
     eprintln!(
         "trace: {} events written to {}{}",
@@ -253,7 +276,8 @@ fn network_pass(
 ) -> Result<DepthMaps, s2m2_core::InferError> {
     let started = Instant::now();
     let maps = if trace::is_on() {
-        model.infer_gated(left, right, opts, &UnitSlices::new(engine_track(), pass))
+        let units = UnitSlices::new(engine_track(), pass, model.describe());
+        model.infer_gated(left, right, opts, &units)
     } else {
         model.infer(left, right, opts)
     };
@@ -279,6 +303,8 @@ fn network_pass(
 struct UnitSlices {
     track: trace::Track,
     pass: &'static str,
+    /// The backend's device, which names the track of its GPU timestamps.
+    device: String,
     state: Mutex<UnitState>,
 }
 
@@ -290,11 +316,12 @@ struct UnitState {
 }
 
 impl UnitSlices {
-    /// Units of the pass `pass` from now on, on `track`.
-    fn new(track: trace::Track, pass: &'static str) -> UnitSlices {
+    /// Units of the pass `pass` from now on, on `track`, run on `device`.
+    fn new(track: trace::Track, pass: &'static str, device: String) -> UnitSlices {
         UnitSlices {
             track,
             pass,
+            device,
             state: Mutex::new(UnitState {
                 last: Instant::now(),
                 units: 0,
@@ -327,6 +354,17 @@ impl UnitGate for UnitSlices {
         s.units += 1;
         s.last = now;
         Ok(())
+    }
+
+    /// The device's own times of the stages, on a track of their own.
+    fn device_spans(&self, spans: &[DeviceSpan]) {
+        let track = trace::track(&format!("device: {}", self.device));
+        for s in spans {
+            trace::slice(track, s.stage, s.start, s.end, |a| {
+                a.insert("pass".into(), self.pass.into());
+                a.insert("clock".into(), "gpu timestamps".into());
+            });
+        }
     }
 }
 

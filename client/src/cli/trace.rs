@@ -1,5 +1,6 @@
 //! `s2m2 trace`: records the running daemon (and the clients started with
-//! `S2M2_TRACE=1`) for a while and writes one Chrome trace JSON file.
+//! `S2M2_TRACE=1`) for a while and writes one trace file (Chrome trace JSON
+//! or Perfetto protobuf).
 //!
 //! Subscribing to the daemon's trace service is the request: the daemon
 //! records while the service has a subscriber and publishes its events
@@ -15,10 +16,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use iceoryx2::prelude::*;
-use s2m2_schemas::recorder as trace;
 use s2m2_schemas::{TRACE_RECORDER_BUFFER, TraceBatch, TraceEvent, monotonic_now_ns};
 
-use super::infer::check_trace_extension;
+use super::infer::trace_format;
 use super::{DaemonArgs, Outcome, parse_timeout};
 
 #[derive(Debug, Args)]
@@ -28,8 +28,9 @@ pub struct TraceArgs {
     /// How long to record (Ctrl-C stops earlier and still writes the file).
     #[arg(long, value_name = "S", default_value_t = 10.0)]
     seconds: f64,
-    /// The trace file (Chrome trace JSON: `.json`).
-    #[arg(long, value_name = "FILE.json")]
+    /// The trace file: `.json` (Chrome trace JSON) or `.perfetto-trace`
+    /// (Perfetto protobuf).
+    #[arg(long, value_name = "FILE")]
     out: PathBuf,
     /// Seconds to wait for the daemon to start recording.
     #[arg(long, value_name = "S", default_value_t = 5.0)]
@@ -111,7 +112,7 @@ impl Collected {
 
 pub fn run(args: TraceArgs) -> anyhow::Result<Outcome> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    check_trace_extension(&args.out)?;
+    trace_format(&args.out)?;
     let seconds = parse_timeout(args.seconds).context("--seconds")?;
     let timeout = parse_timeout(args.timeout).context("--timeout")?;
     let options = args.daemon.options();
@@ -185,7 +186,8 @@ pub fn run(args: TraceArgs) -> anyhow::Result<Outcome> {
 }
 
 fn write(args: &TraceArgs, got: &Collected) -> anyhow::Result<()> {
-    std::fs::write(&args.out, trace::chrome_json(&got.events))
+    let format = trace_format(&args.out)?;
+    std::fs::write(&args.out, format.encode(&got.events))
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     let flows: HashSet<u64> = got
         .events
