@@ -437,6 +437,16 @@ fn flow_in(events: &[Ev], flow: u64, ph: &str, slice: &Ev) -> bool {
     })
 }
 
+/// Held by each test that records with `s2m2 trace`: a process's recorder
+/// is process-wide, so this test process traces one daemon at a time.
+static TRACING: Mutex<()> = Mutex::new(());
+
+fn tracing_alone() -> std::sync::MutexGuard<'static, ()> {
+    TRACING
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// Reads a child's stderr lines on a thread.
 fn stderr_lines(child: &mut std::process::Child) -> Arc<Mutex<Vec<String>>> {
     let lines = Arc::new(Mutex::new(Vec::new()));
@@ -455,6 +465,7 @@ fn stderr_lines(child: &mut std::process::Child) -> Arc<Mutex<Vec<String>>> {
 /// with durations that agree with its response header.
 #[test]
 fn a_trace_of_two_clients_links_their_spans_to_the_daemons() {
+    let _alone = tracing_alone();
     let prefix = unique_prefix("trace");
     let daemon = Daemon::start(&prefix, &[]);
     let dir = scratch("trace");
@@ -737,6 +748,521 @@ fn infer_local_writes_a_trace_of_its_passes_and_units() {
         // One after the other on the engine's track.
         for pair in units.windows(2) {
             assert!(pair[0].end() <= pair[1].ts + SLACK_US, "{pair:?}");
+        }
+    }
+}
+
+/// Starts `s2m2 trace` into `out` and waits until it records.
+fn start_recorder(prefix: &str, out: &Path) -> (std::process::Child, Arc<Mutex<Vec<String>>>) {
+    let mut recorder = Command::new(s2m2_bin())
+        .args(["trace", "--seconds", "600", "--ipc-prefix", prefix, "--out"])
+        .arg(out)
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("s2m2 trace starts");
+    let lines = stderr_lines(&mut recorder);
+    assert!(
+        wait_until(WAIT, || lines
+            .lock()
+            .expect("lines")
+            .iter()
+            .any(|l| l.contains("recording"))),
+        "s2m2 trace did not start recording: {:?}",
+        lines.lock().expect("lines")
+    );
+    (recorder, lines)
+}
+
+/// Stops `s2m2 trace` with SIGINT; it must have written a complete trace.
+fn stop_recorder(mut recorder: std::process::Child, lines: &Arc<Mutex<Vec<String>>>) {
+    s2m2_tests::daemon::signal(recorder.id(), libc::SIGINT);
+    let status = recorder.wait().expect("s2m2 trace exits");
+    let said = lines.lock().expect("lines").clone();
+    assert!(status.success(), "{status}: {said:?}");
+    assert!(
+        !said
+            .iter()
+            .any(|l| ["lost", "dropped", "missing"].iter().any(|w| l.contains(w))),
+        "the trace is incomplete: {said:?}"
+    );
+}
+
+/// The begin event of the async slice `name` of `flow` in `pid`.
+fn async_begin<'a>(events: &'a [Ev], pid: u32, flow: u64, name: &str) -> &'a Ev {
+    async_slice(events, pid, flow, name);
+    events
+        .iter()
+        .find(|e| e.ph == "b" && e.pid == pid && e.id == Some(flow) && e.name == name)
+        .expect("async begin")
+}
+
+/// A request that expires in its lane and a camera's frame are in the trace
+/// as well: the expired one's `request` says so and its flow runs from the
+/// client's submit through the daemon's `error response` to the client's
+/// `read`; the frame's runs from the camera's submit through the daemon's
+/// receive and units to the depth subscriber's `read`.
+#[test]
+fn a_trace_follows_an_expired_request_and_a_cameras_frame() {
+    let _alone = tracing_alone();
+    let prefix = unique_prefix("camtrace");
+    let config = std::env::temp_dir().join(format!("{prefix}streams.toml"));
+    std::fs::write(&config, "[[stream]]\nname = \"cam\"\n").expect("config file");
+    let hold = s2m2_tests::daemon::EngineHold::new(&prefix);
+    let [hold_flag, hold_dir] = hold.args();
+    let config_arg = config.to_string_lossy().into_owned();
+    let daemon = Daemon::start(
+        &prefix,
+        &[
+            "--config",
+            &config_arg,
+            "--preemption",
+            "off",
+            &hold_flag,
+            &hold_dir,
+        ],
+    );
+    let out = scratch("camtrace").join("trace.json");
+    let (recorder, lines) = start_recorder(&prefix, &out);
+    // A second recorder at once, writing Perfetto's protobuf.
+    let proto = scratch("camtrace").join("trace.perfetto-trace");
+    let (proto_recorder, proto_lines) = start_recorder(&prefix, &proto);
+    let options = ClientOptions {
+        ipc_prefix: prefix.clone(),
+        trace: true,
+        ..ClientOptions::default()
+    };
+    let (a, b) = (
+        Client::connect(&options).expect("a connects"),
+        Client::connect(&options).expect("b connects"),
+    );
+    let (w, h) = (64, 32);
+    let (l, r) = (textured(w, h, 4), textured(w, h, 0));
+    fn submit<'c>(
+        c: &'c Client,
+        pair: (&[u8], &[u8]),
+        opts: &SubmitOptions,
+    ) -> s2m2_client::Pending<'c> {
+        c.submit_copy(pair.0, pair.1, 64, 32, PixelFormat::Rgb8, opts)
+            .expect("submit")
+    }
+    // a holds the engine; b's request expires behind it.
+    hold.hold();
+    let busy = submit(&a, (&l, &r), &SubmitOptions::default());
+    let busy_id = busy.request_id();
+    wait_for_status(&prefix, WAIT, "the first request holds the engine", |s| {
+        s.in_progress
+            .iter()
+            .any(|p| p.request_id == busy_id && p.running)
+    });
+    let deadline = Duration::from_millis(1);
+    let submitted = std::time::Instant::now();
+    let late = submit(
+        &b,
+        (&l, &r),
+        &SubmitOptions {
+            deadline: Some(deadline),
+            ..SubmitOptions::default()
+        },
+    );
+    let late_id = late.request_id();
+    wait_for_status(&prefix, WAIT, "the hurried request queued", |s| {
+        s.totals.received == 2
+    });
+    assert!(wait_until(WAIT, || submitted.elapsed() > 2 * deadline));
+    hold.release();
+    match late.wait(WAIT) {
+        Err(s2m2_client::WaitError::Rejected { status, .. }) => {
+            assert_eq!(status, Status::Expired)
+        }
+        other => panic!("expected expired, got {other:?}"),
+    }
+    busy.wait(WAIT).expect("the busy one is answered");
+    // A camera's frame, read by a depth subscriber.
+    let sub = s2m2_client::DepthSubscriber::open(&options, "cam").expect("subscriber");
+    let mut cam = s2m2_client::StreamPublisher::open(&options, "cam").expect("camera");
+    assert!(wait_until(WAIT, || cam.daemon_present()));
+    let mut frame = cam
+        .loan_frame(w as u32, h as u32, PixelFormat::Rgb8)
+        .expect("loan a frame");
+    let (fl, fr) = frame.images_mut();
+    fl.copy_from_slice(&l);
+    fr.copy_from_slice(&r);
+    let seq = frame.publish(&SubmitOptions::default()).expect("publish");
+    let result = sub.next(WAIT).expect("a depth result");
+    assert_eq!(
+        (result.header().request_id, result.header().status()),
+        (seq, Ok(Status::Ok))
+    );
+    drop(result);
+    let name = b.name().to_owned();
+    drop((a, b));
+    stop_recorder(recorder, &lines);
+    stop_recorder(proto_recorder, &proto_lines);
+
+    let events = read_trace(&out);
+    let (me, dpid) = (std::process::id(), daemon.pid());
+    let ipc = track_of(&events, dpid, "ipc");
+    // The expired request.
+    let flow = s2m2_schemas::flow_id(&name, late_id);
+    let request = async_begin(&events, dpid, flow, "request");
+    assert_eq!(request.args["outcome"], "expired", "{request:?}");
+    let span = async_slice(&events, dpid, flow, "request");
+    within(
+        async_slice(&events, dpid, flow, "queue wait"),
+        span,
+        "queue wait of the expired request",
+    );
+    let answer = one_slice(&events, (dpid, ipc), "error response", (&name, late_id));
+    assert_eq!(answer.args["outcome"], "expired");
+    within((answer.ts, answer.end()), span, "its error response");
+    assert!(flow_in(&events, flow, "t", answer), "flow at the answer");
+    let client = track_of(&events, me, &format!("client {name}"));
+    let submitted = one_slice(&events, (me, client), "submit", (&name, late_id));
+    assert!(flow_in(&events, flow, "s", submitted), "flow start");
+    let read = one_slice(&events, (me, client), "read", (&name, late_id));
+    assert!(flow_in(&events, flow, "f", read), "flow end at the read");
+    assert!(answer.ts <= read.ts + SLACK_US);
+    // The camera's frame.
+    let lane = "stream/cam";
+    let flow = s2m2_schemas::flow_id(lane, seq);
+    let camera = track_of(&events, me, "camera cam");
+    let fill = one_slice(&events, (me, camera), "fill", (lane, seq));
+    let sent = one_slice(&events, (me, camera), "submit", (lane, seq));
+    assert!(fill.end() <= sent.ts + SLACK_US);
+    assert!(flow_in(&events, flow, "s", sent), "camera flow start");
+    let receive = one_slice(&events, (dpid, ipc), "receive", (lane, seq));
+    assert!(
+        flow_in(&events, flow, "t", receive),
+        "camera flow at receive"
+    );
+    assert!(sent.ts <= receive.ts + SLACK_US);
+    let engine = track_of(&events, dpid, "engine");
+    assert!(
+        events.iter().any(|e| e.ph == "X"
+            && e.pid == dpid
+            && e.tid == engine
+            && e.request() == Some(seq)
+            && e.args["client"] == lane
+            && flow_in(&events, flow, "t", e)),
+        "the frame's units"
+    );
+    let subscriber = track_of(&events, me, &format!("depth subscriber cam (pid {me})"));
+    let got = one_slice(&events, (me, subscriber), "read", (lane, seq));
+    assert!(
+        flow_in(&events, flow, "f", got),
+        "camera flow end at the read"
+    );
+    assert!(receive.ts <= got.ts + SLACK_US);
+    // The protobuf recording holds the same complete slices.
+    let named: std::collections::HashMap<(u32, u64), String> = events
+        .iter()
+        .filter(|e| e.ph == "M" && e.name == "thread_name")
+        .map(|e| {
+            (
+                (e.pid, e.tid),
+                e.args["name"].as_str().unwrap_or_default().to_owned(),
+            )
+        })
+        .collect();
+    let mut from_json: Vec<(String, String)> = events
+        .iter()
+        .filter(|e| e.ph == "X")
+        .map(|e| (named[&(e.pid, e.tid)].clone(), e.name.clone()))
+        .collect();
+    let (slices, processes) = perfetto_slices(&proto);
+    assert!(processes.iter().any(|p| p == "s2m2d"), "{processes:?}");
+    let tracks: std::collections::HashSet<&String> = named.values().collect();
+    let mut from_proto: Vec<(String, String)> = slices
+        .iter()
+        .filter(|s| tracks.contains(&s.0))
+        .map(|(t, n, _, _)| (t.clone(), n.clone()))
+        .collect();
+    from_json.sort();
+    from_proto.sort();
+    assert_eq!(from_proto, from_json);
+    let _ = std::fs::remove_file(&config);
+}
+
+/// One protobuf field as read off the wire: its number and its varint or
+/// its bytes (fixed64 and fixed32 values are read as varints of their bits).
+#[derive(Debug)]
+enum Field<'a> {
+    Int(u64),
+    Bytes(&'a [u8]),
+}
+
+/// The fields of one protobuf message, in order (proto wire format, as
+/// protobuf's encoding guide gives it).
+fn fields(mut b: &[u8]) -> Vec<(u32, Field<'_>)> {
+    fn varint(b: &mut &[u8]) -> u64 {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let (&byte, rest) = b.split_first().expect("a varint");
+            *b = rest;
+            v |= u64::from(byte & 0x7f) << shift;
+            if byte & 0x80 == 0 {
+                break;
+            }
+        }
+        v
+    }
+    let mut out = Vec::new();
+    while !b.is_empty() {
+        let key = varint(&mut b);
+        let number = (key >> 3) as u32;
+        let value = match key & 7 {
+            0 => Field::Int(varint(&mut b)),
+            1 | 5 => {
+                let n = if key & 7 == 1 { 8 } else { 4 };
+                let (v, rest) = b.split_at(n);
+                b = rest;
+                let mut bytes = [0u8; 8];
+                bytes[..n].copy_from_slice(v);
+                Field::Int(u64::from_le_bytes(bytes))
+            }
+            2 => {
+                let n = varint(&mut b) as usize;
+                let (v, rest) = b.split_at(n);
+                b = rest;
+                Field::Bytes(v)
+            }
+            t => panic!("wire type {t}"),
+        };
+        out.push((number, value));
+    }
+    out
+}
+
+fn int(f: &[(u32, Field<'_>)], n: u32) -> Option<u64> {
+    f.iter().find_map(|(k, v)| match v {
+        Field::Int(i) if *k == n => Some(*i),
+        _ => None,
+    })
+}
+
+fn bytes<'a>(f: &[(u32, Field<'a>)], n: u32) -> Option<&'a [u8]> {
+    f.iter().find_map(|(k, v)| match v {
+        Field::Bytes(b) if *k == n => Some(*b),
+        _ => None,
+    })
+}
+
+fn text(f: &[(u32, Field<'_>)], n: u32) -> Option<String> {
+    bytes(f, n).map(|b| String::from_utf8(b.to_vec()).expect("UTF-8"))
+}
+
+/// The complete slices of a Perfetto trace, as (track name, slice name,
+/// begin ns, end ns), rebuilt from its packets: `Trace.packet` = 1;
+/// `TracePacket.timestamp` = 8, `track_event` = 11, `track_descriptor` =
+/// 60, `timestamp_clock_id` = 58; `TrackEvent.type` = 9 (1 begin, 2 end),
+/// `track_uuid` = 11, `name` = 23; `TrackDescriptor.uuid` = 1, `name` = 2,
+/// `process` = 3 (`pid` = 1, `process_name` = 6). Also the processes'
+/// names. Every track's begins and ends must pair up in time order.
+fn perfetto_slices(path: &Path) -> (Vec<(String, String, u64, u64)>, Vec<String>) {
+    let data = std::fs::read(path).expect("trace file");
+    let mut names = std::collections::HashMap::new();
+    let mut processes = Vec::new();
+    let mut open: std::collections::HashMap<u64, Vec<(String, u64)>> = Default::default();
+    let mut slices = Vec::new();
+    let mut last_ts = 0;
+    for (n, packet) in fields(&data) {
+        assert_eq!(n, 1, "a Trace holds packets only");
+        let Field::Bytes(packet) = packet else {
+            panic!("a packet is a message")
+        };
+        let p = fields(packet);
+        if let Some(d) = bytes(&p, 60) {
+            let d = fields(d);
+            let uuid = int(&d, 1).expect("a track's uuid");
+            if let Some(proc) = bytes(&d, 3) {
+                let proc = fields(proc);
+                let name = text(&proc, 6).expect("a process name");
+                assert!(int(&proc, 1).is_some(), "a process's pid");
+                names.insert(uuid, name.clone());
+                processes.push(name);
+            } else {
+                names.insert(uuid, text(&d, 2).expect("a track name"));
+            }
+        }
+        if let Some(e) = bytes(&p, 11) {
+            let ts = int(&p, 8).expect("an event's timestamp");
+            assert_eq!(int(&p, 58), Some(3), "timestamps on CLOCK_MONOTONIC");
+            assert!(ts >= last_ts, "packets in time order");
+            last_ts = ts;
+            let e = fields(e);
+            let track = int(&e, 11).expect("an event's track");
+            let stack = open.entry(track).or_default();
+            match int(&e, 9) {
+                Some(1) => stack.push((text(&e, 23).expect("a slice's name"), ts)),
+                Some(2) => {
+                    let (name, begin) = stack.pop().expect("an end after its begin");
+                    let track = names.get(&track).expect("a described track").clone();
+                    slices.push((track, name, begin, ts));
+                }
+                other => panic!("event type {other:?}"),
+            }
+        }
+    }
+    assert!(open.values().all(Vec::is_empty), "every slice ends");
+    (slices, processes)
+}
+
+/// `--trace run.perfetto-trace` writes Perfetto's protobuf: the same slices
+/// on the same tracks as the JSON trace of the same run, nested, on
+/// `CLOCK_MONOTONIC`.
+#[test]
+fn infer_local_writes_perfetto_protobuf_with_the_slices_of_its_json() {
+    let dir = scratch("infer-perfetto");
+    let (l, r) = (dir.join("l.ppm"), dir.join("r.ppm"));
+    let (w, h) = (96, 64);
+    write_ppm(&l, w, h, &textured(w, h, 3));
+    write_ppm(&r, w, h, &textured(w, h, 0));
+    let weights = s2m2_tests::workspace_root().join("core/tests/fixtures/tiny/weights.pth");
+    let run = |trace: &Path| {
+        let out = Command::new(s2m2_bin())
+            .args(["infer", "--local", "--threads", "1", "--model"])
+            .arg(&weights)
+            .arg("--left")
+            .arg(&l)
+            .arg("--right")
+            .arg(&r)
+            .arg("--out-disparity")
+            .arg(dir.join("d.pfm"))
+            .arg("--preview")
+            .arg(dir.join("p.pfm"))
+            .arg("--trace")
+            .arg(trace)
+            .output()
+            .expect("s2m2 infer runs");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let (json, proto) = (dir.join("run.json"), dir.join("run.perfetto-trace"));
+    run(&json);
+    run(&proto);
+    let events = read_trace(&json);
+    let track_name = |tid: u64| {
+        events
+            .iter()
+            .find(|e| e.ph == "M" && e.name == "thread_name" && e.tid == tid)
+            .map(|e| e.args["name"].as_str().unwrap_or_default().to_owned())
+            .expect("a named track")
+    };
+    let mut from_json: Vec<(String, String)> = events
+        .iter()
+        .filter(|e| e.ph == "X")
+        .map(|e| (track_name(e.tid), e.name.clone()))
+        .collect();
+    let (slices, processes) = perfetto_slices(&proto);
+    assert_eq!(processes, ["s2m2 infer"]);
+    let mut from_proto: Vec<(String, String)> = slices
+        .iter()
+        .map(|(t, n, _, _)| (t.clone(), n.clone()))
+        .collect();
+    from_json.sort();
+    from_proto.sort();
+    assert!(from_proto.len() >= 10, "{from_proto:?}");
+    assert_eq!(from_proto, from_json);
+    // The run's steps lie within the whole run.
+    let whole = slices
+        .iter()
+        .find(|s| s.1 == "infer")
+        .expect("the run's slice");
+    for s in slices.iter().filter(|s| s.0 == "main") {
+        assert!(s.2 >= whole.2 && s.3 <= whole.3, "{s:?} within {whole:?}");
+    }
+}
+
+/// On a GPU with timestamp queries (lavapipe in CI), `infer --local
+/// --trace` adds the device's own stage times on the device's track: per
+/// pass, the network's stages in the order its units ran, back to back,
+/// within the pass.
+#[test]
+fn infer_local_on_the_gpu_traces_the_devices_stage_times() {
+    let adapters = s2m2_core::backend::gpu::list_adapters();
+    if adapters.is_empty() {
+        assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI");
+        eprintln!("skipped: no GPU adapter");
+        return;
+    }
+    let dir = scratch("infer-gpu-trace");
+    let (l, r) = (dir.join("l.ppm"), dir.join("r.ppm"));
+    let (w, h) = (64, 32);
+    write_ppm(&l, w, h, &textured(w, h, 3));
+    write_ppm(&r, w, h, &textured(w, h, 0));
+    let trace = dir.join("run.json");
+    let weights = s2m2_tests::workspace_root().join("core/tests/fixtures/tiny/weights.pth");
+    let out = Command::new(s2m2_bin())
+        .args(["infer", "--local", "--backend", "wgpu", "--model"])
+        .arg(&weights)
+        .arg("--left")
+        .arg(&l)
+        .arg("--right")
+        .arg(&r)
+        .arg("--out-disparity")
+        .arg(dir.join("d.pfm"))
+        .arg("--preview")
+        .arg(dir.join("p.pfm"))
+        .arg("--trace")
+        .arg(&trace)
+        .output()
+        .expect("s2m2 infer runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let events = read_trace(&trace);
+    let pid = events.first().expect("events").pid;
+    let (main, engine) = (
+        track_of(&events, pid, "main"),
+        track_of(&events, pid, "engine"),
+    );
+    let device_track = events
+        .iter()
+        .find(|e| {
+            e.ph == "M"
+                && e.name == "thread_name"
+                && e.args["name"]
+                    .as_str()
+                    .is_some_and(|n| n.starts_with("device: "))
+        })
+        .map(|e| e.tid);
+    if !adapters.iter().any(|a| a.timestamp_query) {
+        assert!(device_track.is_none(), "no timestamps, no device track");
+        eprintln!("skipped: the adapter has no timestamp queries");
+        return;
+    }
+    let device = device_track.expect("a device track");
+    for pass in ["preview", "full"] {
+        let span = events
+            .iter()
+            .find(|e| e.ph == "X" && e.tid == main && e.name == format!("{pass} pass"))
+            .map(|e| (e.ts, e.end()))
+            .expect("the pass");
+        let on = |tid: u64| -> Vec<&Ev> {
+            events
+                .iter()
+                .filter(|e| e.ph == "X" && e.tid == tid && e.args["pass"] == pass)
+                .collect()
+        };
+        let stages = on(device);
+        let mut unit_stages: Vec<&str> = on(engine).iter().map(|u| u.name.as_str()).collect();
+        unit_stages.dedup();
+        let names: Vec<&str> = stages.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(names, unit_stages, "{pass}: the device's stages");
+        for s in &stages {
+            within((s.ts, s.end()), span, &format!("{pass} device {}", s.name));
+            assert_eq!(s.args["clock"], "gpu timestamps");
+        }
+        for pair in stages.windows(2) {
+            assert!(
+                (pair[0].end() - pair[1].ts).abs() <= SLACK_US,
+                "{pass}: back to back: {pair:?}"
+            );
         }
     }
 }
