@@ -470,29 +470,7 @@ fn a_trace_of_two_clients_links_their_spans_to_the_daemons() {
     let daemon = Daemon::start(&prefix, &[]);
     let dir = scratch("trace");
     let out = dir.join("trace.json");
-    let mut recorder = Command::new(s2m2_bin())
-        .args([
-            "trace",
-            "--seconds",
-            "600",
-            "--ipc-prefix",
-            &prefix,
-            "--out",
-        ])
-        .arg(&out)
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("s2m2 trace starts");
-    let lines = stderr_lines(&mut recorder);
-    assert!(
-        wait_until(WAIT, || lines
-            .lock()
-            .expect("lines")
-            .iter()
-            .any(|l| l.contains("recording"))),
-        "s2m2 trace did not start recording: {:?}",
-        lines.lock().expect("lines")
-    );
+    let (recorder, lines) = start_recorder(&prefix, &out);
     let options = ClientOptions {
         ipc_prefix: prefix.clone(),
         trace: true,
@@ -533,20 +511,7 @@ fn a_trace_of_two_clients_links_their_spans_to_the_daemons() {
         done.push((c.name().to_owned(), p.request_id(), *res.header(), false));
     }
     drop((a, b));
-    s2m2_tests::daemon::signal(recorder.id(), libc::SIGINT);
-    let status = recorder.wait().expect("s2m2 trace exits");
-    assert!(
-        status.success(),
-        "{status}: {:?}",
-        lines.lock().expect("lines")
-    );
-    let said = lines.lock().expect("lines").clone();
-    assert!(
-        !said
-            .iter()
-            .any(|l| ["lost", "dropped", "missing"].iter().any(|w| l.contains(w))),
-        "the trace is incomplete: {said:?}"
-    );
+    stop_recorder(recorder, &lines);
 
     let events = read_trace(&out);
     let (me, dpid) = (std::process::id(), daemon.pid());
@@ -678,18 +643,18 @@ fn a_trace_of_two_clients_links_their_spans_to_the_daemons() {
     }
 }
 
-/// `s2m2 infer --local --trace` writes the run's steps, passes and units.
-#[test]
-fn infer_local_writes_a_trace_of_its_passes_and_units() {
-    let dir = scratch("infer-trace");
+/// Runs `s2m2 infer --local` (the tiny checkpoint, with a preview) on a
+/// `w` × `h` textured pair in `dir`, tracing into `trace`; `backend` are
+/// the backend's arguments.
+fn infer_traced(dir: &Path, (w, h): (usize, usize), backend: &[&str], trace: &Path) {
     let (l, r) = (dir.join("l.ppm"), dir.join("r.ppm"));
-    let (w, h) = (96, 64);
     write_ppm(&l, w, h, &textured(w, h, 3));
     write_ppm(&r, w, h, &textured(w, h, 0));
-    let trace = dir.join("run.json");
     let weights = s2m2_tests::workspace_root().join("core/tests/fixtures/tiny/weights.pth");
     let out = Command::new(s2m2_bin())
-        .args(["infer", "--local", "--threads", "1", "--model"])
+        .args(["infer", "--local"])
+        .args(backend)
+        .arg("--model")
         .arg(&weights)
         .arg("--left")
         .arg(&l)
@@ -700,7 +665,7 @@ fn infer_local_writes_a_trace_of_its_passes_and_units() {
         .arg("--preview")
         .arg(dir.join("p.pfm"))
         .arg("--trace")
-        .arg(&trace)
+        .arg(trace)
         .output()
         .expect("s2m2 infer runs");
     assert!(
@@ -708,6 +673,14 @@ fn infer_local_writes_a_trace_of_its_passes_and_units() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// `s2m2 infer --local --trace` writes the run's steps, passes and units.
+#[test]
+fn infer_local_writes_a_trace_of_its_passes_and_units() {
+    let dir = scratch("infer-trace");
+    let trace = dir.join("run.json");
+    infer_traced(&dir, (96, 64), &["--threads", "1"], &trace);
     let events = read_trace(&trace);
     let pid = events.first().expect("events").pid;
     let (main, engine) = (
@@ -1113,36 +1086,9 @@ fn perfetto_slices(path: &Path) -> (Vec<(String, String, u64, u64)>, Vec<String>
 #[test]
 fn infer_local_writes_perfetto_protobuf_with_the_slices_of_its_json() {
     let dir = scratch("infer-perfetto");
-    let (l, r) = (dir.join("l.ppm"), dir.join("r.ppm"));
-    let (w, h) = (96, 64);
-    write_ppm(&l, w, h, &textured(w, h, 3));
-    write_ppm(&r, w, h, &textured(w, h, 0));
-    let weights = s2m2_tests::workspace_root().join("core/tests/fixtures/tiny/weights.pth");
-    let run = |trace: &Path| {
-        let out = Command::new(s2m2_bin())
-            .args(["infer", "--local", "--threads", "1", "--model"])
-            .arg(&weights)
-            .arg("--left")
-            .arg(&l)
-            .arg("--right")
-            .arg(&r)
-            .arg("--out-disparity")
-            .arg(dir.join("d.pfm"))
-            .arg("--preview")
-            .arg(dir.join("p.pfm"))
-            .arg("--trace")
-            .arg(trace)
-            .output()
-            .expect("s2m2 infer runs");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    };
     let (json, proto) = (dir.join("run.json"), dir.join("run.perfetto-trace"));
-    run(&json);
-    run(&proto);
+    infer_traced(&dir, (96, 64), &["--threads", "1"], &json);
+    infer_traced(&dir, (96, 64), &["--threads", "1"], &proto);
     let events = read_trace(&json);
     let track_name = |tid: u64| {
         events
@@ -1189,32 +1135,8 @@ fn infer_local_on_the_gpu_traces_the_devices_stage_times() {
         return;
     }
     let dir = scratch("infer-gpu-trace");
-    let (l, r) = (dir.join("l.ppm"), dir.join("r.ppm"));
-    let (w, h) = (64, 32);
-    write_ppm(&l, w, h, &textured(w, h, 3));
-    write_ppm(&r, w, h, &textured(w, h, 0));
     let trace = dir.join("run.json");
-    let weights = s2m2_tests::workspace_root().join("core/tests/fixtures/tiny/weights.pth");
-    let out = Command::new(s2m2_bin())
-        .args(["infer", "--local", "--backend", "wgpu", "--model"])
-        .arg(&weights)
-        .arg("--left")
-        .arg(&l)
-        .arg("--right")
-        .arg(&r)
-        .arg("--out-disparity")
-        .arg(dir.join("d.pfm"))
-        .arg("--preview")
-        .arg(dir.join("p.pfm"))
-        .arg("--trace")
-        .arg(&trace)
-        .output()
-        .expect("s2m2 infer runs");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    infer_traced(&dir, (64, 32), &["--backend", "wgpu"], &trace);
     let events = read_trace(&trace);
     let pid = events.first().expect("events").pid;
     let (main, engine) = (
