@@ -1188,3 +1188,113 @@ fn infer_local_on_the_gpu_traces_the_devices_stage_times() {
         }
     }
 }
+
+/// A pseudo-terminal: the master's fd and the slave's file, `cols` × `rows`.
+fn pseudo_terminal(cols: u16, rows: u16) -> (std::fs::File, std::fs::File) {
+    use std::os::fd::FromRawFd;
+    // SAFETY: plain libc calls on a descriptor this function owns; the
+    // name buffer is NUL-terminated by ptsname_r on success.
+    unsafe {
+        let master = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
+        assert!(master >= 0, "posix_openpt");
+        assert_eq!(libc::grantpt(master), 0, "grantpt");
+        assert_eq!(libc::unlockpt(master), 0, "unlockpt");
+        let size = libc::winsize {
+            ws_row: rows,
+            ws_col: cols,
+            ws_xpixel: 0,
+            ws_ypixel: 0,
+        };
+        assert_eq!(
+            libc::ioctl(master, libc::TIOCSWINSZ, &size),
+            0,
+            "window size"
+        );
+        let mut name = [0 as libc::c_char; 128];
+        assert_eq!(libc::ptsname_r(master, name.as_mut_ptr(), name.len()), 0);
+        let path = std::ffi::CStr::from_ptr(name.as_ptr())
+            .to_string_lossy()
+            .into_owned();
+        let slave = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(&path)
+            .expect("the pseudo-terminal's slave");
+        (std::fs::File::from_raw_fd(master), slave)
+    }
+}
+
+/// `s2m2 top` on a terminal: it draws the daemon's view on the alternate
+/// screen, quits on `q` with success and restores the terminal.
+#[test]
+fn top_in_a_terminal_draws_the_view_and_quits_on_q() {
+    use std::io::{Read, Write};
+    use std::os::unix::process::CommandExt;
+    let prefix = unique_prefix("topterm");
+    let daemon = Daemon::start(&prefix, &[]);
+    let (mut master, slave) = pseudo_terminal(140, 30);
+    let stdio = |f: &std::fs::File| Stdio::from(f.try_clone().expect("a slave fd"));
+    let mut top = Command::new(s2m2_bin());
+    top.args(["top", "--ipc-prefix", &prefix])
+        .stdin(stdio(&slave))
+        .stdout(stdio(&slave))
+        .stderr(stdio(&slave));
+    // SAFETY: only async-signal-safe calls between fork and exec: the child
+    // leads a new session whose controlling terminal is the slave (its stdin).
+    unsafe {
+        top.pre_exec(|| {
+            if libc::setsid() < 0 || libc::ioctl(0, libc::TIOCSCTTY, 0) < 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+    let mut child = top.spawn().expect("s2m2 top starts");
+    drop(slave);
+    let screen = Arc::new(Mutex::new(Vec::<u8>::new()));
+    let sink = Arc::clone(&screen);
+    let mut reader = master.try_clone().expect("the master fd");
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 4096];
+        // Ends when the last slave closes (EIO).
+        while let Ok(n) = reader.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            sink.lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner)
+                .extend_from_slice(&buf[..n]);
+        }
+    });
+    let shown = |what: &str| {
+        let s = screen
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        String::from_utf8_lossy(&s).contains(what)
+    };
+    // The view's words (the terminal's cursor moves between them): the
+    // daemon's pid in its title line, the clients' table, the key help.
+    let pid = format!("H{}", daemon.pid());
+    assert!(
+        wait_until(WAIT, || shown("s2m2d")
+            && shown(&pid)
+            && shown("clients")
+            && shown("quits")),
+        "top drew no view"
+    );
+    assert!(shown("\x1b[?1049h"), "the alternate screen");
+    master.write_all(b"q").expect("type q");
+    let mut status = None;
+    assert!(
+        wait_until(WAIT, || {
+            status = child.try_wait().expect("top's status");
+            status.is_some()
+        }),
+        "top did not quit on q"
+    );
+    assert!(status.is_some_and(|s| s.success()), "{status:?}");
+    assert!(
+        wait_until(WAIT, || shown("\x1b[?1049l")),
+        "top left the alternate screen"
+    );
+}
