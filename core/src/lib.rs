@@ -4,6 +4,7 @@
 
 pub mod backend;
 pub mod checkpoint;
+pub mod depth;
 pub mod eval;
 pub mod golden;
 pub mod image_io;

@@ -1091,3 +1091,147 @@ fn bench_model_working_memory_stays_within_the_budget() {
         "measured {working} B above the budget {budget} B: {report}"
     );
 }
+
+/// `infer --calib calib.txt --out-depth --out-points`: the depth of every
+/// pixel is f·B / (d + doffs) of the disparity written beside it where the
+/// confidence reaches the threshold, 0 elsewhere (PFM metres, PNG
+/// millimetres), and the PLY holds one point per sure, visible pixel with
+/// its colour, at the hand-computed position.
+#[test]
+fn infer_with_a_calibration_writes_depth_and_a_point_cloud() {
+    let dir = scratch("infer-depth");
+    let (w, h) = (96, 64);
+    let (left, right) = (dir.join("l.png"), dir.join("r.png"));
+    write_test_png(&left, w, h, 0);
+    write_test_png(&right, w, h, 4);
+    // f = 500 px, principal point (48, 32), doffs 2 px, baseline 120 mm.
+    let calib = dir.join("calib.txt");
+    std::fs::write(
+        &calib,
+        "cam0=[500 0 48; 0 500 32; 0 0 1]\ncam1=[500 0 50; 0 500 32; 0 0 1]\n\
+         doffs=2\nbaseline=120\nwidth=96\nheight=64\nndisp=32\n",
+    )
+    .expect("calib");
+    let f = |name: &str| dir.join(name);
+    let out = s2m2([
+        "infer",
+        "--local",
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--out-disparity",
+        path_str(&f("d.pfm")),
+        "--out-confidence",
+        path_str(&f("c.pfm")),
+        "--out-occlusion",
+        path_str(&f("o.pfm")),
+        "--calib",
+        path_str(&calib),
+        "--out-depth",
+        path_str(&f("z.pfm")),
+        "--out-points",
+        path_str(&f("cloud.ply")),
+        "--min-confidence",
+        "0.3",
+    ]);
+    assert_ok(&out);
+    let read = |name: &str| image_io::read_pfm(&f(name)).expect("a map").data;
+    let (d, c, o, z) = (read("d.pfm"), read("c.pfm"), read("o.pfm"), read("z.pfm"));
+    let depth = |d: f32| 500.0 * 0.12 / (f64::from(d) + 2.0);
+    let mut expected_points = Vec::new();
+    for i in 0..w * h {
+        let has = d[i].is_finite() && f64::from(d[i]) + 2.0 > 0.0 && c[i] >= 0.3;
+        if has {
+            let want = depth(d[i]);
+            assert!((f64::from(z[i]) - want).abs() < 1e-5 * want, "pixel {i}");
+            if o[i] >= 0.5 {
+                let (x, y) = ((i % w) as f64, (i / w) as f64);
+                expected_points.push([(x - 48.0) * want / 500.0, (y - 32.0) * want / 500.0, want]);
+            }
+        } else {
+            assert_eq!(z[i], 0.0, "pixel {i} has no depth");
+        }
+    }
+    assert!(
+        expected_points.len() > w * h / 4,
+        "{} points",
+        expected_points.len()
+    );
+    // The PLY: its header, then x y z (f32) r g b (u8) confidence (f32).
+    let ply = std::fs::read(f("cloud.ply")).expect("the cloud");
+    let end = b"end_header\n";
+    let at = ply
+        .windows(end.len())
+        .position(|s| s == end)
+        .expect("a header")
+        + end.len();
+    let header = String::from_utf8_lossy(&ply[..at]);
+    assert!(header.starts_with("ply\nformat binary_little_endian 1.0\n"));
+    assert!(header.contains(&format!("element vertex {}\n", expected_points.len())));
+    let body = &ply[at..];
+    assert_eq!(body.len(), expected_points.len() * 19);
+    let f32_at = |b: &[u8]| f32::from_le_bytes(b.try_into().expect("4 bytes"));
+    for (v, want) in body.chunks_exact(19).zip(&expected_points) {
+        for k in 0..3 {
+            let got = f64::from(f32_at(&v[4 * k..4 * k + 4]));
+            assert!(
+                (got - want[k]).abs() <= 1e-5 * want[2],
+                "{got} against {want:?}"
+            );
+        }
+    }
+    // Depth as a 16-bit PNG in millimetres, and the refusals.
+    let png = f("z.png");
+    let args = |depth_out: &Path, calib: &Path| {
+        s2m2([
+            "infer",
+            "--local",
+            "--left",
+            path_str(&left),
+            "--right",
+            path_str(&right),
+            "--out-disparity",
+            path_str(&f("d2.pfm")),
+            "--calib",
+            path_str(calib),
+            "--out-depth",
+            path_str(depth_out),
+            "--min-confidence",
+            "0.3",
+        ])
+    };
+    assert_ok(&args(&png, &calib));
+    let mm = image_io::read_png16(&png, Png16Kind::DepthMm)
+        .expect("a depth png")
+        .data;
+    for i in 0..w * h {
+        assert!((f64::from(mm[i]) - (f64::from(z[i]) * 1000.0).round() / 1000.0).abs() < 1e-6);
+    }
+    let wrong = dir.join("wrong.txt");
+    std::fs::write(
+        &wrong,
+        "cam0=[500 0 48; 0 500 32; 0 0 1]\ndoffs=2\nwidth=96\nheight=64\n",
+    )
+    .expect("calib");
+    assert_fails_with(&args(&png, &wrong), &["`baseline`", "wrong.txt"]);
+    std::fs::write(
+        &wrong,
+        "cam0=[500 0 48; 0 500 32; 0 0 1]\ndoffs=2\nbaseline=1\nwidth=192\nheight=128\n",
+    )
+    .expect("calib");
+    assert_fails_with(&args(&png, &wrong), &["192x128", "96x64"]);
+    let out = s2m2([
+        "infer",
+        "--local",
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--out-disparity",
+        path_str(&f("d3.pfm")),
+        "--out-depth",
+        path_str(&png),
+    ]);
+    assert_fails_with(&out, &["--calib"]);
+}

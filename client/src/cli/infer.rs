@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use s2m2_core::backend::{BackendError, DeviceSpan};
+use s2m2_core::depth::{self, RectifiedRig};
 use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::input::downscale;
 use s2m2_core::model::MAX_ITERATIONS;
@@ -58,6 +59,22 @@ pub struct InferArgs {
     /// Colour-mapped disparity preview (RGB PNG).
     #[arg(long, value_name = "VIS")]
     color: Option<PathBuf>,
+    /// The rig's calibration, for --out-depth and --out-points: Middlebury
+    /// `calib.txt` or an OpenCV file (YAML/XML) with stereoRectify's P1 P2
+    /// or Q. The images must already be rectified.
+    #[arg(long, value_name = "CALIB")]
+    calib: Option<PathBuf>,
+    /// Depth output, metres: .pfm (float32) or .png (16-bit millimetres);
+    /// 0 = no depth. Needs --calib.
+    #[arg(long, value_name = "DEPTH", requires = "calib")]
+    out_depth: Option<PathBuf>,
+    /// Point cloud output (.ply, binary): x y z in metres, the left image's
+    /// colour and the confidence, for confident, visible pixels. Needs --calib.
+    #[arg(long, value_name = "PLY", requires = "calib")]
+    out_points: Option<PathBuf>,
+    /// Pixels less sure than this have no depth and no point.
+    #[arg(long, value_name = "P", default_value_t = 0.5, value_parser = parse_probability)]
+    min_confidence: f32,
     /// Local refinement iterations.
     #[arg(long, value_name = "N", default_value_t = MAX_ITERATIONS as u8,
           value_parser = clap::value_parser!(u8).range(0..=MAX_ITERATIONS as i64))]
@@ -118,6 +135,23 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             check_map_extension(path, flag)?;
         }
     }
+    if let Some(path) = &args.out_depth {
+        check_map_extension(path, "--out-depth")?;
+    }
+    if let Some(path) = &args.out_points {
+        if path.extension().and_then(|e| e.to_str()) != Some("ply") {
+            bail!(
+                "--out-points {}: the extension must be .ply",
+                path.display()
+            );
+        }
+    }
+    let rig = match &args.calib {
+        Some(path) => Some(
+            depth::read_calibration(path).with_context(|| format!("--calib {}", path.display()))?,
+        ),
+        None => None,
+    };
     if let Some(path) = &args.trace {
         trace_format(path)?;
         trace::set_on(true);
@@ -162,6 +196,16 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             right.height
         );
     }
+    if let Some((w, h)) = rig.and_then(|r| r.size) {
+        if (w, h) != (left.width, left.height) {
+            bail!(
+                "the calibration is for {w}x{h} images, these are {}x{}: use the calibration \
+                 of this resolution (a scaled image needs f, cx, cy and doffs scaled too)",
+                left.width,
+                left.height
+            );
+        }
+    }
     let opts = InferOptions {
         iterations: usize::from(args.iters),
         allow_negative: args.allow_negative,
@@ -189,7 +233,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         infer_daemon(&args, &left, &right, &opts)?
     };
     let writing = Instant::now();
-    write_outputs(&args, maps)?;
+    write_outputs(&args, maps, rig.as_ref(), &left)?;
     if let Some(path) = &args.trace {
         trace::slice(
             main_track(),
@@ -721,7 +765,12 @@ fn dimension(v: usize) -> anyhow::Result<u32> {
     u32::try_from(v).with_context(|| format!("image dimension {v} is too large"))
 }
 
-fn write_outputs(args: &InferArgs, maps: DepthMaps) -> anyhow::Result<()> {
+fn write_outputs(
+    args: &InferArgs,
+    maps: DepthMaps,
+    rig: Option<&RectifiedRig>,
+    left: &RgbImage,
+) -> anyhow::Result<()> {
     let DepthMaps {
         width,
         height,
@@ -733,6 +782,25 @@ fn write_outputs(args: &InferArgs, maps: DepthMaps) -> anyhow::Result<()> {
     let map = |data| {
         FloatMap::new(width, height, data).context("the network returned a map of the wrong size")
     };
+    if let Some(rig) = rig {
+        if let Some(path) = &args.out_depth {
+            let depth = depth::depth_map(rig, &disparity, &confidence, args.min_confidence);
+            image_io::write_map(path, &map(depth)?, Png16Kind::DepthMm)?;
+        }
+        if let Some(path) = &args.out_points {
+            let input = depth::CloudInput {
+                width,
+                height,
+                disparity: &disparity,
+                confidence: &confidence,
+                occlusion: &occlusion,
+                rgb: &left.data,
+            };
+            let cloud = depth::point_cloud(rig, &input, args.min_confidence);
+            depth::write_ply(path, &cloud)?;
+            eprintln!("{} points written to {}", cloud.len(), path.display());
+        }
+    }
     let disparity = map(disparity)?;
     image_io::write_map(&args.out_disparity, &disparity, Png16Kind::Disparity)?;
     if let Some(path) = &args.out_confidence {
@@ -745,6 +813,14 @@ fn write_outputs(args: &InferArgs, maps: DepthMaps) -> anyhow::Result<()> {
         image_io::write_color(path, &disparity, None)?;
     }
     Ok(())
+}
+
+/// A probability in `0..=1`.
+fn parse_probability(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("{s:?} is not a probability between 0 and 1")),
+    }
 }
 
 /// Maps are written as `.pfm` or `.png`, told by the extension.

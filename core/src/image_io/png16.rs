@@ -15,6 +15,11 @@ pub enum Png16Kind {
     Disparity,
     /// A probability: `round(p * 65535)` clamped to `0..=65535`, NaN as 0.
     Probability,
+    /// Depth in metres as millimetres (the ROS / RealSense convention):
+    /// `round(z * 1000)` for a finite `z > 0` up to 65.535 m; 0 is "no
+    /// depth" (none, or farther than 16 bits of millimetres hold) and reads
+    /// back as 0.
+    DepthMm,
 }
 
 impl Png16Kind {
@@ -27,6 +32,15 @@ impl Png16Kind {
             Self::Disparity => 0,
             Self::Probability if v.is_nan() => 0,
             Self::Probability => (v * 65535.0).round().clamp(0.0, 65535.0) as u16,
+            Self::DepthMm if v.is_finite() && v > 0.0 => {
+                let mm = (v * 1000.0).round();
+                if (1.0..=65535.0).contains(&mm) {
+                    mm as u16
+                } else {
+                    0
+                }
+            }
+            Self::DepthMm => 0,
         }
     }
 
@@ -35,6 +49,7 @@ impl Png16Kind {
             Self::Disparity if v == 0 => f32::INFINITY,
             Self::Disparity => f32::from(v) / 256.0,
             Self::Probability => f32::from(v) / 65535.0,
+            Self::DepthMm => f32::from(v) / 1000.0,
         }
     }
 }
