@@ -7,12 +7,13 @@
 //! [`DaemonConfig::from_file`] or [`DaemonConfig::apply_overrides`] has passed
 //! [`DaemonConfig::validate`]. `daemon/s2m2d.example.toml` lists every key.
 
+use std::collections::BTreeSet;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use iceoryx2::prelude::ServiceName;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use s2m2_core::plan::{MIB, parse_bytes};
 use s2m2_schemas::{
@@ -61,7 +62,7 @@ pub const FRAME_SIDE_RANGE: (u32, u32) = (1, 16384);
 pub const HOUSEKEEPING_MS_RANGE: (u64, u64) = (10, 60_000);
 
 /// Which compute backend the engine uses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
     /// The CPU backend.
@@ -90,7 +91,7 @@ impl fmt::Display for Backend {
 }
 
 /// What happens to a request that arrives while its client's lane is full.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Deserialize, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum QueuePolicy {
     /// The oldest queued request of that client is answered `Dropped` and the
@@ -201,7 +202,10 @@ fn default_ipc_prefix() -> String {
 }
 
 /// The daemon's configuration. See `daemon/README.md` for every key.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+///
+/// It serializes to the TOML it was read from (a path that is not UTF-8
+/// lossily); [`DaemonConfig::effective_toml`] writes it with comments.
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DaemonConfig {
     /// Base of all service names (`"{service_name}/depth"`, ...).
@@ -210,7 +214,11 @@ pub struct DaemonConfig {
     /// The model checkpoint (`.pth` or `.safetensors`); `None` (the key
     /// left out): no network, every request is answered by the classical
     /// engine.
-    #[serde(default)]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        serialize_with = "serialize_path"
+    )]
     pub checkpoint: Option<PathBuf>,
     /// Compute backend.
     #[serde(default = "default_backend")]
@@ -277,7 +285,7 @@ pub struct DaemonConfig {
 }
 
 /// One `[[stream]]` table: a camera stream the daemon serves.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct StreamConfig {
     /// The stream's name (its services are `{service_name}/stream/{name}/…`).
@@ -329,10 +337,102 @@ pub struct Overrides {
     pub housekeeping_interval_ms: Option<u64>,
     /// Replaces `ipc_prefix`.
     pub ipc_prefix: Option<String>,
+    /// Replaces `memory_budget`.
     pub memory_budget: Option<String>,
+    /// Replaces `unit_target_ms`.
     pub unit_target_ms: Option<u32>,
+    /// Replaces `preemption`.
     pub preemption: Option<bool>,
+    /// Replaces `max_in_progress`.
     pub max_in_progress: Option<u32>,
+}
+
+impl Overrides {
+    /// The keys these overrides set, in the order of [`KEYS`].
+    pub fn keys(&self) -> Vec<&'static str> {
+        let set = [
+            ("service_name", self.service_name.is_some()),
+            ("checkpoint", self.checkpoint.is_some()),
+            ("backend", self.backend.is_some()),
+            ("adapter", self.adapter.is_some()),
+            ("f16", self.f16.is_some()),
+            ("max_clients", self.max_clients.is_some()),
+            ("in_flight_per_client", self.in_flight_per_client.is_some()),
+            ("lane_depth", self.lane_depth.is_some()),
+            ("max_frame_width", self.max_frame_width.is_some()),
+            ("max_frame_height", self.max_frame_height.is_some()),
+            ("queue_policy", self.queue_policy.is_some()),
+            (
+                "refinement_iterations",
+                self.refinement_iterations.is_some(),
+            ),
+            ("log_filter", self.log_filter.is_some()),
+            (
+                "housekeeping_interval_ms",
+                self.housekeeping_interval_ms.is_some(),
+            ),
+            ("ipc_prefix", self.ipc_prefix.is_some()),
+            ("memory_budget", self.memory_budget.is_some()),
+            ("unit_target_ms", self.unit_target_ms.is_some()),
+            ("preemption", self.preemption.is_some()),
+            ("max_in_progress", self.max_in_progress.is_some()),
+        ];
+        set.into_iter()
+            .filter(|(_, s)| *s)
+            .map(|(k, _)| k)
+            .collect()
+    }
+}
+
+/// Where an effective value came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Origin {
+    /// Neither the file nor a flag set it.
+    Default,
+    /// The configuration file.
+    File,
+    /// A command-line flag (which wins over the file).
+    Flag,
+}
+
+impl Origin {
+    /// `default`, `file` or `flag`.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Origin::Default => "default",
+            Origin::File => "file",
+            Origin::Flag => "flag",
+        }
+    }
+}
+
+/// Which keys the file and the flags set (see [`Origin`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Origins {
+    /// Top-level keys of the file (`stream` for `[[stream]]` tables).
+    pub file: BTreeSet<String>,
+    /// Keys set by flags ([`Overrides::keys`]).
+    pub flags: BTreeSet<&'static str>,
+}
+
+impl Origins {
+    /// Where `key`'s value came from.
+    pub fn of(&self, key: &str) -> Origin {
+        if self.flags.contains(key) {
+            Origin::Flag
+        } else if self.file.contains(key) {
+            Origin::File
+        } else {
+            Origin::Default
+        }
+    }
+}
+
+fn serialize_path<S: serde::Serializer>(p: &Option<PathBuf>, s: S) -> Result<S::Ok, S::Error> {
+    match p {
+        Some(p) => s.serialize_str(&p.to_string_lossy()),
+        None => s.serialize_none(),
+    }
 }
 
 impl DaemonConfig {
@@ -381,7 +481,27 @@ impl DaemonConfig {
     /// Reads, parses and validates a TOML file. A relative `checkpoint` is taken
     /// relative to the directory of the file.
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        Self::read_file(path.as_ref()).map(|(config, _)| config)
+    }
+
+    /// [`DaemonConfig::from_file`], and the top-level keys the file sets
+    /// (`stream` for `[[stream]]` tables): what `s2m2d --check-config`
+    /// marks as coming from the file.
+    pub fn from_file_with_keys(
+        path: impl AsRef<Path>,
+    ) -> Result<(Self, BTreeSet<String>), ConfigError> {
         let path = path.as_ref();
+        let (config, text) = Self::read_file(path)?;
+        // The same text just parsed as a configuration: valid TOML.
+        let table: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            origin: path.display().to_string(),
+            source: Box::new(e),
+        })?;
+        Ok((config, table.keys().cloned().collect()))
+    }
+
+    /// Reads, parses and validates the file; the configuration and the text.
+    fn read_file(path: &Path) -> Result<(Self, String), ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             path: path.to_path_buf(),
             source,
@@ -393,7 +513,7 @@ impl DaemonConfig {
         {
             *ckpt = dir.join(&*ckpt);
         }
-        Ok(config)
+        Ok((config, text))
     }
 
     fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
@@ -630,6 +750,46 @@ impl DaemonConfig {
     /// The housekeeping period.
     pub fn housekeeping_interval(&self) -> Duration {
         Duration::from_millis(self.housekeeping_interval_ms)
+    }
+
+    /// Every value as a TOML document that [`DaemonConfig::from_toml_str`]
+    /// reads back to `self`: the keys in the order of [`KEYS`], each with a
+    /// comment saying where it came from, then the `[[stream]]` tables. A
+    /// `checkpoint` of `None` is a comment (the key left out).
+    pub fn effective_toml(&self, origins: &Origins) -> Result<String, toml::ser::Error> {
+        let table = toml::Table::try_from(self)?;
+        let mut lines: Vec<(String, String)> = Vec::with_capacity(KEYS.len());
+        for &key in KEYS {
+            let origin = origins.of(key).as_str();
+            match table.get(key) {
+                Some(value) => lines.push((format!("{key} = {value}"), origin.to_owned())),
+                None => lines.push((
+                    format!("# {key}: none"),
+                    format!("{origin}: the classical engine only"),
+                )),
+            }
+        }
+        // Comments in one column, unless a line is too long for it.
+        let column = lines
+            .iter()
+            .map(|(l, _)| l.len())
+            .filter(|&n| n <= 40)
+            .max()
+            .unwrap_or(0);
+        let mut out = String::new();
+        for (line, comment) in lines {
+            out.push_str(&format!("{line:column$}  # {comment}\n"));
+        }
+        let stream_origin = origins.of("stream").as_str();
+        for st in &self.streams {
+            out.push_str(&format!("\n[[stream]]  # {stream_origin}\n"));
+            out.push_str(&format!(
+                "name = {}\nmax_subscribers = {}\n",
+                toml::Value::String(st.name.clone()),
+                st.max_subscribers
+            ));
+        }
+        Ok(out)
     }
 }
 

@@ -8,12 +8,16 @@
 //! * [`recent`]: each lane's answers over the last seconds, for the status.
 //! * [`units`]: which request in progress computes its next work unit.
 //! * [`shm`]: service names and the shared-memory budget.
+//! * [`check`]: `s2m2d --check-config`'s report.
+//! * [`logging`]: the log format (colours on a terminal only, journald).
 //! * `bridge` (feature `zenoh`): the `s2m2-bridge` process across hosts.
 
 #[cfg(feature = "zenoh")]
 pub mod bridge;
+pub mod check;
 pub mod config;
 pub mod engine;
+pub mod logging;
 pub mod recent;
 pub mod scheduler;
 pub mod server;
@@ -21,4 +25,4 @@ pub mod shm;
 mod source;
 pub mod units;
 
-pub use config::{Backend, ConfigError, DaemonConfig, Overrides, QueuePolicy};
+pub use config::{Backend, ConfigError, DaemonConfig, Origin, Origins, Overrides, QueuePolicy};

@@ -5,8 +5,11 @@
 //! memory until SIGINT or SIGTERM. Exit status: 0 after a clean shutdown, 2
 //! when it cannot start (bad configuration, unloadable checkpoint, services
 //! that cannot be opened).
+//!
+//! `--check-config` stops after the configuration's checks: it prints the
+//! effective configuration and the shared-memory budget, and exits 0 (valid)
+//! or 2, without creating any iceoryx2 resource.
 
-use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -17,8 +20,10 @@ use clap::Parser;
 use s2m2_core::backend::Backend as _;
 use s2m2_core::backend::gpu::quiet_gpu_logs;
 use s2m2_core::{AnyModel, BackendChoice, BackendRequest, CpuBackend, Model};
-use s2m2_daemon::config::{Backend, DaemonConfig, Overrides, QueuePolicy};
+use s2m2_daemon::check::RunMode;
+use s2m2_daemon::config::{Backend, DaemonConfig, Origins, Overrides, QueuePolicy};
 use s2m2_daemon::engine::{EngineOptions, EngineWorker, HOLD_FILE_NAME};
+use s2m2_daemon::logging::LogStyle;
 use s2m2_daemon::server::{Daemon, ModelInfo};
 use s2m2_daemon::units::UnitScheduler;
 use s2m2_schemas::{BackendKind, ModelStatus};
@@ -88,6 +93,13 @@ struct Args {
     /// Overrides `max_in_progress`.
     #[arg(long, value_name = "N")]
     max_in_progress: Option<u32>,
+    /// Check the configuration (the file and the flags, as a start would),
+    /// print the effective values and the shared-memory budget, and exit: 0
+    /// when valid, 2 when not. Creates no shared memory and loads no model
+    /// (the checkpoint is only checked to be a readable file of a known
+    /// format).
+    #[arg(long)]
+    check_config: bool,
     /// Benchmarking aid: answer every request with zero planes without
     /// running the network, to measure the transport alone (`s2m2 bench`).
     #[arg(long)]
@@ -143,9 +155,15 @@ fn main() -> ExitCode {
     }
 }
 
-fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
+/// The configuration a start uses, and where each value came from.
+fn config_from(args: &Args) -> anyhow::Result<(DaemonConfig, Origins)> {
+    let mut origins = Origins::default();
     let mut config = match (&args.config, &args.checkpoint) {
-        (Some(path), _) => DaemonConfig::from_file(path)?,
+        (Some(path), _) => {
+            let (config, keys) = DaemonConfig::from_file_with_keys(path)?;
+            origins.file = keys;
+            config
+        }
         (None, Some(ckpt)) => DaemonConfig::new(ckpt.clone()),
         (None, None) => DaemonConfig::classical(),
     };
@@ -171,21 +189,39 @@ fn config_from(args: &Args) -> anyhow::Result<DaemonConfig> {
         max_in_progress: args.max_in_progress,
     };
     config.apply_overrides(&overrides)?;
-    Ok(config)
+    origins.flags = overrides.keys().into_iter().collect();
+    Ok((config, origins))
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
-    let config = config_from(&args)?;
+    let (config, origins) = config_from(&args)?;
     if let Some(dir) = &args.test_hold_dir
         && !dir.is_dir()
     {
         anyhow::bail!("--test-hold-dir {}: not a directory", dir.display());
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(EnvFilter::try_new(quiet_gpu_logs(&config.log_filter))?)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .init();
+    let filter = EnvFilter::try_new(quiet_gpu_logs(&config.log_filter))?;
+    if args.check_config {
+        let mode = RunMode {
+            config_file: args.config.clone(),
+            transport_only: args.transport_only,
+            test_hold_dir: args.test_hold_dir.clone(),
+        };
+        let report = s2m2_daemon::check::report(
+            &config,
+            &origins,
+            &mode,
+            s2m2_daemon::shm::dev_shm_bytes(),
+        )?;
+        use std::io::Write as _;
+        let mut out = std::io::stdout().lock();
+        out.write_all(report.as_bytes())
+            .and_then(|()| out.flush())
+            .context("cannot write the report")?;
+        return Ok(());
+    }
+    s2m2_daemon::logging::init(filter, LogStyle::detect())
+        .map_err(|e| anyhow::anyhow!("cannot install the logger: {e}"))?;
     // iceoryx2's own log: warnings and worse.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Warn);
 

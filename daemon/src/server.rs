@@ -515,6 +515,12 @@ impl Daemon {
             .create::<Svc>()
             .map_err(|e| format!("{e:?}"))
             .map_err(ipc_err("creating the node"))?;
+        // iceoryx2 installs its SIGTERM/SIGINT handler at a node's first
+        // wait: have it now, so that a stop signal that comes before the
+        // serving loop's first wait (systemd's, right after start) is seen
+        // there and stops the daemon in order, instead of killing it with
+        // its services open.
+        let _ = node.wait(Duration::ZERO);
 
         let max_clients = config.max_clients as usize;
         let in_flight = config.in_flight_per_client as usize;

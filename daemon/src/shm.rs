@@ -2,12 +2,12 @@
 
 use iceoryx2::prelude::ServiceName;
 use s2m2_schemas::{
-    Outputs, PAYLOAD_ALIGNMENT, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE,
+    DEPTH_BORROWED, Outputs, PAYLOAD_ALIGNMENT, REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE,
     request_event_service_name, request_service_name, response_event_service_name, response_layout,
     status_service_name,
 };
 
-use crate::config::DaemonConfig;
+use crate::config::{DaemonConfig, StreamConfig};
 
 /// The four iceoryx2 service names of one daemon.
 #[derive(Debug, Clone)]
@@ -41,6 +41,8 @@ pub struct ShmBudget {
     pub max_request_bytes: usize,
     /// Largest response payload (all three planes of the largest frame).
     pub max_response_bytes: usize,
+    /// Largest preview payload (the three planes at scale 2).
+    pub max_preview_bytes: usize,
     /// Response chunks the daemon's segment holds.
     pub response_chunks: usize,
     /// Apparent size of the daemon's response segment.
@@ -136,6 +138,7 @@ impl ShmBudget {
             ),
             max_request_bytes,
             max_response_bytes,
+            max_preview_bytes,
             response_chunks,
             server_reserved_bytes: response_chunks.saturating_mul(max_response_bytes),
             request_chunks_per_client,
@@ -198,6 +201,263 @@ impl ShmBudget {
     }
 }
 
+/// The daemon's segments of one configured stream: its final and its
+/// preview results publishers (`PowerOfTwo`, from 4 KiB chunks).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StreamShm {
+    /// The stream's name.
+    pub name: String,
+    /// Chunks of each of the two segments, by iceoryx2's publisher rule:
+    /// `max_subscribers` × (1 buffered + [`DEPTH_BORROWED`] borrowed) +
+    /// 1 history + 2 loans.
+    pub chunks_per_segment: usize,
+    /// What the two segments can hold written: chunks × (the largest
+    /// result + the largest preview).
+    pub reserved_bytes: usize,
+}
+
+impl StreamShm {
+    /// The segments of `stream` under the largest result and preview of `budget`.
+    pub fn new(stream: &StreamConfig, budget: &ShmBudget) -> StreamShm {
+        let chunks_per_segment = (stream.max_subscribers as usize)
+            .saturating_mul(1 + DEPTH_BORROWED)
+            .saturating_add(1 + 2);
+        StreamShm {
+            name: stream.name.clone(),
+            chunks_per_segment,
+            reserved_bytes: chunks_per_segment.saturating_mul(
+                budget
+                    .max_response_bytes
+                    .saturating_add(budget.max_preview_bytes),
+            ),
+        }
+    }
+}
+
+/// Everything in /dev/shm a configuration can make hold, at most: the
+/// daemon's response segment, the clients' request segments and the
+/// streams' result segments (what `s2m2d --check-config` prints).
+///
+/// Not counted: the status, trace and event services (a few KiB), a
+/// growing segment's predecessor while its last sample is still held, and
+/// the cameras' own frames segments (`2 × (1 + FRAMES_BORROWED) + 1` chunks
+/// of a frame each, the camera's choice of size).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShmTotals {
+    /// The request-response budget.
+    pub budget: ShmBudget,
+    /// `max_clients`: one request segment each.
+    pub clients: usize,
+    /// What the clients' request segments can hold written: clients ×
+    /// chunks × the largest request.
+    pub clients_reserved_bytes: usize,
+    /// Each `[[stream]]`'s result segments.
+    pub streams: Vec<StreamShm>,
+}
+
+impl ShmTotals {
+    /// The totals of `config`'s limits.
+    pub fn for_config(config: &DaemonConfig) -> ShmTotals {
+        let budget = ShmBudget::for_config(config);
+        let clients = config.max_clients as usize;
+        ShmTotals {
+            clients,
+            clients_reserved_bytes: clients
+                .saturating_mul(budget.request_chunks_per_client)
+                .saturating_mul(budget.max_request_bytes),
+            streams: config
+                .streams
+                .iter()
+                .map(|st| StreamShm::new(st, &budget))
+                .collect(),
+            budget,
+        }
+    }
+
+    /// The streams' segments together.
+    pub fn streams_reserved_bytes(&self) -> usize {
+        self.streams
+            .iter()
+            .fold(0, |a, s| a.saturating_add(s.reserved_bytes))
+    }
+
+    /// The daemon's segments: responses and streams.
+    pub fn daemon_reserved_bytes(&self) -> usize {
+        self.budget
+            .server_reserved_bytes
+            .saturating_add(self.streams_reserved_bytes())
+    }
+
+    /// Everything counted: the daemon's and the clients' segments.
+    pub fn total_reserved_bytes(&self) -> usize {
+        self.daemon_reserved_bytes()
+            .saturating_add(self.clients_reserved_bytes)
+    }
+
+    /// The figures as commented TOML lines (`#   key = value  # what`),
+    /// then the apparent sizes and, given the size of /dev/shm, its size
+    /// and the capacity warning if there is one.
+    pub fn report_lines(&self, dev_shm_bytes: Option<u64>) -> Vec<String> {
+        let b = &self.budget;
+        let row = |key: &str, value: usize, what: String| (format!("{key} = {value}"), what);
+        let mut rows: Vec<(String, String)> = vec![
+            row(
+                "max_request_bytes",
+                b.max_request_bytes,
+                format!(
+                    "{}: two images of the largest frame, 4 B a pixel",
+                    size(b.max_request_bytes)
+                ),
+            ),
+            row(
+                "max_response_bytes",
+                b.max_response_bytes,
+                format!(
+                    "{}: the header and three f32 planes",
+                    size(b.max_response_bytes)
+                ),
+            ),
+            row(
+                "max_preview_bytes",
+                b.max_preview_bytes,
+                format!("{}: the same at preview scale 2", size(b.max_preview_bytes)),
+            ),
+            row(
+                "response_chunks",
+                b.response_chunks,
+                "the daemon's segment: max_clients × in_flight × 2 × 6".to_owned(),
+            ),
+            row(
+                "responses_reserved_bytes",
+                b.server_reserved_bytes,
+                format!(
+                    "{}: chunks × the largest response (a sparse file)",
+                    size(b.server_reserved_bytes)
+                ),
+            ),
+            row(
+                "responses_in_use_bytes",
+                b.server_touched_bytes,
+                format!(
+                    "{}: in use at most, answer + preview per request in flight",
+                    size(b.server_touched_bytes)
+                ),
+            ),
+            row(
+                "request_chunks_per_client",
+                b.request_chunks_per_client,
+                "a client's segment: 2 × in_flight + 1".to_owned(),
+            ),
+            row(
+                "clients_reserved_bytes",
+                self.clients_reserved_bytes,
+                format!(
+                    "{}: {} clients × {} chunks × the largest request",
+                    size(self.clients_reserved_bytes),
+                    self.clients,
+                    b.request_chunks_per_client
+                ),
+            ),
+        ];
+        for st in &self.streams {
+            rows.push((
+                format!(
+                    "stream_reserved_bytes.{} = {}",
+                    toml_key(&st.name),
+                    st.reserved_bytes
+                ),
+                format!(
+                    "{}: 2 segments (final, preview) of {} chunks",
+                    size(st.reserved_bytes),
+                    st.chunks_per_segment
+                ),
+            ));
+        }
+        rows.push(row(
+            "streams_reserved_bytes",
+            self.streams_reserved_bytes(),
+            if self.streams.is_empty() {
+                "no [[stream]]".to_owned()
+            } else {
+                size(self.streams_reserved_bytes())
+            },
+        ));
+        rows.push(row(
+            "total_reserved_bytes",
+            self.total_reserved_bytes(),
+            format!(
+                "{}: responses + clients + streams, all written",
+                size(self.total_reserved_bytes())
+            ),
+        ));
+        if let Some(shm) = dev_shm_bytes {
+            rows.push((
+                format!("dev_shm_bytes = {shm}"),
+                format!("{}: /dev/shm on this host", size_u64(shm)),
+            ));
+        }
+        let column = rows.iter().map(|(l, _)| l.len()).max().unwrap_or(0);
+        let mut lines: Vec<String> = rows
+            .into_iter()
+            .map(|(l, c)| format!("#   {l:column$}  # {c}"))
+            .collect();
+        lines.extend(wrap_comment(&b.apparent_sizes()));
+        if let Some(w) = dev_shm_bytes.and_then(|s| b.capacity_warning(s)) {
+            lines.extend(wrap_comment(&w));
+        }
+        lines
+    }
+}
+
+/// `text` as `# ` comment lines of at most about 88 characters.
+fn wrap_comment(text: &str) -> Vec<String> {
+    let mut lines = Vec::new();
+    let mut line = String::from("#");
+    for word in text.split_whitespace() {
+        if line.len() > 1 && line.len() + 1 + word.len() > 88 {
+            lines.push(std::mem::replace(&mut line, String::from("#")));
+        }
+        line.push(' ');
+        line.push_str(word);
+    }
+    if line.len() > 1 {
+        lines.push(line);
+    }
+    lines
+}
+
+/// A TOML key: bare when it may be, else quoted.
+fn toml_key(name: &str) -> String {
+    if !name.is_empty()
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+    {
+        name.to_owned()
+    } else {
+        format!("{:?}", name)
+    }
+}
+
+/// Bytes in the largest binary unit that keeps at least 1 of it.
+fn size(bytes: usize) -> String {
+    size_u64(bytes as u64)
+}
+
+fn size_u64(bytes: u64) -> String {
+    const KIB: f64 = 1024.0;
+    let b = bytes as f64;
+    if b >= KIB * KIB * KIB {
+        format!("{:.1} GiB", b / (KIB * KIB * KIB))
+    } else if b >= KIB * KIB {
+        format!("{:.1} MiB", b / (KIB * KIB))
+    } else if b >= KIB {
+        format!("{:.1} KiB", b / KIB)
+    } else {
+        format!("{bytes} B")
+    }
+}
+
 /// Size in bytes of the file system holding `/dev/shm`, if it can be read.
 pub fn dev_shm_bytes() -> Option<u64> {
     let path = c"/dev/shm";
@@ -214,6 +474,7 @@ pub fn dev_shm_bytes() -> Option<u64> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 
@@ -252,6 +513,58 @@ mod tests {
             b.apparent_sizes()
         );
         assert_eq!(segment_chunk_bytes(48, 256, 64, 0), 320);
+    }
+
+    #[test]
+    fn the_totals_add_the_clients_and_the_streams() {
+        let mut c = DaemonConfig::classical();
+        c.max_clients = 3;
+        c.max_frame_width = 640;
+        c.max_frame_height = 480;
+        let t = ShmTotals::for_config(&c);
+        let (response, preview, request) = (
+            64 + 3 * 640 * 480 * 4,
+            64 + 3 * 320 * 240 * 4,
+            2 * 640 * 480 * 4,
+        );
+        assert_eq!(t.budget.max_preview_bytes, preview);
+        assert_eq!(t.clients_reserved_bytes, 3 * 5 * request);
+        assert_eq!(t.streams_reserved_bytes(), 0);
+        assert_eq!(
+            t.total_reserved_bytes(),
+            3 * 2 * 2 * 6 * response + 3 * 5 * request
+        );
+        c.streams.push(StreamConfig {
+            name: "front".into(),
+            max_subscribers: 4,
+        });
+        let t = ShmTotals::for_config(&c);
+        // 4 subscribers × (1 buffered + 2 borrowed) + 1 history + 2 loans.
+        assert_eq!(t.streams[0].chunks_per_segment, 15);
+        assert_eq!(t.streams_reserved_bytes(), 15 * (response + preview));
+        let lines = t.report_lines(Some(1 << 40));
+        assert!(
+            lines
+                .iter()
+                .any(|l| l.contains("stream_reserved_bytes.front = ")),
+            "{lines:?}"
+        );
+        let table: toml::Table = toml::from_str(
+            &lines
+                .iter()
+                .filter_map(|l| l.strip_prefix("#   "))
+                .collect::<Vec<_>>()
+                .join("\n"),
+        )
+        .unwrap();
+        assert_eq!(
+            table["total_reserved_bytes"].as_integer(),
+            Some(t.total_reserved_bytes() as i64)
+        );
+        assert!(
+            lines.iter().all(|l| !l.contains("warning")),
+            "1 TiB of /dev/shm fits: {lines:?}"
+        );
     }
 
     #[test]

@@ -55,12 +55,11 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            EnvFilter::try_from_env("S2M2_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    // Fails only when a subscriber is already installed, which main never does.
+    let _ = s2m2_daemon::logging::init(
+        EnvFilter::try_from_env("S2M2_LOG").unwrap_or_else(|_| EnvFilter::new("info")),
+        s2m2_daemon::logging::LogStyle::detect(),
+    );
     let mut daemon = ClientOptions::default();
     if let Some(s) = args.service_name {
         daemon.service = s;

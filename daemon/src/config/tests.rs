@@ -413,3 +413,105 @@ fn stream_tables_parse_and_are_checked() {
         "unknown keys in a stream table are refused"
     );
 }
+
+#[test]
+fn the_effective_toml_reads_back_to_the_same_configuration() {
+    let text = r#"
+service_name = "cam-svc"
+checkpoint = "/models/m.pth"
+backend = "wgpu"
+adapter = "llvm \"pipe\""
+f16 = true
+max_clients = 3
+in_flight_per_client = 4
+lane_depth = 2
+max_frame_width = 640
+max_frame_height = 480
+queue_policy = "reject"
+refinement_iterations = 1
+log_filter = "warn,s2m2_daemon=debug"
+housekeeping_interval_ms = 100
+ipc_prefix = "x.y-z_"
+memory_budget = "1.25GiB"
+unit_target_ms = 50
+preemption = false
+max_in_progress = 2
+classical_paths = 8
+
+[[stream]]
+name = "front.cam"
+
+[[stream]]
+name = "rear"
+max_subscribers = 7
+"#;
+    let c = DaemonConfig::from_toml_str(text).unwrap();
+    let origins = Origins {
+        file: ["max_clients".to_owned(), "stream".to_owned()].into(),
+        flags: ["lane_depth"].into(),
+    };
+    let out = c.effective_toml(&origins).unwrap();
+    assert_eq!(DaemonConfig::from_toml_str(&out).unwrap(), c, "{out}");
+    let line = |key: &str| {
+        out.lines()
+            .find(|l| l.starts_with(&format!("{key} = ")))
+            .unwrap_or_else(|| panic!("no {key} in\n{out}"))
+            .to_owned()
+    };
+    assert!(line("max_clients").ends_with("# file"), "{out}");
+    assert!(line("lane_depth").ends_with("# flag"), "{out}");
+    assert!(line("unit_target_ms").ends_with("# default"), "{out}");
+    assert!(out.contains("[[stream]]  # file"), "{out}");
+    // Every key, in the order of KEYS.
+    let keys: Vec<&str> = out
+        .lines()
+        .take_while(|l| !l.is_empty())
+        .filter_map(|l| l.split_once(" = ").map(|(k, _)| k))
+        .collect();
+    assert_eq!(keys, KEYS);
+
+    let classical = DaemonConfig::classical();
+    let out = classical.effective_toml(&Origins::default()).unwrap();
+    assert_eq!(
+        DaemonConfig::from_toml_str(&out).unwrap(),
+        classical,
+        "{out}"
+    );
+    assert!(out.contains("# checkpoint: none"), "{out}");
+}
+
+#[test]
+fn from_file_with_keys_names_the_keys_the_file_sets() {
+    let dir = std::env::temp_dir().join(format!("s2m2d-keys-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("c.toml");
+    std::fs::write(&file, "max_clients = 3\n[[stream]]\nname = \"a\"\n").unwrap();
+    let (c, keys) = DaemonConfig::from_file_with_keys(&file).unwrap();
+    assert_eq!(c, DaemonConfig::from_file(&file).unwrap());
+    assert_eq!(c.max_clients, 3);
+    let keys: Vec<&str> = keys.iter().map(String::as_str).collect();
+    assert_eq!(keys, ["max_clients", "stream"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn overrides_name_the_keys_they_set() {
+    let o = Overrides {
+        lane_depth: Some(2),
+        max_frame_width: Some(64),
+        max_frame_height: Some(64),
+        preemption: Some(false),
+        ..Overrides::default()
+    };
+    assert_eq!(
+        o.keys(),
+        [
+            "lane_depth",
+            "max_frame_width",
+            "max_frame_height",
+            "preemption"
+        ]
+    );
+    assert!(Overrides::default().keys().is_empty());
+    assert!(o.keys().iter().all(|k| KEYS.contains(k)));
+}
