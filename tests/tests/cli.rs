@@ -1235,3 +1235,97 @@ fn infer_with_a_calibration_writes_depth_and_a_point_cloud() {
     ]);
     assert_fails_with(&out, &["--calib"]);
 }
+
+/// A raw OpenCV calibration (`K1 D1 K2 D2 R T`) makes `infer` rectify the
+/// pair first. For two identical distortion-free cameras side by side the
+/// rectification is the identity, so the run gives the disparity and
+/// depth of the same pair with the equivalent rectified `calib.txt`.
+#[test]
+fn infer_with_a_raw_calibration_rectifies_the_pair_first() {
+    let dir = scratch("infer-raw-calib");
+    let (w, h) = (96, 64);
+    let (left, right) = (dir.join("l.png"), dir.join("r.png"));
+    write_test_png(&left, w, h, 0);
+    write_test_png(&right, w, h, 4);
+    let k = "[ 500., 0., 47.5, 0., 500., 31.5, 0., 0., 1. ]";
+    let matrix = |name: &str, rows: usize, cols: usize, data: &str| {
+        format!(
+            "{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n   data: {data}\n"
+        )
+    };
+    let raw = dir.join("raw.yml");
+    std::fs::write(
+        &raw,
+        format!(
+            "%YAML:1.0\n---\nimage_width: 96\nimage_height: 64\n{}{}{}{}{}{}",
+            matrix("K1", 3, 3, k),
+            matrix("D1", 1, 5, "[ 0., 0., 0., 0., 0. ]"),
+            matrix("K2", 3, 3, k),
+            matrix("D2", 1, 5, "[ 0., 0., 0., 0., 0. ]"),
+            matrix("R", 3, 3, "[ 1., 0., 0., 0., 1., 0., 0., 0., 1. ]"),
+            matrix("T", 3, 1, "[ -0.12, 0., 0. ]"),
+        ),
+    )
+    .expect("raw calibration");
+    let rectified = dir.join("calib.txt");
+    std::fs::write(
+        &rectified,
+        "cam0=[500 0 47.5; 0 500 31.5; 0 0 1]\ncam1=[500 0 47.5; 0 500 31.5; 0 0 1]\n\
+         doffs=0\nbaseline=120\nwidth=96\nheight=64\n",
+    )
+    .expect("calib");
+    let run = |calib: &Path, tag: &str| {
+        let (d, z) = (
+            dir.join(format!("d-{tag}.pfm")),
+            dir.join(format!("z-{tag}.pfm")),
+        );
+        let out = s2m2([
+            "infer",
+            "--local",
+            "--left",
+            path_str(&left),
+            "--right",
+            path_str(&right),
+            "--out-disparity",
+            path_str(&d),
+            "--calib",
+            path_str(calib),
+            "--out-depth",
+            path_str(&z),
+        ]);
+        assert_ok(&out);
+        let read = |p: &Path| image_io::read_pfm(p).expect("a map").data;
+        (read(&d), read(&z), stderr(&out))
+    };
+    let (d_raw, z_raw, said) = run(&raw, "raw");
+    let (d_rect, z_rect, _) = run(&rectified, "rectified");
+    assert!(said.contains("rectified the pair"), "{said}");
+    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+    assert!(
+        same(&d_raw, &d_rect),
+        "the identity rectification changed the pair"
+    );
+    for (a, b) in z_raw.iter().zip(&z_rect) {
+        assert!((a - b).abs() <= 1e-5 * b.abs(), "{a} against {b}");
+    }
+    assert!(z_raw.iter().filter(|z| **z > 0.0).count() > w * h / 4);
+    // A raw calibration without T names it.
+    let no_t = dir.join("no-t.yml");
+    let text = std::fs::read_to_string(&raw).expect("raw");
+    std::fs::write(&no_t, &text[..text.find("T: ").expect("T")]).expect("write");
+    let out = s2m2([
+        "infer",
+        "--local",
+        "--left",
+        path_str(&left),
+        "--right",
+        path_str(&right),
+        "--out-disparity",
+        path_str(&dir.join("d.pfm")),
+        "--calib",
+        path_str(&no_t),
+        "--out-depth",
+        path_str(&dir.join("z.pfm")),
+    ]);
+    assert_fails_with(&out, &["no-t.yml"]);
+}

@@ -61,9 +61,20 @@ pub struct InferArgs {
     color: Option<PathBuf>,
     /// The rig's calibration, for --out-depth and --out-points: Middlebury
     /// `calib.txt` or an OpenCV file (YAML/XML) with stereoRectify's P1 P2
-    /// or Q. The images must already be rectified.
+    /// or Q (the images are rectified already), or a raw OpenCV one
+    /// (K1 D1 K2 D2 R T): then the pair is rectified first and every map is
+    /// in the rectified left image.
     #[arg(long, value_name = "CALIB")]
     calib: Option<PathBuf>,
+    /// With a raw calibration: OpenCV's stereoRectify alpha, 0 (only valid
+    /// pixels) to 1 (every source pixel), or -1 (no scaling).
+    #[arg(
+        long,
+        value_name = "A",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    alpha: f64,
     /// Depth output, metres: .pfm (float32) or .png (16-bit millimetres);
     /// 0 = no depth. Needs --calib.
     #[arg(long, value_name = "DEPTH", requires = "calib")]
@@ -146,10 +157,10 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             );
         }
     }
-    let rig = match &args.calib {
-        Some(path) => Some(
-            depth::read_calibration(path).with_context(|| format!("--calib {}", path.display()))?,
-        ),
+    let calibration = match &args.calib {
+        Some(path) => {
+            Some(read_calibration(path).with_context(|| format!("--calib {}", path.display()))?)
+        }
         None => None,
     };
     if let Some(path) = &args.trace {
@@ -196,6 +207,14 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             right.height
         );
     }
+    let (rig, left, right) = match calibration {
+        None => (None, left, right),
+        Some(Calibration::Rectified(rig)) => (Some(rig), left, right),
+        Some(Calibration::Raw(raw)) => {
+            let (rig, l, r) = rectify_pair(&raw, args.alpha, &left, &right)?;
+            (Some(rig), l, r)
+        }
+    };
     if let Some((w, h)) = rig.and_then(|r| r.size) {
         if (w, h) != (left.width, left.height) {
             bail!(
@@ -813,6 +832,59 @@ fn write_outputs(
         image_io::write_color(path, &disparity, None)?;
     }
     Ok(())
+}
+
+/// A calibration as `--calib` gives it.
+enum Calibration {
+    Rectified(RectifiedRig),
+    Raw(depth::calib::RawStereoCalibration),
+}
+
+/// Reads a rectified rig, or a raw OpenCV calibration to rectify with.
+fn read_calibration(path: &Path) -> anyhow::Result<Calibration> {
+    let text = std::fs::read_to_string(path).context("cannot read it")?;
+    match depth::parse_calibration(&text) {
+        Ok(rig) => Ok(Calibration::Rectified(rig)),
+        Err(depth::CalibError::NotRectified) => {
+            Ok(Calibration::Raw(depth::calib::parse_opencv_raw(&text)?))
+        }
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Rectifies both images for `raw` (OpenCV's stereoRectify with `alpha`,
+/// then initUndistortRectifyMap and a bilinear remap): the rectified rig
+/// and pair.
+fn rectify_pair(
+    raw: &depth::calib::RawStereoCalibration,
+    alpha: f64,
+    left: &RgbImage,
+    right: &RgbImage,
+) -> anyhow::Result<(RectifiedRig, RgbImage, RgbImage)> {
+    use depth::rectify::{Camera, rectify_maps, remap_bilinear, stereo_rectify};
+    let size = (left.width, left.height);
+    if let Some(s) = raw.size.filter(|s| *s != size) {
+        bail!(
+            "the calibration is for {}x{} images, these are {}x{}",
+            s.0,
+            s.1,
+            size.0,
+            size.1
+        );
+    }
+    let rect = stereo_rectify(raw, size, alpha).context("cannot rectify the calibration")?;
+    let rig = rect.rig().context("cannot rectify the calibration")?;
+    let one = |img: &RgbImage, camera| -> anyhow::Result<RgbImage> {
+        let table = rectify_maps(&rect, camera, size);
+        let data = remap_bilinear(&img.data, 3, img.width, img.height, &table)?;
+        Ok(RgbImage::new(table.width, table.height, data)?)
+    };
+    let (l, r) = rayon::join(|| one(left, Camera::Left), || one(right, Camera::Right));
+    eprintln!(
+        "rectified the pair (alpha {alpha}): f = {:.2} px, baseline {:.4}, doffs {:.2} px",
+        rig.focal_px, rig.baseline_m, rig.doffs
+    );
+    Ok((rig, l?, r?))
 }
 
 /// A probability in `0..=1`.

@@ -274,3 +274,121 @@ pub fn parse_opencv(text: &str) -> Result<RectifiedRig, CalibError> {
         }
     }
 }
+
+/// A raw OpenCV stereo calibration (`stereoCalibrate`'s outputs, before
+/// `stereoRectify`): matrices row-major, translations in the calibration's
+/// units (taken as metres, see [`read_calibration`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawStereoCalibration {
+    /// Left camera matrix `[fx s cx; 0 fy cy; 0 0 1]`.
+    pub k1: [[f64; 3]; 3],
+    /// Left distortion `k1 k2 p1 p2 k3` (missing ones 0).
+    pub d1: [f64; 5],
+    /// Right camera matrix.
+    pub k2: [[f64; 3]; 3],
+    /// Right distortion `k1 k2 p1 p2 k3`.
+    pub d2: [f64; 5],
+    /// Rotation from the left camera's frame to the right's.
+    pub r: [[f64; 3]; 3],
+    /// Translation from the left camera's frame to the right's (`Tx < 0`
+    /// when the right camera is to the right).
+    pub t: [f64; 3],
+    /// `(width, height)`, where the file says (`width`/`height` or
+    /// `image_width`/`image_height`).
+    pub size: Option<(usize, usize)>,
+}
+
+/// Parses the raw matrices `K1 D1 K2 D2 R T` of an OpenCV `FileStorage`
+/// file (YAML or XML), and the image size if it has one. `D1`/`D2` may hold
+/// 4 or 5 coefficients (missing ones are 0), or 8, 12 or 14 whose extra
+/// terms (rational, thin prism, tilt) are all 0: the 5-coefficient model is
+/// the one rectification implements.
+pub fn parse_opencv_raw(text: &str) -> Result<RawStereoCalibration, CalibError> {
+    let square = |name: &'static str| -> Result<[[f64; 3]; 3], CalibError> {
+        let v = opencv_matrix(text, name, 3, 3)?.ok_or(CalibError::Missing(name))?;
+        Ok([[v[0], v[1], v[2]], [v[3], v[4], v[5]], [v[6], v[7], v[8]]])
+    };
+    let t = opencv_matrix(text, "T", 3, 1)?.ok_or(CalibError::Missing("T"))?;
+    let size = match (
+        opencv_scalar(text, "width")?.zip(opencv_scalar(text, "height")?),
+        opencv_scalar(text, "image_width")?.zip(opencv_scalar(text, "image_height")?),
+    ) {
+        (Some(wh), _) | (None, Some(wh)) => Some(image_size(wh)?),
+        (None, None) => None,
+    };
+    Ok(RawStereoCalibration {
+        k1: square("K1")?,
+        d1: distortion(text, "D1")?,
+        k2: square("K2")?,
+        d2: distortion(text, "D2")?,
+        r: square("R")?,
+        t: [t[0], t[1], t[2]],
+        size,
+    })
+}
+
+/// A distortion vector of any of OpenCV's lengths, as `k1 k2 p1 p2 k3`.
+fn distortion(text: &str, name: &'static str) -> Result<[f64; 5], CalibError> {
+    // `opencv_matrix` checks the count, so try the lengths OpenCV writes.
+    let mut found = None;
+    for n in [5, 4, 8, 12, 14] {
+        match opencv_matrix(text, name, 1, n) {
+            Ok(Some(v)) => {
+                found = Some(v);
+                break;
+            }
+            Ok(None) => return Err(CalibError::Missing(name)),
+            Err(CalibError::Malformed { .. }) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    let v = match found {
+        Some(v) => v,
+        // None of the lengths: the 5-coefficient attempt says why.
+        None => opencv_matrix(text, name, 1, 5)?.ok_or(CalibError::Missing(name))?,
+    };
+    if v.iter().skip(5).any(|&c| c != 0.0) {
+        return Err(CalibError::Malformed {
+            field: name,
+            reason: "only the k1 k2 p1 p2 k3 model is supported; the extra terms must be 0".into(),
+        });
+    }
+    let mut d = [0.0; 5];
+    for (slot, c) in d.iter_mut().zip(v) {
+        *slot = c;
+    }
+    Ok(d)
+}
+
+/// A top-level scalar `name: value` (YAML) or `<name>value</name>` (XML).
+fn opencv_scalar(text: &str, name: &'static str) -> Result<Option<f64>, CalibError> {
+    let raw = if let Some(at) = yaml_key(text, name) {
+        let line = text[at..].lines().next().unwrap_or("");
+        line.split_once(':').map(|(_, v)| v.trim())
+    } else if let Some(at) = text.find(&format!("<{name}>")) {
+        let rest = &text[at + name.len() + 2..];
+        rest.find(&format!("</{name}>"))
+            .map(|end| rest[..end].trim())
+    } else {
+        None
+    };
+    raw.map(|v| {
+        v.parse().map_err(|_| CalibError::Malformed {
+            field: name,
+            reason: format!("{v:?} is not a number"),
+        })
+    })
+    .transpose()
+}
+
+fn image_size((w, h): (f64, f64)) -> Result<(usize, usize), CalibError> {
+    let ok = |v: f64| v.is_finite() && v >= 1.0 && v.fract() == 0.0;
+    if ok(w) && ok(h) {
+        Ok((w as usize, h as usize))
+    } else {
+        Err(CalibError::Malformed {
+            field: "image size",
+            reason: format!("{w} × {h} is not a size in pixels"),
+        })
+    }
+}

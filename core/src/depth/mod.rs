@@ -9,6 +9,7 @@
 
 pub mod calib;
 mod ply;
+pub mod rectify;
 
 pub use calib::{CalibError, RectifiedRig, parse_calibration, read_calibration};
 pub use ply::{PlyError, read_ply, write_ply};
