@@ -1092,6 +1092,20 @@ fn bench_model_working_memory_stays_within_the_budget() {
     );
 }
 
+/// `s2m2 infer --local --left L --right R` and `rest`.
+fn infer_pair(left: &Path, right: &Path, rest: &[&str]) -> Output {
+    let mut args = vec![
+        "infer",
+        "--local",
+        "--left",
+        path_str(left),
+        "--right",
+        path_str(right),
+    ];
+    args.extend_from_slice(rest);
+    s2m2(args)
+}
+
 /// `infer --calib calib.txt --out-depth --out-points`: the depth of every
 /// pixel is f·B / (d + doffs) of the disparity written beside it where the
 /// confidence reaches the threshold, 0 elsewhere (PFM metres, PNG
@@ -1113,28 +1127,26 @@ fn infer_with_a_calibration_writes_depth_and_a_point_cloud() {
     )
     .expect("calib");
     let f = |name: &str| dir.join(name);
-    let out = s2m2([
-        "infer",
-        "--local",
-        "--left",
-        path_str(&left),
-        "--right",
-        path_str(&right),
-        "--out-disparity",
-        path_str(&f("d.pfm")),
-        "--out-confidence",
-        path_str(&f("c.pfm")),
-        "--out-occlusion",
-        path_str(&f("o.pfm")),
-        "--calib",
-        path_str(&calib),
-        "--out-depth",
-        path_str(&f("z.pfm")),
-        "--out-points",
-        path_str(&f("cloud.ply")),
-        "--min-confidence",
-        "0.3",
-    ]);
+    let out = infer_pair(
+        &left,
+        &right,
+        &[
+            "--out-disparity",
+            path_str(&f("d.pfm")),
+            "--out-confidence",
+            path_str(&f("c.pfm")),
+            "--out-occlusion",
+            path_str(&f("o.pfm")),
+            "--calib",
+            path_str(&calib),
+            "--out-depth",
+            path_str(&f("z.pfm")),
+            "--out-points",
+            path_str(&f("cloud.ply")),
+            "--min-confidence",
+            "0.3",
+        ],
+    );
     assert_ok(&out);
     let read = |name: &str| image_io::read_pfm(&f(name)).expect("a map").data;
     let (d, c, o, z) = (read("d.pfm"), read("c.pfm"), read("o.pfm"), read("z.pfm"));
@@ -1184,22 +1196,20 @@ fn infer_with_a_calibration_writes_depth_and_a_point_cloud() {
     // Depth as a 16-bit PNG in millimetres, and the refusals.
     let png = f("z.png");
     let args = |depth_out: &Path, calib: &Path| {
-        s2m2([
-            "infer",
-            "--local",
-            "--left",
-            path_str(&left),
-            "--right",
-            path_str(&right),
-            "--out-disparity",
-            path_str(&f("d2.pfm")),
-            "--calib",
-            path_str(calib),
-            "--out-depth",
-            path_str(depth_out),
-            "--min-confidence",
-            "0.3",
-        ])
+        infer_pair(
+            &left,
+            &right,
+            &[
+                "--out-disparity",
+                path_str(&f("d2.pfm")),
+                "--calib",
+                path_str(calib),
+                "--out-depth",
+                path_str(depth_out),
+                "--min-confidence",
+                "0.3",
+            ],
+        )
     };
     assert_ok(&args(&png, &calib));
     let mm = image_io::read_png16(&png, Png16Kind::DepthMm)
@@ -1221,18 +1231,16 @@ fn infer_with_a_calibration_writes_depth_and_a_point_cloud() {
     )
     .expect("calib");
     assert_fails_with(&args(&png, &wrong), &["192x128", "96x64"]);
-    let out = s2m2([
-        "infer",
-        "--local",
-        "--left",
-        path_str(&left),
-        "--right",
-        path_str(&right),
-        "--out-disparity",
-        path_str(&f("d3.pfm")),
-        "--out-depth",
-        path_str(&png),
-    ]);
+    let out = infer_pair(
+        &left,
+        &right,
+        &[
+            "--out-disparity",
+            path_str(&f("d3.pfm")),
+            "--out-depth",
+            path_str(&png),
+        ],
+    );
     assert_fails_with(&out, &["--calib"]);
 }
 
@@ -1279,20 +1287,18 @@ fn infer_with_a_raw_calibration_rectifies_the_pair_first() {
             dir.join(format!("d-{tag}.pfm")),
             dir.join(format!("z-{tag}.pfm")),
         );
-        let out = s2m2([
-            "infer",
-            "--local",
-            "--left",
-            path_str(&left),
-            "--right",
-            path_str(&right),
-            "--out-disparity",
-            path_str(&d),
-            "--calib",
-            path_str(calib),
-            "--out-depth",
-            path_str(&z),
-        ]);
+        let out = infer_pair(
+            &left,
+            &right,
+            &[
+                "--out-disparity",
+                path_str(&d),
+                "--calib",
+                path_str(calib),
+                "--out-depth",
+                path_str(&z),
+            ],
+        );
         assert_ok(&out);
         let read = |p: &Path| image_io::read_pfm(p).expect("a map").data;
         (read(&d), read(&z), stderr(&out))
@@ -1313,19 +1319,17 @@ fn infer_with_a_raw_calibration_rectifies_the_pair_first() {
     let no_t = dir.join("no-t.yml");
     let text = std::fs::read_to_string(&raw).expect("raw");
     std::fs::write(&no_t, &text[..text.find("T: ").expect("T")]).expect("write");
-    let out = s2m2([
-        "infer",
-        "--local",
-        "--left",
-        path_str(&left),
-        "--right",
-        path_str(&right),
-        "--out-disparity",
-        path_str(&dir.join("d.pfm")),
-        "--calib",
-        path_str(&no_t),
-        "--out-depth",
-        path_str(&dir.join("z.pfm")),
-    ]);
+    let out = infer_pair(
+        &left,
+        &right,
+        &[
+            "--out-disparity",
+            path_str(&dir.join("d.pfm")),
+            "--calib",
+            path_str(&no_t),
+            "--out-depth",
+            path_str(&dir.join("z.pfm")),
+        ],
+    );
     assert_fails_with(&out, &["no-t.yml"]);
 }

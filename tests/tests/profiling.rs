@@ -1031,7 +1031,10 @@ fn text(f: &[(u32, Field<'_>)], n: u32) -> Option<String> {
 /// `track_uuid` = 11, `name` = 23; `TrackDescriptor.uuid` = 1, `name` = 2,
 /// `process` = 3 (`pid` = 1, `process_name` = 6). Also the processes'
 /// names. Every track's begins and ends must pair up in time order.
-fn perfetto_slices(path: &Path) -> (Vec<(String, String, u64, u64)>, Vec<String>) {
+/// (track name, slice name, begin ns, end ns).
+type Slice = (String, String, u64, u64);
+
+fn perfetto_slices(path: &Path) -> (Vec<Slice>, Vec<String>) {
     let data = std::fs::read(path).expect("trace file");
     let mut names = std::collections::HashMap::new();
     let mut processes = Vec::new();

@@ -149,13 +149,13 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     if let Some(path) = &args.out_depth {
         check_map_extension(path, "--out-depth")?;
     }
-    if let Some(path) = &args.out_points {
-        if path.extension().and_then(|e| e.to_str()) != Some("ply") {
-            bail!(
-                "--out-points {}: the extension must be .ply",
-                path.display()
-            );
-        }
+    if let Some(path) = &args.out_points
+        && path.extension().and_then(|e| e.to_str()) != Some("ply")
+    {
+        bail!(
+            "--out-points {}: the extension must be .ply",
+            path.display()
+        );
     }
     let calibration = match &args.calib {
         Some(path) => {
@@ -215,15 +215,15 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             (Some(rig), l, r)
         }
     };
-    if let Some((w, h)) = rig.and_then(|r| r.size) {
-        if (w, h) != (left.width, left.height) {
-            bail!(
-                "the calibration is for {w}x{h} images, these are {}x{}: use the calibration \
-                 of this resolution (a scaled image needs f, cx, cy and doffs scaled too)",
-                left.width,
-                left.height
-            );
-        }
+    if let Some((w, h)) = rig.and_then(|r| r.size)
+        && (w, h) != (left.width, left.height)
+    {
+        bail!(
+            "the calibration is for {w}x{h} images, these are {}x{}: use the calibration \
+             of this resolution (a scaled image needs f, cx, cy and doffs scaled too)",
+            left.width,
+            left.height
+        );
     }
     let opts = InferOptions {
         iterations: usize::from(args.iters),
@@ -837,7 +837,7 @@ fn write_outputs(
 /// A calibration as `--calib` gives it.
 enum Calibration {
     Rectified(RectifiedRig),
-    Raw(depth::calib::RawStereoCalibration),
+    Raw(Box<depth::calib::RawStereoCalibration>),
 }
 
 /// Reads a rectified rig, or a raw OpenCV calibration to rectify with.
@@ -845,9 +845,9 @@ fn read_calibration(path: &Path) -> anyhow::Result<Calibration> {
     let text = std::fs::read_to_string(path).context("cannot read it")?;
     match depth::parse_calibration(&text) {
         Ok(rig) => Ok(Calibration::Rectified(rig)),
-        Err(depth::CalibError::NotRectified) => {
-            Ok(Calibration::Raw(depth::calib::parse_opencv_raw(&text)?))
-        }
+        Err(depth::CalibError::NotRectified) => Ok(Calibration::Raw(Box::new(
+            depth::calib::parse_opencv_raw(&text)?,
+        ))),
         Err(e) => Err(e.into()),
     }
 }
