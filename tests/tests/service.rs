@@ -7,7 +7,6 @@ use std::os::fd::{AsFd, OwnedFd};
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
-use std::time::Duration;
 
 use s2m2_tests::daemon::{remove_prefix_files, shm_files, tiny_checkpoint, unique_prefix};
 use s2m2_tests::s2m2d_bin;
