@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Args;
 use s2m2_core::backend::{BackendError, DeviceSpan};
+use s2m2_core::depth::calib::StereoCalibration;
 use s2m2_core::depth::{self, RectifiedRig};
 use s2m2_core::image_io::{self, FloatMap, Png16Kind, RgbImage};
 use s2m2_core::input::downscale;
@@ -159,12 +160,17 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     }
     let calibration = match &args.calib {
         Some(path) => {
-            Some(read_calibration(path).with_context(|| format!("--calib {}", path.display()))?)
+            let read = depth::calib::read_stereo_calibration(path);
+            Some(read.with_context(|| format!("--calib {}", path.display()))?)
         }
         None => None,
     };
-    if let Some(path) = &args.trace {
-        trace_format(path)?;
+    // The format is told by the name: said before running, not after.
+    let trace_out = match &args.trace {
+        Some(path) => Some((path, trace_format(path)?)),
+        None => None,
+    };
+    if trace_out.is_some() {
         trace::set_on(true);
         trace::set_process_name("s2m2 infer");
     }
@@ -209,8 +215,8 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     }
     let (rig, left, right) = match calibration {
         None => (None, left, right),
-        Some(Calibration::Rectified(rig)) => (Some(rig), left, right),
-        Some(Calibration::Raw(raw)) => {
+        Some(StereoCalibration::Rectified(rig)) => (Some(rig), left, right),
+        Some(StereoCalibration::Raw(raw)) => {
             let (rig, l, r) = rectify_pair(&raw, args.alpha, &left, &right)?;
             (Some(rig), l, r)
         }
@@ -253,7 +259,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     };
     let writing = Instant::now();
     write_outputs(&args, maps, rig.as_ref(), &left)?;
-    if let Some(path) = &args.trace {
+    if let Some((path, format)) = trace_out {
         trace::slice(
             main_track(),
             "write outputs",
@@ -262,7 +268,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
             |_| {},
         );
         trace::slice(main_track(), "infer", run_started, Instant::now(), |_| {});
-        write_trace(path)?;
+        write_trace(path, format)?;
     }
     Ok(Outcome::Success)
 }
@@ -311,8 +317,7 @@ pub(super) fn trace_format(path: &Path) -> anyhow::Result<TraceFormat> {
 }
 
 /// Writes what was recorded to `path`.
-fn write_trace(path: &Path) -> anyhow::Result<()> {
-    let format = trace_format(path)?;
+fn write_trace(path: &Path, format: TraceFormat) -> anyhow::Result<()> {
     let (events, dropped) = trace::drain();
     std::fs::write(path, format.encode(&events))
         .with_context(|| format!("cannot write the trace {}", path.display()))?;
@@ -832,24 +837,6 @@ fn write_outputs(
         image_io::write_color(path, &disparity, None)?;
     }
     Ok(())
-}
-
-/// A calibration as `--calib` gives it.
-enum Calibration {
-    Rectified(RectifiedRig),
-    Raw(Box<depth::calib::RawStereoCalibration>),
-}
-
-/// Reads a rectified rig, or a raw OpenCV calibration to rectify with.
-fn read_calibration(path: &Path) -> anyhow::Result<Calibration> {
-    let text = std::fs::read_to_string(path).context("cannot read it")?;
-    match depth::parse_calibration(&text) {
-        Ok(rig) => Ok(Calibration::Rectified(rig)),
-        Err(depth::CalibError::NotRectified) => Ok(Calibration::Raw(Box::new(
-            depth::calib::parse_opencv_raw(&text)?,
-        ))),
-        Err(e) => Err(e.into()),
-    }
 }
 
 /// Rectifies both images for `raw` (OpenCV's stereoRectify with `alpha`,

@@ -74,11 +74,39 @@ impl RectifiedRig {
 /// with `P1` and `P2` or `Q` (translations taken to be in metres: OpenCV
 /// keeps no units, they are those of the calibration target's squares).
 pub fn read_calibration(path: &Path) -> Result<RectifiedRig, CalibError> {
-    let text = std::fs::read_to_string(path).map_err(|source| CalibError::Io {
+    parse_calibration(&read_text(path)?)
+}
+
+fn read_text(path: &Path) -> Result<String, CalibError> {
+    std::fs::read_to_string(path).map_err(|source| CalibError::Io {
         path: path.to_owned(),
         source,
-    })?;
-    parse_calibration(&text)
+    })
+}
+
+/// What a calibration file holds: a rectified rig, or a raw OpenCV
+/// calibration to rectify the pairs with first (`depth::rectify`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum StereoCalibration {
+    Rectified(RectifiedRig),
+    Raw(Box<RawStereoCalibration>),
+}
+
+/// Reads a calibration file as [`read_calibration`] does, taking a raw
+/// OpenCV calibration (`K1 D1 K2 D2 R T` only) too.
+pub fn read_stereo_calibration(path: &Path) -> Result<StereoCalibration, CalibError> {
+    parse_stereo_calibration(&read_text(path)?)
+}
+
+/// [`read_stereo_calibration`] on a file's text.
+pub fn parse_stereo_calibration(text: &str) -> Result<StereoCalibration, CalibError> {
+    match parse_calibration(text) {
+        Ok(rig) => Ok(StereoCalibration::Rectified(rig)),
+        Err(CalibError::NotRectified) => {
+            Ok(StereoCalibration::Raw(Box::new(parse_opencv_raw(text)?)))
+        }
+        Err(e) => Err(e),
+    }
 }
 
 /// [`read_calibration`] on a file's text.
