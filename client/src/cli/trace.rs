@@ -18,7 +18,7 @@ use clap::Args;
 use iceoryx2::prelude::*;
 use s2m2_schemas::{TRACE_RECORDER_BUFFER, TraceBatch, TraceEvent, monotonic_now_ns};
 
-use super::infer::trace_format;
+use super::infer::{TraceFormat, trace_format};
 use super::{DaemonArgs, Outcome, parse_timeout};
 
 #[derive(Debug, Args)]
@@ -112,7 +112,7 @@ impl Collected {
 
 pub fn run(args: TraceArgs) -> anyhow::Result<Outcome> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    trace_format(&args.out)?;
+    let format = trace_format(&args.out)?;
     let seconds = parse_timeout(args.seconds).context("--seconds")?;
     let timeout = parse_timeout(args.timeout).context("--timeout")?;
     let options = args.daemon.options();
@@ -181,12 +181,11 @@ pub fn run(args: TraceArgs) -> anyhow::Result<Outcome> {
         eprintln!("s2m2 trace: the daemon's last batch did not come: its last events are missing");
     }
     drop(subscriber);
-    write(&args, &got)?;
+    write(&args, format, &got)?;
     Ok(Outcome::Success)
 }
 
-fn write(args: &TraceArgs, got: &Collected) -> anyhow::Result<()> {
-    let format = trace_format(&args.out)?;
+fn write(args: &TraceArgs, format: TraceFormat, got: &Collected) -> anyhow::Result<()> {
     std::fs::write(&args.out, format.encode(&got.events))
         .with_context(|| format!("cannot write {}", args.out.display()))?;
     let flows: HashSet<u64> = got
