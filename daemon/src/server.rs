@@ -462,19 +462,23 @@ fn trace_answer(flow: u64, client: String, h: &ResponseHeader, at: [Instant; 5])
     });
 }
 
-/// A request launched and not answered `ok`: its `compute` (launched to
-/// the pass's end) and `request` slices, the outcome (`expired`,
-/// `engine error`, `abandoned`, …) as an argument, and where an answer
-/// went out its `error response` slice. `at` = received, launched,
-/// computed; `answer` = sending, sent.
+/// A traced request (`flow` ≠ 0) that ended without an `ok` answer: its
+/// `inner` async slice (`compute` from launch to the pass's end, or `queue
+/// wait` for one answered from its lane), its `request` slice from
+/// `received` with the `outcome` (`expired`, `engine-error`, `abandoned`,
+/// …), and where an answer went out (`answer` = sending, sent) the daemon's
+/// `error response`.
 fn trace_unanswered(
     flow: u64,
     request_id: u64,
     outcome: &str,
-    at: [Instant; 3],
+    received: Instant,
+    inner: (&'static str, Instant, Instant),
     answer: Option<(Instant, Instant)>,
 ) {
-    let [received, launched, computed] = at;
+    if flow == 0 {
+        return;
+    }
     let ended = answer.map_or_else(Instant::now, |(_, sent)| sent);
     if let Some((sending, sent)) = answer {
         let track = ipc_track();
@@ -484,7 +488,8 @@ fn trace_unanswered(
         });
         trace::flow(track, flow, FlowPoint::Step, sending);
     }
-    trace::request_slice(flow, "compute", launched, computed.max(launched), |_| {});
+    let (name, start, end) = inner;
+    trace::request_slice(flow, name, start, end.max(start), |_| {});
     trace::request_slice(flow, "request", received, ended.max(received), |a| {
         a.insert("request_id".into(), request_id.into());
         a.insert("outcome".into(), outcome.into());
@@ -1322,24 +1327,9 @@ impl Daemon {
         }
         let id = q.header.request_id;
         let flow = s2m2_schemas::flow_id(&self.lane_name(lane), id);
-        let sent = Instant::now();
-        trace::request_slice(
-            flow,
-            "queue wait",
-            q.validated,
-            sending.max(q.validated),
-            |_| {},
-        );
-        let track = ipc_track();
-        trace::slice(track, "error response", sending, sent, |a| {
-            a.insert("request_id".into(), id.into());
-            a.insert("outcome".into(), status.name().into());
-        });
-        trace::flow(track, flow, FlowPoint::Step, sending);
-        trace::request_slice(flow, "request", q.received, sent, |a| {
-            a.insert("request_id".into(), id.into());
-            a.insert("outcome".into(), status.name().into());
-        });
+        let queued = ("queue wait", q.validated, sending);
+        let answer = Some((sending, Instant::now()));
+        trace_unanswered(flow, id, status.name(), q.received, queued, answer);
     }
 
     /// The working-memory budget of a request: the smaller of its own and
@@ -1764,6 +1754,11 @@ impl Daemon {
             ..
         } = f;
         let sending = Instant::now();
+        let (request_id, finished) = (header.request_id, done.finished);
+        let unanswered = |outcome: &str, answer: Option<(Instant, Instant)>| {
+            let computed = ("compute", launched, finished);
+            trace_unanswered(flow, request_id, outcome, received, computed, answer);
+        };
         match done.result {
             Ok(times) => {
                 let mut h =
@@ -1781,10 +1776,7 @@ impl Daemon {
                 if !source.is_connected() {
                     self.settle(lane, |c| c.abandoned += 1);
                     tracing::debug!("abandoned: finished, client gone");
-                    if flow != 0 {
-                        let at = [received, launched, done.finished];
-                        trace_unanswered(flow, header.request_id, "abandoned", at, None);
-                    }
+                    unanswered("abandoned", None);
                     return;
                 }
                 // SAFETY: the engine initialised every byte of the payload
@@ -1815,10 +1807,7 @@ impl Daemon {
                         tracing::warn!("sending a response failed: {e:?}");
                         self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: send failed");
-                        if flow != 0 {
-                            let at = [received, launched, done.finished];
-                            trace_unanswered(flow, header.request_id, "send failed", at, None);
-                        }
+                        unanswered("send failed", None);
                     }
                 }
             }
@@ -1847,14 +1836,11 @@ impl Daemon {
             }
             Err(EngineFailure::Cut(cut)) => {
                 drop(response);
-                let at = [received, launched, done.finished];
                 let status = match cut {
                     Cut::Abandoned => {
                         self.settle(lane, |c| c.abandoned += 1);
                         tracing::debug!("abandoned: cut: client gone");
-                        if flow != 0 {
-                            trace_unanswered(flow, header.request_id, "abandoned", at, None);
-                        }
+                        unanswered("abandoned", None);
                         return;
                     }
                     Cut::Expired => {
@@ -1871,10 +1857,7 @@ impl Daemon {
                     lane,
                     ResponseHeader::new(header.request_id, status),
                 );
-                if flow != 0 {
-                    let answer = Some((sending, Instant::now()));
-                    trace_unanswered(flow, header.request_id, status.name(), at, answer);
-                }
+                unanswered(status.name(), Some((sending, Instant::now())));
             }
             Err(EngineFailure::Failed(e)) => {
                 tracing::error!(request = header.request_id, "engine error: {e}");
@@ -1885,17 +1868,7 @@ impl Daemon {
                     lane,
                     ResponseHeader::new(header.request_id, Status::EngineError),
                 );
-                if flow != 0 {
-                    let at = [received, launched, done.finished];
-                    let answer = Some((sending, Instant::now()));
-                    trace_unanswered(
-                        flow,
-                        header.request_id,
-                        Status::EngineError.name(),
-                        at,
-                        answer,
-                    );
-                }
+                unanswered(Status::EngineError.name(), Some((sending, Instant::now())));
             }
         }
     }
