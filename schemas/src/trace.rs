@@ -126,7 +126,7 @@ pub struct TraceKey(String);
 impl TraceKey {
     /// The key of the trace service of `base` as `node` (its prefix) sees it.
     pub fn new(node: &Node<Svc>, base: &str) -> TraceKey {
-        TraceKey(format!("{:?}\u{0}{base}", node.config().global.prefix))
+        TraceKey(format!("{}\u{0}{base}", node.config().global.prefix))
     }
 }
 
