@@ -8,6 +8,7 @@ the two processes in either direction.
 from __future__ import annotations
 
 import ctypes
+import inspect
 import itertools
 import os
 import threading
@@ -146,6 +147,8 @@ def _outputs(value: Union[int, str, Outputs]) -> int:
                     "or all"
                 ) from None
         value = bits
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InvalidOption(f"outputs must be Outputs flags, an int or names, not {value!r}")
     bits = int(value)
     if bits == 0 or bits & ~int(Outputs.ALL):
         raise InvalidOption(f"outputs {bits:#x}: non-zero, of DISPARITY | CONFIDENCE | OCCLUSION")
@@ -202,6 +205,8 @@ def _apply_options(
     if deadline is not None and deadline_ns is not None:
         raise InvalidOption("give deadline (seconds from now) or deadline_ns, not both")
     if deadline is not None:
+        if isinstance(deadline, bool) or not isinstance(deadline, (int, float)):
+            raise InvalidOption(f"deadline must be seconds, not {type(deadline).__name__}")
         if deadline < 0:
             raise InvalidOption(f"deadline {deadline} s is negative")
         h.deadline_ns = min(_monotonic_ns() + int(deadline * 1e9), (1 << 64) - 1)
@@ -216,6 +221,10 @@ def _apply_options(
         budget = _int_in("memory_budget", memory_budget, 1, ((1 << 32) - 1) << 20)
         h.memory_budget_mib = -(-budget // (1 << 20))
     h.tiling = _int_in("tiling", tiling, 0, MAX_TILING_STRIPS)
+
+
+#: The keyword arguments :func:`_apply_options` takes.
+_OPTIONS = frozenset(inspect.signature(_apply_options).parameters) - {"h"}
 
 
 # -- results -----------------------------------------------------------------
@@ -289,7 +298,8 @@ class Result:
     def __init__(self, response: "iox2.Response", header: ResponseHeader, round_trip: float) -> None:
         self._loan = _Loan(response)
         self.header: ResponseHeader = header
-        #: Seconds from sending the request to receiving this answer.
+        #: Seconds from sending the request to receiving this answer, as
+        #: this process saw it.
         self.round_trip: float = round_trip
         self.timings: StageTimings = StageTimings.from_header(header)
         payload = response.payload()
@@ -508,12 +518,13 @@ class Pending:
         request_id: int,
         request_size: Tuple[int, int],
         timeout: Optional[float],
+        sent_at: float,
     ) -> None:
         self._client = client
         self._inner: Optional["iox2.PendingResponse"] = inner
         self.request_id = request_id
         self._request_size = request_size
-        self._sent_at = time.monotonic()
+        self._sent_at = sent_at
         self._finished = False
         #: Seconds iteration waits for each answer; ``None`` = no limit.
         self.timeout = timeout
@@ -706,10 +717,16 @@ class Request:
         """
         if self._loan.sample is None:
             raise S2m2Error(f"request {self.request_id} was already sent or discarded")
+        unknown = sorted(set(options) - _OPTIONS)
+        if unknown:
+            raise InvalidOption(
+                f"unknown option{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}: "
+                f"expected {', '.join(sorted(_OPTIONS))}"
+            )
         try:
             _apply_options(self.header, **options)  # type: ignore[arg-type]
         except TypeError as e:
-            raise InvalidOption(str(e)) from e
+            raise InvalidOption(f"an option of the wrong type: {e}") from e
         return self.send(timeout=timeout)
 
     def send(self, *, timeout: Optional[float] = DEFAULT_TIMEOUT) -> Pending:
@@ -950,6 +967,7 @@ class Client:
         timeout: Optional[float],
     ) -> Pending:
         self._check_open()
+        sent_at = time.monotonic()
         try:
             inner = request.send()
         except _IOX2_ERRORS as e:
@@ -964,7 +982,7 @@ class Client:
         except _IOX2_ERRORS:
             # The daemon still finds the request at its next housekeeping tick.
             pass
-        return Pending(self, inner, request_id, size, timeout)
+        return Pending(self, inner, request_id, size, timeout, sent_at)
 
     def submit(
         self,
