@@ -232,14 +232,14 @@ struct Case {
     subset: bool,
 }
 
-/// A synthetic pair of `w` × `h`, the right image the left shifted by 5
-/// pixels, written as PNG.
+/// A synthetic pair of `w` × `h` with a disparity of 5 pixels (the right
+/// image is the texture shifted left), written as PNG.
 fn synthetic_pair(dir: &Path, name: &str, w: usize, h: usize) -> (PathBuf, PathBuf) {
     let (l, r) = (
         dir.join(format!("{name}-l.png")),
         dir.join(format!("{name}-r.png")),
     );
-    for (path, shift) in [(&l, 5), (&r, 0)] {
+    for (path, shift) in [(&l, 0), (&r, 5)] {
         let img = RgbImage::new(w, h, textured(w, h, shift)).expect("image size");
         image_io::write_rgb_png(path, &img).expect("write png");
     }
