@@ -168,6 +168,12 @@ pub struct SubmitOptions {
     /// `min_disparity + 16`, at most the width). Both must fit in 16 bits;
     /// a range that does not fit the frame is `bad-disparity-range`.
     pub max_disparity: i32,
+    /// The id of a rig of the daemon's configuration (`[[rig]] id`, listed
+    /// by `s2m2 status`), `None` = the pair is rectified and no depth is
+    /// wanted. With a raw calibration the daemon rectifies the pair first
+    /// ([`DepthResult::is_rectified`](crate::DepthResult::is_rectified));
+    /// with any rig, [`Outputs::DEPTH`] in `outputs` asks for a depth plane.
+    pub rig: Option<u16>,
 }
 
 impl Default for SubmitOptions {
@@ -185,6 +191,7 @@ impl Default for SubmitOptions {
             fallback: false,
             min_disparity: 0,
             max_disparity: 0,
+            rig: None,
         }
     }
 }
@@ -658,6 +665,7 @@ pub(crate) fn apply_options(
     h.min_disparity = min_disparity;
     h.max_disparity = max_disparity;
     h.outputs = options.outputs.bits();
+    h.rig = options.rig.unwrap_or(0);
     h.refinement_iterations = options.iterations.unwrap_or(ITERATIONS_SERVER_DEFAULT);
     h.allow_negative_disparity = u8::from(options.allow_negative);
     h.capture_timestamp_ns = options.capture_timestamp_ns;
@@ -703,7 +711,7 @@ pub(crate) fn set_geometry(
     h.width = width;
     h.height = height;
     h.row_stride = stride;
-    h.pixel_format = format as u32;
+    h.pixel_format = format as u16;
     h.left_offset = 0;
     h.right_offset = right as u64;
 }

@@ -205,12 +205,8 @@ impl DepthResult {
         let payload = response.payload();
         let bad = |what: String| Err(WaitError::ProtocolMismatch(what));
         let mut outputs = 0u8;
-        for (plane, offset) in [
-            (Plane::Disparity, header.disparity_offset),
-            (Plane::Confidence, header.confidence_offset),
-            (Plane::Occlusion, header.occlusion_offset),
-        ] {
-            if offset != 0 {
+        for plane in Plane::ALL {
+            if header.plane_offset(plane) != 0 {
                 outputs |= plane.output().bits();
             }
         }
@@ -219,17 +215,10 @@ impl DepthResult {
         };
         let layout = response_layout(header.width, header.height, outputs)
             .map_err(|e| WaitError::ProtocolMismatch(e.to_string()))?;
-        let offsets = [
-            header.disparity_offset,
-            header.confidence_offset,
-            header.occlusion_offset,
-        ];
-        for (offset, expected) in offsets.iter().zip([
-            layout.disparity_offset,
-            layout.confidence_offset,
-            layout.occlusion_offset,
-        ]) {
-            if *offset as usize != expected {
+        for plane in Plane::ALL {
+            let (offset, expected) = (header.plane_offset(plane), layout.offset(plane));
+            if offset as usize != expected.unwrap_or(0) {
+                let expected = expected.unwrap_or(0);
                 return bad(format!("plane offset {offset}, expected {expected}"));
             }
         }
@@ -318,6 +307,13 @@ impl DepthResult {
         self.header.engine().ok().flatten()
     }
 
+    /// Whether the daemon rectified the pair with the request's rig before
+    /// matching ([`SubmitOptions::rig`](crate::SubmitOptions::rig)): then
+    /// every plane is in the rectified left image.
+    pub fn is_rectified(&self) -> bool {
+        self.header.is_rectified()
+    }
+
     /// Whether the classical engine answered in place of the network because
     /// the network could not meet the deadline ([`SubmitOptions::fallback`](crate::SubmitOptions::fallback)).
     pub fn is_fallback(&self) -> bool {
@@ -326,11 +322,7 @@ impl DepthResult {
 
     /// A plane as a slice into shared memory, `None` if it was not requested.
     pub fn plane(&self, plane: Plane) -> Option<&[f32]> {
-        let offset = match plane {
-            Plane::Disparity => self.header.disparity_offset,
-            Plane::Confidence => self.header.confidence_offset,
-            Plane::Occlusion => self.header.occlusion_offset,
-        } as usize;
+        let offset = self.header.plane_offset(plane) as usize;
         if offset == 0 {
             return None;
         }
@@ -355,6 +347,12 @@ impl DepthResult {
     /// Occlusion, 0..1 (≈1 visible).
     pub fn occlusion(&self) -> Option<&[f32]> {
         self.plane(Plane::Occlusion)
+    }
+
+    /// Depth, metres along the rectified left camera's axis, 0 = no depth
+    /// (asked for with [`Outputs::DEPTH`] and a rig).
+    pub fn depth(&self) -> Option<&[f32]> {
+        self.plane(Plane::Depth)
     }
 
     /// A plane as a (height, width) ndarray view into shared memory.

@@ -23,6 +23,9 @@ pub enum CheckError {
     /// The configuration could not be written as TOML.
     #[error("cannot write the configuration as TOML: {0}")]
     Toml(#[from] toml::ser::Error),
+    /// A rig's calibration cannot be read or rectified.
+    #[error(transparent)]
+    Rig(#[from] crate::rigs::RigError),
 }
 
 /// What a checkpoint file looks like from its first bytes.
@@ -188,6 +191,26 @@ pub fn report(
         config.ipc_prefix
     );
 
+    if !config.rigs.is_empty() {
+        out.push_str("\n# Rigs (a request's `rig` names the id):\n");
+        for rig in crate::rigs::Rigs::load(&config.rigs)?.iter() {
+            let size = rig
+                .size
+                .map_or_else(|| "any size".to_owned(), |(w, h)| format!("{w}x{h}"));
+            let kind = if rig.rectifies() {
+                "raw calibration: pairs are rectified first"
+            } else {
+                "rectified pairs"
+            };
+            let d = &rig.depth;
+            let _ = writeln!(
+                out,
+                "#   {} {:?}: {kind}, {size}; f = {:.2} px, baseline {:.4} m, doffs {:.2} px, \
+                 depth where confidence >= {}",
+                rig.id, rig.name, d.focal_px, d.baseline_m, d.doffs, rig.min_confidence
+            );
+        }
+    }
     let _ = writeln!(
         out,
         "\n# Shared memory in /dev/shm (files starting with {:?}) these limits allow, at most:",

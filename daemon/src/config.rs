@@ -205,7 +205,7 @@ fn default_ipc_prefix() -> String {
 ///
 /// It serializes to the TOML it was read from (a path that is not UTF-8
 /// lossily); [`DaemonConfig::effective_toml`] writes it with comments.
-#[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct DaemonConfig {
     /// Base of all service names (`"{service_name}/depth"`, ...).
@@ -282,7 +282,35 @@ pub struct DaemonConfig {
     /// Camera streams the daemon subscribes to (`[[stream]]` tables).
     #[serde(default, rename = "stream")]
     pub streams: Vec<StreamConfig>,
+    /// Calibrated stereo rigs requests may name (`[[rig]]` tables).
+    #[serde(default, rename = "rig")]
+    pub rigs: Vec<RigConfig>,
 }
+
+/// One `[[rig]]` table: a calibrated stereo rig. A request whose `rig`
+/// field is its `id` gets its pair rectified first (a raw calibration) and
+/// may ask for a depth plane.
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RigConfig {
+    /// A name for logs and the status report: 1 to 64 of `A-Z a-z 0-9 _ - .`.
+    pub name: String,
+    /// What a request's `rig` field names: 1..=65535, unique.
+    pub id: u16,
+    /// Middlebury `calib.txt`, or an OpenCV YAML/XML file: rectified (P1 P2
+    /// or Q) or raw (K1 D1 K2 D2 R T with the image size).
+    pub calibration: PathBuf,
+    /// For a raw calibration: OpenCV's `stereoRectify` alpha, 0 (only valid
+    /// pixels) ..= 1 (every source pixel), negative: no scaling.
+    #[serde(default)]
+    pub alpha: f64,
+    /// Pixels less confident than this (0..=1) have no depth (0).
+    #[serde(default)]
+    pub min_confidence: f32,
+}
+
+/// Rigs one daemon may hold.
+pub const MAX_RIGS: usize = 64;
 
 /// One `[[stream]]` table: a camera stream the daemon serves.
 #[derive(Debug, Clone, PartialEq, Eq, Deserialize, Serialize)]
@@ -469,6 +497,7 @@ impl DaemonConfig {
             max_in_progress: default_max_in_progress(),
             classical_paths: default_classical_paths(),
             streams: Vec::new(),
+            rigs: Vec::new(),
         }
     }
 
@@ -710,6 +739,58 @@ impl DaemonConfig {
                 STREAM_SUBSCRIBERS_RANGE,
             )?;
         }
+        self.validate_rigs()
+    }
+
+    fn validate_rigs(&self) -> Result<(), ConfigError> {
+        if self.rigs.len() > MAX_RIGS {
+            return Err(invalid(
+                "rig",
+                format!("{} tables", self.rigs.len()),
+                format!("at most {MAX_RIGS} rigs"),
+            ));
+        }
+        for (i, rig) in self.rigs.iter().enumerate() {
+            let earlier = &self.rigs[..i];
+            if !s2m2_schemas::valid_stream_name(&rig.name) {
+                return Err(invalid(
+                    "rig.name",
+                    format!("{:?}", rig.name),
+                    "1 to 64 of A-Z a-z 0-9 _ - .",
+                ));
+            }
+            if earlier.iter().any(|o| o.name == rig.name) {
+                return Err(invalid(
+                    "rig.name",
+                    format!("{:?}", rig.name),
+                    "a name no other [[rig]] has",
+                ));
+            }
+            if rig.id == 0 || earlier.iter().any(|o| o.id == rig.id) {
+                return Err(invalid(
+                    "rig.id",
+                    rig.id,
+                    "1..=65535, an id no other [[rig]] has (0 means no rig)",
+                ));
+            }
+            if rig.calibration.as_os_str().is_empty() {
+                return Err(invalid(
+                    "rig.calibration",
+                    "\"\"",
+                    "the path of a calib.txt or OpenCV YAML/XML calibration",
+                ));
+            }
+            if !(-1.0..=1.0).contains(&rig.alpha) {
+                return Err(invalid(
+                    "rig.alpha",
+                    rig.alpha,
+                    "-1 ..= 1 (0 valid pixels only, 1 every source pixel, negative no scaling)",
+                ));
+            }
+            if !(0.0..=1.0).contains(&rig.min_confidence) {
+                return Err(invalid("rig.min_confidence", rig.min_confidence, "0 ..= 1"));
+            }
+        }
         Ok(())
     }
 
@@ -788,6 +869,12 @@ impl DaemonConfig {
                 toml::Value::String(st.name.clone()),
                 st.max_subscribers
             ));
+        }
+        let rig_origin = origins.of("rig").as_str();
+        for rig in &self.rigs {
+            out.push_str(&format!("\n[[rig]]  # {rig_origin}\n"));
+            let table = toml::Table::try_from(rig)?;
+            out.push_str(&toml::to_string(&table)?);
         }
         Ok(out)
     }

@@ -28,6 +28,7 @@ use s2m2_core::{ImageView, InferOptions, Model, OutputPlanes, PixelOrder};
 use s2m2_schemas::recorder::{self as trace, FlowPoint};
 use s2m2_schemas::{FrameLayout, PixelFormat, Plane, ResponseLayout, STAGE_COUNT, Stage};
 
+use crate::rigs::{RectifiedImage, Rig};
 use crate::units::{Cut, UnitScheduler};
 
 /// Event id the worker notifies the request event service with.
@@ -145,6 +146,10 @@ pub struct Job {
     pub full: PassJob,
     /// Set while the daemon records a trace: the job's units become slices.
     pub trace: Option<JobTrace>,
+    /// The rig the request names: its pair is rectified first when the
+    /// rig's calibration is a raw one, and depth planes come from its
+    /// geometry.
+    pub rig: Option<Arc<Rig>>,
 }
 
 /// What a traced job's unit slices say about it.
@@ -661,10 +666,34 @@ fn run_job<B: Backend>(
         Err(cut) => Err(EngineFailure::Cut(cut)),
         Ok(()) => {
             let waited = started.elapsed();
+            let rectify_started = Instant::now();
+            let rectified = match rectify_job(&job, transport_only) {
+                Ok(r) => r,
+                Err(e) => {
+                    scheduler.release(token);
+                    let _ = events.send(EngineEvent::Done(Done {
+                        token,
+                        started,
+                        finished: Instant::now(),
+                        result: Err(e),
+                    }));
+                    return;
+                }
+            };
+            let rectify_ns = ns(rectify_started.elapsed());
+            let images = rectified.as_ref();
             let mut result = Ok(EngineTimes::default());
             if let Some((scale, pass)) = &job.preview {
                 gate.begin_pass("preview");
-                let r = run_pass(model, &job, Some(*scale), pass, transport_only, &gate);
+                let r = run_pass(
+                    model,
+                    &job,
+                    images,
+                    Some(*scale),
+                    pass,
+                    transport_only,
+                    &gate,
+                );
                 let failed = r.is_err();
                 let _ = events.send(EngineEvent::Preview {
                     token,
@@ -676,10 +705,12 @@ fn run_job<B: Backend>(
             }
             if result.is_ok() {
                 gate.begin_pass("full");
-                result = run_pass(model, &job, None, &job.full, transport_only, &gate);
+                result = run_pass(model, &job, images, None, &job.full, transport_only, &gate);
             }
             result.map(|mut t| {
                 t.suspended_ns += ns(waited);
+                // The final answer's input step includes the rectification.
+                t.upload_ns += rectify_ns;
                 t
             })
         }
@@ -702,11 +733,43 @@ fn pixel_order(format: PixelFormat) -> PixelOrder {
     }
 }
 
+/// The job's pair rectified with its rig, when the rig's calibration is a
+/// raw one (`None` otherwise, and when only the transport is measured).
+fn rectify_job(
+    job: &Job,
+    transport_only: bool,
+) -> Result<Option<(RectifiedImage, RectifiedImage)>, EngineFailure> {
+    let Some(rig) = job
+        .rig
+        .as_ref()
+        .filter(|r| r.rectifies() && !transport_only)
+    else {
+        return Ok(None);
+    };
+    // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
+    let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
+    let f = &job.frame;
+    let view = |offset: usize| -> Result<ImageView<'_>, EngineFailure> {
+        Ok(ImageView {
+            width: f.width as usize,
+            height: f.height as usize,
+            row_stride: f.stride,
+            format: pixel_order(f.format),
+            data: input
+                .get(offset..)
+                .ok_or_else(|| EngineFailure::Failed("image offset past the payload".into()))?,
+        })
+    };
+    rig.rectify(view(f.left_offset)?, view(f.right_offset)?)
+        .map_err(|e| EngineFailure::Failed(format!("rectifying with rig {}: {e}", rig.name)))
+}
+
 /// One pass into its output: the full frame, or (with `preview`) the pair
-/// downscaled by that factor.
+/// downscaled by that factor; the rectified pair when there is one.
 fn run_pass<B: Backend>(
     model: Option<&Model<B>>,
     job: &Job,
+    rectified: Option<&(RectifiedImage, RectifiedImage)>,
     preview: Option<usize>,
     pass: &PassJob,
     transport_only: bool,
@@ -738,8 +801,11 @@ fn run_pass<B: Backend>(
                 .ok_or_else(|| fail("image offset past the payload"))?,
         })
     };
-    let (left, right) = (view(f.left_offset)?, view(f.right_offset)?);
-    let planes = split_planes(output, &pass.layout)?;
+    let (left, right) = match rectified {
+        Some((l, r)) => (l.view(), r.view()),
+        None => (view(f.left_offset)?, view(f.right_offset)?),
+    };
+    let (mut planes, depth) = split_planes(output, &pass.layout)?;
     if transport_only {
         return Ok(EngineTimes {
             download_ns: zero_ns,
@@ -758,6 +824,32 @@ fn run_pass<B: Backend>(
     let failure = |e: String| match gate.lock().cut {
         Some(cut) => EngineFailure::Cut(cut),
         None => EngineFailure::Failed(e),
+    };
+    // Depth is computed from the disparity (gated by the confidence): an
+    // answer with depth but without those planes computes them aside.
+    let rig = job.rig.as_deref().filter(|_| depth.is_some());
+    let n = pass.layout.plane_len / size_of::<f32>();
+    let need_disparity = rig.is_some() && planes.disparity.is_none();
+    let need_confidence =
+        rig.is_some_and(|r| r.min_confidence > 0.0) && planes.confidence.is_none();
+    let mut aside_disparity = vec![0f32; if need_disparity { n } else { 0 }];
+    let mut aside_confidence = vec![0f32; if need_confidence { n } else { 0 }];
+    if need_disparity {
+        planes.disparity = Some(&mut aside_disparity);
+    }
+    if need_confidence {
+        planes.confidence = Some(&mut aside_confidence);
+    }
+    let OutputPlanes {
+        mut disparity,
+        mut confidence,
+        occlusion,
+    } = planes;
+    // Reborrowed, so that the depth below can read what the engine wrote.
+    let planes = OutputPlanes {
+        disparity: disparity.as_deref_mut(),
+        confidence: confidence.as_deref_mut(),
+        occlusion,
     };
     let stage_times = match &pass.engine {
         PassEngine::Network { options, .. } => {
@@ -793,6 +885,12 @@ fn run_pass<B: Backend>(
     if let Some(i) = stage_slot("features") {
         times.stages_ns[i] = times.stages_ns[i].saturating_sub(times.upload_ns);
     }
+    if let (Some(rig), Some(depth), Some(disparity)) = (rig, depth, disparity.as_deref()) {
+        let depth_started = Instant::now();
+        let scale = preview.unwrap_or(1) as f32;
+        rig.depth_into(disparity, confidence.as_deref(), scale, depth);
+        times.download_ns += ns(depth_started.elapsed());
+    }
     times.download_ns += zero_ns;
     Ok(times)
 }
@@ -823,13 +921,15 @@ fn open_wakeup(
     Ok((node, notifier))
 }
 
-/// The requested planes of a response payload as `f32` slices.
+/// The requested planes of a response payload as `f32` slices: the
+/// engine's, and the depth plane.
 fn split_planes<'a>(
     mut bytes: &'a mut [u8],
     layout: &ResponseLayout,
-) -> Result<OutputPlanes<'a>, EngineFailure> {
+) -> Result<(OutputPlanes<'a>, Option<&'a mut [f32]>), EngineFailure> {
     let bad = || EngineFailure::Failed("response payload does not match its layout".into());
     let mut planes = OutputPlanes::default();
+    let mut depth = None;
     let mut consumed = 0usize;
     for plane in Plane::ALL {
         let Some(range) = layout.range(plane) else {
@@ -848,9 +948,10 @@ fn split_planes<'a>(
             Plane::Disparity => planes.disparity = Some(floats),
             Plane::Confidence => planes.confidence = Some(floats),
             Plane::Occlusion => planes.occlusion = Some(floats),
+            Plane::Depth => depth = Some(floats),
         }
     }
-    Ok(planes)
+    Ok((planes, depth))
 }
 
 #[cfg(test)]
@@ -866,7 +967,8 @@ mod tests {
         let mut storage = vec![0u64; layout.total_len / 8];
         let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut storage);
         {
-            let planes = split_planes(bytes, &layout).unwrap();
+            let (planes, depth) = split_planes(bytes, &layout).unwrap();
+            assert!(depth.is_none());
             assert!(planes.confidence.is_none());
             planes.disparity.unwrap().fill(1.0);
             planes.occlusion.unwrap().fill(2.0);

@@ -7,6 +7,7 @@
 //! * [`engine`]: the worker thread that runs the model in place on shared memory.
 //! * [`recent`]: each lane's answers over the last seconds, for the status.
 //! * [`units`]: which request in progress computes its next work unit.
+//! * [`rigs`]: the calibrated rigs requests may name (rectification, depth).
 //! * [`shm`]: service names and the shared-memory budget.
 //! * [`check`]: `s2m2d --check-config`'s report.
 //! * [`logging`]: the log format (colours on a terminal only, journald).
@@ -19,6 +20,7 @@ pub mod config;
 pub mod engine;
 pub mod logging;
 pub mod recent;
+pub mod rigs;
 pub mod scheduler;
 pub mod server;
 pub mod shm;

@@ -38,6 +38,7 @@ use crate::engine::{
     PassJob, SharedInput, SharedOutput,
 };
 use crate::recent::{RECENT_WINDOW, RecentAnswers};
+use crate::rigs::Rigs;
 use crate::scheduler::{Admission, Scheduler};
 use crate::shm::{ServiceNames, ShmBudget};
 use crate::source::{Active, LaneId, Loan, Source, StreamPorts, loan_for};
@@ -124,6 +125,8 @@ pub enum ServeError {
     Incompatible { service: String, detail: String },
     #[error("another s2m2d already serves {service:?}")]
     AlreadyRunning { service: String },
+    #[error(transparent)]
+    Rig(#[from] crate::rigs::RigError),
 }
 
 fn ipc_err(what: &'static str) -> impl FnOnce(String) -> ServeError {
@@ -260,6 +263,9 @@ struct InFlight {
     preview_peak_bytes: u64,
     width: u32,
     height: u32,
+    /// Whether the engine rectifies its pair first (its rig's calibration
+    /// is a raw one): the responses say so.
+    rectified: bool,
 }
 
 /// Unit progress of the requests in progress.
@@ -339,6 +345,8 @@ pub struct Daemon {
     trace: Option<(TraceService, TracePublisher, s2m2_schemas::TraceKey)>,
     /// When the last trace batch went out.
     trace_heartbeat: Instant,
+    /// The calibrated rigs requests may name.
+    rigs: Rigs,
 }
 
 impl std::fmt::Debug for Daemon {
@@ -399,12 +407,18 @@ fn header_for(
 
 /// A pass's timings for its response: the time it waited in its lane and
 /// suspended between units counts as queue wait; stages are engine time.
-fn timings_of(times: &EngineTimes, queue_wait: Duration, received: Instant) -> Timings {
+fn timings_of(
+    times: &EngineTimes,
+    layout: &ResponseLayout,
+    queue_wait: Duration,
+    received: Instant,
+) -> Timings {
     Timings {
         queue_wait_ns: ns(queue_wait).saturating_add(times.suspended_ns),
         upload_ns: times.upload_ns,
         stages_ns: times.stages_ns,
-        tiling_merge_ns: 0,
+        // The slot of the depth plane's offset (not a time).
+        depth_offset: layout.depth_offset as u64,
         download_ns: times.download_ns,
         total_ns: ns(received.elapsed()),
     }
@@ -509,6 +523,7 @@ impl Daemon {
             detail: e,
         })?;
         let budget = ShmBudget::for_config(&config);
+        let rigs = Rigs::load(&config.rigs)?;
         let node = NodeBuilder::new()
             .name(
                 &"s2m2d"
@@ -675,6 +690,7 @@ impl Daemon {
             recent: HashMap::new(),
             trace,
             trace_heartbeat: Instant::now(),
+            rigs,
         })
     }
 
@@ -1063,6 +1079,13 @@ impl Daemon {
                 return;
             }
         };
+        if let Err(e) = self.rigs.for_frame(&frame) {
+            tracing::debug!(lane = %self.lane_name(lane), "invalid request: {e}");
+            self.count(lane, |c| c.invalid += 1);
+            let answer = ResponseHeader::rejected(header.request_id, e.reason());
+            self.answer(&source, lane, answer);
+            return;
+        }
         let stream = matches!(lane, LaneId::Stream(_));
         self.count(lane, |c| c.pending += 1);
         let validated = Instant::now();
@@ -1618,7 +1641,11 @@ impl Daemon {
             }
         });
         let flow = job_trace.as_ref().map_or(0, |t| t.flow);
+        // Checked at admission; the rigs do not change while serving.
+        let rig = self.rigs.for_frame(&q.frame).ok().flatten();
+        let rectified = rig.as_ref().is_some_and(|r| r.rectifies());
         let job = Job {
+            rig,
             token,
             lane: lane_hash,
             deadline_ns,
@@ -1660,6 +1687,7 @@ impl Daemon {
                 preview_peak_bytes: preview_peak,
                 width: q.frame.width,
                 height: q.frame.height,
+                rectified,
             },
         );
         self.status_dirty = true;
@@ -1698,7 +1726,8 @@ impl Daemon {
         h.scale = *scale;
         h.memory_bytes = f.preview_peak_bytes;
         h.units = times.units;
-        h.timings = timings_of(&times, f.queue_wait, f.received);
+        h.timings = timings_of(&times, layout, f.queue_wait, f.received);
+        h.rectified = u8::from(f.rectified);
         *loan.user_header_mut() = h.for_request_version(f.header.version);
         if !f.source.is_connected() {
             return;
@@ -1751,6 +1780,7 @@ impl Daemon {
             fallback,
             launched,
             flow,
+            rectified,
             ..
         } = f;
         let sending = Instant::now();
@@ -1767,7 +1797,8 @@ impl Daemon {
                 h.scale = 1;
                 h.memory_bytes = full_peak_bytes;
                 h.units = times.units;
-                h.timings = timings_of(&times, queue_wait, received);
+                h.timings = timings_of(&times, &layout, queue_wait, received);
+                h.rectified = u8::from(rectified);
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h.for_request_version(header.version);
                 if let Some(stamp) = self.stamp_for(lane, &header) {
@@ -1957,6 +1988,21 @@ impl Daemon {
         }
         clients.sort_by(|a, b| a.name.cmp(&b.name));
         StatusReport {
+            rigs: self
+                .rigs
+                .iter()
+                .map(|r| s2m2_schemas::RigStatus {
+                    id: r.id,
+                    name: r.name.clone(),
+                    rectifies: r.rectifies(),
+                    width: r.size.and_then(|(w, _)| u32::try_from(w).ok()),
+                    height: r.size.and_then(|(_, h)| u32::try_from(h).ok()),
+                    focal_px: r.depth.focal_px,
+                    baseline_m: r.depth.baseline_m,
+                    doffs: r.depth.doffs,
+                    min_confidence: r.min_confidence,
+                })
+                .collect(),
             protocol_version: PROTOCOL_VERSION,
             daemon_pid: std::process::id(),
             started_unix_ms: self.started_unix_ms,

@@ -42,7 +42,7 @@ extern "C" {
 /* The bytes "S2M2" read as a little-endian uint32_t: first field of both headers. */
 #define S2M2_PROTOCOL_MAGIC 0x324D3253u
 /* Second field of both headers. */
-#define S2M2_PROTOCOL_VERSION 4u
+#define S2M2_PROTOCOL_VERSION 5u
 /* The oldest request version the daemon still accepts (read in its own layout). */
 #define S2M2_MIN_PROTOCOL_VERSION 3u
 
@@ -96,7 +96,12 @@ extern "C" {
 #define S2M2_OUTPUT_DISPARITY 1
 #define S2M2_OUTPUT_CONFIDENCE 2
 #define S2M2_OUTPUT_OCCLUSION 4
+/* Version 5: depth in metres, for a request that names a rig. */
+#define S2M2_OUTPUT_DEPTH 8
+/* The planes every engine computes (not depth). */
 #define S2M2_OUTPUTS_ALL 7
+/* Every bit version 5 knows. */
+#define S2M2_OUTPUTS_KNOWN 15
 
 /* ---- Codes (carried as plain integers; 0 is never a valid code) -------- */
 
@@ -135,7 +140,10 @@ enum S2m2Reason {
     S2M2_REASON_BUDGET_ABOVE_LIMIT = 12,
     S2M2_REASON_UNKNOWN_ENGINE = 13,
     S2M2_REASON_ENGINE_UNAVAILABLE = 14,
-    S2M2_REASON_BAD_DISPARITY_RANGE = 15
+    S2M2_REASON_BAD_DISPARITY_RANGE = 15,
+    S2M2_REASON_DEPTH_WITHOUT_RIG = 16,
+    S2M2_REASON_UNKNOWN_RIG = 17,
+    S2M2_REASON_RIG_SIZE_MISMATCH = 18
 };
 
 /* The engine byte of both headers (request: 0 = daemon's default; response: 0 = none ran). */
@@ -180,13 +188,14 @@ typedef struct S2m2RequestHeader {
     uint32_t width;                    /* pixels, both images */
     uint32_t height;
     uint32_t row_stride;               /* bytes, both images */
-    uint32_t pixel_format;             /* enum S2m2PixelFormat */
+    uint16_t pixel_format;             /* enum S2m2PixelFormat (a uint32_t below version 5) */
+    uint16_t rig;                      /* 0 = none, or a [[rig]] id of the daemon (version 5) */
     uint64_t left_offset;              /* first row's byte offset in the payload */
     uint64_t right_offset;
     uint8_t tiling;                    /* S2M2_TILING_AUTO or 1..64 */
     uint8_t fallback;                  /* 1 = classical answer instead of expired */
     int16_t min_disparity;             /* classical engine; default 0 */
-    uint8_t outputs;                   /* a non-empty subset of S2M2_OUTPUTS_ALL */
+    uint8_t outputs;                   /* a non-empty subset of S2M2_OUTPUTS_KNOWN */
     uint8_t preview;                   /* 1 = early coarse response too */
     uint8_t allow_negative_disparity;  /* 0 or 1 */
     uint8_t refinement_iterations;     /* 0..3 or S2M2_ITERATIONS_SERVER_DEFAULT */
@@ -201,7 +210,7 @@ typedef struct S2m2Timings {
     uint64_t queue_wait_ns;
     uint64_t upload_ns;
     uint64_t stages_ns[S2M2_STAGE_COUNT]; /* indexed by enum S2m2Stage */
-    uint64_t tiling_merge_ns;
+    uint64_t depth_offset;             /* not a time: the depth plane's offset, 0 = absent (v5) */
     uint64_t download_ns;
     uint64_t total_ns;
 } S2m2Timings;
@@ -209,7 +218,7 @@ typedef struct S2m2Timings {
 /* The user header of every response. 256 bytes, alignment 8, no padding. */
 typedef struct S2m2ResponseHeader {
     uint32_t magic;                    /* S2M2_PROTOCOL_MAGIC */
-    uint32_t version;                  /* the request's version, 3 or 4 */
+    uint32_t version;                  /* the request's version, 3, 4 or 5 */
     uint64_t request_id;
     uint32_t status;                   /* enum S2m2Status */
     uint32_t reason;                   /* enum S2m2Reason, or 0 */
@@ -228,7 +237,8 @@ typedef struct S2m2ResponseHeader {
     uint32_t units;                    /* work units of the pass */
     uint8_t engine;                    /* enum S2m2Engine, or 0 */
     uint8_t fallback;                  /* 1 = classical in place of the network */
-    uint8_t reserved1[2];              /* 0 */
+    uint8_t rectified;                 /* 1 = the daemon rectified the pair (version 5) */
+    uint8_t reserved1;                 /* 0 */
 } S2m2ResponseHeader;
 
 /* ---- Camera streams ---------------------------------------------------- */

@@ -158,6 +158,15 @@ wire_enum! {
         /// `max_disparity`) is empty, wider than 4096, or does not fit the
         /// frame's width.
         BadDisparityRange = 15 => "bad-disparity-range",
+        /// `outputs` asks for the depth plane (bit 8) but `rig` is 0: depth
+        /// needs a calibration (version 5).
+        DepthWithoutRig = 16 => "depth-without-rig",
+        /// `rig` names no rig of the daemon's configuration. Decided by the
+        /// daemon, not by [`validate_request`](crate::validate_request).
+        UnknownRig = 17 => "unknown-rig",
+        /// The frame's size is not the size the rig was calibrated for.
+        /// Decided by the daemon.
+        RigSizeMismatch = 18 => "rig-size-mismatch",
     }
 }
 
@@ -261,10 +270,15 @@ impl Outputs {
     pub const CONFIDENCE: Outputs = Outputs(2);
     /// Bit 2: occlusion plane.
     pub const OCCLUSION: Outputs = Outputs(4);
-    /// All three planes.
+    /// Bit 3: depth plane, metres (version 5; needs a rig).
+    pub const DEPTH: Outputs = Outputs(8);
+    /// The three planes every engine computes: disparity, confidence and
+    /// occlusion (not depth, which needs a rig).
     pub const ALL: Outputs = Outputs(7);
     /// The bits this version knows.
-    pub const KNOWN_BITS: u8 = 7;
+    pub const KNOWN_BITS: u8 = 15;
+    /// The bits versions 3 and 4 know (no depth).
+    pub const KNOWN_BITS_V4: u8 = 7;
 
     /// The set for a wire byte; `None` when it is 0 or has an unknown bit set.
     pub const fn from_bits(bits: u8) -> Option<Outputs> {
@@ -273,6 +287,12 @@ impl Outputs {
         } else {
             Some(Outputs(bits))
         }
+    }
+
+    /// This set without the planes of `other`; `None` when nothing is left.
+    pub const fn without(self, other: Outputs) -> Option<Outputs> {
+        let bits = self.0 & !other.0;
+        if bits == 0 { None } else { Some(Outputs(bits)) }
     }
 
     /// The wire byte.
@@ -332,7 +352,7 @@ mod tests {
         assert!(Status::try_from(0).is_err());
         assert!(Status::try_from(9).is_err());
         assert!(Reason::try_from(0).is_err());
-        assert!(Reason::try_from(16).is_err());
+        assert!(Reason::try_from(19).is_err());
         assert!(BackendKind::try_from(0).is_err());
     }
 
@@ -344,7 +364,10 @@ mod tests {
         let statuses: Vec<u32> = Status::ALL.iter().map(|&s| s as u32).collect();
         assert_eq!(statuses, (1..=8).collect::<Vec<_>>());
         let reasons: Vec<u32> = Reason::ALL.iter().map(|&r| r as u32).collect();
-        assert_eq!(reasons, (1..=15).collect::<Vec<_>>());
+        assert_eq!(reasons, (1..=18).collect::<Vec<_>>());
+        assert_eq!(Reason::DepthWithoutRig.name(), "depth-without-rig");
+        assert_eq!(Reason::UnknownRig.name(), "unknown-rig");
+        assert_eq!(Reason::RigSizeMismatch.name(), "rig-size-mismatch");
         assert_eq!(Reason::UnknownEngine.name(), "unknown-engine");
         assert_eq!(Reason::EngineUnavailable.name(), "engine-unavailable");
         assert_eq!(Reason::BadDisparityRange.name(), "bad-disparity-range");
@@ -361,7 +384,13 @@ mod tests {
     #[test]
     fn outputs_bits() {
         assert_eq!(Outputs::from_bits(0), None);
-        assert_eq!(Outputs::from_bits(8), None);
+        assert_eq!(Outputs::from_bits(16), None);
+        assert_eq!(Outputs::from_bits(8), Some(Outputs::DEPTH));
+        assert_eq!(
+            Outputs::from_bits(15).unwrap().without(Outputs::DEPTH),
+            Some(Outputs::ALL)
+        );
+        assert_eq!(Outputs::DEPTH.without(Outputs::DEPTH), None);
         assert_eq!(Outputs::from_bits(0x81), None);
         assert_eq!(Outputs::from_bits(7), Some(Outputs::ALL));
         let dc = Outputs::DISPARITY | Outputs::CONFIDENCE;

@@ -63,8 +63,14 @@ pub struct RequestHeader {
     pub height: u32,
     /// Bytes from the start of one row to the start of the next (both images).
     pub row_stride: u32,
-    /// A [`PixelFormat`] value.
-    pub pixel_format: u32,
+    /// A [`PixelFormat`] value. (Versions 3 and 4 have a `u32` at bytes
+    /// 44..48; see [`RequestHeader::pixel_format_v4`].)
+    pub pixel_format: u16,
+    /// 0 = the pair is rectified already and no depth is wanted; otherwise
+    /// the id of a rig of the daemon's configuration (`[[rig]] id`): the
+    /// daemon rectifies the pair with its calibration when it is a raw one,
+    /// and can answer with a depth plane. Version 5.
+    pub rig: u16,
     /// Byte offset of the left image's first row in the payload.
     pub left_offset: u64,
     /// Byte offset of the right image's first row in the payload.
@@ -119,6 +125,7 @@ const _: () = {
     assert!(offset_of!(RequestHeader, height) == 36);
     assert!(offset_of!(RequestHeader, row_stride) == 40);
     assert!(offset_of!(RequestHeader, pixel_format) == 44);
+    assert!(offset_of!(RequestHeader, rig) == 46);
     assert!(offset_of!(RequestHeader, left_offset) == 48);
     assert!(offset_of!(RequestHeader, right_offset) == 56);
     assert!(offset_of!(RequestHeader, tiling) == 64);
@@ -159,9 +166,28 @@ impl Default for RequestHeader {
 }
 
 impl RequestHeader {
-    /// The pixel format field, decoded.
+    /// The pixel format field, decoded (in the layout of the header's
+    /// version: bytes 44..48 as a `u32` below version 5).
     pub fn pixel_format(&self) -> Result<PixelFormat, UnknownCode> {
-        PixelFormat::try_from(self.pixel_format)
+        if self.version < 5 {
+            PixelFormat::try_from(self.pixel_format_v4())
+        } else {
+            PixelFormat::try_from(u32::from(self.pixel_format))
+        }
+    }
+
+    /// Bytes 44..48 read as versions 3 and 4's `pixel_format: u32` (native
+    /// byte order). On a little-endian host a valid version-4 request
+    /// reads the same in the version-5 layout, with `rig` 0.
+    pub fn pixel_format_v4(&self) -> u32 {
+        let b = bytemuck::bytes_of(self);
+        u32::from_ne_bytes([b[44], b[45], b[46], b[47]])
+    }
+
+    /// The `rig` field in the header's version: `None` for 0 and below
+    /// version 5.
+    pub fn rig(&self) -> Option<u16> {
+        (self.version >= 5 && self.rig != 0).then_some(self.rig)
     }
 
     /// Bytes 64..68 read as protocol 3's `tiling: u32` (native byte order).
@@ -204,8 +230,11 @@ pub struct Timings {
     pub upload_ns: u64,
     /// One slot per network stage, indexed by [`Stage`], summed over tiles.
     pub stages_ns: [u64; STAGE_COUNT],
-    /// Planning tiles and merging their results.
-    pub tiling_merge_ns: u64,
+    /// Not a time: the byte offset of the depth plane in the payload, 0 =
+    /// absent (version 5). Versions 3 and 4 call this slot
+    /// `tiling_merge_ns`, always 0 there: the planner cuts a frame into work
+    /// units of one exact pass, so no tiles are merged.
+    pub depth_offset: u64,
     /// Copying the results from the device into the response.
     pub download_ns: u64,
     /// From receipt by the daemon to sending the response.
@@ -219,7 +248,7 @@ const _: () = {
     assert!(offset_of!(Timings, queue_wait_ns) == 0);
     assert!(offset_of!(Timings, upload_ns) == 8);
     assert!(offset_of!(Timings, stages_ns) == 16);
-    assert!(offset_of!(Timings, tiling_merge_ns) == 80);
+    assert!(offset_of!(Timings, depth_offset) == 80);
     assert!(offset_of!(Timings, download_ns) == 88);
     assert!(offset_of!(Timings, total_ns) == 96);
 };
@@ -292,8 +321,12 @@ pub struct ResponseHeader {
     /// the request's deadline and the request allowed a fallback; else 0.
     /// Version 4.
     pub fallback: u8,
+    /// 1 = the daemon rectified the pair with the request's rig (a raw
+    /// calibration) before matching, so the planes are in the rectified
+    /// left image; 0 = the pair was matched as it came. Version 5.
+    pub rectified: u8,
     /// Reserved, 0.
-    pub reserved1: [u8; 2],
+    pub reserved1: u8,
 }
 
 /// Bytes of [`ResponseHeader::device`].
@@ -325,7 +358,8 @@ const _: () = {
     assert!(offset_of!(ResponseHeader, units) == 248);
     assert!(offset_of!(ResponseHeader, engine) == 252);
     assert!(offset_of!(ResponseHeader, fallback) == 253);
-    assert!(offset_of!(ResponseHeader, reserved1) == 254);
+    assert!(offset_of!(ResponseHeader, rectified) == 254);
+    assert!(offset_of!(ResponseHeader, reserved1) == 255);
 };
 
 impl Default for ResponseHeader {
@@ -368,19 +402,45 @@ impl ResponseHeader {
     }
 
     /// This header as the answer to a request of protocol `version`: a
-    /// version-3 request is answered in version 3 (its bytes 252..256, the
-    /// `engine` and `fallback` of version 4, zeroed), any other with
-    /// [`PROTOCOL_VERSION`].
+    /// version-3 or 4 request is answered in its own version (version 3:
+    /// bytes 252..256, the `engine` and `fallback` of version 4, zeroed;
+    /// both: `rectified` and the depth offset, of version 5, zeroed), any
+    /// other with [`PROTOCOL_VERSION`].
     pub fn for_request_version(mut self, version: u32) -> Self {
-        if version == crate::MIN_PROTOCOL_VERSION {
+        if (crate::MIN_PROTOCOL_VERSION..PROTOCOL_VERSION).contains(&version) {
             self.version = version;
-            self.engine = 0;
-            self.fallback = 0;
-            self.reserved1 = [0; 2];
+            self.rectified = 0;
+            self.reserved1 = 0;
+            self.timings.depth_offset = 0;
+            if version == crate::MIN_PROTOCOL_VERSION {
+                self.engine = 0;
+                self.fallback = 0;
+            }
         } else {
             self.version = PROTOCOL_VERSION;
         }
         self
+    }
+
+    /// The offset field of `plane` (0 = absent).
+    pub fn plane_offset(&self, plane: crate::Plane) -> u64 {
+        match plane {
+            crate::Plane::Disparity => self.disparity_offset,
+            crate::Plane::Confidence => self.confidence_offset,
+            crate::Plane::Occlusion => self.occlusion_offset,
+            crate::Plane::Depth => self.timings.depth_offset,
+        }
+    }
+
+    /// Whether the daemon rectified the pair before matching (`rectified` = 1).
+    pub fn is_rectified(&self) -> bool {
+        self.rectified == 1
+    }
+
+    /// The depth plane's offset, `None` when absent (version 5; the slot
+    /// is `timings.tiling_merge_ns`, always 0, below).
+    pub fn depth_offset(&self) -> Option<u64> {
+        (self.timings.depth_offset != 0).then_some(self.timings.depth_offset)
     }
 
     /// The status field, decoded.
@@ -458,7 +518,7 @@ mod tests {
             width: 640,
             height: 480,
             row_stride: 1920,
-            pixel_format: PixelFormat::Rgb8 as u32,
+            pixel_format: PixelFormat::Rgb8 as u16,
             left_offset: 0,
             right_offset: 1920 * 480,
             tiling: 2,
@@ -612,7 +672,7 @@ mod tests {
         assert_eq!(small.status(), Ok(Status::InvalidRequest));
         assert_eq!(small.reason(), Ok(Some(Reason::BudgetTooSmall)));
         assert_eq!(small.memory_bytes, 3 << 30);
-        assert_eq!((small.scale, small.units, small.reserved1), (0, 0, [0; 2]));
+        assert_eq!((small.scale, small.units, small.reserved1), (0, 0, 0));
         assert_eq!((ok.engine(), ok.is_fallback()), (Ok(None), false));
         let classical = ResponseHeader {
             engine: Engine::Classical as u8,

@@ -56,7 +56,7 @@ pub use service::{
 };
 pub use status::{
     AdapterStatus, ClientStatus, Counters, EnginesStatus, InProgressStatus, LimitsStatus,
-    ModelStatus, RECENT_LATENCY_SAMPLES, RecentStatus, SchedulingStatus, StatusReport,
+    ModelStatus, RECENT_LATENCY_SAMPLES, RecentStatus, RigStatus, SchedulingStatus, StatusReport,
 };
 pub use stream::{
     DEPTH_BORROWED, DepthEventService, DepthService, FRAMES_BORROWED, FramesService, MAX_CAMERAS,
@@ -83,12 +83,16 @@ pub const PROTOCOL_MAGIC: u32 = u32::from_le_bytes(*b"S2M2");
 /// Second field of both headers. Bumped on any change to either header or to
 /// the payload layout. 4 added the engine choice, the deadline fallback and
 /// the classical engine's disparity range to the request, and the engine
-/// that answered to the response.
-pub const PROTOCOL_VERSION: u32 = 4;
+/// that answered to the response; 5 added the request's `rig` (narrowing
+/// `pixel_format` to 16 bits), the depth plane (`outputs` bit 8, its offset
+/// in the response's old `timings.tiling_merge_ns` slot) and the response's
+/// `rectified`.
+pub const PROTOCOL_VERSION: u32 = 5;
 
 /// The oldest request version the daemon still accepts. A version-3 request
 /// is read in the version-3 layout (its new fields at their defaults) and
-/// answered with version 3 (the response's `engine` and `fallback` bytes 0).
+/// answered with version 3 (the response's `engine` and `fallback` bytes 0);
+/// a version-4 one likewise in the version-4 layout, answered with version 4.
 pub const MIN_PROTOCOL_VERSION: u32 = 3;
 
 const _: () = assert!(PROTOCOL_MAGIC == 0x324D_3253);

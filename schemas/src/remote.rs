@@ -189,14 +189,11 @@ pub fn decode_request(bytes: &[u8]) -> Result<(PlaneEncoding, RequestHeader, &[u
 
 /// The planes a response header says are present, in payload order.
 fn present(header: &ResponseHeader) -> Vec<(Plane, u64)> {
-    [
-        (Plane::Disparity, header.disparity_offset),
-        (Plane::Confidence, header.confidence_offset),
-        (Plane::Occlusion, header.occlusion_offset),
-    ]
-    .into_iter()
-    .filter(|&(_, offset)| offset != 0)
-    .collect()
+    Plane::ALL
+        .map(|p| (p, header.plane_offset(p)))
+        .into_iter()
+        .filter(|&(_, offset)| offset != 0)
+        .collect()
 }
 
 /// A reply's (or a remote sample's) bytes: the envelope, `header` and the
@@ -448,15 +445,19 @@ mod tests {
 
     #[test]
     fn f16_replies_keep_the_documented_error_and_the_stamp() {
-        // Disparities up to 600 px, confidences and occlusions in 0..1.
+        // Disparities up to 600 px, confidences and occlusions in 0..1,
+        // depths up to 60 m.
         let value = |i: usize| {
             if i < 400 {
                 (i as f32) * 1.503
+            } else if i >= 1200 {
+                (i - 1200) as f32 * 0.1503
             } else {
                 ((i * 7919) % 1000) as f32 / 999.0
             }
         };
-        let (header, mut payload) = response(20, 20, Outputs::ALL, value);
+        let every = Outputs::from_bits(15).unwrap();
+        let (header, mut payload) = response(20, 20, every, value);
         let stamp = StreamStamp {
             magic: crate::STREAM_STAMP_MAGIC,
             version: 1,
@@ -468,19 +469,19 @@ mod tests {
         // Half the plane bytes of float32.
         assert_eq!(
             wire.len(),
-            REMOTE_ENVELOPE_SIZE + size_of::<ResponseHeader>() + 64 + 3 * 400 * 2
+            REMOTE_ENVELOPE_SIZE + size_of::<ResponseHeader>() + 64 + 4 * 400 * 2
         );
         let reply = decode_reply(&wire).unwrap();
         assert_eq!(reply.encoding, PlaneEncoding::F16);
         assert_eq!(reply.payload().len(), payload.len());
         assert_eq!(StreamStamp::read(reply.payload()).unwrap().sequence, 12);
-        let layout = response_layout(20, 20, Outputs::ALL).unwrap();
-        for (k, plane) in Plane::ALL.into_iter().enumerate() {
+        let layout = response_layout(20, 20, every).unwrap();
+        for plane in Plane::ALL {
             let r = layout.range(plane).unwrap();
             let (got, want) = (floats(&reply.payload()[r.clone()]), floats(&payload[r]));
             for (g, w) in got.iter().zip(&want) {
                 let err = (g - w).abs();
-                if k == 0 {
+                if matches!(plane, Plane::Disparity | Plane::Depth) {
                     assert!(err <= w.abs() * 2f32.powi(-11), "{w} → {g}");
                 } else {
                     assert!(err <= 2f32.powi(-12), "{w} → {g}");

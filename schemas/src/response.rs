@@ -1,11 +1,12 @@
 //! Layout of a response payload: a reserved area, then the requested float32
-//! planes in the fixed order disparity, confidence, occlusion.
+//! planes in the fixed order disparity, confidence, occlusion, depth.
 //!
 //! ```text
 //! 0 .. 64                      reserved, zero
 //! 64 ..                        first requested plane, width·height f32, row-major, rows packed
 //! next multiple of 64 ..       second requested plane, same shape
 //! next multiple of 64 ..       third requested plane, same shape
+//! next multiple of 64 ..       the depth plane, when requested (version 5)
 //! ```
 //!
 //! Because the first plane starts at [`PLANES_START`] (64), offset 0 never names
@@ -30,11 +31,19 @@ pub enum Plane {
     Confidence,
     /// Occlusion, 0..1 (≈1 = visible).
     Occlusion,
+    /// Depth along the rectified left camera's axis, metres; 0 = no depth
+    /// (version 5, for a request that names a rig).
+    Depth,
 }
 
 impl Plane {
     /// All planes, in payload order.
-    pub const ALL: [Plane; 3] = [Plane::Disparity, Plane::Confidence, Plane::Occlusion];
+    pub const ALL: [Plane; 4] = [
+        Plane::Disparity,
+        Plane::Confidence,
+        Plane::Occlusion,
+        Plane::Depth,
+    ];
 
     /// The request `outputs` bit that asks for this plane.
     pub const fn output(self) -> Outputs {
@@ -42,6 +51,7 @@ impl Plane {
             Plane::Disparity => Outputs::DISPARITY,
             Plane::Confidence => Outputs::CONFIDENCE,
             Plane::Occlusion => Outputs::OCCLUSION,
+            Plane::Depth => Outputs::DEPTH,
         }
     }
 }
@@ -85,6 +95,8 @@ pub struct ResponseLayout {
     pub confidence_offset: usize,
     /// Offset of the occlusion plane, 0 = absent.
     pub occlusion_offset: usize,
+    /// Offset of the depth plane, 0 = absent.
+    pub depth_offset: usize,
 }
 
 impl ResponseLayout {
@@ -94,6 +106,7 @@ impl ResponseLayout {
             Plane::Disparity => self.disparity_offset,
             Plane::Confidence => self.confidence_offset,
             Plane::Occlusion => self.occlusion_offset,
+            Plane::Depth => self.depth_offset,
         };
         (off != 0).then_some(off)
     }
@@ -111,6 +124,7 @@ impl ResponseLayout {
         header.disparity_offset = self.disparity_offset as u64;
         header.confidence_offset = self.confidence_offset as u64;
         header.occlusion_offset = self.occlusion_offset as u64;
+        header.timings.depth_offset = self.depth_offset as u64;
     }
 }
 
@@ -134,14 +148,19 @@ pub fn response_layout(
         .ok_or(too_large)?;
 
     let mut cursor = PLANES_START;
-    let mut offsets = [0usize; 3];
+    let mut offsets = [0usize; 4];
     for (slot, plane) in offsets.iter_mut().zip(Plane::ALL) {
         if outputs.contains(plane.output()) {
             *slot = cursor;
             cursor = cursor.checked_add(padded).ok_or(too_large)?;
         }
     }
-    let [disparity_offset, confidence_offset, occlusion_offset] = offsets;
+    let [
+        disparity_offset,
+        confidence_offset,
+        occlusion_offset,
+        depth_offset,
+    ] = offsets;
     Ok(ResponseLayout {
         width,
         height,
@@ -150,6 +169,7 @@ pub fn response_layout(
         disparity_offset,
         confidence_offset,
         occlusion_offset,
+        depth_offset,
     })
 }
 
@@ -236,6 +256,29 @@ mod tests {
         assert_eq!(h.disparity_offset, 64);
         assert_eq!(h.confidence_offset, 64 + 640 * 480 * 4);
         assert_eq!(h.occlusion_offset, 64 + 2 * 640 * 480 * 4);
+        assert_eq!(h.timings.depth_offset, 0);
+        let d = response_layout(640, 480, Outputs::DISPARITY | Outputs::DEPTH).unwrap();
+        d.write_to(&mut h);
+        assert_eq!((h.disparity_offset, h.confidence_offset), (64, 0));
+        assert_eq!(h.timings.depth_offset, 64 + 640 * 480 * 4);
+    }
+
+    #[test]
+    fn depth_comes_last() {
+        let plane = 5 * 3 * 4;
+        let l = response_layout(5, 3, Outputs::from_bits(15).unwrap()).unwrap();
+        assert_eq!(l.depth_offset, 64 + 3 * 64);
+        assert_eq!(l.total_len, 64 + 4 * 64);
+        assert_eq!(l.range(Plane::Depth), Some(256..256 + plane));
+        let only = response_layout(5, 3, Outputs::DEPTH).unwrap();
+        assert_eq!(
+            (
+                only.disparity_offset,
+                only.occlusion_offset,
+                only.depth_offset
+            ),
+            (0, 0, 64)
+        );
     }
 
     #[test]

@@ -52,6 +52,38 @@ pub struct StatusReport {
     /// daemon that does not report them).
     #[serde(default)]
     pub recent_window_s: f64,
+    /// The calibrated rigs requests may name (`rig` field), in the
+    /// configuration's order; empty from a daemon without any.
+    #[serde(default)]
+    pub rigs: Vec<RigStatus>,
+}
+
+/// One calibrated rig of the daemon (`[[rig]]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct RigStatus {
+    /// What a request's `rig` field names.
+    #[serde(default)]
+    pub id: u16,
+    #[serde(default)]
+    pub name: String,
+    /// Whether its pairs are rectified by the daemon (a raw calibration).
+    #[serde(default)]
+    pub rectifies: bool,
+    /// The image size it is calibrated for, `null` when any.
+    #[serde(default)]
+    pub width: Option<u32>,
+    #[serde(default)]
+    pub height: Option<u32>,
+    /// The rectified geometry: `Z = focal_px · baseline_m / (d + doffs)`.
+    #[serde(default)]
+    pub focal_px: f64,
+    #[serde(default)]
+    pub baseline_m: f64,
+    #[serde(default)]
+    pub doffs: f64,
+    /// Pixels less confident than this have no depth.
+    #[serde(default)]
+    pub min_confidence: f32,
 }
 
 /// The engines a daemon serves ([`Engine`](crate::Engine) names).
@@ -429,6 +461,17 @@ mod tests {
                 fallback_answers: 1,
             },
             recent_window_s: 10.0,
+            rigs: vec![RigStatus {
+                id: 3,
+                name: "front".into(),
+                rectifies: true,
+                width: Some(640),
+                height: Some(480),
+                focal_px: 700.5,
+                baseline_m: 0.12,
+                doffs: 1.5,
+                min_confidence: 0.5,
+            }],
         };
         let bytes = r.to_json();
         assert_eq!(StatusReport::from_json(&bytes).unwrap(), r);

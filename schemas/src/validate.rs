@@ -141,6 +141,9 @@ pub struct RequestOptions {
     /// The range the classical engine searches, with the default maximum
     /// resolved ([`default_max_disparity`]); valid for the frame.
     pub disparity_range: DisparityRange,
+    /// The rig the request names (version 5), `None` = none. Whether the
+    /// daemon has it, and for this frame size, is the daemon's check.
+    pub rig: Option<u16>,
 }
 
 /// Where the two images of a validated request lie in its payload.
@@ -316,12 +319,15 @@ pub enum RequestError {
     /// `outputs` is 0.
     #[error("no outputs requested (outputs = 0)")]
     NoOutputs,
+    /// `outputs` asks for depth without naming a rig.
+    #[error("the depth plane (outputs bit 8) needs a rig: rig = 0")]
+    DepthWithoutRig,
     /// `outputs` has bits this version does not know.
     #[error("outputs {bits:#04x} has unknown bits (known: {known:#04x})")]
     UnknownOutputBits {
         /// The byte found.
         bits: u8,
-        /// [`Outputs::KNOWN_BITS`].
+        /// [`Outputs::KNOWN_BITS`] ([`Outputs::KNOWN_BITS_V4`] below version 5).
         known: u8,
     },
     /// A 0/1 flag holds something else.
@@ -423,6 +429,7 @@ impl RequestError {
             RequestError::UnknownEngine { .. } => Reason::UnknownEngine,
             RequestError::EngineUnavailable { .. } => Reason::EngineUnavailable,
             RequestError::BadDisparityRange { .. } => Reason::BadDisparityRange,
+            RequestError::DepthWithoutRig => Reason::DepthWithoutRig,
         }
     }
 }
@@ -441,7 +448,8 @@ impl From<RequestError> for Reason {
 /// [`PROTOCOL_VERSION`]), non-zero size, pixel format, size and payload
 /// limits, stride ≥ width · bytes per pixel, each image inside the payload
 /// (left, then right), no overlap, options (outputs, flags, iterations,
-/// tiling, preview scale; in version 3 the reserved bytes), the memory budget
+/// tiling, preview scale; in version 3 the reserved bytes; in version 5 that
+/// a depth plane comes with a rig), the memory budget
 /// against [`Limits::max_memory_budget`], then (version 4) the engine code,
 /// whether that engine is served ([`Limits::network`]), and the classical
 /// engine's disparity range (checked whichever engine runs). Whether the
@@ -450,7 +458,9 @@ impl From<RequestError> for Reason {
 ///
 /// A version-3 request is read in the version-3 layout: `tiling` is the
 /// `u32` at bytes 64..68 ([`RequestHeader::tiling_v3`]), bytes 77..80 must be
-/// zero, and the version-4 options take their defaults.
+/// zero, and the version-4 options take their defaults. Below version 5,
+/// `pixel_format` is the `u32` at bytes 44..48
+/// ([`RequestHeader::pixel_format_v4`]), there is no rig and no depth bit.
 pub fn validate_request(
     h: &RequestHeader,
     payload_len: usize,
@@ -473,7 +483,8 @@ pub fn validate_request(
     if width == 0 || height == 0 {
         return Err(RequestError::ZeroSize { width, height });
     }
-    let format = PixelFormat::try_from(h.pixel_format)
+    let format = h
+        .pixel_format()
         .map_err(|e| RequestError::UnknownPixelFormat { value: e.value })?;
     if width > limits.max_width || height > limits.max_height {
         return Err(RequestError::FrameTooLarge {
@@ -592,14 +603,25 @@ fn rows_overlap(a: u64, b: u64, stride: u64, row_bytes: u64, height: u64) -> boo
 
 fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, RequestError> {
     let v3 = h.version == MIN_PROTOCOL_VERSION;
-    let outputs = Outputs::from_bits(h.outputs).ok_or(if h.outputs == 0 {
-        RequestError::NoOutputs
+    let known = if h.version < PROTOCOL_VERSION {
+        Outputs::KNOWN_BITS_V4
     } else {
-        RequestError::UnknownOutputBits {
-            bits: h.outputs,
-            known: Outputs::KNOWN_BITS,
-        }
-    })?;
+        Outputs::KNOWN_BITS
+    };
+    let outputs = Outputs::from_bits(h.outputs)
+        .filter(|o| o.bits() & !known == 0)
+        .ok_or(if h.outputs == 0 {
+            RequestError::NoOutputs
+        } else {
+            RequestError::UnknownOutputBits {
+                bits: h.outputs,
+                known,
+            }
+        })?;
+    let rig = h.rig();
+    if outputs.contains(Outputs::DEPTH) && rig.is_none() {
+        return Err(RequestError::DepthWithoutRig);
+    }
     let flag = |field: &'static str, value: u8| match value {
         0 => Ok(false),
         1 => Ok(true),
@@ -686,6 +708,7 @@ fn check_options(h: &RequestHeader, limits: &Limits) -> Result<RequestOptions, R
         min_disparity,
         max_disparity,
         disparity_range,
+        rig,
     })
 }
 

@@ -66,7 +66,7 @@ fn request_and_response_through_a_local_service() {
         width: w,
         height: h,
         row_stride: 8,
-        pixel_format: PixelFormat::Gray8 as u32,
+        pixel_format: PixelFormat::Gray8 as u16,
         left_offset: 0,
         right_offset: 4,
         outputs: (Outputs::DISPARITY | Outputs::CONFIDENCE).bits(),

@@ -56,7 +56,7 @@ macro_rules! c_int {
         })+
     };
 }
-c_int!(u8 => "uint8_t", i16 => "int16_t", u32 => "uint32_t", u64 => "uint64_t");
+c_int!(u8 => "uint8_t", u16 => "uint16_t", i16 => "int16_t", u32 => "uint32_t", u64 => "uint64_t");
 
 impl<T: CType, const N: usize> CType for [T; N] {
     fn element() -> String {
@@ -126,17 +126,17 @@ fn structs() -> Vec<Struct> {
     vec![
         layout!(type_name::<RequestHeader>(), RequestHeader {
             magic, version, request_id, capture_timestamp_ns, deadline_ns, width, height,
-            row_stride, pixel_format, left_offset, right_offset, tiling, fallback,
+            row_stride, pixel_format, rig, left_offset, right_offset, tiling, fallback,
             min_disparity, outputs, preview, allow_negative_disparity, refinement_iterations,
             memory_budget_mib, preview_scale, engine, max_disparity,
         }),
         layout!(timings_name(), Timings {
-            queue_wait_ns, upload_ns, stages_ns, tiling_merge_ns, download_ns, total_ns,
+            queue_wait_ns, upload_ns, stages_ns, depth_offset, download_ns, total_ns,
         }),
         layout!(type_name::<ResponseHeader>(), ResponseHeader {
             magic, version, request_id, status, reason, width, height, disparity_offset,
             confidence_offset, occlusion_offset, model_channels, model_blocks, backend, scale,
-            timings, device, memory_bytes, units, engine, fallback, reserved1,
+            timings, device, memory_bytes, units, engine, fallback, rectified, reserved1,
         }),
         layout!("S2m2StreamStamp".to_owned(), StreamStamp {
             magic, version, sequence, capture_ns, published_ns, dropped_total, reserved,
@@ -197,8 +197,8 @@ fn stream_stamp_version() -> u32 {
 fn constants() -> Vec<(String, Value)> {
     assert_eq!(
         Outputs::ALL.bits(),
-        Outputs::KNOWN_BITS,
-        "S2M2_OUTPUTS_ALL stands for both"
+        Outputs::KNOWN_BITS_V4,
+        "S2M2_OUTPUTS_ALL is the planes of every engine"
     );
     let mut c: Vec<(String, Value)> = vec![
         ("PROTOCOL_MAGIC".into(), int(PROTOCOL_MAGIC)),
@@ -252,6 +252,7 @@ fn constants() -> Vec<(String, Value)> {
         c.push((name, int(p.output().bits())));
     }
     c.push(("OUTPUTS_ALL".into(), int(Outputs::ALL.bits())));
+    c.push(("OUTPUTS_KNOWN".into(), int(Outputs::KNOWN_BITS)));
     for &f in PixelFormat::ALL {
         c.push((format!("PIXEL_FORMAT_{}", upper(f.name())), int(f as u32)));
     }

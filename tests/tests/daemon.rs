@@ -206,7 +206,7 @@ fn malformed_requests_get_their_reason_and_the_daemon_keeps_serving() {
         width: w,
         height: h,
         row_stride: w * 3,
-        pixel_format: PixelFormat::Rgb8 as u32,
+        pixel_format: PixelFormat::Rgb8 as u16,
         left_offset: 0,
         right_offset: image as u64,
         ..RequestHeader::default()
@@ -1261,7 +1261,7 @@ fn gray_bgr_and_strided_frames_through_shared_memory_match_in_process_runs() {
             width: wu,
             height: hu,
             row_stride: stride as u32,
-            pixel_format: format as u32,
+            pixel_format: format as u16,
             left_offset: left_at as u64,
             right_offset: right_at as u64,
             ..RequestHeader::default()

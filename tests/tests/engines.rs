@@ -355,7 +355,7 @@ fn engine_and_disparity_range_fields_are_validated() {
         width: w,
         height: h,
         row_stride: w * 3,
-        pixel_format: PixelFormat::Rgb8 as u32,
+        pixel_format: PixelFormat::Rgb8 as u16,
         left_offset: 0,
         right_offset: image as u64,
         ..RequestHeader::default()

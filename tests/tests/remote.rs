@@ -138,7 +138,7 @@ fn good_header() -> (RequestHeader, Vec<u8>) {
         width: W,
         height: H,
         row_stride: W * 3,
-        pixel_format: PixelFormat::Rgb8 as u32,
+        pixel_format: PixelFormat::Rgb8 as u16,
         left_offset: 0,
         right_offset: right as u64,
         ..RequestHeader::default()

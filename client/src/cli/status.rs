@@ -108,6 +108,27 @@ fn scheduling(out: &mut String, s: &SchedulingStatus, in_progress: &[InProgressS
     }
 }
 
+/// One line per calibrated rig a request may name.
+fn rigs(out: &mut String, rigs: &[s2m2_schemas::RigStatus]) {
+    for r in rigs {
+        let size = match (r.width, r.height) {
+            (Some(w), Some(h)) => format!("{w}x{h}"),
+            _ => "any size".to_owned(),
+        };
+        let kind = if r.rectifies {
+            "raw: rectified by the daemon"
+        } else {
+            "rectified"
+        };
+        let _ = writeln!(
+            out,
+            "rig {:<7} {:?} ({kind}, {size}): f {:.2} px, baseline {:.4} m, doffs {:.2} px, \
+             depth where confidence >= {}",
+            r.id, r.name, r.focal_px, r.baseline_m, r.doffs, r.min_confidence
+        );
+    }
+}
+
 /// The engines line: which are served, the default, the answers of each.
 fn engines(out: &mut String, e: &EnginesStatus) {
     if e.served.is_empty() {
@@ -202,6 +223,7 @@ fn render(r: &StatusReport) -> String {
         l.default_refinement_iterations
     );
     scheduling(&mut out, &r.scheduling, &r.in_progress);
+    rigs(&mut out, &r.rigs);
     let _ = writeln!(
         out,
         "  {:<16} {:>6} {:>9} {:>8} {:>7} {:>8} {:>7} {:>7} {:>6} {:>9} {:>9} {:>7}",
@@ -285,6 +307,37 @@ mod tests {
             "classical",
         ] {
             assert!(out.contains(needle), "{needle:?} not in\n{out}");
+        }
+    }
+
+    #[test]
+    fn each_rig_has_a_line() {
+        let mut out = String::new();
+        rigs(
+            &mut out,
+            &[s2m2_schemas::RigStatus {
+                id: 700,
+                name: "front".into(),
+                rectifies: true,
+                width: Some(1280),
+                height: Some(720),
+                focal_px: 1000.25,
+                baseline_m: 0.12,
+                doffs: 0.0,
+                min_confidence: 0.5,
+            }],
+        );
+        assert_eq!(out.lines().count(), 1, "{out}");
+        for needle in [
+            "rig 700",
+            "\"front\"",
+            "raw",
+            "1280x720",
+            "f 1000.25 px",
+            "0.1200 m",
+            ">= 0.5",
+        ] {
+            assert!(out.contains(needle), "{needle} in {out}");
         }
     }
 

@@ -285,8 +285,48 @@ fn overrides_win() {
             max_in_progress: 2,
             classical_paths: 5,
             streams: Vec::new(),
+            rigs: Vec::new(),
         }
     );
+}
+
+#[test]
+fn rigs_are_checked_and_written_back() {
+    let text = "[[rig]]\nname = \"front\"\nid = 3\ncalibration = \"calib.txt\"\n\
+                min_confidence = 0.5\n\n[[rig]]\nname = \"raw\"\nid = 9\n\
+                calibration = \"stereo.yaml\"\nalpha = 1.0\n";
+    let c = DaemonConfig::from_toml_str(text).unwrap();
+    assert_eq!(c.rigs.len(), 2);
+    assert_eq!(
+        (c.rigs[0].id, c.rigs[0].alpha, c.rigs[0].min_confidence),
+        (3, 0.0, 0.5)
+    );
+    assert_eq!((c.rigs[1].name.as_str(), c.rigs[1].alpha), ("raw", 1.0));
+    let back = c.effective_toml(&Origins::default()).unwrap();
+    assert_eq!(DaemonConfig::from_toml_str(&back).unwrap(), c, "{back}");
+    for (bad, key) in [
+        ("name = \"a b\"\nid = 1\ncalibration = \"c\"", "rig.name"),
+        ("name = \"a\"\nid = 0\ncalibration = \"c\"", "rig.id"),
+        (
+            "name = \"a\"\nid = 1\ncalibration = \"\"",
+            "rig.calibration",
+        ),
+        (
+            "name = \"a\"\nid = 1\ncalibration = \"c\"\nalpha = -1.5",
+            "rig.alpha",
+        ),
+        (
+            "name = \"a\"\nid = 1\ncalibration = \"c\"\nmin_confidence = -1",
+            "rig.min_confidence",
+        ),
+    ] {
+        let e = DaemonConfig::from_toml_str(&format!("[[rig]]\n{bad}\n")).unwrap_err();
+        assert!(e.to_string().contains(key), "{bad}: {e}");
+    }
+    let twice = "[[rig]]\nname = \"a\"\nid = 1\ncalibration = \"c\"\n\
+                 [[rig]]\nname = \"b\"\nid = 1\ncalibration = \"c\"\n";
+    let e = DaemonConfig::from_toml_str(twice).unwrap_err();
+    assert!(e.to_string().contains("rig.id"), "{e}");
 }
 
 #[test]

@@ -39,7 +39,7 @@ fn valid() -> (RequestHeader, usize) {
         width: 8,
         height: 4,
         row_stride: 24,
-        pixel_format: PixelFormat::Rgb8 as u32,
+        pixel_format: PixelFormat::Rgb8 as u16,
         left_offset: 0,
         right_offset: 96,
         ..RequestHeader::default()
@@ -77,6 +77,7 @@ fn a_valid_request_passes() {
             max_disparity: None,
             // 8 pixels wide: the default maximum is the width.
             disparity_range: DisparityRange { min: 0, max: 8 },
+            rig: None,
         }
     );
     assert_eq!(f.version, PROTOCOL_VERSION);
@@ -85,6 +86,42 @@ fn a_valid_request_passes() {
     assert_eq!(f.row(&payload, Eye::Right, 3), Some(&payload[168..192]));
     assert_eq!(f.row(&payload, Eye::Right, 4), None);
     assert_eq!(f.row(&payload[..100], Eye::Right, 0), None);
+}
+
+#[test]
+fn rigs_and_the_depth_plane() {
+    let (mut h, len) = valid();
+    assert_eq!(
+        validate_request(&h, len, &LIMITS).unwrap().options.rig,
+        None
+    );
+    h.outputs = 8;
+    let e = validate_request(&h, len, &LIMITS).unwrap_err();
+    assert_eq!(
+        (e, e.reason()),
+        (RequestError::DepthWithoutRig, Reason::DepthWithoutRig)
+    );
+    h.rig = 7;
+    let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert_eq!((o.rig, o.outputs), (Some(7), Outputs::DEPTH));
+    h.outputs = 15;
+    let o = validate_request(&h, len, &LIMITS).unwrap().options;
+    assert!(o.outputs.contains(Outputs::DEPTH) && o.outputs.contains(Outputs::ALL));
+    // A rig without depth: rectification (or nothing) only.
+    h.outputs = 1;
+    assert_eq!(
+        validate_request(&h, len, &LIMITS).unwrap().options.rig,
+        Some(7)
+    );
+    // Versions 3 and 4 have no rig: those bytes belong to the pixel format,
+    // and a version-4 request with them zero reads as before.
+    h.rig = 0;
+    h.version = 4;
+    let f = validate_request(&h, len, &LIMITS).unwrap();
+    assert_eq!(
+        (f.version, f.options.rig, f.format),
+        (4, None, PixelFormat::Rgb8)
+    );
 }
 
 #[test]
@@ -208,12 +245,12 @@ fn budget_too_small_is_not_decided_here() {
 #[test]
 fn gray_and_bgr_use_their_pixel_size() {
     let (mut h, _) = valid();
-    h.pixel_format = PixelFormat::Gray8 as u32;
+    h.pixel_format = PixelFormat::Gray8 as u16;
     h.row_stride = 8;
     h.right_offset = 32;
     assert_eq!(validate_request(&h, 64, &LIMITS).unwrap().row_bytes(), 8);
     assert_eq!(reason_of(&h, 63), Reason::PayloadTooShort);
-    h.pixel_format = PixelFormat::Bgr8 as u32;
+    h.pixel_format = PixelFormat::Bgr8 as u16;
     assert_eq!(reason_of(&h, 64), Reason::StrideTooSmall);
 }
 
@@ -386,7 +423,7 @@ fn disparity_ranges() {
         width: w,
         height: rows,
         row_stride: w,
-        pixel_format: PixelFormat::Gray8 as u32,
+        pixel_format: PixelFormat::Gray8 as u16,
         left_offset: 0,
         right_offset: u64::from(w),
         ..RequestHeader::default()
@@ -447,13 +484,26 @@ fn zero_size() {
 
 #[test]
 fn unknown_pixel_format() {
-    for bad in [0, 4, u32::MAX] {
+    for bad in [0, 4, u16::MAX] {
         let (mut h, len) = valid();
         h.pixel_format = bad;
         let e = validate_request(&h, len, &LIMITS).unwrap_err();
-        assert_eq!(e, RequestError::UnknownPixelFormat { value: bad });
+        let value = u32::from(bad);
+        assert_eq!(e, RequestError::UnknownPixelFormat { value });
         assert_eq!(e.reason(), Reason::UnknownPixelFormat);
     }
+    // Below version 5 the field is the u32 at 44..48: a "rig" there is
+    // part of the pixel format.
+    let (mut h, len) = valid();
+    h.version = 4;
+    h.rig = 1;
+    let e = validate_request(&h, len, &LIMITS).unwrap_err();
+    assert_eq!(
+        e,
+        RequestError::UnknownPixelFormat {
+            value: u32::from_ne_bytes([1, 0, 1, 0])
+        }
+    );
 }
 
 #[test]
@@ -621,11 +671,22 @@ fn interleaved_rows_that_do_not_share_bytes_are_accepted() {
 #[test]
 fn bad_options() {
     type Case = (fn(&mut RequestHeader), RequestError);
-    let cases: [Case; 13] = [
+    let cases: [Case; 14] = [
         (|h| h.outputs = 0, RequestError::NoOutputs),
         (
-            |h| h.outputs = 8,
-            RequestError::UnknownOutputBits { bits: 8, known: 7 },
+            |h| h.outputs = 16 | 1,
+            RequestError::UnknownOutputBits {
+                bits: 17,
+                known: 15,
+            },
+        ),
+        (
+            // Version 4 knows no depth bit.
+            |h| {
+                h.version = 4;
+                h.outputs = 8 | 1;
+            },
+            RequestError::UnknownOutputBits { bits: 9, known: 7 },
         ),
         (
             |h| h.preview = 2,
@@ -732,6 +793,7 @@ fn every_reason_has_a_case() {
         len,
     );
     push(RequestHeader { tiling: 255, ..v }, len);
+    push(RequestHeader { outputs: 8, ..v }, len);
     push(RequestHeader { engine: 3, ..v }, len);
     push(
         RequestHeader {
@@ -761,6 +823,10 @@ fn every_reason_has_a_case() {
     // its answer stands in.
     let small = ResponseHeader::budget_too_small(v.request_id, 5 << 20);
     seen.push(small.reason().unwrap().unwrap());
+    // Decided by the daemon, which knows its rigs (tests/tests/rigs.rs).
+    for r in [Reason::UnknownRig, Reason::RigSizeMismatch] {
+        seen.push(ResponseHeader::rejected(1, r).reason().unwrap().unwrap());
+    }
     for &r in Reason::ALL {
         assert!(seen.contains(&r), "no test case for {r:?}");
     }
@@ -781,11 +847,7 @@ fn limits_for_max_frame() {
 /// Returns `None` if some byte is outside the payload, `Some(true)` if the
 /// images share a byte.
 fn bitmap_overlap(h: &RequestHeader, payload_len: usize) -> Option<bool> {
-    let bpp = u64::from(
-        PixelFormat::try_from(h.pixel_format)
-            .ok()?
-            .bytes_per_pixel(),
-    );
+    let bpp = u64::from(h.pixel_format().ok()?.bytes_per_pixel());
     let mut owner = vec![0u8; payload_len];
     let mut shared = false;
     for (tag, offset) in [(1u8, h.left_offset), (2u8, h.right_offset)] {
@@ -858,7 +920,12 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
             prop_oneof![0u8..=4, Just(255u8)],
             0u8..=66,
         ),
-        (budget_mib(), preview_scale_byte(), reserved_bytes()),
+        (
+            budget_mib(),
+            preview_scale_byte(),
+            reserved_bytes(),
+            prop_oneof![3 => Just(0u16), 1 => 1u16..=3],
+        ),
         (
             engine_byte(),
             prop_oneof![4 => 0u8..=1, 1 => 2u8..=3],
@@ -871,10 +938,12 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
                 (w, h, fmt, pad),
                 (lo, ro, len),
                 (outputs, pv, neg, it, tiling),
-                (mib, scale, reserved),
+                (mib, scale, reserved, rig),
                 (engine, fallback, (min, max), v3),
             )| {
                 let bpp = PixelFormat::try_from(fmt).map_or(1, |f| f.bytes_per_pixel());
+                // 1..=3: fits.
+                let fmt = fmt as u16;
                 let mut header = RequestHeader {
                     width: w,
                     height: h,
@@ -894,6 +963,7 @@ fn plausible() -> impl Strategy<Value = (RequestHeader, usize)> {
                     preview_scale: scale,
                     engine,
                     max_disparity: max,
+                    rig,
                     ..RequestHeader::default()
                 };
                 if v3 {
@@ -943,7 +1013,8 @@ fn arbitrary_header() -> impl Strategy<Value = RequestHeader> {
             width: b.0,
             height: b.1,
             row_stride: b.2,
-            pixel_format: b.3,
+            pixel_format: b.3 as u16,
+            rig: (b.3 >> 16) as u16,
             left_offset: c.0,
             right_offset: c.1,
             tiling: c.2,
@@ -977,6 +1048,9 @@ fn encode_options(o: &RequestOptions, h: &mut RequestHeader) {
     } else {
         h.tiling = u8::try_from(tiling).unwrap();
         h.fallback = u8::from(o.fallback);
+        if h.version == PROTOCOL_VERSION {
+            h.rig = o.rig.unwrap_or(0);
+        }
         h.engine = o.engine.map_or(ENGINE_DAEMON_DEFAULT, |e| e as u8);
         h.min_disparity = i16::try_from(o.min_disparity).unwrap();
         h.max_disparity = o

@@ -15,7 +15,7 @@ use libfuzzer_sys::fuzz_target;
 use s2m2_core::input::{ImageView, PixelOrder, downscale};
 use s2m2_fuzz::Budget;
 use s2m2_schemas::{
-    Eye, FrameLayout, Limits, PixelFormat, REQUEST_HEADER_SIZE, RequestHeader, response_layout,
+    Eye, FrameLayout, Limits, Outputs, PixelFormat, REQUEST_HEADER_SIZE, RequestHeader, response_layout,
     validate_request,
 };
 
@@ -70,10 +70,11 @@ fn check_layout(h: &RequestHeader, l: &FrameLayout, payload_len: usize, limits: 
     assert!(l.width <= limits.max_width && l.height <= limits.max_height);
     assert!(payload_len <= limits.max_payload_bytes);
     assert_eq!(l.stride, h.row_stride as usize);
-    assert_eq!(
-        l.format,
-        PixelFormat::try_from(h.pixel_format).expect("validated format")
-    );
+    assert_eq!(l.format, h.pixel_format().expect("validated format"));
+    // Depth needs a rig; below version 5 there is neither.
+    if l.options.outputs.contains(Outputs::DEPTH) {
+        assert!(l.options.rig.is_some() && h.version >= 5);
+    }
     let (stride, rb, height) = (
         l.stride as u128,
         l.row_bytes() as u128,

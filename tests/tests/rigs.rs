@@ -1,0 +1,323 @@
+//! Calibrated rigs through the daemon, as real processes: a request that
+//! names a rig of the configuration gets its raw pair rectified first (the
+//! response says so) and can ask for a depth plane; each is checked
+//! against an in-process computation with `s2m2_core` (rectification,
+//! the classical engine, `depth_map`), bit for bit. Unknown rigs, frames of
+//! another size and depth without a rig are refused with their reasons.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use s2m2_client::{Client, ClientOptions, SubmitOptions, WaitError};
+use s2m2_core::ImageView;
+use s2m2_core::depth::calib::{StereoCalibration, read_stereo_calibration};
+use s2m2_core::depth::rectify::{Camera, rectify_maps, remap_bilinear, stereo_rectify};
+use s2m2_core::depth::{depth_map, read_calibration};
+use s2m2_core::sgm::{SgmParams, match_pair};
+use s2m2_schemas::{Outputs, PixelFormat, Reason, Status};
+use s2m2_tests::daemon::{Daemon, textured, unique_prefix, wait_for_status};
+
+const WAIT: Duration = Duration::from_secs(300);
+const W: usize = 96;
+const H: usize = 64;
+/// The rectified rig's id, and the raw one's.
+const RECTIFIED: u16 = 3;
+const RAW: u16 = 700;
+/// The rectified rig's depth threshold.
+const MIN_CONFIDENCE: f32 = 0.25;
+
+/// Middlebury-style calibration of a rectified rig for 96×64 frames.
+const CALIB_TXT: &str = "cam0=[120.5 0 47.5; 0 120.5 31.5; 0 0 1]\n\
+cam1=[120.5 0 49.75; 0 120.5 31.5; 0 0 1]\n\
+doffs=2.25\nbaseline=95.5\nwidth=96\nheight=64\nndisp=32\n";
+
+/// A raw OpenCV calibration with distortion and a slight rotation.
+const RAW_YAML: &str = "%YAML:1.0\n---\nimage_width: 96\nimage_height: 64\n\
+K1: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 110., 0., 47., 0., 111., 31.5, 0., 0., 1. ]\n\
+D1: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ -0.12, 0.02, 0.001, -0.0005, 0. ]\n\
+K2: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 112., 0., 48.5, 0., 112., 32., 0., 0., 1. ]\n\
+D2: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n   data: [ -0.1, 0.015, 0., 0.0004, 0. ]\n\
+R: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 0.99995, -0.0099998, 0., 0.0099998, 0.99995, 0., 0., 0., 1. ]\n\
+T: !!opencv-matrix\n   rows: 3\n   cols: 1\n   dt: d\n   data: [ -0.1, 0.002, 0.001 ]\n";
+
+struct Files {
+    config: String,
+    calib: PathBuf,
+    raw: PathBuf,
+}
+
+/// The two calibrations and a config naming them.
+fn files(prefix: &str) -> Files {
+    let dir = std::env::temp_dir();
+    let calib = dir.join(format!("{prefix}calib.txt"));
+    let raw = dir.join(format!("{prefix}stereo.yaml"));
+    std::fs::write(&calib, CALIB_TXT).expect("calib.txt");
+    std::fs::write(&raw, RAW_YAML).expect("stereo.yaml");
+    let config = dir.join(format!("{prefix}rigs.toml"));
+    let text = format!(
+        "[[rig]]\nname = \"bench\"\nid = {RECTIFIED}\ncalibration = {:?}\nmin_confidence = {MIN_CONFIDENCE}\n\n\
+         [[rig]]\nname = \"raw-cam\"\nid = {RAW}\ncalibration = {:?}\nalpha = 0.0\n",
+        calib.to_string_lossy(),
+        raw.to_string_lossy()
+    );
+    std::fs::write(&config, text).expect("config");
+    Files {
+        config: config.to_string_lossy().into_owned(),
+        calib,
+        raw,
+    }
+}
+
+fn same(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+fn client(prefix: &str) -> Client {
+    Client::connect(&ClientOptions {
+        ipc_prefix: prefix.to_owned(),
+        ..ClientOptions::default()
+    })
+    .expect("client")
+}
+
+fn pair() -> (Vec<u8>, Vec<u8>) {
+    (textured(W, H, 9), textured(W, H, 0))
+}
+
+#[test]
+fn rigs_rectify_raw_pairs_and_answer_depth() {
+    let prefix = unique_prefix("rigs");
+    let f = files(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &f.config]);
+    let report = wait_for_status(&prefix, WAIT, "the rigs", |r| r.rigs.len() == 2);
+    let (bench, raw) = (&report.rigs[0], &report.rigs[1]);
+    assert_eq!(
+        (bench.id, bench.name.as_str(), bench.rectifies),
+        (RECTIFIED, "bench", false)
+    );
+    assert_eq!(
+        (raw.id, raw.rectifies, raw.width, raw.height),
+        (RAW, true, Some(96), Some(64))
+    );
+    let rig = read_calibration(&f.calib).expect("calib.txt");
+    assert_eq!((bench.focal_px, bench.doffs), (rig.focal_px, rig.doffs));
+    assert_eq!(bench.min_confidence, MIN_CONFIDENCE);
+
+    let c = client(&prefix);
+    let (l, r) = pair();
+    let submit = |options: &SubmitOptions| {
+        c.submit_copy(&l, &r, W as u32, H as u32, PixelFormat::Rgb8, options)
+            .expect("submit")
+            .wait(WAIT)
+    };
+    let local = match_pair(
+        ImageView::rgb(W, H, &l),
+        ImageView::rgb(W, H, &r),
+        &SgmParams::default(),
+    )
+    .expect("in-process classical run");
+
+    // A rectified rig: the pair is matched as it comes, and the depth plane
+    // is the disparity through the rig's geometry, gated by its threshold.
+    let every = Outputs::from_bits(15).expect("every plane");
+    let answer = submit(&SubmitOptions {
+        outputs: every,
+        rig: Some(RECTIFIED),
+        ..SubmitOptions::default()
+    })
+    .expect("an answer with depth");
+    assert!(!answer.is_rectified());
+    assert!(same(
+        answer.disparity().expect("disparity"),
+        &local.disparity
+    ));
+    let want = depth_map(&rig, &local.disparity, &local.confidence, MIN_CONFIDENCE);
+    let depth = answer.depth().expect("a depth plane");
+    assert!(
+        same(depth, &want),
+        "the depth plane is depth_map of the disparity"
+    );
+    // The threshold gates: fewer pixels have depth than without it.
+    let count = |d: &[f32]| d.iter().filter(|&&z| z > 0.0).count();
+    let ungated = count(&depth_map(&rig, &local.disparity, &[], 0.0));
+    let with_depth = count(&want);
+    assert!(
+        with_depth > 0 && with_depth < ungated,
+        "{with_depth} of {ungated} pixels"
+    );
+    // Depth alone: the engine computes the disparity and confidence aside.
+    let alone = submit(&SubmitOptions {
+        outputs: Outputs::DEPTH,
+        rig: Some(RECTIFIED),
+        ..SubmitOptions::default()
+    })
+    .expect("depth alone");
+    assert!(alone.disparity().is_none() && alone.confidence().is_none());
+    assert!(same(alone.depth().expect("depth"), &want));
+
+    // A raw rig: rectified first, exactly as core rectifies.
+    let Ok(StereoCalibration::Raw(cal)) = read_stereo_calibration(&f.raw) else {
+        panic!("the YAML is a raw calibration");
+    };
+    let rect = stereo_rectify(&cal, (W, H), 0.0).expect("rectify");
+    let raw_rig = rect.rig().expect("the rectified rig");
+    let warp = |img: &[u8], cam| {
+        remap_bilinear(img, 3, W, H, &rectify_maps(&rect, cam, (W, H))).expect("remap")
+    };
+    let (rl, rr) = (warp(&l, Camera::Left), warp(&r, Camera::Right));
+    assert_ne!(rl, l, "the rectification moves pixels");
+    let local_raw = match_pair(
+        ImageView::rgb(W, H, &rl),
+        ImageView::rgb(W, H, &rr),
+        &SgmParams::default(),
+    )
+    .expect("in-process run on the rectified pair");
+    let answer = submit(&SubmitOptions {
+        outputs: every,
+        rig: Some(RAW),
+        ..SubmitOptions::default()
+    })
+    .expect("a rectified answer");
+    assert!(
+        answer.is_rectified(),
+        "the response says the pair was rectified"
+    );
+    assert!(same(
+        answer.disparity().expect("disparity"),
+        &local_raw.disparity
+    ));
+    assert!(same(
+        answer.occlusion().expect("occlusion"),
+        &local_raw.occlusion
+    ));
+    let want = depth_map(&raw_rig, &local_raw.disparity, &[], 0.0);
+    assert!(same(answer.depth().expect("depth"), &want));
+    // A rig without depth still rectifies.
+    let answer = submit(&SubmitOptions {
+        rig: Some(RAW),
+        ..SubmitOptions::default()
+    })
+    .expect("rectified, no depth");
+    assert!(answer.is_rectified() && answer.depth().is_none());
+    assert!(same(
+        answer.disparity().expect("disparity"),
+        &local_raw.disparity
+    ));
+    // Without a rig the same pair is not rectified.
+    let plain = submit(&SubmitOptions::default()).expect("plain");
+    assert!(!plain.is_rectified());
+    assert!(same(
+        plain.disparity().expect("disparity"),
+        &local.disparity
+    ));
+}
+
+#[test]
+fn rig_refusals_carry_their_reasons() {
+    let prefix = unique_prefix("rigref");
+    let f = files(&prefix);
+    let _daemon = Daemon::start_classical(&prefix, &["--config", &f.config]);
+    let c = client(&prefix);
+    let reason_of = |w: usize, h: usize, options: SubmitOptions| {
+        let (l, r) = (textured(w, h, 4), textured(w, h, 0));
+        let result = c
+            .submit_copy(&l, &r, w as u32, h as u32, PixelFormat::Rgb8, &options)
+            .expect("submit")
+            .wait(WAIT);
+        match result {
+            Err(WaitError::Rejected { status, reason, .. }) => {
+                assert_eq!(status, Status::InvalidRequest);
+                reason
+            }
+            other => panic!("expected a refusal, got {other:?}"),
+        }
+    };
+    let depth = |rig| SubmitOptions {
+        outputs: Outputs::DEPTH,
+        rig,
+        ..SubmitOptions::default()
+    };
+    assert_eq!(reason_of(W, H, depth(None)), Some(Reason::DepthWithoutRig));
+    assert_eq!(reason_of(W, H, depth(Some(4))), Some(Reason::UnknownRig));
+    assert_eq!(
+        reason_of(W + 2, H, depth(Some(RAW))),
+        Some(Reason::RigSizeMismatch)
+    );
+    assert_eq!(
+        reason_of(W, H - 1, depth(Some(RECTIFIED))),
+        Some(Reason::RigSizeMismatch)
+    );
+    // The daemon still answers after them.
+    let report = wait_for_status(&prefix, WAIT, "four invalid requests", |r| {
+        r.totals.invalid == 4
+    });
+    assert_eq!(report.totals.received, 4);
+}
+
+#[test]
+fn check_config_prints_the_rigs_and_a_bad_calibration_stops_the_start() {
+    let prefix = unique_prefix("rigcheck");
+    let f = files(&prefix);
+    let run = |config: &str, check: bool| {
+        let mut cmd = std::process::Command::new(s2m2_tests::s2m2d_bin());
+        cmd.args(["--config", config, "--ipc-prefix", &prefix]);
+        if check {
+            cmd.arg("--check-config");
+        }
+        let mut child = cmd
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("s2m2d runs");
+        // A daemon that starts would serve until stopped: give up then.
+        let exited = s2m2_tests::daemon::wait_until(WAIT, || {
+            child.try_wait().map(|s| s.is_some()).unwrap_or(true)
+        });
+        if !exited {
+            let _ = child.kill();
+        }
+        let out = child.wait_with_output().expect("output");
+        assert!(
+            exited,
+            "s2m2d did not exit: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        out
+    };
+    let out = run(&f.config, true);
+    let report = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{report}");
+    assert!(report.contains("# Rigs"), "{report}");
+    assert!(
+        report.contains(&format!(
+            "#   {RECTIFIED} \"bench\": rectified pairs, 96x64"
+        )),
+        "{report}"
+    );
+    assert!(
+        report.contains(&format!("#   {RAW} \"raw-cam\": raw calibration")),
+        "{report}"
+    );
+
+    let missing = std::env::temp_dir().join(format!("{prefix}missing.txt"));
+    let bad = std::env::temp_dir().join(format!("{prefix}bad.toml"));
+    std::fs::write(
+        &bad,
+        format!(
+            "[[rig]]\nname = \"gone\"\nid = 1\ncalibration = {:?}\n",
+            missing.to_string_lossy()
+        ),
+    )
+    .expect("config");
+    let bad = bad.to_string_lossy().into_owned();
+    for check in [true, false] {
+        let out = run(&bad, check);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "check {check}: {err}");
+        assert!(
+            err.contains("missing.txt") && err.contains("gone"),
+            "check {check}: {err}"
+        );
+    }
+}
