@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use s2m2_client::{Client, ClientOptions, SubmitOptions, WaitError};
+use s2m2_client::{Answer, Client, ClientOptions, SubmitOptions, WaitError};
 use s2m2_core::ImageView;
 use s2m2_core::depth::calib::{StereoCalibration, read_stereo_calibration};
 use s2m2_core::depth::rectify::{Camera, rectify_maps, remap_bilinear, stereo_rectify};
@@ -154,6 +154,28 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
     .expect("depth alone");
     assert!(alone.disparity().is_none() && alone.confidence().is_none());
     assert!(same(alone.depth().expect("depth"), &want));
+
+    // A preview's depth: its disparity (in its own pixels) times its scale.
+    let pending = c
+        .submit_copy(&l, &r, W as u32, H as u32, PixelFormat::Rgb8, &SubmitOptions {
+            outputs: every,
+            rig: Some(RECTIFIED),
+            preview: Some(2),
+            ..SubmitOptions::default()
+        })
+        .expect("submit with a preview");
+    let Ok(Answer::Preview(preview)) = pending.next(WAIT) else {
+        panic!("a preview comes first");
+    };
+    assert_eq!((preview.scale(), preview.width()), (2, W / 2));
+    let scaled: Vec<f32> = preview.disparity().expect("disparity").iter().map(|d| d * 2.0).collect();
+    let want_preview = depth_map(&rig, &scaled, preview.confidence().expect("confidence"), MIN_CONFIDENCE);
+    assert!(same(preview.depth().expect("preview depth"), &want_preview));
+    drop(preview);
+    let Ok(Answer::Final(last)) = pending.next(WAIT) else {
+        panic!("then the final answer");
+    };
+    assert!(same(last.depth().expect("depth"), &want));
 
     // A raw rig: rectified first, exactly as core rectifies.
     let Ok(StereoCalibration::Raw(cal)) = read_stereo_calibration(&f.raw) else {

@@ -406,11 +406,61 @@ pub fn remap_bilinear(
         let maps = table.map_x[v * table.width..]
             .iter()
             .zip(&table.map_y[v * table.width..]);
-        for (px, (&mx, &my)) in line.chunks_exact_mut(channels).zip(maps) {
-            sample(src, channels, width, height, mx, my, px);
+        match channels {
+            1 => remap_row::<1>(src, width, height, maps, line),
+            3 => remap_row::<3>(src, width, height, maps, line),
+            _ => {
+                for (px, (&mx, &my)) in line.chunks_exact_mut(channels).zip(maps) {
+                    sample(src, channels, width, height, mx, my, px);
+                }
+            }
         }
     });
     Ok(out)
+}
+
+/// One output row of `C`-channel pixels. Samples whose four neighbours are
+/// all inside take a fast path with the same sum in the same order as
+/// [`sample`] (so the same bytes); the others go through it.
+fn remap_row<'a, const C: usize>(
+    src: &[u8],
+    width: usize,
+    height: usize,
+    maps: impl Iterator<Item = (&'a f32, &'a f32)>,
+    line: &mut [u8],
+) {
+    let (wmax, hmax) = (width as f32 - 1.0, height as f32 - 1.0);
+    for (px, (&x, &y)) in line.chunks_exact_mut(C).zip(maps) {
+        // x0 + 1 < width and y0 + 1 < height (false for NaN).
+        if !(x >= 0.0 && y >= 0.0 && x < wmax && y < hmax) {
+            sample(src, C, width, height, x, y, px);
+            continue;
+        }
+        // Non-negative here: truncation is the floor, without a libm call
+        // (baseline x86-64 has no rounding instruction).
+        let (x0, y0) = (x as usize, y as usize);
+        let (ax, ay) = (x - x0 as f32, y - y0 as f32);
+        let at = (y0 * width + x0) * C;
+        let below = at + width * C;
+        let (top, bottom) = (&src[at..at + 2 * C], &src[below..below + 2 * C]);
+        let weights = [
+            (1.0 - ax) * (1.0 - ay),
+            ax * (1.0 - ay),
+            (1.0 - ax) * ay,
+            ax * ay,
+        ];
+        for (c, o) in px.iter_mut().enumerate() {
+            let taps = [top[c], top[C + c], bottom[c], bottom[C + c]];
+            // A zero weight adds +0 to a sum that is ≥ +0: skipping it, as
+            // `sample` does, gives the same bits.
+            let mut acc = 0.0f32;
+            for (w, t) in weights.iter().zip(taps) {
+                acc += w * f32::from(t);
+            }
+            // acc ≥ 0: the saturating cast is floor and clamp in one.
+            *o = (acc + 0.5) as u8;
+        }
+    }
 }
 
 /// One bilinear sample at `(x, y)` into `px` (left 0 where it is far out).
@@ -878,6 +928,29 @@ mod tests {
             remap_bilinear(&src, 0, 4, 3, &table(&[(0.0, 0.0)])),
             Err(RectifyError::Channels { .. })
         ));
+    }
+
+    #[test]
+    fn the_fast_path_gives_the_bytes_of_the_general_one() {
+        // Positions all over a 9 × 7 image and around it, edges included.
+        let (w, h) = (9usize, 7usize);
+        let mut points = Vec::new();
+        for i in 0..400 {
+            let x = (i * 37 % 113) as f32 * 0.0973 - 1.3;
+            let y = (i * 53 % 101) as f32 * 0.0851 - 1.2;
+            points.push((x, y));
+        }
+        points.extend([(0.0, 0.0), (8.0, 6.0), (7.999, 5.999), (7.5, 0.0), (0.0, 5.5)]);
+        let t = table(&points);
+        for channels in [1usize, 3] {
+            let src: Vec<u8> = (0..w * h * channels).map(|i| (i * 89 % 256) as u8).collect();
+            let fast = remap_bilinear(&src, channels, w, h, &t).unwrap();
+            let mut general = vec![0u8; points.len() * channels];
+            for (px, &(x, y)) in general.chunks_exact_mut(channels).zip(&points) {
+                sample(&src, channels, w, h, x, y, px);
+            }
+            assert_eq!(fast, general, "{channels} channel(s)");
+        }
     }
 
     fn simple_raw() -> RawStereoCalibration {
