@@ -719,20 +719,8 @@ impl DaemonConfig {
             ));
         }
         for (i, st) in self.streams.iter().enumerate() {
-            if !s2m2_schemas::valid_stream_name(&st.name) {
-                return Err(invalid(
-                    "stream.name",
-                    format!("{:?}", st.name),
-                    "1 to 64 of A-Z a-z 0-9 _ - .",
-                ));
-            }
-            if self.streams[..i].iter().any(|o| o.name == st.name) {
-                return Err(invalid(
-                    "stream.name",
-                    format!("{:?}", st.name),
-                    "a name no other [[stream]] has",
-                ));
-            }
+            let earlier = self.streams[..i].iter().map(|o| o.name.as_str());
+            check_table_name("stream.name", "[[stream]]", &st.name, earlier)?;
             check_range(
                 "stream.max_subscribers",
                 st.max_subscribers,
@@ -752,20 +740,8 @@ impl DaemonConfig {
         }
         for (i, rig) in self.rigs.iter().enumerate() {
             let earlier = &self.rigs[..i];
-            if !s2m2_schemas::valid_stream_name(&rig.name) {
-                return Err(invalid(
-                    "rig.name",
-                    format!("{:?}", rig.name),
-                    "1 to 64 of A-Z a-z 0-9 _ - .",
-                ));
-            }
-            if earlier.iter().any(|o| o.name == rig.name) {
-                return Err(invalid(
-                    "rig.name",
-                    format!("{:?}", rig.name),
-                    "a name no other [[rig]] has",
-                ));
-            }
+            let names = earlier.iter().map(|o| o.name.as_str());
+            check_table_name("rig.name", "[[rig]]", &rig.name, names)?;
             if rig.id == 0 || earlier.iter().any(|o| o.id == rig.id) {
                 return Err(invalid(
                     "rig.id",
@@ -878,6 +854,30 @@ impl DaemonConfig {
         }
         Ok(out)
     }
+}
+
+/// A table's `name`: 1 to 64 of `A-Z a-z 0-9 _ - .`, none of `earlier`.
+fn check_table_name<'a>(
+    key: &'static str,
+    table: &str,
+    name: &str,
+    mut earlier: impl Iterator<Item = &'a str>,
+) -> Result<(), ConfigError> {
+    if !s2m2_schemas::valid_stream_name(name) {
+        return Err(invalid(
+            key,
+            format!("{name:?}"),
+            "1 to 64 of A-Z a-z 0-9 _ - .",
+        ));
+    }
+    if earlier.any(|o| o == name) {
+        return Err(invalid(
+            key,
+            format!("{name:?}"),
+            format!("a name no other {table} has"),
+        ));
+    }
+    Ok(())
 }
 
 fn invalid(

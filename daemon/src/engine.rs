@@ -746,7 +746,15 @@ fn rectify_job(
     else {
         return Ok(None);
     };
-    // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
+    let (left, right) = request_views(job)?;
+    rig.rectify(left, right)
+        .map_err(|e| EngineFailure::Failed(format!("rectifying with rig {}: {e}", rig.name)))
+}
+
+/// The two images of the job's request, in place in shared memory.
+fn request_views(job: &Job) -> Result<(ImageView<'_>, ImageView<'_>), EngineFailure> {
+    // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive
+    // (and unmodified) for as long as the job, which this borrow cannot outlive.
     let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
     let f = &job.frame;
     let view = |offset: usize| -> Result<ImageView<'_>, EngineFailure> {
@@ -760,8 +768,7 @@ fn rectify_job(
                 .ok_or_else(|| EngineFailure::Failed("image offset past the payload".into()))?,
         })
     };
-    rig.rectify(view(f.left_offset)?, view(f.right_offset)?)
-        .map_err(|e| EngineFailure::Failed(format!("rectifying with rig {}: {e}", rig.name)))
+    Ok((view(f.left_offset)?, view(f.right_offset)?))
 }
 
 /// One pass into its output: the full frame, or (with `preview`) the pair
@@ -776,8 +783,6 @@ fn run_pass<B: Backend>(
     gate: &JobGate<'_>,
 ) -> Result<EngineTimes, EngineFailure> {
     let fail = |what: &str| EngineFailure::Failed(what.to_owned());
-    // SAFETY: see `SharedInput::new`; the IPC thread keeps the request alive.
-    let input = unsafe { std::slice::from_raw_parts(job.input.ptr, job.input.len) };
     let zero_started = Instant::now();
     let output = {
         // SAFETY: see `SharedOutput::new`: valid for `len` bytes and ours alone
@@ -789,21 +794,9 @@ fn run_pass<B: Backend>(
         }
     };
     let zero_ns = ns(zero_started.elapsed());
-    let f = &job.frame;
-    let view = |offset: usize| -> Result<ImageView<'_>, EngineFailure> {
-        Ok(ImageView {
-            width: f.width as usize,
-            height: f.height as usize,
-            row_stride: f.stride,
-            format: pixel_order(f.format),
-            data: input
-                .get(offset..)
-                .ok_or_else(|| fail("image offset past the payload"))?,
-        })
-    };
     let (left, right) = match rectified {
         Some((l, r)) => (l.view(), r.view()),
-        None => (view(f.left_offset)?, view(f.right_offset)?),
+        None => request_views(job)?,
     };
     let (mut planes, depth) = split_planes(output, &pass.layout)?;
     if transport_only {
