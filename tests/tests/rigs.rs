@@ -157,19 +157,36 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
 
     // A preview's depth: its disparity (in its own pixels) times its scale.
     let pending = c
-        .submit_copy(&l, &r, W as u32, H as u32, PixelFormat::Rgb8, &SubmitOptions {
-            outputs: every,
-            rig: Some(RECTIFIED),
-            preview: Some(2),
-            ..SubmitOptions::default()
-        })
+        .submit_copy(
+            &l,
+            &r,
+            W as u32,
+            H as u32,
+            PixelFormat::Rgb8,
+            &SubmitOptions {
+                outputs: every,
+                rig: Some(RECTIFIED),
+                preview: Some(2),
+                ..SubmitOptions::default()
+            },
+        )
         .expect("submit with a preview");
     let Ok(Answer::Preview(preview)) = pending.next(WAIT) else {
         panic!("a preview comes first");
     };
     assert_eq!((preview.scale(), preview.width()), (2, W / 2));
-    let scaled: Vec<f32> = preview.disparity().expect("disparity").iter().map(|d| d * 2.0).collect();
-    let want_preview = depth_map(&rig, &scaled, preview.confidence().expect("confidence"), MIN_CONFIDENCE);
+    let scaled: Vec<f32> = preview
+        .disparity()
+        .expect("disparity")
+        .iter()
+        .map(|d| d * 2.0)
+        .collect();
+    let want_preview = depth_map(
+        &rig,
+        &scaled,
+        preview.confidence().expect("confidence"),
+        MIN_CONFIDENCE,
+    );
     assert!(same(preview.depth().expect("preview depth"), &want_preview));
     drop(preview);
     let Ok(Answer::Final(last)) = pending.next(WAIT) else {

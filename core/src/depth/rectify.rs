@@ -940,10 +940,18 @@ mod tests {
             let y = (i * 53 % 101) as f32 * 0.0851 - 1.2;
             points.push((x, y));
         }
-        points.extend([(0.0, 0.0), (8.0, 6.0), (7.999, 5.999), (7.5, 0.0), (0.0, 5.5)]);
+        points.extend([
+            (0.0, 0.0),
+            (8.0, 6.0),
+            (7.999, 5.999),
+            (7.5, 0.0),
+            (0.0, 5.5),
+        ]);
         let t = table(&points);
         for channels in [1usize, 3] {
-            let src: Vec<u8> = (0..w * h * channels).map(|i| (i * 89 % 256) as u8).collect();
+            let src: Vec<u8> = (0..w * h * channels)
+                .map(|i| (i * 89 % 256) as u8)
+                .collect();
             let fast = remap_bilinear(&src, channels, w, h, &t).unwrap();
             let mut general = vec![0u8; points.len() * channels];
             for (px, &(x, y)) in general.chunks_exact_mut(channels).zip(&points) {
