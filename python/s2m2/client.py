@@ -39,12 +39,15 @@ from .wire import (
     DEFAULT_SERVICE_BASE,
     ITERATIONS_DAEMON_DEFAULT,
     MAX_REFINEMENT_ITERATIONS,
+    MAX_RIG_ID,
     MAX_TILING_STRIPS,
     MIN_PROTOCOL_VERSION,
+    OUTPUTS_MASK,
     PAYLOAD_ALIGNMENT,
     PREVIEW_SCALE_AUTO,
     PROTOCOL_MAGIC,
     PROTOCOL_VERSION,
+    RIG_NONE,
     BackendKind,
     Engine,
     Outputs,
@@ -143,15 +146,17 @@ def _outputs(value: Union[int, str, Outputs]) -> int:
                 bits |= int(Outputs[name])
             except KeyError:
                 raise InvalidOption(
-                    f"unknown output {part.strip()!r}: expected disparity, confidence, occlusion "
-                    "or all"
+                    f"unknown output {part.strip()!r}: expected disparity, confidence, occlusion, "
+                    "depth or all"
                 ) from None
         value = bits
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise InvalidOption(f"outputs must be Outputs flags, an int or names, not {value!r}")
     bits = int(value)
-    if bits == 0 or bits & ~int(Outputs.ALL):
-        raise InvalidOption(f"outputs {bits:#x}: non-zero, of DISPARITY | CONFIDENCE | OCCLUSION")
+    if bits == 0 or bits & ~OUTPUTS_MASK:
+        raise InvalidOption(
+            f"outputs {bits:#x}: non-zero, of DISPARITY | CONFIDENCE | OCCLUSION | DEPTH"
+        )
     return bits
 
 
@@ -181,9 +186,13 @@ def _apply_options(
     capture_timestamp_ns: int = 0,
     memory_budget: Optional[int] = None,
     tiling: int = 0,
+    rig: Optional[int] = None,
 ) -> None:
     """Writes the request options into a header (its geometry stays)."""
     h.outputs = _outputs(outputs)
+    # DEPTH without a rig is left to the daemon, which refuses it with
+    # ``Reason.DEPTH_WITHOUT_RIG``, as it decides unknown rigs and sizes.
+    h.rig = RIG_NONE if rig is None else _int_in("rig", rig, RIG_NONE, MAX_RIG_ID)
     h.engine = int(_engine(engine))
     if refinement_iterations is None:
         h.refinement_iterations = ITERATIONS_DAEMON_DEFAULT
@@ -284,7 +293,7 @@ def _view(loan: _Loan, ptr: int, length: int) -> ctypes.Array:
 class Result:
     """One answer with planes (status ``OK`` or ``PREVIEW``).
 
-    ``disparity``, ``confidence`` and ``occlusion`` are read-only float32
+    ``disparity``, ``confidence``, ``occlusion`` and ``depth`` are read-only float32
     ``height × width`` arrays that are **views into the daemon's response
     in shared memory** (``None`` for a plane not asked for). They stay valid
     while this object — or any of the arrays, which keep it referenced — is
@@ -313,6 +322,7 @@ class Result:
             ("disparity", header.disparity_offset),
             ("confidence", header.confidence_offset),
             ("occlusion", header.occlusion_offset),
+            ("depth", header.depth_offset),
         ):
             if offset == 0 or buffer is None:
                 self._planes[name] = None
@@ -338,6 +348,14 @@ class Result:
     def occlusion(self) -> Optional[np.ndarray]:
         """Visibility in 0..1 (near 1 = visible); a view into shared memory."""
         return self._plane("occlusion")
+
+    @property
+    def depth(self) -> Optional[np.ndarray]:
+        """Depth along the (rectified) left camera's axis, metres; 0 where
+        there is none (no match, or confidence below the rig's
+        ``min_confidence``). Present when ``Outputs.DEPTH`` was asked for
+        with a ``rig``; a view into shared memory."""
+        return self._plane("depth")
 
     def _plane(self, name: str) -> Optional[np.ndarray]:
         if self._loan.sample is None:
@@ -374,6 +392,12 @@ class Result:
     def engine(self) -> Optional[Engine]:
         """The engine that computed the planes (``None`` from a protocol-3 daemon)."""
         return Engine(self.header.engine) if self.header.engine in (1, 2) else None
+
+    @property
+    def rectified(self) -> bool:
+        """The daemon rectified the pair with the rig's raw calibration
+        before matching: the planes lie in the rectified left image."""
+        return self.header.is_rectified
 
     @property
     def is_fallback(self) -> bool:
@@ -476,6 +500,7 @@ def _check_planes(h: ResponseHeader, payload_len: int) -> None:
         (Outputs.DISPARITY, h.disparity_offset),
         (Outputs.CONFIDENCE, h.confidence_offset),
         (Outputs.OCCLUSION, h.occlusion_offset),
+        (Outputs.DEPTH, h.depth_offset),
     ):
         if offset:
             outputs |= int(bit)
@@ -486,6 +511,7 @@ def _check_planes(h: ResponseHeader, payload_len: int) -> None:
         ("disparity", h.disparity_offset, layout.disparity_offset),
         ("confidence", h.confidence_offset, layout.confidence_offset),
         ("occlusion", h.occlusion_offset, layout.occlusion_offset),
+        ("depth", h.depth_offset, layout.depth_offset),
     ):
         if got != expected:
             raise MalformedResponse(f"{name} plane at offset {got}, expected {expected}")
@@ -712,7 +738,10 @@ class Request:
         engine's range; 0 = default maximum), ``deadline`` (seconds from
         now) or ``deadline_ns`` (absolute ``CLOCK_MONOTONIC``), ``fallback``,
         ``capture_timestamp_ns``, ``memory_budget`` (bytes, rounded up to
-        MiB) and ``tiling`` (0..64). ``timeout`` is how long iterating over
+        MiB), ``tiling`` (0..64) and ``rig`` (the ``id`` of a ``[[rig]]`` of
+        the daemon's configuration, 1..65535; ``None`` or 0 = none: the
+        daemon rectifies a raw rig's pair, and ``Outputs.DEPTH`` needs a
+        rig). ``timeout`` is how long iterating over
         the returned :class:`Pending` waits for each answer.
         """
         if self._loan.sample is None:

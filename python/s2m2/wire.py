@@ -1,4 +1,4 @@
-"""The wire contract of ``s2m2d`` (protocol version 4): headers, codes, layouts.
+"""The wire contract of ``s2m2d`` (protocol version 5): headers, codes, layouts.
 
 Everything here mirrors ``schemas/README.md``. The two user headers are
 ``ctypes.Structure`` subclasses with the field order of the C declaration;
@@ -16,9 +16,15 @@ from typing import Optional
 #: ``u32::from_le_bytes(*b"S2M2")``: the first field of both headers.
 PROTOCOL_MAGIC = 0x324D3253
 #: The version this package writes into its requests.
-PROTOCOL_VERSION = 4
-#: The oldest version a response may carry and still be read.
+PROTOCOL_VERSION = 5
+#: The oldest version a response may carry and still be read (versions 3
+#: and 4 have no depth plane and no ``rectified``: read as absent and 0).
 MIN_PROTOCOL_VERSION = 3
+#: The first version with rigs, the depth plane and ``rectified``.
+RIG_PROTOCOL_VERSION = 5
+#: ``rig``: no rig (the pair is rectified already, no depth).
+RIG_NONE = 0
+MAX_RIG_ID = 0xFFFF
 #: Alignment of the payload start and of every plane offset.
 PAYLOAD_ALIGNMENT = 64
 #: Byte offset of the first plane in a response payload.
@@ -77,7 +83,7 @@ class _Code(enum.IntEnum):
 
 
 class PixelFormat(_Code):
-    """``pixel_format`` (u32)."""
+    """``pixel_format`` (u16 since version 5, u32 before)."""
 
     RGB8 = 1
     GRAY8 = 2
@@ -119,6 +125,9 @@ class Reason(_Code):
     UNKNOWN_ENGINE = 13
     ENGINE_UNAVAILABLE = 14
     BAD_DISPARITY_RANGE = 15
+    DEPTH_WITHOUT_RIG = 16
+    UNKNOWN_RIG = 17
+    RIG_SIZE_MISMATCH = 18
 
 
 class Engine(_Code):
@@ -157,12 +166,18 @@ class Stage(_Code):
 
 
 class Outputs(enum.IntFlag):
-    """``outputs`` (u8): the planes a request asks for."""
+    """``outputs`` (u8): the planes a request asks for. ``ALL`` is the
+    three planes of the matcher; ``DEPTH`` (version 5) needs a rig."""
 
     DISPARITY = 1
     CONFIDENCE = 2
     OCCLUSION = 4
+    DEPTH = 8
     ALL = 7
+
+
+#: Every bit ``outputs`` may carry.
+OUTPUTS_MASK = 15
 
 
 class Timings(ctypes.Structure):
@@ -172,7 +187,9 @@ class Timings(ctypes.Structure):
         ("queue_wait_ns", ctypes.c_uint64),
         ("upload_ns", ctypes.c_uint64),
         ("stages_ns", ctypes.c_uint64 * STAGE_COUNT),
-        ("tiling_merge_ns", ctypes.c_uint64),
+        # Not a time: the depth plane's byte offset, 0 = absent (version 5;
+        # versions 3 and 4 call it ``tiling_merge_ns``, always 0).
+        ("depth_offset", ctypes.c_uint64),
         ("download_ns", ctypes.c_uint64),
         ("total_ns", ctypes.c_uint64),
     ]
@@ -183,7 +200,9 @@ class Timings(ctypes.Structure):
 
 
 class RequestHeader(ctypes.Structure):
-    """``S2m2RequestHeader``, 80 bytes, alignment 8 (protocol version 4)."""
+    """``S2m2RequestHeader``, 80 bytes, alignment 8 (protocol version 5:
+    ``pixel_format`` u16 and ``rig`` u16 where versions 3 and 4 have one
+    ``pixel_format`` u32)."""
 
     _fields_ = [
         ("magic", ctypes.c_uint32),
@@ -194,7 +213,8 @@ class RequestHeader(ctypes.Structure):
         ("width", ctypes.c_uint32),
         ("height", ctypes.c_uint32),
         ("row_stride", ctypes.c_uint32),
-        ("pixel_format", ctypes.c_uint32),
+        ("pixel_format", ctypes.c_uint16),
+        ("rig", ctypes.c_uint16),
         ("left_offset", ctypes.c_uint64),
         ("right_offset", ctypes.c_uint64),
         ("tiling", ctypes.c_uint8),
@@ -216,9 +236,9 @@ class RequestHeader(ctypes.Structure):
         return "S2m2RequestHeader"
 
     def reset(self, request_id: int = 0) -> None:
-        """Every field to its default: magic, version 4, all planes, the
+        """Every field to its default: magic, version 5, all three planes, the
         daemon's iterations, budget, tiling, preview scale and engine; no
-        geometry (width, height and offsets 0)."""
+        rig, no geometry (width, height and offsets 0)."""
         ctypes.memset(ctypes.addressof(self), 0, ctypes.sizeof(self))
         self.magic = PROTOCOL_MAGIC
         self.version = PROTOCOL_VERSION
@@ -251,13 +271,24 @@ class ResponseHeader(ctypes.Structure):
         ("units", ctypes.c_uint32),
         ("engine", ctypes.c_uint8),
         ("fallback", ctypes.c_uint8),
-        ("reserved1", ctypes.c_uint8 * 2),
+        ("rectified", ctypes.c_uint8),
+        ("reserved1", ctypes.c_uint8),
     ]
 
     @staticmethod
     def type_name() -> str:
         """The iceoryx2 type name the daemon's service stores."""
         return "S2m2ResponseHeader"
+
+    @property
+    def depth_offset(self) -> int:
+        """The depth plane's byte offset, 0 = absent (always 0 below version 5)."""
+        return self.timings.depth_offset if self.version >= RIG_PROTOCOL_VERSION else 0
+
+    @property
+    def is_rectified(self) -> bool:
+        """The daemon rectified the pair with the rig's raw calibration (version 5)."""
+        return self.version >= RIG_PROTOCOL_VERSION and self.rectified == 1
 
 
 def _check_layout() -> None:
@@ -297,21 +328,22 @@ class ResponseLayout:
     disparity_offset: int
     confidence_offset: int
     occlusion_offset: int
+    depth_offset: int = 0
 
 
 def response_layout(width: int, height: int, outputs: int) -> ResponseLayout:
     """The payload layout of a response with the planes in ``outputs``:
     64 reserved bytes, then each requested plane (disparity, confidence,
-    occlusion) at the next multiple of 64."""
+    occlusion, depth) at the next multiple of 64."""
     if width <= 0 or height <= 0:
         raise ValueError(f"a response layout of {width}x{height}")
-    if outputs == 0 or outputs & ~int(Outputs.ALL):
-        raise ValueError(f"outputs {outputs:#x}: non-zero, bits 1, 2 and 4 only")
+    if outputs == 0 or outputs & ~OUTPUTS_MASK:
+        raise ValueError(f"outputs {outputs:#x}: non-zero, bits 1, 2, 4 and 8 only")
     plane_len = width * height * 4
     padded = _round_up(plane_len, PAYLOAD_ALIGNMENT)
     cursor = PLANES_START
     offsets = []
-    for bit in (Outputs.DISPARITY, Outputs.CONFIDENCE, Outputs.OCCLUSION):
+    for bit in (Outputs.DISPARITY, Outputs.CONFIDENCE, Outputs.OCCLUSION, Outputs.DEPTH):
         if outputs & bit:
             offsets.append(cursor)
             cursor += padded

@@ -11,10 +11,11 @@ import numpy as np
 
 import s2m2
 from s2m2 import Outputs, PixelFormat, Reason, RequestHeader, ResponseHeader, Status, Timings
-from s2m2.client import _apply_options, _check_answer, _image_format
+from s2m2.client import _apply_options, _check_answer, _check_planes, _image_format
 from s2m2.wire import request_layout, response_layout
 
-# (field, offset, size) of protocol version 4, from the tables of schemas/README.md.
+# (field, offset, size) of protocol version 5, from the tables of schemas/README.md
+# (the Rust test python_client.rs also compares each with the Rust offset_of!).
 REQUEST_FIELDS = [
     ("magic", 0, 4),
     ("version", 4, 4),
@@ -24,7 +25,8 @@ REQUEST_FIELDS = [
     ("width", 32, 4),
     ("height", 36, 4),
     ("row_stride", 40, 4),
-    ("pixel_format", 44, 4),
+    ("pixel_format", 44, 2),
+    ("rig", 46, 2),
     ("left_offset", 48, 8),
     ("right_offset", 56, 8),
     ("tiling", 64, 1),
@@ -60,13 +62,14 @@ RESPONSE_FIELDS = [
     ("units", 248, 4),
     ("engine", 252, 1),
     ("fallback", 253, 1),
-    ("reserved1", 254, 2),
+    ("rectified", 254, 1),
+    ("reserved1", 255, 1),
 ]
 TIMINGS_FIELDS = [
     ("queue_wait_ns", 0, 8),
     ("upload_ns", 8, 8),
     ("stages_ns", 16, 64),
-    ("tiling_merge_ns", 80, 8),
+    ("depth_offset", 80, 8),
     ("download_ns", 88, 8),
     ("total_ns", 96, 8),
 ]
@@ -98,26 +101,40 @@ class Layout(unittest.TestCase):
         self.assertEqual(raw[66:68], (-32768).to_bytes(2, "little", signed=True))
         self.assertEqual(raw[78:80], (32767).to_bytes(2, "little", signed=True))
 
+    def test_pixel_format_and_rig_share_the_old_u32(self):
+        h = RequestHeader()
+        h.pixel_format, h.rig = int(PixelFormat.GRAY8), 0x1234
+        self.assertEqual(bytes(h)[44:48], bytes([2, 0, 0x34, 0x12]))
+        h.rig = 0
+        # Without a rig, bytes 44..48 read as version 4's u32 pixel format.
+        self.assertEqual(int.from_bytes(bytes(h)[44:48], "little"), 2)
+
     def test_a_reset_header_is_a_default_request(self):
         h = RequestHeader()
         ctypes.memset(ctypes.addressof(h), 0xAB, ctypes.sizeof(h))
         h.reset(7)
         self.assertEqual(bytes(h)[:4], b"S2M2")
-        self.assertEqual((h.version, h.request_id, h.outputs), (4, 7, 7))
+        self.assertEqual((h.version, h.request_id, h.outputs), (5, 7, 7))
         self.assertEqual(h.refinement_iterations, 255)
-        for name in ("width", "pixel_format", "tiling", "engine", "preview_scale", "deadline_ns"):
+        for name in ("width", "pixel_format", "rig", "tiling", "engine", "preview_scale",
+                     "deadline_ns"):
             self.assertEqual(getattr(h, name), 0, name)
 
     def test_codes(self):
         self.assertEqual(s2m2.PROTOCOL_MAGIC, int.from_bytes(b"S2M2", "little"))
-        self.assertEqual(s2m2.PROTOCOL_VERSION, 4)
+        self.assertEqual(s2m2.PROTOCOL_VERSION, 5)
         self.assertEqual([int(p) for p in PixelFormat], [1, 2, 3])
         self.assertEqual([p.bytes_per_pixel for p in PixelFormat], [3, 1, 3])
         self.assertEqual([int(s) for s in Status], list(range(1, 9)))
-        self.assertEqual([int(r) for r in Reason], list(range(1, 16)))
+        self.assertEqual([int(r) for r in Reason], list(range(1, 19)))
+        self.assertEqual(Reason.DEPTH_WITHOUT_RIG.wire_name, "depth-without-rig")
+        self.assertEqual(Reason.UNKNOWN_RIG.wire_name, "unknown-rig")
+        self.assertEqual(Reason.RIG_SIZE_MISMATCH.wire_name, "rig-size-mismatch")
         self.assertEqual(Reason.UNKNOWN_PIXEL_FORMAT.wire_name, "unknown-pixel-format")
         self.assertEqual(str(Status.INVALID_REQUEST), "invalid-request")
         self.assertEqual(int(Outputs.ALL), 7)
+        self.assertEqual(int(Outputs.DEPTH), 8)
+        self.assertEqual(int(Outputs.ALL | Outputs.DEPTH), 15)
 
 
 class Layouts(unittest.TestCase):
@@ -134,7 +151,12 @@ class Layouts(unittest.TestCase):
         l = response_layout(5, 3, Outputs.DISPARITY | Outputs.OCCLUSION)
         self.assertEqual((l.disparity_offset, l.confidence_offset, l.occlusion_offset, l.total_len),
                          (64, 0, 128, 192))
-        for bad in (0, 8, 0x81):
+        l = response_layout(5, 3, Outputs.ALL | Outputs.DEPTH)
+        self.assertEqual((l.occlusion_offset, l.depth_offset, l.total_len), (192, 256, 320))
+        l = response_layout(5, 3, Outputs.DEPTH)
+        self.assertEqual((l.disparity_offset, l.depth_offset, l.total_len), (0, 64, 128))
+        self.assertEqual(response_layout(640, 480, 7).depth_offset, 0)
+        for bad in (0, 16, 0x81):
             with self.assertRaises(ValueError):
                 response_layout(5, 3, bad)
 
@@ -170,6 +192,7 @@ class Options(unittest.TestCase):
             tiling=3,
             capture_timestamp_ns=5,
             deadline_ns=9,
+            rig=700,
         )
         self.assertEqual(
             (h.outputs, h.engine, h.refinement_iterations, h.allow_negative_disparity),
@@ -178,17 +201,22 @@ class Options(unittest.TestCase):
         self.assertEqual((h.preview, h.preview_scale, h.min_disparity, h.max_disparity),
                          (1, 2, -16, 48))
         self.assertEqual((h.fallback, h.memory_budget_mib, h.tiling), (1, 2, 3))
-        self.assertEqual((h.capture_timestamp_ns, h.deadline_ns), (5, 9))
+        self.assertEqual((h.capture_timestamp_ns, h.deadline_ns, h.rig), (5, 9, 700))
+        _apply_options(h, outputs="all, depth", rig=65535)
+        self.assertEqual((h.outputs, h.rig), (15, 65535))
+        # Depth without a rig goes out as asked: the daemon refuses it.
+        _apply_options(h, outputs=Outputs.DEPTH, rig=0)
+        self.assertEqual((h.outputs, h.rig), (8, 0))
         _apply_options(h)
         self.assertEqual((h.outputs, h.engine, h.refinement_iterations, h.preview), (7, 0, 255, 0))
-        self.assertEqual((h.memory_budget_mib, h.deadline_ns, h.preview_scale), (0, 0, 0))
+        self.assertEqual((h.memory_budget_mib, h.deadline_ns, h.preview_scale, h.rig), (0, 0, 0, 0))
 
     def test_bad_options_are_refused_before_sending(self):
         h = RequestHeader()
         for bad in (
             {"outputs": 0},
-            {"outputs": 8},
-            {"outputs": "depth"},
+            {"outputs": 16},
+            {"outputs": "height"},
             {"engine": "census"},
             {"engine": 7},
             {"refinement_iterations": 4},
@@ -200,6 +228,11 @@ class Options(unittest.TestCase):
             {"tiling": 65},
             {"deadline": -1.0},
             {"deadline": 1.0, "deadline_ns": 5},
+            {"rig": -1},
+            {"rig": 65536},
+            {"rig": 1.5},
+            {"rig": "bench"},
+            {"rig": True},
         ):
             with self.assertRaises(s2m2.InvalidOption, msg=repr(bad)):
                 _apply_options(h, **bad)
@@ -223,9 +256,9 @@ class Options(unittest.TestCase):
 
 
 class Answers(unittest.TestCase):
-    def answer(self, status, reason=0, scale=1, size=(8, 6)):
+    def answer(self, status, reason=0, scale=1, size=(8, 6), version=5):
         h = ResponseHeader()
-        h.magic, h.version, h.request_id = s2m2.PROTOCOL_MAGIC, 4, 3
+        h.magic, h.version, h.request_id = s2m2.PROTOCOL_MAGIC, version, 3
         h.status, h.reason, h.scale = int(status), int(reason), scale
         h.width, h.height = size
         return h
@@ -268,6 +301,31 @@ class Answers(unittest.TestCase):
         bad_version.version = 9
         with self.assertRaises(s2m2.MalformedResponse):
             _check_answer(bad_version, (8, 6))
+
+    def test_older_responses_are_read_without_depth(self):
+        for version in (3, 4, 5):
+            h = self.answer(Status.OK, version=version)
+            _check_answer(h, (8, 6))
+            h.timings.depth_offset, h.rectified = 64, 1
+            depth = version >= 5
+            self.assertEqual(h.depth_offset, 64 if depth else 0, version)
+            self.assertEqual(h.is_rectified, depth, version)
+        h = self.answer(Status.OK, version=6)
+        with self.assertRaises(s2m2.MalformedResponse):
+            _check_answer(h, (8, 6))
+
+    def test_plane_offsets_are_checked_with_depth(self):
+        h = self.answer(Status.OK, size=(5, 3))
+        h.disparity_offset, h.timings.depth_offset = 64, 128
+        _check_planes(h, 192)
+        with self.assertRaises(s2m2.MalformedResponse):
+            _check_planes(h, 191)
+        h.timings.depth_offset = 192
+        with self.assertRaises(s2m2.MalformedResponse):
+            _check_planes(h, 1024)
+        # Version 4: the slot is no offset, so only disparity is there.
+        h.version = 4
+        _check_planes(h, 128)
 
     def test_a_timeout_is_a_timeout_error(self):
         self.assertTrue(issubclass(s2m2.Timeout, TimeoutError))
