@@ -15,9 +15,13 @@ request options and the engine that must answer. Per case the script
 * sends it again through the producer API: loaned as BGR8 with padded rows,
   filled in place, a preview asked for, the answers iterated (the preview,
   then the final one), and writes the final planes to ``OUT/NAME.bgr.PLANE.f32``;
-* with ``"subset": true``, asks for disparity and occlusion only.
+* with ``"subset": true``, asks for disparity and occlusion only;
+* with ``"rig": ID``, asks for every plane and depth (``Outputs.ALL |
+  Outputs.DEPTH``) with that rig, and writes the depth plane to
+  ``OUT/NAME.rig.depth.f32``.
 
-Then it sends malformed requests and records the exceptions they raise,
+Then it sends malformed requests (the spec's ``rig`` and ``unknown_rig``
+name a configured rig and an id no rig has) and records the exceptions they raise,
 and writes everything it saw to ``OUT/results.json``. It exits non-zero
 when something it checks itself fails (the Rust side checks the rest).
 """
@@ -84,7 +88,8 @@ def header_record(r: s2m2.Result) -> Dict[str, object]:
         "memory_bytes": r.memory_bytes,
         "total_ns": r.timings.total_ns,
         "stages_ns": r.timings.stages_ns,
-        "planes": [p for p in PLANES if getattr(r, p) is not None],
+        "planes": [p for p in PLANES + ("depth",) if getattr(r, p) is not None],
+        "rectified": r.rectified,
     }
 
 
@@ -172,6 +177,30 @@ def run_case(client: s2m2.Client, case: dict, out: Path, prefix: str, check: Che
                        f"{name}: the disparity of a two-plane answer is the full answer's")
             check.that(np.array_equal(r.occlusion.view(np.uint32), full_occlusion.view(np.uint32)),
                        f"{name}: the occlusion of a two-plane answer is the full answer's")
+
+    # 4. The depth plane of a rig.
+    if case.get("rig"):
+        with client.infer(left, right, timeout=TIMEOUT, outputs=Outputs.ALL | Outputs.DEPTH,
+                          rig=case["rig"], **options) as r:
+            record["rig"] = header_record(r)
+            depth = r.depth
+            check.that(depth is not None and depth.shape == (h, w) and depth.dtype == np.float32,
+                       f"{name}: depth plane {None if depth is None else depth.shape}")
+            check.that(depth is not None and not depth.flags.writeable,
+                       f"{name}: the depth view is read-only")
+            record["rig_shm"] = in_shared_memory(depth, prefix) if depth is not None else None
+            check.that(record["rig_shm"] is not None,
+                       f"{name}: the depth plane lies in a /dev/shm file of {prefix!r}")
+            check.that(not r.rectified, f"{name}: a rectified rig's pair is matched as it comes")
+            check.that(np.array_equal(r.disparity.view(np.uint32), full_disparity.view(np.uint32)),
+                       f"{name}: the disparity of an answer with depth is the plain answer's")
+            if depth is not None:
+                np.ascontiguousarray(depth).tofile(out / f"{name}.rig.depth.f32")
+    else:
+        with client.infer(left, right, timeout=TIMEOUT, outputs=Outputs.DISPARITY,
+                          **options) as r:
+            check.that(r.depth is None and not r.rectified,
+                       f"{name}: no depth and not rectified without a rig")
     return record
 
 
@@ -196,7 +225,7 @@ def refusal(name: str, send) -> dict:
     return {"case": name, "exception": None}
 
 
-def malformed(client: s2m2.Client) -> List[dict]:
+def malformed(client: s2m2.Client, rig: int, unknown_rig: int) -> List[dict]:
     w, h = 16, 8
     results = []
 
@@ -219,10 +248,28 @@ def malformed(client: s2m2.Client) -> List[dict]:
         img = np.zeros((h, w, 3), np.uint8)
         client.infer(img, img, engine="classical", max_disparity=w + 1, timeout=TIMEOUT)
 
+    def depth_without_rig() -> None:
+        # Not refused by the client: the daemon decides.
+        img = np.zeros((h, w, 3), np.uint8)
+        client.infer(img, img, outputs=Outputs.ALL | Outputs.DEPTH, timeout=TIMEOUT)
+
+    def unknown_rig_() -> None:
+        img = np.zeros((h, w, 3), np.uint8)
+        client.infer(img, img, engine="classical", rig=unknown_rig, timeout=TIMEOUT)
+
+    def rig_size_mismatch() -> None:
+        # The rig is calibrated for the classical case's frames, not 16x8.
+        img = np.zeros((h, w, 3), np.uint8)
+        client.infer(img, img, engine="classical", rig=rig, outputs=Outputs.DEPTH,
+                     timeout=TIMEOUT)
+
     for name, send in (
         ("bad-pixel-format", bad_pixel_format),
         ("payload-too-short", payload_too_short),
         ("range-wider-than-the-frame", range_wider_than_the_frame),
+        ("depth-without-rig", depth_without_rig),
+        ("unknown-rig", unknown_rig_),
+        ("rig-size-mismatch", rig_size_mismatch),
     ):
         results.append(refusal(name, send))
     return results
@@ -242,11 +289,14 @@ def main(argv: List[str]) -> int:
         check.that(client.name.startswith("py"), f"client port name {client.name!r}")
         for case in spec["cases"]:
             results["cases"][case["name"]] = run_case(client, case, out, spec["prefix"], check)
-        results["malformed"] = malformed(client)
+        results["malformed"] = malformed(client, spec["rig"], spec["unknown_rig"])
         expected = {
             "bad-pixel-format": Reason.UNKNOWN_PIXEL_FORMAT,
             "payload-too-short": Reason.PAYLOAD_TOO_SHORT,
             "range-wider-than-the-frame": Reason.BAD_DISPARITY_RANGE,
+            "depth-without-rig": Reason.DEPTH_WITHOUT_RIG,
+            "unknown-rig": Reason.UNKNOWN_RIG,
+            "rig-size-mismatch": Reason.RIG_SIZE_MISMATCH,
         }
         for entry in results["malformed"]:
             reason = expected[entry["case"]]

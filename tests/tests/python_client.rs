@@ -8,25 +8,35 @@
 //!
 //! * The package's own unit test (`python/tests/test_wire.py`: the header
 //!   layouts of schemas/README.md, the option checks, the refusals as
-//!   exceptions) passes, and every code it defines has the value and the
-//!   name of the Rust one.
+//!   exceptions) passes, every code it defines has the value and the
+//!   name of the Rust one, and every header field has the offset and size
+//!   of the Rust field (`offset_of!`).
 //! * Against a daemon on the tiny checkpoint, `python/tests/test_against_daemon.py`
 //!   sends the Middlebury pair to the classical engine and a synthetic pair
 //!   to the network, each as packed RGB8 through `Client.infer` and as BGR8
 //!   with padded rows through the producer API (a preview first, then the
-//!   final answer), and three malformed requests. Every plane it writes is
+//!   final answer), and six malformed requests. Every plane it writes is
 //!   bit for bit the plane `s2m2 infer --local` writes for the same pair
 //!   and options; the planes and the loaned images lie in the prefix's
 //!   /dev/shm files (zero copy); each malformed request raised
-//!   `InvalidRequest` with its reason.
+//!   `InvalidRequest` with its reason. The daemon has one rectified rig
+//!   (a Middlebury `calib.txt` for the classical case's frames, with a
+//!   confidence threshold): the classical case asks for depth with it, and
+//!   the depth plane is bit for bit `depth_map` of the CLI's disparity and
+//!   confidence; depth without a rig, an unknown rig and a frame of another
+//!   size are refused with their reasons.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use std::mem::{offset_of, size_of};
+
+use s2m2_core::depth::{depth_map, read_calibration};
 use s2m2_core::image_io::{self, RgbImage};
 use s2m2_schemas::{
-    BackendKind, Engine, Outputs, PAYLOAD_ALIGNMENT, PROTOCOL_MAGIC, PixelFormat,
-    REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE, Reason, Stage, Status, TIMINGS_SIZE,
+    BackendKind, Engine, Outputs, PAYLOAD_ALIGNMENT, PROTOCOL_MAGIC, PROTOCOL_VERSION, PixelFormat,
+    REQUEST_HEADER_SIZE, RESPONSE_HEADER_SIZE, Reason, RequestHeader, ResponseHeader, Stage,
+    Status, TIMINGS_SIZE, Timings,
 };
 use s2m2_tests::daemon::{Daemon, textured, tiny_checkpoint, unique_prefix};
 use s2m2_tests::{data_file, s2m2_bin, workspace_root};
@@ -100,11 +110,15 @@ codes = {
     cls.__name__: {str(int(m)): m.wire_name for m in cls}
     for cls in (s2m2.Status, s2m2.Reason, s2m2.PixelFormat, s2m2.Engine, s2m2.BackendKind, s2m2.Stage)
 }
-codes["Outputs"] = {str(int(m)): m.name.lower() for m in s2m2.Outputs}
+codes["Outputs"] = {str(int(m)): n.lower() for n, m in s2m2.Outputs.__members__.items()}
 codes["bytes_per_pixel"] = {str(int(p)): p.bytes_per_pixel for p in s2m2.PixelFormat}
 codes["sizes"] = {"request": w.REQUEST_HEADER_SIZE, "response": w.RESPONSE_HEADER_SIZE,
                   "timings": w.TIMINGS_SIZE, "magic": s2m2.PROTOCOL_MAGIC,
-                  "alignment": s2m2.PAYLOAD_ALIGNMENT}
+                  "alignment": s2m2.PAYLOAD_ALIGNMENT, "version": s2m2.PROTOCOL_VERSION}
+codes["fields"] = {
+    cls.type_name(): [[n, getattr(cls, n).offset, getattr(cls, n).size] for n, _ in cls._fields_]
+    for cls in (s2m2.RequestHeader, s2m2.ResponseHeader, s2m2.Timings)
+}
 print(json.dumps(codes))
 "#;
 
@@ -183,17 +197,17 @@ fn python_wire_mirrors_pass_their_unit_test_and_match_the_rust_codes() {
         &|v| Stage::ALL.get(v as usize).map(|s| s.name().to_owned()),
         Stage::ALL.len(),
     );
-    // The package speaks version 4: reasons 1..=15.
     check(
         "Reason",
         &|v| name_of(Reason::try_from(v).map(Reason::name)),
-        Reason::BadDisparityRange as usize,
+        Reason::ALL.len(),
     );
     for (value, name) in kind("Outputs") {
         let rust = match name.as_str() {
             "disparity" => Outputs::DISPARITY,
             "confidence" => Outputs::CONFIDENCE,
             "occlusion" => Outputs::OCCLUSION,
+            "depth" => Outputs::DEPTH,
             "all" => Outputs::ALL,
             other => panic!("Outputs {other}"),
         };
@@ -211,8 +225,87 @@ fn python_wire_mirrors_pass_their_unit_test_and_match_the_rust_codes() {
         json!({
             "request": REQUEST_HEADER_SIZE, "response": RESPONSE_HEADER_SIZE,
             "timings": TIMINGS_SIZE, "magic": PROTOCOL_MAGIC, "alignment": PAYLOAD_ALIGNMENT,
+            "version": PROTOCOL_VERSION,
         })
     );
+    // Every field of the three structs, in order, at the Rust offset and
+    // of the Rust size; the Rust lists tile their structs (so none is left
+    // out).
+    for (name, size, rust) in [
+        (
+            "S2m2RequestHeader",
+            size_of::<RequestHeader>(),
+            request_fields(),
+        ),
+        (
+            "S2m2ResponseHeader",
+            size_of::<ResponseHeader>(),
+            response_fields(),
+        ),
+        ("S2m2Timings", size_of::<Timings>(), timings_fields()),
+    ] {
+        let mut end = 0;
+        for (field, offset, len) in &rust {
+            assert_eq!(
+                *offset, end,
+                "{name}.{field} does not follow the field before it"
+            );
+            end = offset + len;
+        }
+        assert_eq!(end, size, "{name}: the fields do not fill the struct");
+        let rust: Vec<Value> = rust
+            .iter()
+            .map(|(field, offset, len)| json!([field, offset, len]))
+            .collect();
+        assert_eq!(codes["fields"][name], Value::from(rust), "{name}");
+    }
+}
+
+/// The size of the field `project` picks.
+fn field_size<T, F>(_project: fn(&T) -> &F) -> usize {
+    size_of::<F>()
+}
+
+/// `(name, offset, size)` of each listed field of a struct.
+macro_rules! fields {
+    ($t:ty: $($f:ident),+ $(,)?) => {{
+        vec![$((stringify!($f), offset_of!($t, $f), field_size(|x: &$t| &x.$f))),+]
+    }};
+}
+
+fn request_fields() -> Vec<(&'static str, usize, usize)> {
+    fields!(RequestHeader: magic, version, request_id, capture_timestamp_ns, deadline_ns, width,
+        height, row_stride, pixel_format, rig, left_offset, right_offset, tiling, fallback,
+        min_disparity, outputs, preview, allow_negative_disparity, refinement_iterations,
+        memory_budget_mib, preview_scale, engine, max_disparity)
+}
+
+fn response_fields() -> Vec<(&'static str, usize, usize)> {
+    fields!(ResponseHeader: magic, version, request_id, status, reason, width, height,
+        disparity_offset, confidence_offset, occlusion_offset, model_channels, model_blocks,
+        backend, scale, timings, device, memory_bytes, units, engine, fallback, rectified,
+        reserved1)
+}
+
+fn timings_fields() -> Vec<(&'static str, usize, usize)> {
+    fields!(Timings: queue_wait_ns, upload_ns, stages_ns, depth_offset, download_ns, total_ns)
+}
+
+/// The id of the daemon's rig, one no rig has, and the rig's depth threshold.
+const RIG: u16 = 41;
+const UNKNOWN_RIG: u16 = 4242;
+const MIN_CONFIDENCE: f32 = 0.25;
+
+/// A Middlebury `calib.txt` of a rectified rig for `w` × `h` frames (the
+/// rig of `tests/rigs.rs`, sized to the frame).
+fn calib_txt(w: usize, h: usize) -> String {
+    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    format!(
+        "cam0=[120.5 0 {cx}; 0 120.5 {cy}; 0 0 1]\n\
+         cam1=[120.5 0 {}; 0 120.5 {cy}; 0 0 1]\n\
+         doffs=2.25\nbaseline=95.5\nwidth={w}\nheight={h}\nndisp=32\n",
+        cx + 2.25
+    )
 }
 
 /// One pair the Python script sends and `s2m2 infer --local` computes.
@@ -230,6 +323,8 @@ struct Case {
     cli: Vec<String>,
     /// Also ask for two planes of three.
     subset: bool,
+    /// Also ask for depth with the daemon's rig.
+    rig: bool,
 }
 
 /// A synthetic pair of `w` × `h` with a disparity of 5 pixels (the right
@@ -309,6 +404,7 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
             max_disparity.to_string(),
         ],
         subset: false,
+        rig: true,
     });
     // The tiny network on a synthetic pair, one refinement iteration.
     let (left_png, right_png) = synthetic_pair(&dir, "network", 130, 70);
@@ -329,6 +425,7 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
             "1".into(),
         ],
         subset: true,
+        rig: false,
     });
 
     let mut spec_cases = Vec::new();
@@ -354,11 +451,28 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
             "options": case.options,
             "engine": case.engine.name(),
             "subset": case.subset,
+            "rig": if case.rig { RIG } else { 0 },
         }));
     }
 
+    // One rectified rig, calibrated for the classical case's frames.
+    let classical = cases.iter().find(|c| c.rig).expect("the rig's case");
+    let calib = dir.join("calib.txt");
+    std::fs::write(&calib, calib_txt(classical.width, classical.height)).expect("calib.txt");
+    let config = dir.join("rigs.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[[rig]]\nname = \"bench\"\nid = {RIG}\ncalibration = {:?}\nmin_confidence = \
+             {MIN_CONFIDENCE}\n",
+            calib.to_str().expect("utf-8 path")
+        ),
+    )
+    .expect("config");
+    let rig = read_calibration(&calib).expect("read calib.txt");
+
     let prefix = unique_prefix("pyclient");
-    let daemon = Daemon::start(&prefix, &[]);
+    let daemon = Daemon::start(&prefix, &["--config", config.to_str().expect("utf-8 path")]);
     let out_dir = dir.join("out");
     let spec = dir.join("spec.json");
     let spec_json = json!({
@@ -366,6 +480,8 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
         "service": s2m2_schemas::DEFAULT_SERVICE_BASE,
         "out": out_dir,
         "cases": spec_cases,
+        "rig": RIG,
+        "unknown_rig": UNKNOWN_RIG,
     });
     std::fs::write(&spec, spec_json.to_string()).expect("write spec");
     let out = Command::new(&py)
@@ -411,6 +527,7 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
             &format!("s2m2 infer --local ({})", case.name),
             &cmd.output().expect("run s2m2 infer"),
         );
+        let mut local_planes = Vec::new();
         for plane in PLANES {
             let local = image_io::read_pfm(&pfm(plane)).expect("read pfm");
             assert_eq!((local.width, local.height), (case.width, case.height));
@@ -437,6 +554,45 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
                 "{}: {plane} read from {held:?}",
                 case.name
             );
+            local_planes.push(local.data);
+        }
+        if case.rig {
+            // The depth plane: the CLI's disparity through the rig, gated
+            // by the rig's threshold.
+            let want = depth_map(&rig, &local_planes[0], &local_planes[1], MIN_CONFIDENCE);
+            let path = out_dir.join(format!("{}.rig.depth.f32", case.name));
+            let python = read_f32(&path);
+            assert_eq!(
+                first_difference(&python, &want),
+                None,
+                "{}: the depth plane differs from depth_map of the CLI's planes (pixel, \
+                 Python's bits, Rust's bits)",
+                case.name
+            );
+            let with_depth = want.iter().filter(|&&z| z > 0.0).count();
+            let ungated = depth_map(&rig, &local_planes[0], &[], 0.0)
+                .iter()
+                .filter(|&&z| z > 0.0)
+                .count();
+            assert!(
+                with_depth > 0 && with_depth < ungated,
+                "{}: {with_depth} of {ungated} pixels have depth: the threshold gates some",
+                case.name
+            );
+            assert_eq!(
+                got["rig"]["planes"],
+                json!(["disparity", "confidence", "occlusion", "depth"]),
+                "{got:#}"
+            );
+            assert_eq!(got["rig"]["rectified"], json!(false), "{got:#}");
+            let held = got["rig_shm"].as_str().unwrap_or_default();
+            assert!(
+                held.starts_with(&shm),
+                "{}: depth read from {held:?}",
+                case.name
+            );
+        } else {
+            assert_eq!(got.get("rig"), None, "{got:#}");
         }
         let loaned = got["request_shm"].as_str().unwrap_or_default();
         assert!(
@@ -479,6 +635,9 @@ fn python_client_against_the_daemon_matches_infer_local_bit_for_bit() {
         ("bad-pixel-format", Reason::UnknownPixelFormat),
         ("payload-too-short", Reason::PayloadTooShort),
         ("range-wider-than-the-frame", Reason::BadDisparityRange),
+        ("depth-without-rig", Reason::DepthWithoutRig),
+        ("unknown-rig", Reason::UnknownRig),
+        ("rig-size-mismatch", Reason::RigSizeMismatch),
     ];
     assert_eq!(malformed.len(), expected.len(), "{malformed:#?}");
     for (entry, (case, reason)) in malformed.iter().zip(expected) {
