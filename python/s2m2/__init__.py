@@ -1,9 +1,9 @@
 """Python client of the s2m2 stereo-depth daemon ``s2m2d``.
 
 Requests go to the daemon over iceoryx2 shared memory: the images are
-written straight into a loaned request, and the disparity, confidence and
-occlusion planes of the answer are numpy views into the daemon's response,
-without a copy. See ``python/README.md``.
+written straight into a loaned request, and the disparity, confidence,
+occlusion and (with a rig) depth planes of the answer are numpy views into
+the daemon's response, without a copy. See ``python/README.md``.
 """
 
 from .client import (
