@@ -103,8 +103,7 @@ fn three_clients_at_once_match_an_in_process_run_bit_for_bit() {
             );
         }
     }
-    let s = status(&prefix);
-    assert_eq!(s.totals.answered, 3);
+    let s = answered(&prefix, 3);
     assert_eq!(s.totals.received, s.totals.accounted());
 }
 
@@ -351,7 +350,9 @@ fn malformed_requests_get_their_reason_and_the_daemon_keeps_serving() {
             .iter()
             .all(|v| v.is_finite())
     );
-    let s = status(&prefix);
+    // The daemon counts an answer once it is sent, and republishes the
+    // status after: wait for that report rather than read the one before.
+    let s = answered(&prefix, 1);
     assert_eq!(
         s.totals.invalid,
         11,
@@ -359,7 +360,18 @@ fn malformed_requests_get_their_reason_and_the_daemon_keeps_serving() {
         s.totals,
         daemon.log_text()
     );
-    assert_eq!(s.totals.answered, 1);
+    assert_eq!(s.totals.received, 12, "{:?}", s.totals);
+}
+
+/// The status once the daemon has counted `n` answers: it counts an answer
+/// after sending it and republishes after that, so a report read right
+/// after receiving the answer may be the one before.
+fn answered(prefix: &str, n: u64) -> s2m2_schemas::StatusReport {
+    let s = wait_for_status(prefix, WAIT, &format!("{n} answers counted"), |s| {
+        s.totals.answered >= n
+    });
+    assert_eq!(s.totals.answered, n, "{:?}", s.totals);
+    s
 }
 
 fn pair(w: u32, h: u32) -> (Vec<u8>, Vec<u8>) {
@@ -864,8 +876,8 @@ fn a_request_past_its_deadline_is_answered_expired_without_computing() {
     };
     let ok = submit_small(&b, &relaxed).wait(WAIT).expect("in time");
     assert_eq!(ok.header().status(), Ok(Status::Ok));
-    let s = status(&prefix);
-    assert_eq!((s.totals.expired, s.totals.answered), (1, 2));
+    let s = answered(&prefix, 2);
+    assert_eq!(s.totals.expired, 1);
 }
 
 /// The daemon on the wgpu backend (lavapipe in CI, the tiny checkpoint):
@@ -1051,7 +1063,7 @@ fn a_second_daemon_on_the_same_service_is_refused_and_the_first_keeps_serving() 
         .wait(WAIT)
         .unwrap_or_else(|e| panic!("{e}\n{}", daemon.log_text()));
     assert_eq!(answer.header().status(), Ok(Status::Ok));
-    let s = status(&prefix);
+    let s = answered(&prefix, 1);
     assert_eq!(s.daemon_pid, daemon.pid());
     assert_eq!(s.totals.received, 1);
 }
@@ -1084,8 +1096,8 @@ fn a_client_beyond_max_clients_is_refused_and_the_others_are_served() {
         .wait(WAIT)
         .expect("served");
     assert_eq!(answer.header().status(), Ok(Status::Ok));
-    let s = status(&prefix);
-    assert_eq!((s.totals.received, s.totals.answered), (3, 3));
+    let s = answered(&prefix, 3);
+    assert_eq!(s.totals.received, 3);
 }
 
 #[test]
@@ -1125,9 +1137,9 @@ fn a_request_beyond_the_in_flight_limit_is_refused_until_one_is_answered() {
         .wait(WAIT)
         .expect("served");
     assert_eq!(again.header().status(), Ok(Status::Ok));
-    let s = status(&prefix);
+    let s = answered(&prefix, 3);
     // The refused request never reached the daemon.
-    assert_eq!((s.totals.received, s.totals.answered), (3, 3));
+    assert_eq!(s.totals.received, 3);
 }
 
 fn same_bits(a: &[f32], b: &[f32]) -> bool {
@@ -1276,8 +1288,8 @@ fn gray_bgr_and_strided_frames_through_shared_memory_match_in_process_runs() {
         let result = served(what, frame.submit(&opts));
         assert_planes(what, &result, want);
     }
-    let s = status(&prefix);
-    assert_eq!((s.totals.received, s.totals.answered), (5, 5));
+    let s = answered(&prefix, 5);
+    assert_eq!(s.totals.received, 5);
 }
 
 /// `f16 = true` in the daemon: on an adapter with `SHADER_F16` its answers
