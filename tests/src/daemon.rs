@@ -358,6 +358,16 @@ pub fn wait_for_status(
     report
 }
 
+/// The daemon's status once nothing is pending: every request received is
+/// counted as answered, refused, dropped, … The daemon counts an answer
+/// after sending it and republishes after that, so the report read right
+/// after receiving an answer may still be the one before.
+pub fn settled(prefix: &str) -> StatusReport {
+    wait_for_status(prefix, Duration::from_secs(300), "nothing pending", |s| {
+        s.totals.pending == 0
+    })
+}
+
 /// A client of the daemon under `prefix`.
 pub fn client(prefix: &str) -> Client {
     Client::connect(&ClientOptions {

@@ -15,8 +15,8 @@ use std::time::{Duration, Instant};
 use s2m2_client::{Answer, Client, SubmitOptions};
 use s2m2_schemas::{ClientStatus, PixelFormat, Status, StatusReport};
 use s2m2_tests::daemon::{
-    Daemon, client, collect_lines, held_daemon, status, textured, tiny_checkpoint, unique_prefix,
-    wait_for_status, wait_until,
+    Daemon, client, collect_lines, held_daemon, settled, status, textured, tiny_checkpoint,
+    unique_prefix, wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
 use s2m2_tests::security::{
@@ -86,6 +86,15 @@ fn run_bounded(mut cmd: Command, what: &str, timeout: Duration) -> Output {
 /// The status entry of the client port `name`.
 fn entry<'s>(s: &'s StatusReport, name: &str) -> Option<&'s ClientStatus> {
     s.clients.iter().find(|c| c.name == name)
+}
+
+/// The status once client `name` has nothing pending (others may go on):
+/// the daemon counts an answer after sending it, so the report read right
+/// after the answer may be the one before.
+fn victim_settled(prefix: &str, name: &str) -> StatusReport {
+    wait_for_status(prefix, WAIT, "the victim's answers counted", |s| {
+        entry(s, name).is_some_and(|e| e.counters.pending == 0)
+    })
 }
 
 /// Fails when this process cannot run programs as another user (root and
@@ -290,7 +299,7 @@ fn another_user_can_neither_connect_nor_open_a_segment() {
         .wait(WAIT)
         .unwrap_or_else(|e| panic!("{e}\n{}", daemon.log_text()));
     assert_eq!(again.header().status(), Ok(Status::Ok));
-    let s = status(&prefix);
+    let s = settled(&prefix);
     assert_eq!(
         (s.totals.received, s.totals.answered),
         (2, 2),
@@ -334,7 +343,7 @@ fn a_flooding_client_hurts_only_its_own_lane() {
             .unwrap_or_else(|e| panic!("victim: {e}\n{}", daemon.log_text()));
         assert_eq!(a.header().status(), Ok(Status::Ok));
     }
-    let s = status(&prefix);
+    let s = victim_settled(&prefix, v.name());
     let mine = entry(&s, v.name()).expect("the victim's entry").counters;
     assert_eq!((mine.received, mine.answered), (6, 6), "{mine:?}");
     assert_eq!(
@@ -402,7 +411,7 @@ fn never_released_loans_and_answers_hurt_only_their_own_lane() {
         assert_eq!(held.len(), 4);
         assert!(held.iter().all(|r| r.disparity().is_some()));
     }
-    let s = status(&prefix);
+    let s = victim_settled(&prefix, v.name());
     let mine = entry(&s, v.name()).expect("victim").counters;
     assert_eq!(
         (mine.received, mine.answered, mine.pending),
@@ -476,7 +485,7 @@ fn forged_request_ids_get_their_own_answers() {
     let (f3, f4) = (forged(0), forged(u64::MAX));
     check(&f3, 0, 96, 64);
     check(&f4, u64::MAX, 96, 64);
-    let s = status(&prefix);
+    let s = settled(&prefix);
     for c in &s.clients {
         assert_eq!(
             (c.counters.received, c.counters.answered, c.counters.pending),
@@ -581,7 +590,7 @@ fn a_client_dying_mid_request_hurts_only_its_own_lane() {
             .expect("served");
         assert_eq!(r.header().status(), Ok(Status::Ok));
     }
-    let s = status(&prefix);
+    let s = settled(&prefix);
     let c = entry(&s, v.name()).expect("victim").counters;
     assert_eq!((c.received, c.answered, c.abandoned), (4, 4, 0), "{c:?}");
     assert_eq!(s.totals.received, s.totals.accounted(), "{:?}", s.totals);

@@ -14,7 +14,7 @@ use s2m2_core::plan::{PlanRequest, plan};
 use s2m2_core::{DepthMaps, ImageView, InferOptions, Model};
 use s2m2_schemas::{PixelFormat, Status};
 use s2m2_tests::daemon::{
-    Daemon, client, status, textured, tiny_checkpoint, unique_prefix, wait_until,
+    Daemon, client, settled, status, textured, tiny_checkpoint, unique_prefix, wait_until,
 };
 
 const WAIT: Duration = Duration::from_secs(120);
@@ -99,7 +99,7 @@ fn small_frame_overtakes_a_large_one(
         big.disparity().expect("disparity"),
         &local(bw, bh).disparity
     ));
-    let s = status(prefix);
+    let s = settled(prefix);
     assert_eq!(s.totals.answered, 2);
     assert!(s.in_progress.is_empty());
     assert_eq!(s.scheduling.memory_reserved_bytes, 0);
@@ -244,7 +244,7 @@ fn a_budget_below_the_frames_minimum_is_refused_naming_the_minimum() {
         r.disparity().expect("disparity"),
         &local(w, h).disparity
     ));
-    let s = status(&prefix);
+    let s = settled(&prefix);
     assert_eq!((s.totals.invalid, s.totals.answered), (1, 1));
 }
 
