@@ -207,15 +207,22 @@ impl Rig {
                 PixelOrder::Rgb | PixelOrder::Bgr => 3,
             };
             let row = view.width * channels;
-            let mut packed = Vec::with_capacity(row * view.height);
-            for y in 0..view.height {
-                let start = y * view.row_stride;
-                let line = view
-                    .data
-                    .get(start..start + row)
-                    .ok_or(RectifyFrameError::Row(eye))?;
-                packed.extend_from_slice(line);
-            }
+            // Packed rows are remapped in place; padded ones copied packed.
+            let packed: std::borrow::Cow<'_, [u8]> = if view.row_stride == row {
+                let all = view.data.get(..row * view.height);
+                all.ok_or(RectifyFrameError::Row(eye))?.into()
+            } else {
+                let mut packed = Vec::with_capacity(row * view.height);
+                for y in 0..view.height {
+                    let start = y * view.row_stride;
+                    let line = view
+                        .data
+                        .get(start..start + row)
+                        .ok_or(RectifyFrameError::Row(eye))?;
+                    packed.extend_from_slice(line);
+                }
+                packed.into()
+            };
             let data = remap_bilinear(&packed, channels, view.width, view.height, table)
                 .map_err(|source| RectifyFrameError::Remap { eye, source })?;
             Ok(RectifiedImage {

@@ -38,7 +38,7 @@ use crate::engine::{
     PassJob, SharedInput, SharedOutput,
 };
 use crate::recent::{RECENT_WINDOW, RecentAnswers};
-use crate::rigs::Rigs;
+use crate::rigs::{Rig, Rigs};
 use crate::scheduler::{Admission, Scheduler};
 use crate::shm::{ServiceNames, ShmBudget};
 use crate::source::{Active, LaneId, Loan, Source, StreamPorts, loan_for};
@@ -146,6 +146,8 @@ struct Queued {
     /// deadline, and the request allows a fallback: it goes to the
     /// classical engine (without a preview), whatever its deadline.
     cut_for_fallback: bool,
+    /// The rig the request names, checked against its frame at admission.
+    rig: Option<Arc<Rig>>,
 }
 
 /// How a request will run: the network's plan, or the classical engine's.
@@ -263,9 +265,16 @@ struct InFlight {
     preview_peak_bytes: u64,
     width: u32,
     height: u32,
-    /// Whether the engine rectifies its pair first (its rig's calibration
-    /// is a raw one): the responses say so.
-    rectified: bool,
+    /// The request's rig: with a raw calibration the engine rectifies the
+    /// pair first, and the responses say so.
+    rig: Option<Arc<Rig>>,
+}
+
+impl InFlight {
+    /// The responses' `rectified` byte.
+    fn rectified(&self) -> u8 {
+        u8::from(self.rig.as_ref().is_some_and(|r| r.rectifies()))
+    }
 }
 
 /// Unit progress of the requests in progress.
@@ -1079,13 +1088,16 @@ impl Daemon {
                 return;
             }
         };
-        if let Err(e) = self.rigs.for_frame(&frame) {
-            tracing::debug!(lane = %self.lane_name(lane), "invalid request: {e}");
-            self.count(lane, |c| c.invalid += 1);
-            let answer = ResponseHeader::rejected(header.request_id, e.reason());
-            self.answer(&source, lane, answer);
-            return;
-        }
+        let rig = match self.rigs.for_frame(&frame) {
+            Ok(rig) => rig,
+            Err(e) => {
+                tracing::debug!(lane = %self.lane_name(lane), "invalid request: {e}");
+                self.count(lane, |c| c.invalid += 1);
+                let answer = ResponseHeader::rejected(header.request_id, e.reason());
+                self.answer(&source, lane, answer);
+                return;
+            }
+        };
         let stream = matches!(lane, LaneId::Stream(_));
         self.count(lane, |c| c.pending += 1);
         let validated = Instant::now();
@@ -1099,6 +1111,7 @@ impl Daemon {
             received,
             validated,
             cut_for_fallback: false,
+            rig,
         };
         let admission = if stream {
             self.scheduler
@@ -1641,11 +1654,8 @@ impl Daemon {
             }
         });
         let flow = job_trace.as_ref().map_or(0, |t| t.flow);
-        // Checked at admission; the rigs do not change while serving.
-        let rig = self.rigs.for_frame(&q.frame).ok().flatten();
-        let rectified = rig.as_ref().is_some_and(|r| r.rectifies());
         let job = Job {
-            rig,
+            rig: q.rig.clone(),
             token,
             lane: lane_hash,
             deadline_ns,
@@ -1687,7 +1697,7 @@ impl Daemon {
                 preview_peak_bytes: preview_peak,
                 width: q.frame.width,
                 height: q.frame.height,
-                rectified,
+                rig: q.rig,
             },
         );
         self.status_dirty = true;
@@ -1727,7 +1737,7 @@ impl Daemon {
         h.memory_bytes = f.preview_peak_bytes;
         h.units = times.units;
         h.timings = timings_of(&times, layout, f.queue_wait, f.received);
-        h.rectified = u8::from(f.rectified);
+        h.rectified = f.rectified();
         *loan.user_header_mut() = h.for_request_version(f.header.version);
         if !f.source.is_connected() {
             return;
@@ -1765,6 +1775,7 @@ impl Daemon {
             return;
         };
         self.status_dirty = true;
+        let rectified = f.rectified();
         let InFlight {
             lane,
             source,
@@ -1780,7 +1791,7 @@ impl Daemon {
             fallback,
             launched,
             flow,
-            rectified,
+            rig,
             ..
         } = f;
         let sending = Instant::now();
@@ -1798,7 +1809,7 @@ impl Daemon {
                 h.memory_bytes = full_peak_bytes;
                 h.units = times.units;
                 h.timings = timings_of(&times, &layout, queue_wait, received);
-                h.rectified = u8::from(rectified);
+                h.rectified = rectified;
                 debug_assert_eq!(h.timings.stage(Stage::Spare), 0);
                 *response.user_header_mut() = h.for_request_version(header.version);
                 if let Some(stamp) = self.stamp_for(lane, &header) {
@@ -1862,6 +1873,7 @@ impl Daemon {
                         received,
                         validated: Instant::now(),
                         cut_for_fallback: true,
+                        rig,
                     },
                 ));
             }
