@@ -1,11 +1,13 @@
 //! The public entry point: load a checkpoint, run stereo pairs of any size.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::backend::cpu::CpuBackend;
 use crate::backend::{Backend, BackendError};
 use crate::checkpoint::{self, CheckpointError, LoadProgress, TensorMap};
+use crate::depth::rectify::{RectifyError, RemapTable};
 use crate::input::normalise;
 pub use crate::input::{ImageView, PixelOrder, ViewError};
 use crate::network::band::BAND_FLOATS;
@@ -63,6 +65,10 @@ pub enum InferError {
     Iterations { iterations: usize },
     #[error("network: {0}")]
     Backend(#[from] BackendError),
+    #[error("rectifying the pair: {0}")]
+    Remap(RectifyError),
+    #[error("a remapped pair's intermediates cannot be recorded")]
+    RemapRecorded,
 }
 
 impl From<ViewError> for InferError {
@@ -235,7 +241,16 @@ impl<B: Backend> Model<B> {
         opts: &InferOptions,
         planes: OutputPlanes<'_>,
     ) -> Result<Vec<(&'static str, Duration)>, InferError> {
-        self.run(left, right, opts, None, &Pins::default(), planes, None)
+        self.run(
+            left,
+            right,
+            None,
+            opts,
+            None,
+            &Pins::default(),
+            planes,
+            None,
+        )
     }
 
     /// As [`Model::infer_into`], telling `gate` of every work unit's end:
@@ -252,11 +267,37 @@ impl<B: Backend> Model<B> {
         self.run(
             left,
             right,
+            None,
             opts,
             None,
             &Pins::default(),
             planes,
             Some(gate),
+        )
+    }
+
+    /// As [`Model::infer_into_gated`] for a raw pair that `maps` (left,
+    /// right) rectify first: the planes are the rectified size's. The
+    /// backend remaps where it builds the network input (on the device for
+    /// wgpu), and the time is the `padding` stage's.
+    pub fn infer_remapped_into_gated(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        maps: [&Arc<RemapTable>; 2],
+        opts: &InferOptions,
+        planes: OutputPlanes<'_>,
+        gate: Option<&dyn UnitGate>,
+    ) -> Result<Vec<(&'static str, Duration)>, InferError> {
+        self.run(
+            left,
+            right,
+            Some(maps),
+            opts,
+            None,
+            &Pins::default(),
+            planes,
+            gate,
         )
     }
 
@@ -303,7 +344,7 @@ impl<B: Backend> Model<B> {
             confidence: Some(&mut confidence),
             occlusion: Some(&mut occlusion),
         };
-        let stage_times = self.run(left, right, opts, tap, pins, planes, gate)?;
+        let stage_times = self.run(left, right, None, opts, tap, pins, planes, gate)?;
         Ok(DepthMaps {
             width: left.width,
             height: left.height,
@@ -319,6 +360,7 @@ impl<B: Backend> Model<B> {
         &self,
         left: ImageView<'_>,
         right: ImageView<'_>,
+        remap: Option<[&Arc<RemapTable>; 2]>,
         opts: &InferOptions,
         tap: Tap<'_, B::Tensor>,
         pins: &Pins<'_>,
@@ -340,7 +382,18 @@ impl<B: Backend> Model<B> {
                 iterations: opts.iterations,
             });
         }
-        let (width, height) = (left.width, left.height);
+        let (width, height) = match remap {
+            None => (left.width, left.height),
+            Some([l, r]) => {
+                if (l.width, l.height) != (r.width, r.height) {
+                    return Err(InferError::Remap(RectifyError::PairSize {
+                        left: (l.width, l.height),
+                        right: (r.width, r.height),
+                    }));
+                }
+                (l.width, l.height)
+            }
+        };
         for plane in [&planes.disparity, &planes.confidence, &planes.occlusion]
             .into_iter()
             .flatten()
@@ -357,9 +410,15 @@ impl<B: Backend> Model<B> {
         let layout = PaddedLayout::new(width, height);
         let (hp, wp) = (layout.padded_height, layout.padded_width);
         let mut tap = tap;
-        let images = match tap.as_mut() {
+        let images = match (tap.as_mut(), remap) {
+            (None, Some(maps)) => self
+                .backend
+                .prepare_remapped_input(left, right, maps, &layout)?,
+            (Some(_), Some(_)) => {
+                return Err(InferError::RemapRecorded);
+            }
             // Recording: the padded images are stages of their own.
-            Some(f) => {
+            (Some(f), None) => {
                 let mut input = Vec::with_capacity(2 * 3 * hp * wp);
                 for (view, name) in [(left, "pad.left"), (right, "pad.right")] {
                     let padded = pad_image(&layout, |x, y| view.pixel(x, y));
@@ -368,7 +427,7 @@ impl<B: Backend> Model<B> {
                 }
                 self.backend.upload([2, 3, hp, wp], input)?
             }
-            None => self.backend.prepare_input(left, right, &layout)?,
+            (None, None) => self.backend.prepare_input(left, right, &layout)?,
         };
         let mut stage_times = vec![("padding", started.elapsed())];
         let out = self.network.forward(

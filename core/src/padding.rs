@@ -47,7 +47,7 @@ impl PaddedLayout {
 
 /// Cells of adaptive average pooling of `len` samples into `n` cells:
 /// cell i covers `floor(i·len/n) .. ceil((i+1)·len/n)`.
-fn pool_ranges(len: usize, n: usize) -> Vec<(usize, usize)> {
+pub(crate) fn pool_ranges(len: usize, n: usize) -> Vec<(usize, usize)> {
     (0..n)
         .map(|i| (i * len / n, ((i + 1) * len).div_ceil(n)))
         .collect()

@@ -203,3 +203,206 @@ fn the_gpu_builds_the_same_network_input_as_the_host() {
         }
     }
 }
+
+/// A remap table that turns, scales and shifts the image, with positions
+/// beyond the border, on exact pixel centres, and NaN.
+fn warp_table(w: usize, h: usize) -> s2m2_core::depth::rectify::RemapTable {
+    let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+    let (sin, cos) = (0.12f32.sin(), 0.12f32.cos());
+    let mut map_x = Vec::with_capacity(w * h);
+    let mut map_y = Vec::with_capacity(w * h);
+    for v in 0..h {
+        for u in 0..w {
+            let (dx, dy) = (u as f32 - cx, v as f32 - cy);
+            let (x, y) = if v == 1 {
+                (u as f32, 2.0)
+            } else if (u, v) == (2, 2) {
+                (f32::NAN, 1.0)
+            } else {
+                (
+                    cx + 1.07 * (cos * dx - sin * dy) + 0.3,
+                    cy + 1.07 * (sin * dx + cos * dy) - 0.7,
+                )
+            };
+            map_x.push(x);
+            map_y.push(y);
+        }
+    }
+    s2m2_core::depth::rectify::RemapTable {
+        width: w,
+        height: h,
+        map_x,
+        map_y,
+    }
+}
+
+/// A raw pair rectified on the device builds the network input that the
+/// host's remap followed by the host's construction builds: for every pixel
+/// order, odd strides, and frames with and without padding.
+#[test]
+fn the_gpu_rectifies_and_builds_the_input_as_the_host() {
+    use s2m2_core::CpuBackend;
+    use s2m2_core::backend::Backend;
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    use s2m2_core::depth::rectify::{RemapTable, remap_pair};
+    use s2m2_core::padding::PaddedLayout;
+    use std::sync::Arc;
+
+    let Some(gpu) = common::opened_or_skip(GpuBackend::new(&AdapterChoice::Any)) else {
+        return;
+    };
+    assert!(gpu.remaps_on_device());
+    assert!(!CpuBackend.remaps_on_device());
+    for (sizes_done, (w, h)) in [(64, 32), (77, 45), (33, 70)].into_iter().enumerate() {
+        let (l, r) = (textured(w, h, 3), textured(w, h, 0));
+        let tables: [Arc<RemapTable>; 2] = [Arc::new(warp_table(w, h)), Arc::new(warp_table(w, h))];
+        let maps = [&tables[0], &tables[1]];
+        for order in [PixelOrder::Rgb, PixelOrder::Bgr, PixelOrder::Gray] {
+            for stride in [w * order.bytes_per_pixel(), w * order.bytes_per_pixel() + 3] {
+                let (lb, rb) = (
+                    relayout(&l, w, h, order, stride),
+                    relayout(&r, w, h, order, stride),
+                );
+                let view = |data| ImageView {
+                    width: w,
+                    height: h,
+                    row_stride: stride,
+                    format: order,
+                    data,
+                };
+                let layout = PaddedLayout::new(w, h);
+                let want = CpuBackend
+                    .prepare_remapped_input(view(&lb), view(&rb), maps, &layout)
+                    .expect("host input");
+                // The host's default is the host remap, then the host input.
+                let (hl, hr) =
+                    remap_pair(view(&lb), view(&rb), [&tables[0], &tables[1]]).expect("host remap");
+                let by_hand = CpuBackend
+                    .prepare_input(hl.view(), hr.view(), &layout)
+                    .expect("host input");
+                assert_eq!(want.data, by_hand.data);
+                let got = gpu
+                    .prepare_remapped_input(view(&lb), view(&rb), maps, &layout)
+                    .expect("device input");
+                let got = gpu.download(&got).expect("download");
+                assert_eq!(got.shape, [2, 3, layout.padded_height, layout.padded_width]);
+                // The device remapped (it holds the tables), not the host.
+                assert_eq!(gpu.device_remap_tables(), 2 * (sizes_done + 1));
+                // A remapped byte may round the other way where the device
+                // fuses a multiply-add (one level: 2/255 in [-1, 1]); the
+                // border cells then differ by that over a cell's pixels.
+                let diffs: Vec<f32> = got
+                    .data
+                    .iter()
+                    .zip(&want.data)
+                    .map(|(a, b)| (a - b).abs())
+                    .collect();
+                let worst = diffs.iter().copied().fold(0.0f32, f32::max);
+                let off = diffs.iter().filter(|&&d| d > 1e-6).count();
+                assert!(
+                    worst <= 2.0 / 255.0 + 1e-6 && off * 1000 <= diffs.len(),
+                    "{w}x{h} {order:?} stride {stride}: {off} of {} values differ, by up to {worst}",
+                    diffs.len()
+                );
+                eprintln!("{w}x{h} {order:?} stride {stride}: {off} values differ, worst {worst}");
+            }
+        }
+    }
+}
+
+/// Beyond a binding the device hands the remap to the host: the same input.
+#[test]
+fn a_pair_beyond_a_binding_is_remapped_on_the_host() {
+    use s2m2_core::CpuBackend;
+    use s2m2_core::backend::Backend;
+    use s2m2_core::backend::gpu::{AdapterChoice, GpuBackend};
+    use s2m2_core::padding::PaddedLayout;
+    use std::sync::Arc;
+
+    let Some(gpu) = common::opened_or_skip(GpuBackend::with_binding_limit(
+        &AdapterChoice::Any,
+        Some(4096),
+    )) else {
+        return;
+    };
+    let (w, h) = (77, 45);
+    let (l, r) = (textured(w, h, 3), textured(w, h, 0));
+    let tables = [Arc::new(warp_table(w, h)), Arc::new(warp_table(w, h))];
+    let layout = PaddedLayout::new(w, h);
+    let (lv, rv) = (ImageView::rgb(w, h, &l), ImageView::rgb(w, h, &r));
+    let want = CpuBackend
+        .prepare_remapped_input(lv, rv, [&tables[0], &tables[1]], &layout)
+        .expect("host input");
+    let got = gpu
+        .prepare_remapped_input(lv, rv, [&tables[0], &tables[1]], &layout)
+        .expect("device input");
+    let got = gpu.download(&got).expect("download");
+    assert_eq!(gpu.device_remap_tables(), 0, "the device kept no table");
+    let worst = got
+        .data
+        .iter()
+        .zip(&want.data)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst <= 1e-6, "differs by {worst}");
+}
+
+/// The model runs a raw pair through remap tables as it runs the pair the
+/// host rectified: the same planes on the CPU.
+#[test]
+fn a_remapped_pair_infers_as_the_pair_rectified_first() {
+    use s2m2_core::depth::rectify::remap_pair;
+    use std::sync::Arc;
+
+    let model = model();
+    let (w, h) = (70, 40);
+    let (l, r) = (textured(w, h, 4), textured(w, h, 0));
+    let opts = InferOptions {
+        iterations: 1,
+        ..InferOptions::default()
+    };
+    let tables = [Arc::new(warp_table(w, h)), Arc::new(warp_table(w, h))];
+    let (rl, rr) = remap_pair(
+        ImageView::rgb(w, h, &l),
+        ImageView::rgb(w, h, &r),
+        [&tables[0], &tables[1]],
+    )
+    .expect("remap");
+    let want = model
+        .infer(rl.view(), rr.view(), &opts)
+        .expect("rectified pair");
+    let mut disparity = vec![f32::NAN; w * h];
+    let planes = OutputPlanes {
+        disparity: Some(&mut disparity),
+        confidence: None,
+        occlusion: None,
+    };
+    model
+        .infer_remapped_into_gated(
+            ImageView::rgb(w, h, &l),
+            ImageView::rgb(w, h, &r),
+            [&tables[0], &tables[1]],
+            &opts,
+            planes,
+            None,
+        )
+        .expect("remapped pair");
+    assert_eq!(disparity, want.disparity);
+    // Tables of two sizes are refused, not read past.
+    let small = Arc::new(warp_table(w - 1, h));
+    let planes = OutputPlanes {
+        disparity: Some(&mut disparity),
+        ..OutputPlanes::default()
+    };
+    assert!(matches!(
+        model.infer_remapped_into_gated(
+            ImageView::rgb(w, h, &l),
+            ImageView::rgb(w, h, &r),
+            [&tables[0], &small],
+            &opts,
+            planes,
+            None,
+        ),
+        Err(InferError::Remap(_))
+    ));
+}

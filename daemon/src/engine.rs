@@ -14,6 +14,7 @@
 
 use std::fmt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -28,8 +29,9 @@ use s2m2_core::{ImageView, InferOptions, Model, OutputPlanes, PixelOrder};
 use s2m2_schemas::recorder::{self as trace, FlowPoint};
 use s2m2_schemas::{FrameLayout, PixelFormat, Plane, ResponseLayout, STAGE_COUNT, Stage};
 
-use crate::rigs::{RectifiedImage, Rig};
+use crate::rigs::Rig;
 use crate::units::{Cut, UnitScheduler};
+use s2m2_core::depth::rectify::{RemapTable, RemappedImage};
 
 /// Event id the worker notifies the request event service with.
 pub const ENGINE_EVENT_ID: usize = 2;
@@ -667,7 +669,8 @@ fn run_job<B: Backend>(
         Ok(()) => {
             let waited = started.elapsed();
             let rectify_started = Instant::now();
-            let rectified = match rectify_job(&job, transport_only) {
+            let on_device = remaps_on_device(model, &job);
+            let rectified = match rectify_job(&job, transport_only || on_device.is_some()) {
                 Ok(r) => r,
                 Err(e) => {
                     scheduler.release(token);
@@ -689,6 +692,7 @@ fn run_job<B: Backend>(
                     model,
                     &job,
                     images,
+                    None,
                     Some(*scale),
                     pass,
                     transport_only,
@@ -705,7 +709,16 @@ fn run_job<B: Backend>(
             }
             if result.is_ok() {
                 gate.begin_pass("full");
-                result = run_pass(model, &job, images, None, &job.full, transport_only, &gate);
+                result = run_pass(
+                    model,
+                    &job,
+                    images,
+                    on_device,
+                    None,
+                    &job.full,
+                    transport_only,
+                    &gate,
+                );
             }
             result.map(|mut t| {
                 t.suspended_ns += ns(waited);
@@ -733,17 +746,28 @@ fn pixel_order(format: PixelFormat) -> PixelOrder {
     }
 }
 
-/// The job's pair rectified with its rig, when the rig's calibration is a
-/// raw one (`None` otherwise, and when only the transport is measured).
+/// The rig's remap tables when the network rectifies the job's pair where
+/// it builds its input, on the device: a raw rig, a backend that remaps on
+/// the device, and no preview (which needs the rectified pixels on the host).
+fn remaps_on_device<'a, B: Backend>(
+    model: Option<&Model<B>>,
+    job: &'a Job,
+) -> Option<[&'a Arc<RemapTable>; 2]> {
+    let on_device = model.is_some_and(|m| m.backend().remaps_on_device())
+        && job.preview.is_none()
+        && matches!(job.full.engine, PassEngine::Network { .. });
+    let [l, r] = job.rig.as_ref()?.maps.as_ref()?;
+    on_device.then_some([l, r])
+}
+
+/// The job's pair rectified on the host with its rig, when the rig's
+/// calibration is a raw one (`None` otherwise, and when `skip`: only the
+/// transport is measured, or the device rectifies).
 fn rectify_job(
     job: &Job,
-    transport_only: bool,
-) -> Result<Option<(RectifiedImage, RectifiedImage)>, EngineFailure> {
-    let Some(rig) = job
-        .rig
-        .as_ref()
-        .filter(|r| r.rectifies() && !transport_only)
-    else {
+    skip: bool,
+) -> Result<Option<(RemappedImage, RemappedImage)>, EngineFailure> {
+    let Some(rig) = job.rig.as_ref().filter(|r| r.rectifies() && !skip) else {
         return Ok(None);
     };
     let (left, right) = request_views(job)?;
@@ -772,11 +796,15 @@ fn request_views(job: &Job) -> Result<(ImageView<'_>, ImageView<'_>), EngineFail
 }
 
 /// One pass into its output: the full frame, or (with `preview`) the pair
-/// downscaled by that factor; the rectified pair when there is one.
+/// downscaled by that factor; the pair the host rectified when there is
+/// one, else the request's pair rectified through `remap` by the network
+/// when there is that.
+#[allow(clippy::too_many_arguments)]
 fn run_pass<B: Backend>(
     model: Option<&Model<B>>,
     job: &Job,
-    rectified: Option<&(RectifiedImage, RectifiedImage)>,
+    rectified: Option<&(RemappedImage, RemappedImage)>,
+    remap: Option<[&Arc<RemapTable>; 2]>,
     preview: Option<usize>,
     pass: &PassJob,
     transport_only: bool,
@@ -847,9 +875,18 @@ fn run_pass<B: Backend>(
     let stage_times = match &pass.engine {
         PassEngine::Network { options, .. } => {
             let model = model.ok_or_else(|| fail("no network is loaded (no checkpoint)"))?;
-            model
-                .infer_into_gated(left, right, options, planes, gate)
-                .map_err(|e| failure(e.to_string()))?
+            match (remap, &job.rig) {
+                (Some(maps), Some(rig)) => {
+                    let t = model
+                        .infer_remapped_into_gated(left, right, maps, options, planes, Some(gate))
+                        .map_err(|e| failure(e.to_string()))?;
+                    rig.rectified_on_device.fetch_add(1, Ordering::Relaxed);
+                    t
+                }
+                _ => model
+                    .infer_into_gated(left, right, options, planes, gate)
+                    .map_err(|e| failure(e.to_string()))?,
+            }
         }
         PassEngine::Classical { params, plan } => {
             sgm::match_into(left, right, params, plan, planes, Some(gate))

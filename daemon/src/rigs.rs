@@ -7,13 +7,13 @@
 
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use s2m2_core::ImageView;
-use s2m2_core::PixelOrder;
 use s2m2_core::depth::RectifiedRig;
 use s2m2_core::depth::calib::{CalibError, StereoCalibration, read_stereo_calibration};
 use s2m2_core::depth::rectify::{
-    Camera, RectifyError, RemapTable, rectify_maps, remap_bilinear, stereo_rectify,
+    Camera, RectifyError, RemapTable, RemappedImage, rectify_maps, remap_pair, stereo_rectify,
 };
 use s2m2_schemas::{FrameLayout, Reason};
 
@@ -33,11 +33,16 @@ pub struct Rig {
     pub size: Option<(usize, usize)>,
     /// The remap tables of the left and right camera, for a raw
     /// calibration; `None` when the pairs come rectified.
-    pub maps: Option<(RemapTable, RemapTable)>,
+    /// (Shared: a device backend keeps a copy per table.)
+    pub maps: Option<[Arc<RemapTable>; 2]>,
     /// Pixels less confident than this have no depth.
     pub min_confidence: f32,
     /// The calibration file.
     pub calibration: PathBuf,
+    /// Pairs rectified so far on the host ([`Rig::rectify`]).
+    pub rectified_on_host: AtomicU64,
+    /// Pairs rectified so far by the network's input step on the device.
+    pub rectified_on_device: AtomicU64,
 }
 
 /// The daemon's rigs, by id.
@@ -89,18 +94,6 @@ impl RigRefusal {
             RigRefusal::Size { .. } => Reason::RigSizeMismatch,
         }
     }
-}
-
-/// Why a rig could not rectify a frame.
-#[derive(Debug, thiserror::Error)]
-pub enum RectifyFrameError {
-    #[error("a row of the {0} image is outside the payload")]
-    Row(&'static str),
-    #[error("remapping the {eye} image: {source}")]
-    Remap {
-        eye: &'static str,
-        source: RectifyError,
-    },
 }
 
 impl Rigs {
@@ -168,10 +161,10 @@ impl Rig {
                 };
                 let rect = stereo_rectify(&raw, size, c.alpha).map_err(rectify_error)?;
                 let depth = rect.rig().map_err(rectify_error)?;
-                let maps = (
-                    rectify_maps(&rect, Camera::Left, size),
-                    rectify_maps(&rect, Camera::Right, size),
-                );
+                let maps = [
+                    Arc::new(rectify_maps(&rect, Camera::Left, size)),
+                    Arc::new(rectify_maps(&rect, Camera::Right, size)),
+                ];
                 (depth, Some(size), Some(maps))
             }
         };
@@ -183,6 +176,8 @@ impl Rig {
             maps,
             min_confidence: c.min_confidence,
             calibration: path,
+            rectified_on_host: AtomicU64::new(0),
+            rectified_on_device: AtomicU64::new(0),
         })
     }
 
@@ -191,50 +186,20 @@ impl Rig {
         self.maps.is_some()
     }
 
-    /// Both images rectified (bilinear, as `s2m2 infer --calib` does), packed
-    /// in their own pixel format; `None` when the rig's pairs come rectified.
+    /// Both images rectified on the host (bilinear, as `s2m2 infer --calib`
+    /// does), packed in their own pixel format; `None` when the rig's pairs
+    /// come rectified.
     pub fn rectify(
         &self,
         left: ImageView<'_>,
         right: ImageView<'_>,
-    ) -> Result<Option<(RectifiedImage, RectifiedImage)>, RectifyFrameError> {
-        let Some((lmap, rmap)) = &self.maps else {
+    ) -> Result<Option<(RemappedImage, RemappedImage)>, RectifyError> {
+        let Some([lmap, rmap]) = &self.maps else {
             return Ok(None);
         };
-        let one = |view: ImageView<'_>, table: &RemapTable, eye: &'static str| {
-            let channels = match view.format {
-                PixelOrder::Gray => 1,
-                PixelOrder::Rgb | PixelOrder::Bgr => 3,
-            };
-            let row = view.width * channels;
-            // Packed rows are remapped in place; padded ones copied packed.
-            let packed: std::borrow::Cow<'_, [u8]> = if view.row_stride == row {
-                let all = view.data.get(..row * view.height);
-                all.ok_or(RectifyFrameError::Row(eye))?.into()
-            } else {
-                let mut packed = Vec::with_capacity(row * view.height);
-                for y in 0..view.height {
-                    let start = y * view.row_stride;
-                    let line = view
-                        .data
-                        .get(start..start + row)
-                        .ok_or(RectifyFrameError::Row(eye))?;
-                    packed.extend_from_slice(line);
-                }
-                packed.into()
-            };
-            let data = remap_bilinear(&packed, channels, view.width, view.height, table)
-                .map_err(|source| RectifyFrameError::Remap { eye, source })?;
-            Ok(RectifiedImage {
-                width: table.width,
-                height: table.height,
-                channels,
-                format: view.format,
-                data,
-            })
-        };
-        let (l, r) = rayon::join(|| one(left, lmap, "left"), || one(right, rmap, "right"));
-        Ok(Some((l?, r?)))
+        let pair = remap_pair(left, right, [lmap, rmap])?;
+        self.rectified_on_host.fetch_add(1, Ordering::Relaxed);
+        Ok(Some(pair))
     }
 
     /// Writes the depth of every pixel into `out`: `disparity` is in
@@ -259,29 +224,6 @@ impl Rig {
             } else {
                 0.0
             };
-        }
-    }
-}
-
-/// A rectified image, packed rows.
-#[derive(Debug, Clone)]
-pub struct RectifiedImage {
-    pub width: usize,
-    pub height: usize,
-    channels: usize,
-    format: PixelOrder,
-    data: Vec<u8>,
-}
-
-impl RectifiedImage {
-    /// A view of it for the engines.
-    pub fn view(&self) -> ImageView<'_> {
-        ImageView {
-            width: self.width,
-            height: self.height,
-            row_stride: self.width * self.channels,
-            format: self.format,
-            data: &self.data,
         }
     }
 }

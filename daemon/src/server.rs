@@ -7,6 +7,7 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crossbeam::channel::Receiver;
@@ -2013,6 +2014,8 @@ impl Daemon {
                     baseline_m: r.depth.baseline_m,
                     doffs: r.depth.doffs,
                     min_confidence: r.min_confidence,
+                    rectified_on_host: r.rectified_on_host.load(Ordering::Relaxed),
+                    rectified_on_device: r.rectified_on_device.load(Ordering::Relaxed),
                 })
                 .collect(),
             protocol_version: PROTOCOL_VERSION,

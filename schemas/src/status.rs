@@ -84,6 +84,13 @@ pub struct RigStatus {
     /// Pixels less confident than this have no depth.
     #[serde(default)]
     pub min_confidence: f32,
+    /// Pairs the daemon rectified so far on the host (a preview, the
+    /// classical engine, the CPU backend) and in the network's input step on
+    /// the GPU.
+    #[serde(default)]
+    pub rectified_on_host: u64,
+    #[serde(default)]
+    pub rectified_on_device: u64,
 }
 
 /// The engines a daemon serves ([`Engine`](crate::Engine) names).

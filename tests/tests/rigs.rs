@@ -242,6 +242,12 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
         answer.disparity().expect("disparity"),
         &local_raw.disparity
     ));
+    // The classical engine rectified both on the host.
+    let report = wait_for_status(&prefix, WAIT, "two pairs rectified", |r| {
+        r.rigs[1].rectified_on_host == 2
+    });
+    assert_eq!(report.rigs[1].rectified_on_device, 0);
+    assert_eq!(report.rigs[0].rectified_on_host, 0);
     // Without a rig the same pair is not rectified.
     let plain = submit(&SubmitOptions::default()).expect("plain");
     assert!(!plain.is_rectified());
@@ -249,6 +255,121 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
         plain.disparity().expect("disparity"),
         &local.disparity
     ));
+}
+
+/// On the wgpu backend (lavapipe in CI, the tiny checkpoint) the network
+/// rectifies a raw rig's pair in its input step on the device: the maps
+/// match the host's rectification followed by an in-process CPU run, and
+/// the status counts the pair as rectified on the GPU. A preview needs the
+/// rectified pixels on the host, so a request with one is rectified there.
+#[test]
+fn on_the_gpu_a_raw_rig_is_rectified_on_the_device() {
+    if s2m2_core::backend::gpu::list_adapters().is_empty() {
+        assert!(std::env::var_os("CI").is_none(), "no GPU adapter in CI");
+        eprintln!("skipped: no GPU adapter");
+        return;
+    }
+    let prefix = unique_prefix("riggpu");
+    let f = files(&prefix);
+    let daemon = Daemon::start(&prefix, &["--backend", "wgpu", "--config", &f.config]);
+    let c = client(&prefix);
+    let (l, r) = pair();
+    let Ok(StereoCalibration::Raw(cal)) = read_stereo_calibration(&f.raw) else {
+        panic!("the YAML is a raw calibration");
+    };
+    let rect = stereo_rectify(&cal, (W, H), 0.0).expect("rectify");
+    let raw_rig = rect.rig().expect("the rectified rig");
+    let warp = |img: &[u8], cam| {
+        remap_bilinear(img, 3, W, H, &rectify_maps(&rect, cam, (W, H))).expect("remap")
+    };
+    let (rl, rr) = (warp(&l, Camera::Left), warp(&r, Camera::Right));
+    let model = s2m2_core::Model::load(&s2m2_tests::daemon::tiny_checkpoint()).expect("tiny");
+    let want = model
+        .infer(
+            ImageView::rgb(W, H, &rl),
+            ImageView::rgb(W, H, &rr),
+            &s2m2_core::InferOptions {
+                iterations: 1,
+                ..s2m2_core::InferOptions::default()
+            },
+        )
+        .expect("cpu run on the rectified pair");
+    let every = Outputs::from_bits(15).expect("every plane");
+    let close = |got: &[f32], want: &[f32], what: &str| {
+        assert_eq!(got.len(), want.len());
+        let worst = got
+            .iter()
+            .zip(want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        // Float32 on both, summed in other orders (as daemon.rs's wgpu test).
+        assert!(worst < 1e-2, "{what} differs by {worst}");
+    };
+    let answer = c
+        .submit_copy(
+            &l,
+            &r,
+            W as u32,
+            H as u32,
+            PixelFormat::Rgb8,
+            &SubmitOptions {
+                outputs: every,
+                rig: Some(RAW),
+                iterations: Some(1),
+                ..SubmitOptions::default()
+            },
+        )
+        .expect("submit")
+        .wait(WAIT)
+        .unwrap_or_else(|e| panic!("{e}\n{}", daemon.log_text()));
+    assert!(answer.is_rectified());
+    let disparity = answer.disparity().expect("disparity");
+    close(disparity, &want.disparity, "disparity");
+    close(
+        answer.occlusion().expect("occlusion"),
+        &want.occlusion,
+        "occlusion",
+    );
+    let depth = depth_map(&raw_rig, disparity, &[], 0.0);
+    assert!(same(answer.depth().expect("depth"), &depth));
+    let report = wait_for_status(&prefix, WAIT, "a pair rectified on the GPU", |r| {
+        r.rigs[1].rectified_on_device == 1
+    });
+    assert_eq!(report.rigs[1].rectified_on_host, 0);
+    drop(answer);
+
+    // With a preview the host rectifies, once for both passes.
+    let pending = c
+        .submit_copy(
+            &l,
+            &r,
+            W as u32,
+            H as u32,
+            PixelFormat::Rgb8,
+            &SubmitOptions {
+                rig: Some(RAW),
+                iterations: Some(1),
+                preview: Some(2),
+                ..SubmitOptions::default()
+            },
+        )
+        .expect("submit with a preview");
+    let Ok(Answer::Preview(preview)) = pending.next(WAIT) else {
+        panic!("a preview comes first");
+    };
+    drop(preview);
+    let Ok(Answer::Final(last)) = pending.next(WAIT) else {
+        panic!("then the final answer");
+    };
+    close(
+        last.disparity().expect("disparity"),
+        &want.disparity,
+        "disparity",
+    );
+    let report = wait_for_status(&prefix, WAIT, "a pair rectified on the host", |r| {
+        r.rigs[1].rectified_on_host == 1
+    });
+    assert_eq!(report.rigs[1].rectified_on_device, 1);
 }
 
 #[test]

@@ -120,12 +120,20 @@ fn rigs(out: &mut String, rigs: &[s2m2_schemas::RigStatus]) {
         } else {
             "rectified"
         };
-        let _ = writeln!(
+        let _ = write!(
             out,
             "rig {:<7} {:?} ({kind}, {size}): f {:.2} px, baseline {:.4} m, doffs {:.2} px, \
              depth where confidence >= {}",
             r.id, r.name, r.focal_px, r.baseline_m, r.doffs, r.min_confidence
         );
+        if r.rectifies {
+            let _ = write!(
+                out,
+                "; rectified {} on the host, {} on the GPU",
+                r.rectified_on_host, r.rectified_on_device
+            );
+        }
+        out.push('\n');
     }
 }
 
@@ -325,6 +333,8 @@ mod tests {
                 baseline_m: 0.12,
                 doffs: 0.0,
                 min_confidence: 0.5,
+                rectified_on_host: 3,
+                rectified_on_device: 41,
             }],
         );
         assert_eq!(out.lines().count(), 1, "{out}");
@@ -336,6 +346,7 @@ mod tests {
             "f 1000.25 px",
             "0.1200 m",
             ">= 0.5",
+            "rectified 3 on the host, 41 on the GPU",
         ] {
             assert!(out.contains(needle), "{needle} in {out}");
         }

@@ -7,6 +7,9 @@ mod checks;
 pub mod cpu;
 pub mod gpu;
 
+use std::sync::Arc;
+
+use crate::depth::rectify::{RemapTable, remap_pair};
 use crate::input::ImageView;
 use crate::padding::PaddedLayout;
 use crate::tensor::HostTensor;
@@ -118,6 +121,8 @@ pub enum BackendError {
     Unsupported(String),
     #[error("device error: {0}")]
     Device(String),
+    #[error("rectifying the pair: {0}")]
+    Remap(#[from] crate::depth::rectify::RectifyError),
 }
 
 /// One stage as the device ran it, from its GPU timestamps, placed on the
@@ -166,6 +171,28 @@ pub trait Backend: Send + Sync {
     ) -> Result<Self::Tensor, BackendError> {
         let data = crate::input::host_input(left, right, layout);
         self.upload([2, 3, layout.padded_height, layout.padded_width], data)
+    }
+
+    /// As [`Backend::prepare_input`] for a raw pair that `maps` (left,
+    /// right) rectify first; `layout` is the rectified size's. The default
+    /// remaps on the host ([`remap_pair`](crate::depth::rectify::remap_pair));
+    /// a device backend may upload the raw pixels and remap them there.
+    fn prepare_remapped_input(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        maps: [&Arc<RemapTable>; 2],
+        layout: &PaddedLayout,
+    ) -> Result<Self::Tensor, BackendError> {
+        let (l, r) = remap_pair(left, right, [&maps[0], &maps[1]])?;
+        self.prepare_input(l.view(), r.view(), layout)
+    }
+
+    /// Whether [`Backend::prepare_remapped_input`] remaps on the device
+    /// (else a caller may as well remap on the host itself, once, for all
+    /// its passes).
+    fn remaps_on_device(&self) -> bool {
+        false
     }
 
     /// A frame starts: device-side stage timing (where there is any)

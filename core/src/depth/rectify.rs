@@ -25,6 +25,8 @@
 
 use rayon::prelude::*;
 
+use crate::input::{ImageView, PixelOrder};
+
 pub use super::calib::RawStereoCalibration;
 use super::calib::RectifiedRig;
 
@@ -89,6 +91,13 @@ pub enum RectifyError {
         expected: usize,
         got: usize,
     },
+    #[error("the left and right remap tables differ in size: {left:?} and {right:?}")]
+    PairSize {
+        left: (usize, usize),
+        right: (usize, usize),
+    },
+    #[error(transparent)]
+    View(#[from] crate::input::ViewError),
 }
 
 /// The outputs of [`stereo_rectify`], as OpenCV's `stereoRectify`, plus the
@@ -417,6 +426,71 @@ pub fn remap_bilinear(
         }
     });
     Ok(out)
+}
+
+/// A remapped image: packed rows in the source view's pixel order.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RemappedImage {
+    pub width: usize,
+    pub height: usize,
+    pub format: PixelOrder,
+    pub data: Vec<u8>,
+}
+
+impl RemappedImage {
+    /// A view of it, for the engines.
+    pub fn view(&self) -> ImageView<'_> {
+        ImageView {
+            width: self.width,
+            height: self.height,
+            row_stride: self.width * self.format.bytes_per_pixel(),
+            format: self.format,
+            data: &self.data,
+        }
+    }
+}
+
+/// `view` sampled at every entry of `table` ([`remap_bilinear`]) in its own
+/// pixel order. Packed rows are read in place; padded ones are packed first.
+pub fn remap_view(view: ImageView<'_>, table: &RemapTable) -> Result<RemappedImage, RectifyError> {
+    view.check()?;
+    let channels = view.format.bytes_per_pixel();
+    let row = view.width * channels;
+    let packed: std::borrow::Cow<'_, [u8]> = if view.row_stride == row {
+        view.data[..row * view.height].into()
+    } else {
+        let mut packed = Vec::with_capacity(row * view.height);
+        for y in 0..view.height {
+            let start = y * view.row_stride;
+            packed.extend_from_slice(&view.data[start..start + row]);
+        }
+        packed.into()
+    };
+    let data = remap_bilinear(&packed, channels, view.width, view.height, table)?;
+    Ok(RemappedImage {
+        width: table.width,
+        height: table.height,
+        format: view.format,
+        data,
+    })
+}
+
+/// Both views of a pair remapped with their tables (left, right), side by
+/// side on the thread pool.
+pub fn remap_pair(
+    left: ImageView<'_>,
+    right: ImageView<'_>,
+    tables: [&RemapTable; 2],
+) -> Result<(RemappedImage, RemappedImage), RectifyError> {
+    let [lt, rt] = tables;
+    if (lt.width, lt.height) != (rt.width, rt.height) {
+        return Err(RectifyError::PairSize {
+            left: (lt.width, lt.height),
+            right: (rt.width, rt.height),
+        });
+    }
+    let (l, r) = rayon::join(|| remap_view(left, lt), || remap_view(right, rt));
+    Ok((l?, r?))
 }
 
 /// One output row of `C`-channel pixels. Samples whose four neighbours are

@@ -128,6 +128,8 @@ pub struct GpuBackend {
     timestamps: Option<Mutex<Timestamps>>,
     /// Bound where a kernel's optional input is absent.
     pub(crate) dummy: wgpu::Buffer,
+    /// The rigs' remap tables on the device.
+    pub(crate) remaps: super::remap::RemapCache,
 }
 
 impl GpuBackend {
@@ -199,6 +201,7 @@ impl GpuBackend {
             recorder: Mutex::new(Recorder::default()),
             timestamps,
             dummy,
+            remaps: Default::default(),
         })
     }
 

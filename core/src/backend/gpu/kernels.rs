@@ -82,6 +82,8 @@ kernel!(CONF_LOGITS, "conf_logits", 2, 1);
 kernel!(LOCAL_UPDATE, "local_update", 4, 5);
 kernel!(CONVEX, "convex", 2, 1);
 kernel!(PREPARE, "prepare", 2, 1);
+kernel!(REMAP, "remap", 2, 1);
+kernel!(BORDER_CELLS, "border_cells", 2, 1);
 
 const PRELUDE: &str = include_str!("shaders/prelude.wgsl");
 

@@ -9,6 +9,7 @@ mod kernels;
 mod matmul;
 mod ops;
 mod pool;
+mod remap;
 
 pub use backend::{GpuBackend, GpuOptions, GpuTensor, GpuWeight};
 pub use device::{AdapterChoice, AdapterSummary, GpuContext, GpuError, list_adapters};

@@ -7,6 +7,10 @@ use crate::backend::checks::{self, ConvTranspose, WeightDims};
 use crate::backend::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
 };
+use std::sync::Arc;
+
+use super::device::GpuError;
+use crate::depth::rectify::{RemapTable, remap_pair};
 use crate::model::{ImageView, PixelOrder};
 use crate::network::position::PositionTables;
 use crate::padding::{BorderCells, PaddedLayout, upsample_scale};
@@ -50,12 +54,61 @@ fn bind_w(w: &GpuWeight) -> Bind<'_> {
     Bind::start(&w.buf, (w.len * 4) as u64)
 }
 
-fn groups_for(len: usize) -> (u32, u32, u32) {
+pub(super) fn groups_for(len: usize) -> (u32, u32, u32) {
     let (x, y) = grid_1d(len.div_ceil(GROUP as usize) as u64);
     (x, y, 1)
 }
 
+/// The pixels [`GpuBackend::prepare_image`] reads: 8-bit rows on the device.
+pub(super) struct PrepareSource<'a> {
+    pub pixels: Bind<'a>,
+    pub width: usize,
+    pub height: usize,
+    pub stride: usize,
+    pub order: PixelOrder,
+}
+
+pub(super) fn order_code(order: PixelOrder) -> usize {
+    match order {
+        PixelOrder::Rgb => 0,
+        PixelOrder::Bgr => 1,
+        PixelOrder::Gray => 2,
+    }
+}
+
 impl GpuBackend {
+    /// One image of the network input (`out`: its `3 × Hp × Wp` window)
+    /// from its pixels and its border's `cells` (`ny × nx` per channel).
+    pub(super) fn prepare_image(
+        &self,
+        src: PrepareSource<'_>,
+        cells: Bind<'_>,
+        (ny, nx): (usize, usize),
+        out: Bind<'_>,
+        layout: &PaddedLayout,
+    ) -> Result<(), GpuError> {
+        let (wp, hp) = (layout.padded_width, layout.padded_height);
+        self.dispatch(
+            kernels::PREPARE,
+            &[],
+            &[src.pixels, cells, out],
+            Params::new()
+                .u(src.width)
+                .u(src.height)
+                .u(src.stride)
+                .u(order_code(src.order))
+                .u(wp)
+                .u(hp)
+                .u(layout.left)
+                .u(layout.top)
+                .u(ny)
+                .u(nx)
+                .f(upsample_scale(ny, hp))
+                .f(upsample_scale(nx, wp)),
+            groups_for(3 * hp * wp),
+        )
+    }
+
     fn bias_of<'a>(
         &'a self,
         b: Option<&'a GpuWeight>,
@@ -591,36 +644,42 @@ impl Backend for GpuBackend {
                 BorderCells::new(layout, |x, y| view.pixel(x, y))
             };
             let cell_buf = self.constant(&cells.cells)?;
-            let order = match view.format {
-                PixelOrder::Rgb => 0,
-                PixelOrder::Bgr => 1,
-                PixelOrder::Gray => 2,
-            };
-            self.dispatch(
-                kernels::PREPARE,
-                &[],
-                &[
-                    Bind::start(bytes.get(), (raw.len().next_multiple_of(4)) as u64),
-                    Bind::start(&cell_buf, (cells.cells.len() * 4) as u64),
-                    out_bind,
-                ],
-                Params::new()
-                    .u(view.width)
-                    .u(view.height)
-                    .u(view.row_stride)
-                    .u(order)
-                    .u(wp)
-                    .u(hp)
-                    .u(layout.left)
-                    .u(layout.top)
-                    .u(cells.ny)
-                    .u(cells.nx)
-                    .f(upsample_scale(cells.ny, hp))
-                    .f(upsample_scale(cells.nx, wp)),
-                groups_for(per_image),
+            self.prepare_image(
+                PrepareSource {
+                    pixels: Bind::start(bytes.get(), (raw.len().next_multiple_of(4)) as u64),
+                    width: view.width,
+                    height: view.height,
+                    stride: view.row_stride,
+                    order: view.format,
+                },
+                Bind::start(&cell_buf, (cells.cells.len() * 4) as u64),
+                (cells.ny, cells.nx),
+                out_bind,
+                layout,
             )?;
         }
         Ok(out)
+    }
+
+    fn prepare_remapped_input(
+        &self,
+        left: ImageView<'_>,
+        right: ImageView<'_>,
+        maps: [&Arc<RemapTable>; 2],
+        layout: &PaddedLayout,
+    ) -> Result<GpuTensor, BackendError> {
+        match self.remapped_input(left, right, maps, layout)? {
+            Some(t) => Ok(t),
+            // Beyond a binding: the host remaps.
+            None => {
+                let (l, r) = remap_pair(left, right, [&maps[0], &maps[1]])?;
+                self.prepare_input(l.view(), r.view(), layout)
+            }
+        }
+    }
+
+    fn remaps_on_device(&self) -> bool {
+        true
     }
 
     fn begin_frame(&self) {
