@@ -26,10 +26,10 @@ use s2m2_core::plan::{self, PassPlan, Plan, PlanBackend, PlanError, PlanRequest}
 use s2m2_core::sgm::{self, SgmError, SgmParams, SgmPaths, SgmPlan};
 use s2m2_schemas::{
     AdapterStatus, BackendKind, ClientStatus, Counters, DisparityRange, Engine, EnginesStatus,
-    FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, PAYLOAD_ALIGNMENT, PROTOCOL_VERSION,
-    Reason, RecentStatus, RequestHeader, ResponseHeader, ResponseLayout, STREAM_STAMP_MAGIC,
-    SchedulingStatus, Stage, Status, StatusReport, StreamResults, StreamStamp, Timings,
-    monotonic_now_ns, response_layout,
+    FrameLayout, InProgressStatus, LimitsStatus, ModelStatus, Outputs, PAYLOAD_ALIGNMENT,
+    PROTOCOL_VERSION, Reason, RecentStatus, RequestHeader, ResponseHeader, ResponseLayout,
+    STREAM_STAMP_MAGIC, SchedulingStatus, Stage, Status, StatusReport, StreamResults, StreamStamp,
+    Timings, monotonic_now_ns, response_layout,
 };
 
 use crate::config::DaemonConfig;
@@ -167,6 +167,31 @@ struct ClassicalPlan {
     preview: Option<(u32, SgmParams, SgmPlan)>,
     /// It answers in place of the network, which cannot meet the deadline.
     fallback: bool,
+}
+
+/// Working memory a request's rig adds to its engine's plan: the rectified
+/// pair (on the host, or on the device in the network's input step), and
+/// the disparity and confidence an answer with depth but without those
+/// planes has computed aside.
+fn rig_working_bytes(frame: &FrameLayout, rig: Option<&Rig>) -> u64 {
+    let Some(rig) = rig else {
+        return 0;
+    };
+    let pixels = u64::from(frame.width) * u64::from(frame.height);
+    let mut bytes = 0;
+    if rig.rectifies() {
+        bytes += 2 * pixels * u64::from(frame.format.bytes_per_pixel());
+    }
+    let outputs = frame.options.outputs;
+    if outputs.contains(Outputs::DEPTH) {
+        if !outputs.contains(Outputs::DISPARITY) {
+            bytes += 4 * pixels;
+        }
+        if rig.min_confidence > 0.0 && !outputs.contains(Outputs::CONFIDENCE) {
+            bytes += 4 * pixels;
+        }
+    }
+    bytes
 }
 
 impl JobPlan {
@@ -1200,7 +1225,8 @@ impl Daemon {
             };
             if let Some(budget) = self.config.memory_budget_bytes() {
                 let reserved: u64 = self.in_flight.values().map(|f| f.reserved_bytes).sum();
-                if reserved + plan.peak_bytes() > budget && !self.in_flight.is_empty() {
+                let rig = rig_working_bytes(&q.frame, q.rig.as_deref());
+                if reserved + plan.peak_bytes() + rig > budget && !self.in_flight.is_empty() {
                     // Waits for the memory the requests in progress hold.
                     self.parked = Some(Parked {
                         lane,
@@ -1252,14 +1278,15 @@ impl Daemon {
             self.expire(lane, q);
             return None;
         }
-        let plan = match self.plan_for(&q.frame, engine) {
+        let rig = rig_working_bytes(&q.frame, q.rig.as_deref());
+        let plan = match self.plan_for(&q.frame, engine, rig) {
             Ok(p) => p,
             Err(PlanError::BudgetTooSmall { minimum, .. }) => {
                 self.settle(lane, |c| c.invalid += 1);
                 self.answer(
                     &q.source,
                     lane,
-                    ResponseHeader::budget_too_small(q.header.request_id, minimum),
+                    ResponseHeader::budget_too_small(q.header.request_id, minimum + rig),
                 );
                 return None;
             }
@@ -1306,7 +1333,8 @@ impl Daemon {
         // A request cut in progress already had its preview (or lost it).
         let preview = !q.cut_for_fallback;
         let id = q.header.request_id;
-        match self.classical_plan(&q.frame, fallback, preview) {
+        let rig = rig_working_bytes(&q.frame, q.rig.as_deref());
+        match self.classical_plan(&q.frame, fallback, preview, rig) {
             Ok(plan) => Some(plan),
             Err(e) if fallback => {
                 tracing::debug!(request = id, "no classical fallback ({e}): expired");
@@ -1318,7 +1346,7 @@ impl Daemon {
                 self.answer(
                     &q.source,
                     lane,
-                    ResponseHeader::budget_too_small(id, minimum),
+                    ResponseHeader::budget_too_small(id, minimum + rig),
                 );
                 None
             }
@@ -1390,9 +1418,10 @@ impl Daemon {
         frame: &FrameLayout,
         fallback: bool,
         preview: bool,
+        rig_bytes: u64,
     ) -> Result<JobPlan, SgmError> {
         let opts = frame.options;
-        let budget = self.budget_of(frame);
+        let budget = self.budget_of(frame).map(|b| b.saturating_sub(rig_bytes));
         let (w, h) = (frame.width as usize, frame.height as usize);
         let paths = self.config.classical_paths_set().unwrap_or_default();
         let params = sgm_params(opts.disparity_range, paths);
@@ -1418,13 +1447,18 @@ impl Daemon {
     }
 
     /// The network's plan of a validated request under its budget (the
-    /// smaller of the request's and the daemon's).
-    fn plan_for(&self, frame: &FrameLayout, engine: &EngineWorker) -> Result<Plan, PlanError> {
+    /// smaller of the request's and the daemon's), less what its rig needs.
+    fn plan_for(
+        &self,
+        frame: &FrameLayout,
+        engine: &EngineWorker,
+        rig_bytes: u64,
+    ) -> Result<Plan, PlanError> {
         let opts = frame.options;
         let iterations = opts
             .refinement_iterations
             .unwrap_or(self.config.refinement_iterations);
-        let budget = self.budget_of(frame);
+        let budget = self.budget_of(frame).map(|b| b.saturating_sub(rig_bytes));
         let backend = match self.model.backend {
             BackendKind::Wgpu => PlanBackend::Wgpu,
             BackendKind::Cpu => PlanBackend::Cpu,
@@ -1693,7 +1727,7 @@ impl Daemon {
                 flow,
                 engine: kind,
                 fallback,
-                reserved_bytes: plan.peak_bytes(),
+                reserved_bytes: plan.peak_bytes() + rig_working_bytes(&q.frame, q.rig.as_deref()),
                 full_peak_bytes: full_peak,
                 preview_peak_bytes: preview_peak,
                 width: q.frame.width,

@@ -414,6 +414,58 @@ fn rig_refusals_carry_their_reasons() {
     assert_eq!(report.totals.received, 4);
 }
 
+/// A rig's working memory counts in the budget: the rectified pair (bytes
+/// per pixel of both images) and the planes computed aside for depth alone
+/// (4 bytes a pixel each) raise the minimum a request needs by that much.
+/// (The network on the CPU backend; the budget is below every minimum.)
+#[test]
+fn a_rigs_working_memory_counts_in_the_budget() {
+    let prefix = unique_prefix("rigmem");
+    let f = files(&prefix);
+    // The network (tiny checkpoint) needs tens of MiB for these frames.
+    let _daemon = Daemon::start(&prefix, &["--config", &f.config, "--memory-budget", "1MiB"]);
+    let c = client(&prefix);
+    let (l, r) = pair();
+    let minimum = |options: SubmitOptions| {
+        let result = c
+            .submit_copy(&l, &r, W as u32, H as u32, PixelFormat::Rgb8, &options)
+            .expect("submit")
+            .wait(WAIT);
+        match result {
+            Err(WaitError::BudgetTooSmall { minimum_bytes, .. }) => minimum_bytes,
+            other => panic!("expected budget-too-small, got {other:?}"),
+        }
+    };
+    let pixels = (W * H) as u64;
+    let plain = minimum(SubmitOptions::default());
+    assert!(plain > 1 << 20);
+    // A rectified rig adds nothing to disparity answers.
+    assert_eq!(
+        minimum(SubmitOptions {
+            rig: Some(RECTIFIED),
+            ..SubmitOptions::default()
+        }),
+        plain
+    );
+    // A raw rig: the rectified RGB pair.
+    assert_eq!(
+        minimum(SubmitOptions {
+            rig: Some(RAW),
+            ..SubmitOptions::default()
+        }),
+        plain + 2 * 3 * pixels
+    );
+    // Depth alone from a rig with a threshold: disparity and confidence aside.
+    assert_eq!(
+        minimum(SubmitOptions {
+            rig: Some(RECTIFIED),
+            outputs: Outputs::DEPTH,
+            ..SubmitOptions::default()
+        }),
+        plain + 2 * 4 * pixels
+    );
+}
+
 #[test]
 fn check_config_prints_the_rigs_and_a_bad_calibration_stops_the_start() {
     let prefix = unique_prefix("rigcheck");
