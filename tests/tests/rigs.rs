@@ -242,9 +242,65 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
         answer.disparity().expect("disparity"),
         &local_raw.disparity
     ));
-    // The classical engine rectified both on the host.
-    let report = wait_for_status(&prefix, WAIT, "two pairs rectified", |r| {
-        r.rigs[1].rectified_on_host == 2
+    // `s2m2 infer --rig` asks the daemon for the same: rectified there,
+    // depth from its plane.
+    let dir = std::env::temp_dir();
+    let png = |name: &str, data: &[u8]| {
+        let path = dir.join(format!("{prefix}{name}.png"));
+        let img = s2m2_core::image_io::RgbImage::new(W, H, data.to_vec()).expect("image");
+        s2m2_core::image_io::write_rgb_png(&path, &img).expect("png");
+        path
+    };
+    let (lp, rp) = (png("left", &l), png("right", &r));
+    let (dp, zp) = (
+        dir.join(format!("{prefix}d.pfm")),
+        dir.join(format!("{prefix}z.pfm")),
+    );
+    let out = std::process::Command::new(s2m2_tests::s2m2_bin())
+        .args(["infer", "--rig", "700", "--ipc-prefix", &prefix, "--left"])
+        .arg(&lp)
+        .arg("--right")
+        .arg(&rp)
+        .arg("--out-disparity")
+        .arg(&dp)
+        .arg("--out-depth")
+        .arg(&zp)
+        .output()
+        .expect("s2m2 infer runs");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("rig 700: rectified by the daemon"),
+        "{stderr}"
+    );
+    let read = |p: &std::path::Path| s2m2_core::image_io::read_pfm(p).expect("pfm").data;
+    assert!(same(&read(&dp), &local_raw.disparity));
+    assert!(same(&read(&zp), &want));
+    // Depth needs a geometry; --rig is for the daemon only.
+    for extra in [&["--left"][..], &["--rig", "700", "--local", "--left"][..]] {
+        let mut cmd = std::process::Command::new(s2m2_tests::s2m2_bin());
+        if extra.len() == 1 {
+            cmd.args(["infer", "--ipc-prefix", &prefix]);
+        } else {
+            cmd.arg("infer");
+        }
+        let out = cmd
+            .args(extra)
+            .arg(&lp)
+            .arg("--right")
+            .arg(&rp)
+            .arg("--out-disparity")
+            .arg(&dp)
+            .arg("--out-depth")
+            .arg(&zp)
+            .output()
+            .expect("s2m2 infer runs");
+        assert_eq!(out.status.code(), Some(2), "{extra:?}");
+    }
+
+    // The classical engine rectified all three on the host.
+    let report = wait_for_status(&prefix, WAIT, "three pairs rectified", |r| {
+        r.rigs[1].rectified_on_host == 3
     });
     assert_eq!(report.rigs[1].rectified_on_device, 0);
     assert_eq!(report.rigs[0].rectified_on_host, 0);

@@ -19,7 +19,7 @@ use s2m2_core::{AnyModel, DepthMaps, ImageView, InferOptions};
 use s2m2_schemas::recorder as trace;
 
 use s2m2_client::{Answer, SubmitOptions, WaitError};
-use s2m2_schemas::{PixelFormat, Stage};
+use s2m2_schemas::{Outputs, PixelFormat, Stage};
 
 use super::engine::{EngineChoice, SgmArgs};
 use super::plan::{default_gflops, make_plan, minimum_bytes, parse_budget, parse_preview_scale};
@@ -76,9 +76,16 @@ pub struct InferArgs {
         allow_negative_numbers = true
     )]
     alpha: f64,
+    /// Through the daemon: the id of one of its calibrated rigs
+    /// (`[[rig]] id`, `s2m2 status` lists them). The daemon rectifies a raw
+    /// rig's pair itself and answers the depth plane for --out-depth, with
+    /// the rig's own `min_confidence`.
+    #[arg(long, value_name = "ID", conflicts_with_all = ["calib", "local", "out_points"],
+          value_parser = clap::value_parser!(u16).range(1..))]
+    rig: Option<u16>,
     /// Depth output, metres: .pfm (float32) or .png (16-bit millimetres);
-    /// 0 = no depth. Needs --calib.
-    #[arg(long, value_name = "DEPTH", requires = "calib")]
+    /// 0 = no depth. Needs --calib (or --rig through the daemon).
+    #[arg(long, value_name = "DEPTH")]
     out_depth: Option<PathBuf>,
     /// Point cloud output (.ply, binary): x y z in metres, the left image's
     /// colour and the confidence, for confident, visible pixels. Needs --calib.
@@ -149,6 +156,11 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
     }
     if let Some(path) = &args.out_depth {
         check_map_extension(path, "--out-depth")?;
+        if args.calib.is_none() && args.rig.is_none() {
+            bail!(
+                "--out-depth needs the rig's geometry: --calib FILE, or --rig ID through the daemon"
+            );
+        }
     }
     if let Some(path) = &args.out_points
         && path.extension().and_then(|e| e.to_str()) != Some("ply")
@@ -237,7 +249,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
         ..InferOptions::default()
     };
 
-    let maps = if args.local {
+    let (maps, daemon_depth) = if args.local {
         let engine = match (args.engine, &args.model) {
             (Some(e), _) => e,
             (None, Some(_)) => EngineChoice::S2m2,
@@ -249,15 +261,21 @@ pub fn run(args: InferArgs) -> anyhow::Result<Outcome> {
                 EngineChoice::Sgm
             }
         };
-        match (engine, &args.model) {
+        let maps = match (engine, &args.model) {
             (EngineChoice::Sgm, _) => infer_classical(&args, &left, &right)?,
             (EngineChoice::S2m2, Some(model)) => infer_local(&args, model, &left, &right, &opts)?,
             (EngineChoice::S2m2, None) => bail!("--engine s2m2 with --local needs --model CKPT"),
-        }
+        };
+        (maps, None)
     } else {
         infer_daemon(&args, &left, &right, &opts)?
     };
     let writing = Instant::now();
+    if let (Some(path), Some(depth)) = (&args.out_depth, daemon_depth) {
+        let map = FloatMap::new(maps.width, maps.height, depth)
+            .context("the daemon's depth plane has the wrong size")?;
+        image_io::write_map(path, &map, Png16Kind::DepthMm)?;
+    }
     write_outputs(&args, maps, rig.as_ref(), &left)?;
     if let Some((path, format)) = trace_out {
         trace::slice(
@@ -649,12 +667,14 @@ fn write_preview(
 
 /// Sends the pair to the daemon and copies the planes out of shared memory
 /// (they are written to files next, so they must outlive the response).
+/// The maps through the daemon, and its depth plane with --rig and
+/// --out-depth.
 fn infer_daemon(
     args: &InferArgs,
     left: &RgbImage,
     right: &RgbImage,
     opts: &InferOptions,
-) -> anyhow::Result<DepthMaps> {
+) -> anyhow::Result<(DepthMaps, Option<Vec<f32>>)> {
     if args.model.is_some() {
         tracing::info!("--model is ignored without --local: the daemon serves its own model");
     }
@@ -674,6 +694,12 @@ fn infer_daemon(
         },
         min_disparity: args.sgm.min_disparity,
         max_disparity: args.sgm.max_disparity.unwrap_or(0),
+        rig: args.rig,
+        outputs: if args.rig.is_some() && args.out_depth.is_some() {
+            SubmitOptions::default().outputs | Outputs::DEPTH
+        } else {
+            SubmitOptions::default().outputs
+        },
         ..SubmitOptions::default()
     };
     if args.sgm.is_tuned() {
@@ -771,14 +797,27 @@ fn infer_daemon(
         p.map(<[f32]>::to_vec)
             .context("the daemon's response lacks a plane")
     };
-    Ok(DepthMaps {
+    if let Some(id) = args.rig {
+        let how = if result.is_rectified() {
+            "rectified by the daemon"
+        } else {
+            "rectified already"
+        };
+        eprintln!("  rig {id}: {how}");
+    }
+    let depth = match args.out_depth {
+        Some(_) if args.rig.is_some() => Some(plane(result.depth())?),
+        _ => None,
+    };
+    let maps = DepthMaps {
         width: result.width(),
         height: result.height(),
         disparity: plane(result.disparity())?,
         confidence: plane(result.confidence())?,
         occlusion: plane(result.occlusion())?,
         stage_times: Vec::new(),
-    })
+    };
+    Ok((maps, depth))
 }
 
 fn secs(d: Duration) -> f64 {
