@@ -1,15 +1,15 @@
 //! `Backend` for [`GpuBackend`]: the shared shape checks on the host
 //! (`backend::checks`), then one or a few kernel dispatches per operation.
 
+use std::sync::Arc;
+
 use super::backend::{GpuBackend, GpuTensor, GpuWeight};
+use super::device::GpuError;
 use super::kernels::{self, Bind, GROUP, Params, grid_1d};
 use crate::backend::checks::{self, ConvTranspose, WeightDims};
 use crate::backend::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
 };
-use std::sync::Arc;
-
-use super::device::GpuError;
 use crate::depth::rectify::{RemapTable, remap_pair};
 use crate::model::{ImageView, PixelOrder};
 use crate::network::position::PositionTables;
