@@ -13,8 +13,12 @@ pub struct ProcessResources {
     pub shm_mappings: usize,
     /// Files in `/dev/shm` whose names start with the prefix asked for.
     pub shm_files: usize,
-    /// Resident set size, KiB.
+    /// Resident set size, KiB: with the pages of mapped shared memory the
+    /// process has touched, which come and go with its clients' segments.
     pub rss_kib: u64,
+    /// The anonymous part of the RSS (`RssAnon`), KiB: the heap and stacks,
+    /// without file-backed and shared pages. A leak shows here.
+    pub anon_kib: u64,
 }
 
 /// Why [`ProcessResources::read`] failed.
@@ -43,12 +47,15 @@ impl ProcessResources {
         mapped.sort_unstable();
         mapped.dedup();
         let status = std::fs::read_to_string(at("status")).map_err(err(at("status")))?;
-        let rss_kib = status
-            .lines()
-            .find_map(|l| l.strip_prefix("VmRSS:"))
-            .and_then(|v| v.split_whitespace().next())
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0);
+        let kib = |field: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(field))
+                .and_then(|v| v.split_whitespace().next())
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0)
+        };
+        let (rss_kib, anon_kib) = (kib("VmRSS:"), kib("RssAnon:"));
         let shm_files = std::fs::read_dir("/dev/shm")
             .map(|d| {
                 d.filter_map(Result::ok)
@@ -61,6 +68,7 @@ impl ProcessResources {
             shm_mappings: mapped.len(),
             shm_files,
             rss_kib,
+            anon_kib,
         })
     }
 }
@@ -76,6 +84,10 @@ mod tests {
         let prefix = format!("s2m2res{pid}_");
         let before = ProcessResources::read(pid, &prefix).unwrap();
         assert!(before.fds >= 3 && before.rss_kib > 0, "{before:?}");
+        assert!(
+            before.anon_kib > 0 && before.anon_kib <= before.rss_kib,
+            "{before:?}"
+        );
         let path = format!("/dev/shm/{prefix}seg");
         let file = std::fs::OpenOptions::new()
             .read(true)

@@ -117,9 +117,10 @@ const POINTS: [Point; 5] = [
 ];
 
 /// Drift allowed: the file descriptors, mappings and files the daemon holds
-/// must come back exactly; its RSS, once the first half of the rounds has
-/// warmed the allocator's arenas (every kind of request has been served),
-/// may grow by 1 % plus this over the second half.
+/// must come back exactly; its anonymous RSS (the heap: the total also
+/// counts the clients' shared-memory pages it has touched), once the first
+/// half of the rounds has warmed the allocator's arenas (every kind of
+/// request has been served), may grow by 1 % plus this over the second half.
 const RSS_SLACK_KIB: u64 = 4 * 1024;
 
 #[test]
@@ -207,16 +208,16 @@ fn a_hundred_client_kills_at_every_point_of_a_request_leave_the_daemon_as_it_was
              to {now:?}\n{}",
             daemon.log_text()
         );
-        rss.push(now.rss_kib);
+        rss.push(now.anon_kib);
     }
-    eprintln!("kills per point {POINTS:?}: {kills:?}; RSS per round, KiB: {rss:?}");
+    eprintln!("kills per point {POINTS:?}: {kills:?}; anonymous RSS per round, KiB: {rss:?}");
     assert!(kills.iter().all(|&k| k > 0));
     let half = rss[rss.len() / 2 - 1];
     let late = rss[rss.len() / 2..].iter().copied().max().unwrap_or(0);
     assert!(
         late <= half + half / 100 + RSS_SLACK_KIB,
-        "RSS still grows in the second half: {half} → {late} KiB (baseline {})",
-        base.rss_kib
+        "anonymous RSS still grows in the second half: {half} → {late} KiB (baseline {})",
+        base.anon_kib
     );
     let s = wait_for_status(&prefix, WAIT, "final", |_| true);
     assert_eq!(s.totals.received, s.totals.accounted(), "{:?}", s.totals);

@@ -256,17 +256,22 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
         dir.join(format!("{prefix}d.pfm")),
         dir.join(format!("{prefix}z.pfm")),
     );
-    let out = std::process::Command::new(s2m2_tests::s2m2_bin())
-        .args(["infer", "--rig", "700", "--ipc-prefix", &prefix, "--left"])
-        .arg(&lp)
-        .arg("--right")
-        .arg(&rp)
-        .arg("--out-disparity")
-        .arg(&dp)
-        .arg("--out-depth")
-        .arg(&zp)
-        .output()
-        .expect("s2m2 infer runs");
+    let infer = |extra: &[&str]| {
+        std::process::Command::new(s2m2_tests::s2m2_bin())
+            .args(["infer", "--ipc-prefix", &prefix])
+            .args(extra)
+            .arg("--left")
+            .arg(&lp)
+            .arg("--right")
+            .arg(&rp)
+            .arg("--out-disparity")
+            .arg(&dp)
+            .arg("--out-depth")
+            .arg(&zp)
+            .output()
+            .expect("s2m2 infer runs")
+    };
+    let out = infer(&["--rig", "700"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(
@@ -277,25 +282,8 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
     assert!(same(&read(&dp), &local_raw.disparity));
     assert!(same(&read(&zp), &want));
     // Depth needs a geometry; --rig is for the daemon only.
-    for extra in [&["--left"][..], &["--rig", "700", "--local", "--left"][..]] {
-        let mut cmd = std::process::Command::new(s2m2_tests::s2m2_bin());
-        if extra.len() == 1 {
-            cmd.args(["infer", "--ipc-prefix", &prefix]);
-        } else {
-            cmd.arg("infer");
-        }
-        let out = cmd
-            .args(extra)
-            .arg(&lp)
-            .arg("--right")
-            .arg(&rp)
-            .arg("--out-disparity")
-            .arg(&dp)
-            .arg("--out-depth")
-            .arg(&zp)
-            .output()
-            .expect("s2m2 infer runs");
-        assert_eq!(out.status.code(), Some(2), "{extra:?}");
+    for extra in [&[][..], &["--rig", "700", "--local"][..]] {
+        assert_eq!(infer(extra).status.code(), Some(2), "{extra:?}");
     }
 
     // The classical engine rectified all three on the host.

@@ -73,6 +73,7 @@ pub const LINGER: Resources = Resources {
     shm_mappings: 3,
     shm_files: 1,
     rss_kib: 0,
+    anon_kib: 0,
 };
 
 /// What one request of the mix is.
@@ -482,10 +483,12 @@ fn verdict(
             before.shm_files, after.shm_files
         ));
     }
-    if after.rss_kib > before.rss_kib + before.rss_kib / 100 + rss_slack_kib {
+    // The anonymous RSS: the total also counts the pages of the clients'
+    // shared memory the daemon has touched, which come and go with them.
+    if after.anon_kib > before.anon_kib + before.anon_kib / 100 + rss_slack_kib {
         f.push(format!(
-            "RSS {} KiB → {} KiB",
-            before.rss_kib, after.rss_kib
+            "anonymous RSS {} KiB → {} KiB",
+            before.anon_kib, after.anon_kib
         ));
     }
     f
@@ -619,7 +622,7 @@ fn text_report(r: &Report) -> String {
     );
     let (b, a) = (&r.before, &r.after);
     s += &format!(
-        "  daemon resources before → after: fds {} → {}, shm mappings {} → {}, segment files {} → {}, RSS {:.1} → {:.1} MiB\n",
+        "  daemon resources before → after: fds {} → {}, shm mappings {} → {}, segment files {} → {}, RSS {:.1} → {:.1} MiB (anonymous {:.1} → {:.1} MiB)\n",
         b.fds,
         a.fds,
         b.shm_mappings,
@@ -627,7 +630,9 @@ fn text_report(r: &Report) -> String {
         b.shm_files,
         a.shm_files,
         b.rss_kib as f64 / 1024.0,
-        a.rss_kib as f64 / 1024.0
+        a.rss_kib as f64 / 1024.0,
+        b.anon_kib as f64 / 1024.0,
+        a.anon_kib as f64 / 1024.0
     );
     for p in &r.tally.problems {
         s += &format!("  problem: {p}\n");
@@ -685,6 +690,7 @@ mod tests {
             shm_mappings: 3,
             shm_files: 4,
             rss_kib: 100_000,
+            anon_kib: 80_000,
         };
         assert_eq!(verdict(&t, &d, &r, &r, 0), Vec::<String>::new());
         // More fds than one lingering connection, one lost answer, one
@@ -711,11 +717,17 @@ mod tests {
         };
         assert!(!verdict(&t, &abandoned, &r, &r, 0).is_empty());
         let fat = Resources {
-            rss_kib: 102_000,
+            anon_kib: 82_000,
             ..r
         };
         assert!(verdict(&t, &d, &r, &fat, 0)[0].contains("RSS"));
-        assert!(verdict(&t, &d, &r, &fat, 1024).is_empty());
+        assert!(verdict(&t, &d, &r, &fat, 2048).is_empty());
+        // Shared pages touched (the total RSS alone) are no leak.
+        let touched = Resources {
+            rss_kib: 130_000,
+            ..r
+        };
+        assert!(verdict(&t, &d, &r, &touched, 0).is_empty());
         // Cancelled requests the daemon never took are not counted by it.
         let unseen = Counters {
             received: 8,

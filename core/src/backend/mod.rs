@@ -125,6 +125,19 @@ pub enum BackendError {
     Remap(#[from] crate::depth::rectify::RectifyError),
 }
 
+/// [`Backend::prepare_remapped_input`] on the host: both views remapped,
+/// then [`Backend::prepare_input`].
+pub(crate) fn remapped_on_host<B: Backend + ?Sized>(
+    backend: &B,
+    left: ImageView<'_>,
+    right: ImageView<'_>,
+    maps: [&Arc<RemapTable>; 2],
+    layout: &PaddedLayout,
+) -> Result<B::Tensor, BackendError> {
+    let (l, r) = remap_pair(left, right, [&maps[0], &maps[1]])?;
+    backend.prepare_input(l.view(), r.view(), layout)
+}
+
 /// One stage as the device ran it, from its GPU timestamps, placed on the
 /// host's clock: the device's clock is not the host's, so the spans are
 /// shifted to end when the host saw the device finish the frame (late by
@@ -184,8 +197,7 @@ pub trait Backend: Send + Sync {
         maps: [&Arc<RemapTable>; 2],
         layout: &PaddedLayout,
     ) -> Result<Self::Tensor, BackendError> {
-        let (l, r) = remap_pair(left, right, [&maps[0], &maps[1]])?;
-        self.prepare_input(l.view(), r.view(), layout)
+        remapped_on_host(self, left, right, maps, layout)
     }
 
     /// Whether [`Backend::prepare_remapped_input`] remaps on the device

@@ -10,7 +10,7 @@ use crate::backend::checks::{self, ConvTranspose, WeightDims};
 use crate::backend::{
     Activation, AttentionLayout, AttentionWeights, Backend, BackendError, LocalStep, MatchResult,
 };
-use crate::depth::rectify::{RemapTable, remap_pair};
+use crate::depth::rectify::RemapTable;
 use crate::model::{ImageView, PixelOrder};
 use crate::network::position::PositionTables;
 use crate::padding::{BorderCells, PaddedLayout, upsample_scale};
@@ -671,10 +671,7 @@ impl Backend for GpuBackend {
         match self.remapped_input(left, right, maps, layout)? {
             Some(t) => Ok(t),
             // Beyond a binding: the host remaps.
-            None => {
-                let (l, r) = remap_pair(left, right, [&maps[0], &maps[1]])?;
-                self.prepare_input(l.view(), r.view(), layout)
-            }
+            None => crate::backend::remapped_on_host(self, left, right, maps, layout),
         }
     }
 
