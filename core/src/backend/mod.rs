@@ -134,7 +134,7 @@ pub(crate) fn remapped_on_host<B: Backend + ?Sized>(
     maps: [&Arc<RemapTable>; 2],
     layout: &PaddedLayout,
 ) -> Result<B::Tensor, BackendError> {
-    let (l, r) = remap_pair(left, right, [&maps[0], &maps[1]])?;
+    let (l, r) = remap_pair(left, right, [maps[0], maps[1]])?;
     backend.prepare_input(l.view(), r.view(), layout)
 }
 
