@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use crossbeam::channel::{Receiver, Sender};
 use iceoryx2::prelude::*;
 use s2m2_core::backend::{Backend, BackendError, DeviceSpan};
+use s2m2_core::depth::rectify::{RemapTable, RemappedImage};
 use s2m2_core::input::downscale;
 use s2m2_core::network::band::UnitGate;
 use s2m2_core::sgm::{self, SgmParams, SgmPlan};
@@ -31,7 +32,6 @@ use s2m2_schemas::{FrameLayout, PixelFormat, Plane, ResponseLayout, STAGE_COUNT,
 
 use crate::rigs::Rig;
 use crate::units::{Cut, UnitScheduler};
-use s2m2_core::depth::rectify::{RemapTable, RemappedImage};
 
 /// Event id the worker notifies the request event service with.
 pub const ENGINE_EVENT_ID: usize = 2;

@@ -478,6 +478,8 @@ mod tests {
                 baseline_m: 0.12,
                 doffs: 1.5,
                 min_confidence: 0.5,
+                rectified_on_host: 2,
+                rectified_on_device: 9,
             }],
         };
         let bytes = r.to_json();
