@@ -90,6 +90,8 @@ pub struct Daemon {
     pub prefix: String,
     pub log: PathBuf,
     args: Vec<String>,
+    /// Environment variables set for `s2m2d` (and its restarts).
+    env: Vec<(String, String)>,
 }
 
 impl Daemon {
@@ -117,6 +119,13 @@ impl Daemon {
     /// # Panics
     /// When it does not start within 60 s.
     pub fn start_with(prefix: &str, checkpoint: Option<&Path>, extra: &[&str]) -> Daemon {
+        let mut d = Self::configured(prefix, checkpoint, extra);
+        d.spawn();
+        d
+    }
+
+    /// The daemon `start_with` starts, not started yet.
+    fn configured(prefix: &str, checkpoint: Option<&Path>, extra: &[&str]) -> Daemon {
         let log = std::env::temp_dir().join(format!("{prefix}daemon.log"));
         let mut args: Vec<String> = Vec::new();
         if let Some(ckpt) = checkpoint {
@@ -136,12 +145,26 @@ impl Daemon {
             .map(|s| s.to_string()),
         );
         args.extend(extra.iter().map(|s| s.to_string()));
-        let mut d = Daemon {
+        Daemon {
             child: None,
             prefix: prefix.to_owned(),
             log,
             args,
-        };
+            env: Vec::new(),
+        }
+    }
+
+    /// As [`Daemon::start`] (the tiny checkpoint), with `env` set for the
+    /// daemon's process.
+    ///
+    /// # Panics
+    /// When it does not start within 60 s.
+    pub fn start_with_env(prefix: &str, extra: &[&str], env: &[(&str, &str)]) -> Daemon {
+        let mut d = Self::configured(prefix, Some(&tiny_checkpoint()), extra);
+        d.env = env
+            .iter()
+            .map(|(k, v)| ((*k).to_owned(), (*v).to_owned()))
+            .collect();
         d.spawn();
         d
     }
@@ -150,6 +173,7 @@ impl Daemon {
         let log = std::fs::File::create(&self.log).expect("daemon log file");
         let child = Command::new(s2m2d_bin())
             .args(&self.args)
+            .envs(self.env.iter().map(|(k, v)| (k, v)))
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(log)
@@ -419,9 +443,18 @@ pub fn collect_lines(child: &mut Child) -> Arc<Mutex<Vec<String>>> {
 /// A daemon started with an engine hold (`--test-hold-dir`) and `extra`
 /// arguments, and the hold that controls it.
 pub fn held_daemon(prefix: &str, extra: &[&str]) -> (Daemon, EngineHold) {
+    held_daemon_with_env(prefix, extra, &[])
+}
+
+/// As [`held_daemon`], with `env` set for the daemon's process.
+pub fn held_daemon_with_env(
+    prefix: &str,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> (Daemon, EngineHold) {
     let hold = EngineHold::new(prefix);
     let hold_args = hold.args();
     let mut args: Vec<&str> = hold_args.iter().map(String::as_str).collect();
     args.extend_from_slice(extra);
-    (Daemon::start(prefix, &args), hold)
+    (Daemon::start_with_env(prefix, &args, env), hold)
 }

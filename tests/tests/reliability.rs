@@ -13,8 +13,8 @@ use std::time::Duration;
 use s2m2_client::{Client, ProcessResources, SubmitOptions};
 use s2m2_schemas::PixelFormat;
 use s2m2_tests::daemon::{
-    Daemon, client, collect_lines, held_daemon, leftover_shm_files, textured, unique_prefix,
-    wait_for_status, wait_until,
+    Daemon, client, collect_lines, held_daemon_with_env, leftover_shm_files, textured,
+    unique_prefix, wait_for_status, wait_until,
 };
 use s2m2_tests::s2m2_bin;
 use s2m2_tests::security::prefix_files;
@@ -126,7 +126,15 @@ const RSS_SLACK_KIB: u64 = 4 * 1024;
 #[test]
 fn a_hundred_client_kills_at_every_point_of_a_request_leave_the_daemon_as_it_was() {
     let prefix = unique_prefix("clientkills");
-    let (daemon, hold) = held_daemon(&prefix, &["--lane-depth", "2", "--preemption", "off"]);
+    // Two malloc arenas: with glibc's default (8 per core) a job thread may
+    // open a new arena late in the loop, and its first frame's working set
+    // stays resident there (a one-time step, 17.7 MB measured once at round
+    // 70; no leak, but it reads like one).
+    let (daemon, hold) = held_daemon_with_env(
+        &prefix,
+        &["--lane-depth", "2", "--preemption", "off"],
+        &[("MALLOC_ARENA_MAX", "2")],
+    );
     let pid = daemon.pid();
     let settle = |what: &str| {
         wait_for_status(&prefix, WAIT, what, |s| {
