@@ -128,7 +128,7 @@ fn a_hundred_client_kills_at_every_point_of_a_request_leave_the_daemon_as_it_was
     let prefix = unique_prefix("clientkills");
     // Two malloc arenas: with glibc's default (8 per core) a job thread may
     // open a new arena late in the loop, and its first frame's working set
-    // stays resident there (a one-time step, 17.7 MB measured once at round
+    // stays resident there (a one-time step, 17.3 MiB measured once at round
     // 70; no leak, but it reads like one).
     let (daemon, hold) = held_daemon_with_env(
         &prefix,
