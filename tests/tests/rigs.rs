@@ -80,6 +80,24 @@ fn client(prefix: &str) -> Client {
     .expect("client")
 }
 
+/// The raw calibration at `path` rectified by core (alpha 0, as the
+/// config's raw rig): its geometry and the pair remapped.
+fn rectified_by_core(
+    path: &std::path::Path,
+    l: &[u8],
+    r: &[u8],
+) -> (s2m2_core::depth::RectifiedRig, Vec<u8>, Vec<u8>) {
+    let Ok(StereoCalibration::Raw(cal)) = read_stereo_calibration(path) else {
+        panic!("the YAML is a raw calibration");
+    };
+    let rect = stereo_rectify(&cal, (W, H), 0.0).expect("rectify");
+    let warp = |img: &[u8], cam| {
+        remap_bilinear(img, 3, W, H, &rectify_maps(&rect, cam, (W, H))).expect("remap")
+    };
+    let (rl, rr) = (warp(l, Camera::Left), warp(r, Camera::Right));
+    (rect.rig().expect("the rectified rig"), rl, rr)
+}
+
 fn pair() -> (Vec<u8>, Vec<u8>) {
     (textured(W, H, 9), textured(W, H, 0))
 }
@@ -195,15 +213,7 @@ fn rigs_rectify_raw_pairs_and_answer_depth() {
     assert!(same(last.depth().expect("depth"), &want));
 
     // A raw rig: rectified first, exactly as core rectifies.
-    let Ok(StereoCalibration::Raw(cal)) = read_stereo_calibration(&f.raw) else {
-        panic!("the YAML is a raw calibration");
-    };
-    let rect = stereo_rectify(&cal, (W, H), 0.0).expect("rectify");
-    let raw_rig = rect.rig().expect("the rectified rig");
-    let warp = |img: &[u8], cam| {
-        remap_bilinear(img, 3, W, H, &rectify_maps(&rect, cam, (W, H))).expect("remap")
-    };
-    let (rl, rr) = (warp(&l, Camera::Left), warp(&r, Camera::Right));
+    let (raw_rig, rl, rr) = rectified_by_core(&f.raw, &l, &r);
     assert_ne!(rl, l, "the rectification moves pixels");
     let local_raw = match_pair(
         ImageView::rgb(W, H, &rl),
@@ -318,15 +328,7 @@ fn on_the_gpu_a_raw_rig_is_rectified_on_the_device() {
     let daemon = Daemon::start(&prefix, &["--backend", "wgpu", "--config", &f.config]);
     let c = client(&prefix);
     let (l, r) = pair();
-    let Ok(StereoCalibration::Raw(cal)) = read_stereo_calibration(&f.raw) else {
-        panic!("the YAML is a raw calibration");
-    };
-    let rect = stereo_rectify(&cal, (W, H), 0.0).expect("rectify");
-    let raw_rig = rect.rig().expect("the rectified rig");
-    let warp = |img: &[u8], cam| {
-        remap_bilinear(img, 3, W, H, &rectify_maps(&rect, cam, (W, H))).expect("remap")
-    };
-    let (rl, rr) = (warp(&l, Camera::Left), warp(&r, Camera::Right));
+    let (raw_rig, rl, rr) = rectified_by_core(&f.raw, &l, &r);
     let model = s2m2_core::Model::load(&s2m2_tests::daemon::tiny_checkpoint()).expect("tiny");
     let want = model
         .infer(

@@ -104,11 +104,13 @@ impl GpuBackend {
         let (wp, hp) = (layout.padded_width, layout.padded_height);
         let per_image = 3 * hp * wp;
         let fits = |bytes: usize| (bytes as u64) <= self.limit();
-        for view in [left, right] {
+        // Bytes of each view up to the end of its last row.
+        let mut used = [0; 2];
+        for (u, view) in used.iter_mut().zip([left, right]) {
             view.check().map_err(RectifyError::from)?;
             let bpp = view.format.bytes_per_pixel();
-            let used = (view.height - 1) * view.row_stride + view.width * bpp;
-            if !fits(used) || !fits(8 * n) || !fits(n * bpp) || !fits(4 * per_image) {
+            *u = (view.height - 1) * view.row_stride + view.width * bpp;
+            if !fits(*u) || !fits(8 * n) || !fits(n * bpp) || !fits(4 * per_image) {
                 return Ok(None);
             }
         }
@@ -129,7 +131,7 @@ impl GpuBackend {
         let ranges = self.constant(&ranges)?;
         for (img, (view, table)) in [(left, lt), (right, rt)].into_iter().enumerate() {
             let bpp = view.format.bytes_per_pixel();
-            let used = (view.height - 1) * view.row_stride + view.width * bpp;
+            let used = used[img];
             let raw = self.upload_bytes(&view.data[..used])?;
             let table = self.device_table(table)?;
             let out_bytes = n * bpp;
